@@ -1,0 +1,4 @@
+"""fapclone.render: the clone model and everything about drawing it (cameras, visibility,
+differentiable texture-blended shading and its Jacobians, lit OpenGL playback, overlays).
+
+`render` never imports `tracker`."""

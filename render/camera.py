@@ -1,0 +1,204 @@
+"""Cameras: OpenCV pinhole + distortion, world→camera extrinsics, rotations.
+
+Camera frame: x right, y down, z forward. Extrinsics map world → camera: X_c = R·X_w + t; camera 0
+defines the world. Pixel (0, 0) is the centre of the top-left pixel. Distortion follows OpenCV
+(k1 k2 p1 p2 [k3 [k4 k5 k6]]).
+
+A view may be a region of interest cut out of a larger frame (a mirror view): `roi` = (x, y, w, h)
+in the source frame and `flip` = the crop is mirrored left-right before use (a mirror reflects the
+scene, flipping it makes the virtual camera a proper right-handed pinhole). K, dist and `size`
+always describe the view's own image, after cropping and flipping.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .errors import FapcloneError
+
+
+class CameraError(FapcloneError):
+    """Invalid camera parameters."""
+
+
+# ------------------------------------------------------------------ rotations
+def hat(w: np.ndarray) -> np.ndarray:
+    """Skew matrix [w]× of w (..., 3) → (..., 3, 3)."""
+    w = np.asarray(w, dtype=np.float64)
+    z = np.zeros(w.shape[:-1])
+    return np.stack([np.stack([z, -w[..., 2], w[..., 1]], -1),
+                     np.stack([w[..., 2], z, -w[..., 0]], -1),
+                     np.stack([-w[..., 1], w[..., 0], z], -1)], -2)
+
+
+def so3_exp(w: np.ndarray) -> np.ndarray:
+    """Rodrigues: axis-angle (..., 3) → rotation (..., 3, 3); Taylor series for small angles."""
+    w = np.asarray(w, dtype=np.float64)
+    th2 = (w * w).sum(-1)[..., None, None]
+    th = np.sqrt(th2)
+    small = th2 < 1e-8
+    safe = np.where(small, 1.0, th)
+    a = np.where(small, 1 - th2 / 6 + th2 ** 2 / 120, np.sin(safe) / safe)
+    b = np.where(small, 0.5 - th2 / 24 + th2 ** 2 / 720, (1 - np.cos(safe)) / safe ** 2)
+    W = hat(w)
+    return np.eye(3) + a * W + b * (W @ W)
+
+
+def so3_log(R: np.ndarray) -> np.ndarray:
+    """Rotation (..., 3, 3) → axis-angle (..., 3), angle in [0, π]."""
+    R = np.asarray(R, dtype=np.float64)
+    cos = np.clip((np.trace(R, axis1=-2, axis2=-1) - 1) / 2, -1.0, 1.0)
+    th = np.arccos(cos)
+    v = np.stack([R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0],
+                  R[..., 1, 0] - R[..., 0, 1]], -1)
+    s = np.sin(th)
+    small = th < 1e-6
+    factor = np.where(small, 0.5 + th ** 2 / 12, th / (2 * np.where(small, 1.0, s)))
+    w = factor[..., None] * v
+    # near π: sin θ ≈ 0, recover the axis from the symmetric part
+    near_pi = th > np.pi - 1e-4
+    if np.any(near_pi):
+        Rp = R[near_pi]
+        B = (Rp + np.swapaxes(Rp, -1, -2)) / 2 - np.eye(3) * cos[near_pi][..., None, None]
+        axis = np.empty(Rp.shape[:-1])
+        for i, Bi in enumerate(B.reshape(-1, 3, 3)):
+            j = np.argmax(np.diag(Bi))
+            a = Bi[:, j] / np.sqrt(max(Bi[j, j], 1e-300))
+            sgn = np.sign(np.dot(a, v[near_pi].reshape(-1, 3)[i])) or 1.0
+            axis.reshape(-1, 3)[i] = sgn * a
+        w[near_pi] = axis * th[near_pi][..., None]
+    return w
+
+
+def orthonormalize(R: np.ndarray) -> np.ndarray:
+    """Closest rotation matrix to R (..., 3, 3) (SVD, det = +1)."""
+    U, _, Vt = np.linalg.svd(R)
+    d = np.sign(np.linalg.det(U @ Vt))
+    U[..., :, -1] *= d[..., None]
+    return U @ Vt
+
+
+# -------------------------------------------------------------------- camera
+@dataclass(frozen=True, eq=False)
+class Camera:
+    """One calibrated view.
+
+    Attributes:
+        K: (3, 3) intrinsics [[fx, s, cx], [0, fy, cy], [0, 0, 1]], pixels.
+        dist: (D,) OpenCV distortion, D in {0, 4, 5, 8, 12, 14}.
+        R: (3, 3) world → camera rotation.
+        t: (3,) world → camera translation, mm.
+        size: (width, height) of the view's image, pixels.
+        roi: optional (x, y, w, h) crop of a source frame holding this view.
+        flip: whether the crop is mirrored left-right (mirror view).
+        name: label of the view.
+    """
+
+    K: np.ndarray
+    dist: np.ndarray
+    R: np.ndarray
+    t: np.ndarray
+    size: tuple[int, int]
+    roi: tuple[int, int, int, int] | None = None
+    flip: bool = False
+    name: str = ""
+
+    def __post_init__(self):
+        K = np.asarray(self.K, dtype=np.float64)
+        dist = np.asarray(self.dist, dtype=np.float64).reshape(-1)
+        R = np.asarray(self.R, dtype=np.float64)
+        t = np.asarray(self.t, dtype=np.float64).reshape(-1)
+        if K.shape != (3, 3):
+            raise CameraError(f"camera {self.name!r}: K must be 3x3, got {K.shape}")
+        if not np.all(np.isfinite(K)) or K[0, 0] <= 0 or K[1, 1] <= 0:
+            raise CameraError(f"camera {self.name!r}: focal lengths must be positive and finite")
+        if not np.allclose(K[2], [0, 0, 1]) or K[1, 0] != 0:
+            raise CameraError(f"camera {self.name!r}: K must be upper triangular with K[2] = (0, 0, 1)")
+        if dist.size not in (0, 4, 5, 8, 12, 14) or not np.all(np.isfinite(dist)):
+            raise CameraError(f"camera {self.name!r}: distortion must have 0, 4, 5, 8, 12 or 14 finite "
+                              f"coefficients, got {dist.size}")
+        if R.shape != (3, 3) or not np.all(np.isfinite(R)) or \
+                not np.allclose(R @ R.T, np.eye(3), atol=1e-6) or np.linalg.det(R) < 0:
+            raise CameraError(f"camera {self.name!r}: R must be a 3x3 rotation matrix")
+        if t.shape != (3,) or not np.all(np.isfinite(t)):
+            raise CameraError(f"camera {self.name!r}: t must have 3 finite values, got {t.shape}")
+        size = tuple(int(s) for s in self.size)
+        if len(size) != 2 or min(size) <= 0:
+            raise CameraError(f"camera {self.name!r}: size must be (width, height) > 0, got {self.size}")
+        if self.roi is not None:
+            roi = tuple(int(v) for v in self.roi)
+            if len(roi) != 4 or roi[2] <= 0 or roi[3] <= 0 or roi[0] < 0 or roi[1] < 0:
+                raise CameraError(f"camera {self.name!r}: roi must be (x, y, w, h) with w, h > 0")
+            if (roi[2], roi[3]) != size:
+                raise CameraError(f"camera {self.name!r}: roi size {roi[2:]} differs from image size {size}")
+            object.__setattr__(self, "roi", roi)
+        object.__setattr__(self, "K", K)
+        object.__setattr__(self, "dist", dist)
+        object.__setattr__(self, "R", R)
+        object.__setattr__(self, "t", t)
+        object.__setattr__(self, "size", size)
+        object.__setattr__(self, "flip", bool(self.flip))
+
+    @property
+    def width(self) -> int:
+        return self.size[0]
+
+    @property
+    def height(self) -> int:
+        return self.size[1]
+
+    @property
+    def center(self) -> np.ndarray:
+        """(3,) camera centre in world coordinates, −Rᵀt."""
+        return -self.R.T @ self.t
+
+    def to_camera(self, Xw: np.ndarray) -> np.ndarray:
+        """World points (..., 3) → camera frame (..., 3)."""
+        return np.asarray(Xw, dtype=np.float64) @ self.R.T + self.t
+
+    def project(self, Xw: np.ndarray) -> np.ndarray:
+        """World points (..., 3) → pixels (..., 2), with distortion (OpenCV's projectPoints)."""
+        return project_camera_points(self, self.to_camera(Xw))
+
+
+def distort(cam: Camera, xn: np.ndarray) -> np.ndarray:
+    """Normalised image points (..., 2) → distorted normalised points (..., 2), OpenCV model."""
+    d = np.zeros(14)
+    d[: cam.dist.size] = cam.dist
+    k1, k2, p1, p2, k3, k4, k5, k6, s1, s2, s3, s4 = d[:12]
+    x, y = xn[..., 0], xn[..., 1]
+    r2 = x * x + y * y
+    radial = (1 + r2 * (k1 + r2 * (k2 + r2 * k3))) / (1 + r2 * (k4 + r2 * (k5 + r2 * k6)))
+    xd = x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x) + s1 * r2 + s2 * r2 * r2
+    yd = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y + s3 * r2 + s4 * r2 * r2
+    if np.any(d[12:]):
+        raise CameraError("tilted-sensor distortion (tauX, tauY) is not supported")
+    return np.stack([xd, yd], -1)
+
+
+def project_camera_points(cam: Camera, Xc: np.ndarray) -> np.ndarray:
+    """Camera-frame points (..., 3) → pixels (..., 2). Points behind the camera give NaN."""
+    Xc = np.asarray(Xc, dtype=np.float64)
+    z = Xc[..., 2:3]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        xn = np.where(z > 1e-9, Xc[..., :2] / z, np.nan)
+    xd = distort(cam, xn)
+    K = cam.K
+    u = K[0, 0] * xd[..., 0] + K[0, 1] * xd[..., 1] + K[0, 2]
+    v = K[1, 1] * xd[..., 1] + K[1, 2]
+    return np.stack([u, v], -1)
+
+
+def look_at(eye, target, up=(0.0, 1.0, 0.0)) -> tuple[np.ndarray, np.ndarray]:
+    """World → camera (R, t) for a camera at `eye` looking at `target`, image-up along world `up`."""
+    eye, target, up = (np.asarray(a, dtype=np.float64) for a in (eye, target, up))
+    z = target - eye
+    z /= np.linalg.norm(z)
+    x = np.cross(z, -up)
+    if np.linalg.norm(x) < 1e-9:
+        raise CameraError("look_at: viewing direction parallel to up")
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    R = np.stack([x, y, z])
+    return R, -R @ eye

@@ -1,0 +1,364 @@
+"""The clone: a linear articulatory face model R = R0 + M·P with its mesh, textures and feature points.
+
+Conventions (MPEG-4 neutral-face frame): millimetres, +x the face's own left, +y up, +z forward.
+R0 (V, 3) is the neutral posture (P = 0), M (3V, p) has rows x1 y1 z1 … xV yV zV (eq. 1 of the
+paper), static vertices (skull, ears, upper teeth) have zero rows. P is dimensionless: each
+parameter has unit standard deviation over the capture it was built from.
+
+The file is one `.npz` (`save` / `load`): arrays under fixed names plus a JSON `meta` string with a
+format version; `load` validates everything and raises `CloneFileError` with one clear line.
+"""
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+import zipfile
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .errors import FapcloneError
+
+FORMAT_VERSION = 1
+FORMAT_NAME = "fapclone-clone"
+
+#: Vertex part labels (`Clone.part`).
+PARTS = ("skin", "upper_teeth", "lower_teeth", "mouth_cavity", "eye")
+
+
+class CloneFileError(FapcloneError):
+    """A clone file that cannot be used (missing, corrupted, wrong version, invalid arrays)."""
+
+
+@dataclass(frozen=True, eq=False)
+class Clone:
+    """A speaker's clone.
+
+    Attributes:
+        name: speaker name.
+        R0: (V, 3) float64 neutral vertex positions, mm.
+        M: (3V, p) float64 articulatory basis, rows x1 y1 z1 … (mm per unit parameter).
+        faces: (T, 3) int32 triangles, counter-clockwise seen from outside.
+        uv: (V, 2) float64 texture coordinates in [0, 1]; texel (x, y) = (u·W − 0.5, v·H − 0.5),
+            v grows downwards (image rows).
+        part: (V,) int8 index into PARTS.
+        mobile: (V,) bool, vertices moved by the model (non-zero rows of M).
+        textures: (K, H, W, 3) uint8 RGB key textures.
+        key_postures: (K, p) float64, the posture P_k of each texture.
+        texture_names: K names, e.g. ("a", "afa", "upu").
+        blend_sigma: decay length of the blend law, in parameter units (see `blend_weights`).
+        param_names / param_meanings: p short names and one-line meanings.
+        param_ranges: (p, 2) float64 [min, max] of each parameter over the capture.
+        fp_labels: F MPEG-4 feature-point labels ("8.3").
+        fp_vertices: (F, 3) int64 vertex indices of the triangle holding each feature point.
+        fp_weights: (F, 3) float64 barycentric weights (rows sum to 1; a vertex FP is (1, 0, 0)).
+        info: free JSON metadata (variance explained, build report, speaker morphology…).
+    """
+
+    name: str
+    R0: np.ndarray
+    M: np.ndarray
+    faces: np.ndarray
+    uv: np.ndarray
+    part: np.ndarray
+    mobile: np.ndarray
+    textures: np.ndarray
+    key_postures: np.ndarray
+    texture_names: tuple[str, ...]
+    blend_sigma: float
+    param_names: tuple[str, ...]
+    param_meanings: tuple[str, ...]
+    param_ranges: np.ndarray
+    fp_labels: tuple[str, ...]
+    fp_vertices: np.ndarray
+    fp_weights: np.ndarray
+    info: dict = field(default_factory=dict)
+
+    def __post_init__(self):
+        validate(self)
+
+    # ----------------------------------------------------------------- sizes
+    @property
+    def n_vertices(self) -> int:
+        return self.R0.shape[0]
+
+    @property
+    def n_params(self) -> int:
+        return self.M.shape[1]
+
+    @property
+    def M3(self) -> np.ndarray:
+        """(V, 3, p) view of M."""
+        return self.M.reshape(self.n_vertices, 3, self.n_params)
+
+    # ------------------------------------------------------------- geometry
+    def vertices(self, P: np.ndarray) -> np.ndarray:
+        """Vertex positions R0 + M·P.
+
+        Args:
+            P: (p,) or (N, p) parameters.
+        Returns:
+            (V, 3) or (N, V, 3) positions, mm.
+        """
+        P = check_params(self, P)
+        R = self.R0.reshape(-1) + P @ self.M.T
+        return R.reshape(*P.shape[:-1], self.n_vertices, 3)
+
+    def fp_index(self, label: str) -> int:
+        """Row of feature point `label` ("8.3") in fp_labels; FapcloneError if the clone lacks it."""
+        try:
+            return self.fp_labels.index(label)
+        except ValueError:
+            raise FapcloneError(f"clone {self.name!r} has no feature point {label}") from None
+
+    def fp_basis(self) -> tuple[np.ndarray, np.ndarray]:
+        """The model restricted to the feature points.
+
+        Returns:
+            F0: (F, 3) neutral feature-point positions; MF: (F, 3, p) basis, so FP(P) = F0 + MF·P.
+        """
+        F0 = np.einsum("fk,fkc->fc", self.fp_weights, self.R0[self.fp_vertices])
+        MF = np.einsum("fk,fkcp->fcp", self.fp_weights, self.M3[self.fp_vertices])
+        return F0, MF
+
+    def feature_points(self, P: np.ndarray) -> np.ndarray:
+        """Feature-point positions at P: (p,) → (F, 3), (N, p) → (N, F, 3)."""
+        P = check_params(self, P)
+        F0, MF = self.fp_basis()
+        return F0 + np.einsum("fcp,...p->...fc", MF, P)
+
+    def fapu(self) -> dict[str, float]:
+        """MPEG-4 FAPU of the neutral face (mm, or rad for AU), each distance divided by 1024.
+
+        IRISD = 3.1.y − 3.3.y, ES = 3.5.x − 3.6.x, ENS = 3.5.y − 9.15.y, MNS = 9.15.y − 2.2.y,
+        MW = 8.3.x − 8.4.x (left is +x), AU = 1e-5 rad.
+        """
+        F0, _ = self.fp_basis()
+        fp = lambda label: F0[self.fp_index(label)]  # noqa: E731
+        return {
+            "IRISD": (fp("3.1")[1] - fp("3.3")[1]) / 1024.0,
+            "ES": (fp("3.5")[0] - fp("3.6")[0]) / 1024.0,
+            "ENS": (fp("3.5")[1] - fp("9.15")[1]) / 1024.0,
+            "MNS": (fp("9.15")[1] - fp("2.2")[1]) / 1024.0,
+            "MW": (fp("8.3")[0] - fp("8.4")[0]) / 1024.0,
+            "AU": 1e-5,
+        }
+
+    def vertex_normals(self, P: np.ndarray | None = None) -> np.ndarray:
+        """(V, 3) unit area-weighted vertex normals at P (neutral if None)."""
+        X = self.R0 if P is None else self.vertices(P)
+        return vertex_normals(X, self.faces)
+
+    # ------------------------------------------------------------- textures
+    def blend_weights(self, P):
+        """Texture weights w_k(P) = exp(−‖P − P_k‖/σ) / Σ_j exp(−‖P − P_j‖/σ).
+
+        Args:
+            P: (..., p) numpy array or torch tensor (differentiable).
+        Returns:
+            (..., K) weights summing to 1, same array type as P.
+        """
+        try:
+            import torch
+        except ImportError:  # pragma: no cover - torch is a dependency
+            torch = None
+        if torch is not None and isinstance(P, torch.Tensor):
+            keys = torch.as_tensor(self.key_postures, dtype=P.dtype, device=P.device)
+            d = torch.sqrt(((P[..., None, :] - keys) ** 2).sum(-1) + 1e-12)
+            return torch.softmax(-d / self.blend_sigma, dim=-1)
+        P = np.asarray(P, dtype=np.float64)
+        d = np.sqrt(((P[..., None, :] - self.key_postures) ** 2).sum(-1) + 1e-12)
+        z = -d / self.blend_sigma
+        z = np.exp(z - z.max(-1, keepdims=True))
+        return z / z.sum(-1, keepdims=True)
+
+    def blended_texture(self, P: np.ndarray) -> np.ndarray:
+        """(H, W, 3) uint8 texture blended for posture P (p,)."""
+        w = self.blend_weights(check_params(self, P))
+        tex = np.tensordot(w, self.textures.astype(np.float32), axes=(0, 0))
+        return np.clip(tex + 0.5, 0, 255).astype(np.uint8)
+
+    # --------------------------------------------------------------- export
+    def to_trimesh(self, P: np.ndarray | None = None, texture: str | int | None = None):
+        """A textured trimesh.Trimesh of the posture P (neutral if None).
+
+        texture: a texture name/index, or None for the blend at P.
+        """
+        import trimesh
+        from PIL import Image
+
+        P = np.zeros(self.n_params) if P is None else check_params(self, P)
+        if texture is None:
+            img = self.blended_texture(P)
+        else:
+            k = self.texture_names.index(texture) if isinstance(texture, str) else int(texture)
+            img = self.textures[k]
+        uv = self.uv.copy()
+        uv[:, 1] = 1.0 - uv[:, 1]  # trimesh/OBJ: v grows upwards
+        visual = trimesh.visual.TextureVisuals(uv=uv, image=Image.fromarray(img))
+        return trimesh.Trimesh(self.vertices(P), self.faces, visual=visual, process=False)
+
+
+# ---------------------------------------------------------------------- checks
+def check_params(clone: Clone, P) -> np.ndarray:
+    """P as float64 (p,) or (N, p); FapcloneError on wrong length or non-finite values."""
+    P = np.asarray(P, dtype=np.float64)
+    if P.ndim not in (1, 2) or P.shape[-1] != clone.n_params:
+        raise FapcloneError(
+            f"P must have shape ({clone.n_params},) or (N, {clone.n_params}), got {P.shape}"
+        )
+    if not np.all(np.isfinite(P)):
+        raise FapcloneError("P contains NaN or infinite values")
+    return P
+
+
+def _fail(msg: str):
+    raise CloneFileError(msg)
+
+
+def validate(c: Clone) -> None:
+    """Check shapes, dtypes, finiteness and index ranges; raise CloneFileError naming the problem."""
+    def finite(name, a):
+        if not np.all(np.isfinite(a)):
+            _fail(f"clone {name} contains NaN or infinite values")
+
+    V = c.R0.shape[0] if c.R0.ndim == 2 else -1
+    if c.R0.ndim != 2 or c.R0.shape[1] != 3 or V < 4:
+        _fail(f"clone R0 must be (V, 3) with V >= 4, got {c.R0.shape}")
+    if c.M.ndim != 2 or c.M.shape[0] != 3 * V or c.M.shape[1] < 1:
+        _fail(f"clone M must be ({3 * V}, p), got {c.M.shape}")
+    p = c.M.shape[1]
+    finite("R0", c.R0)
+    finite("M", c.M)
+    if c.faces.ndim != 2 or c.faces.shape[1] != 3 or len(c.faces) == 0:
+        _fail(f"clone faces must be (T, 3), got {c.faces.shape}")
+    if c.faces.min() < 0 or c.faces.max() >= V:
+        _fail(f"clone faces index vertices outside 0..{V - 1}")
+    if c.uv.shape != (V, 2):
+        _fail(f"clone uv must be ({V}, 2), got {c.uv.shape}")
+    finite("uv", c.uv)
+    if c.part.shape != (V,) or c.part.min() < 0 or c.part.max() >= len(PARTS):
+        _fail("clone part labels must be (V,) indices into PARTS")
+    if c.mobile.shape != (V,):
+        _fail(f"clone mobile mask must be ({V},), got {c.mobile.shape}")
+    if c.textures.ndim != 4 or c.textures.shape[-1] != 3 or c.textures.dtype != np.uint8:
+        _fail(f"clone textures must be (K, H, W, 3) uint8, got {c.textures.shape} {c.textures.dtype}")
+    K = c.textures.shape[0]
+    if c.key_postures.shape != (K, p):
+        _fail(f"clone key_postures must be ({K}, {p}), got {c.key_postures.shape}")
+    finite("key_postures", c.key_postures)
+    if len(c.texture_names) != K:
+        _fail(f"clone needs {K} texture names, got {len(c.texture_names)}")
+    if not (np.isfinite(c.blend_sigma) and c.blend_sigma > 0):
+        _fail("clone blend_sigma must be a positive number")
+    if len(c.param_names) != p or len(c.param_meanings) != p:
+        _fail(f"clone needs {p} parameter names and meanings")
+    if c.param_ranges.shape != (p, 2) or np.any(c.param_ranges[:, 0] > c.param_ranges[:, 1]):
+        _fail(f"clone param_ranges must be ({p}, 2) with min <= max")
+    finite("param_ranges", c.param_ranges)
+    F = len(c.fp_labels)
+    if c.fp_vertices.shape != (F, 3) or c.fp_weights.shape != (F, 3):
+        _fail(f"clone feature points need ({F}, 3) vertices and weights")
+    if F and (c.fp_vertices.min() < 0 or c.fp_vertices.max() >= V):
+        _fail(f"clone feature points index vertices outside 0..{V - 1}")
+    finite("fp_weights", c.fp_weights)
+    if F and not np.allclose(c.fp_weights.sum(1), 1.0, atol=1e-6):
+        _fail("clone feature-point weights must sum to 1")
+    if len(set(c.fp_labels)) != F:
+        _fail("clone feature-point labels must be unique")
+
+
+def vertex_normals(X: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """(V, 3) unit area-weighted vertex normals of the mesh (X (V, 3), faces (T, 3))."""
+    a, b, c = X[faces[:, 0]], X[faces[:, 1]], X[faces[:, 2]]
+    fn = np.cross(b - a, c - a)
+    n = np.zeros_like(X)
+    for k in range(3):
+        np.add.at(n, faces[:, k], fn)
+    return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+
+
+# ------------------------------------------------------------------------ file
+_ARRAYS = ("R0", "M", "faces", "uv", "part", "mobile", "textures", "key_postures",
+           "param_ranges", "fp_vertices", "fp_weights")
+_DTYPES = {"faces": np.int32, "part": np.int8, "mobile": bool, "textures": np.uint8,
+           "fp_vertices": np.int64}
+
+
+def save(clone: Clone, path: str | os.PathLike) -> Path:
+    """Write the clone to `path` (.npz) atomically (temporary file in the folder, then rename)."""
+    path = Path(path)
+    meta = {
+        "format": FORMAT_NAME, "version": FORMAT_VERSION, "name": clone.name,
+        "param_names": list(clone.param_names), "param_meanings": list(clone.param_meanings),
+        "texture_names": list(clone.texture_names),
+        "blend_law": {"kind": "normalised_decreasing_exponential", "sigma": clone.blend_sigma},
+        "fp_labels": list(clone.fp_labels), "info": clone.info,
+    }
+    arrays = {k: getattr(clone, k) for k in _ARRAYS}
+    atomic_write(path, lambda f: np.savez_compressed(f, meta=np.array(json.dumps(meta)), **arrays))
+    return path
+
+
+def atomic_write(path: Path, write) -> None:
+    """Call write(file object) on a temporary file beside `path`, then rename it onto `path`."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            write(f)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def load(path: str | os.PathLike) -> Clone:
+    """Read and validate a clone file; CloneFileError (one line) on any problem."""
+    path = Path(path)
+    if not path.is_file():
+        _fail(f"clone file not found: {path}")
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            data = {k: z[k] for k in z.files}
+    except (OSError, ValueError, zipfile.BadZipFile, EOFError, KeyError) as e:
+        _fail(f"{path}: not a readable clone file ({type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''})")
+    if "meta" not in data:
+        _fail(f"{path}: not a clone file (no 'meta' entry)")
+    try:
+        meta = json.loads(str(data["meta"]))
+    except (json.JSONDecodeError, TypeError):
+        _fail(f"{path}: clone metadata is not valid JSON")
+    if not isinstance(meta, dict) or meta.get("format") != FORMAT_NAME:
+        _fail(f"{path}: not a fapclone clone file")
+    if meta.get("version") != FORMAT_VERSION:
+        _fail(f"{path}: clone format version {meta.get('version')!r} is not supported "
+              f"(this fapclone reads version {FORMAT_VERSION})")
+    missing = [k for k in _ARRAYS if k not in data]
+    if missing:
+        _fail(f"{path}: clone file lacks arrays {', '.join(missing)}")
+    try:
+        arrays = {}
+        for k in _ARRAYS:
+            a = data[k]
+            if a.dtype.kind not in "biuf":
+                _fail(f"{path}: clone array {k} has non-numeric dtype {a.dtype}")
+            arrays[k] = a.astype(_DTYPES.get(k, np.float64))
+        return Clone(
+            name=str(meta["name"]),
+            texture_names=tuple(str(s) for s in meta["texture_names"]),
+            blend_sigma=float(meta["blend_law"]["sigma"]),
+            param_names=tuple(str(s) for s in meta["param_names"]),
+            param_meanings=tuple(str(s) for s in meta["param_meanings"]),
+            fp_labels=tuple(str(s) for s in meta["fp_labels"]),
+            info=dict(meta.get("info", {})),
+            **arrays,
+        )
+    except CloneFileError as e:
+        _fail(f"{path}: {e}")
+    except (KeyError, TypeError, ValueError) as e:
+        _fail(f"{path}: invalid clone metadata ({type(e).__name__}: {e})")

@@ -1,0 +1,2 @@
+"""fapclone.tracker: model building, calibration, video I/O, synthetic recordings, the two-view
+analysis-by-synthesis tracker, the MPEG-4 FAP toolkit, experiments and the CLI."""
