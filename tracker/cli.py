@@ -22,6 +22,7 @@ COMMAND_MODULES = (
     "tracker.cli_clone",
     "tracker.cli_track",
     "tracker.cli_calibrate",
+    "tracker.cli_play",
     "tracker.cli_render",
     "tracker.cli_fap",
     "tracker.cli_experiment",

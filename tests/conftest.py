@@ -1,0 +1,32 @@
+"""Shared fixtures: the real data folder and the two procedural clones (built once per session)."""
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+
+os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+os.environ.setdefault("MPLBACKEND", "Agg")
+
+ROOT = Path(__file__).resolve().parents[1]
+SHARED_DATA = (ROOT / ".." / "shared" / "data").resolve()
+
+
+@pytest.fixture(scope="session")
+def shared_data() -> Path:
+    """../shared/data: tests that need it fail loudly when it is missing."""
+    assert SHARED_DATA.is_dir(), f"real data folder missing: {SHARED_DATA}"
+    return SHARED_DATA
+
+
+@pytest.fixture(scope="session")
+def default_clone():
+    from tracker.speakers import get_clone
+    return get_clone("default")
+
+
+@pytest.fixture(scope="session")
+def other_clone():
+    from tracker.speakers import get_clone
+    return get_clone("other")
