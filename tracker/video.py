@@ -1,0 +1,424 @@
+"""Multi-view video I/O: N synchronised sources read in lock-step, and an atomic video writer.
+
+A *source* is a video file, an image-sequence glob (`'cam0/*.png'`) or a folder of images. A
+*view* is what the tracker sees: a source's whole frame, or, with a calibration, a region of
+interest cut out of it and mirrored left-right for a mirror view (`Camera.roi`, `Camera.flip`), so
+one camera filming a face and its mirror image gives two views.
+
+Sources are read frame by frame (memory does not grow with length). At open they are checked for
+equal fps and equal frame count (VideoError otherwise). Dropped frames are detected from the
+timestamps of a video (a gap of more than 1.5 frame periods) or from the numbers in the file names
+of an image sequence (img_0007.png followed by img_0009.png): each drop is warned about, recorded in
+`MultiView.dropped`, and by default filled by repeating the source's previous frame so that the
+views stay aligned in time (`drops="error"` raises instead, `drops="keep"` only warns).
+"""
+from __future__ import annotations
+
+import glob
+import os
+import re
+import tempfile
+import warnings
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from render.camera import Camera
+from render.errors import FapcloneError
+
+from .calibration import Calibration, CalibrationError, default_sources, read_calibration
+
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".ppm", ".pgm", ".webp")
+DEFAULT_FPS = 25.0
+FPS_TOLERANCE = 0.005   # relative
+
+
+class VideoError(FapcloneError):
+    """Unreadable, mismatched or malformed video input or output."""
+
+
+@dataclass(frozen=True)
+class Drop:
+    """A gap in one source: `missing` frames lost before output frame `frame`."""
+
+    source: int
+    name: str
+    frame: int
+    missing: int
+
+
+# ------------------------------------------------------------------ sources
+def natural_key(s: str):
+    """Sort key putting img2 before img10."""
+    return [int(t) if t.isdigit() else t for t in re.split(r"(\d+)", s)]
+
+
+def expand_source(spec: str) -> list[str] | None:
+    """The sorted image files of a glob or folder, or None when `spec` is a single (video) file."""
+    p = Path(spec)
+    if p.is_dir():
+        files = [str(f) for f in p.iterdir() if f.suffix.lower() in IMAGE_SUFFIXES]
+    elif any(ch in spec for ch in "*?["):
+        files = glob.glob(spec)
+    else:
+        return None
+    if not files:
+        raise VideoError(f"no images match {spec}")
+    return sorted(files, key=natural_key)
+
+
+def _frame_number(path: str) -> int | None:
+    m = re.findall(r"\d+", Path(path).stem)
+    return int(m[-1]) if m else None
+
+
+def find_drops(stamps: np.ndarray, period: float | None = None) -> list[tuple[int, int]]:
+    """Gaps in a frame time line.
+
+    Args:
+        stamps: (N,) increasing frame times (any unit, e.g. ms or frame numbers).
+        period: the frame period in the same unit; default the median step.
+    Returns:
+        [(i, missing)]: `missing` frames are lost between frame i-1 and frame i (steps > 1.5 periods).
+    """
+    stamps = np.asarray(stamps, dtype=np.float64)
+    if stamps.size < 2:
+        return []
+    steps = np.diff(stamps)
+    period = float(np.median(steps)) if period is None else float(period)
+    if period <= 0:
+        return []
+    return [(i + 1, int(round(s / period)) - 1) for i, s in enumerate(steps) if s > 1.5 * period]
+
+
+class _Video:
+    """One video file read with cv2.VideoCapture; `read()` → (frame, timestamp ms) or None."""
+
+    def __init__(self, path: str):
+        if not Path(path).is_file():
+            raise VideoError(f"video not found: {path}")
+        self.name = path
+        self.cap = cv2.VideoCapture(path)
+        if not self.cap.isOpened():
+            raise VideoError(f"cannot read video {path}")
+        self.fps = float(self.cap.get(cv2.CAP_PROP_FPS)) or None
+        self.frame_count = int(self.cap.get(cv2.CAP_PROP_FRAME_COUNT))
+        ok, first = self.cap.read()
+        if not ok or first is None:
+            raise VideoError(f"cannot decode a frame of {path}")
+        self.size = (first.shape[1], first.shape[0])
+        self._pending = (first, self.cap.get(cv2.CAP_PROP_POS_MSEC))
+
+    def read(self):
+        if self._pending is not None:
+            out, self._pending = self._pending, None
+            return out
+        ok, frame = self.cap.read()
+        if not ok or frame is None:
+            return None
+        if (frame.shape[1], frame.shape[0]) != self.size:
+            raise VideoError(f"{self.name}: frame size changes mid-stream")
+        return frame, self.cap.get(cv2.CAP_PROP_POS_MSEC)
+
+    def close(self):
+        self.cap.release()
+
+
+class _Images:
+    """An image sequence; `read()` → (frame, frame number from the file name) or None."""
+
+    def __init__(self, spec: str, files: list[str], fps: float | None):
+        self.name = spec
+        self.files = files
+        self.fps = fps
+        self.frame_count = len(files)
+        first = self._load(files[0])
+        self.size = (first.shape[1], first.shape[0])
+        numbers = [_frame_number(f) for f in files]
+        if None in numbers or not np.all(np.diff(numbers) > 0):   # not numbered in order: use the order
+            numbers = list(range(len(files)))
+        self.numbers = numbers
+        self.period = float(np.median(np.diff(numbers))) if len(files) > 1 else 1.0
+        self._i = 0
+
+    def _load(self, f):
+        img = cv2.imread(f, cv2.IMREAD_COLOR)
+        if img is None:
+            raise VideoError(f"cannot read image {f}")
+        return img
+
+    def read(self):
+        if self._i >= len(self.files):
+            return None
+        f = self.files[self._i]
+        img = self._load(f)
+        if (img.shape[1], img.shape[0]) != self.size:
+            raise VideoError(f"{f}: size {img.shape[1]}x{img.shape[0]} differs from the sequence's "
+                             f"{self.size[0]}x{self.size[1]}")
+        self._i += 1
+        return img, float(self.numbers[self._i - 1])
+
+    def close(self):
+        pass
+
+
+# ------------------------------------------------------------------ reader
+class MultiView:
+    """Lock-step reader of N sources; iterate to get, per frame, a list of V BGR uint8 images.
+
+    Attributes:
+        fps: the common frame rate.
+        frame_count: the common number of frames in the files (drops filled may add frames).
+        sizes: (V,) (width, height) of each view.
+        cameras: (V,) the calibrated views, or None.
+        dropped: the Drops seen so far.
+    """
+
+    def __init__(self, specs, calibration=None, fps: float | None = None, drops: str = "fill"):
+        if isinstance(specs, (str, os.PathLike)):
+            specs = [specs]
+        specs = [str(s) for s in specs]
+        if not specs:
+            raise VideoError("no video sources given")
+        if drops not in ("fill", "keep", "error"):
+            raise VideoError(f"drops must be fill, keep or error, got {drops!r}")
+        self.drops = drops
+        self.sources = []
+        try:
+            for s in specs:
+                files = expand_source(s)
+                self.sources.append(_Video(s) if files is None else _Images(s, files, fps))
+            self._check_rates(fps)
+            self.cameras, self._view_source = self._views(_as_calibration(calibration))
+        except BaseException:
+            self.close()
+            raise
+        self.dropped: list[Drop] = []
+        self.index = 0
+        n = len(self.sources)
+        self._last, self._clock, self._queue = [None] * n, [None] * n, [[] for _ in range(n)]
+        # frame period per source (ms for videos, 1 for numbered images); shrinks to the smallest step seen
+        self._period = [1000.0 / self.fps if isinstance(s, _Video) else s.period for s in self.sources]
+
+    # -- checks
+    def _check_rates(self, fps):
+        rates = [s.fps for s in self.sources if isinstance(s, _Video) and s.fps]
+        for s in self.sources:
+            if isinstance(s, _Video) and s.fps and rates and abs(s.fps - rates[0]) > FPS_TOLERANCE * rates[0]:
+                raise VideoError(f"frame rates differ: {self.sources[0].name} {rates[0]:g} fps, "
+                                 f"{s.name} {s.fps:g} fps")
+        self.fps = float(rates[0] if rates else fps or DEFAULT_FPS)
+        counts = [s.frame_count for s in self.sources]
+        if len(set(counts)) > 1:
+            detail = ", ".join(f"{s.name}: {s.frame_count}" for s in self.sources)
+            raise VideoError(f"sources have different lengths ({detail})")
+        self.frame_count = counts[0]
+
+    def _views(self, cal: Calibration | None):
+        if cal is None:
+            return None, list(range(len(self.sources)))
+        if cal.n_sources != len(self.sources):
+            raise CalibrationError(f"calibration has views from {cal.n_sources} video(s), "
+                                   f"{len(self.sources)} given")
+        for cam, si in zip(cal.cameras, cal.sources):
+            src = self.sources[si]
+            W, H = src.size
+            if cam.roi is None:
+                if tuple(cam.size) != (W, H):
+                    raise CalibrationError(f"view {cam.name!r}: calibrated for {cam.size[0]}x{cam.size[1]} "
+                                           f"images, {src.name} is {W}x{H}")
+            else:
+                x, y, w, h = cam.roi
+                if x + w > W or y + h > H:
+                    raise CalibrationError(f"view {cam.name!r}: roi {list(cam.roi)} outside the "
+                                           f"{W}x{H} frames of {src.name}")
+        return cal.cameras, list(cal.sources)
+
+    @property
+    def sizes(self) -> list[tuple[int, int]]:
+        if self.cameras is None:
+            return [s.size for s in self.sources]
+        return [tuple(c.size) for c in self.cameras]
+
+    @property
+    def n_views(self) -> int:
+        return len(self._view_source)
+
+    # -- reading
+    def _next_source_frame(self, i: int):
+        """The next frame of source i on the common time line (repeats of the last frame after a drop)."""
+        if self._queue[i]:
+            return self._queue[i].pop(0)
+        src = self.sources[i]
+        got = src.read()
+        if got is None:
+            return None
+        frame, stamp = got
+        out = [frame]
+        if self._clock[i] is not None:
+            step = stamp - self._clock[i]
+            for _, missing in find_drops([self._clock[i], stamp], self._period[i]):
+                self._report(i, missing)
+                if self.drops == "fill":
+                    out = [self._last[i]] * missing + [frame]
+            if 0 < step < self._period[i]:
+                self._period[i] = step
+        self._clock[i], self._last[i] = stamp, frame
+        self._queue[i] = out[1:]
+        return out[0]
+
+    def _report(self, i: int, missing: int):
+        src = self.sources[i]
+        drop = Drop(i, src.name, self.index, missing)
+        self.dropped.append(drop)
+        msg = f"{src.name}: {missing} dropped frame(s) before frame {self.index}"
+        if self.drops == "error":
+            raise VideoError(msg)
+        warnings.warn(msg + (" (filled by repeating the previous frame)" if self.drops == "fill" else ""),
+                      stacklevel=4)
+
+    def read(self) -> list[np.ndarray] | None:
+        """The next frame of every view, (H, W, 3) uint8 BGR each, or None at the end."""
+        frames = [self._next_source_frame(i) for i in range(len(self.sources))]
+        if any(f is None for f in frames):
+            if any(f is not None for f in frames):
+                ended = [s.name for s, f in zip(self.sources, frames) if f is None]
+                warnings.warn(f"{', '.join(ended)} ended at frame {self.index} before the other "
+                              f"source(s); stopping there", stacklevel=2)
+            return None
+        self.index += 1
+        return [self._cut(frames[si], cam) for si, cam in
+                zip(self._view_source, self.cameras or [None] * len(self._view_source))]
+
+    @staticmethod
+    def _cut(frame: np.ndarray, cam: Camera | None) -> np.ndarray:
+        if cam is None:
+            return frame
+        if cam.roi is not None:
+            x, y, w, h = cam.roi
+            frame = frame[y:y + h, x:x + w]
+        if cam.flip:
+            frame = frame[:, ::-1]
+        return np.ascontiguousarray(frame)
+
+    def __iter__(self):
+        while True:
+            views = self.read()
+            if views is None:
+                return
+            yield views
+
+    def close(self):
+        for s in self.sources:
+            s.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+        return False
+
+
+def _as_calibration(calibration) -> Calibration | None:
+    if calibration is None or isinstance(calibration, Calibration):
+        return calibration
+    if isinstance(calibration, (str, os.PathLike)):
+        return read_calibration(calibration)
+    cams = list(calibration)
+    return Calibration(cams, default_sources(cams), {})
+
+
+def open_views(paths_or_globs, calibration=None, fps: float | None = None, drops: str = "fill") -> MultiView:
+    """Open N synchronised sources for lock-step reading.
+
+    Args:
+        paths_or_globs: video files, image globs or image folders, one per source (video).
+        calibration: a calibration file path, a Calibration or a list of Cameras; views are then
+            cut out by roi and flipped as the cameras say (V views from N sources).
+        fps: frame rate of image sequences (default: the videos', else 25).
+        drops: what to do with dropped frames: "fill" (repeat the previous frame), "keep", "error".
+    Returns:
+        A MultiView: iterate it for lists of V (H, W, 3) uint8 BGR images.
+    Raises:
+        VideoError / CalibrationError: unreadable sources, different fps or lengths, bad roi.
+    """
+    return MultiView(paths_or_globs, calibration, fps=fps, drops=drops)
+
+
+# ------------------------------------------------------------------ writer
+FOURCC = {".mp4": "mp4v", ".m4v": "mp4v", ".mov": "mp4v", ".avi": "MJPG", ".mkv": "MJPG"}
+
+
+class VideoWriter:
+    """Atomic video writer: frames go to a temporary file beside `path`, renamed on a clean close.
+
+    Use as a context manager; an exception inside the block discards the partial file.
+
+    Args:
+        path: output video (.mp4/.mov: 'mp4v'; .avi/.mkv: 'MJPG').
+        fps: frame rate.
+        size: (width, height) of every frame.
+    """
+
+    def __init__(self, path, fps: float, size: tuple[int, int], fourcc: str | None = None):
+        self.path = Path(path)
+        suffix = self.path.suffix.lower()
+        if fourcc is None and suffix not in FOURCC:
+            raise VideoError(f"{path}: unknown video suffix (use {', '.join(FOURCC)})")
+        if not fps or fps <= 0:
+            raise VideoError(f"{path}: fps must be positive, got {fps}")
+        self.size = (int(size[0]), int(size[1]))
+        if min(self.size) <= 0:
+            raise VideoError(f"{path}: size must be positive, got {size}")
+        self.fps = float(fps)
+        self.count = 0
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        fd, self._tmp = tempfile.mkstemp(prefix=f".{self.path.stem}.", suffix=suffix, dir=self.path.parent)
+        os.close(fd)
+        self._w = cv2.VideoWriter(self._tmp, cv2.VideoWriter_fourcc(*(fourcc or FOURCC[suffix])),
+                                  self.fps, self.size)
+        if not self._w.isOpened():
+            os.unlink(self._tmp)
+            raise VideoError(f"cannot open a video writer for {path}")
+
+    def write(self, frame: np.ndarray) -> None:
+        """Append a frame: (H, W, 3) BGR or (H, W) grey, uint8 or float in [0, 1]."""
+        f = np.asarray(frame)
+        if f.dtype != np.uint8:
+            f = (np.clip(f.astype(np.float32), 0, 1) * 255 + 0.5).astype(np.uint8)
+        if f.ndim == 2:
+            f = cv2.cvtColor(f, cv2.COLOR_GRAY2BGR)
+        if f.ndim != 3 or f.shape[2] != 3 or (f.shape[1], f.shape[0]) != self.size:
+            raise VideoError(f"{self.path}: frame of shape {frame.shape} does not match the video's "
+                             f"{self.size[0]}x{self.size[1]} BGR")
+        self._w.write(np.ascontiguousarray(f))
+        self.count += 1
+
+    def close(self) -> Path:
+        """Finish the file and move it onto `path`."""
+        if self._w is not None:
+            self._w.release()
+            self._w = None
+            os.replace(self._tmp, self.path)
+        return self.path
+
+    def abort(self) -> None:
+        """Discard the partial file."""
+        if self._w is not None:
+            self._w.release()
+            self._w = None
+        if os.path.exists(self._tmp):
+            os.unlink(self._tmp)
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, exc_type, *exc):
+        if exc_type is None:
+            self.close()
+        else:
+            self.abort()
+        return False
