@@ -1,0 +1,148 @@
+"""`fapclone clone {info,export,build,capture}`: inspect, export, build and simulate clones."""
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from render.clone import atomic_write
+from render.errors import FapcloneError
+from .cliutil import print_json
+
+
+def register(commands, bench) -> None:
+    p = commands.add_parser("clone", help="inspect, export, build clones and simulated captures")
+    sub = p.add_subparsers(dest="clone_command", metavar="ACTION")
+    p.set_defaults(func=lambda a: (p.print_help(sys.stderr), 2)[1])
+
+    q = sub.add_parser("info", help="vertices, triangles, parameters, textures, feature points, FAPU")
+    q.add_argument("clone", help="speaker name (default, other) or clone .npz")
+    q.add_argument("--json", action="store_true")
+    q.set_defaults(func=cmd_info)
+
+    q = sub.add_parser("export", help="write the clone (.npz) or a posture mesh (.obj/.ply/.glb)")
+    q.add_argument("clone")
+    q.add_argument("-o", "--output", required=True)
+    q.add_argument("--params", type=float, nargs="+", metavar="P", help="posture to export (default neutral)")
+    q.add_argument("--viseme", help="export the posture of this capture viseme (e.g. a, upu)")
+    q.set_defaults(func=cmd_export)
+
+    q = sub.add_parser("build", help="guided PCA of a viseme capture → clone .npz")
+    q.add_argument("capture", help="capture .npz (points, labels, subsets)")
+    q.add_argument("-o", "--output", required=True)
+    q.add_argument("--name", help="clone name (default: the capture's speaker or file stem)")
+    q.add_argument("--json", action="store_true")
+    q.set_defaults(func=cmd_build)
+
+    q = sub.add_parser("capture", help="write the simulated viseme capture of a speaker")
+    q.add_argument("speaker", help="default, other, or ict (the ICT FaceKit mixtures)")
+    q.add_argument("-o", "--output", required=True)
+    q.add_argument("--ict-file", default=None, help="ICT FaceKit .npz (for speaker 'ict')")
+    q.set_defaults(func=cmd_capture)
+
+
+def _clone(spec):
+    from .speakers import get_clone
+    return get_clone(spec)
+
+
+def clone_summary(c) -> dict:
+    return {
+        "name": c.name, "vertices": c.n_vertices, "mobile_vertices": int(c.mobile.sum()),
+        "triangles": int(len(c.faces)), "parameters": list(c.param_names),
+        "meanings": list(c.param_meanings), "ranges": c.param_ranges.tolist(),
+        "textures": {"names": list(c.texture_names), "size": list(c.textures.shape[1:3]),
+                     "key_postures": c.key_postures.tolist(), "blend_sigma": c.blend_sigma},
+        "feature_points": list(c.fp_labels),
+        "fapu_mm": {k: v * 1024 for k, v in c.fapu().items() if k != "AU"},
+        "variance_explained": c.info.get("variance_explained"),
+    }
+
+
+def cmd_info(a) -> int:
+    s = clone_summary(_clone(a.clone))
+    if a.json:
+        print_json(s)
+        return 0
+    print(f"clone {s['name']}: {s['vertices']} vertices ({s['mobile_vertices']} mobile), "
+          f"{s['triangles']} triangles")
+    for n, m, r in zip(s["parameters"], s["meanings"], s["ranges"]):
+        print(f"  {n:16s} [{r[0]:+6.2f}, {r[1]:+6.2f}]  {m}")
+    t = s["textures"]
+    print(f"textures {', '.join(t['names'])} at {t['size'][1]}x{t['size'][0]}, blend sigma {t['blend_sigma']:.2f}")
+    print(f"{len(s['feature_points'])} feature points: {' '.join(s['feature_points'])}")
+    print("FAPU (mm x 1024): " + ", ".join(f"{k} {v:.2f}" for k, v in s["fapu_mm"].items()))
+    ve = s["variance_explained"]
+    if ve:
+        print("variance explained: " + ", ".join(f"{k} {100 * v:.2f}%" for k, v in ve["variance_explained"].items())
+              + f"; total {100 * ve['total']:.2f}%")
+    return 0
+
+
+def cmd_export(a) -> int:
+    from render.clone import save
+    c = _clone(a.clone)
+    out = Path(a.output)
+    P = np.zeros(c.n_params)
+    if a.params is not None:
+        P = np.asarray(a.params, dtype=np.float64)
+    if a.viseme:
+        vis = c.info.get("visemes", {})
+        if a.viseme not in vis:
+            raise FapcloneError(f"clone {c.name!r} has no viseme {a.viseme!r} (known: {', '.join(vis)})")
+        P = np.asarray(vis[a.viseme])
+    suffix = out.suffix.lower()
+    if suffix == ".npz":
+        save(c, out)
+    elif suffix in (".obj", ".ply", ".glb", ".gltf", ".stl", ".off"):
+        mesh = c.to_trimesh(P)
+        if suffix == ".obj":   # OBJ carries its texture in companion files: write into the folder
+            mesh.export(out)
+        else:
+            data = mesh.export(file_type=suffix[1:])
+            atomic_write(out, lambda f: f.write(data if isinstance(data, bytes) else data.encode()))
+    else:
+        raise FapcloneError(f"unsupported export format {suffix!r} (use .npz, .obj, .ply, .glb)")
+    print(f"wrote {out}", file=sys.stderr)
+    return 0
+
+
+def cmd_build(a) -> int:
+    from render.clone import save
+    from .build import guided_pca, load_capture
+    path = Path(a.capture)
+    points, labels, subsets, neutral = load_capture(path)
+    model = guided_pca(points, labels, subsets, neutral=neutral)
+    with np.load(path, allow_pickle=False) as z:
+        speaker = str(z["speaker"]) if "speaker" in z.files else None
+        faces = z["faces"] if "faces" in z.files else None
+    from .speakers import SPEAKERS, generic_clone, speaker_clone
+    if speaker in SPEAKERS:
+        c = speaker_clone(speaker, model)
+    else:
+        c = generic_clone(a.name or path.stem, model, faces)
+    save(c, a.output)
+    rep = model.report()
+    if a.json:
+        print_json(rep)
+    else:
+        print(f"{'parameter':18s} variance explained")
+        for k, v in rep["variance_explained"].items():
+            print(f"{k:18s} {100 * v:7.2f} %")
+        print(f"{'total':18s} {100 * rep['total']:7.2f} %")
+    return 0
+
+
+def cmd_capture(a) -> int:
+    if a.speaker == "ict":
+        from .ict import ict_capture
+        default = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "ict_facekit" / "ict_face_speech_subset.npz"
+        cap = ict_capture(a.ict_file or default)
+    else:
+        from .speakers import make_capture
+        cap = make_capture(a.speaker)
+    atomic_write(Path(a.output), lambda f: np.savez_compressed(f, **cap))
+    print(f"wrote {a.output}: {cap['points'].shape[0]} postures of {cap['points'].shape[1]} points",
+          file=sys.stderr)
+    return 0
