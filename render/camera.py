@@ -202,3 +202,123 @@ def look_at(eye, target, up=(0.0, 1.0, 0.0)) -> tuple[np.ndarray, np.ndarray]:
     y = np.cross(z, x)
     R = np.stack([x, y, z])
     return R, -R @ eye
+
+
+# ------------------------------------------------- projection Jacobian, pyramid
+# The functions below accept numpy arrays or torch tensors (the fitting loop runs in torch) and
+# return the same array type; the math is written once for both.
+def _stack(xs, axis):
+    """np.stack / torch.stack, following the array type of xs[0]."""
+    if isinstance(xs[0], np.ndarray) or np.isscalar(xs[0]):
+        return np.stack(xs, axis)
+    import torch
+    return torch.stack(xs, axis)
+
+
+def _dist14(cam: Camera) -> np.ndarray:
+    d = np.zeros(14)
+    d[: cam.dist.size] = cam.dist
+    if np.any(d[12:]):
+        raise CameraError("tilted-sensor distortion (tauX, tauY) is not supported")
+    return d
+
+
+def distort_jacobian(cam: Camera, xn):
+    """OpenCV distortion of normalised points and its Jacobian.
+
+    Args:
+        xn: (..., 2) undistorted normalised points (x/z, y/z), numpy array or torch tensor.
+    Returns:
+        xd: (..., 2) distorted normalised points (same values as `distort`);
+        J: (..., 2, 2) d xd / d xn.
+    """
+    k1, k2, p1, p2, k3, k4, k5, k6, s1, s2, s3, s4 = (float(v) for v in _dist14(cam)[:12])
+    x, y = xn[..., 0], xn[..., 1]
+    r2 = x * x + y * y
+    num = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
+    den = 1 + r2 * (k4 + r2 * (k5 + r2 * k6))
+    radial = num / den
+    dnum = k1 + r2 * (2 * k2 + 3 * k3 * r2)
+    dden = k4 + r2 * (2 * k5 + 3 * k6 * r2)
+    drad = (dnum * den - num * dden) / (den * den)  # d radial / d r2
+    xd = x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x) + s1 * r2 + s2 * r2 * r2
+    yd = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y + s3 * r2 + s4 * r2 * r2
+    dpr = 2 * (s1 + 2 * s2 * r2)   # d(s1 r2 + s2 r2²)/d r2 · 2
+    dpr_y = 2 * (s3 + 2 * s4 * r2)
+    j_xx = radial + 2 * x * x * drad + 2 * p1 * y + 6 * p2 * x + dpr * x
+    j_xy = 2 * x * y * drad + 2 * p1 * x + 2 * p2 * y + dpr * y
+    j_yx = 2 * x * y * drad + 2 * p1 * x + 2 * p2 * y + dpr_y * x
+    j_yy = radial + 2 * y * y * drad + 6 * p1 * y + 2 * p2 * x + dpr_y * y
+    xd2 = _stack([xd, yd], -1)
+    J = _stack([_stack([j_xx, j_xy], -1), _stack([j_yx, j_yy], -1)], -2)
+    return xd2, J
+
+
+def project_jacobian(cam: Camera, Xc):
+    """Pixels of camera-frame points and the projection Jacobian, with distortion.
+
+    Args:
+        Xc: (..., 3) camera-frame points (z > 0), numpy array or torch tensor.
+    Returns:
+        uv: (..., 2) pixels (as `project_camera_points`, no NaN masking: the caller masks z <= 0);
+        J: (..., 2, 3) d uv / d Xc.
+    """
+    z = Xc[..., 2]
+    iz = 1.0 / z
+    x, y = Xc[..., 0] * iz, Xc[..., 1] * iz
+    xd, Jd = distort_jacobian(cam, _stack([x, y], -1))
+    fx, s, cx, fy, cy = (float(v) for v in (cam.K[0, 0], cam.K[0, 1], cam.K[0, 2], cam.K[1, 1], cam.K[1, 2]))
+    u = fx * xd[..., 0] + s * xd[..., 1] + cx
+    v = fy * xd[..., 1] + cy
+    # d uv / d xn = Kp · Jd, Kp = [[fx, s], [0, fy]]; d xn / d Xc = [[iz, 0, −x iz], [0, iz, −y iz]]
+    a00 = fx * Jd[..., 0, 0] + s * Jd[..., 1, 0]
+    a01 = fx * Jd[..., 0, 1] + s * Jd[..., 1, 1]
+    a10 = fy * Jd[..., 1, 0]
+    a11 = fy * Jd[..., 1, 1]
+    row0 = _stack([a00 * iz, a01 * iz, -(a00 * x + a01 * y) * iz], -1)
+    row1 = _stack([a10 * iz, a11 * iz, -(a10 * x + a11 * y) * iz], -1)
+    return _stack([u, v], -1), _stack([row0, row1], -2)
+
+
+def scaled_camera(cam: Camera, scale: float) -> Camera:
+    """The camera of a pyramid level: the image resized by `scale` (0.5 = one level down).
+
+    Pixel centres stay at integer coordinates: u' = scale·(u + 0.5) − 0.5, so fx, fy, skew scale and
+    cx' = scale·(cx + 0.5) − 0.5. The size is rounded (cv2.resize / cv2.pyrDown sizes); the ROI of
+    a mirror view is dropped (the level image is already cut out).
+    """
+    if not (np.isfinite(scale) and scale > 0):
+        raise CameraError(f"pyramid scale must be a positive number, got {scale}")
+    K = cam.K.copy()
+    K[0, :2] *= scale
+    K[1, 1] *= scale
+    K[0, 2] = scale * (cam.K[0, 2] + 0.5) - 0.5
+    K[1, 2] = scale * (cam.K[1, 2] + 0.5) - 0.5
+    size = (max(1, int(round(cam.width * scale))), max(1, int(round(cam.height * scale))))
+    return Camera(K=K, dist=cam.dist, R=cam.R, t=cam.t, size=size, flip=cam.flip, name=cam.name)
+
+
+def sample_grid(cam: Camera, stride: int = 1) -> Camera:
+    """The camera whose pixel grid is the sample grid of the fitting loop.
+
+    Its pixel (i, j) is the point (stride·i + 0.5, stride·j + 0.5) of `cam`'s image: samples sit at
+    the centres of the bilinear interpolation cells, where the interpolated image is smooth (at
+    pixel centres its derivative jumps). Size: the points that stay inside [0, W − 1] × [0, H − 1].
+    """
+    s = int(stride)
+    if s < 1:
+        raise CameraError(f"sample stride must be an integer >= 1, got {stride}")
+    K = cam.K.copy()
+    K[0, :2] /= s
+    K[1, 1] /= s
+    K[0, 2] = (cam.K[0, 2] - 0.5) / s
+    K[1, 2] = (cam.K[1, 2] - 0.5) / s
+    size = ((cam.width - 2) // s + 1, (cam.height - 2) // s + 1)
+    if min(size) < 1 or cam.width < 2 or cam.height < 2:
+        raise CameraError(f"camera {cam.name!r}: image too small for a sample grid")
+    return Camera(K=K, dist=cam.dist, R=cam.R, t=cam.t, size=size, flip=cam.flip, name=cam.name)
+
+
+def grid_to_image(pix, stride: int = 1):
+    """Sample-grid pixels (..., 2) of `sample_grid(cam, stride)` → positions in cam's image."""
+    return np.asarray(pix, dtype=np.float64) * int(stride) + 0.5

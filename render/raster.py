@@ -1,0 +1,256 @@
+"""Visibility pass: which triangle, at which barycentrics and depth, every pixel of a view sees.
+
+Two rasterizers with one output (`Raster`):
+- `rasterize`: an exact, vectorised z-buffer in numpy (the one the tracker uses);
+- `rasterize_gl`: a pyrender (OpenGL, EGL offscreen) id pass with flat per-triangle id colours, whose
+  ids are validated by recomputed barycentrics (multisampling blends ids at edges: those are dropped).
+
+Conventions: pixel (0, 0) is the centre of the top-left pixel, a pixel is covered by a triangle when
+its centre lies inside the triangle (edges included). Distortion is applied to the vertices and the
+projected triangles are straight-edged (exact for small triangles). Barycentrics are perspective
+correct: the surface point is Σ_k bary_k · X[faces[tri, k]]. Depth is the camera-frame z in mm.
+Triangles facing away from the camera (oriented counter-clockwise seen from outside) are culled.
+"""
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+
+from .camera import Camera, project_camera_points
+from .errors import FapcloneError
+
+#: Near plane, mm: triangles with a vertex closer than this to the camera are dropped.
+NEAR = 1.0
+
+
+class RasterError(FapcloneError):
+    """Invalid input to the visibility pass."""
+
+
+class Raster(NamedTuple):
+    """Output of a visibility pass (unpacks as `tri_id, bary, depth`).
+
+    tri_id: (H, W) int32 triangle index, −1 where no triangle is seen.
+    bary: (H, W, 3) float32 perspective-correct barycentrics (0 where empty).
+    depth: (H, W) float32 camera-frame z, mm (inf where empty).
+    """
+
+    tri_id: np.ndarray
+    bary: np.ndarray
+    depth: np.ndarray
+
+
+def check_mesh(Xw, faces) -> tuple[np.ndarray, np.ndarray]:
+    """Xw (V, 3) float64 and faces (T, 3) int64, or RasterError."""
+    Xw = np.asarray(Xw, dtype=np.float64)
+    faces = np.asarray(faces)
+    if Xw.ndim != 2 or Xw.shape[1] != 3:
+        raise RasterError(f"vertices must be (V, 3), got {Xw.shape}")
+    if faces.ndim != 2 or faces.shape[1] != 3 or faces.dtype.kind not in "iu":
+        raise RasterError(f"faces must be (T, 3) integers, got {faces.shape} {faces.dtype}")
+    if faces.size and (faces.min() < 0 or faces.max() >= len(Xw)):
+        raise RasterError(f"faces index vertices outside 0..{len(Xw) - 1}")
+    if not np.all(np.isfinite(Xw)):
+        raise RasterError("vertices contain NaN or infinite values")
+    return Xw, faces.astype(np.int64)
+
+
+def front_facing(camera: Camera, Xw: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """(T,) bool: triangle in front of the near plane and facing the camera (CCW from outside)."""
+    return _front_facing(camera.to_camera(Xw), faces)
+
+
+def _front_facing(Xc: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    a, b, c = Xc[faces[:, 0]], Xc[faces[:, 1]], Xc[faces[:, 2]]
+    u, v = b - a, c - a
+    # (u × v) · a < 0: the outward normal points towards the camera centre
+    d = ((u[:, 1] * v[:, 2] - u[:, 2] * v[:, 1]) * a[:, 0] + (u[:, 2] * v[:, 0] - u[:, 0] * v[:, 2]) * a[:, 1]
+         + (u[:, 0] * v[:, 1] - u[:, 1] * v[:, 0]) * a[:, 2])
+    return (a[:, 2] > NEAR) & (b[:, 2] > NEAR) & (c[:, 2] > NEAR) & (d < 0)
+
+
+#: Bounding-box sizes (pixels) of the triangle buckets the rasterizer broadcasts over.
+_BUCKETS = (1, 2, 3, 4, 5, 6, 8, 10, 12, 16, 20, 24, 32, 48, 64, 96, 128, 192, 256, 384, 512, 768,
+            1024, 1536, 2048, 4096, 8192)
+#: Tolerance of the inside test on barycentrics (closes rounding cracks on shared edges).
+_EPS = 1e-7
+
+
+def screen_vertices(camera: Camera, Xw: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(V, 2) distorted pixel positions and (V,) camera-frame z of world vertices (V, 3)."""
+    Xc = camera.to_camera(Xw)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        uv = project_camera_points(camera, Xc)
+    return uv, Xc[:, 2]
+
+
+def _triangle_setup(uv: np.ndarray, iz: np.ndarray, faces: np.ndarray, x0: np.ndarray, y0: np.ndarray):
+    """Per triangle (T rows), the affine planes of the perspective-correct barycentric numerators
+    q1 = b1/z1, q2 = b2/z2 and of 1/z over the pixel grid, relative to the corner (x0, y0).
+
+    b1, b2 are the screen barycentrics; bary = (1/z − q1 − q2, q1, q2)·z. Returns (T, 3, 3) float64
+    C with value_j(x, y) = C[:, j, 0]·(x − x0) + C[:, j, 1]·(y − y0) + C[:, j, 2] for j = q1, q2, 1/z,
+    the (T, 2, 3) planes of b1, b2 (same layout) and the (T,) signed screen area.
+    """
+    f0, f1, f2 = faces[:, 0], faces[:, 1], faces[:, 2]
+    ux, uy = uv[:, 0], uv[:, 1]
+    px, py = ux[f0] - x0, uy[f0] - y0
+    e1x, e1y = ux[f1] - ux[f0], uy[f1] - uy[f0]
+    e2x, e2y = ux[f2] - ux[f0], uy[f2] - uy[f0]
+    area = e1x * e2y - e1y * e2x
+    inv = 1.0 / np.where(area == 0, 1.0, area)
+    b1 = np.stack([e2y * inv, -e2x * inv, (e2x * py - e2y * px) * inv], 1)
+    b2 = np.stack([-e1y * inv, e1x * inv, (e1y * px - e1x * py) * inv], 1)
+    z0, z1, z2 = iz[f0], iz[f1], iz[f2]
+    izp = (z1 - z0)[:, None] * b1 + (z2 - z0)[:, None] * b2
+    izp[:, 2] += z0
+    C = np.stack([b1 * z1[:, None], b2 * z2[:, None], izp], 1)
+    return C, np.stack([b1, b2], 1), area
+
+
+def rasterize(camera: Camera, Xw, faces) -> Raster:
+    """Exact z-buffer visibility of a triangle mesh in one view (vectorised numpy).
+
+    Triangles are bucketed by bounding-box size; each bucket tests its B×B pixel centres by
+    broadcasting, and a min-reduction on (depth bits << 32 | triangle) keys resolves the z-buffer.
+
+    Args:
+        camera: the view (its `size` sets H, W).
+        Xw: (V, 3) world vertices, mm.
+        faces: (T, 3) triangles, counter-clockwise seen from outside.
+    Returns:
+        Raster(tri_id (H, W) int32, bary (H, W, 3) float32, depth (H, W) float32).
+    """
+    Xw, faces = check_mesh(Xw, faces)
+    W, H = camera.size
+    Xc = camera.to_camera(Xw)
+    idx = np.flatnonzero(_front_facing(Xc, faces))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        uv = project_camera_points(camera, Xc)
+        iz = 1.0 / Xc[:, 2]
+    f = faces[idx]
+    tu, tv = uv[f, 0], uv[f, 1]                                   # (T', 3)
+    with np.errstate(invalid="ignore"):
+        x0 = np.maximum(np.ceil(tu.min(1)), 0)
+        y0 = np.maximum(np.ceil(tv.min(1)), 0)
+        bw = np.minimum(np.floor(tu.max(1)), W - 1) - x0 + 1
+        bh = np.minimum(np.floor(tv.max(1)), H - 1) - y0 + 1
+    ok = (bw > 0) & (bh > 0)                                      # NaN (bad projection) compares False
+    idx, f, x0, y0, bw, bh = idx[ok], f[ok], x0[ok], y0[ok], bw[ok], bh[ok]
+    C, _, area = _triangle_setup(uv, iz, f, x0, y0)
+    ok = area != 0
+    idx, C, x0, y0, bw, bh = idx[ok], C[ok], x0[ok], y0[ok], bw[ok], bh[ok]
+    # planes scaled by z0 (a positive factor per triangle): values O(1), signs unchanged
+    z0 = 1.0 / C[:, 2, 2]
+    C32 = (C * z0[:, None, None]).astype(np.float32)
+    base = (y0 * W + x0).astype(np.int64)
+    side = np.maximum(bw, bh)
+    bucket = np.searchsorted(_BUCKETS, side)
+    cand = {k: [] for k in ("key", "pix", "tri", "q1", "q2", "s")}
+    n_cand = 0
+    for j in np.unique(bucket):
+        B = _BUCKETS[j]
+        sel = np.flatnonzero(bucket == j)
+        c = C32[sel][:, :, :, None, None]                          # (n, 3, 3, 1, 1)
+        d = np.arange(B, dtype=np.float32)
+        dx, dy = d[None, None, :], d[None, :, None]
+        q1 = c[:, 0, 0] * dx + c[:, 0, 1] * dy + c[:, 0, 2]       # (n, B, B)
+        q2 = c[:, 1, 0] * dx + c[:, 1, 1] * dy + c[:, 1, 2]
+        sz = c[:, 2, 0] * dx + c[:, 2, 1] * dy + c[:, 2, 2]
+        inside = (q1 >= -_EPS) & (q2 >= -_EPS) & (sz - q1 - q2 >= -_EPS)
+        if B > 1:
+            inside &= (dx < bw[sel, None, None]) & (dy < bh[sel, None, None])
+        nz = np.flatnonzero(inside)
+        t = nz // (B * B)
+        yy, xx = (nz // B) % B, nz % B
+        st = sel[t]
+        q1, q2, sz = q1.ravel()[nz], q2.ravel()[nz], sz.ravel()[nz]
+        depth_bits = (z0[st] / sz).astype(np.float32).view(np.int32).astype(np.int64)
+        cand["key"].append((depth_bits << 32) | (np.arange(len(nz)) + n_cand))
+        cand["pix"].append(base[st] + yy * W + xx)
+        cand["tri"].append(st)
+        cand["q1"].append(q1)
+        cand["q2"].append(q2)
+        cand["s"].append(sz)
+        n_cand += len(nz)
+    empty = np.iinfo(np.int64).max
+    zbuf = np.full(H * W, empty, np.int64)
+    tri_id = np.full(H * W, -1, np.int32)
+    bary = np.zeros((H * W, 3), np.float32)
+    depth = np.full(H * W, np.inf, np.float32)
+    if n_cand:
+        cand = {k: np.concatenate(v) for k, v in cand.items()}
+        np.minimum.at(zbuf, cand["pix"], cand["key"])
+        pix = np.flatnonzero(zbuf != empty)
+        key = zbuf[pix]
+        win = key & 0xFFFFFFFF
+        q1, q2, sz = cand["q1"][win], cand["q2"][win], cand["s"][win]
+        tri_id[pix] = idx[cand["tri"][win]]
+        # perspective-correct barycentrics (b_k / z_k normalised); depth from the key
+        bary[pix] = np.stack([sz - q1 - q2, q1, q2], 1) / sz[:, None]
+        depth[pix] = (key >> 32).astype(np.int32).view(np.float32)
+    return Raster(tri_id.reshape(H, W), bary.reshape(H, W, 3), depth.reshape(H, W))
+
+
+def edge_mask(raster: Raster, depth_jump: float = 5.0) -> np.ndarray:
+    """(H, W) bool: covered pixels on a silhouette or occlusion edge.
+
+    A covered pixel is an edge when one of its 4 neighbours is empty, or lies more than
+    `depth_jump` mm nearer or farther (another surface); inner triangle edges are not edges.
+    """
+    tri, depth = raster.tri_id, raster.depth
+    cov = tri >= 0
+    d = np.where(cov, depth, np.inf)
+    edge = np.zeros_like(cov)
+    for a, b in (((slice(None), slice(1, None)), (slice(None), slice(None, -1))),
+                 ((slice(1, None), slice(None)), (slice(None, -1), slice(None)))):
+        with np.errstate(invalid="ignore"):
+            jump = ~(np.abs(d[a] - d[b]) <= depth_jump)     # inf − x and inf − inf count as jumps
+        edge[a] |= jump
+        edge[b] |= jump
+    edge &= cov
+    # the image border is a silhouette too
+    edge[0, :] |= cov[0, :]
+    edge[-1, :] |= cov[-1, :]
+    edge[:, 0] |= cov[:, 0]
+    edge[:, -1] |= cov[:, -1]
+    return edge
+
+
+def grazing_mask(camera: Camera, Xw, faces, min_cos: float = 0.15) -> np.ndarray:
+    """(T,) bool: triangles seen at a grazing angle, |cos(normal, view ray)| < min_cos."""
+    Xw, faces = check_mesh(Xw, faces)
+    Xc = camera.to_camera(Xw)
+    a, b, c = Xc[faces[:, 0]], Xc[faces[:, 1]], Xc[faces[:, 2]]
+    n = np.cross(b - a, c - a)
+    ray = (a + b + c) / 3
+    cos = np.abs((n * ray).sum(1)) / np.maximum(np.linalg.norm(n, axis=1) * np.linalg.norm(ray, axis=1), 1e-300)
+    return cos < min_cos
+
+
+def visible_samples(raster: Raster, mask: np.ndarray | None = None,
+                    bad_triangles: np.ndarray | None = None):
+    """The visible surface samples of a view: one per covered pixel of `raster`.
+
+    Rasterize on `render.camera.sample_grid(camera, stride)` to get the fitting loop's samples (cell
+    centres of the image, every `stride` pixels).
+
+    Args:
+        raster: the visibility pass.
+        mask: optional (H, W) bool of pixels to drop (e.g. `edge_mask`).
+        bad_triangles: optional (T,) bool of triangles to drop (e.g. `grazing_mask`).
+    Returns:
+        tri (N,) int64, bary (N, 3) float64, pix (N, 2) int64 raster pixel (x, y).
+    """
+    keep = raster.tri_id >= 0
+    if mask is not None:
+        if mask.shape != keep.shape:
+            raise RasterError(f"mask must be {keep.shape}, got {mask.shape}")
+        keep &= ~mask
+    ys, xs = np.nonzero(keep)
+    t = raster.tri_id[ys, xs].astype(np.int64)
+    if bad_triangles is not None:
+        ok = ~np.asarray(bad_triangles)[t]
+        ys, xs, t = ys[ok], xs[ok], t[ok]
+    return t, raster.bary[ys, xs].astype(np.float64), np.stack([xs, ys], 1).astype(np.int64)

@@ -1,0 +1,326 @@
+"""Shading on visible samples, residuals and their analytic Jacobian (torch).
+
+Deferred rendering: a visibility pass (`render.raster`) gives, per view, the visible surface samples
+(triangle, barycentrics) at the current estimate; everything here is a smooth function of the 12
+unknowns on that fixed sample set:
+
+    X_s   = R_h · Σ_k b_k (R0 + M·P)[f_k] + t_h              model → world (head pose)
+    r_s   = I_v(π_v(X_s)) − (g_v · T(uv_s; P) + b_v)          residual, (N, C)
+    T(uv; P) = Σ_k w_k(P) T_k(uv)                             blended texture (clone's blend law)
+
+I_v is bilinearly sampled (any pyramid level: pass the level's camera, `render.camera.scaled_camera`),
+the key-texture colours T_k(uv_s) are sampled once per visibility pass (`surface_samples`).
+g_v, b_v (per channel) are solved in closed form (`solve_gain_bias`) and held fixed in the Jacobian.
+
+Unknowns, in this order (12 for p = 6): x = [P (p), δω (3), δt (3)], with the head pose updated as
+R_h ← exp([δω]×)·R_h, t_h ← t_h + δt (left-multiplied increment in the world frame), so that
+dX/dδω = −[R_h·X_m]× and dX/dδt = I.
+
+Channels: C = 1 (grey, ITU-R BT.601 luma, the default: 3× cheaper than colour and the tracker's
+choice) or C = 3 (RGB); images and textures are float in [0, 1].
+The image gradient is the exact derivative of the bilinear interpolant (the Jacobian is that of the
+function being minimised; it agrees with autograd to rounding). Blur the pyramid levels for a smooth
+basin of convergence.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from .camera import Camera, project_jacobian
+from .clone import Clone
+from .errors import FapcloneError
+
+LUMA = (0.299, 0.587, 0.114)
+
+
+class ShadingError(FapcloneError):
+    """Invalid input to the shading / residual code."""
+
+
+# ------------------------------------------------------------------- images
+def to_grey(img):
+    """(…, H, W, 3) uint8 or float RGB → (…, H, W, 1) float32 luma in [0, 1] (numpy in, numpy out)."""
+    img = np.asarray(img)
+    scale = 1 / 255.0 if img.dtype == np.uint8 else 1.0
+    g = (img[..., 0] * LUMA[0] + img[..., 1] * LUMA[1] + img[..., 2] * LUMA[2]) * scale
+    return g.astype(np.float32)[..., None]
+
+
+def image_tensor(img, channels: int = 1) -> torch.Tensor:
+    """An observed image as the (H, W, C) float32 tensor the residual samples.
+
+    Args:
+        img: (H, W), (H, W, 1) or (H, W, 3) array, uint8 (0..255) or float (0..1).
+        channels: 1 (grey) or 3 (RGB).
+    """
+    a = np.asarray(img)
+    if a.ndim == 2:
+        a = a[..., None]
+    if a.ndim != 3 or a.shape[2] not in (1, 3):
+        raise ShadingError(f"image must be (H, W), (H, W, 1) or (H, W, 3), got {a.shape}")
+    if channels == 1 and a.shape[2] == 3:
+        return torch.from_numpy(to_grey(a))
+    if channels != a.shape[2]:
+        raise ShadingError(f"cannot make a {channels}-channel image from {a.shape[2]} channels")
+    a = a.astype(np.float32) / 255.0 if a.dtype == np.uint8 else a.astype(np.float32)
+    return torch.from_numpy(np.ascontiguousarray(a))
+
+
+def key_textures(clone: Clone, channels: int = 1) -> torch.Tensor:
+    """(K, Ht, Wt, C) float32 key textures in [0, 1] (grey for C = 1). Cache it per clone."""
+    if channels == 1:
+        return torch.from_numpy(to_grey(clone.textures))
+    if channels == 3:
+        return torch.from_numpy(clone.textures.astype(np.float32) / 255.0)
+    raise ShadingError(f"channels must be 1 or 3, got {channels}")
+
+
+def bilinear(img: torch.Tensor, xy: torch.Tensor, grad: bool = False):
+    """Bilinear samples of an image at pixel positions (pixel centres at integers).
+
+    Args:
+        img: (H, W, C) tensor.
+        xy: (N, 2) positions (x, y), any float dtype (the result has img's dtype unless xy is wider).
+        grad: also return the exact derivative of the interpolant.
+    Returns:
+        val (N, C); inside (N,) bool (all four neighbours in the image); with grad, d (N, C, 2)
+        = (d/dx, d/dy). Samples outside have val = 0 (and d = 0).
+    """
+    H, W, C = img.shape
+    x, y = xy[:, 0], xy[:, 1]
+    inside = (x >= 0) & (y >= 0) & (x <= W - 1) & (y <= H - 1)
+    x = torch.where(inside, x, torch.zeros_like(x))
+    y = torch.where(inside, y, torch.zeros_like(y))
+    x0 = torch.clamp(x.floor(), max=W - 2).long()
+    y0 = torch.clamp(y.floor(), max=H - 2).long()
+    fx = (x - x0).to(img.dtype if xy.dtype != torch.float64 else torch.float64)[:, None]
+    fy = (y - y0).to(fx.dtype)[:, None]
+    flat = img.reshape(-1, C).to(fx.dtype)
+    i00 = y0 * W + x0
+    a, b = flat[i00], flat[i00 + 1]
+    c, d = flat[i00 + W], flat[i00 + W + 1]
+    top = a + fx * (b - a)
+    bot = c + fx * (d - c)
+    m = inside[:, None].to(fx.dtype)
+    val = (top + fy * (bot - top)) * m
+    if not grad:
+        return val, inside
+    gx = (b - a) + fy * ((d - c) - (b - a))
+    gy = bot - top
+    return val, inside, torch.stack([gx, gy], -1) * m[..., None]
+
+
+# ------------------------------------------------------------------ samples
+@dataclass
+class Samples:
+    """The visible surface samples of one view, fixed for one visibility pass.
+
+    Attributes:
+        tri: (N,) int64 triangle index; bary: (N, 3) barycentrics (float64 tensors).
+        X0: (N, 3) neutral model position Σ_k b_k R0[f_k]; M: (N, 3, p) its basis, X_m = X0 + M·P.
+        tex: (N, K, C) key-texture colours T_k(uv_s).
+        pix: (N, 2) int pixel where the visibility pass saw the sample (diagnostics).
+    """
+
+    tri: torch.Tensor
+    bary: torch.Tensor
+    X0: torch.Tensor
+    M: torch.Tensor
+    tex: torch.Tensor
+    pix: torch.Tensor
+
+    def __len__(self) -> int:
+        return int(self.tri.shape[0])
+
+    def to(self, dtype: torch.dtype) -> "Samples":
+        """The same samples with float tensors in `dtype` (float32 for speed, float64 for checks)."""
+        return Samples(self.tri, self.bary.to(dtype), self.X0.to(dtype), self.M.to(dtype),
+                       self.tex.to(dtype), self.pix)
+
+
+def surface_samples(clone: Clone, tri, bary, textures: torch.Tensor, pix=None,
+                    dtype: torch.dtype = torch.float32) -> Samples:
+    """Precompute what the residual needs of each visible sample.
+
+    Args:
+        clone: the clone (R0, M, faces, uv).
+        tri: (N,) triangle indices; bary: (N, 3) barycentrics (numpy or torch).
+        textures: (K, Ht, Wt, C) key textures (`key_textures`).
+        pix: optional (N, 2) pixels (kept for diagnostics).
+        dtype: float dtype of the result.
+    """
+    tri = torch.as_tensor(np.asarray(tri), dtype=torch.int64)
+    b = torch.as_tensor(np.asarray(bary), dtype=torch.float64)
+    if tri.ndim != 1 or b.shape != (tri.shape[0], 3):
+        raise ShadingError(f"samples need tri (N,) and bary (N, 3), got {tuple(tri.shape)} {tuple(b.shape)}")
+    faces = torch.from_numpy(clone.faces.astype(np.int64))
+    if len(tri) and (tri.min() < 0 or tri.max() >= len(faces)):
+        raise ShadingError(f"sample triangles outside 0..{len(faces) - 1}")
+    f = faces[tri]                                                     # (N, 3)
+    R0 = torch.from_numpy(clone.R0)
+    M3 = torch.from_numpy(np.ascontiguousarray(clone.M3))
+    X0 = torch.einsum("nk,nkc->nc", b, R0[f])
+    M = torch.einsum("nk,nkcp->ncp", b, M3[f])
+    uv = torch.einsum("nk,nkc->nc", b, torch.from_numpy(clone.uv)[f])
+    K, Ht, Wt, C = textures.shape
+    xy = torch.stack([uv[:, 0] * Wt - 0.5, uv[:, 1] * Ht - 0.5], 1).clamp(min=0)
+    xy = torch.minimum(xy, torch.tensor([Wt - 1.0, Ht - 1.0], dtype=xy.dtype))
+    tex = torch.stack([bilinear(textures[k], xy)[0] for k in range(K)], 1)     # (N, K, C)
+    pix = torch.zeros((len(tri), 2), dtype=torch.int64) if pix is None else torch.as_tensor(np.asarray(pix))
+    return Samples(tri, b.to(dtype), X0.to(dtype), M.to(dtype), tex.to(dtype), pix)
+
+
+# ------------------------------------------------------------- blend weights
+def blend_weights_jacobian(clone: Clone, P: torch.Tensor):
+    """The clone's texture weights w(P) = softmax(−‖P − P_k‖/σ) and their derivative.
+
+    Args:
+        P: (p,) tensor.
+    Returns:
+        w: (K,) weights; dw: (K, p) d w / d P.
+    """
+    keys = torch.as_tensor(clone.key_postures, dtype=P.dtype)
+    diff = P[None, :] - keys                                          # (K, p)
+    d = torch.sqrt((diff * diff).sum(-1) + 1e-12)
+    w = torch.softmax(-d / clone.blend_sigma, dim=0)
+    dz = -diff / (clone.blend_sigma * d[:, None])                     # d z_k / d P
+    dw = w[:, None] * (dz - (w[:, None] * dz).sum(0, keepdim=True))
+    return w, dw
+
+
+# ------------------------------------------------------- residual, Jacobian
+def check_view(camera: Camera, image: torch.Tensor, samples: Samples) -> None:
+    """ShadingError when the image does not match the camera or the samples' channels."""
+    if image.ndim != 3:
+        raise ShadingError(f"image tensor must be (H, W, C), got {tuple(image.shape)}")
+    H, W, C = image.shape
+    if (W, H) != tuple(camera.size):
+        raise ShadingError(f"image size {W}x{H} does not match camera {camera.name!r} size "
+                           f"{camera.size[0]}x{camera.size[1]} (pass the pyramid level's camera)")
+    if samples.tex.shape[-1] != C:
+        raise ShadingError(f"image has {C} channels, samples' textures {samples.tex.shape[-1]}")
+
+
+def _as(x, dtype) -> torch.Tensor:
+    return x.to(dtype) if isinstance(x, torch.Tensor) else torch.as_tensor(np.asarray(x), dtype=dtype)
+
+
+def residual_jacobian(camera: Camera, image: torch.Tensor, samples: Samples, clone: Clone, P,
+                      rotation, translation, gain=None, bias=None, jacobian: bool = True):
+    """Residuals of one view and their Jacobian w.r.t. x = [P, δω, δt].
+
+    Args:
+        camera: the view's camera at the image's pyramid level.
+        image: (H, W, C) observed image (`image_tensor`), float.
+        samples: the view's visible samples (`surface_samples`); their dtype sets the compute dtype.
+        clone: the clone (blend law).
+        P: (p,) parameters; rotation: (3, 3) head rotation R_h (model → world); translation: (3,) t_h.
+        gain, bias: (C,) per-view photometric correction (default 1, 0).
+        jacobian: also return J.
+    Returns:
+        r: (N, C) residuals (0 where invalid); valid: (N,) bool (in front of the camera, inside the
+        image); with jacobian, J: (N, C, n) with n = p + 6 (0 on invalid rows). Also `model`
+        (N, C) = T(uv; P), the blended texture, for `solve_gain_bias`.
+        Returned as a dict {"r", "valid", "model", "observed" (N, C), "uv" (N, 2) projected
+        pixels, "J"?}.
+    """
+    check_view(camera, image, samples)
+    dt = samples.X0.dtype
+    p = samples.M.shape[-1]
+    P = _as(P, dt).reshape(-1)
+    if P.shape[0] != p:
+        raise ShadingError(f"P must have {p} values, got {P.shape[0]}")
+    Rh = _as(rotation, dt)
+    th = _as(translation, dt).reshape(-1)
+    if Rh.shape != (3, 3) or th.shape != (3,):
+        raise ShadingError(f"head pose needs a (3, 3) rotation and a (3,) translation, got "
+                           f"{tuple(Rh.shape)} {tuple(th.shape)}")
+    C = image.shape[-1]
+    g = torch.ones(C, dtype=dt) if gain is None else _as(gain, dt).reshape(C)
+    b = torch.zeros(C, dtype=dt) if bias is None else _as(bias, dt).reshape(C)
+    Rc, tc = torch.as_tensor(camera.R, dtype=dt), torch.as_tensor(camera.t, dtype=dt)
+
+    Xm = samples.X0 + samples.M @ P                                   # (N, 3) model frame
+    A = Xm @ Rh.T                                                     # R_h X_m
+    Xc = (A + th) @ Rc.T + tc                                         # camera frame
+    valid = Xc[:, 2] > 1.0
+    Xc = torch.where(valid[:, None], Xc, torch.ones_like(Xc))
+    if jacobian:
+        uv, Jp = project_jacobian(camera, Xc)                         # (N, 2), (N, 2, 3)
+        obs, inside, dI = bilinear(image, uv, grad=True)              # (N, C), (N, C, 2)
+    else:
+        uv, _ = project_jacobian(camera, Xc)
+        obs, inside = bilinear(image, uv)
+    valid = valid & inside
+    w, dw = blend_weights_jacobian(clone, P)
+    model = torch.einsum("nkc,k->nc", samples.tex, w)                 # (N, C)
+    m = valid[:, None].to(dt)
+    r = (obs - (g * model + b)) * m
+    out = {"r": r, "valid": valid, "model": model, "observed": obs, "uv": uv}
+    if jacobian:
+        gw = torch.einsum("ncu,nuj->ncj", dI, Jp) @ Rc                # (N, C, 3) dI/dX_world
+        dP = torch.einsum("ncj,njp->ncp", gw @ Rh, samples.M)         # geometry through M
+        dP = dP - g[None, :, None] * torch.einsum("nkc,kp->ncp", samples.tex, dw)
+        dw_rot = torch.cross(A[:, None, :].expand_as(gw), gw, dim=-1)  # (R_h X_m) × ∇
+        J = torch.cat([dP, dw_rot, gw], -1) * m[..., None]
+        out["J"] = J
+    return out
+
+
+def solve_gain_bias(observed: torch.Tensor, model: torch.Tensor, weights: torch.Tensor | None = None):
+    """Per-channel gain and bias minimising Σ w (observed − (g·model + b))² (closed form).
+
+    Args:
+        observed, model: (N, C); weights: (N,) ≥ 0 (0 for invalid samples), default all 1.
+    Returns:
+        g (C,), b (C,) — (1, 0) where the model has no contrast.
+    """
+    w = torch.ones(observed.shape[0], dtype=observed.dtype) if weights is None else weights.to(observed.dtype)
+    sw = w.sum().clamp(min=1e-12)
+    mm = (w[:, None] * model).sum(0) / sw
+    mo = (w[:, None] * observed).sum(0) / sw
+    dm, do = model - mm, observed - mo
+    var = (w[:, None] * dm * dm).sum(0)
+    cov = (w[:, None] * dm * do).sum(0)
+    ok = var > 1e-12 * sw
+    g = torch.where(ok, cov / torch.where(ok, var, torch.ones_like(var)), torch.ones_like(var))
+    return g, mo - g * mm
+
+
+def robust_weights(r: torch.Tensor, valid: torch.Tensor, kind: str = "huber", scale=None):
+    """IRLS weights of residuals r (N, C) (invalid rows get 0).
+
+    kind "huber": w = min(1, k/|r|), k = 1.345 σ; "tukey": w = (1 − (r/c)²)² for |r| < c, c = 4.685 σ.
+    σ = `scale`, or 1.4826 · the median absolute residual over the valid samples (robust, MAD).
+    |r| is the norm over channels. Returns (N,) weights in [0, 1].
+    """
+    a = r.norm(dim=-1) if r.shape[-1] > 1 else r[:, 0].abs()
+    if scale is None:
+        av = a[valid]
+        scale = 1.4826 * float(av.median()) if av.numel() else 1.0
+    scale = max(float(scale), 1e-6)
+    if kind == "huber":
+        k = 1.345 * scale
+        w = torch.clamp(k / a.clamp(min=1e-12), max=1.0)
+    elif kind == "tukey":
+        c = 4.685 * scale
+        w = torch.clamp(1 - (a / c) ** 2, min=0) ** 2
+    else:
+        raise ShadingError(f"robust weights must be 'huber' or 'tukey', got {kind!r}")
+    return w * valid.to(w.dtype)
+
+
+def normal_equations(r: torch.Tensor, J: torch.Tensor, w: torch.Tensor):
+    """Gauss-Newton system of Σ w ‖r‖²: H = Jᵀ W J (n, n), g = Jᵀ W r (n,), in float64.
+
+    Args: r (N, C), J (N, C, n), w (N,).  The step is δx = −H⁻¹ g.
+    """
+    Jf = J.reshape(-1, J.shape[-1])
+    wf = w[:, None].expand(r.shape).reshape(-1).to(J.dtype)
+    Jw = Jf * wf[:, None]
+    H = (Jw.T @ Jf).double()
+    g = (Jw.T @ r.reshape(-1)).double()
+    return H, g
