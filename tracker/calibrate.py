@@ -250,13 +250,13 @@ def read_image_list(path, n_views: int = 2) -> list[list[str]]:
         raise CalibrationError(f"image list not found: {path}")
     try:
         fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
-    except cv2.error:
+        node = fs.getFirstTopLevelNode() if fs.isOpened() else None
+        if node is None or not node.isSeq():
+            raise CalibrationError(f"{path}: not an OpenCV image list (a sequence of file names)")
+        names = [node.at(i).string() for i in range(node.size())]
+        fs.release()
+    except (cv2.error, SystemError):
         raise CalibrationError(f"{path}: not an OpenCV FileStorage image list") from None
-    node = fs.getFirstTopLevelNode() if fs.isOpened() else None
-    if node is None or not node.isSeq():
-        raise CalibrationError(f"{path}: not an OpenCV image list (a sequence of file names)")
-    names = [node.at(i).string() for i in range(node.size())]
-    fs.release()
     if not names or len(names) % n_views:
         raise CalibrationError(f"{path}: {len(names)} names do not split into {n_views} views")
     return [[str(path.parent / n) for n in names[v::n_views]] for v in range(n_views)]

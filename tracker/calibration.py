@@ -324,22 +324,22 @@ def import_opencv(*paths, size: tuple[int, int] | None = None) -> Calibration:
             raise CalibrationError(f"calibration file not found: {p}")
         try:
             fs = cv2.FileStorage(str(p), cv2.FILE_STORAGE_READ)
-        except cv2.error as e:
+            if not fs.isOpened():
+                raise CalibrationError(f"{p}: not a readable OpenCV FileStorage file")
+            root = fs.root()
+            for key in root.keys():
+                n = root.getNode(key)
+                if n.isString():
+                    nodes[key] = n.string()
+                elif n.isInt() or n.isReal():
+                    nodes[key] = n.real()
+                elif n.isMap():
+                    m = n.mat()
+                    if m is not None:
+                        nodes[key] = np.asarray(m, dtype=np.float64)
+            fs.release()
+        except (cv2.error, SystemError) as e:
             raise CalibrationError(f"{p}: not a readable OpenCV FileStorage file ({_first_line(e)})") from None
-        if not fs.isOpened():
-            raise CalibrationError(f"{p}: not a readable OpenCV FileStorage file")
-        root = fs.root()
-        for key in root.keys():
-            n = root.getNode(key)
-            if n.isString():
-                nodes[key] = n.string()
-            elif n.isInt() or n.isReal():
-                nodes[key] = n.real()
-            else:
-                m = n.mat()
-                if m is not None:
-                    nodes[key] = np.asarray(m, dtype=np.float64)
-        fs.release()
 
     def mat(key, shape=None):
         if key not in nodes or not isinstance(nodes[key], np.ndarray):
