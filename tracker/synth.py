@@ -1,0 +1,380 @@
+"""Synthetic recordings: a clone speaking (speech-like P trajectory) and moving its head, filmed by
+two calibrated views (front + profile) and rendered by the lit OpenGL path (`render.gl`), never by
+the tracker's own shading code, so tracking tests do not reward an inverse crime.
+
+Trajectory: random phone sequences drawn from the clone's capture visemes (`clone.info["visemes"]`,
+label → P) at 10–15 phones/s. Each phone is a knot of a monotone cubic (PCHIP) per parameter, at
+its centre; coarticulation pulls each non-bilabial target towards its neighbours (undershoot).
+Bilabials (labels containing p, b or m) are real closures: P is exactly the captured posture for
+2–3 consecutive frames. Short pauses ("sil", the neutral closed-lips posture P = 0) occur now and
+then, and the sequence starts and ends on one.
+
+Head motion: smooth sums of low-frequency sinusoids, rotation offsets (model frame, about the
+model origin) within ±8° and translation offsets within ±15 mm, around a base pose facing camera 0:
+rotation_n = log(R_base·exp([δω_n]×)) made continuous in time (the base pose is a half-turn about x,
+so successive axis-angle vectors are unwrapped instead of being folded into |ω| ≤ π),
+translation_n = t_base + δt_n.
+
+Rig: camera 0 (front) is the world; camera 1 looks at the same face centre from `profile_deg`
+(default 75°) on the face's own left (+x), at the same distance. Focal length from the clone's
+feature-point box so that the face fills most of the frame with room for the head motion. Small
+off-centre principal points and mild lens distortion make the calibration matter.
+
+Output folder: view0.mp4, view1.mp4, calib.json (`tracker.calibration.save_calibration`) and
+groundtruth.npz (see `write_groundtruth`).
+"""
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+from scipy.interpolate import PchipInterpolator
+
+from render.camera import Camera, look_at, so3_exp, so3_log
+from render.clone import Clone, atomic_write
+from render.errors import FapcloneError
+
+#: Letters that make a viseme label a bilabial (held closure).
+BILABIAL_LETTERS = ("p", "b", "m")
+#: groundtruth.npz stores `points` only under this many float32 values.
+MAX_POINT_VALUES = 64_000_000 // 4
+
+
+class SynthError(FapcloneError):
+    """Invalid synthesis options."""
+
+
+@dataclass(frozen=True)
+class SynthOptions:
+    """What `synthesize` makes.
+
+    Attributes:
+        seconds, fps: duration and frame rate.
+        seed: random seed (trajectory, head motion, noise).
+        width, height: image size of both views.
+        noise: std of additive Gaussian noise, fraction of full scale (2/255 ≈ 0.008).
+        blur: Gaussian blur sigma in pixels (0: none).
+        light_drift: G, relative lighting gain going smoothly from 1 − G to 1 + G.
+        blackout: (start, count) frames replaced by black in every view, or None.
+        profile_deg: azimuth of the profile camera (60–90).
+        distance: camera-to-face distance, mm.
+        rate: (min, max) phones per second.
+        rotation_deg, translation_mm: head-motion bounds.
+        texture_size: the key textures are resized once to this edge (GL mipmaps make a
+            1024² and a 512² texture render alike at 320×240; None keeps the clone's).
+    """
+
+    seconds: float = 2.0
+    fps: float = 25.0
+    seed: int = 0
+    width: int = 320
+    height: int = 240
+    noise: float = 0.0
+    blur: float = 0.0
+    light_drift: float = 0.0
+    blackout: tuple[int, int] | None = None
+    profile_deg: float = 75.0
+    distance: float = 600.0
+    rate: tuple[float, float] = (10.0, 15.0)
+    rotation_deg: float = 8.0
+    translation_mm: float = 15.0
+    texture_size: int | None = 512
+
+    def __post_init__(self):
+        checks = [
+            (np.isfinite(self.seconds) and self.seconds > 0, f"seconds must be > 0, got {self.seconds}"),
+            (np.isfinite(self.fps) and 1 <= self.fps <= 240, f"fps must be in 1..240, got {self.fps}"),
+            (self.width >= 16 and self.height >= 16, f"image size must be at least 16x16, got "
+                                                     f"{self.width}x{self.height}"),
+            (np.isfinite(self.noise) and 0 <= self.noise < 1, f"noise must be in [0, 1), got {self.noise}"),
+            (np.isfinite(self.blur) and self.blur >= 0, f"blur must be >= 0, got {self.blur}"),
+            (np.isfinite(self.light_drift) and 0 <= self.light_drift < 1,
+             f"light drift must be in [0, 1), got {self.light_drift}"),
+            (0 < self.profile_deg <= 120, f"profile angle must be in (0, 120] degrees, got {self.profile_deg}"),
+            (self.distance > 100, f"camera distance must be > 100 mm, got {self.distance}"),
+            (0 < self.rate[0] <= self.rate[1], f"phone rate must be 0 < min <= max, got {self.rate}"),
+        ]
+        for ok, msg in checks:
+            if not ok:
+                raise SynthError(msg)
+        if self.blackout is not None:
+            s, c = (int(v) for v in self.blackout)
+            if s < 0 or c < 1:
+                raise SynthError(f"blackout needs START >= 0 and COUNT >= 1, got {s}:{c}")
+            object.__setattr__(self, "blackout", (s, c))
+
+    @property
+    def n_frames(self) -> int:
+        return max(1, int(round(self.seconds * self.fps)))
+
+
+# -------------------------------------------------------------- trajectory
+def is_bilabial(label: str) -> bool:
+    return any(ch in label for ch in BILABIAL_LETTERS)
+
+
+def capture_visemes(clone: Clone) -> dict[str, np.ndarray]:
+    """label → (p,) posture of the clone's capture visemes; SynthError when the clone has none."""
+    vis = clone.info.get("visemes")
+    if not isinstance(vis, dict) or not vis:
+        raise SynthError(f"clone {clone.name!r} has no capture visemes (info['visemes'])")
+    out = {}
+    for k, v in vis.items():
+        v = np.asarray(v, dtype=np.float64)
+        if v.shape != (clone.n_params,) or not np.all(np.isfinite(v)):
+            raise SynthError(f"clone {clone.name!r}: viseme {k!r} is not {clone.n_params} finite numbers")
+        out[str(k)] = v
+    return out
+
+
+def speech_trajectory(clone: Clone, n_frames: int, fps: float, rng: np.random.Generator,
+                      rate=(10.0, 15.0), coarticulation: float = 0.2, pause_prob: float = 0.06):
+    """A speech-like P trajectory.
+
+    Returns:
+        P: (n_frames, p) float64; phones: list of (label, first_frame, last_frame) of each phone's
+        target (bilabials: the held closure frames, others: the frame nearest the target).
+    """
+    visemes = capture_visemes(clone)
+    neutral = visemes.get("sil", np.zeros(clone.n_params))
+    labels = [k for k in visemes if k != "sil"]
+    if not labels:
+        raise SynthError(f"clone {clone.name!r} has no speech visemes besides 'sil'")
+    T = (n_frames - 1) / fps
+    knots: list[tuple[float, np.ndarray, bool]] = [(0.0, neutral, True)]
+    phones: list[tuple[str, int, int]] = [("sil", 0, 0)]
+    t = 0.5 / rng.uniform(*rate)
+    while True:
+        label = str(rng.choice(labels)) if rng.random() > pause_prob else "sil"
+        d = 1.0 / rng.uniform(*rate) if label != "sil" else rng.uniform(0.12, 0.3)
+        centre = t + d / 2
+        if centre > T - 0.05:
+            break
+        last = knots[-1][0]
+        if is_bilabial(label):
+            hold = int(rng.integers(2, 4))
+            n0 = max(int(np.ceil(centre * fps - (hold - 1) / 2)), int(np.floor(last * fps + 1e-9)) + 1)
+            n1 = n0 + hold - 1
+            if n1 / fps > T - 0.05:
+                break
+            knots += [(n0 / fps, visemes[label], True), (n1 / fps, visemes[label], True)]
+            phones.append((label, n0, n1))
+            t = n1 / fps + d / 2
+        else:
+            centre = max(centre, last + 0.5 / fps)
+            knots.append((centre, visemes[label], label == "sil"))
+            n = int(round(centre * fps))
+            phones.append((label, n, n))
+            t = centre + d / 2
+    knots.append((T, neutral, True))
+    phones.append(("sil", n_frames - 1, n_frames - 1))
+    times = np.array([k[0] for k in knots])
+    vals = np.array([k[1] for k in knots])
+    exact = np.array([k[2] for k in knots])
+    # coarticulation: undershoot non-exact targets towards the mean of their neighbours
+    co = vals.copy()
+    inner = np.flatnonzero(~exact)
+    co[inner] = (1 - coarticulation) * vals[inner] + coarticulation * 0.5 * (vals[inner - 1] + vals[inner + 1])
+    if len(times) < 2 or n_frames == 1:
+        return np.repeat(neutral[None], n_frames, 0), phones
+    P = PchipInterpolator(times, co, axis=0)(np.arange(n_frames) / fps)
+    for label, n0, n1 in phones:   # exact at held closures (PCHIP is flat there, snap the rounding)
+        if is_bilabial(label) or label == "sil":
+            P[n0:n1 + 1] = visemes.get(label, neutral)
+    return P, phones
+
+
+def smooth_motion(n_frames: int, fps: float, rng: np.random.Generator, bound: float, dims: int = 3,
+                  freqs=(0.08, 0.6)) -> np.ndarray:
+    """(n_frames, dims) smooth random signals (sums of 3 sinusoids), each peaking at 60–100 % of
+    `bound` in absolute value over the sequence."""
+    t = np.arange(n_frames) / fps
+    out = np.zeros((n_frames, dims))
+    for d in range(dims):
+        f = rng.uniform(*freqs, 3)
+        a = rng.uniform(0.3, 1.0, 3)
+        ph = rng.uniform(0, 2 * np.pi, 3)
+        out[:, d] = (a * np.sin(2 * np.pi * f * t[:, None] + ph)).sum(1)
+        peak = np.abs(out[:, d]).max()
+        if peak > 1e-12:
+            out[:, d] *= bound * rng.uniform(0.6, 1.0) / peak
+    return out
+
+
+def continuous_rotations(R: np.ndarray) -> np.ndarray:
+    """(F, 3, 3) rotations → (F, 3) axis-angle vectors continuous in time (each frame picks, of ω
+    and its equivalent ω·(1 − 2π/|ω|), the one nearer the previous frame's)."""
+    w = so3_log(R)
+    for n in range(1, len(w)):
+        th = np.linalg.norm(w[n])
+        if th > 1e-9:
+            alt = w[n] * (1 - 2 * np.pi / th)
+            if np.linalg.norm(alt - w[n - 1]) < np.linalg.norm(w[n] - w[n - 1]):
+                w[n] = alt
+    return w
+
+
+# --------------------------------------------------------------------- rig
+def face_box(clone: Clone) -> tuple[np.ndarray, np.ndarray]:
+    """(3,) centre and (3,) size of the neutral feature points' box (whole vertex set if none)."""
+    F0, _ = clone.fp_basis()
+    pts = F0 if len(F0) >= 4 else clone.R0
+    if len(F0) >= 4:   # the top of the skull (11.4) is not face
+        keep = [i for i, s in enumerate(clone.fp_labels) if s != "11.4"]
+        pts = F0[keep]
+    lo, hi = pts.min(0), pts.max(0)
+    return (lo + hi) / 2, hi - lo
+
+
+def rig(clone: Clone, width: int = 320, height: int = 240, distance: float = 600.0,
+        profile_deg: float = 75.0, margin_mm: float = 20.0, lens: bool = True):
+    """Two cameras (front = world, profile) framing the clone, and the base head pose.
+
+    Returns:
+        cameras: [front, profile]; rotation: (3,) base axis-angle model → world (facing camera 0);
+        translation: (3,) base translation putting the face-box centre at (0, 0, distance).
+    """
+    from render.gl import FACING_ROTATION
+
+    centre, size = face_box(clone)
+    f = min(width * distance / (size[0] + 2 * margin_mm), height * distance / (size[1] + 2 * margin_mm),
+            width * distance / (size[2] + 2 * margin_mm))
+    rotation = FACING_ROTATION.copy()
+    target = np.array([0.0, 0.0, distance])
+    translation = target - so3_exp(rotation) @ centre
+    a = np.radians(profile_deg)
+    eye1 = target + distance * np.array([np.sin(a), 0.0, -np.cos(a)])
+    R1, t1 = look_at(eye1, target, up=(0.0, 1.0, 0.0))
+    views = [(np.eye(3), np.zeros(3), (0.6, -0.4), (-0.05, 0.02, 0.0005, -0.0004, 0.0)),
+             (R1, t1, (-0.7, 0.5), (-0.04, 0.015, -0.0003, 0.0005, 0.0))]
+    cams = []
+    for i, (R, t, (dx, dy), dist) in enumerate(views):
+        K = np.array([[f, 0, (width - 1) / 2 + dx * lens * width / 100],
+                      [0, f * (1 + 0.002 * lens), (height - 1) / 2 + dy * lens * height / 100],
+                      [0, 0, 1]])
+        cams.append(Camera(K, dist if lens else (), R, t, (width, height), name=("front", "profile")[i]))
+    return cams, rotation, translation
+
+
+# --------------------------------------------------------------- recording
+def light_gains(n_frames: int, drift: float) -> np.ndarray:
+    """(n_frames,) lighting gain going smoothly from 1 − drift to 1 + drift."""
+    s = np.linspace(0.0, 1.0, n_frames) if n_frames > 1 else np.zeros(1)
+    return 1.0 - drift * np.cos(np.pi * s)
+
+
+def degrade(img: np.ndarray, rng: np.random.Generator, noise: float = 0.0, blur: float = 0.0) -> np.ndarray:
+    """Camera effects on an (H, W, 3) uint8 image: Gaussian blur (sigma px), then additive noise."""
+    if blur > 0:
+        img = cv2.GaussianBlur(img, (0, 0), blur)
+    if noise > 0:
+        img = np.clip(img + rng.normal(0.0, noise * 255.0, img.shape), 0, 255).round().astype(np.uint8)
+    return img
+
+
+@dataclass
+class Recording:
+    """A synthetic recording's ground truth (before rendering)."""
+    cameras: list
+    P: np.ndarray            # (F, p)
+    rotation: np.ndarray     # (F, 3)
+    translation: np.ndarray  # (F, 3)
+    gain: np.ndarray         # (F,)
+    blackout: np.ndarray     # (F,) bool
+    phones: list
+
+
+def plan(clone: Clone, opt: SynthOptions) -> Recording:
+    """Draw the trajectory, head motion, lighting and blackout of a recording (no rendering)."""
+    rng = np.random.default_rng(opt.seed)
+    F = opt.n_frames
+    P, phones = speech_trajectory(clone, F, opt.fps, rng, opt.rate)
+    cams, rot0, trans0 = rig(clone, opt.width, opt.height, opt.distance, opt.profile_deg)
+    dw = smooth_motion(F, opt.fps, rng, np.radians(opt.rotation_deg))
+    dt = smooth_motion(F, opt.fps, rng, opt.translation_mm)
+    R = so3_exp(rot0) @ so3_exp(dw)
+    black = np.zeros(F, bool)
+    if opt.blackout is not None:
+        s, c = opt.blackout
+        if s >= F:
+            raise SynthError(f"blackout starts at frame {s} but the recording has {F} frames")
+        black[s:s + c] = True
+    return Recording(cams, P, continuous_rotations(R), trans0 + dt, light_gains(F, opt.light_drift),
+                     black, phones)
+
+
+def write_groundtruth(path: Path, clone: Clone, rec: Recording, opt: SynthOptions, speaker: str) -> Path:
+    """groundtruth.npz: `P` (F, p), `rotation` (F, 3) axis-angle model → world, `translation`
+    (F, 3) mm, `fps` (), `gain` (F,) lighting gain, `blackout` (F,) bool, `phones` (N,) labels with
+    `phone_frames` (N, 2) first/last frame, `points` (F, Vm, 3) float32 world positions of the
+    mobile vertices `point_index` (Vm,) (omitted above MAX_POINT_VALUES values: they are
+    pose(clone.vertices(P)) anyway), and `meta` (JSON: speaker, clone name, options)."""
+    from render.overlay import pose_points
+
+    idx = np.flatnonzero(clone.mobile)
+    arrays = dict(P=rec.P, rotation=rec.rotation, translation=rec.translation, fps=np.float64(opt.fps),
+                  gain=rec.gain, blackout=rec.blackout,
+                  phones=np.array([p[0] for p in rec.phones]),
+                  phone_frames=np.array([p[1:] for p in rec.phones], np.int64).reshape(-1, 2),
+                  point_index=idx,
+                  meta=np.array(json.dumps({"speaker": speaker, "clone": clone.name,
+                                            "options": asdict(opt)})))
+    if len(rec.P) * len(idx) * 3 <= MAX_POINT_VALUES:
+        X = clone.vertices(rec.P)[:, idx]
+        Rm = so3_exp(rec.rotation)
+        arrays["points"] = (np.einsum("fij,fvj->fvi", Rm, X) + rec.translation[:, None]).astype(np.float32)
+        assert np.allclose(arrays["points"][0], pose_points(X[0], rec.rotation[0], rec.translation[0]),
+                           atol=1e-3)
+    atomic_write(path, lambda f: np.savez_compressed(f, **arrays))
+    return path
+
+
+def synthesize(clone: Clone, out_dir, opt: SynthOptions, speaker: str = "", progress=None) -> dict:
+    """Render a synthetic two-view recording into `out_dir` (see the module docstring).
+
+    Args:
+        progress: optional callable(n_done) called after each frame.
+    Returns:
+        a summary dict (frames, fps, seconds_spent, frames_per_second, files).
+    """
+    from render.gl import Renderer
+    from tracker.calibration import save_calibration
+    from tracker.video import VideoWriter
+
+    out = Path(out_dir)
+    if out.exists() and not out.is_dir():
+        raise SynthError(f"output {out} exists and is not a folder")
+    rec = plan(clone, opt)
+    rng = np.random.default_rng([opt.seed, 1])
+    t0 = time.perf_counter()
+    writers = [VideoWriter(out / f"view{i}.mp4", opt.fps, (opt.width, opt.height)) for i in range(2)]
+    try:
+        with Renderer(clone, texture_size=opt.texture_size) as renderer:
+            for n in range(len(rec.P)):
+                for cam, w in zip(rec.cameras, writers):
+                    if rec.blackout[n]:
+                        img = np.zeros((opt.height, opt.width, 3), np.uint8)
+                    else:
+                        img = renderer.render(cam, rec.P[n], rec.rotation[n], rec.translation[n],
+                                              gain=rec.gain[n])
+                        img = degrade(img, rng, opt.noise, opt.blur)
+                    w.write(cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
+                if progress is not None:
+                    progress(n + 1)
+    except BaseException:
+        for w in writers:
+            w.abort()
+        raise
+    for w in writers:
+        w.close()
+    spent = time.perf_counter() - t0
+    save_calibration(out / "calib.json", rec.cameras,
+                     {"synthetic": True, "speaker": speaker, "clone": clone.name, "seed": opt.seed})
+    write_groundtruth(out / "groundtruth.npz", clone, rec, opt, speaker)
+    return {"frames": len(rec.P), "fps": opt.fps, "width": opt.width, "height": opt.height,
+            "seconds_spent": round(spent, 3), "frames_per_second": round(len(rec.P) / spent, 2),
+            "out": str(out), "files": ["view0.mp4", "view1.mp4", "calib.json", "groundtruth.npz"]}
