@@ -79,6 +79,7 @@ def _warn(msg: str) -> None:
 
 def _rig_inputs(args):
     """(sources, views) from --view/--image-list/--roi."""
+    rois = [parse_roi(r) for r in args.roi]
     if args.image_list and args.view:
         raise CalibrationError("give either --view or --image-list, not both")
     if args.image_list:
@@ -87,7 +88,6 @@ def _rig_inputs(args):
         sources = [source_files(v) for v in args.view]
     else:
         raise CalibrationError("calibrate needs --view GLOB (one per camera) or --image-list FILE")
-    rois = [parse_roi(r) for r in args.roi]
     if not rois:
         views = [ViewSpec(i) for i in range(len(sources))]
     elif len(rois) == len(sources):
@@ -97,8 +97,6 @@ def _rig_inputs(args):
     else:
         raise CalibrationError(f"{len(rois)} --roi for {len(sources)} cameras: give one per camera, "
                                f"or several for a single camera (mirror rig)")
-    if len(views) < 1:
-        raise CalibrationError("no views")
     return sources, views
 
 
