@@ -263,3 +263,24 @@ def test_views_without_board_everywhere_raise(tmp_path):
     files = sorted(str(p) for p in blank.iterdir())
     with pytest.raises(CalibrationError, match="too few usable images"):
         calibrate_rig(CHARUCO, [files], [ViewSpec(0)], warn=lambda m: None)
+
+
+@pytest.mark.parametrize("spec", ["chessboard:9x6:20", "charuco:6x6:20:15:5X5_100:legacy", "charuco:5x7:20:15:6X6_50"])
+def test_printed_boards_detect_at_scale(spec):
+    """A board's own picture is detected, with corners at the printed spacing (4 px/mm, 10 mm margin)."""
+    board = parse_board(spec)
+    img = board.image(4, 10)
+    det = Detector(board)(img)
+    n_inner = (board.cols * board.rows) if board.kind == "chessboard" else (board.cols - 1) * (board.rows - 1)
+    assert det is not None and len(det.ids) == n_inner
+    ox, oy = board.corner_origin_mm()
+    expected = (det.object_points[:, :2] - [ox, oy] + 10) * 4 - 0.5
+    assert np.abs(det.points - expected).max() < 0.3
+
+
+def test_cli_subprocess_error_is_one_line(tmp_path):
+    import subprocess
+    import sys
+    p = subprocess.run([sys.executable, "-m", "tracker", "calibrate", "--board", "chessboard:9x6:25", "--view",
+                        str(tmp_path / "*.png"), "-o", str(tmp_path / "c.json")], capture_output=True, text=True)
+    assert p.returncode == 2 and p.stderr.count("\n") == 1 and "no images match" in p.stderr

@@ -106,7 +106,13 @@ class Board:
         H = int(round((bh + 2 * margin_mm) * px_per_mm))
         m = int(round(margin_mm * px_per_mm))
         if self.kind == "charuco":
-            return self.cv_board().generateImage((W, H), marginSize=m, borderBits=1)
+            # generate at whole pixels per square (OpenCV asserts on some odd sizes), then fit
+            k = max(int(round(self.square_mm * px_per_mm)), 8)
+            inner = self.cv_board().generateImage((self.cols * k, self.rows * k), marginSize=0, borderBits=1)
+            if inner.shape != (H - 2 * m, W - 2 * m):
+                inner = cv2.resize(inner, (W - 2 * m, H - 2 * m), interpolation=cv2.INTER_AREA)
+            return cv2.copyMakeBorder(inner, m, H - m - inner.shape[0], m, W - m - inner.shape[1],
+                                      cv2.BORDER_CONSTANT, value=255)
         img = np.full((H, W), 255, np.uint8)
         c, r = self.squares
         for y in range(r):
@@ -573,6 +579,7 @@ def render_board(board: Board, cam: Camera, R_wb: np.ndarray, t_wb: np.ndarray, 
         Y = (h[1, 0] * xn + h[1, 1] * yn + h[1, 2]) / w
     # board-frame mm → board-image pixels
     s = px_per_mm or max(4.0, 2.5 * ss * cam.K[0, 0] / max(tc[2], 1.0))
+    s = np.ceil(s * board.square_mm) / board.square_mm      # whole pixels per square: an exact picture
     margin = board.square_mm
     img = board.image(s, margin)
     ox, oy = board.corner_origin_mm()
