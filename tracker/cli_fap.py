@@ -1,0 +1,225 @@
+"""`fapclone fap {info,encode,decode,interpret,psnr,from-params}` and `fapclone bench fap`."""
+from __future__ import annotations
+
+import sys
+import time
+import zipfile
+from pathlib import Path
+
+import numpy as np
+
+from render.clone import atomic_write
+from render.errors import FapcloneError
+
+from .cliutil import input_file, print_json
+
+
+def register(commands, bench) -> None:
+    p = commands.add_parser("fap", help="MPEG-4 FAP streams: info, code, decode, interpret, PSNR")
+    sub = p.add_subparsers(dest="fap_command", metavar="ACTION")
+    p.set_defaults(func=lambda a: (p.print_help(sys.stderr), 2)[1])
+
+    q = sub.add_parser("info", help="version, name, fps, frames, active FAPs, mask changes (.fap or .fba)")
+    q.add_argument("file")
+    q.add_argument("--json", action="store_true")
+    q.set_defaults(func=cmd_info)
+
+    q = sub.add_parser("encode", help="code a .fap file as a low-delay .fba bitstream")
+    q.add_argument("input")
+    q.add_argument("-o", "--output", required=True)
+    q.add_argument("--quant", type=int, default=1, help="fap_quant 0..31 (0: lossless; default 1)")
+    q.add_argument("--intra-period", type=int, default=25, help="frames between I planes (0: only when needed)")
+    q.add_argument("--json", action="store_true")
+    q.set_defaults(func=cmd_encode)
+
+    q = sub.add_parser("decode", help="decode a .fba bitstream to a .fap file")
+    q.add_argument("input")
+    q.add_argument("-o", "--output", required=True)
+    q.add_argument("--json", action="store_true")
+    q.set_defaults(func=cmd_decode)
+
+    q = sub.add_parser("interpret", help="interpret FAPs with a clone (eq. 2) and regenerate every FAP")
+    q.add_argument("input")
+    q.add_argument("--clone", required=True, help="speaker name or clone .npz")
+    q.add_argument("-o", "--output", required=True)
+    q.add_argument("--params", help="also write the recovered P (N, p) to this .npz")
+    q.add_argument("--json", action="store_true")
+    q.set_defaults(func=cmd_interpret)
+
+    q = sub.add_parser("psnr", help="FAP PSNR of TEST against REF")
+    q.add_argument("ref")
+    q.add_argument("test")
+    q.add_argument("--json", action="store_true")
+    q.set_defaults(func=cmd_psnr)
+
+    q = sub.add_parser("from-params", help="FAP stream of per-frame P (and head pose) of a clone")
+    q.add_argument("input", help=".npz with P (N, p) and optional pose (N, 6) or (N, 3) axis-angle, fps")
+    q.add_argument("--clone", required=True)
+    q.add_argument("-o", "--output", required=True)
+    q.add_argument("--fps", type=float, default=None, help="frame rate (default: the file's, else 25)")
+    q.add_argument("--faps", type=int, nargs="+", help="only these FAP numbers")
+    q.set_defaults(func=cmd_from_params)
+
+    b = bench.add_parser("fap", help="codec and interpretation throughput (36 FAPs, 25 fps)")
+    b.add_argument("--frames", type=int, default=2000)
+    b.add_argument("--quant", type=int, default=1)
+    b.add_argument("--json", action="store_true")
+    b.set_defaults(func=cmd_bench)
+
+
+# ---------------------------------------------------------------- helpers
+def read_stream(path: str):
+    """A FapStream from a .fap (text) or .fba (bitstream) file, with decoder warnings printed."""
+    from .fap.codec import decode
+    from .fap.fapfile import read_fap
+    p = input_file(path, "FAP")
+    if p.suffix.lower() == ".fba" or p.read_bytes()[:4] == b"\x00\x00\x01\xba":
+        res = decode(p.read_bytes())
+        for w in res.warnings:
+            print(f"fapclone: warning: {p}: {w}", file=sys.stderr)
+        return res.stream
+    return read_fap(p)
+
+
+def _print(args, d: dict) -> None:
+    if args.json:
+        print_json(d)
+    else:
+        for k, v in d.items():
+            print(f"{k}: {v}")
+
+
+def _clone(spec):
+    from .speakers import get_clone
+    return get_clone(spec)
+
+
+# --------------------------------------------------------------- commands
+def cmd_info(args) -> int:
+    s = read_stream(args.file)
+    _print(args, {"file": args.file, "version": s.version, "name": s.name, "fps": s.fps,
+                  "frames": s.n_frames, "first_frame": int(s.frames[0]) if s.n_frames else None,
+                  "active_faps": s.active, "mask_changes": s.mask_changes()})
+    return 0
+
+
+def cmd_encode(args) -> int:
+    from .fap.codec import encode
+    s = read_stream(args.input)
+    res = encode(s, args.quant, args.intra_period)
+    atomic_write(Path(args.output), lambda f: f.write(res.data))
+    _print(args, {"frames": s.n_frames, "bits": res.bits, "kbps": round(res.kbps(s.fps), 4),
+                  "i_planes": int(res.intra.sum()), "quant": args.quant, "output": args.output})
+    return 0
+
+
+def cmd_decode(args) -> int:
+    from .fap.codec import decode
+    from .fap.fapfile import write_fap
+    p = input_file(args.input, "bitstream")
+    res = decode(p.read_bytes())
+    for w in res.warnings:
+        print(f"fapclone: warning: {p}: {w}", file=sys.stderr)
+    write_fap(res.stream, args.output)
+    if args.json:
+        print_json({"frames": res.stream.n_frames, "warnings": res.warnings, "output": args.output})
+    return 0
+
+
+def cmd_interpret(args) -> int:
+    from .fap.fapfile import write_fap
+    from .fap.interpret import Interpreter
+    s = read_stream(args.input)
+    it = Interpreter(_clone(args.clone))
+    out, P = it.interpret_stream(s)
+    write_fap(out, args.output)
+    if args.params:
+        atomic_write(Path(args.params), lambda f: np.savez(f, P=P, frames=out.frames, fps=out.fps))
+    if args.json:
+        print_json({"frames": out.n_frames, "regenerated_faps": [int(k) + 1 for k in np.flatnonzero(it.realised)],
+                    "output": args.output})
+    return 0
+
+
+def cmd_psnr(args) -> int:
+    from .fap.psnr import fap_psnr
+    mean, per = fap_psnr(read_stream(args.ref), read_stream(args.test))
+    if args.json:
+        print_json({"psnr_db": mean, "per_fap": {str(k): v for k, v in per.items()}})
+    else:
+        print(f"psnr_db: {mean:.3f} ({len(per)} FAPs)")
+    return 0
+
+
+def _load_params(path: str):
+    p = input_file(path, "parameter")
+    try:
+        with np.load(p, allow_pickle=False) as z:
+            d = {k: z[k] for k in z.files}
+    except (OSError, ValueError, zipfile.BadZipFile, EOFError) as e:
+        raise FapcloneError(f"{p}: not a readable .npz ({type(e).__name__})") from None
+    if "P" not in d:
+        raise FapcloneError(f"{p}: no array 'P' (N, p)")
+    return d
+
+
+def cmd_from_params(args) -> int:
+    from .fap.convert import stream_from_params
+    from .fap.fapfile import write_fap
+    d = _load_params(args.input)
+    c = _clone(args.clone)
+    P = np.atleast_2d(d["P"]).astype(np.float64)
+    rot = None
+    if "pose" in d:
+        pose = np.asarray(d["pose"], np.float64)
+        if pose.shape[0] != len(P) or pose.shape[-1] not in (3, 6) or pose.ndim != 2:
+            raise FapcloneError(f"pose must be (N, 6) or (N, 3) with N = {len(P)}, got {pose.shape}")
+        rot = pose[:, :3]
+    fps = args.fps or (float(d["fps"]) if "fps" in d else 25.0)
+    s = stream_from_params(c, P, rot, fps, args.faps, Path(args.input).stem)
+    write_fap(s, args.output)
+    return 0
+
+
+# ------------------------------------------------------------------ bench
+def bench_stream(clone, n: int, n_faps: int = 36, fps: float = 25.0, seed: int = 0):
+    """A smooth n-frame stream of `n_faps` FAPs of the clone (its strongest FAPs + head rotation)."""
+    from .fap.convert import HEAD_FAPS, fap_matrix, stream_from_params
+    A = fap_matrix(clone)
+    order = [int(k) + 1 for k in np.argsort(-np.abs(A).max(1))]
+    faps = sorted(order[:n_faps - 3] + list(HEAD_FAPS))
+    rng = np.random.default_rng(seed)
+    t = np.arange(n) / fps
+    freq = rng.uniform(0.5, 4.0, (1, clone.n_params))
+    ph = rng.uniform(0, 2 * np.pi, (1, clone.n_params))
+    P = 1.5 * np.sin(2 * np.pi * freq * t[:, None] + ph)
+    rot = 0.05 * np.sin(2 * np.pi * 0.3 * t[:, None] + np.array([0.0, 1.0, 2.0]))
+    return stream_from_params(clone, P, rot, fps, faps, "bench")
+
+
+def cmd_bench(args) -> int:
+    from .fap.codec import decode, encode
+    from .fap.interpret import Interpreter
+    c = _clone("default")
+    s = bench_stream(c, args.frames)
+    t0 = time.perf_counter()
+    res = encode(s, args.quant, 25)
+    t1 = time.perf_counter()
+    dec = decode(res.data)
+    t2 = time.perf_counter()
+    assert dec.stream.same_as(res.recon)
+    it = Interpreter(c)
+    n = 200_000
+    vals = np.tile(s.values.astype(np.float64), (n // s.n_frames + 1, 1))[:n]
+    it.interpret(vals[:10], s.masks[0])  # warm the cache
+    t3 = time.perf_counter()
+    it.interpret(vals, s.masks[0])
+    t4 = time.perf_counter()
+    out = {"faps": len(s.active), "frames": s.n_frames, "fps": s.fps, "quant": args.quant,
+           "kbps": round(res.kbps(s.fps), 3),
+           "encode_frames_per_s": round(s.n_frames / (t1 - t0)),
+           "decode_frames_per_s": round(s.n_frames / (t2 - t1)),
+           "encode_decode_frames_per_s": round(s.n_frames / (t2 - t0)),
+           "interpret_frames_per_s": round(n / (t4 - t3))}
+    _print(args, out)
+    return 0
