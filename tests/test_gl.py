@@ -165,3 +165,49 @@ def test_bad_input():
         gl.Renderer(clone, background=(1, 2))
     with pytest.raises(FapcloneError, match="direction"):
         gl.Renderer(clone, lighting=gl.Lighting(direction=(0, 0, 0)))
+
+
+def test_default_clone_lit_front_profile_png(tmp_path, default_clone):
+    from render.overlay import project_feature_points
+    from tracker import synth
+
+    cams, rot, trans = synth.rig(default_clone)
+    jaw = np.zeros(6)
+    jaw[default_clone.param_names.index("jaw_open")] = 4.0
+    with gl.Renderer(default_clone) as r:
+        n = default_clone.vertex_normals()[default_clone.fp_vertices[:, 0]] @ so3_exp(rot).T
+        F0 = default_clone.feature_points(np.zeros(6)) @ so3_exp(rot).T + trans
+        for cam in cams:   # every feature point facing the camera lies on the rendered head
+            _, alpha = r.render_rgba(cam, np.zeros(6), rot, trans)
+            ray = F0 - cam.center
+            facing = (n * ray).sum(1) / np.linalg.norm(ray, axis=1) < -0.3
+            uv = project_feature_points(default_clone, cam, np.zeros(6), rot, trans)[facing]
+            uv = uv[np.all((uv >= 0) & (uv <= [319, 239]), 1)]
+            assert len(uv) > 20
+            assert alpha[np.round(uv[:, 1]).astype(int), np.round(uv[:, 0]).astype(int)].min() > 0.5
+            assert 0.3 < alpha.mean() < 0.95                     # the face fills most of the frame
+        closed = r.render(cams[0], np.zeros(6), rot, trans).astype(float)
+        opened = r.render(cams[0], jaw, rot, trans).astype(float)
+    uv = project_feature_points(default_clone, cams[0], jaw, rot, trans)
+    mid = (uv[default_clone.fp_index("2.2")] + uv[default_clone.fp_index("2.3")]) / 2
+    u, v = np.round(mid).astype(int)
+    assert opened[v - 2:v + 3, u - 4:u + 5].mean() < closed[v - 2:v + 3, u - 4:u + 5].mean() - 30
+    img = synth.preview(default_clone)
+    assert img.shape == (240, 642, 3)
+    assert cv2.imwrite(str(tmp_path / "lit_front_profile.png"), img[..., ::-1])
+
+
+def test_play_jaw_opening_mp4(tmp_path, default_clone):
+    from tracker.cli import main
+
+    P = np.zeros((25, 6))
+    P[:, default_clone.param_names.index("jaw_open")] = 4.5 * np.sin(np.linspace(0, np.pi, 25))
+    np.savez(tmp_path / "jaw.npz", P=P, fps=25.0)
+    out = tmp_path / "jaw_open.mp4"
+    assert main(["play", "--clone", "default", "--params", str(tmp_path / "jaw.npz"), "-o", str(out)]) == 0
+    cap = cv2.VideoCapture(str(out))
+    assert int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) == 25
+    ok, first = cap.read()
+    for _ in range(12):
+        ok, mid = cap.read()
+    assert ok and np.abs(first.astype(int) - mid.astype(int)).mean() > 1.0

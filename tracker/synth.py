@@ -378,3 +378,16 @@ def synthesize(clone: Clone, out_dir, opt: SynthOptions, speaker: str = "", prog
     return {"frames": len(rec.P), "fps": opt.fps, "width": opt.width, "height": opt.height,
             "seconds_spent": round(spent, 3), "frames_per_second": round(len(rec.P) / spent, 2),
             "out": str(out), "files": ["view0.mp4", "view1.mp4", "calib.json", "groundtruth.npz"]}
+
+
+def preview(clone: Clone, P=None, width: int = 320, height: int = 240, labels: bool = True) -> np.ndarray:
+    """(height, 2·width + 2, 3) uint8 RGB: lit renders of the clone at P (neutral if None) in the
+    synthetic rig's front and profile views, side by side."""
+    from render.gl import Renderer
+    from render.overlay import side_by_side
+
+    P = np.zeros(clone.n_params) if P is None else P
+    cams, rot, trans = rig(clone, width, height)
+    with Renderer(clone) as r:
+        imgs = [r.render(cam, P, rot, trans) for cam in cams]
+    return side_by_side(imgs, labels=[c.name for c in cams] if labels else None)
