@@ -2,12 +2,15 @@
 from __future__ import annotations
 
 import os
+import tempfile
 from pathlib import Path
 
 import pytest
 
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 os.environ.setdefault("MPLBACKEND", "Agg")
+# Hermetic clone cache for the test session (subprocesses inherit it).
+os.environ.setdefault("FAPCLONE_CACHE", tempfile.mkdtemp(prefix="fapclone-cache-"))
 
 ROOT = Path(__file__).resolve().parents[1]
 SHARED_DATA = (ROOT / ".." / "shared" / "data").resolve()

@@ -88,12 +88,13 @@ class Articulator:
             + 1.2 * spread * peri * xr ** 2 * np.sign(y - m.lip_y + 1e-9) * 0.3
         X = np.stack([nx, y + dy, z + dz], 1)
         # eversion: the vermilion rolls outwards about the lip line (nonlinear in prot)
-        for w, sgn in ((self.w_verm_up, 1.0), (self.w_verm_lo, -1.0)):
-            roll = sgn * 0.45 * prot * w
-            py, pz = X[:, 1] - m.lip_y, X[:, 2] - (self.z_lip - 8.0)
+        pivot_z = self.z_lip - 8.0 + st.protrusion_mm * prot
+        for w, sgn in ((self.w_verm_up, -1.0), (self.w_verm_lo, 1.0)):
+            roll = sgn * 0.25 * prot * w
+            py, pz = X[:, 1] - m.lip_y, X[:, 2] - pivot_z
             cr, sr = np.cos(roll), np.sin(roll)
             X[:, 1] = np.where(w > 0, m.lip_y + cr * py - sr * pz, X[:, 1])
-            X[:, 2] = np.where(w > 0, self.z_lip - 8.0 + sr * py + cr * pz, X[:, 2])
+            X[:, 2] = np.where(w > 0, pivot_z + sr * py + cr * pz, X[:, 2])
         # jaw: rotation about the condyle axis (x), then forward slide, weighted (skin sliding)
         Rj = so3_exp(np.array([st.jaw_gain * ang, 0.0, 0.0]))
         cnd = np.asarray(st.condyle)
@@ -102,13 +103,13 @@ class Articulator:
         return X + wj * (Xj - X)
 
     def lip_gap(self, c: np.ndarray) -> float:
-        """Mean vertical gap (mm) between the upper and lower lip edges on the middle half."""
+        """Mean vertical gap (mm) between the upper and lower lip edges around the midline."""
         X = self.deform(c)
         up = np.flatnonzero(self.head.lip_side == 1)
         lo = np.flatnonzero(self.head.lip_side == -1)
         up = up[np.argsort(self.head.X[up, 0])]
         lo = lo[np.argsort(self.head.X[lo, 0])]
-        mid = np.abs(self.head.X[up, 0]) < 0.5 * self.m.mouth_half_width
+        mid = np.abs(self.head.X[up, 0]) < 0.15 * self.m.mouth_half_width
         return float(np.mean(X[up[mid], 1] - X[lo[mid], 1]))
 
 

@@ -3,7 +3,7 @@
 A speaker = a morphology (head shape), an articulation style (nonlinear ground truth) and a seed.
 Its clone is what the paper's pipeline gives: a simulated capture of the viseme corpus analysed by
 the guided PCA builder, plus three painted key textures. Clones are deterministic and cached in
-`$FAPCLONE_CACHE` (default `~/.cache/fapclone`), keyed by SPEAKER_VERSION.
+`$FAPCLONE_CACHE` (default `~/.cache/fapclone`), keyed by the hash of the generating code.
 """
 from __future__ import annotations
 
@@ -42,6 +42,16 @@ SPEAKERS: dict[str, dict] = {
 
 def cache_dir() -> Path:
     return Path(os.environ.get("FAPCLONE_CACHE", Path.home() / ".cache" / "fapclone"))
+
+
+def _code_key() -> str:
+    """Hash of the modules that generate a speaker: a cached clone is rebuilt when they change."""
+    import hashlib
+    here = Path(__file__).resolve().parent
+    h = hashlib.sha1()
+    for name in ("head.py", "articulation.py", "paint.py", "build.py", "speakers.py"):
+        h.update((here / name).read_bytes())
+    return h.hexdigest()[:10]
 
 
 def speaker_parts(name: str) -> tuple[HeadMesh, Morphology, Articulator, int]:
@@ -134,7 +144,7 @@ def get_clone(spec: str | os.PathLike) -> Clone:
     """A clone by speaker name ("default", "other": generated once, then cached) or by file path."""
     spec = str(spec)
     if spec in SPEAKERS:
-        path = cache_dir() / f"{spec}-v{SPEAKER_VERSION}-f{clone_file.FORMAT_VERSION}.npz"
+        path = cache_dir() / f"{spec}-v{SPEAKER_VERSION}-f{clone_file.FORMAT_VERSION}-{_code_key()}.npz"
         if path.is_file():
             try:
                 return clone_file.load(path)
