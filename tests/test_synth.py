@@ -7,9 +7,9 @@ import cv2
 import numpy as np
 import pytest
 
-from render.camera import so3_exp
+from render.camera import so3_exp, so3_log
 from render.overlay import project_feature_points
-from tracker import synth
+from tracker import cli_play, synth
 from tracker.calibration import load_calibration
 from tracker.cli import main
 
@@ -158,3 +158,26 @@ def test_play_cli_and_bad_input(tmp_path, default_clone, capsys):
     fails(["synth", "--seconds", "1", "--out", str(tmp_path / "s"), "--blackout", "a:b"], "blackout")
     fails(["synth", "--speaker", str(tmp_path / "nope.npz"), "--out", str(tmp_path / "s")], "nope.npz")
     assert not (tmp_path / "x.mp4").exists() and not (tmp_path / "s").exists()
+
+
+def test_play_fap_files(tmp_path, default_clone, shared_data):
+    from tracker.fap.convert import stream_from_params
+    from tracker.fap.fapfile import write_fap
+
+    # a jaw opening and a head turn, coded as FAPs by the clone, played back through interpretation
+    P = np.zeros((8, 6))
+    P[:, 0] = np.linspace(0, 4, 8)
+    rot = synth.rig(default_clone)[1]
+    rotation = np.array([so3_log(so3_exp(rot) @ so3_exp([0, a, 0])) for a in np.linspace(0, 0.2, 8)])
+    write_fap(stream_from_params(default_clone, P, rotation, fps=25.0), tmp_path / "jaw.fap")
+    seq = cli_play.load_sequence(str(tmp_path / "jaw.fap"), default_clone)
+    assert np.abs(seq["P"][:, 0] - P[:, 0]).max() < 0.1
+    np.testing.assert_allclose(so3_exp(seq["rotation"]), so3_exp(rotation), atol=1e-3)
+    out = tmp_path / "jaw_fap.mp4"
+    assert main(["play", "--params", str(tmp_path / "jaw.fap"), "-o", str(out)]) == 0
+    frames = read_video(out)
+    assert len(frames) == 8 and np.abs(frames[0].astype(int) - frames[-1].astype(int)).mean() > 1.0
+    # a real file (Greta, 1 frame) plays
+    real = shared_data / "fap_samples" / "greta" / "AU_Interpolation_1270.fap"
+    assert main(["play", "--params", str(real), "-o", str(tmp_path / "greta.mp4")]) == 0
+    assert len(read_video(tmp_path / "greta.mp4")) == 1

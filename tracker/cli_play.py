@@ -3,7 +3,7 @@
     fapclone synth --speaker default|other|CLONE.npz --seconds S --seed N --out DIR
                    [--width 320 --height 240] [--fps 25] [--noise SIGMA] [--blur PX]
                    [--blackout START:COUNT] [--light-drift G] [--profile-deg 75]
-    fapclone play --clone C --params P.npz [--calib calib.json] [--view N] -o out.mp4
+    fapclone play --clone C --params P.npz|F.fap [--calib calib.json] [--view N] -o out.mp4
 """
 from __future__ import annotations
 
@@ -73,12 +73,26 @@ def cmd_synth(args) -> int:
     return 0
 
 
+def load_fap_sequence(path, clone) -> dict:
+    """A .fap file interpreted by the clone (eq. 2, `tracker.fap.interpret.Interpreter`): P (F, p),
+    head rotation from FAPs 48-50 when transmitted (else None), the file's fps."""
+    from .fap.convert import head_rotation
+    from .fap.fapfile import read_fap
+    from .fap.interpret import Interpreter
+
+    stream = read_fap(path)
+    P = Interpreter(clone).params(stream.values, stream.masks)
+    head = stream.masks[:, 47:50]
+    rotation = head_rotation(np.where(head, stream.values[:, 47:50], 0)) if head.any() else None
+    return {"P": P, "rotation": rotation, "translation": None, "fps": float(stream.fps)}
+
+
 def load_sequence(path: str, clone) -> dict:
-    """P (F, p), rotation (F, 3) | None, translation (F, 3) | None, fps | None from an .npz file."""
+    """P (F, p), rotation (F, 3) | None, translation (F, 3) | None, fps | None from an .npz file
+    (keys P, rotation, translation, fps) or a .fap file (`load_fap_sequence`)."""
     p = input_file(path, "params")
     if p.suffix.lower() == ".fap":
-        raise FapcloneError(f"{path}: .fap input needs the FAP toolkit's interpretation "
-                            f"(tracker/fap), not available yet")
+        return load_fap_sequence(p, clone)
     try:
         with np.load(p, allow_pickle=False) as z:
             data = {k: z[k] for k in z.files if k in ("P", "rotation", "translation", "fps")}
