@@ -125,9 +125,9 @@ _ALIASES = {
     10: ("lower_b_lip_lm", "raise_b_lip_lm"), 11: ("lower_b_lip_rm", "raise_b_lip_rm"),
     12: ("raise_l_corner",), 13: ("raise_r_corner",),
     27: ("thrust_l_eyebal",), 28: ("thrust_r_eyebal",),
-    53: ("stretch_l_cornerlip",), 54: ("stretch_r_cornerlip",),
-    59: ("raise_l_cornerlip",), 60: ("raise_r_cornerlip",),
 }
+# (Some writers also drop the `_o` of FAPs 53/54/59/60; those names are FAPs 6/7/12/13's own, and
+# a canonical name always wins.)
 
 
 def _parse_rows() -> tuple[Fap, ...]:

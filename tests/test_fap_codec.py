@@ -1,0 +1,171 @@
+"""The .fba codec: lossless at quant 0, decoder = encoder reconstruction, rate falls with quant,
+damage handling, bitstream details and fuzzing."""
+import numpy as np
+import pytest
+from hypothesis import given, settings, strategies as st
+
+from tracker.fap import arith
+from tracker.fap.bitstream import PLANE_START, BitWriter, split_segments
+from tracker.fap.codec import decode, encode, fields_fps, frame_rate_fields, quantise
+from tracker.fap.errors import FapError, FapStreamError
+from tracker.fap.fapfile import read_fap
+from tracker.fap.stream import FapStream
+
+
+def samples(shared_data):
+    files = sorted((shared_data / "fap_samples").rglob("*.fap"))
+    assert len(files) == 5
+    return [read_fap(f) for f in files]
+
+
+def with_high_level(s: FapStream) -> FapStream:
+    """The stream with FAP 1 and 2 added (varying fields) to exercise their coding."""
+    n = s.n_frames
+    m = s.masks.copy()
+    m[:, :2] = True
+    t = np.arange(n)
+    vis = np.stack([t % 15, (t // 3) % 15, (7 * t) % 64, t % 2], 1)
+    exp = np.stack([t % 7, (5 * t) % 64, (t // 2) % 7, 63 - (3 * t) % 64, t % 2, (t // 4) % 2], 1)
+    return FapStream(s.fps, s.frames, m, s.values, vis, exp, s.name)
+
+
+def test_quant0_is_lossless_on_every_sample(shared_data):
+    for s in samples(shared_data):
+        for stream in (s, with_high_level(s)):
+            res = encode(stream, 0, 25)
+            d = decode(res.data)
+            assert d.warnings == [] and d.stream.same_as(stream)
+            assert d.stream.fps == stream.fps
+
+
+def test_decoder_equals_encoder_reconstruction_and_rate_falls(shared_data):
+    for s in samples(shared_data)[1:]:
+        s = with_high_level(s)
+        bits = []
+        for q in (1, 2, 4, 8, 16, 31):
+            res = encode(s, q, 10)
+            d = decode(res.data)
+            assert d.warnings == [] and d.stream.same_as(res.recon)
+            bits.append(res.bits)
+        assert all(b2 < b1 for b1, b2 in zip(bits, bits[1:])), bits
+
+
+def test_closed_loop_error_is_half_a_step(shared_data):
+    from tracker.fap.tables import QP
+    s = samples(shared_data)[1]
+    for q in (1, 3, 7):
+        res = encode(s, q, 25)
+        err = np.abs(res.recon.values - s.values) * s.masks
+        assert np.all(err <= (np.array(QP) * q) // 2)
+
+
+def test_quantiser_rule():
+    d = np.array([-7, -6, -5, -2, -1, 0, 1, 2, 3, 5, 6, 7])
+    assert quantise(d, 4).tolist() == [-2, -2, -1, 0, 0, 0, 0, 0, 1, 1, 2, 2]
+
+
+def test_frame_rate_fields():
+    assert frame_rate_fields(25) == (25, 0, 0)
+    fr = frame_rate_fields(30000 / 1001)
+    assert fr[2] == 1 and abs(fields_fps(*fr) - 30000 / 1001) < 1e-9
+    assert fields_fps(*frame_rate_fields(12.5)) == 12.5
+
+
+def test_skip_frames_and_intra_planes(shared_data):
+    s = samples(shared_data)[2]  # beg: two mask changes
+    keep = np.ones(s.n_frames, bool)
+    keep[[5, 6, 40, 41, 42] + list(range(60, 80))] = False
+    g = FapStream(s.fps, s.frames[keep], s.masks[keep], s.values[keep], s.viseme[keep], s.expression[keep])
+    res = encode(g, 0, 0)
+    assert decode(res.data).stream.same_as(g)
+    assert res.intra.sum() == 1 + len(g.mask_changes())
+    res = encode(g, 2, 10)
+    assert res.intra.sum() > 1 + len(g.mask_changes())
+
+
+def test_emulation_prevention():
+    w = BitWriter()
+    w.start_code(PLANE_START)
+    w.write_bits("0" * 100 + "1")
+    data = w.to_bytes()
+    assert data[4:].find(b"\x00\x00\x01") < 0
+    segs = split_segments(data)
+    assert segs[-1][2].startswith("0" * 100 + "1")
+
+
+def test_arith_model_counts_like_the_standard():
+    m = arith.new_model(5)
+    assert arith.cumul(m) == [5, 4, 3, 2, 1, 0]
+    arith.encode_block([m, m], [2, 0])
+    assert arith.cumul(m) == [7, 5, 4, 2, 1, 0]
+    big = arith.new_model(3)
+    arith.encode_block([big] * 20000, [1] * 20000)
+    assert arith.cumul(big)[0] < arith.MAX_TOTAL
+
+
+def test_damaged_stream_resumes_at_next_i_plane(shared_data):
+    s = samples(shared_data)[1]
+    res = encode(s, 2, 25)
+    data = res.data
+    starts = [off for code, off, _ in split_segments(data) if code == PLANE_START]
+    assert len(starts) >= 4
+    cut = data[:starts[1] + 40] + data[starts[2] - 3:]  # truncate segment 2 in its middle
+    cut = cut[:starts[1] + 40] + b"\xff\xff\xff" + cut[starts[1] + 43:]
+    d = decode(cut)
+    assert d.warnings and any("damaged" in w for w in d.warnings)
+    rec = res.recon
+    got = {int(f): i for i, f in enumerate(d.stream.frames)}
+    assert all(f in got for f in range(25)) and all(f in got for f in range(50, s.n_frames))
+    for f in list(range(25)) + list(range(50, s.n_frames)):
+        assert np.array_equal(d.stream.values[got[f]], rec.values[f])
+    assert len(got) < s.n_frames
+
+
+def test_not_a_stream():
+    with pytest.raises(FapStreamError):
+        decode(b"hello world")
+    with pytest.raises(FapStreamError):
+        decode(b"\x00\x00\x01\xba\x00\x00\x01\xb1")
+
+
+def test_encoder_refuses_out_of_range_values(shared_data):
+    s = samples(shared_data)[1]
+    v = s.values.copy()
+    v[0, 2] = 4 * 1860 * 2
+    with pytest.raises(FapStreamError, match="FAP 3"):
+        encode(FapStream(s.fps, s.frames, s.masks, v, s.viseme, s.expression), 1)
+    with pytest.raises(FapError):
+        encode(s, 32)
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.data())
+def test_fuzz_mutated_bitstream(shared_data, data):
+    s = samples(shared_data)[4]
+    sub = FapStream(s.fps, s.frames[:30], s.masks[:30], s.values[:30], s.viseme[:30], s.expression[:30])
+    b = bytearray(encode(with_high_level(sub), data.draw(st.sampled_from([0, 1, 5])), 8).data)
+    for _ in range(data.draw(st.integers(1, 6))):
+        i = data.draw(st.integers(0, len(b) - 1))
+        op = data.draw(st.sampled_from(["flip", "zero", "cut", "insert"]))
+        if op == "flip":
+            b[i] ^= 1 << data.draw(st.integers(0, 7))
+        elif op == "zero":
+            b[i:i + 3] = b"\x00\x00\x00"
+        elif op == "cut":
+            del b[i:i + data.draw(st.integers(1, 20))]
+        else:
+            b[i:i] = bytes(data.draw(st.lists(st.integers(0, 255), max_size=8)))
+    try:
+        decode(bytes(b))
+    except FapError:
+        pass
+
+
+@settings(max_examples=100, deadline=None)
+@given(st.binary(max_size=300))
+def test_fuzz_random_bytes(raw):
+    for blob in (raw, b"\x00\x00\x01\xba\x00\x00\x01\xbb" + raw):
+        try:
+            decode(blob)
+        except FapError:
+            pass
