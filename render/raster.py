@@ -254,3 +254,93 @@ def visible_samples(raster: Raster, mask: np.ndarray | None = None,
         ok = ~np.asarray(bad_triangles)[t]
         ys, xs, t = ys[ok], xs[ok], t[ok]
     return t, raster.bary[ys, xs].astype(np.float64), np.stack([xs, ys], 1).astype(np.int64)
+
+
+# ------------------------------------------------------------ OpenGL id pass
+def _renderer(size):
+    import pyrender
+    return pyrender.OffscreenRenderer(viewport_width=size[0], viewport_height=size[1])
+
+
+def rasterize_gl(camera: Camera, Xw, faces, renderer=None) -> Raster:
+    """The visibility pass through pyrender (OpenGL offscreen, EGL headless): flat id colours.
+
+    Front-facing triangles are drawn unlit with their index + 1 as a 24-bit RGB colour, vertices
+    pre-distorted (as `rasterize`). Multisampling blends colours at triangle edges: each decoded id
+    is validated by recomputing its barycentrics at the pixel centre and dropped (−1) if outside.
+
+    Args:
+        camera, Xw (V, 3), faces (T, 3): as `rasterize`.
+        renderer: optional pyrender.OffscreenRenderer of the camera's size (reuse it across calls).
+    Returns:
+        Raster (barycentrics and depth recomputed exactly for the validated ids).
+    """
+    import pyrender
+
+    Xw, faces = check_mesh(Xw, faces)
+    W, H = camera.size
+    Xc = camera.to_camera(Xw)
+    keep = np.flatnonzero(_front_facing(Xc, faces))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        uv = project_camera_points(camera, Xc)
+    z = Xc[:, 2]
+    K = camera.K
+    # camera-frame points whose undistorted pinhole projection is the distorted pixel
+    Xp = np.stack([(uv[:, 0] - K[0, 2]) / K[0, 0] * z, (uv[:, 1] - K[1, 2]) / K[1, 1] * z, z], 1)
+    f = faces[keep]
+    ok = np.all(np.isfinite(Xp[f]), axis=(1, 2))
+    f, keep = f[ok], keep[ok]
+    ids = keep + 1
+    rgb = np.stack([ids & 255, (ids >> 8) & 255, (ids >> 16) & 255], 1).astype(np.float32) / 255.0
+    pos = (Xp[f].reshape(-1, 3) * np.array([1.0, -1.0, -1.0])).astype(np.float32)  # OpenGL camera frame
+    col = np.repeat(np.concatenate([rgb, np.ones((len(f), 1), np.float32)], 1), 3, axis=0)
+    tri_id = np.full((H, W), -1, np.int32)
+    if len(f):
+        mat = pyrender.MetallicRoughnessMaterial(baseColorFactor=[1.0, 1.0, 1.0, 1.0], doubleSided=True)
+        prim = pyrender.Primitive(positions=pos, color_0=col, material=mat, mode=pyrender.constants.GLTF.TRIANGLES)
+        scene = pyrender.Scene(bg_color=[0.0, 0.0, 0.0, 0.0], ambient_light=[1.0, 1.0, 1.0])
+        scene.add(pyrender.Mesh([prim]))
+        zmin, zmax = float(z[f].min()), float(z[f].max())
+        # OpenCV pixel centres are at integers, OpenGL's at +0.5: shift the principal point
+        cam = pyrender.IntrinsicsCamera(K[0, 0], K[1, 1], K[0, 2] + 0.5, K[1, 2] + 0.5,
+                                        znear=max(zmin * 0.5, NEAR * 0.5), zfar=zmax * 2)
+        scene.add(cam, pose=np.eye(4))
+        own = renderer is None
+        r = _renderer((W, H)) if own else renderer
+        try:
+            color, _ = r.render(scene, flags=pyrender.RenderFlags.FLAT)
+        finally:
+            if own:
+                r.delete()
+        c = color[..., :3].astype(np.int64)
+        tri_id = (c[..., 0] | (c[..., 1] << 8) | (c[..., 2] << 16)) - 1
+        tri_id[(tri_id < 0) | (tri_id >= len(faces))] = -1
+        tri_id = tri_id.astype(np.int32)
+    return _validated(camera, uv, Xc[:, 2], faces, tri_id)
+
+
+def _validated(camera: Camera, uv, z, faces, tri_id) -> Raster:
+    """Keep the ids whose triangle contains the pixel centre; exact barycentrics and depth."""
+    H, W = tri_id.shape
+    ys, xs = np.nonzero(tri_id >= 0)
+    t = tri_id[ys, xs].astype(np.int64)
+    f = faces[t]
+    p0, p1, p2 = uv[f[:, 0]], uv[f[:, 1]], uv[f[:, 2]]
+    e1, e2 = p1 - p0, p2 - p0
+    area = e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0]
+    dx, dy = xs - p0[:, 0], ys - p0[:, 1]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        b1 = (dx * e2[:, 1] - dy * e2[:, 0]) / area
+        b2 = (dy * e1[:, 0] - dx * e1[:, 1]) / area
+    b0 = 1 - b1 - b2
+    good = (b0 >= -1e-6) & (b1 >= -1e-6) & (b2 >= -1e-6)
+    out_id = np.full((H, W), -1, np.int32)
+    bary = np.zeros((H, W, 3), np.float32)
+    depth = np.full((H, W), np.inf, np.float32)
+    ys, xs, t, f = ys[good], xs[good], t[good], f[good]
+    bz = np.stack([b0[good], b1[good], b2[good]], 1) / z[f]
+    s = bz.sum(1)
+    out_id[ys, xs] = t
+    bary[ys, xs] = bz / s[:, None]
+    depth[ys, xs] = 1 / s
+    return Raster(out_id, bary, depth)

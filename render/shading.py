@@ -24,6 +24,7 @@ basin of convergence.
 """
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -70,12 +71,17 @@ def image_tensor(img, channels: int = 1) -> torch.Tensor:
 
 
 def key_textures(clone: Clone, channels: int = 1) -> torch.Tensor:
-    """(K, Ht, Wt, C) float32 key textures in [0, 1] (grey for C = 1). Cache it per clone."""
+    """(Ht, Wt, K, C) float32 key textures in [0, 1] (grey for C = 1), texture k at [:, :, k].
+
+    Interleaved so that one bilinear lookup reads all K textures. Compute it once per clone.
+    """
     if channels == 1:
-        return torch.from_numpy(to_grey(clone.textures))
-    if channels == 3:
-        return torch.from_numpy(clone.textures.astype(np.float32) / 255.0)
-    raise ShadingError(f"channels must be 1 or 3, got {channels}")
+        t = to_grey(clone.textures)
+    elif channels == 3:
+        t = clone.textures.astype(np.float32) / 255.0
+    else:
+        raise ShadingError(f"channels must be 1 or 3, got {channels}")
+    return torch.from_numpy(np.ascontiguousarray(t.transpose(1, 2, 0, 3)))
 
 
 def bilinear(img: torch.Tensor, xy: torch.Tensor, grad: bool = False):
@@ -141,6 +147,17 @@ class Samples:
                        self.tex.to(dtype), self.pix)
 
 
+@functools.lru_cache(maxsize=4)
+def _face_table(clone: Clone):
+    """(T, 3, 3 + 3p + 2) per triangle corner: R0 | M rows | uv (one gather per sample), in
+    float64 and float32."""
+    f = clone.faces.astype(np.int64)
+    V, p = clone.n_vertices, clone.n_params
+    per_vertex = np.concatenate([clone.R0, clone.M.reshape(V, 3 * p), clone.uv], 1)
+    t64 = torch.from_numpy(np.ascontiguousarray(per_vertex[f]))
+    return {torch.float64: t64, torch.float32: t64.float()}
+
+
 def surface_samples(clone: Clone, tri, bary, textures: torch.Tensor, pix=None,
                     dtype: torch.dtype = torch.float32) -> Samples:
     """Precompute what the residual needs of each visible sample.
@@ -148,7 +165,7 @@ def surface_samples(clone: Clone, tri, bary, textures: torch.Tensor, pix=None,
     Args:
         clone: the clone (R0, M, faces, uv).
         tri: (N,) triangle indices; bary: (N, 3) barycentrics (numpy or torch).
-        textures: (K, Ht, Wt, C) key textures (`key_textures`).
+        textures: (Ht, Wt, K, C) key textures (`key_textures`).
         pix: optional (N, 2) pixels (kept for diagnostics).
         dtype: float dtype of the result.
     """
@@ -156,19 +173,17 @@ def surface_samples(clone: Clone, tri, bary, textures: torch.Tensor, pix=None,
     b = torch.as_tensor(np.asarray(bary), dtype=torch.float64)
     if tri.ndim != 1 or b.shape != (tri.shape[0], 3):
         raise ShadingError(f"samples need tri (N,) and bary (N, 3), got {tuple(tri.shape)} {tuple(b.shape)}")
-    faces = torch.from_numpy(clone.faces.astype(np.int64))
-    if len(tri) and (tri.min() < 0 or tri.max() >= len(faces)):
-        raise ShadingError(f"sample triangles outside 0..{len(faces) - 1}")
-    f = faces[tri]                                                     # (N, 3)
-    R0 = torch.from_numpy(clone.R0)
-    M3 = torch.from_numpy(np.ascontiguousarray(clone.M3))
-    X0 = torch.einsum("nk,nkc->nc", b, R0[f])
-    M = torch.einsum("nk,nkcp->ncp", b, M3[f])
-    uv = torch.einsum("nk,nkc->nc", b, torch.from_numpy(clone.uv)[f])
-    K, Ht, Wt, C = textures.shape
-    xy = torch.stack([uv[:, 0] * Wt - 0.5, uv[:, 1] * Ht - 0.5], 1).clamp(min=0)
-    xy = torch.minimum(xy, torch.tensor([Wt - 1.0, Ht - 1.0], dtype=xy.dtype))
-    tex = torch.stack([bilinear(textures[k], xy)[0] for k in range(K)], 1)     # (N, K, C)
+    table = _face_table(clone)[torch.float64 if dtype == torch.float64 else torch.float32]
+    if len(tri) and (tri.min() < 0 or tri.max() >= len(table)):
+        raise ShadingError(f"sample triangles outside 0..{len(table) - 1}")
+    p = clone.n_params
+    corners = table.index_select(0, tri)                              # (N, 3, 3 + 3p + 2)
+    bt = b.to(table.dtype)
+    row = bt[:, 0:1] * corners[:, 0] + bt[:, 1:2] * corners[:, 1] + bt[:, 2:3] * corners[:, 2]
+    X0, M, uv = row[:, :3], row[:, 3:3 + 3 * p].reshape(-1, 3, p), row[:, 3 + 3 * p:]
+    Ht, Wt, K, C = textures.shape
+    xy = torch.stack([(uv[:, 0] * Wt - 0.5).clamp(0, Wt - 1), (uv[:, 1] * Ht - 0.5).clamp(0, Ht - 1)], 1)
+    tex = bilinear(textures.reshape(Ht, Wt, K * C), xy.to(textures.dtype))[0].reshape(-1, K, C)
     pix = torch.zeros((len(tri), 2), dtype=torch.int64) if pix is None else torch.as_tensor(np.asarray(pix))
     return Samples(tri, b.to(dtype), X0.to(dtype), M.to(dtype), tex.to(dtype), pix)
 

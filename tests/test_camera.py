@@ -1,0 +1,112 @@
+"""Cameras: projection vs OpenCV, projection Jacobian vs finite differences and autograd, pyramid."""
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from render.camera import (Camera, CameraError, grid_to_image, look_at, project_jacobian, sample_grid,
+                           scaled_camera, so3_exp)
+from render.errors import FapcloneError
+
+DISTS = {
+    "k1k2p1p2k3": np.array([-0.21, 0.08, 0.0012, -0.0009, -0.015]),
+    "rational": np.array([-0.3, 0.1, 0.001, 0.002, 0.01, 0.05, -0.02, 0.01]),
+    "thin_prism": np.array([-0.1, 0.02, 0.001, -0.001, 0.0, 0.01, 0.0, 0.0, 0.002, -0.001, 0.001, 0.0005]),
+}
+
+
+def camera(dist, skew=0.0):
+    R, t = look_at([120.0, -60.0, -500.0], [0.0, 0.0, 0.0])
+    K = np.array([[800.0, skew, 319.5], [0, 790.0, 241.2], [0, 0, 1]])
+    return Camera(K, dist, R, t, (640, 480), name="c")
+
+
+def checkerboard_and_cube():
+    gy, gx = np.mgrid[0:7, 0:10]
+    board = np.stack([gx * 25.0 - 112.5, gy * 25.0 - 75.0, np.zeros_like(gx, float)], -1).reshape(-1, 3)
+    cube = np.array([[x, y, z] for x in (-60, 60) for y in (-60, 60) for z in (-60, 60)], float) + [10, 5, 30]
+    return np.concatenate([board, cube])
+
+
+@pytest.mark.parametrize("name", list(DISTS))
+def test_projection_matches_opencv(name):
+    cam = camera(DISTS[name])
+    X = checkerboard_and_cube()
+    ref, _ = cv2.projectPoints(X, cv2.Rodrigues(cam.R)[0], cam.t, cam.K, cam.dist)
+    ref = ref[:, 0]
+    assert np.abs(cam.project(X) - ref).max() < 0.01
+    uv, _ = project_jacobian(cam, cam.to_camera(X))
+    assert np.abs(uv - ref).max() < 0.01
+
+
+@pytest.mark.parametrize("name", list(DISTS))
+def test_projection_jacobian_vs_opencv_and_fd(name):
+    cam = camera(DISTS[name])
+    X = checkerboard_and_cube()
+    _, J = project_jacobian(cam, cam.to_camera(X))
+    # OpenCV's d(pixel)/d(tvec) is d(pixel)/d(Xc) (projectPoints ignores skew: none here)
+    _, jac = cv2.projectPoints(X, cv2.Rodrigues(cam.R)[0], cam.t, cam.K, cam.dist)
+    Jcv = jac[:, 3:6].reshape(-1, 2, 3)
+    assert np.abs(J - Jcv).max() / np.abs(Jcv).max() < 1e-6
+    cam = camera(DISTS[name], skew=0.7)
+    Xc = cam.to_camera(X)
+    _, J = project_jacobian(cam, Xc)
+    h = 1e-4
+    fd = np.stack([(project_jacobian(cam, Xc + h * e)[0] - project_jacobian(cam, Xc - h * e)[0]) / (2 * h)
+                   for e in np.eye(3)], -1)
+    assert np.abs(J - fd).max() / np.abs(fd).max() < 1e-7
+
+
+def test_projection_jacobian_torch_autograd():
+    cam = camera(DISTS["rational"], skew=0.3)
+    Xc = torch.tensor(cam.to_camera(checkerboard_and_cube()), requires_grad=True)
+    uv, J = project_jacobian(cam, Xc)
+    for c in range(2):
+        (g,) = torch.autograd.grad(uv[:, c].sum(), Xc, retain_graph=True)
+        assert torch.allclose(g, J[:, c].detach(), rtol=1e-10, atol=1e-12)
+    assert np.allclose(uv.detach().numpy(), cam.project(checkerboard_and_cube()))
+
+
+def test_scaled_camera_and_sample_grid():
+    cam = camera(DISTS["k1k2p1p2k3"])
+    X = checkerboard_and_cube()
+    u = cam.project(X)
+    half = scaled_camera(cam, 0.5)
+    assert half.size == (320, 240)
+    assert np.allclose(half.project(X), 0.5 * (u + 0.5) - 0.5)
+    for s in (1, 2, 3):
+        g = sample_grid(cam, s)
+        assert np.allclose(grid_to_image(g.project(X), s), u)
+        # the last grid point stays inside the interpolation domain
+        assert (g.width - 1) * s + 0.5 <= cam.width - 1 and (g.height - 1) * s + 0.5 <= cam.height - 1
+
+
+def test_so3_exp_is_rotation():
+    R = so3_exp(np.array([0.3, -0.2, 0.1]))
+    assert np.allclose(R @ R.T, np.eye(3)) and np.isclose(np.linalg.det(R), 1)
+
+
+@pytest.mark.parametrize("kwargs, msg", [
+    (dict(K=np.eye(2)), "K must be 3x3"),
+    (dict(K=np.diag([0.0, 500.0, 1.0])), "focal"),
+    (dict(dist=np.zeros(3)), "distortion"),
+    (dict(R=np.eye(3) * 2), "rotation"),
+    (dict(t=np.zeros(2)), "t must"),
+    (dict(size=(0, 10)), "size"),
+])
+def test_bad_camera(kwargs, msg):
+    args = dict(K=np.array([[500.0, 0, 160], [0, 500, 120], [0, 0, 1]]), dist=np.zeros(5), R=np.eye(3),
+                t=np.zeros(3), size=(320, 240))
+    args.update(kwargs)
+    with pytest.raises(FapcloneError, match=msg):
+        Camera(**args)
+    with pytest.raises(CameraError):
+        Camera(**args)
+
+
+def test_bad_scales():
+    cam = camera(())
+    with pytest.raises(FapcloneError):
+        scaled_camera(cam, 0.0)
+    with pytest.raises(FapcloneError):
+        sample_grid(cam, 0)
