@@ -183,10 +183,13 @@ def cmd_from_params(args) -> int:
 
 # ------------------------------------------------------------------ bench
 def bench_stream(clone, n: int, n_faps: int = 36, fps: float = 25.0, seed: int = 0):
-    """A smooth n-frame stream of `n_faps` FAPs of the clone (its strongest FAPs + head rotation)."""
+    """A smooth n-frame stream of `n_faps` FAPs: the clone's linear FAPs (strongest first) and head
+    rotation from a sinusoidal P trajectory, padded if needed with eyelid/eyebrow FAPs (sinusoids)."""
     from .fap.convert import HEAD_FAPS, fap_matrix, stream_from_params
+    from .fap.stream import FapStream
     A = fap_matrix(clone)
-    order = [int(k) + 1 for k in np.argsort(-np.abs(A).max(1))]
+    strength = np.abs(A).max(1)
+    order = [int(k) + 1 for k in np.argsort(-strength) if strength[k] > 0]
     faps = sorted(order[:n_faps - 3] + list(HEAD_FAPS))
     rng = np.random.default_rng(seed)
     t = np.arange(n) / fps
@@ -194,7 +197,13 @@ def bench_stream(clone, n: int, n_faps: int = 36, fps: float = 25.0, seed: int =
     ph = rng.uniform(0, 2 * np.pi, (1, clone.n_params))
     P = 1.5 * np.sin(2 * np.pi * freq * t[:, None] + ph)
     rot = 0.05 * np.sin(2 * np.pi * 0.3 * t[:, None] + np.array([0.0, 1.0, 2.0]))
-    return stream_from_params(clone, P, rot, fps, faps, "bench")
+    s = stream_from_params(clone, P, rot, fps, faps, "bench")
+    extra = [k for k in (19, 20, 21, 22, 31, 32, 33, 34, 35, 36) if k not in faps][:max(0, n_faps - len(faps))]
+    masks, values = s.masks.copy(), s.values.copy()
+    for j, k in enumerate(extra):
+        masks[:, k - 1] = True
+        values[:, k - 1] = np.rint(100 * np.sin(2 * np.pi * (0.7 + 0.3 * j) * t)).astype(np.int64)
+    return FapStream(fps, s.frames, masks, values, s.viseme, s.expression, "bench")
 
 
 def cmd_bench(args) -> int:
