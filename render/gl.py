@@ -14,15 +14,19 @@ pixel because OpenCV puts pixel (0, 0)'s centre at (0, 0) where OpenGL puts its 
 distortion is applied afterwards by remapping a pinhole render with cv2 (the map inverts the OpenCV
 distortion model per output pixel), so a rendered point lands where `Camera.project` puts it.
 
-Lighting law (before pyrender's 1/2.2 display gamma): linear colour ≈ albedo·gain^2.2·(ambient +
-diffuse·max(n·l, 0)), with albedo the sRGB-decoded texture; `gain` therefore scales the output
-pixels by `gain` (until they clip). Set PYOPENGL_PLATFORM=egl before importing this module on a
+Shading (`LAMBERT_FRAG`, swapped in for pyrender's PBR fragment shader, which costs 3x more on
+llvmpipe): out = (albedo·gain^2.2·(ambient + diffuse·max(n·l, 0)))^(1/2.2), clipped, with
+albedo = texel^2.2; ambient = 1 reproduces the texture, and `gain` scales the output pixels by
+`gain` (until they clip). Set PYOPENGL_PLATFORM=egl before importing this module on a
 machine without a display (this module sets it when it is unset).
 """
 from __future__ import annotations
 
+import hashlib
 import os
+import tempfile
 from dataclasses import dataclass
+from pathlib import Path
 
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 
@@ -39,6 +43,71 @@ from .errors import FapcloneError  # noqa: E402
 FACING_ROTATION = np.array([np.pi, 0.0, 0.0])
 
 _GL_FROM_CV = np.diag([1.0, -1.0, -1.0, 1.0])
+
+#: Fragment shader replacing pyrender's PBR one for meshes: gamma-2.2 albedo, ambient + Lambert
+#: directional lights, display gamma. Same inputs and uniforms as pyrender's mesh.frag.
+LAMBERT_FRAG = """#version 330 core
+struct DirectionalLight { vec3 color; float intensity; vec3 direction; };
+struct Material {
+    vec3 emissive_factor;
+    vec4 base_color_factor;
+    float metallic_factor;
+    float roughness_factor;
+#ifdef HAS_BASE_COLOR_TEX
+    sampler2D base_color_texture;
+#endif
+};
+uniform Material material;
+uniform DirectionalLight directional_lights[MAX_DIRECTIONAL_LIGHTS];
+uniform int n_directional_lights;
+uniform vec3 ambient_light;
+in vec3 frag_position;
+#ifdef NORMAL_LOC
+in vec3 frag_normal;
+#endif
+#ifdef TEXCOORD_0_LOC
+in vec2 uv_0;
+#endif
+out vec4 frag_color;
+void main()
+{
+    vec4 base = material.base_color_factor;
+#ifdef HAS_BASE_COLOR_TEX
+    base = base * texture(material.base_color_texture, uv_0);
+#endif
+    vec3 albedo = pow(base.rgb, vec3(2.2));
+    vec3 light = ambient_light;
+#ifdef NORMAL_LOC
+    vec3 n = normalize(frag_normal);
+    for (int i = 0; i < n_directional_lights; i++) {
+        float nl = max(dot(n, -normalize(directional_lights[i].direction)), 0.0);
+        light += directional_lights[i].color * directional_lights[i].intensity * nl;
+    }
+#endif
+    frag_color = vec4(pow(clamp(albedo * light, 0.0, 1.0), vec3(1.0 / 2.2)), base.a);
+}
+"""
+
+
+def _lambert_path() -> str:
+    """The Lambert shader as a file (pyrender compiles shaders from files), written once."""
+    text = LAMBERT_FRAG.encode()
+    path = Path(tempfile.gettempdir()) / f"fapclone-lambert-{hashlib.sha1(text).hexdigest()[:12]}.frag"
+    if not path.is_file() or path.read_bytes() != text:
+        fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".frag")
+        with os.fdopen(fd, "wb") as f:
+            f.write(text)
+        os.replace(tmp, path)
+    return str(path)
+
+
+class _LambertCache(pyrender.shader_program.ShaderProgramCache):
+    """pyrender's shader cache with the mesh fragment shader swapped for LAMBERT_FRAG."""
+
+    def get_program(self, vertex_shader, fragment_shader, geometry_shader=None, defines=None):
+        if fragment_shader == "mesh.frag":
+            fragment_shader = _lambert_path()
+        return super().get_program(vertex_shader, fragment_shader, geometry_shader, defines)
 
 
 class RenderError(FapcloneError):
@@ -255,7 +324,9 @@ class Renderer:
 
     def _target(self, size: tuple[int, int]):
         if size not in self._targets:
-            self._targets[size] = self._pr.OffscreenRenderer(*size)
+            target = self._pr.OffscreenRenderer(*size)
+            target._renderer._program_cache = _LambertCache()   # pyrender-maintained 1.x internals
+            self._targets[size] = target
         return self._targets[size]
 
     def _canvas(self, camera: Camera) -> _Canvas:
@@ -297,8 +368,7 @@ class Renderer:
         node = self._scene.add(cam, pose=camera_pose_gl(camera))
         light = gain ** 2.2
         self._scene.ambient_light = np.full(3, self.lighting.ambient * light)
-        # pyrender's diffuse term is albedo·(1 − 0.04)/π · intensity · n·l
-        self._light.intensity = self.lighting.diffuse * light * np.pi / 0.96
+        self._light.intensity = self.lighting.diffuse * light
         try:
             color, _ = self._target(canvas.size).render(self._scene, flags=self._pr.RenderFlags.RGBA)
         finally:

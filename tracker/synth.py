@@ -272,7 +272,8 @@ def degrade(img: np.ndarray, rng: np.random.Generator, noise: float = 0.0, blur:
     if blur > 0:
         img = cv2.GaussianBlur(img, (0, 0), blur)
     if noise > 0:
-        img = np.clip(img + rng.normal(0.0, noise * 255.0, img.shape), 0, 255).round().astype(np.uint8)
+        n = rng.standard_normal(img.shape, dtype=np.float32) * np.float32(noise * 255.0)
+        img = np.clip(img + n + 0.5, 0, 255).astype(np.uint8)
     return img
 
 
