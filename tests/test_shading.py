@@ -1,0 +1,106 @@
+"""Shading on visible samples: bilinear sampling, blend weights, gain/bias, robust weights, errors."""
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from render.errors import FapcloneError
+from render.shading import (bilinear, blend_weights_jacobian, image_tensor, key_textures, residual_jacobian,
+                            robust_weights, solve_gain_bias, surface_samples)
+from tracker.cli_render import Iteration, bench_rig, observed_images
+
+
+def test_bilinear_matches_opencv_and_its_derivative():
+    rng = np.random.default_rng(0)
+    img = rng.random((30, 40, 2)).astype(np.float64)
+    xy = rng.uniform([0, 0], [39, 29], (500, 2))
+    val, inside, d = bilinear(torch.from_numpy(img), torch.from_numpy(xy), grad=True)
+    ref = np.stack([cv2.remap(img[..., c].astype(np.float32), xy[:, None, 0].astype(np.float32),
+                              xy[:, None, 1].astype(np.float32), cv2.INTER_LINEAR)[:, 0] for c in range(2)], 1)
+    assert inside.all() and np.abs(val.numpy() - ref).max() < 1e-2   # OpenCV uses 5-bit weights
+    t = torch.from_numpy(xy).requires_grad_(True)
+    v, _ = bilinear(torch.from_numpy(img), t)
+    for c in range(2):
+        (g,) = torch.autograd.grad(v[:, c].sum(), t, retain_graph=True)
+        assert torch.allclose(g, d[:, c], atol=1e-12)
+    out = torch.tensor([[-0.1, 3.0], [39.5, 3.0], [5.0, 29.01]], dtype=torch.float64)
+    v, ins = bilinear(torch.from_numpy(img), out)
+    assert not ins.any() and (v == 0).all()
+
+
+def test_blend_weights_jacobian(default_clone):
+    P = torch.tensor([0.3, -0.5, 1.1, 0.0, 0.4, -0.2], dtype=torch.float64, requires_grad=True)
+    w, dw = blend_weights_jacobian(default_clone, P)
+    assert torch.allclose(w, default_clone.blend_weights(P))
+    assert np.allclose(w.detach().numpy(), default_clone.blend_weights(P.detach().numpy()))
+    for k in range(len(w)):
+        (g,) = torch.autograd.grad(w[k], P, retain_graph=True)
+        assert torch.allclose(g, dw[k], atol=1e-12)
+
+
+def test_gain_bias_closed_form():
+    rng = np.random.default_rng(1)
+    model = torch.from_numpy(rng.random((400, 3)))
+    obs = 0.8 * model + torch.tensor([0.05, -0.02, 0.1]) + 1e-3 * torch.from_numpy(rng.normal(size=(400, 3)))
+    obs[:20] = 5.0                      # outliers given zero weight
+    w = torch.ones(400, dtype=torch.float64)
+    w[:20] = 0
+    g, b = solve_gain_bias(obs, model, w)
+    assert torch.allclose(g, torch.full((3,), 0.8, dtype=torch.float64), atol=2e-3)
+    assert torch.allclose(b, torch.tensor([0.05, -0.02, 0.1], dtype=torch.float64), atol=2e-3)
+    g, b = solve_gain_bias(obs, torch.ones_like(model), w)   # no contrast: identity gain
+    assert torch.allclose(g, torch.ones(3, dtype=torch.float64))
+
+
+def test_robust_weights():
+    r = torch.tensor([[0.01], [-0.02], [0.015], [1.0], [-0.012]], dtype=torch.float64)
+    valid = torch.tensor([True, True, True, True, False])
+    h = robust_weights(r, valid, "huber")
+    t = robust_weights(r, valid, "tukey")
+    assert h[0] == 1 and 0 < h[3] < 0.1 and h[4] == 0
+    assert t[3] == 0 and t[4] == 0 and 0 < t[0] < 1
+    with pytest.raises(FapcloneError):
+        robust_weights(r, valid, "cauchy")
+
+
+@pytest.fixture(scope="module")
+def scene(default_clone):
+    c = default_clone
+    cams, Rh, th = bench_rig(c, 160, 120)
+    P = np.zeros(c.n_params)
+    imgs = observed_images(c, cams, P, Rh, th)
+    return c, cams, Rh, th, P, imgs
+
+
+def test_residual_small_at_truth_and_grows_off_it(scene):
+    c, cams, Rh, th, P, imgs = scene
+    it = Iteration(c, cams, imgs, stride=1, channels=3)
+    S = it.samples(P, Rh, th)
+    med = []
+    for dP in (0.0, 1.5):
+        Pq = P.copy()
+        Pq[0] += dP
+        o = residual_jacobian(cams[0], it.images[0], S[0], c, Pq, Rh, th + [dP * 5, 0, 0], jacobian=False)
+        v = o["valid"]
+        assert v.float().mean() > 0.95
+        med.append(float(o["r"][v].abs().mean()))
+    assert med[0] < 0.05 and med[1] > 1.3 * med[0], med
+
+
+def test_bad_inputs(scene):
+    c, cams, Rh, th, P, imgs = scene
+    tex = key_textures(c)
+    img = image_tensor(imgs[0])
+    S = surface_samples(c, np.array([0, 1]), np.full((2, 3), 1 / 3), tex)
+    with pytest.raises(FapcloneError, match="does not match camera"):
+        residual_jacobian(cams[0], image_tensor(imgs[0][:-1]), S, c, P, Rh, th)
+    with pytest.raises(FapcloneError, match="P must have 6"):
+        residual_jacobian(cams[0], img, S, c, P[:5], Rh, th)
+    with pytest.raises(FapcloneError, match="rotation"):
+        residual_jacobian(cams[0], img, S, c, P, Rh[:2], th)
+    with pytest.raises(FapcloneError, match="channels"):
+        residual_jacobian(cams[0], image_tensor(imgs[0], 3), S, c, P, Rh, th)
+    with pytest.raises(FapcloneError, match="outside"):
+        surface_samples(c, np.array([len(c.faces)]), np.full((1, 3), 1 / 3), tex)
+    with pytest.raises(FapcloneError):
+        image_tensor(np.zeros((4, 4, 2)))
