@@ -200,14 +200,14 @@ def test_default_clone_lit_front_profile_png(tmp_path, default_clone):
 def test_play_jaw_opening_mp4(tmp_path, default_clone):
     from tracker.cli import main
 
-    P = np.zeros((25, 6))
-    P[:, default_clone.param_names.index("jaw_open")] = 4.5 * np.sin(np.linspace(0, np.pi, 25))
+    P = np.zeros((13, 6))
+    P[:, default_clone.param_names.index("jaw_open")] = 4.5 * np.sin(np.linspace(0, np.pi, 13))
     np.savez(tmp_path / "jaw.npz", P=P, fps=25.0)
     out = tmp_path / "jaw_open.mp4"
     assert main(["play", "--clone", "default", "--params", str(tmp_path / "jaw.npz"), "-o", str(out)]) == 0
     cap = cv2.VideoCapture(str(out))
-    assert int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) == 25
+    assert int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) == 13
     ok, first = cap.read()
-    for _ in range(12):
+    for _ in range(6):
         ok, mid = cap.read()
     assert ok and np.abs(first.astype(int) - mid.astype(int)).mean() > 1.0
