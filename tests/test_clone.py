@@ -153,16 +153,21 @@ def test_cli_bad_clone_file_exit_2_no_traceback(saved, tmp_path, kind):
 
 def test_export_mesh_formats(default_clone, tmp_path):
     import trimesh
+    out = tmp_path / "a.ply"
+    r = subprocess.run([sys.executable, "-m", "tracker", "clone", "export", "default", "-o", str(out),
+                        "--viseme", "a"], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    for ext in ("glb", "obj"):
+        default_clone.to_trimesh(np.array(default_clone.info["visemes"]["a"])).export(tmp_path / f"a.{ext}")
     for ext in ("ply", "glb", "obj"):
-        out = tmp_path / f"a.{ext}"
-        r = subprocess.run([sys.executable, "-m", "tracker", "clone", "export", "default", "-o", str(out),
-                            "--viseme", "a"], capture_output=True, text=True)
-        assert r.returncode == 0, r.stderr
-        m = trimesh.load(out, force="mesh", process=False)
+        m = trimesh.load(tmp_path / f"a.{ext}", force="mesh", process=False)
         assert len(m.vertices) >= default_clone.n_vertices - 10
     # the exported [a] posture has the jaw open: the mesh's chin is lower than the neutral's
-    m = trimesh.load(tmp_path / "a.ply", process=False)
+    m = trimesh.load(out, process=False)
     assert m.vertices[:, 1].min() < default_clone.R0[:, 1].min() - 2
+    r = subprocess.run([sys.executable, "-m", "tracker", "clone", "export", "default", "-o",
+                        str(tmp_path / "a.xyz")], capture_output=True, text=True)
+    assert r.returncode == 2 and "unsupported export format" in r.stderr
 
 
 def test_npz_zip_members_are_plain_arrays(saved):

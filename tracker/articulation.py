@@ -65,6 +65,9 @@ class Articulator:
         self.w_verm_lo = self.w_lo * _smooth(y, m.lip_y - m.lower_lip_height - 3, m.lip_y - 1)
         # corners region for rounding/spreading: all skin around the mouth
         self.w_peri = np.exp(-0.5 * ((y - m.lip_y) / 16.0) ** 2) * np.exp(-((x / (1.6 * mw)) ** 4)) * front * skin
+        # cheeks lift with spreading (smiling) and the upper-lip levator; nose wings and tip follow
+        self.w_cheek = np.exp(-0.5 * (((np.abs(x) - 48.0) / 12.0) ** 2 + ((y - m.eye_y + 16.0) / 12.0) ** 2)) * front * skin
+        self.w_nose = np.exp(-0.5 * ((x / (0.6 * m.nose_width)) ** 2 + ((y - m.subnasal_y - 8.0) / 9.0) ** 2)) * front * skin
         self.z_front = z_front
         self.z_lip = X[head.lip_side == 1, 2].max()
 
@@ -86,6 +89,8 @@ class Articulator:
             - 3.0 * spread * peri * xr ** 2
         dy = st.upper_lip_mm * ul * self.w_up - st.lower_lip_mm * ll * self.w_lo \
             + 1.2 * spread * peri * xr ** 2 * np.sign(y - m.lip_y + 1e-9) * 0.3
+        dy = dy + (1.6 * spread + 0.9 * ul) * self.w_cheek + (0.7 * ul - 0.4 * prot) * self.w_nose
+        nx = nx + np.sign(x) * (0.9 * ul + 0.5 * spread) * self.w_nose * np.clip(np.abs(x) / 6.0, 0, 1)
         X = np.stack([nx, y + dy, z + dz], 1)
         # eversion: the vermilion rolls outwards about the lip line (nonlinear in prot)
         pivot_z = self.z_lip - 8.0 + st.protrusion_mm * prot

@@ -31,7 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from render.camera import Camera
-from render.clone import atomic_write
+from render.clone import atomic_write, publish
 from render.errors import FapcloneError
 
 FORMAT = "fapclone-calibration"
@@ -298,7 +298,7 @@ def export_opencv(path, cameras: list[Camera], sources: list[int] | None = None)
             fs.write(f"name_{i}", c.name or f"view{i - 1}")
             fs.write(f"source_{i}", int(sources[i - 1]))
         fs.release()
-        os.replace(tmp, path)
+        publish(tmp, path)
     except BaseException:
         if os.path.exists(tmp):
             os.unlink(tmp)

@@ -168,7 +168,9 @@ def build_head(m: Morphology, n_theta: int = 80, n_rows: int = 58) -> HeadMesh:
             continue                                      # the slit (and degenerate welded quads)
         a, b = idx[i], idx[i + 1]
         a2, b2 = np.roll(a, -1), np.roll(b, -1)
-        faces += [np.stack([a, b, b2], 1), np.stack([a, b2, a2], 1)]
+        right = np.arange(n_theta) < n_theta // 2          # mirror the diagonals: a symmetric mesh
+        faces += [np.where(right[:, None], np.stack([a, b, a2], 1), np.stack([a, b, b2], 1)),
+                  np.where(right[:, None], np.stack([b, b2, a2], 1), np.stack([a, b2, a2], 1))]
     ring0, ring1 = idx[0], idx[-1]
     faces += [np.stack([np.full(n_theta, top), ring0, np.roll(ring0, -1)], 1)[:, [0, 2, 1]],
               np.stack([np.full(n_theta, bottom), ring1, np.roll(ring1, -1)], 1)]

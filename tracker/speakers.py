@@ -95,6 +95,7 @@ def clone_from_model(name: str, model: Model, head: HeadMesh, textures: np.ndarr
     M = model.M.copy()
     # a point is mobile when the model moves it by more than the marker noise can explain
     moving = np.linalg.norm(M.reshape(V, 3, -1), axis=(1, 2)) > MOBILE_MM
+    moving |= moving[mirror_partners(head.X)]             # the speakers are left/right symmetric
     # static parts carry no motion: noise on the skull is not articulation
     M.reshape(V, 3, -1)[~moving] = 0.0
     labels = list(model.labels)
@@ -117,6 +118,13 @@ def clone_from_model(name: str, model: Model, head: HeadMesh, textures: np.ndarr
         fp_labels=head.fp_labels, fp_vertices=head.fp_vertices, fp_weights=head.fp_weights,
         info=info,
     )
+
+
+def mirror_partners(X: np.ndarray) -> np.ndarray:
+    """(V,) index of each vertex's mirror image (x → −x) in a symmetric mesh (itself if none)."""
+    from scipy.spatial import cKDTree
+    d, j = cKDTree(X).query(X * np.array([-1.0, 1.0, 1.0]))
+    return np.where(d < 1e-6, j, np.arange(len(X)))
 
 
 def generate_clone(name: str) -> Clone:

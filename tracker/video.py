@@ -26,6 +26,7 @@ import cv2
 import numpy as np
 
 from render.camera import Camera
+from render.clone import publish
 from render.errors import FapcloneError
 
 from .calibration import Calibration, CalibrationError, default_sources, read_calibration
@@ -402,7 +403,7 @@ class VideoWriter:
         if self._w is not None:
             self._w.release()
             self._w = None
-            os.replace(self._tmp, self.path)
+            publish(self._tmp, self.path)
         return self.path
 
     def abort(self) -> None:
