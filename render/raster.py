@@ -1,7 +1,8 @@
 """Visibility pass: which triangle, at which barycentrics and depth, every pixel of a view sees.
 
-Two rasterizers with one output (`Raster`):
-- `rasterize`: an exact, vectorised z-buffer in numpy (the one the tracker uses);
+Three rasterizers with one output (`Raster`):
+- `rasterize`: an exact z-buffer compiled with numba (the one the tracker uses, ~1 ms a view);
+- `rasterize_numpy`: the same z-buffer vectorised in numpy (reference, no compilation);
 - `rasterize_gl`: a pyrender (OpenGL, EGL offscreen) id pass with flat per-triangle id colours, whose
   ids are validated by recomputed barycentrics (multisampling blends ids at edges: those are dropped).
 
@@ -15,6 +16,7 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
+import numba
 import numpy as np
 
 from .camera import Camera, project_camera_points
@@ -109,8 +111,66 @@ def _triangle_setup(uv: np.ndarray, iz: np.ndarray, faces: np.ndarray, x0: np.nd
     return C, np.stack([b1, b2], 1), area
 
 
+@numba.njit(cache=True, nogil=True)
+def _zbuffer(uv, iz, faces, idx, W, H, zbuf, tri, bary):  # pragma: no cover - compiled
+    """Scan every front-facing triangle's bounding box; keep the nearest covering triangle."""
+    for n in range(idx.shape[0]):
+        t = idx[n]
+        i0, i1, i2 = faces[t, 0], faces[t, 1], faces[t, 2]
+        x0, y0, x1, y1, x2, y2 = uv[i0, 0], uv[i0, 1], uv[i1, 0], uv[i1, 1], uv[i2, 0], uv[i2, 1]
+        area = (x1 - x0) * (y2 - y0) - (y1 - y0) * (x2 - x0)
+        if not (area != 0.0):                     # also rejects NaN projections
+            continue
+        xmin = max(int(np.ceil(min(x0, x1, x2))), 0)
+        xmax = min(int(np.floor(max(x0, x1, x2))), W - 1)
+        ymin = max(int(np.ceil(min(y0, y1, y2))), 0)
+        ymax = min(int(np.floor(max(y0, y1, y2))), H - 1)
+        inv = 1.0 / area
+        z0, z1, z2 = iz[i0], iz[i1], iz[i2]
+        for y in range(ymin, ymax + 1):
+            for x in range(xmin, xmax + 1):
+                b1 = ((x - x0) * (y2 - y0) - (y - y0) * (x2 - x0)) * inv
+                b2 = ((y - y0) * (x1 - x0) - (x - x0) * (y1 - y0)) * inv
+                b0 = 1.0 - b1 - b2
+                if b0 < -_EPS or b1 < -_EPS or b2 < -_EPS:
+                    continue
+                q0, q1, q2 = b0 * z0, b1 * z1, b2 * z2
+                s = q0 + q1 + q2                  # 1/z, perspective correct
+                d = 1.0 / s
+                if d < zbuf[y, x]:
+                    zbuf[y, x] = d
+                    tri[y, x] = t
+                    bary[y, x, 0] = q0 / s
+                    bary[y, x, 1] = q1 / s
+                    bary[y, x, 2] = q2 / s
+
+
 def rasterize(camera: Camera, Xw, faces) -> Raster:
-    """Exact z-buffer visibility of a triangle mesh in one view (vectorised numpy).
+    """Exact z-buffer visibility of a triangle mesh in one view (compiled loop over triangles).
+
+    Args:
+        camera: the view (its `size` sets H, W).
+        Xw: (V, 3) world vertices, mm.
+        faces: (T, 3) triangles, counter-clockwise seen from outside.
+    Returns:
+        Raster(tri_id (H, W) int32, bary (H, W, 3) float32, depth (H, W) float32).
+    """
+    Xw, faces = check_mesh(Xw, faces)
+    W, H = camera.size
+    Xc = camera.to_camera(Xw)
+    idx = np.flatnonzero(_front_facing(Xc, faces))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        uv = project_camera_points(camera, Xc)
+        iz = 1.0 / Xc[:, 2]
+    depth = np.full((H, W), np.inf, np.float32)
+    tri_id = np.full((H, W), -1, np.int32)
+    bary = np.zeros((H, W, 3), np.float32)
+    _zbuffer(uv, iz, faces, idx, W, H, depth, tri_id, bary)
+    return Raster(tri_id, bary, depth)
+
+
+def rasterize_numpy(camera: Camera, Xw, faces) -> Raster:
+    """Exact z-buffer visibility of a triangle mesh in one view (vectorised numpy reference).
 
     Triangles are bucketed by bounding-box size; each bucket tests its B×B pixel centres by
     broadcasting, and a min-reduction on (depth bits << 32 | triangle) keys resolves the z-buffer.

@@ -6,7 +6,8 @@ import pytest
 
 from render.camera import Camera
 from render.errors import FapcloneError
-from render.raster import (edge_mask, grazing_mask, rasterize, rasterize_gl, visible_samples)
+from render.raster import (edge_mask, grazing_mask, rasterize, rasterize_gl, rasterize_numpy,
+                           visible_samples)
 
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 
@@ -23,10 +24,15 @@ def quad(z, half=20.0, cx=0.0):
     return X, np.array([[0, 3, 2], [0, 2, 1]])
 
 
-def test_quad_coverage_barycentrics_depth():
+@pytest.fixture(params=[rasterize, rasterize_numpy], ids=["numba", "numpy"])
+def raster_fn(request):
+    return request.param
+
+
+def test_quad_coverage_barycentrics_depth(raster_fn):
     cam = pinhole()
     X, F = quad(100.0)
-    r = rasterize(cam, X, F)
+    r = raster_fn(cam, X, F)
     u = cam.project(X)
     xs, ys = np.meshgrid(np.arange(64), np.arange(48))
     inside = (xs >= u[:, 0].min()) & (xs <= u[:, 0].max()) & (ys >= u[:, 1].min()) & (ys <= u[:, 1].max())
@@ -38,31 +44,31 @@ def test_quad_coverage_barycentrics_depth():
     assert np.all(np.isinf(r.depth[~m])) and np.all(r.tri_id[~m] == -1)
 
 
-def test_back_faces_culled_and_nearest_wins():
+def test_back_faces_culled_and_nearest_wins(raster_fn):
     cam = pinhole()
     X, F = quad(100.0)
-    assert np.all(rasterize(cam, X, F[:, ::-1]).tri_id == -1)
+    assert np.all(raster_fn(cam, X, F[:, ::-1]).tri_id == -1)
     X2, F2 = quad(80.0, half=8.0, cx=5.0)
     Xa = np.concatenate([X, X2])
     Fa = np.concatenate([F, F2 + 4])
-    r = rasterize(cam, Xa, Fa)
+    r = raster_fn(cam, Xa, Fa)
     near = np.isin(r.tri_id, [2, 3])
     assert near.sum() > 30
     assert np.allclose(r.depth[near], 80.0, atol=1e-3)
     # the same surfaces win regardless of triangle order (ties on a quad's diagonal may swap)
-    r2 = rasterize(cam, Xa, Fa[::-1])
+    r2 = raster_fn(cam, Xa, Fa[::-1])
     assert np.array_equal(np.isin(r2.tri_id, [0, 1]), near)
     assert np.array_equal(r2.tri_id >= 0, r.tri_id >= 0)
     assert np.allclose(r2.depth, r.depth)
 
 
-def test_perspective_correct_barycentrics_on_tilted_plane():
+def test_perspective_correct_barycentrics_on_tilted_plane(raster_fn):
     cam = pinhole()
     X = np.array([[-30.0, -20.0, 60.0], [30.0, -20.0, 140.0], [0.0, 25.0, 90.0]])
     F = np.array([[0, 2, 1]])
-    r = rasterize(cam, X, F)
+    r = raster_fn(cam, X, F)
     if (r.tri_id < 0).all():
-        r = rasterize(cam, X, F[:, ::-1])
+        r = raster_fn(cam, X, F[:, ::-1])
         F = F[:, ::-1]
     m = r.tri_id >= 0
     Xs = np.einsum("nk,nkc->nc", r.bary[m].astype(np.float64), X[F[r.tri_id[m]]])
@@ -104,6 +110,21 @@ def test_default_clone_exact_vs_opengl(default_clone):
         assert agree >= 0.99, agree
         same = gl & (a.tri_id == b.tri_id)
         assert np.abs(a.bary[same] - b.bary[same]).max() < 1e-4
+
+
+def test_compiled_and_numpy_rasterizers_agree(default_clone):
+    from render.camera import sample_grid
+    from tracker.cli_render import bench_rig
+    c = default_clone
+    cams, Rh, th = bench_rig(c, 320, 240)
+    Xw = c.vertices(np.array(c.info["visemes"]["a"])) @ Rh.T + th
+    for cam in cams + [sample_grid(cams[1], 2)]:
+        a, b = rasterize(cam, Xw, c.faces), rasterize_numpy(cam, Xw, c.faces)
+        cov = (a.tri_id >= 0) | (b.tri_id >= 0)
+        assert (a.tri_id == b.tri_id)[cov].mean() > 0.999
+        same = cov & (a.tri_id == b.tri_id)
+        assert np.abs(a.bary[same] - b.bary[same]).max() < 1e-4
+        assert np.abs(a.depth[same] - b.depth[same]).max() < 1e-3
 
 
 @pytest.mark.parametrize("X, F, msg", [
