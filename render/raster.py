@@ -112,21 +112,26 @@ def _triangle_setup(uv: np.ndarray, iz: np.ndarray, faces: np.ndarray, x0: np.nd
 
 
 @numba.njit(cache=True, nogil=True)
-def _zbuffer(uv, iz, faces, idx, W, H, zbuf, tri, bary):  # pragma: no cover - compiled
-    """Scan every front-facing triangle's bounding box; keep the nearest covering triangle."""
-    for n in range(idx.shape[0]):
-        t = idx[n]
+def _zbuffer(uv, z, faces, W, H, zbuf, tri, bary):  # pragma: no cover - compiled
+    """Scan every front-facing triangle's bounding box; keep the nearest covering triangle.
+
+    Front-facing ⟺ negative signed screen area (CCW from outside, image y down), in front of the
+    near plane; the same test as `_front_facing` in camera space for a non-flipping projection.
+    """
+    for t in range(faces.shape[0]):
         i0, i1, i2 = faces[t, 0], faces[t, 1], faces[t, 2]
+        if not (z[i0] > NEAR and z[i1] > NEAR and z[i2] > NEAR):
+            continue
         x0, y0, x1, y1, x2, y2 = uv[i0, 0], uv[i0, 1], uv[i1, 0], uv[i1, 1], uv[i2, 0], uv[i2, 1]
         area = (x1 - x0) * (y2 - y0) - (y1 - y0) * (x2 - x0)
-        if not (area != 0.0):                     # also rejects NaN projections
+        if not (area < 0.0):                      # back-facing, degenerate or NaN projection
             continue
         xmin = max(int(np.ceil(min(x0, x1, x2))), 0)
         xmax = min(int(np.floor(max(x0, x1, x2))), W - 1)
         ymin = max(int(np.ceil(min(y0, y1, y2))), 0)
         ymax = min(int(np.floor(max(y0, y1, y2))), H - 1)
         inv = 1.0 / area
-        z0, z1, z2 = iz[i0], iz[i1], iz[i2]
+        z0, z1, z2 = 1.0 / z[i0], 1.0 / z[i1], 1.0 / z[i2]
         for y in range(ymin, ymax + 1):
             for x in range(xmin, xmax + 1):
                 b1 = ((x - x0) * (y2 - y0) - (y - y0) * (x2 - x0)) * inv
@@ -158,14 +163,12 @@ def rasterize(camera: Camera, Xw, faces) -> Raster:
     Xw, faces = check_mesh(Xw, faces)
     W, H = camera.size
     Xc = camera.to_camera(Xw)
-    idx = np.flatnonzero(_front_facing(Xc, faces))
     with np.errstate(divide="ignore", invalid="ignore"):
         uv = project_camera_points(camera, Xc)
-        iz = 1.0 / Xc[:, 2]
     depth = np.full((H, W), np.inf, np.float32)
     tri_id = np.full((H, W), -1, np.int32)
     bary = np.zeros((H, W, 3), np.float32)
-    _zbuffer(uv, iz, faces, idx, W, H, depth, tri_id, bary)
+    _zbuffer(uv, np.ascontiguousarray(Xc[:, 2]), faces, W, H, depth, tri_id, bary)
     return Raster(tri_id, bary, depth)
 
 
