@@ -1,0 +1,222 @@
+"""`fapclone track`, `fapclone overlay` and `fapclone bench track`.
+
+    fapclone track --clone C --calib calib.json --video v0.mp4 [--video v1.mp4 …] -o track.npz
+                   [--csv FILE] [--init-pose RX,RY,RZ,TX,TY,TZ] [--device cpu|cuda] [--levels 2]
+    fapclone overlay --clone C --calib calib.json --video v0.mp4 [--video v1.mp4] --track track.npz
+                   -o overlay.mp4
+    fapclone bench track [--json] [--seconds 10] [--speaker default] [--width 320 --height 240]
+                   [--monocular] [--blackout START:COUNT] [--light-drift G] [--seed N]
+"""
+from __future__ import annotations
+
+import json
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from render.errors import FapcloneError
+
+from .cliutil import input_file, print_json, progress
+
+
+def register(commands, bench) -> None:
+    p = commands.add_parser("track", help="track P and the head pose in calibrated videos")
+    p.add_argument("--clone", default="default", help="default, other or a clone .npz")
+    p.add_argument("--calib", required=True, help="calibration file")
+    p.add_argument("--video", action="append", required=True, help="video of a view (repeat per video)")
+    p.add_argument("-o", "--output", required=True, help="output track .npz")
+    p.add_argument("--csv", default=None, help="also write a CSV, one row per frame")
+    p.add_argument("--init-pose", default=None, metavar="RX,RY,RZ,TX,TY,TZ",
+                   help="first-frame head pose: axis-angle (rad) and translation (mm), model → world")
+    _solver_args(p)
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=cmd_track)
+
+    p = commands.add_parser("overlay", help="draw a track over its videos, views side by side (Fig. 4)")
+    p.add_argument("--clone", default="default", help="default, other or a clone .npz")
+    p.add_argument("--calib", required=True, help="calibration file")
+    p.add_argument("--video", action="append", required=True, help="video of a view (repeat per video)")
+    p.add_argument("--track", required=True, help="track .npz")
+    p.add_argument("-o", "--output", required=True, help="output video (.mp4)")
+    p.add_argument("--no-wireframe", action="store_true", help="feature points and lips only")
+    p.set_defaults(func=cmd_overlay)
+
+    q = bench.add_parser("track", help="synthesise, track and compare with the ground truth")
+    q.add_argument("--speaker", default="default", help="default, other or a clone .npz")
+    q.add_argument("--seconds", type=float, default=10.0)
+    q.add_argument("--seed", type=int, default=0)
+    q.add_argument("--width", type=int, default=320)
+    q.add_argument("--height", type=int, default=240)
+    q.add_argument("--noise", type=float, default=2 / 255, help="noise std, fraction of full scale")
+    q.add_argument("--monocular", action="store_true", help="track the front view only")
+    q.add_argument("--blackout", default=None, metavar="START:COUNT")
+    q.add_argument("--light-drift", type=float, default=0.0, metavar="G")
+    q.add_argument("--keep", default=None, help="keep the recording and track in this folder")
+    q.add_argument("--json", action="store_true", help="print JSON only")
+    _solver_args(q)
+    q.set_defaults(func=cmd_bench_track)
+
+
+def _solver_args(p) -> None:
+    p.add_argument("--device", default="cpu", help="torch device: cpu (default) or cuda")
+    p.add_argument("--levels", type=int, default=None, help="pyramid levels (default 2)")
+    p.add_argument("--iterations", default=None, metavar="N,N", help="LM iterations per level, coarsest first")
+    p.add_argument("--stride", default=None, metavar="S,S", help="sample stride per level, coarsest first")
+
+
+def _ints(spec, what):
+    try:
+        return tuple(int(v) for v in spec.split(","))
+    except ValueError:
+        raise FapcloneError(f"--{what} must be comma-separated integers, got {spec!r}") from None
+
+
+def solver_options(args, init_pose=None):
+    """TrackOptions from the CLI arguments."""
+    import torch
+
+    from .fit import FitOptions
+    from .track import TrackOptions
+
+    dev = str(args.device)
+    if dev.startswith("cuda") and not torch.cuda.is_available():
+        raise FapcloneError("--device cuda: no CUDA device is available")
+    if dev != "cpu" and not dev.startswith("cuda"):
+        raise FapcloneError(f"--device must be cpu or cuda, got {dev!r}")
+    base = FitOptions()
+    levels = base.levels if args.levels is None else args.levels
+    its = _ints(args.iterations, "iterations") if args.iterations else None
+    st = _ints(args.stride, "stride") if args.stride else None
+    if levels != base.levels:
+        its = its or tuple([3] * (levels - 1) + [3])
+        st = st or tuple([1] * (levels - 1) + [2])
+    fit = FitOptions(levels=levels, iterations=its or base.iterations, stride=st or base.stride, device=dev)
+    return TrackOptions(fit=fit, init_pose=init_pose)
+
+
+def parse_pose(spec):
+    if spec is None:
+        return None
+    try:
+        v = [float(x) for x in spec.split(",")]
+    except ValueError:
+        v = []
+    if len(v) != 6 or not np.all(np.isfinite(v)):
+        raise FapcloneError(f"--init-pose must be 6 numbers RX,RY,RZ,TX,TY,TZ, got {spec!r}")
+    return tuple(v)
+
+
+def cmd_track(args) -> int:
+    from .calibration import read_calibration
+    from .speakers import get_clone
+    from .track import save_track, track_videos
+
+    opt = solver_options(args, parse_pose(args.init_pose))
+    for v in args.video:
+        if not any(ch in v for ch in "*?[") and not Path(v).exists():
+            raise FapcloneError(f"video not found: {v}")
+    cal = read_calibration(args.calib)
+    clone = get_clone(args.clone)
+    track = track_videos(clone, cal, args.video, opt, progress=not args.quiet)
+    save_track(args.output, track, csv=args.csv)
+    status = track["status"]
+    print_json({"frames": int(len(status)), "fps": round(track["tracking_fps"], 2),
+                "lost_frames": int((status == 2).sum()), "init_frames": int((status == 1).sum()),
+                "residual_median": float(np.nanmedian(track["residual"])), "output": args.output})
+    return 0
+
+
+def cmd_overlay(args) -> int:
+    import cv2
+
+    from render.overlay import draw_model, side_by_side
+    from .calibration import read_calibration
+    from .speakers import get_clone
+    from .track import load_track
+    from .video import VideoWriter, open_views
+
+    input_file(args.track, "track")
+    cal = read_calibration(args.calib)
+    clone = get_clone(args.clone)
+    tr = load_track(args.track)
+    if tr["P"].shape[1] != clone.n_params or (tr["clone"] and tr["clone"] != clone.name):
+        raise FapcloneError(f"track {args.track} was made with clone {tr['clone'] or '?'!r} "
+                            f"({tr['P'].shape[1]} parameters), not {clone.name!r}")
+    with open_views(args.video, cal) as mv:
+        if mv.frame_count and mv.frame_count != len(tr["P"]):
+            raise FapcloneError(f"track has {len(tr['P'])} frames, the videos {mv.frame_count}")
+        writer = None
+        try:
+            with progress(len(tr["P"]), "overlay") as bar:
+                for n, views in enumerate(mv):
+                    if n >= len(tr["P"]):
+                        break
+                    panels = []
+                    for cam, bgr in zip(mv.cameras, views):
+                        rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+                        panels.append(draw_model(rgb, clone, cam, tr["P"][n], tr["rotation"][n],
+                                                 tr["translation"][n], wireframe=not args.no_wireframe))
+                    frame = side_by_side(panels, labels=[f"{c.name} {n}" for c in mv.cameras])
+                    if writer is None:
+                        writer = VideoWriter(args.output, mv.fps, (frame.shape[1], frame.shape[0]))
+                    writer.write(cv2.cvtColor(frame, cv2.COLOR_RGB2BGR))
+                    bar.update(1)
+        except BaseException:
+            if writer is not None:
+                writer.abort()
+            raise
+        if writer is None:
+            raise FapcloneError("the videos have no frames")
+        writer.close()
+    print_json({"frames": n + 1, "output": args.output})
+    return 0
+
+
+def cmd_bench_track(args) -> int:
+    import os
+
+    from .calibration import read_calibration
+    from .cli_play import parse_blackout
+    from .evaluate import evaluate, load_groundtruth
+    from .speakers import get_clone
+    from .synth import SynthOptions, synthesize
+    from .track import save_track, track_videos
+
+    opt = solver_options(args)
+    clone = get_clone(args.speaker)
+    sopt = SynthOptions(seconds=args.seconds, seed=args.seed, width=args.width, height=args.height,
+                        noise=args.noise, light_drift=args.light_drift, blackout=parse_blackout(args.blackout))
+    with tempfile.TemporaryDirectory(prefix="fapclone-bench-track-") as tmp:
+        out = Path(args.keep) if args.keep else Path(tmp)
+        t0 = time.perf_counter()
+        with progress(sopt.n_frames, "synth", disable=args.json) as bar:
+            synthesize(clone, out, sopt, speaker=str(args.speaker), progress=lambda n: bar.update(1))
+        synth_s = time.perf_counter() - t0
+        cal = read_calibration(out / "calib.json")
+        videos = [str(out / "view0.mp4"), str(out / "view1.mp4")]
+        cams = cal
+        if args.monocular:
+            from .calibration import Calibration
+            cams = Calibration([cal.cameras[0]], [0], cal.info)
+            videos = videos[:1]
+        track = track_videos(clone, cams, videos, opt, progress=not args.json)
+        if args.keep:
+            save_track(out / "track.npz", track)
+        result = evaluate(clone, track, load_groundtruth(out / "groundtruth.npz"))
+    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else None
+    report = {"fps": round(track["tracking_fps"], 2), **result,
+              "speaker": str(args.speaker), "width": args.width, "height": args.height,
+              "views": 1 if args.monocular else 2, "seconds": args.seconds, "noise": args.noise,
+              "blackout": args.blackout, "light_drift": args.light_drift,
+              "iterations_mean": float(np.mean(track["iterations"])),
+              "synth_seconds": round(synth_s, 2), "track_seconds": round(track["seconds"], 2),
+              "device": opt.fit.device, "load_average_1min": load}
+    if args.json:
+        print(json.dumps(report))
+    else:
+        print_json(report)
+    sys.stdout.flush()
+    return 0

@@ -1,0 +1,387 @@
+"""Tracking a sequence: the per-frame solver (`tracker.fit`) run over synchronised videos.
+
+Per frame (streamed from `tracker.video.open_views`: memory does not grow with the length):
+
+1. predict the state from the last two frames (constant velocity) and fit from there, with the
+   temporal term pulling towards the prediction (`Fitter.fit`);
+2. check the fit: the face is *lost* when too few samples are visible or the image has no contrast
+   over the face (black frames); the fit has *failed* when its residual jumps above
+   `jump` × the running median of recent good frames, or it diverged (non-finite, a pose far from the
+   prediction, P far outside the clone's ranges);
+3. on failure, re-initialise: a coarse search at the top pyramid level around the last good state,
+   then a full fit; the better of the two fits is kept.
+
+The first frame starts from `--init-pose` when given, else from a rough pose (`fit.rough_state`:
+the face upright, facing camera 0, where the optical axes meet) refined by a coarse grid search over
+translations at an extra-coarse pyramid level, then Levenberg–Marquardt from the best candidates.
+
+Status per frame: 0 `ok` (tracked), 1 `init` (initialised or re-initialised), 2 `lost` (no face:
+the state is held from the last good frame, or the fit stayed bad after re-initialisation).
+
+Track file (`save_track`): `.npz` with `P` (F, p), `rotation` (F, 3) axis-angle model → world
+(continuous in time), `translation` (F, 3) mm, `residual` (F,) robust RMS grey-level residual,
+`iterations` (F,), `status` (F,) int8, `fps` (), and `meta` (JSON: clone name, views, status names,
+options); optional CSV with one row per frame.
+"""
+from __future__ import annotations
+
+import csv as csv_module
+import io
+import json
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from render.camera import Camera, so3_exp, so3_log
+from render.clone import Clone, atomic_write
+from render.errors import FapcloneError
+
+from .fit import FitOptions, Fitter, State, predict, rough_state
+
+STATUS_OK, STATUS_INIT, STATUS_LOST = 0, 1, 2
+STATUS_NAMES = ("ok", "init", "lost")
+TRACK_FORMAT = "fapclone-track"
+TRACK_VERSION = 1
+
+
+class TrackError(FapcloneError):
+    """Invalid tracking input or track file."""
+
+
+@dataclass(frozen=True)
+class TrackOptions:
+    """Sequence-level settings.
+
+    Attributes:
+        fit: the per-frame solver's options.
+        init_pose: optional (6,) first-frame rotation (axis-angle, 3) + translation (mm, 3).
+        init_P: optional (p,) first-frame P (default neutral).
+        velocity_damping: factor on the constant-velocity prediction (1 = full velocity).
+        jump: residual above jump × the running median = failure.
+        min_contrast: grey-level std over the visible samples under which the face is lost.
+        max_translation_step, max_rotation_step_deg: pose change from the prediction above which
+            the fit diverged.
+        search_translation_mm: half-width of the first-frame translation search (x, y; z with
+            two or more views).
+        reinit_translation_mm: half-width of the re-initialisation search.
+        init_iterations: LM iterations per level when (re)initialising.
+    """
+
+    fit: FitOptions = field(default_factory=FitOptions)
+    init_pose: tuple[float, ...] | None = None
+    init_P: tuple[float, ...] | None = None
+    velocity_damping: float = 0.9
+    jump: float = 2.0
+    min_contrast: float = 0.02
+    max_translation_step: float = 25.0
+    max_rotation_step_deg: float = 12.0
+    search_translation_mm: float = 16.0
+    reinit_translation_mm: float = 8.0
+    init_iterations: int = 8
+
+
+# ------------------------------------------------------------ initialisation
+class Tracker:
+    """The sequence loop's state machine, frame by frame (see the module docstring).
+
+    Args:
+        clone, cameras: the clone and its V calibrated views.
+        options: TrackOptions.
+    """
+
+    def __init__(self, clone: Clone, cameras, options: TrackOptions | None = None):
+        self.clone = clone
+        self.cameras = list(cameras)
+        self.opt = options or TrackOptions()
+        self.fitter = Fitter(clone, self.cameras, self.opt.fit)
+        self.prev: State | None = None     # last good state
+        self.prev2: State | None = None    # the one before (velocity)
+        self.residuals: list[float] = []   # recent good residuals
+        self.need_init = True
+
+    # -- pieces
+    def _pyramid(self, images):
+        # one extra-coarse level for the (re)initialisation search
+        return self.fitter.pyramid(images, self.opt.fit.levels + 1)
+
+    def _search(self, pyr, around: State, half: float, depth: bool) -> State:
+        """Grid search of translations at the extra-coarse level, then LM from the best 3."""
+        top = len(pyr) - 1
+        steps = np.array([-1.0, -0.5, 0.0, 0.5, 1.0]) * half if half > 0 else np.zeros(1)
+        zs = np.array([-1.0, 0.0, 1.0]) * half if depth and half > 0 else np.zeros(1)
+        cands = []
+        for dz in zs:
+            for dy in steps:
+                for dx in steps:
+                    s = State(around.P.copy(), around.R.copy(), around.t + [dx, dy, dz])
+                    c, n = self.fitter.cost(pyr, s, top)
+                    cands.append((c, s))
+        cands.sort(key=lambda cs: cs[0])
+        best = None
+        its = self.opt.init_iterations
+        for c, s in cands[:3]:
+            if not np.isfinite(c):
+                continue
+            r = self.fitter.fit(pyr, s, None, levels=[top], iterations=[its])
+            c2, _ = self.fitter.cost(pyr, r.state, top)
+            if best is None or c2 < best[0]:
+                best = (c2, r.state)
+        return around if best is None else best[1]
+
+    def _full_fit(self, pyr, start: State, prediction: State | None = None):
+        L = len(pyr)
+        its = [self.opt.init_iterations] * (L - 1)
+        return self.fitter.fit(pyr, start, prediction, levels=list(range(L - 2, -1, -1)), iterations=its)
+
+    def initialise(self, pyr, around: State | None = None):
+        """(Re)initialisation fit: search around `around` (default: the first-frame guess)."""
+        first = around is None
+        if first:
+            if self.opt.init_pose is not None:
+                pose = np.asarray(self.opt.init_pose, np.float64).reshape(-1)
+                P0 = np.zeros(self.clone.n_params) if self.opt.init_P is None else np.asarray(self.opt.init_P)
+                start = State.from_pose(P0, pose[:3], pose[3:6])
+                return self._full_fit(pyr, start)
+            around = rough_state(self.clone, self.cameras)
+            half = self.opt.search_translation_mm
+        else:
+            half = self.opt.reinit_translation_mm
+        start = self._search(pyr, around, half, depth=len(self.cameras) >= 2)
+        return self._full_fit(pyr, start)
+
+    # -- checks
+    def _lost(self, res) -> bool:
+        return (res.samples < self.opt.fit.min_samples or res.contrast < self.opt.min_contrast
+                or not np.isfinite(res.residual))
+
+    def _diverged(self, res, pred: State) -> bool:
+        s = res.state
+        if not (np.all(np.isfinite(s.P)) and np.all(np.isfinite(s.t)) and np.all(np.isfinite(s.R))):
+            return True
+        lo, hi = self.clone.param_ranges[:, 0], self.clone.param_ranges[:, 1]
+        span = hi - lo
+        if np.any(s.P < lo - 0.5 * span) or np.any(s.P > hi + 0.5 * span):
+            return True
+        dr = np.degrees(np.linalg.norm(so3_log(s.R @ pred.R.T)))
+        return bool(np.linalg.norm(s.t - pred.t) > self.opt.max_translation_step
+                    or dr > self.opt.max_rotation_step_deg)
+
+    def _jumped(self, res) -> bool:
+        if len(self.residuals) < 3:
+            return False
+        return res.residual > self.opt.jump * float(np.median(self.residuals[-25:]))
+
+    # -- one frame
+    def step(self, images):
+        """Track one frame of V images ((H, W, 3) BGR uint8). Returns (State, FitResult | None, status)."""
+        pyr = self._pyramid(images)
+        if self.need_init:
+            res = self.initialise(pyr, self.prev)
+            if self._lost(res) or (self.prev is not None and self._jumped(res)):
+                return self._hold(res)
+            return self._accept(res, STATUS_INIT, reset_velocity=True)
+        pred = predict(self.prev, self.prev2, self.opt.velocity_damping)
+        res = self.fitter.fit(pyr, pred, pred, levels=list(range(self.opt.fit.levels - 1, -1, -1)))
+        if self._lost(res):
+            return self._hold(res)
+        if self._diverged(res, pred) or self._jumped(res):
+            alt = self.initialise(pyr, self.prev)
+            if not self._lost(alt) and (alt.residual < res.residual or self._diverged(res, pred)):
+                res = alt
+            if self._lost(res) or self._jumped(res) or self._diverged(res, pred):
+                return self._hold(res)
+            return self._accept(res, STATUS_INIT, reset_velocity=True)
+        return self._accept(res, STATUS_OK)
+
+    def _accept(self, res, status, reset_velocity=False):
+        self.prev2 = None if reset_velocity else self.prev
+        self.prev = res.state
+        self.residuals.append(res.residual)
+        self.need_init = False
+        return res.state, res, status
+
+    def _hold(self, res):
+        self.need_init = True
+        self.prev2 = None
+        held = self.prev if self.prev is not None else res.state
+        return held.copy(), res, STATUS_LOST
+
+
+# ------------------------------------------------------------------ sequence
+def _cameras_of(cameras):
+    """A list of Cameras from a calibration path, a Calibration or a list of Cameras."""
+    from .calibration import Calibration, read_calibration
+
+    if isinstance(cameras, (str, Path)):
+        cameras = read_calibration(cameras)
+    if isinstance(cameras, Calibration):
+        return cameras
+    cams = list(cameras)
+    if not cams or not all(isinstance(c, Camera) for c in cams):
+        raise TrackError("cameras must be a calibration file, a Calibration or a list of Cameras")
+    return cams
+
+
+def check_clone_matches(clone: Clone, calibration) -> None:
+    """TrackError when a calibration made for a synthetic recording names another clone."""
+    info = getattr(calibration, "info", None) or {}
+    want = info.get("clone")
+    if want and want != clone.name:
+        raise TrackError(f"clone {clone.name!r} does not match the recording (its calibration was made "
+                         f"for clone {want!r})")
+
+
+def track_videos(clone: Clone, cameras, video_paths, options: TrackOptions | None = None,
+                 progress: bool = True) -> dict:
+    """Track a clone in synchronised videos.
+
+    Args:
+        clone: the clone.
+        cameras: calibration file path, Calibration or list of V Cameras (V views, mirror views
+            included, from the videos in order).
+        video_paths: N video files / image globs (one per calibration source).
+        options: TrackOptions.
+        progress: show a progress bar (frames, fps, ETA) on stderr.
+    Returns:
+        dict: P (F, p), rotation (F, 3), translation (F, 3), residual (F,), iterations (F,) int32,
+        status (F,) int8, fps (the videos' frame rate), seconds (wall time of the loop),
+        tracking_fps (frames per second of the loop, decoding included), clone (name), views.
+    Raises:
+        TrackError / VideoError / CalibrationError on bad input (before any output is made).
+    """
+    from .cliutil import progress as progress_bar
+    from .video import open_views
+
+    if not isinstance(clone, Clone):
+        raise TrackError("track_videos needs a Clone")
+    options = options or TrackOptions()
+    cal = _cameras_of(cameras)
+    check_clone_matches(clone, cal)
+    paths = [str(p) for p in ([video_paths] if isinstance(video_paths, (str, Path)) else video_paths)]
+    rows = {k: [] for k in ("P", "rotation", "translation", "residual", "iterations", "status")}
+    t0 = time.perf_counter()
+    with open_views(paths, cal) as mv:
+        cams = list(mv.cameras)
+        tracker = Tracker(clone, cams, options)
+        total = mv.frame_count if mv.frame_count and mv.frame_count > 0 else None
+        with progress_bar(total, "track", disable=not progress) as bar:
+            for images in mv:
+                state, res, status = tracker.step(images)
+                rows["P"].append(state.P)
+                rows["rotation"].append(state.R)
+                rows["translation"].append(state.t)
+                rows["residual"].append(np.nan if res is None else res.residual)
+                rows["iterations"].append(0 if res is None else res.iterations)
+                rows["status"].append(status)
+                bar.update(1)
+        fps = mv.fps
+    spent = time.perf_counter() - t0
+    if not rows["P"]:
+        raise TrackError("the videos have no frames")
+    from .synth import continuous_rotations
+
+    F = len(rows["P"])
+    return {"P": np.array(rows["P"]), "rotation": continuous_rotations(np.array(rows["rotation"])),
+            "translation": np.array(rows["translation"]), "residual": np.array(rows["residual"], np.float64),
+            "iterations": np.array(rows["iterations"], np.int32), "status": np.array(rows["status"], np.int8),
+            "fps": float(fps), "seconds": spent, "tracking_fps": F / spent if spent > 0 else 0.0,
+            "clone": clone.name, "views": [c.name for c in cams], "param_names": list(clone.param_names)}
+
+
+# ---------------------------------------------------------------- track files
+_ARRAYS = ("P", "rotation", "translation", "residual", "iterations", "status")
+
+
+def save_track(path, track: dict, csv=None) -> Path:
+    """Write a track `.npz` atomically (and optionally a CSV, one row per frame).
+
+    Args:
+        path: output .npz.
+        track: `track_videos`' dict (P, rotation, translation, residual, iterations, status, fps, ...).
+        csv: optional CSV path: frame, status, residual, iterations, P names…, rx ry rz, tx ty tz.
+    """
+    t = _check_track(track, str(path))
+    meta = {"format": TRACK_FORMAT, "version": TRACK_VERSION, "clone": track.get("clone", ""),
+            "views": list(track.get("views", [])), "status_names": list(STATUS_NAMES),
+            "param_names": list(track.get("param_names", []))}
+    arrays = {k: t[k] for k in _ARRAYS}
+    arrays["fps"] = np.float64(track.get("fps", 25.0))
+    arrays["meta"] = np.array(json.dumps(meta))
+    path = Path(path)
+    atomic_write(path, lambda f: np.savez_compressed(f, **arrays))
+    if csv is not None:
+        buf = io.StringIO()
+        w = csv_module.writer(buf)
+        p = t["P"].shape[1]
+        names = list(track.get("param_names") or [f"P{i + 1}" for i in range(p)])
+        w.writerow(["frame", "status", "residual", "iterations", *names, "rx", "ry", "rz", "tx", "ty", "tz"])
+        for n in range(len(t["P"])):
+            w.writerow([n, STATUS_NAMES[int(t["status"][n])], f"{t['residual'][n]:.6g}", int(t["iterations"][n]),
+                        *(f"{v:.6g}" for v in t["P"][n]), *(f"{v:.8g}" for v in t["rotation"][n]),
+                        *(f"{v:.6g}" for v in t["translation"][n])])
+        data = buf.getvalue().encode()
+        atomic_write(Path(csv), lambda f: f.write(data))
+    return path
+
+
+def _check_track(track: dict, where: str) -> dict:
+    missing = [k for k in _ARRAYS if k not in track]
+    if missing:
+        raise TrackError(f"{where}: track lacks {', '.join(missing)}")
+    P = np.asarray(track["P"], np.float64)
+    if P.ndim != 2 or len(P) == 0:
+        raise TrackError(f"{where}: P must be (F, p) with F > 0, got {P.shape}")
+    F = len(P)
+    out = {"P": P}
+    for k, shape in (("rotation", (F, 3)), ("translation", (F, 3)), ("residual", (F,)),
+                     ("iterations", (F,)), ("status", (F,))):
+        a = np.asarray(track[k])
+        if a.shape != shape:
+            raise TrackError(f"{where}: {k} must be {shape}, got {a.shape}")
+        out[k] = a
+    for k in ("P", "rotation", "translation"):
+        if not np.all(np.isfinite(out[k])):
+            raise TrackError(f"{where}: {k} contains NaN or infinite values")
+    out["iterations"] = out["iterations"].astype(np.int32)
+    out["status"] = out["status"].astype(np.int8)
+    if np.any((out["status"] < 0) | (out["status"] >= len(STATUS_NAMES))):
+        raise TrackError(f"{where}: status values must be 0..{len(STATUS_NAMES) - 1}")
+    out["residual"] = out["residual"].astype(np.float64)
+    return out
+
+
+def load_track(path) -> dict:
+    """Read and validate a track `.npz` → dict (the arrays, fps, clone, views, status_names)."""
+    p = Path(path)
+    if not p.is_file():
+        raise TrackError(f"track file not found: {path}")
+    try:
+        with np.load(p, allow_pickle=False) as z:
+            data = {k: z[k] for k in z.files}
+    except Exception as e:  # noqa: BLE001 - any unreadable file is bad input
+        raise TrackError(f"{path}: not a readable track .npz ({type(e).__name__})") from None
+    meta = {}
+    if "meta" in data:
+        try:
+            meta = json.loads(str(data["meta"]))
+        except (ValueError, TypeError):
+            raise TrackError(f"{path}: corrupted track metadata") from None
+        if meta.get("format") != TRACK_FORMAT:
+            raise TrackError(f"{path}: not a fapclone track (format {meta.get('format')!r})")
+        if meta.get("version") != TRACK_VERSION:
+            raise TrackError(f"{path}: unsupported track version {meta.get('version')!r}")
+    out = _check_track(data, str(path))
+    out["fps"] = float(np.asarray(data.get("fps", 25.0)).reshape(-1)[0])
+    out["clone"] = meta.get("clone", "")
+    out["views"] = meta.get("views", [])
+    out["status_names"] = meta.get("status_names", list(STATUS_NAMES))
+    return out
+
+
+def track_options_dict(options: TrackOptions) -> dict:
+    """JSON-friendly options (for metadata)."""
+    d = asdict(options)
+    d["fit"]["dtype"] = str(options.fit.dtype)
+    return d
