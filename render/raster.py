@@ -173,17 +173,10 @@ def rasterize(camera: Camera, Xw, faces) -> Raster:
 
 
 def rasterize_numpy(camera: Camera, Xw, faces) -> Raster:
-    """Exact z-buffer visibility of a triangle mesh in one view (vectorised numpy reference).
+    """`rasterize` vectorised in numpy (the reference the compiled loop is tested against).
 
     Triangles are bucketed by bounding-box size; each bucket tests its B×B pixel centres by
     broadcasting, and a min-reduction on (depth bits << 32 | triangle) keys resolves the z-buffer.
-
-    Args:
-        camera: the view (its `size` sets H, W).
-        Xw: (V, 3) world vertices, mm.
-        faces: (T, 3) triangles, counter-clockwise seen from outside.
-    Returns:
-        Raster(tri_id (H, W) int32, bary (H, W, 3) float32, depth (H, W) float32).
     """
     Xw, faces = check_mesh(Xw, faces)
     W, H = camera.size
