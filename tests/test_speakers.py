@@ -82,3 +82,17 @@ def test_unknown_speaker_is_a_clear_error():
     with pytest.raises(FapcloneError, match="unknown speaker"):
         get_clone("nobody")
     assert set(SPEAKERS) == {"default", "other"}
+
+
+def test_feature_point_labels_are_mpeg4_and_candide_compatible(shared_data):
+    """Every clone FP is a standard MPEG-4 feature point; the CANDIDE-3 mapping (Ahlberg 2001,
+    Appendix B) names the same points for the speech FAPs' groups."""
+    import csv
+    from tracker.fap.tables import FEATURE_POINTS
+    c = get_clone("default")
+    assert set(c.fp_labels) <= set(FEATURE_POINTS)
+    with open(shared_data / "candide3" / "candide3_mpeg4_ffp_vertices.csv") as f:
+        candide = {row["ffp"] for row in csv.DictReader(f)}
+    speech = {fp for fp in candide if fp.split(".")[0] in ("2", "8", "9")}
+    missing = speech - set(c.fp_labels)
+    assert not missing, missing

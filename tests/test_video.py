@@ -189,3 +189,19 @@ def test_streaming_reads_lazily(tmp_path):
     src = mv.sources[0]
     assert src._i == 1 and not any(isinstance(v, np.ndarray) for v in vars(src).values())
     assert sum(1 for _ in it) == 39
+
+
+def test_real_grid_clips_read_in_lock_step(shared_data):
+    """Two real MPEG-1 clips of the GRID corpus (360x288, 25 fps, 3 s) read frame by frame."""
+    from tracker.video import open_views
+    clips = sorted((shared_data / "grid").glob("*.mpg"))
+    assert len(clips) == 6
+    mv = open_views([str(clips[0]), str(clips[1])])
+    assert mv.fps == pytest.approx(25.0, abs=0.01)
+    assert mv.sizes == [(360, 288), (360, 288)]
+    n = 0
+    for frames in mv:
+        assert len(frames) == 2 and frames[0].shape == (288, 360, 3) and frames[0].dtype == np.uint8
+        n += 1
+    assert n == mv.frame_count and 70 <= n <= 80
+    assert frames[0].std() > 10          # real content, not a blank decode
