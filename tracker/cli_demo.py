@@ -89,6 +89,16 @@ def placed_like(src, dst, camera, translation: np.ndarray) -> np.ndarray:
     return t_dst + (np.asarray(translation) - t_src)
 
 
+def overlay_frame(image, clone, camera, P, rotation, translation, alpha: float = 0.35) -> np.ndarray:
+    """(H, W, 3) uint8 RGB: the fitted wireframe blended at `alpha` over the image, then the lip
+    contours and feature points drawn opaque (render.overlay)."""
+    from render.overlay import draw_feature_points, draw_lip_contours, draw_wireframe
+    wire = draw_wireframe(image, clone, camera, P, rotation, translation)
+    img = (image * (1 - alpha) + wire * alpha + 0.5).astype(np.uint8)
+    img = draw_lip_contours(img, clone, camera, P, rotation, translation)
+    return draw_feature_points(img, clone, camera, P, rotation, translation)
+
+
 def _frames(path: Path):
     import cv2
     cap = cv2.VideoCapture(str(path))
@@ -107,7 +117,7 @@ def videos_step(default, other, rec: Path, out: Path, track: dict, P_def, P_oth,
     import cv2
 
     from render.gl import Renderer
-    from render.overlay import draw_model, side_by_side
+    from render.overlay import side_by_side
 
     from .calibration import load_calibration
     from .video import VideoWriter
@@ -132,8 +142,8 @@ def videos_step(default, other, rec: Path, out: Path, track: dict, P_def, P_oth,
                 a = rd.render(cam, P_def[n], rot_dec[n], track["translation"][n])
                 b = cv2.imdecode(other_png[n], cv2.IMREAD_UNCHANGED)
                 img = side_by_side([v0, a, b], labels=labels)
-                ov = side_by_side([draw_model(v, default, c, track["P"][n], track["rotation"][n],
-                                              track["translation"][n]) for v, c in zip((v0, v1), cams)],
+                pose = (track["P"][n], track["rotation"][n], track["translation"][n])
+                ov = side_by_side([overlay_frame(v, default, c, *pose) for v, c in zip((v0, v1), cams)],
                                   labels=["tracked model, view 0", "view 1"])
                 if sbs is None:
                     sbs = VideoWriter(out / "side_by_side.mp4", fps, (img.shape[1], img.shape[0]))
