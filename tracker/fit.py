@@ -34,12 +34,11 @@ import cv2
 import numpy as np
 import torch
 
-from render.camera import Camera, sample_grid, scaled_camera, so3_exp, so3_log
+from render.camera import Camera, project_jacobian, sample_grid, scaled_camera, so3_exp, so3_log
 from render.clone import Clone
 from render.errors import FapcloneError
 from render.raster import edge_mask, grazing_mask, rasterize, visible_samples
-from render.shading import (blend_weights_jacobian, normal_equations, residual_jacobian,
-                            surface_samples)
+from render.shading import bilinear, blend_weights_jacobian, surface_samples
 
 
 class FitError(FapcloneError):
@@ -66,24 +65,28 @@ class FitOptions:
         lm_lambda: initial Levenberg–Marquardt damping (relative to diag H).
         tol: convergence: max |δP| (param_std), |δω| (rad), |δt| (mm) under which a level stops.
         min_samples: fewer visible samples than this over all views = face lost.
+        extra_iterations: up to this many more iterations per level while the last one lowered
+            the cost by more than `extra_gain` per sample (in units of the residual scale²).
         dtype: torch dtype of the residual computation.
         device: torch device (the visibility pass stays on the CPU).
         threads: torch CPU threads (1 is fastest on a shared machine).
     """
 
-    levels: int = 2
-    iterations: tuple[int, ...] = (2, 3)
-    stride: tuple[int, ...] = (1, 2)
+    levels: int = 3
+    iterations: tuple[int, ...] = (2, 2, 3)
+    stride: tuple[int, ...] = (1, 2, 2)
     blur: float = 0.6
     shading_order: int = 2
     huber: float = 1.345
-    prior_std: float = 3.0
+    prior_std: float = 1.0
     barrier_std: float = 0.05
     barrier_margin: float = 0.1
     temporal_std: tuple[float, float, float] = (1.0, 2.0, 4.0)
     lm_lambda: float = 1e-4
     tol: tuple[float, float, float] = (2e-3, 2e-5, 2e-3)
     min_samples: int = 200
+    extra_iterations: int = 4
+    extra_gain: float = 0.02
     dtype: torch.dtype = torch.float32
     device: str = "cpu"
     threads: int = 1
@@ -124,8 +127,8 @@ class State:
 
     @property
     def rotation(self) -> np.ndarray:
-        """(3,) axis-angle of R."""
-        return so3_log(self.R)
+        """(3,) axis-angle of R (`rotation_vector`)."""
+        return rotation_vector(self.R)
 
     def copy(self) -> "State":
         return State(self.P.copy(), self.R.copy(), self.t.copy())
@@ -138,6 +141,28 @@ class State:
     def world_vertices(self, clone: Clone) -> np.ndarray:
         """(V, 3) posed vertices."""
         return clone.vertices(self.P) @ self.R.T + self.t
+
+
+def rotation_vector(R: np.ndarray) -> np.ndarray:
+    """Axis-angle (..., 3) of rotations (..., 3, 3), accurate at every angle up to π (scipy's
+    quaternion route; render.camera.so3_log loses the axis norm within 1e-4 rad of π)."""
+    from scipy.spatial.transform import Rotation
+
+    R = np.asarray(R, np.float64)
+    return Rotation.from_matrix(R.reshape(-1, 3, 3)).as_rotvec().reshape(R.shape[:-1])
+
+
+def continuous_rotation_vectors(R: np.ndarray) -> np.ndarray:
+    """(F, 3, 3) → (F, 3) axis-angle vectors continuous in time (of ω and ω·(1 − 2π/|ω|), each
+    frame takes the one nearer the previous frame's)."""
+    w = rotation_vector(R)
+    for n in range(1, len(w)):
+        th = np.linalg.norm(w[n])
+        if th > 1e-9:
+            alt = w[n] * (1 - 2 * np.pi / th)
+            if np.linalg.norm(alt - w[n - 1]) < np.linalg.norm(w[n] - w[n - 1]):
+                w[n] = alt
+    return w
 
 
 def predict(prev: State, prev2: State | None, damping: float = 1.0) -> State:
@@ -309,7 +334,8 @@ class Fitter:
 
     # -- visibility
     def samples(self, level: Level, state: State):
-        """Per view (Samples, world normals (N, 3)) at the estimate."""
+        """Per view (Samples, shading basis φ (N, B)) at the estimate (render.raster visibility on
+        the level's sample grid, edges and grazing triangles dropped)."""
         Xw = state.world_vertices(self.clone)
         Xm = self.clone.vertices(state.P)
         nw = vertex_normals_fast(Xm, self._faces64) @ state.R.T
@@ -321,72 +347,119 @@ class Fitter:
             S = surface_samples(self.clone, tri, bary, level.textures, pix, dtype=self.opt.dtype)
             n = np.einsum("nk,nkc->nc", bary, nw[self._faces64[tri]])
             n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
-            out.append((S, torch.from_numpy(n).to(self.opt.dtype)))
+            phi = shading_basis(torch.from_numpy(n).to(self.opt.dtype), self.opt.shading_order)
+            out.append((S, phi))
+        return out
+
+    # -- residuals of one view
+    def view_residuals(self, camera: Camera, image: torch.Tensor, S, state: State, blend,
+                       jacobian: bool = True) -> dict:
+        """Observed and model terms of one view at `state` (grey, the fitting loop's fused path of
+        render.shading.residual_jacobian).
+
+        Args:
+            camera: the level's camera; image: (H, W, 1); S: Samples; blend: (w (K,), dw (K, p)).
+        Returns:
+            dict: obs (N,), T (N,) blended texture, valid (N,) bool; with jacobian, G (N, n) the
+            Jacobian of obs (geometry through P, δω, δt) and Tp (N, p) dT/dP.
+        """
+        dt = self.opt.dtype
+        P = torch.as_tensor(state.P, dtype=dt)
+        Rh = torch.as_tensor(state.R, dtype=dt)
+        th = torch.as_tensor(state.t, dtype=dt)
+        Rc = torch.as_tensor(camera.R, dtype=dt)
+        tc = torch.as_tensor(camera.t, dtype=dt)
+        Xm = S.X0 + S.M @ P                                              # (N, 3) model frame
+        A = Xm @ Rh.T                                                    # R_h X_m
+        Xc = (A + th) @ Rc.T + tc
+        valid = Xc[:, 2] > 1.0
+        Xc = torch.where(valid[:, None], Xc, torch.ones_like(Xc))
+        uv, Jp = project_jacobian(camera, Xc)                           # (N, 2), (N, 2, 3)
+        w, dw = blend
+        tex = S.tex[:, :, 0]                                             # (N, K)
+        out = {"T": tex @ w}
+        if jacobian:
+            obs, inside, dI = bilinear(image, uv, grad=True)
+            gI = dI[:, 0, :]                                             # (N, 2)
+            gc = gI[:, 0:1] * Jp[:, 0, :] + gI[:, 1:2] * Jp[:, 1, :]     # dI/dX_camera
+            gw = gc @ Rc                                                 # dI/dX_world
+            dP = torch.einsum("nj,njp->np", gw @ Rh, S.M)
+            out["G"] = torch.cat([dP, torch.cross(A, gw, dim=1), gw], 1)
+            out["Tp"] = tex @ dw
+        else:
+            obs, inside = bilinear(image, uv)
+        out["obs"] = obs[:, 0]
+        out["valid"] = valid & inside
         return out
 
     # -- one evaluation
     def evaluate(self, level: Level, images, samples, state: State, scale=None, weights=None,
-                 jacobian: bool = True):
-        """Residuals of every view at `state`, with shading solved.
+                 jacobian: bool = True, shading=None):
+        """Residuals of every view at `state`, shading solved (or given: `shading`, per view the
+        (B + 1,) coefficients, shading then bias), Huber IRLS weights, normal equations.
 
-        Returns a dict: H (n, n), g (n,) (normalised by the scale², with jacobian), cost (Huber, /scale²),
-        scale, weights (per view (N,)), n (valid samples), rms (robust RMS residual), contrast.
+        r_s = obs_s − (s_v(n_s)·T_s + b_v); J_s = G_s − s_v(n_s)·[Tp_s, 0].
+        Returns a dict: H (n, n), g (n,) (normalised by scale²; with jacobian), cost (Huber/scale²),
+        scale, weights (per view (N,)), n (valid samples), rms (RMS residual), contrast (std of
+        the observed samples), shading (per view coefficients).
         """
         dt = self.opt.dtype
         p = self.p
-        w_blend, dw = blend_weights_jacobian(self.clone, torch.as_tensor(state.P, dtype=dt))
-        outs = []
-        for v, (cam, img, (S, nrm)) in enumerate(zip(level.cameras, images, samples)):
+        blend = blend_weights_jacobian(self.clone, torch.as_tensor(state.P, dtype=dt))
+        rs, Js, valids, coefs, obs_all = [], [], [], [], []
+        for v, (cam, img, (S, phi)) in enumerate(zip(level.cameras, images, samples)):
             if len(S) == 0:
-                outs.append(None)
+                coefs.append(None)
                 continue
-            o = residual_jacobian(cam, img, S, self.clone, state.P, state.R, state.t, jacobian=jacobian)
-            valid = o["valid"]
-            T = o["model"][:, 0]
-            obs = o["observed"][:, 0]
-            phi = shading_basis(nrm, self.opt.shading_order)
-            wv = valid.to(dt) if weights is None or weights[v] is None else weights[v]
-            A = torch.cat([T[:, None] * phi, torch.ones_like(T)[:, None]], 1)      # (N, B + 1)
-            Aw = A * wv[:, None]
-            G = (Aw.T @ A).double()
-            G += 1e-9 * torch.eye(G.shape[0], dtype=G.dtype) * (G.diagonal().max() + 1e-12)
-            coef = torch.linalg.solve(G, (Aw.T @ obs).double()).to(dt)
+            o = self.view_residuals(cam, img, S, state, blend, jacobian)
+            valid, T, obs = o["valid"], o["T"], o["obs"]
+            m = valid.to(dt)
+            if shading is not None:
+                coef = torch.as_tensor(np.asarray(shading[v]), dtype=dt)
+            else:
+                wv = m if weights is None or weights[v] is None else weights[v]
+                A = torch.cat([T[:, None] * phi, torch.ones_like(T)[:, None]], 1)  # (N, B + 1)
+                Aw = A * wv[:, None]
+                G = (Aw.T @ A).double()
+                G += 1e-9 * torch.eye(G.shape[0], dtype=G.dtype) * (G.diagonal().max() + 1e-12)
+                coef = torch.linalg.solve(G, (Aw.T @ obs).double()).to(dt)
             shade = phi @ coef[:-1]
-            r = (obs - shade * T - coef[-1]) * valid.to(dt)
-            outs.append(dict(o=o, r=r, shade=shade, valid=valid, coef=coef, S=S))
-        allr = [d["r"][d["valid"]] for d in outs if d is not None]
-        rv = torch.cat(allr) if allr else torch.zeros(0, dtype=dt)
+            rs.append((obs - shade * T - coef[-1]) * m)
+            valids.append(valid)
+            coefs.append(coef)
+            obs_all.append(obs[valid])
+            if jacobian:
+                J = o["G"].clone()
+                J[:, :p] -= shade[:, None] * o["Tp"]
+                Js.append(J * m[:, None])
+        if not rs:
+            return dict(H=np.zeros((p + 6, p + 6)), g=np.zeros(p + 6), cost=0.0, scale=scale or 1.0,
+                        weights=[None] * len(samples), n=0, rms=float("inf"), contrast=0.0,
+                        shading=coefs)
+        r = torch.cat(rs)
+        valid = torch.cat(valids)
+        rv = r[valid]
         n_valid = int(rv.numel())
         if scale is None:
-            scale = 1.4826 * float(rv.abs().median()) if n_valid else 1.0
-            scale = max(scale, 1e-3)
+            scale = max(1.4826 * float(rv.abs().median()), 1e-3) if n_valid else 1.0
         k = self.opt.huber * scale
-        n = p + 6
-        H = np.zeros((n, n))
-        g = np.zeros(n)
-        cost = 0.0
-        new_w = []
-        for d in outs:
-            if d is None:
-                new_w.append(None)
-                continue
-            a = d["r"].abs()
-            w = torch.clamp(k / a.clamp(min=1e-12), max=1.0) * d["valid"].to(dt)
-            new_w.append(w)
-            rho = torch.where(a <= k, 0.5 * a * a, k * a - 0.5 * k * k) * d["valid"].to(dt)
-            cost += float(rho.sum()) / scale ** 2
-            if jacobian:
-                J = d["o"]["J"].clone()                                          # (N, 1, n)
-                texdw = torch.einsum("nkc,kp->ncp", d["S"].tex, dw)              # (N, 1, p)
-                J[:, :, :p] += (1 - d["shade"])[:, None, None] * texdw * d["valid"].to(dt)[:, None, None]
-                Hv, gv = normal_equations(d["r"][:, None], J, w)
-                H += Hv.numpy() / scale ** 2
-                g += gv.numpy() / scale ** 2
-        rms = float(torch.sqrt((rv * rv).mean())) if n_valid else float("inf")
-        obs_all = [d["o"]["observed"][d["valid"], 0] for d in outs if d is not None]
-        contrast = float(torch.cat(obs_all).std()) if n_valid > 1 else 0.0
-        return dict(H=H, g=g, cost=cost, scale=scale, weights=new_w, n=n_valid, rms=rms,
-                    contrast=contrast, shading=[None if d is None else d["coef"].numpy() for d in outs])
+        a = r.abs()
+        w = torch.clamp(k / a.clamp(min=1e-12), max=1.0) * valid.to(dt)
+        rho = torch.where(a <= k, 0.5 * a * a, k * a - 0.5 * k * k) * valid.to(dt)
+        cost = float(rho.sum()) / scale ** 2
+        out = dict(cost=cost, scale=scale, n=n_valid,
+                   rms=float(torch.sqrt((rv * rv).mean())) if n_valid else float("inf"),
+                   contrast=float(torch.cat(obs_all).std()) if n_valid > 1 else 0.0,
+                   shading=[None if c is None else c.numpy() for c in coefs])
+        sizes = [len(x) for x in rs]
+        ws = list(torch.split(w, sizes))
+        out["weights"] = [ws.pop(0) if c is not None else None for c in coefs]
+        if jacobian:
+            J = torch.cat(Js)
+            Jw = J * w[:, None]
+            out["H"] = (Jw.T @ J).double().numpy() / scale ** 2
+            out["g"] = (Jw.T @ r).double().numpy() / scale ** 2
+        return out
 
     # -- priors
     def prior_terms(self, state: State, prediction: State | None):
@@ -455,14 +528,20 @@ class Fitter:
             lam = opt.lm_lambda
             scale, weights, best = None, None, None
             converged = False
-            for _ in range(n_it):
+            gain = np.inf
+            it = 0
+            while it < n_it or (it < n_it + opt.extra_iterations and gain > opt.extra_gain):
+                it += 1
                 ev = self.evaluate(level, images, samples, state, scale, weights)
                 Hp, gp, cp = self.prior_terms(state, prediction)
                 total += 1
                 if best is not None and ev["cost"] + cp > best[1]:
                     lam *= 10                                   # rejected: back to the best, damp more
+                    gain = np.inf
                 else:
                     lam = max(lam * 0.1, 1e-7)
+                    if best is not None:
+                        gain = (best[1] - ev["cost"] - cp) / max(ev["n"], 1)
                     best = (state, ev["cost"] + cp, ev["H"] + Hp, ev["g"] + gp, ev)
                 scale, weights = best[4]["scale"], best[4]["weights"]
                 H, gg = best[2], best[3]

@@ -13,7 +13,7 @@ Per frame (streamed from `tracker.video.open_views`: memory does not grow with t
 
 The first frame starts from `--init-pose` when given, else from a rough pose (`fit.rough_state`:
 the face upright, facing camera 0, where the optical axes meet) refined by a coarse grid search over
-translations at an extra-coarse pyramid level, then Levenberg–Marquardt from the best candidates.
+translations at the top pyramid level, then Levenberg–Marquardt from the best candidates.
 
 Status per frame: 0 `ok` (tracked), 1 `init` (initialised or re-initialised), 2 `lost` (no face:
 the state is held from the last good frame, or the fit stayed bad after re-initialisation).
@@ -38,7 +38,7 @@ from render.camera import Camera, so3_exp, so3_log
 from render.clone import Clone, atomic_write
 from render.errors import FapcloneError
 
-from .fit import FitOptions, Fitter, State, predict, rough_state
+from .fit import FitOptions, Fitter, State, continuous_rotation_vectors, predict, rough_state
 
 STATUS_OK, STATUS_INIT, STATUS_LOST = 0, 1, 2
 STATUS_NAMES = ("ok", "init", "lost")
@@ -103,11 +103,10 @@ class Tracker:
 
     # -- pieces
     def _pyramid(self, images):
-        # one extra-coarse level for the (re)initialisation search
-        return self.fitter.pyramid(images, self.opt.fit.levels + 1)
+        return self.fitter.pyramid(images, self.opt.fit.levels)
 
     def _search(self, pyr, around: State, half: float, depth: bool) -> State:
-        """Grid search of translations at the extra-coarse level, then LM from the best 3."""
+        """Grid search of translations at the top pyramid level, then LM there from the best 3."""
         top = len(pyr) - 1
         steps = np.array([-1.0, -0.5, 0.0, 0.5, 1.0]) * half if half > 0 else np.zeros(1)
         zs = np.array([-1.0, 0.0, 1.0]) * half if depth and half > 0 else np.zeros(1)
@@ -132,8 +131,8 @@ class Tracker:
 
     def _full_fit(self, pyr, start: State, prediction: State | None = None):
         L = len(pyr)
-        its = [self.opt.init_iterations] * (L - 1)
-        return self.fitter.fit(pyr, start, prediction, levels=list(range(L - 2, -1, -1)), iterations=its)
+        its = [self.opt.init_iterations] * L
+        return self.fitter.fit(pyr, start, prediction, levels=list(range(L - 1, -1, -1)), iterations=its)
 
     def initialise(self, pyr, around: State | None = None):
         """(Re)initialisation fit: search around `around` (default: the first-frame guess)."""
@@ -280,10 +279,8 @@ def track_videos(clone: Clone, cameras, video_paths, options: TrackOptions | Non
     spent = time.perf_counter() - t0
     if not rows["P"]:
         raise TrackError("the videos have no frames")
-    from .synth import continuous_rotations
-
     F = len(rows["P"])
-    return {"P": np.array(rows["P"]), "rotation": continuous_rotations(np.array(rows["rotation"])),
+    return {"P": np.array(rows["P"]), "rotation": continuous_rotation_vectors(np.array(rows["rotation"])),
             "translation": np.array(rows["translation"]), "residual": np.array(rows["residual"], np.float64),
             "iterations": np.array(rows["iterations"], np.int32), "status": np.array(rows["status"], np.int8),
             "fps": float(fps), "seconds": spent, "tracking_fps": F / spent if spent > 0 else 0.0,

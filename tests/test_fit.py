@@ -1,0 +1,192 @@
+"""tracker.fit: state algebra, normals, gradient of the fitting cost vs finite differences, priors,
+convergence from perturbed starts on lit OpenGL renders, options validation."""
+import numpy as np
+import pytest
+import torch
+
+from render.camera import so3_exp, so3_log
+from tracker.fit import (FitError, FitOptions, Fitter, State, grey, predict, rough_state,
+                         shading_basis, vertex_normals_fast)
+from tracker.speakers import get_clone
+
+
+@pytest.fixture(scope="module")
+def clone():
+    return get_clone("default")
+
+
+@pytest.fixture(scope="module")
+def scene(clone):
+    """Two views (160×120), a head pose, a posture and lit GL renders of it."""
+    from render.gl import Renderer
+    from tracker.synth import rig
+
+    cams, rot, trans = rig(clone, 160, 120)
+    P = np.array([1.2, 0.4, -0.3, -0.5, 0.8, 0.6])
+    rot = so3_log(so3_exp(rot) @ so3_exp([0.03, -0.05, 0.02]))
+    trans = trans + [3.0, -2.0, 4.0]
+    with Renderer(clone, texture_size=512) as r:
+        images = [r.render(c, P, rot, trans)[..., ::-1].copy() for c in cams]   # BGR like videos
+    return cams, State.from_pose(P, rot, trans), images
+
+
+def test_state_step_and_prediction():
+    rng = np.random.default_rng(0)
+    s0 = State.from_pose(rng.normal(size=6), [0.1, 0.2, -0.3], [1.0, 2.0, 600.0])
+    dx = rng.normal(size=12) * 0.01
+    s1 = s0.step(dx)
+    assert np.allclose(s1.P, s0.P + dx[:6])
+    assert np.allclose(s1.R, so3_exp(dx[6:9]) @ s0.R)
+    assert np.allclose(s1.R @ s1.R.T, np.eye(3), atol=1e-12)
+    s2 = s1.step(dx)
+    # constant velocity: predicting from (s0, s1) gives s2 exactly (same increment)
+    pr = predict(s1, s0)
+    assert np.allclose(pr.P, s2.P) and np.allclose(pr.R, s2.R, atol=1e-12) and np.allclose(pr.t, s2.t)
+    assert np.allclose(predict(s1, None).t, s1.t)
+    assert np.allclose(State.from_pose(s1.P, s1.rotation, s1.t).R, s1.R, atol=1e-12)
+
+
+def test_vertex_normals_and_basis(clone):
+    n = vertex_normals_fast(clone.R0, clone.faces.astype(np.int64))
+    assert np.allclose(n, clone.vertex_normals(), atol=1e-9)
+    u = torch.nn.functional.normalize(torch.randn(50, 3, dtype=torch.float64), dim=1)
+    assert shading_basis(u, 0).shape == (50, 1)
+    B = shading_basis(u, 2)
+    assert B.shape == (50, 9) and torch.allclose(B[:, 1:4], u) and torch.allclose(B[:, 0], torch.ones(50, dtype=torch.float64))
+
+
+def test_grey_conventions():
+    bgr = np.zeros((4, 5, 3), np.uint8)
+    bgr[..., 2] = 255                                     # pure red in BGR
+    g = grey(bgr)
+    assert g.shape == (4, 5) and np.allclose(g, 0.299, atol=2 / 255)
+    with pytest.raises(FitError):
+        grey(np.zeros((2, 2, 2)))
+
+
+def test_gradient_matches_finite_differences(clone, scene):
+    """g of the normal equations = the exact gradient of the Huber cost (shading, scale and
+    samples fixed), all 12 unknowns, float64."""
+    cams, truth, images = scene
+    F = Fitter(clone, cams, FitOptions(dtype=torch.float64, levels=1, iterations=(1,), stride=(1,)))
+    pyr = F.pyramid(images)
+    lev = F.level(0, 1)
+    s = truth.step(np.r_[0.3, -0.2, 0.1, 0.2, -0.3, 0.2, 0.004, -0.003, 0.002, 0.6, -0.5, 0.4])
+    S = F.samples(lev, s)
+    ev = F.evaluate(lev, pyr[0], S, s)
+    fixed = dict(scale=ev["scale"], shading=ev["shading"], jacobian=False)
+    eps = np.r_[[1e-4] * 6, [1e-6] * 3, [1e-4] * 3]
+    fd = np.zeros(12)
+    for j in range(12):
+        e = np.zeros(12)
+        e[j] = eps[j]
+        cp = F.evaluate(lev, pyr[0], S, s.step(e), **fixed)["cost"]
+        cm = F.evaluate(lev, pyr[0], S, s.step(-e), **fixed)["cost"]
+        fd[j] = (cp - cm) / (2 * eps[j])
+    ev2 = F.evaluate(lev, pyr[0], S, s, scale=ev["scale"], shading=ev["shading"])
+    rel = np.abs(ev2["g"] - fd) / (np.abs(fd) + 1e-3 * np.abs(fd).max())
+    assert rel.max() < 2e-2, (ev2["g"], fd)
+    # Gauss-Newton H is symmetric positive semi-definite
+    H = ev2["H"]
+    assert np.allclose(H, H.T) and np.linalg.eigvalsh(H).min() > -1e-6 * np.abs(H).max()
+
+
+def test_prior_terms_gradient(clone, scene):
+    cams, truth, _ = scene
+    F = Fitter(clone, cams)
+    pred = truth.step(np.r_[[0.2] * 6, 0.01, 0.0, -0.01, 1.0, 0.0, -1.0])
+    s = State(truth.P + np.r_[0, 0, 0, 0, 9.0, 0], truth.R, truth.t)        # beyond the range: barrier
+    H, g, c = F.prior_terms(s, pred)
+    eps = 1e-6
+    fd = np.array([(F.prior_terms(s.step(e), pred)[2] - F.prior_terms(s.step(-e), pred)[2]) / (2 * eps)
+                   for e in np.eye(12) * eps])
+    assert np.allclose(g, fd, rtol=1e-3, atol=1e-3 * np.abs(fd).max())
+    assert np.all(np.diag(H) > 0)
+
+
+@pytest.mark.parametrize("offset", [
+    np.r_[0.5, -0.3, 0.3, 0.3, -0.4, 0.4, 0.02, -0.02, 0.015, 3.0, -3.0, 4.0],
+    np.r_[-0.8, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.04, 0.0, -5.0, 2.0, 0.0],
+])
+def test_fit_converges_on_gl_render(clone, scene, offset):
+    cams, truth, images = scene
+    F = Fitter(clone, cams, FitOptions(levels=2, iterations=(6, 6), stride=(1, 1)))
+    pyr = F.pyramid(images)
+    res = F.fit(pyr, truth.step(offset))
+    s = res.state
+    X = clone.vertices(s.P)[clone.mobile] @ s.R.T + s.t
+    Xg = clone.vertices(truth.P)[clone.mobile] @ truth.R.T + truth.t
+    err = np.linalg.norm(X - Xg, axis=1)
+    assert err.mean() < 0.5, err.mean()                  # 160×120: 1 px ≈ 1.8 mm
+    assert np.degrees(np.linalg.norm(so3_log(s.R @ truth.R.T))) < 0.3
+    assert res.residual < 0.02 and res.samples > 2000 and res.iterations >= 2
+
+
+def test_black_image_has_no_contrast(clone, scene):
+    cams, truth, images = scene
+    F = Fitter(clone, cams)
+    res = F.fit(F.pyramid([np.zeros_like(im) for im in images]), truth)
+    assert res.contrast < 1e-6
+
+
+def test_rough_state_near_the_rig_pose(clone):
+    from tracker.synth import rig
+    cams, rot, trans = rig(clone, 320, 240)
+    s = rough_state(clone, cams)
+    assert np.linalg.norm(s.t - trans) < 5.0
+    assert np.degrees(np.linalg.norm(so3_log(s.R @ so3_exp(rot).T))) < 1.0
+    mono = rough_state(clone, cams[:1])
+    assert abs(mono.t[2] - trans[2]) < 0.4 * trans[2]
+
+
+def test_options_validation(clone, scene):
+    with pytest.raises(FitError):
+        FitOptions(levels=2, iterations=(3,), stride=(1, 2))
+    with pytest.raises(FitError):
+        FitOptions(shading_order=3)
+    with pytest.raises(FitError):
+        FitOptions(levels=0, iterations=(), stride=())
+    cams, truth, images = scene
+    F = Fitter(clone, cams)
+    with pytest.raises(FitError):
+        F.pyramid(images[:1])
+    with pytest.raises(FitError):
+        F.pyramid([im[:50] for im in images])
+    with pytest.raises(FitError):
+        Fitter(clone, [])
+
+
+def test_fused_view_residuals_match_render_shading(clone, scene):
+    """The fitting loop's fused residual/Jacobian = render.shading.residual_jacobian (gain 1)."""
+    from render.shading import blend_weights_jacobian, residual_jacobian
+
+    cams, truth, images = scene
+    F = Fitter(clone, cams, FitOptions(dtype=torch.float64, levels=1, iterations=(1,), stride=(1,)))
+    pyr = F.pyramid(images)
+    lev = F.level(0, 1)
+    s = truth.step(np.r_[[0.1] * 6, 0.002, 0.0, -0.001, 0.3, 0.2, -0.1])
+    blend = blend_weights_jacobian(clone, torch.as_tensor(s.P))
+    for v, (S, _) in enumerate(F.samples(lev, s)):
+        o = F.view_residuals(lev.cameras[v], pyr[0][v], S, s, blend)
+        ref = residual_jacobian(lev.cameras[v], pyr[0][v], S, clone, s.P, s.R, s.t)
+        m = ref["valid"]
+        assert torch.equal(o["valid"], m)
+        assert torch.allclose((o["obs"] - o["T"])[m], ref["r"][m, 0], atol=1e-10)
+        J = o["G"].clone()
+        J[:, :6] -= o["Tp"]
+        assert torch.allclose(J[m], ref["J"][m, 0], atol=1e-8)
+
+
+def test_rotation_vector_near_pi():
+    from tracker.fit import continuous_rotation_vectors, rotation_vector
+
+    rng = np.random.default_rng(1)
+    ax = rng.normal(size=(200, 3))
+    ax /= np.linalg.norm(ax, axis=1, keepdims=True)
+    th = np.pi - 10.0 ** rng.uniform(-9, -1, 200)
+    R = so3_exp(ax * th[:, None])
+    assert np.allclose(so3_exp(rotation_vector(R)), R, atol=1e-9)
+    # a head turning through the half-turn: continuous vectors, same matrices
+    seq = so3_exp(np.array([np.pi, 0, 0]) + np.linspace(-0.1, 0.1, 21)[:, None] * [1, 0.2, 0])
+    w = continuous_rotation_vectors(seq)
+    assert np.allclose(so3_exp(w), seq, atol=1e-9) and np.abs(np.diff(w, axis=0)).max() < 0.02
