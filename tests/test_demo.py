@@ -1,0 +1,72 @@
+"""`fapclone demo` end to end on a 1-second recording (synth → track → FAP → videos → experiments)."""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import cv2
+import pytest
+
+OUTPUTS = ("speech.fap", "speech.fba", "decoded.fap", "track.npz", "track.csv", "side_by_side.mp4",
+           "overlay.mp4", "rate_distortion.png", "rate_distortion.csv", "rate_distortion.json", "summary.json")
+
+
+@pytest.fixture(scope="module")
+def demo(tmp_path_factory):
+    out = tmp_path_factory.mktemp("demo") / "d"
+    r = subprocess.run([sys.executable, "-m", "tracker", "demo", "--seconds", "1", "--out", str(out)],
+                       capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-3000:]
+    return out, r
+
+
+def test_demo_outputs(demo):
+    out, r = demo
+    for f in OUTPUTS:
+        assert (out / f).is_file() and (out / f).stat().st_size > 0, f
+    for f in ("view0.mp4", "view1.mp4", "calib.json", "groundtruth.npz"):
+        assert (out / "recording" / f).is_file()
+    assert "fapclone demo:" in r.stdout and "kbit/s" in r.stdout and "regularization gain" in r.stdout
+    assert "synthesise" in r.stderr and "track" in r.stderr                 # progress shown
+
+
+def test_demo_videos_and_plot(demo):
+    out, _ = demo
+    for name, panels in (("side_by_side.mp4", 3), ("overlay.mp4", 2)):
+        cap = cv2.VideoCapture(str(out / name))
+        n = int(cap.get(cv2.CAP_PROP_FRAME_COUNT))
+        ok, frame = cap.read()
+        cap.release()
+        assert ok and n == 25, (name, n)
+        assert frame.shape[1] > panels * 300 and frame.std() > 10
+    img = cv2.imread(str(out / "rate_distortion.png"))
+    assert img is not None and img.std() > 10
+
+
+def test_demo_summary(demo):
+    out, _ = demo
+    s = json.loads((out / "summary.json").read_text())
+    assert s["frames"] == 25 and s["fap"]["n_faps"] == len(s["fap"]["faps"])
+    assert {48, 49, 50} <= set(s["fap"]["faps"])                            # head rotation is sent
+    acc = s["tracking"]["accuracy"]
+    assert acc["frames"] == 25 and acc["point_error_mm_mean"] < 2.0          # the tracker did track
+    assert s["tracking"]["frames_per_s"] > 0
+    assert s["fap"]["kbps"] > 0 and s["fap"]["psnr"]["decoded_db"] > 40      # fap_quant 1: near lossless
+    assert s["rate_distortion"]["kbps_at_30db"]["subset8"] is not None
+
+
+@pytest.mark.parametrize("args, msg", [(["--quant", "0"], "--quant"), (["--seconds", "-1"], "--seconds")])
+def test_demo_bad_input_exit_2(tmp_path, args, msg):
+    r = subprocess.run([sys.executable, "-m", "tracker", "demo", "--out", str(tmp_path / "o"), *args],
+                       capture_output=True, text=True)
+    assert r.returncode == 2 and msg in r.stderr and "Traceback" not in r.stderr
+    assert not (tmp_path / "o").exists()
+
+
+def test_demo_out_is_a_file(tmp_path):
+    f = tmp_path / "file"
+    f.write_text("x")
+    r = subprocess.run([sys.executable, "-m", "tracker", "demo", "--out", str(f), "--seconds", "1"],
+                       capture_output=True, text=True)
+    assert r.returncode == 2 and "not a folder" in r.stderr and f.read_text() == "x"
