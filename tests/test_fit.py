@@ -190,3 +190,14 @@ def test_rotation_vector_near_pi():
     seq = so3_exp(np.array([np.pi, 0, 0]) + np.linspace(-0.1, 0.1, 21)[:, None] * [1, 0.2, 0])
     w = continuous_rotation_vectors(seq)
     assert np.allclose(so3_exp(w), seq, atol=1e-9) and np.abs(np.diff(w, axis=0)).max() < 0.02
+
+
+def test_grazing_triangles_match_render_raster(clone, scene):
+    from render.raster import grazing_mask
+    from tracker.fit import grazing_triangles
+
+    cams, truth, _ = scene
+    Xw = truth.world_vertices(clone)
+    f = clone.faces.astype(np.int64)
+    for cam in cams:
+        assert np.array_equal(grazing_triangles(cam, Xw, f), grazing_mask(cam, Xw, f))

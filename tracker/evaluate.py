@@ -10,8 +10,10 @@ they count as lost only if the tracker flagged them):
   `info["param_std"]`, 1 for the shipped speakers);
 - rotation_error_deg_mean: mean angle of R·R_gtᵀ; translation_error_mm_mean: mean ‖t − t_gt‖;
 - lost_frames: frames with status `lost`;
-- recovery_frames (recordings with a blackout): frames after the last black one until the point
-  error is back under `recovery_mm` (default 0.3 mm) and stays there for 3 frames.
+- recovery_frames (recordings with a blackout): 1 + the number of frames after the last black
+  one before the mean point error of a frame is back under `recovery_mm` (default 0.3 mm; 1 = the
+  first image back is already within), and point_error_mm_mean_after_recovery over the frames
+  from the 6th after the blackout on.
 """
 from __future__ import annotations
 
@@ -108,7 +110,7 @@ def evaluate(clone: Clone, track, truth, recovery_mm: float = 0.3) -> dict:
         frame_err = e["point"].mean(1)
         rec = None
         for n in range(last + 1, F):
-            if np.all(frame_err[n:n + 3] <= recovery_mm):
+            if frame_err[n] <= recovery_mm:
                 rec = n - last
                 break
         out["recovery_frames"] = rec

@@ -37,8 +37,12 @@ import torch
 from render.camera import Camera, project_jacobian, sample_grid, scaled_camera, so3_exp, so3_log
 from render.clone import Clone
 from render.errors import FapcloneError
-from render.raster import edge_mask, grazing_mask, rasterize, visible_samples
+from render.raster import edge_mask, rasterize, visible_samples
 from render.shading import bilinear, blend_weights_jacobian, surface_samples
+
+
+#: Smallest image side (pixels) of the top pyramid level.
+MIN_TOP_PX = 50
 
 
 class FitError(FapcloneError):
@@ -84,7 +88,7 @@ class FitOptions:
     temporal_std: tuple[float, float, float] = (1.0, 2.0, 4.0)
     lm_lambda: float = 1e-4
     tol: tuple[float, float, float] = (2e-3, 2e-5, 2e-3)
-    min_samples: int = 200
+    min_samples: int = 100
     extra_iterations: int = 4
     extra_gain: float = 0.02
     dtype: torch.dtype = torch.float32
@@ -253,7 +257,22 @@ def vertex_normals_fast(X: np.ndarray, faces: np.ndarray) -> np.ndarray:
     V = len(X)
     idx = faces.reshape(-1)
     n = np.stack([np.bincount(idx, np.repeat(fn[:, j], 3), minlength=V) for j in range(3)], 1)
-    return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+    return _unit(n)
+
+
+def grazing_triangles(camera: Camera, Xw: np.ndarray, faces: np.ndarray, min_cos: float = 0.15) -> np.ndarray:
+    """(T,) bool: |cos(normal, view ray)| < min_cos (render.raster.grazing_mask without square
+    roots: the fitting loop calls it for every view and level)."""
+    Xc = Xw @ camera.R.T + camera.t
+    a, b, c = Xc[faces[:, 0]], Xc[faces[:, 1]], Xc[faces[:, 2]]
+    n = np.cross(b - a, c - a)
+    ray = a + b + c
+    d = np.einsum("ij,ij->i", n, ray)
+    return d * d < min_cos ** 2 * np.einsum("ij,ij->i", n, n) * np.einsum("ij,ij->i", ray, ray)
+
+
+def _unit(x: np.ndarray) -> np.ndarray:
+    return x / np.maximum(np.sqrt(np.einsum("ij,ij->i", x, x)), 1e-12)[:, None]
 
 
 def shading_basis(n: torch.Tensor, order: int) -> torch.Tensor:
@@ -292,6 +311,9 @@ class Fitter:
         self.ranges = np.asarray(clone.param_ranges, np.float64)
         self.reference = reference or rough_state(clone, self.cameras)
         self._faces64 = clone.faces.astype(np.int64)
+        # pyramid depth: the options' levels, fewer when the top level would be under MIN_TOP_PX
+        w = min(min(c.size) for c in self.cameras)
+        self.n_levels = max(1, min(self.opt.levels, 1 + int(np.floor(np.log2(max(w / MIN_TOP_PX, 1.0))))))
         self._levels: dict[tuple[int, int], Level] = {}
 
     # -- pyramid
@@ -314,7 +336,7 @@ class Fitter:
         Args:
             images: V images ((H, W, 3) BGR uint8 or (H, W) grey float).
         """
-        L = levels or self.opt.levels
+        L = levels or self.n_levels
         if len(images) != len(self.cameras):
             raise FitError(f"{len(images)} images for {len(self.cameras)} cameras")
         out = [[] for _ in range(L)]
@@ -342,11 +364,10 @@ class Fitter:
         out = []
         for grid in level.grids:
             ras = rasterize(grid, Xw, self._faces64)
-            bad = grazing_mask(grid, Xw, self._faces64)
+            bad = grazing_triangles(grid, Xw, self._faces64)
             tri, bary, pix = visible_samples(ras, edge_mask(ras), bad)
             S = surface_samples(self.clone, tri, bary, level.textures, pix, dtype=self.opt.dtype)
-            n = np.einsum("nk,nkc->nc", bary, nw[self._faces64[tri]])
-            n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+            n = _unit(np.einsum("nk,nkc->nc", bary, nw[self._faces64[tri]]))
             phi = shading_basis(torch.from_numpy(n).to(self.opt.dtype), self.opt.shading_order)
             out.append((S, phi))
         return out
@@ -512,7 +533,7 @@ class Fitter:
         L = len(pyramid)
         lv = list(range(L - 1, -1, -1)) if levels is None else list(levels)
         its = list(opt.iterations[-len(lv):]) if iterations is None else list(iterations)
-        strides = {L - 1 - i: s for i, s in enumerate(opt.stride)}
+        strides = {i: s for i, s in enumerate(reversed(opt.stride))}
         state = init.copy()
         total = 0
         converged = False
@@ -524,11 +545,11 @@ class Fitter:
             samples = self.samples(level, state)
             nsamp = sum(len(s[0]) for s in samples)
             if nsamp < opt.min_samples:
-                break
+                continue
             lam = opt.lm_lambda
             scale, weights, best = None, None, None
             converged = False
-            gain = np.inf
+            gain = 0.0
             it = 0
             while it < n_it or (it < n_it + opt.extra_iterations and gain > opt.extra_gain):
                 it += 1
@@ -568,7 +589,7 @@ class Fitter:
         """Mean Huber cost (fixed scale 0.05) of `state` at a pyramid level, and the sample count
         (for the initialisation search)."""
         L = len(pyramid)
-        strides = {L - 1 - i: s for i, s in enumerate(self.opt.stride)}
+        strides = {i: s for i, s in enumerate(reversed(self.opt.stride))}
         level = self.level(level_index, strides.get(level_index, 1))
         samples = self.samples(level, state)
         if sum(len(s[0]) for s in samples) < self.opt.min_samples:
@@ -581,7 +602,7 @@ class Fitter:
 def rough_state(clone: Clone, cameras) -> State:
     """A rough first-frame estimate: neutral P, the face upright and facing camera 0, its centre
     where the optical axes of the views pass closest to each other (one view: at the depth where
-    the face fills 70 % of the image height)."""
+    the face box fills 80 % of the image height)."""
     from .synth import face_box
 
     centre, size = face_box(clone)
@@ -598,6 +619,6 @@ def rough_state(clone: Clone, cameras) -> State:
             b += Pm @ o
         target = np.linalg.solve(A + 1e-9 * np.eye(3), b)
     else:
-        depth = cam0.K[1, 1] * size[1] / (0.7 * cam0.height)
+        depth = cam0.K[1, 1] * size[1] / (0.8 * cam0.height)
         target = cam0.center + cam0.R.T @ np.array([0.0, 0.0, depth])
     return State(np.zeros(clone.n_params), R, target - R @ centre)

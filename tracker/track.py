@@ -103,18 +103,26 @@ class Tracker:
 
     # -- pieces
     def _pyramid(self, images):
-        return self.fitter.pyramid(images, self.opt.fit.levels)
+        return self.fitter.pyramid(images, self.fitter.n_levels)
 
-    def _search(self, pyr, around: State, half: float, depth: bool) -> State:
-        """Grid search of translations at the top pyramid level, then LM there from the best 3."""
+    def _search(self, pyr, around: State, half: float, depth_factors=None) -> State:
+        """Grid search of translations at the top pyramid level, then LM there from the best 3.
+
+        x, y offsets in ±half; z in {−half, 0, half}, or with `depth_factors` (one view) the face
+        moved along camera 0's ray by those factors of its distance.
+        """
         top = len(pyr) - 1
         steps = np.array([-1.0, -0.5, 0.0, 0.5, 1.0]) * half if half > 0 else np.zeros(1)
-        zs = np.array([-1.0, 0.0, 1.0]) * half if depth and half > 0 else np.zeros(1)
+        c0 = self.cameras[0].center
+        if depth_factors is None:
+            zs = [around.t + [0, 0, dz] for dz in (np.array([-1.0, 0.0, 1.0]) * half if half > 0 else [0.0])]
+        else:
+            zs = [c0 + f * (around.t - c0) for f in depth_factors]
         cands = []
-        for dz in zs:
+        for tz in zs:
             for dy in steps:
                 for dx in steps:
-                    s = State(around.P.copy(), around.R.copy(), around.t + [dx, dy, dz])
+                    s = State(around.P.copy(), around.R.copy(), tz + self.cameras[0].R.T @ [dx, dy, 0.0])
                     c, n = self.fitter.cost(pyr, s, top)
                     cands.append((c, s))
         cands.sort(key=lambda cs: cs[0])
@@ -135,20 +143,24 @@ class Tracker:
         return self.fitter.fit(pyr, start, prediction, levels=list(range(L - 1, -1, -1)), iterations=its)
 
     def initialise(self, pyr, around: State | None = None):
-        """(Re)initialisation fit: search around `around` (default: the first-frame guess)."""
-        first = around is None
-        if first:
+        """(Re)initialisation fit. First frame: from `init_pose`, else a search around the rough
+        state. Later (after a failure): a full fit from `around` (the last good state), and a
+        search around it when that fit is not good."""
+        mono = len(self.cameras) == 1
+        if around is None:
             if self.opt.init_pose is not None:
                 pose = np.asarray(self.opt.init_pose, np.float64).reshape(-1)
                 P0 = np.zeros(self.clone.n_params) if self.opt.init_P is None else np.asarray(self.opt.init_P)
-                start = State.from_pose(P0, pose[:3], pose[3:6])
-                return self._full_fit(pyr, start)
-            around = rough_state(self.clone, self.cameras)
-            half = self.opt.search_translation_mm
-        else:
-            half = self.opt.reinit_translation_mm
-        start = self._search(pyr, around, half, depth=len(self.cameras) >= 2)
-        return self._full_fit(pyr, start)
+                return self._full_fit(pyr, State.from_pose(P0, pose[:3], pose[3:6]))
+            start = self._search(pyr, rough_state(self.clone, self.cameras), self.opt.search_translation_mm,
+                                 (0.75, 0.85, 0.95, 1.05, 1.15, 1.3) if mono else None)
+            return self._full_fit(pyr, start)
+        res = self._full_fit(pyr, around)
+        if not self._lost(res) and not self._jumped(res):
+            return res
+        start = self._search(pyr, around, self.opt.reinit_translation_mm)
+        alt = self._full_fit(pyr, start)
+        return alt if alt.residual < res.residual or not np.isfinite(res.residual) else res
 
     # -- checks
     def _lost(self, res) -> bool:
@@ -182,7 +194,7 @@ class Tracker:
                 return self._hold(res)
             return self._accept(res, STATUS_INIT, reset_velocity=True)
         pred = predict(self.prev, self.prev2, self.opt.velocity_damping)
-        res = self.fitter.fit(pyr, pred, pred, levels=list(range(self.opt.fit.levels - 1, -1, -1)))
+        res = self.fitter.fit(pyr, pred, pred, levels=list(range(self.fitter.n_levels - 1, -1, -1)))
         if self._lost(res):
             return self._hold(res)
         if self._diverged(res, pred) or self._jumped(res):
