@@ -61,7 +61,7 @@ class _Steps:
 def synth_step(clone, out: Path, seconds: float, seed: int) -> dict:
     from .synth import SynthOptions, synthesize
     opt = SynthOptions(seconds=seconds, seed=seed)
-    with progress(opt.n_frames, "synth") as bar:
+    with progress(opt.n_frames, "synth", disable=False) as bar:
         return synthesize(clone, out, opt, speaker="default", progress=lambda n: bar.update(1))
 
 
@@ -128,7 +128,7 @@ def videos_step(default, other, rec: Path, out: Path, track: dict, P_def, P_oth,
     F = len(P_def)
     # one GL context at a time (pyrender's EGL platform terminates the display on delete): the
     # `other` renders come first, kept PNG-compressed in memory
-    with Renderer(other) as ro, progress(F, "render other") as bar:
+    with Renderer(other) as ro, progress(F, "render other", disable=False) as bar:
         other_png = []
         for n in range(F):
             other_png.append(cv2.imencode(".png", ro.render(cam, P_oth[n], rot_dec[n], trans_o[n]))[1])
@@ -137,7 +137,7 @@ def videos_step(default, other, rec: Path, out: Path, track: dict, P_def, P_oth,
     views = zip(_frames(rec / "view0.mp4"), _frames(rec / "view1.mp4"))
     sbs = overlay = None
     try:
-        with Renderer(default) as rd, progress(F, "videos") as bar:
+        with Renderer(default) as rd, progress(F, "videos", disable=False) as bar:
             for n, (v0, v1) in zip(range(F), views):
                 a = rd.render(cam, P_def[n], rot_dec[n], track["translation"][n])
                 b = cv2.imdecode(other_png[n], cv2.IMREAD_UNCHANGED)
