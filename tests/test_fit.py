@@ -201,3 +201,19 @@ def test_grazing_triangles_match_render_raster(clone, scene):
     f = clone.faces.astype(np.int64)
     for cam in cams:
         assert np.array_equal(grazing_triangles(cam, Xw, f), grazing_mask(cam, Xw, f))
+
+
+@pytest.mark.parametrize("dist", [(), (-0.05, 0.02, 0.0005, -0.0004, 0.01), (0.1, -0.02, 0.001, 0.002, 0.0, 0.01, 0.0, 0.0)])
+def test_project5_matches_render_camera(dist):
+    from render.camera import Camera, project_jacobian
+    from tracker.fit import project5
+
+    K = np.array([[300.0, 0.5, 160.2], [0, 305.0, 119.7], [0, 0, 1]])
+    cam = Camera(K, dist, np.eye(3), np.zeros(3), (320, 240))
+    rng = np.random.default_rng(2)
+    Xc = torch.from_numpy(np.c_[rng.uniform(-80, 80, (40, 2)), rng.uniform(400, 700, 40)])
+    uv, chain = project5(cam, Xc)
+    uv_ref, J = project_jacobian(cam, Xc)
+    g = torch.from_numpy(rng.normal(size=(40, 2)))
+    assert torch.allclose(uv, uv_ref, atol=1e-9)
+    assert torch.allclose(chain(g), torch.einsum("nu,nuj->nj", g, J), rtol=1e-9, atol=1e-12)

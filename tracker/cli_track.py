@@ -207,7 +207,7 @@ def cmd_bench_track(args) -> int:
             save_track(out / "track.npz", track)
         result = evaluate(clone, track, load_groundtruth(out / "groundtruth.npz"))
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else None
-    report = {"fps": round(track["tracking_fps"], 2), **result,
+    report = {"fps": round(track["tracking_fps"], 2), "fps_cpu": round(track["tracking_fps_cpu"], 2), **result,
               "speaker": str(args.speaker), "width": args.width, "height": args.height,
               "views": 1 if args.monocular else 2, "seconds": args.seconds, "noise": args.noise,
               "blackout": args.blackout, "light_drift": args.light_drift,

@@ -38,7 +38,7 @@ from render.camera import Camera, project_jacobian, sample_grid, scaled_camera, 
 from render.clone import Clone
 from render.errors import FapcloneError
 from render.raster import edge_mask, rasterize, visible_samples
-from render.shading import bilinear, blend_weights_jacobian, surface_samples
+from render.shading import Samples, bilinear, blend_weights_jacobian, surface_samples
 
 
 #: Smallest image side (pixels) of the top pyramid level.
@@ -77,7 +77,7 @@ class FitOptions:
     """
 
     levels: int = 3
-    iterations: tuple[int, ...] = (2, 2, 3)
+    iterations: tuple[int, ...] = (1, 2, 2)
     stride: tuple[int, ...] = (1, 2, 2)
     blur: float = 0.6
     shading_order: int = 2
@@ -250,25 +250,71 @@ def level_textures(clone: Clone, texels_per_pixel: float) -> torch.Tensor:
     return torch.from_numpy(np.ascontiguousarray(np.stack(out, -1)[..., None]))
 
 
-def vertex_normals_fast(X: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """(V, 3) unit area-weighted vertex normals (bincount accumulation)."""
-    a, b, c = X[faces[:, 0]], X[faces[:, 1]], X[faces[:, 2]]
-    fn = np.cross(b - a, c - a)
+def vertex_normals_fast(X: np.ndarray, faces: np.ndarray, face_normals: np.ndarray | None = None) -> np.ndarray:
+    """(V, 3) unit area-weighted vertex normals (bincount accumulation; `face_normals` (T, 3)
+    unnormalised cross products when already computed)."""
+    if face_normals is None:
+        a, b, c = X[faces[:, 0]], X[faces[:, 1]], X[faces[:, 2]]
+        face_normals = np.cross(b - a, c - a)
     V = len(X)
     idx = faces.reshape(-1)
-    n = np.stack([np.bincount(idx, np.repeat(fn[:, j], 3), minlength=V) for j in range(3)], 1)
+    n = np.stack([np.bincount(idx, np.repeat(face_normals[:, j], 3), minlength=V) for j in range(3)], 1)
     return _unit(n)
+
+
+def project5(camera: Camera, Xc):
+    """Pixels of camera-frame points (N, 3) (torch) and the chain rule through the projection.
+
+    The fitting loop's specialisation of render.camera.project_jacobian for the common OpenCV
+    model k1 k2 p1 p2 k3 (falls back to it for other models): fewer operations, and no (N, 2, 3)
+    Jacobian is formed.
+    Returns: uv (N, 2); chain: a function g (N, 2) (d/du, d/dv of a function of the pixel) →
+    (N, 3) its derivative with respect to Xc.
+    """
+    d = camera.dist
+    if d.size > 5 and np.any(d[5:]):
+        uv, Jp = project_jacobian(camera, Xc)
+        return uv, lambda g: g[:, 0:1] * Jp[:, 0, :] + g[:, 1:2] * Jp[:, 1, :]
+    k1, k2, p1, p2, k3 = (float(v) for v in np.r_[d, np.zeros(5)][:5])
+    K = camera.K
+    fx, sk, cx, fy, cy = float(K[0, 0]), float(K[0, 1]), float(K[0, 2]), float(K[1, 1]), float(K[1, 2])
+    iz = 1.0 / Xc[:, 2]
+    x, y = Xc[:, 0] * iz, Xc[:, 1] * iz
+    xx, yy, xy = x * x, y * y, x * y
+    r2 = xx + yy
+    radial = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
+    drad = k1 + r2 * (2 * k2 + 3 * k3 * r2)
+    xd = x * radial + 2 * p1 * xy + p2 * (r2 + 2 * xx)
+    yd = y * radial + p1 * (r2 + 2 * yy) + 2 * p2 * xy
+    uv = torch.stack([fx * xd + sk * yd + cx, fy * yd + cy], 1)
+
+    def chain(g):
+        jxx = radial + 2 * xx * drad + 2 * p1 * y + 6 * p2 * x
+        jxy = 2 * xy * drad + 2 * p1 * x + 2 * p2 * y
+        jyy = radial + 2 * yy * drad + 6 * p1 * y + 2 * p2 * x
+        gx, gy = g[:, 0], g[:, 1]
+        # g · Kp · Jd, Kp = [[fx, s], [0, fy]], Jd symmetric [[jxx, jxy], [jxy, jyy]]
+        hx, hy = gx * fx, gx * sk + gy * fy
+        bx = (hx * jxx + hy * jxy) * iz
+        by = (hx * jxy + hy * jyy) * iz
+        return torch.stack([bx, by, -(bx * x + by * y)], 1)
+
+    return uv, chain
 
 
 def grazing_triangles(camera: Camera, Xw: np.ndarray, faces: np.ndarray, min_cos: float = 0.15) -> np.ndarray:
     """(T,) bool: |cos(normal, view ray)| < min_cos (render.raster.grazing_mask without square
-    roots: the fitting loop calls it for every view and level)."""
-    Xc = Xw @ camera.R.T + camera.t
-    a, b, c = Xc[faces[:, 0]], Xc[faces[:, 1]], Xc[faces[:, 2]]
-    n = np.cross(b - a, c - a)
-    ray = a + b + c
-    d = np.einsum("ij,ij->i", n, ray)
-    return d * d < min_cos ** 2 * np.einsum("ij,ij->i", n, n) * np.einsum("ij,ij->i", ray, ray)
+    roots, from world-frame face normals that the fitting loop shares between views)."""
+    a, b, c = Xw[faces[:, 0]], Xw[faces[:, 1]], Xw[faces[:, 2]]
+    return _grazing(np.cross(b - a, c - a), a + b + c, camera.center, min_cos)
+
+
+def _grazing(fn: np.ndarray, csum: np.ndarray, centre: np.ndarray, min_cos: float = 0.15) -> np.ndarray:
+    """Grazing test of faces with normals fn (T, 3) and corner sums csum (T, 3) (3 × centroid)
+    seen from a camera centre (3,), all in the world frame."""
+    ray = csum - 3.0 * centre
+    d = np.einsum("ij,ij->i", fn, ray)
+    return d * d < min_cos ** 2 * np.einsum("ij,ij->i", fn, fn) * np.einsum("ij,ij->i", ray, ray)
 
 
 def _unit(x: np.ndarray) -> np.ndarray:
@@ -303,7 +349,13 @@ class Fitter:
         if not self.cameras:
             raise FitError("fitting needs at least one camera")
         self.opt = options or FitOptions()
-        if self.opt.device == "cpu" and self.opt.threads:
+        try:
+            self.device = torch.device(self.opt.device)
+        except (RuntimeError, TypeError):
+            raise FitError(f"unknown torch device {self.opt.device!r}") from None
+        if self.device.type == "cuda" and not torch.cuda.is_available():
+            raise FitError("no CUDA device is available (use --device cpu)")
+        if self.device.type == "cpu" and self.opt.threads:
             torch.set_num_threads(int(self.opt.threads))
         self.p = clone.n_params
         std = np.asarray(clone.info.get("param_std", np.ones(self.p)), np.float64).reshape(-1)
@@ -351,7 +403,7 @@ class Fitter:
                     size = scaled_camera(cam, 0.5 ** lev).size
                     cur = cv2.resize(g, size, interpolation=cv2.INTER_AREA)
                 b = cv2.GaussianBlur(cur, (0, 0), self.opt.blur) if self.opt.blur > 0 else cur
-                out[lev].append(torch.from_numpy(np.ascontiguousarray(b)[..., None]))
+                out[lev].append(torch.from_numpy(np.ascontiguousarray(b)[..., None]).to(self.device))
         return out
 
     # -- visibility
@@ -359,16 +411,21 @@ class Fitter:
         """Per view (Samples, shading basis φ (N, B)) at the estimate (render.raster visibility on
         the level's sample grid, edges and grazing triangles dropped)."""
         Xw = state.world_vertices(self.clone)
-        Xm = self.clone.vertices(state.P)
-        nw = vertex_normals_fast(Xm, self._faces64) @ state.R.T
+        f = self._faces64
+        a, b, c = Xw[f[:, 0]], Xw[f[:, 1]], Xw[f[:, 2]]
+        fn = np.cross(b - a, c - a)                                      # world face normals
+        csum = a + b + c
+        nw = vertex_normals_fast(Xw, f, fn)
         out = []
         for grid in level.grids:
-            ras = rasterize(grid, Xw, self._faces64)
-            bad = grazing_triangles(grid, Xw, self._faces64)
+            ras = rasterize(grid, Xw, f)
+            bad = _grazing(fn, csum, grid.center)
             tri, bary, pix = visible_samples(ras, edge_mask(ras), bad)
             S = surface_samples(self.clone, tri, bary, level.textures, pix, dtype=self.opt.dtype)
+            if self.device.type != "cpu":
+                S = Samples(S.tri, S.bary, *(x.to(self.device) for x in (S.X0, S.M, S.tex)), S.pix)
             n = _unit(np.einsum("nk,nkc->nc", bary, nw[self._faces64[tri]]))
-            phi = shading_basis(torch.from_numpy(n).to(self.opt.dtype), self.opt.shading_order)
+            phi = shading_basis(torch.from_numpy(n).to(self.device, self.opt.dtype), self.opt.shading_order)
             out.append((S, phi))
         return out
 
@@ -384,25 +441,24 @@ class Fitter:
             dict: obs (N,), T (N,) blended texture, valid (N,) bool; with jacobian, G (N, n) the
             Jacobian of obs (geometry through P, δω, δt) and Tp (N, p) dT/dP.
         """
-        dt = self.opt.dtype
-        P = torch.as_tensor(state.P, dtype=dt)
-        Rh = torch.as_tensor(state.R, dtype=dt)
-        th = torch.as_tensor(state.t, dtype=dt)
-        Rc = torch.as_tensor(camera.R, dtype=dt)
-        tc = torch.as_tensor(camera.t, dtype=dt)
+        dt, dev = self.opt.dtype, self.device
+        P = torch.as_tensor(state.P, dtype=dt, device=dev)
+        Rh = torch.as_tensor(state.R, dtype=dt, device=dev)
+        th = torch.as_tensor(state.t, dtype=dt, device=dev)
+        Rc = torch.as_tensor(camera.R, dtype=dt, device=dev)
+        tc = torch.as_tensor(camera.t, dtype=dt, device=dev)
         Xm = S.X0 + S.M @ P                                              # (N, 3) model frame
         A = Xm @ Rh.T                                                    # R_h X_m
         Xc = (A + th) @ Rc.T + tc
         valid = Xc[:, 2] > 1.0
         Xc = torch.where(valid[:, None], Xc, torch.ones_like(Xc))
-        uv, Jp = project_jacobian(camera, Xc)                           # (N, 2), (N, 2, 3)
+        uv, chain = project5(camera, Xc)                                 # (N, 2), Jacobian terms
         w, dw = blend
         tex = S.tex[:, :, 0]                                             # (N, K)
         out = {"T": tex @ w}
         if jacobian:
             obs, inside, dI = bilinear(image, uv, grad=True)
-            gI = dI[:, 0, :]                                             # (N, 2)
-            gc = gI[:, 0:1] * Jp[:, 0, :] + gI[:, 1:2] * Jp[:, 1, :]     # dI/dX_camera
+            gc = chain(dI[:, 0, :])                                      # dI/dX_camera (N, 3)
             gw = gc @ Rc                                                 # dI/dX_world
             dP = torch.einsum("nj,njp->np", gw @ Rh, S.M)
             out["G"] = torch.cat([dP, torch.cross(A, gw, dim=1), gw], 1)
@@ -426,7 +482,8 @@ class Fitter:
         """
         dt = self.opt.dtype
         p = self.p
-        blend = blend_weights_jacobian(self.clone, torch.as_tensor(state.P, dtype=dt))
+        blend = tuple(x.to(self.device) for x in
+                      blend_weights_jacobian(self.clone, torch.as_tensor(state.P, dtype=dt)))
         rs, Js, valids, coefs, obs_all = [], [], [], [], []
         for v, (cam, img, (S, phi)) in enumerate(zip(level.cameras, images, samples)):
             if len(S) == 0:
@@ -436,13 +493,13 @@ class Fitter:
             valid, T, obs = o["valid"], o["T"], o["obs"]
             m = valid.to(dt)
             if shading is not None:
-                coef = torch.as_tensor(np.asarray(shading[v]), dtype=dt)
+                coef = torch.as_tensor(np.asarray(shading[v]), dtype=dt, device=self.device)
             else:
                 wv = m if weights is None or weights[v] is None else weights[v]
                 A = torch.cat([T[:, None] * phi, torch.ones_like(T)[:, None]], 1)  # (N, B + 1)
                 Aw = A * wv[:, None]
                 G = (Aw.T @ A).double()
-                G += 1e-9 * torch.eye(G.shape[0], dtype=G.dtype) * (G.diagonal().max() + 1e-12)
+                G += 1e-9 * torch.eye(G.shape[0], dtype=G.dtype, device=G.device) * (G.diagonal().max() + 1e-12)
                 coef = torch.linalg.solve(G, (Aw.T @ obs).double()).to(dt)
             shade = phi @ coef[:-1]
             rs.append((obs - shade * T - coef[-1]) * m)
@@ -471,15 +528,15 @@ class Fitter:
         out = dict(cost=cost, scale=scale, n=n_valid,
                    rms=float(torch.sqrt((rv * rv).mean())) if n_valid else float("inf"),
                    contrast=float(torch.cat(obs_all).std()) if n_valid > 1 else 0.0,
-                   shading=[None if c is None else c.numpy() for c in coefs])
+                   shading=[None if c is None else c.cpu().numpy() for c in coefs])
         sizes = [len(x) for x in rs]
         ws = list(torch.split(w, sizes))
         out["weights"] = [ws.pop(0) if c is not None else None for c in coefs]
         if jacobian:
             J = torch.cat(Js)
             Jw = J * w[:, None]
-            out["H"] = (Jw.T @ J).double().numpy() / scale ** 2
-            out["g"] = (Jw.T @ r).double().numpy() / scale ** 2
+            out["H"] = (Jw.T @ J).double().cpu().numpy() / scale ** 2
+            out["g"] = (Jw.T @ r).double().cpu().numpy() / scale ** 2
         return out
 
     # -- priors

@@ -258,7 +258,9 @@ def track_videos(clone: Clone, cameras, video_paths, options: TrackOptions | Non
     Returns:
         dict: P (F, p), rotation (F, 3), translation (F, 3), residual (F,), iterations (F,) int32,
         status (F,) int8, fps (the videos' frame rate), seconds (wall time of the loop),
-        tracking_fps (frames per second of the loop, decoding included), clone (name), views.
+        tracking_fps (frames per wall-clock second of the loop, decoding included), cpu_seconds and
+        tracking_fps_cpu (the same per CPU second of this process: the speed on an unshared
+        machine), clone (name), views, param_names.
     Raises:
         TrackError / VideoError / CalibrationError on bad input (before any output is made).
     """
@@ -272,7 +274,7 @@ def track_videos(clone: Clone, cameras, video_paths, options: TrackOptions | Non
     check_clone_matches(clone, cal)
     paths = [str(p) for p in ([video_paths] if isinstance(video_paths, (str, Path)) else video_paths)]
     rows = {k: [] for k in ("P", "rotation", "translation", "residual", "iterations", "status")}
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     with open_views(paths, cal) as mv:
         cams = list(mv.cameras)
         tracker = Tracker(clone, cams, options)
@@ -288,7 +290,7 @@ def track_videos(clone: Clone, cameras, video_paths, options: TrackOptions | Non
                 rows["status"].append(status)
                 bar.update(1)
         fps = mv.fps
-    spent = time.perf_counter() - t0
+    spent, cpu = time.perf_counter() - t0, time.process_time() - c0
     if not rows["P"]:
         raise TrackError("the videos have no frames")
     F = len(rows["P"])
@@ -296,6 +298,7 @@ def track_videos(clone: Clone, cameras, video_paths, options: TrackOptions | Non
             "translation": np.array(rows["translation"]), "residual": np.array(rows["residual"], np.float64),
             "iterations": np.array(rows["iterations"], np.int32), "status": np.array(rows["status"], np.int8),
             "fps": float(fps), "seconds": spent, "tracking_fps": F / spent if spent > 0 else 0.0,
+            "cpu_seconds": cpu, "tracking_fps_cpu": F / cpu if cpu > 0 else 0.0,
             "clone": clone.name, "views": [c.name for c in cams], "param_names": list(clone.param_names)}
 
 
