@@ -42,6 +42,7 @@ def register(commands, bench) -> None:
     p.add_argument("--track", required=True, help="track .npz")
     p.add_argument("-o", "--output", required=True, help="output video (.mp4)")
     p.add_argument("--no-wireframe", action="store_true", help="feature points and lips only")
+    p.add_argument("--alpha", type=float, default=0.35, help="opacity of the wireframe (default 0.35)")
     p.set_defaults(func=cmd_overlay)
 
     q = bench.add_parser("track", help="synthesise, track and compare with the ground truth")
@@ -91,7 +92,7 @@ def solver_options(args, init_pose=None):
     its = _ints(args.iterations, "iterations") if args.iterations else None
     st = _ints(args.stride, "stride") if args.stride else None
     if levels != base.levels:
-        its = its or tuple([3] * (levels - 1) + [3])
+        its = its or tuple(([1] * max(0, levels - 2) + [2, 2])[-levels:])
         st = st or tuple([1] * (levels - 1) + [2])
     fit = FitOptions(levels=levels, iterations=its or base.iterations, stride=st or base.stride, device=dev)
     return TrackOptions(fit=fit, init_pose=init_pose)
@@ -132,7 +133,7 @@ def cmd_track(args) -> int:
 def cmd_overlay(args) -> int:
     import cv2
 
-    from render.overlay import draw_model, side_by_side
+    from render.overlay import draw_model, draw_wireframe, side_by_side
     from .calibration import read_calibration
     from .speakers import get_clone
     from .track import load_track
@@ -157,8 +158,11 @@ def cmd_overlay(args) -> int:
                     panels = []
                     for cam, bgr in zip(mv.cameras, views):
                         rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
-                        panels.append(draw_model(rgb, clone, cam, tr["P"][n], tr["rotation"][n],
-                                                 tr["translation"][n], wireframe=not args.no_wireframe))
+                        pose = (tr["P"][n], tr["rotation"][n], tr["translation"][n])
+                        if not args.no_wireframe:   # a translucent mesh, so the video shows through
+                            wire = draw_wireframe(rgb.copy(), clone, cam, *pose)
+                            rgb = cv2.addWeighted(rgb, 1 - args.alpha, wire, args.alpha, 0)
+                        panels.append(draw_model(rgb, clone, cam, *pose, wireframe=False))
                     frame = side_by_side(panels, labels=[f"{c.name} {n}" for c in mv.cameras])
                     if writer is None:
                         writer = VideoWriter(args.output, mv.fps, (frame.shape[1], frame.shape[0]))

@@ -29,12 +29,12 @@ import csv as csv_module
 import io
 import json
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from render.camera import Camera, so3_exp, so3_log
+from render.camera import Camera, so3_log
 from render.clone import Clone, atomic_write
 from render.errors import FapcloneError
 
@@ -390,10 +390,3 @@ def load_track(path) -> dict:
     out["views"] = meta.get("views", [])
     out["status_names"] = meta.get("status_names", list(STATUS_NAMES))
     return out
-
-
-def track_options_dict(options: TrackOptions) -> dict:
-    """JSON-friendly options (for metadata)."""
-    d = asdict(options)
-    d["fit"]["dtype"] = str(options.fit.dtype)
-    return d
