@@ -282,15 +282,15 @@ class Renderer:
         self._light = pyrender.DirectionalLight(color=np.ones(3), intensity=1.0)
         self._scene.add(self._light, pose=_light_pose(self.lighting.direction))
         self._cam_node = None
-        self._targets: dict[tuple[int, int], object] = {}
+        self._target_renderer = None      # one GL context for every view size (pyrender resizes it)
         self._canvases: dict[tuple, _Canvas] = {}
         self._backgrounds: dict[tuple[int, int], np.ndarray] = {}
 
     # ------------------------------------------------------------ lifecycle
     def close(self) -> None:
-        for r in self._targets.values():
-            r.delete()
-        self._targets.clear()
+        if self._target_renderer is not None:
+            self._target_renderer.delete()
+            self._target_renderer = None
 
     def __enter__(self):
         return self
@@ -323,11 +323,15 @@ class Renderer:
         self._mesh_P = P.copy()
 
     def _target(self, size: tuple[int, int]):
-        if size not in self._targets:
+        # A single context: a mesh bound in one context cannot be drawn by another, so views of
+        # different sizes (distortion canvases) share one renderer resized per draw.
+        if self._target_renderer is None:
             target = self._pr.OffscreenRenderer(*size)
             target._renderer._program_cache = _LambertCache()   # pyrender-maintained 1.x internals
-            self._targets[size] = target
-        return self._targets[size]
+            self._target_renderer = target
+        t = self._target_renderer
+        t.viewport_width, t.viewport_height = size
+        return t
 
     def _canvas(self, camera: Camera) -> _Canvas:
         key = (camera.K.tobytes(), camera.dist.tobytes(), camera.size)

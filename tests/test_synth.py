@@ -181,3 +181,19 @@ def test_play_fap_files(tmp_path, default_clone, shared_data):
     real = shared_data / "fap_samples" / "greta" / "AU_Interpolation_1270.fap"
     assert main(["play", "--params", str(real), "-o", str(tmp_path / "greta.mp4")]) == 0
     assert len(read_video(tmp_path / "greta.mp4")) == 1
+
+
+def test_views_of_different_canvas_sizes_share_one_renderer(default_clone):
+    """Two distorted views of different sizes (640x480 and 320x240) render with one Renderer:
+    a mesh bound in one GL context must not be drawn by another."""
+    from render.camera import Camera
+    from render.gl import Renderer
+    K1 = np.array([[600.0, 0, 319.5], [0, 600.0, 239.5], [0, 0, 1]])
+    K2 = np.array([[300.0, 0, 159.5], [0, 300.0, 119.5], [0, 0, 1]])
+    dist = np.array([-0.05, 0.01, 0.0, 0.0, 0.0])
+    cams = [Camera(K1, dist, np.eye(3), np.zeros(3), (640, 480)),
+            Camera(K2, dist, np.eye(3), np.zeros(3), (320, 240))]
+    with Renderer(default_clone) as r:
+        imgs = [r.render(c, np.zeros(6)) for c in cams for _ in range(2)]
+    assert imgs[0].shape == (480, 640, 3) and imgs[2].shape == (240, 320, 3)
+    assert imgs[0].std() > 10 and imgs[2].std() > 10
