@@ -145,6 +145,9 @@ def test_options_validation(clone, scene):
     with pytest.raises(FitError):
         FitOptions(shading_order=3)
     with pytest.raises(FitError):
+        FitOptions(iterations=(1, 1, 0))                  # the finest level must run
+    assert FitOptions(iterations=(0, 0, 1)).iterations == (0, 0, 1)
+    with pytest.raises(FitError):
         FitOptions(levels=0, iterations=(), stride=())
     cams, truth, images = scene
     F = Fitter(clone, cams)

@@ -56,7 +56,8 @@ class FitOptions:
 
     Attributes:
         levels: pyramid levels (1 = full resolution only).
-        iterations: LM iterations per level, coarsest first (len = levels).
+        iterations: LM iterations per level, coarsest first (len = levels; 0 skips a level in
+            the per-frame fit, (re)initialisation still runs every level).
         stride: sample-grid step per level, pixels of that level (len = levels).
         blur: Gaussian blur sigma (pixels of each level) of the observed images.
         shading_order: per-view shading field in the normal, 0 (gain), 1 or 2.
@@ -101,8 +102,9 @@ class FitOptions:
             raise FitError(f"pyramid levels must be 1..5, got {self.levels}")
         its = tuple(int(i) for i in self.iterations)
         st = tuple(int(s) for s in self.stride)
-        if len(its) != L or min(its) < 1:
-            raise FitError(f"iterations needs {L} positive counts (coarsest first), got {self.iterations}")
+        if len(its) != L or min(its) < 0 or its[-1] < 1:
+            raise FitError(f"iterations needs {L} counts >= 0 (coarsest first, 0 skips a level; the "
+                           f"finest >= 1), got {self.iterations}")
         if len(st) != L or min(st) < 1:
             raise FitError(f"stride needs {L} positive steps (coarsest first), got {self.stride}")
         if self.shading_order not in (0, 1, 2):
@@ -331,6 +333,21 @@ def shading_basis(n: torch.Tensor, order: int) -> torch.Tensor:
     return torch.stack(cols, 1)
 
 
+class LevelSamples(list):
+    """Per view (Samples, shading basis φ (N_v, B)) of one visibility pass, plus the views'
+    model-side arrays concatenated for batched evaluation: X0 (N, 3), M (N, 3, p), tex (N, K)
+    (grey), sizes (V,) the N_v."""
+
+    def __init__(self, views):
+        super().__init__(views)
+        self.sizes = [len(S) for S, _ in views]
+        full = [S for S, _ in views if len(S)]
+        if full:
+            self.X0 = torch.cat([S.X0 for S in full])
+            self.M = torch.cat([S.M for S in full])
+            self.tex = torch.cat([S.tex[:, :, 0] for S in full])
+
+
 # ------------------------------------------------------------------- fitter
 class Fitter:
     """The per-frame solver of one clone seen by calibrated cameras.
@@ -427,13 +444,36 @@ class Fitter:
             n = _unit(np.einsum("nk,nkc->nc", bary, nw[self._faces64[tri]]))
             phi = shading_basis(torch.from_numpy(n).to(self.device, self.opt.dtype), self.opt.shading_order)
             out.append((S, phi))
-        return out
+        return LevelSamples(out)
 
     # -- residuals of one view
+    def _tensors(self, state: State):
+        dt, dev = self.opt.dtype, self.device
+        return tuple(torch.as_tensor(a, dtype=dt, device=dev) for a in (state.P, state.R, state.t))
+
+    def _observe(self, camera: Camera, image: torch.Tensor, A: torch.Tensor, th: torch.Tensor,
+                 jacobian: bool = True):
+        """The view's side of the residual: observed grey levels at the projections of the
+        posed samples R_h·X_m = A (N, 3), validity, and dI/dX_world (N, 3) with jacobian."""
+        dt, dev = self.opt.dtype, self.device
+        Rc = torch.as_tensor(camera.R, dtype=dt, device=dev)
+        tc = torch.as_tensor(camera.t, dtype=dt, device=dev)
+        Xc = (A + th) @ Rc.T + tc
+        valid = Xc[:, 2] > 1.0
+        Xc = torch.where(valid[:, None], Xc, torch.ones_like(Xc))
+        uv, chain = project5(camera, Xc)                                 # (N, 2), Jacobian terms
+        if jacobian:
+            obs, inside, dI = bilinear(image, uv, grad=True)
+            gw = chain(dI[:, 0, :]) @ Rc                                 # dI/dX_world
+        else:
+            obs, inside = bilinear(image, uv)
+            gw = None
+        return obs[:, 0], valid & inside, gw
+
     def view_residuals(self, camera: Camera, image: torch.Tensor, S, state: State, blend,
                        jacobian: bool = True) -> dict:
-        """Observed and model terms of one view at `state` (grey, the fitting loop's fused path of
-        render.shading.residual_jacobian).
+        """Observed and model terms of one view at `state` (grey: the fitting loop's fused path
+        of render.shading.residual_jacobian; `evaluate` runs the same math batched over views).
 
         Args:
             camera: the level's camera; image: (H, W, 1); S: Samples; blend: (w (K,), dw (K, p)).
@@ -441,32 +481,16 @@ class Fitter:
             dict: obs (N,), T (N,) blended texture, valid (N,) bool; with jacobian, G (N, n) the
             Jacobian of obs (geometry through P, δω, δt) and Tp (N, p) dT/dP.
         """
-        dt, dev = self.opt.dtype, self.device
-        P = torch.as_tensor(state.P, dtype=dt, device=dev)
-        Rh = torch.as_tensor(state.R, dtype=dt, device=dev)
-        th = torch.as_tensor(state.t, dtype=dt, device=dev)
-        Rc = torch.as_tensor(camera.R, dtype=dt, device=dev)
-        tc = torch.as_tensor(camera.t, dtype=dt, device=dev)
-        Xm = S.X0 + S.M @ P                                              # (N, 3) model frame
-        A = Xm @ Rh.T                                                    # R_h X_m
-        Xc = (A + th) @ Rc.T + tc
-        valid = Xc[:, 2] > 1.0
-        Xc = torch.where(valid[:, None], Xc, torch.ones_like(Xc))
-        uv, chain = project5(camera, Xc)                                 # (N, 2), Jacobian terms
+        P, Rh, th = self._tensors(state)
+        A = (S.X0 + S.M @ P) @ Rh.T                                     # R_h X_m
+        obs, valid, gw = self._observe(camera, image, A, th, jacobian)
         w, dw = blend
         tex = S.tex[:, :, 0]                                             # (N, K)
-        out = {"T": tex @ w}
+        out = {"T": tex @ w, "obs": obs, "valid": valid}
         if jacobian:
-            obs, inside, dI = bilinear(image, uv, grad=True)
-            gc = chain(dI[:, 0, :])                                      # dI/dX_camera (N, 3)
-            gw = gc @ Rc                                                 # dI/dX_world
             dP = torch.einsum("nj,njp->np", gw @ Rh, S.M)
             out["G"] = torch.cat([dP, torch.cross(A, gw, dim=1), gw], 1)
             out["Tp"] = tex @ dw
-        else:
-            obs, inside = bilinear(image, uv)
-        out["obs"] = obs[:, 0]
-        out["valid"] = valid & inside
         return out
 
     # -- one evaluation
@@ -482,15 +506,25 @@ class Fitter:
         """
         dt = self.opt.dtype
         p = self.p
-        blend = tuple(x.to(self.device) for x in
-                      blend_weights_jacobian(self.clone, torch.as_tensor(state.P, dtype=dt)))
-        rs, Js, valids, coefs, obs_all = [], [], [], [], []
+        if not isinstance(samples, LevelSamples):
+            samples = LevelSamples(list(samples))
+        rs, valids, coefs, obs_all, shades, gws = [], [], [], [], [], []
+        if any(samples.sizes):
+            w_b, dw_b = (x.to(self.device) for x in
+                         blend_weights_jacobian(self.clone, torch.as_tensor(state.P, dtype=dt)))
+            P, Rh, th = self._tensors(state)
+            A_all = (samples.X0 + samples.M @ P) @ Rh.T                   # (N, 3) R_h X_m, all views
+            T_all = samples.tex @ w_b
+            sizes = [n for n in samples.sizes if n]
+            A_v, T_v = torch.split(A_all, sizes), torch.split(T_all, sizes)
+        i = 0
         for v, (cam, img, (S, phi)) in enumerate(zip(level.cameras, images, samples)):
             if len(S) == 0:
                 coefs.append(None)
                 continue
-            o = self.view_residuals(cam, img, S, state, blend, jacobian)
-            valid, T, obs = o["valid"], o["T"], o["obs"]
+            T = T_v[i]
+            obs, valid, gw = self._observe(cam, img, A_v[i], th, jacobian)
+            i += 1
             m = valid.to(dt)
             if shading is not None:
                 coef = torch.as_tensor(np.asarray(shading[v]), dtype=dt, device=self.device)
@@ -506,10 +540,8 @@ class Fitter:
             valids.append(valid)
             coefs.append(coef)
             obs_all.append(obs[valid])
-            if jacobian:
-                J = o["G"].clone()
-                J[:, :p] -= shade[:, None] * o["Tp"]
-                Js.append(J * m[:, None])
+            shades.append(shade)
+            gws.append(gw)
         if not rs:
             return dict(H=np.zeros((p + 6, p + 6)), g=np.zeros(p + 6), cost=0.0, scale=scale or 1.0,
                         weights=[None] * len(samples), n=0, rms=float("inf"), contrast=0.0,
@@ -533,7 +565,9 @@ class Fitter:
         ws = list(torch.split(w, sizes))
         out["weights"] = [ws.pop(0) if c is not None else None for c in coefs]
         if jacobian:
-            J = torch.cat(Js)
+            gw = torch.cat(gws)
+            dP = torch.einsum("nj,njp->np", gw @ Rh, samples.M) - torch.cat(shades)[:, None] * (samples.tex @ dw_b)
+            J = torch.cat([dP, torch.cross(A_all, gw, dim=1), gw], 1) * valid.to(dt)[:, None]
             Jw = J * w[:, None]
             out["H"] = (Jw.T @ J).double().cpu().numpy() / scale ** 2
             out["g"] = (Jw.T @ r).double().cpu().numpy() / scale ** 2
@@ -597,6 +631,8 @@ class Fitter:
         ev = None
         nsamp = 0
         for li, n_it in zip(lv, its):
+            if n_it <= 0:
+                continue
             level = self.level(li, strides.get(li, 1))
             images = pyramid[li]
             samples = self.samples(level, state)
