@@ -60,6 +60,9 @@ class TrackOptions:
         init_P: optional (p,) first-frame P (default neutral).
         velocity_damping: factor on the constant-velocity prediction (1 = full velocity).
         jump: residual above jump × the running median = failure.
+        retry: residual above retry × the running median: the frame is refitted from zero velocity,
+            with the re-initialisation iterations, then from the capture viseme of lowest cost,
+            until one is under the threshold; the best fit is kept.
         min_contrast: grey-level std over the visible samples under which the face is lost.
         max_translation_step, max_rotation_step_deg: pose change from the prediction above which
             the fit diverged.
@@ -74,6 +77,7 @@ class TrackOptions:
     init_P: tuple[float, ...] | None = None
     velocity_damping: float = 0.9
     jump: float = 2.0
+    retry: float = 1.1
     min_contrast: float = 0.02
     max_translation_step: float = 25.0
     max_rotation_step_deg: float = 12.0
@@ -204,7 +208,31 @@ class Tracker:
             if self._lost(res) or self._jumped(res) or self._diverged(res, pred):
                 return self._hold(res)
             return self._accept(res, STATUS_INIT, reset_velocity=True)
+        if self._suspect(res):
+            # second opinions: from zero velocity, with more iterations, from the best capture viseme
+            levels = list(range(self.fitter.n_levels - 1, -1, -1))
+            for make in (lambda: self.fitter.fit(pyr, self.prev, pred, levels=levels),
+                         lambda: self._full_fit(pyr, pred, pred),
+                         lambda: self._full_fit(pyr, self._viseme_start(pyr, pred), pred)):
+                alt = make()
+                if not self._lost(alt) and not self._diverged(alt, pred) and alt.residual < res.residual:
+                    res = alt
+                if not self._suspect(res):
+                    break
         return self._accept(res, STATUS_OK)
+
+    def _viseme_start(self, pyr, pose: State) -> State:
+        """`pose` with P replaced by the clone's capture viseme (or neutral) of lowest cost at the
+        top pyramid level."""
+        cands = [np.zeros(self.clone.n_params)] + [np.asarray(v, np.float64) for v in
+                                                    (self.clone.info.get("visemes") or {}).values()]
+        top = len(pyr) - 1
+        best = min(((self.fitter.cost(pyr, State(P, pose.R, pose.t), top)[0], i) for i, P in enumerate(cands)
+                    if np.shape(P) == (self.clone.n_params,)), default=(0.0, 0))
+        return State(cands[best[1]].copy(), pose.R.copy(), pose.t.copy())
+
+    def _suspect(self, res) -> bool:
+        return len(self.residuals) >= 3 and res.residual > self.opt.retry * float(np.median(self.residuals[-25:]))
 
     def _accept(self, res, status, reset_velocity=False):
         self.prev2 = None if reset_velocity else self.prev
