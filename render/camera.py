@@ -234,21 +234,33 @@ def distort_jacobian(cam: Camera, xn):
     """
     k1, k2, p1, p2, k3, k4, k5, k6, s1, s2, s3, s4 = (float(v) for v in _dist14(cam)[:12])
     x, y = xn[..., 0], xn[..., 1]
-    r2 = x * x + y * y
-    num = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
-    den = 1 + r2 * (k4 + r2 * (k5 + r2 * k6))
-    radial = num / den
-    dnum = k1 + r2 * (2 * k2 + 3 * k3 * r2)
-    dden = k4 + r2 * (2 * k5 + 3 * k6 * r2)
-    drad = (dnum * den - num * dden) / (den * den)  # d radial / d r2
-    xd = x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x) + s1 * r2 + s2 * r2 * r2
-    yd = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y + s3 * r2 + s4 * r2 * r2
-    dpr = 2 * (s1 + 2 * s2 * r2)   # d(s1 r2 + s2 r2²)/d r2 · 2
-    dpr_y = 2 * (s3 + 2 * s4 * r2)
-    j_xx = radial + 2 * x * x * drad + 2 * p1 * y + 6 * p2 * x + dpr * x
-    j_xy = 2 * x * y * drad + 2 * p1 * x + 2 * p2 * y + dpr * y
-    j_yx = 2 * x * y * drad + 2 * p1 * x + 2 * p2 * y + dpr_y * x
-    j_yy = radial + 2 * y * y * drad + 6 * p1 * y + 2 * p2 * x + dpr_y * y
+    xx, yy, xy = x * x, y * y, x * y
+    r2 = xx + yy
+    # terms with zero coefficients are skipped: the common 5-coefficient model costs half
+    radial = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
+    drad = k1 + r2 * (2 * k2 + 3 * k3 * r2)                   # d radial / d r2
+    if k4 or k5 or k6:
+        den = 1 + r2 * (k4 + r2 * (k5 + r2 * k6))
+        dden = k4 + r2 * (2 * k5 + 3 * k6 * r2)
+        drad = (drad * den - radial * dden) / (den * den)
+        radial = radial / den
+    xd, yd = x * radial, y * radial
+    j_xx, j_yy = radial + 2 * xx * drad, radial + 2 * yy * drad
+    j_xy = 2 * xy * drad
+    j_yx = j_xy
+    if p1 or p2:
+        xd = xd + 2 * p1 * xy + p2 * (r2 + 2 * xx)
+        yd = yd + p1 * (r2 + 2 * yy) + 2 * p2 * xy
+        j_xx = j_xx + 2 * p1 * y + 6 * p2 * x
+        j_yy = j_yy + 6 * p1 * y + 2 * p2 * x
+        j_xy = j_xy + 2 * p1 * x + 2 * p2 * y
+        j_yx = j_xy
+    if s1 or s2 or s3 or s4:
+        xd = xd + s1 * r2 + s2 * r2 * r2
+        yd = yd + s3 * r2 + s4 * r2 * r2
+        dpr, dpr_y = 2 * (s1 + 2 * s2 * r2), 2 * (s3 + 2 * s4 * r2)   # 2 d(prism)/d r2
+        j_xx, j_xy = j_xx + dpr * x, j_xy + dpr * y
+        j_yx, j_yy = j_yx + dpr_y * x, j_yy + dpr_y * y
     xd2 = _stack([xd, yd], -1)
     J = _stack([_stack([j_xx, j_xy], -1), _stack([j_yx, j_yy], -1)], -2)
     return xd2, J

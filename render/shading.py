@@ -27,6 +27,7 @@ from __future__ import annotations
 import functools
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 import torch
 
@@ -70,18 +71,47 @@ def image_tensor(img, channels: int = 1) -> torch.Tensor:
     return torch.from_numpy(np.ascontiguousarray(a))
 
 
-def key_textures(clone: Clone, channels: int = 1) -> torch.Tensor:
+def key_textures(clone: Clone, channels: int = 1, scale: float = 1.0) -> torch.Tensor:
     """(Ht, Wt, K, C) float32 key textures in [0, 1] (grey for C = 1), texture k at [:, :, k].
 
-    Interleaved so that one bilinear lookup reads all K textures. Compute it once per clone.
+    Interleaved so that one bilinear lookup reads all K textures. `scale` < 1 area-resizes them
+    (a mipmap level: use 1 / `texel_footprint` so that a texel is about a pixel). Compute it once
+    per clone and level.
     """
-    if channels == 1:
-        t = to_grey(clone.textures)
-    elif channels == 3:
-        t = clone.textures.astype(np.float32) / 255.0
-    else:
+    if channels not in (1, 3):
         raise ShadingError(f"channels must be 1 or 3, got {channels}")
-    return torch.from_numpy(np.ascontiguousarray(t.transpose(1, 2, 0, 3)))
+    if not (np.isfinite(scale) and 0 < scale):
+        raise ShadingError(f"texture scale must be positive, got {scale}")
+    K, Ht, Wt, _ = clone.textures.shape
+    size = (max(8, int(round(Wt * min(scale, 1.0)))), max(8, int(round(Ht * min(scale, 1.0)))))
+    out = []
+    for tex in clone.textures:
+        t = to_grey(tex) if channels == 1 else tex.astype(np.float32) / 255.0
+        if size != (Wt, Ht):
+            t = cv2.resize(t, size, interpolation=cv2.INTER_AREA).reshape(size[1], size[0], channels)
+        out.append(t)
+    return torch.from_numpy(np.ascontiguousarray(np.stack(out, 2)))
+
+
+def texel_footprint(clone: Clone, camera: Camera, Xw: np.ndarray) -> float:
+    """Median edge length, in texels of the clone's textures, of one image pixel of `camera`.
+
+    Args:
+        Xw: (V, 3) world vertices of the clone's posture.
+    """
+    f = clone.faces
+    ff = f[(camera.to_camera(Xw)[f, 2] > 1).all(1)]
+    uv = camera.project(Xw)
+    Ht, Wt = clone.textures.shape[1:3]
+    tuv = clone.uv * [Wt, Ht]
+
+    def area2(q):   # twice the triangle areas of 2-D points q (V, 2)
+        e1, e2 = q[ff[:, 1]] - q[ff[:, 0]], q[ff[:, 2]] - q[ff[:, 0]]
+        return np.abs(e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0])
+
+    a_img, a_tex = area2(uv), area2(tuv)
+    ok = (a_img > 1e-6) & (a_tex > 1e-9) & np.isfinite(a_img)
+    return float(np.sqrt(np.median(a_tex[ok] / a_img[ok]))) if ok.any() else 1.0
 
 
 def bilinear(img: torch.Tensor, xy: torch.Tensor, grad: bool = False):

@@ -20,10 +20,12 @@ def register(commands, bench) -> None:
     q.add_argument("--speaker", default="default", help="speaker name or clone .npz (default: default)")
     q.add_argument("--width", type=int, default=320)
     q.add_argument("--height", type=int, default=240)
-    q.add_argument("--stride", type=int, default=1, help="sample grid step, pixels (default 1)")
+    q.add_argument("--stride", type=int, default=2,
+                   help="sample grid step, pixels (default 2, the tracker's finest level)")
     q.add_argument("--channels", type=int, default=1, choices=(1, 3), help="1 grey (default) or 3 RGB")
     q.add_argument("--iterations", type=int, default=40, help="timed iterations (default 40)")
-    q.add_argument("--threads", type=int, default=0, help="torch threads (default: torch's choice)")
+    q.add_argument("--threads", type=int, default=1,
+                   help="torch threads (default 1, as the tracker; 0: torch's choice)")
     q.add_argument("--json", action="store_true", help="print JSON only")
     q.set_defaults(func=cmd_bench_render)
 
@@ -55,7 +57,8 @@ def bench_rig(clone, width: int, height: int, profile_deg: float = 75.0):
 class Iteration:
     """The per-view work of one solver iteration, set up once for a clone and its images."""
 
-    def __init__(self, clone, cameras, images, stride: int = 1, channels: int = 1, dtype=None):
+    def __init__(self, clone, cameras, images, stride: int = 1, channels: int = 1, dtype=None,
+                 texture_scale: float = 1.0):
         import torch
 
         from render.camera import sample_grid
@@ -64,7 +67,7 @@ class Iteration:
         self.clone, self.cameras, self.stride = clone, cameras, stride
         self.grids = [sample_grid(c, stride) for c in cameras]
         self.images = [image_tensor(im, channels) for im in images]
-        self.textures = key_textures(clone, channels)
+        self.textures = key_textures(clone, channels, texture_scale)
         self.dtype = dtype or torch.float32
         self.gain_bias = [(None, None)] * len(cameras)   # per view, carried to the next iteration
 
@@ -167,7 +170,10 @@ def cmd_bench_render(args) -> int:
     P = np.zeros(clone.n_params)
     P[: min(2, clone.n_params)] = 0.5
     images = observed_images(clone, cams, P + 0.2, Rh, th)
-    it = Iteration(clone, cams, images, args.stride, args.channels)
+    from render.shading import texel_footprint
+    # textures at the views' mipmap level (about a texel per pixel), as the tracker samples them
+    scale = 1.0 / max(1.0, texel_footprint(clone, cams[0], clone.vertices(P) @ Rh.T + th))
+    it = Iteration(clone, cams, images, args.stride, args.channels, texture_scale=scale)
     _, _, n = it(P, Rh, th)                                   # warm-up
     times = []
     for _ in range(args.iterations):
@@ -181,7 +187,7 @@ def cmd_bench_render(args) -> int:
         "ms_per_iteration_median": round(1e3 * float(np.median(times)), 3),
         "ms_per_iteration_p90": round(1e3 * float(np.percentile(times, 90)), 3),
         "jacobian_max_rel_err": rel, "vertices": clone.n_vertices, "triangles": len(clone.faces),
-        "torch_threads": torch.get_num_threads(),
+        "torch_threads": torch.get_num_threads(), "texture_size": list(it.textures.shape[:2]),
     }
     print_json(result)
     return 0
