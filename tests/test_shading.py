@@ -104,3 +104,24 @@ def test_bad_inputs(scene):
         surface_samples(c, np.array([len(c.faces)]), np.full((1, 3), 1 / 3), tex)
     with pytest.raises(FapcloneError):
         image_tensor(np.zeros((4, 4, 2)))
+
+
+def test_key_texture_mipmap_and_texel_footprint(default_clone):
+    from render.camera import Camera
+    from render.shading import texel_footprint
+    from tracker.cli_render import bench_rig
+    c = default_clone
+    full, half = key_textures(c), key_textures(c, 1, 0.5)
+    assert full.shape == (1024, 1024, 3, 1) and half.shape == (512, 512, 3, 1)
+    assert abs(float(full.mean()) - float(half.mean())) < 2e-3          # area filter keeps the mean
+    assert key_textures(c, 3, 0.25).shape == (256, 256, 3, 3)
+    with pytest.raises(FapcloneError):
+        key_textures(c, 1, 0.0)
+    cams, Rh, th = bench_rig(c, 320, 240)
+    Xw = c.R0 @ Rh.T + th
+    f1 = texel_footprint(c, cams[0], Xw)
+    K = cams[0].K.copy()
+    K[:2, :3] *= 0.5
+    small = Camera(K, cams[0].dist, cams[0].R, cams[0].t, (160, 120))
+    assert 1.0 < f1 < 20.0
+    assert texel_footprint(c, small, Xw) == pytest.approx(2 * f1, rel=0.05)
