@@ -215,7 +215,7 @@ def cmd_bench_track(args) -> int:
               "speaker": str(args.speaker), "width": args.width, "height": args.height,
               "views": 1 if args.monocular else 2, "seconds": args.seconds, "noise": args.noise,
               "blackout": args.blackout, "light_drift": args.light_drift,
-              "iterations_mean": float(np.mean(track["iterations"])),
+              "iterations_mean": float(np.mean(track["iterations"])), "retried_frames": track["retried_frames"],
               "synth_seconds": round(synth_s, 2), "track_seconds": round(track["seconds"], 2),
               "device": opt.fit.device, "load_average_1min": load}
     if args.json:

@@ -8,7 +8,7 @@ The algorithm (DESIGN.md, "Rendering and fitting"), per frame, coarse to fine ov
         repeat (Levenberg–Marquardt on x = [P (p), δω (3), δt (3)]):
             r_s = I_v(π_v(X_s)) − (s_v(n_s)·T(uv_s; P) + b_v)     residual + analytic Jacobian
             s_v, b_v: per-view shading field and bias, closed-form weighted least squares
-            IRLS (Huber) weights, normal equations (render.shading)
+            IRLS (Huber) weights, Gauss-Newton normal equations
             + prior on P (Gaussian, clone's param_std, soft barrier outside param_ranges)
             + temporal term towards the constant-velocity prediction
             step δx = −(H + λ·diag H)⁻¹ g, R ← exp([δω]×)·R, t ← t + δt
@@ -28,7 +28,7 @@ spin and make these small tensors ~30× slower.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
@@ -111,9 +111,6 @@ class FitOptions:
             raise FitError(f"shading_order must be 0, 1 or 2, got {self.shading_order}")
         object.__setattr__(self, "iterations", its)
         object.__setattr__(self, "stride", st)
-
-    def with_levels(self, levels: int, iterations, stride) -> "FitOptions":
-        return replace(self, levels=levels, iterations=tuple(iterations), stride=tuple(stride))
 
 
 # -------------------------------------------------------------------- state
@@ -227,14 +224,17 @@ def _texel_footprint(clone: Clone, camera: Camera, state: State) -> float:
     """Median texels (of the clone's textures) per image pixel, edge length, at a pose."""
     Xw = state.world_vertices(clone)
     f = clone.faces
-    ff = front = f[(camera.to_camera(Xw)[f, 2] > 1).all(1)]
+    ff = f[(camera.to_camera(Xw)[f, 2] > 1).all(1)]
     uv = camera.project(Xw)
     Ht, Wt = clone.textures.shape[1:3]
-    a_img = np.abs(np.cross(uv[ff[:, 1]] - uv[ff[:, 0]], uv[ff[:, 2]] - uv[ff[:, 0]]))
     tuv = clone.uv * [Wt, Ht]
-    a_tex = np.abs(np.cross(tuv[ff[:, 1]] - tuv[ff[:, 0]], tuv[ff[:, 2]] - tuv[ff[:, 0]]))
+
+    def area2(q):   # twice the triangle areas of 2-D points q (V, 2)
+        e1, e2 = q[ff[:, 1]] - q[ff[:, 0]], q[ff[:, 2]] - q[ff[:, 0]]
+        return np.abs(e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0])
+
+    a_img, a_tex = area2(uv), area2(tuv)
     ok = (a_img > 1e-6) & (a_tex > 1e-9) & np.isfinite(a_img)
-    del front
     return float(np.sqrt(np.median(a_tex[ok] / a_img[ok]))) if ok.any() else 1.0
 
 
@@ -678,12 +678,16 @@ class Fitter:
         return FitResult(state, ev["rms"], total, nsamp, float(ev["cost"] / max(ev["n"], 1)), converged,
                          ev["contrast"], ev["shading"])
 
+    def stride_of(self, level_index: int) -> int:
+        """Sample stride of pyramid level `level_index` (0 = full resolution)."""
+        st = self.opt.stride
+        return st[-1 - level_index] if level_index < len(st) else 1
+
     def cost(self, pyramid, state: State, level_index: int) -> tuple[float, int]:
         """Mean Huber cost (fixed scale 0.05) of `state` at a pyramid level, and the sample count
         (for the initialisation search)."""
         L = len(pyramid)
-        strides = {i: s for i, s in enumerate(reversed(self.opt.stride))}
-        level = self.level(level_index, strides.get(level_index, 1))
+        level = self.level(level_index, self.stride_of(level_index))
         samples = self.samples(level, state)
         if sum(len(s[0]) for s in samples) < self.opt.min_samples:
             return float("inf"), 0

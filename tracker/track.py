@@ -60,9 +60,9 @@ class TrackOptions:
         init_P: optional (p,) first-frame P (default neutral).
         velocity_damping: factor on the constant-velocity prediction (1 = full velocity).
         jump: residual above jump × the running median = failure.
-        retry: residual above retry × the running median: the frame is refitted from zero velocity,
-            with the re-initialisation iterations, then from the capture viseme of lowest cost,
-            until one is under the threshold; the best fit is kept.
+        retry, retry_hard: residual above retry × the running median: the frame is refitted from
+            zero velocity; still above retry_hard ×: with the re-initialisation iterations, then
+            from the capture viseme of lowest cost (until one is under it); the best fit is kept.
         min_contrast: grey-level std over the visible samples under which the face is lost.
         max_translation_step, max_rotation_step_deg: pose change from the prediction above which
             the fit diverged.
@@ -78,6 +78,7 @@ class TrackOptions:
     velocity_damping: float = 0.9
     jump: float = 2.0
     retry: float = 1.1
+    retry_hard: float = 1.25
     min_contrast: float = 0.02
     max_translation_step: float = 25.0
     max_rotation_step_deg: float = 12.0
@@ -104,6 +105,8 @@ class Tracker:
         self.prev2: State | None = None    # the one before (velocity)
         self.residuals: list[float] = []   # recent good residuals
         self.need_init = True
+        self.retried = 0                   # frames that asked for second opinions
+        self.wins = [0, 0, 0]              # which second opinion was kept
 
     # -- pieces
     def _pyramid(self, images):
@@ -209,30 +212,38 @@ class Tracker:
                 return self._hold(res)
             return self._accept(res, STATUS_INIT, reset_velocity=True)
         if self._suspect(res):
+            self.retried += 1
             # second opinions: from zero velocity, with more iterations, from the best capture viseme
             levels = list(range(self.fitter.n_levels - 1, -1, -1))
-            for make in (lambda: self.fitter.fit(pyr, self.prev, pred, levels=levels),
-                         lambda: self._full_fit(pyr, pred, pred),
-                         lambda: self._full_fit(pyr, self._viseme_start(pyr, pred), pred)):
+            for k, make in enumerate((lambda: self.fitter.fit(pyr, self.prev, pred, levels=levels),
+                                      lambda: self._full_fit(pyr, pred, pred),
+                                      lambda: self._full_fit(pyr, self._viseme_start(pyr, pred), pred))):
                 alt = make()
                 if not self._lost(alt) and not self._diverged(alt, pred) and alt.residual < res.residual:
                     res = alt
-                if not self._suspect(res):
+                    self.wins[k] += 1
+                if not self._suspect(res, self.opt.retry_hard if k < 2 else self.opt.retry):
                     break
         return self._accept(res, STATUS_OK)
 
     def _viseme_start(self, pyr, pose: State) -> State:
         """`pose` with P replaced by the clone's capture viseme (or neutral) of lowest cost at the
-        top pyramid level."""
-        cands = [np.zeros(self.clone.n_params)] + [np.asarray(v, np.float64) for v in
-                                                    (self.clone.info.get("visemes") or {}).values()]
+        top pyramid level (samples of one visibility pass at `pose`, shared by the candidates)."""
+        p = self.clone.n_params
+        cands = [np.zeros(p)] + [np.asarray(v, np.float64) for v in (self.clone.info.get("visemes") or {}).values()]
+        cands = [P for P in cands if P.shape == (p,) and np.all(np.isfinite(P))]
         top = len(pyr) - 1
-        best = min(((self.fitter.cost(pyr, State(P, pose.R, pose.t), top)[0], i) for i, P in enumerate(cands)
-                    if np.shape(P) == (self.clone.n_params,)), default=(0.0, 0))
-        return State(cands[best[1]].copy(), pose.R.copy(), pose.t.copy())
+        level = self.fitter.level(top, self.fitter.stride_of(top))
+        samples = self.fitter.samples(level, pose)
+        costs = []
+        for P in cands:
+            ev = self.fitter.evaluate(level, pyr[top], samples, State(P, pose.R, pose.t), scale=0.05, jacobian=False)
+            costs.append(ev["cost"] / max(ev["n"], 1))
+        return State(cands[int(np.argmin(costs))].copy(), pose.R.copy(), pose.t.copy())
 
-    def _suspect(self, res) -> bool:
-        return len(self.residuals) >= 3 and res.residual > self.opt.retry * float(np.median(self.residuals[-25:]))
+    def _suspect(self, res, factor: float | None = None) -> bool:
+        f = self.opt.retry if factor is None else factor
+        return len(self.residuals) >= 3 and res.residual > f * float(np.median(self.residuals[-25:]))
 
     def _accept(self, res, status, reset_velocity=False):
         self.prev2 = None if reset_velocity else self.prev
@@ -326,7 +337,7 @@ def track_videos(clone: Clone, cameras, video_paths, options: TrackOptions | Non
             "translation": np.array(rows["translation"]), "residual": np.array(rows["residual"], np.float64),
             "iterations": np.array(rows["iterations"], np.int32), "status": np.array(rows["status"], np.int8),
             "fps": float(fps), "seconds": spent, "tracking_fps": F / spent if spent > 0 else 0.0,
-            "cpu_seconds": cpu, "tracking_fps_cpu": F / cpu if cpu > 0 else 0.0,
+            "cpu_seconds": cpu, "tracking_fps_cpu": F / cpu if cpu > 0 else 0.0, "retried_frames": tracker.retried,
             "clone": clone.name, "views": [c.name for c in cams], "param_names": list(clone.param_names)}
 
 
