@@ -46,28 +46,29 @@ def so3_exp(w: np.ndarray) -> np.ndarray:
 
 
 def so3_log(R: np.ndarray) -> np.ndarray:
-    """Rotation (..., 3, 3) → axis-angle (..., 3), angle in [0, π]."""
+    """Rotation (..., 3, 3) → axis-angle (..., 3), angle in [0, π].
+
+    θ = atan2(‖v‖/2, (tr R − 1)/2) with v the antisymmetric part (accurate at every angle); near π
+    the axis comes from the symmetric part (R + Rᵀ)/2 − cos θ·I = (1 − cos θ)·a·aᵀ, signed by v.
+    """
     R = np.asarray(R, dtype=np.float64)
-    cos = np.clip((np.trace(R, axis1=-2, axis2=-1) - 1) / 2, -1.0, 1.0)
-    th = np.arccos(cos)
     v = np.stack([R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0],
                   R[..., 1, 0] - R[..., 0, 1]], -1)
-    s = np.sin(th)
+    cos = (np.trace(R, axis1=-2, axis2=-1) - 1) / 2
+    sin = np.linalg.norm(v, axis=-1) / 2
+    th = np.arctan2(sin, cos)
     small = th < 1e-6
-    factor = np.where(small, 0.5 + th ** 2 / 12, th / (2 * np.where(small, 1.0, s)))
+    factor = np.where(small, 0.5 + th ** 2 / 12, th / (2 * np.where(small, 1.0, sin)))
     w = factor[..., None] * v
-    # near π: sin θ ≈ 0, recover the axis from the symmetric part
-    near_pi = th > np.pi - 1e-4
+    near_pi = th > np.pi - 1e-3
     if np.any(near_pi):
-        Rp = R[near_pi]
-        B = (Rp + np.swapaxes(Rp, -1, -2)) / 2 - np.eye(3) * cos[near_pi][..., None, None]
-        axis = np.empty(Rp.shape[:-1])
-        for i, Bi in enumerate(B.reshape(-1, 3, 3)):
-            j = np.argmax(np.diag(Bi))
-            a = Bi[:, j] / np.sqrt(max(Bi[j, j], 1e-300))
-            sgn = np.sign(np.dot(a, v[near_pi].reshape(-1, 3)[i])) or 1.0
-            axis.reshape(-1, 3)[i] = sgn * a
-        w[near_pi] = axis * th[near_pi][..., None]
+        Rp, vp, cp, tp = R[near_pi], v[near_pi], cos[near_pi], th[near_pi]
+        B = (Rp + np.swapaxes(Rp, -1, -2)) / 2 - cp[..., None, None] * np.eye(3)
+        j = np.argmax(np.diagonal(B, axis1=-2, axis2=-1), axis=-1)
+        a = np.take_along_axis(B, j[..., None, None].repeat(3, -1), axis=-1)[..., 0]
+        a = a / np.maximum(np.linalg.norm(a, axis=-1, keepdims=True), 1e-300)
+        sgn = np.where((a * vp).sum(-1) < 0, -1.0, 1.0)
+        w[near_pi] = (sgn * tp)[..., None] * a
     return w
 
 

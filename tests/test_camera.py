@@ -110,3 +110,16 @@ def test_bad_scales():
         scaled_camera(cam, 0.0)
     with pytest.raises(FapcloneError):
         sample_grid(cam, 0)
+
+
+def test_so3_log_inverts_exp_near_pi():
+    """Head poses facing camera 0 sit near a half-turn: the log must stay exact there."""
+    from render.camera import so3_exp, so3_log
+    rng = np.random.default_rng(3)
+    for _ in range(50):
+        axis = rng.normal(size=3)
+        axis /= np.linalg.norm(axis)
+        for angle in (np.pi, np.pi - 1e-5, np.pi - 1e-3, 1e-9, 0.3):
+            R = so3_exp(angle * axis)
+            np.testing.assert_allclose(so3_exp(so3_log(R)), R, atol=1e-9)
+            assert np.linalg.norm(so3_log(R)) == pytest.approx(angle, abs=1e-7)
