@@ -57,10 +57,9 @@ def so3_log(R: np.ndarray) -> np.ndarray:
     cos = (np.trace(R, axis1=-2, axis2=-1) - 1) / 2
     sin = np.linalg.norm(v, axis=-1) / 2
     th = np.arctan2(sin, cos)
-    small = th < 1e-6
-    factor = np.where(small, 0.5 + th ** 2 / 12, th / (2 * np.where(small, 1.0, sin)))
+    small, near_pi = th < 1e-6, th > np.pi - 1e-3
+    factor = np.where(small, 0.5 + th ** 2 / 12, th / (2 * np.where(small | near_pi, 1.0, sin)))
     w = factor[..., None] * v
-    near_pi = th > np.pi - 1e-3
     if np.any(near_pi):
         Rp, vp, cp, tp = R[near_pi], v[near_pi], cos[near_pi], th[near_pi]
         B = (Rp + np.swapaxes(Rp, -1, -2)) / 2 - cp[..., None, None] * np.eye(3)
