@@ -71,6 +71,20 @@ def so3_log(R: np.ndarray) -> np.ndarray:
     return w
 
 
+def so3_log_continuous(R: np.ndarray) -> np.ndarray:
+    """(F, 3, 3) rotations → (F, 3) axis-angle vectors continuous in time: each frame takes, of ω
+    and its equivalent ω·(1 − 2π/|ω|), the one nearer the previous frame's (a head facing camera 0
+    sits near a half-turn, where plain logs jump between ±π)."""
+    w = so3_log(R)
+    for n in range(1, len(w)):
+        th = np.linalg.norm(w[n])
+        if th > 1e-9:
+            alt = w[n] * (1 - 2 * np.pi / th)
+            if np.linalg.norm(alt - w[n - 1]) < np.linalg.norm(w[n] - w[n - 1]):
+                w[n] = alt
+    return w
+
+
 def orthonormalize(R: np.ndarray) -> np.ndarray:
     """Closest rotation matrix to R (..., 3, 3) (SVD, det = +1)."""
     U, _, Vt = np.linalg.svd(R)

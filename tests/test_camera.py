@@ -123,3 +123,17 @@ def test_so3_log_inverts_exp_near_pi():
             R = so3_exp(angle * axis)
             np.testing.assert_allclose(so3_exp(so3_log(R)), R, atol=1e-9)
             assert np.linalg.norm(so3_log(R)) == pytest.approx(angle, abs=1e-7)
+
+
+def test_so3_log_continuous_through_the_half_turn():
+    from render.camera import so3_exp, so3_log, so3_log_continuous
+    rng = np.random.default_rng(1)
+    ax = rng.normal(size=(200, 3))
+    ax /= np.linalg.norm(ax, axis=1, keepdims=True)
+    th = np.pi - 10.0 ** rng.uniform(-9, -1, 200)
+    R = so3_exp(ax * th[:, None])
+    assert np.allclose(so3_exp(so3_log(R)), R, atol=1e-9)
+    # a head turning through the half-turn: continuous vectors, same matrices
+    seq = so3_exp(np.array([np.pi, 0, 0]) + np.linspace(-0.1, 0.1, 21)[:, None] * [1, 0.2, 0])
+    w = so3_log_continuous(seq)
+    assert np.allclose(so3_exp(w), seq, atol=1e-9) and np.abs(np.diff(w, axis=0)).max() < 0.02

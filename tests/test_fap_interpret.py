@@ -1,13 +1,12 @@
 """Clone → FAP conversion, interpretation (eq. 2), cross-clone, PSNR, and the CLI end to end."""
 import numpy as np
-import pytest
 
 from tracker.cli import main
 from tracker.fap.convert import (fap_matrix, faps_from_params, head_faps, head_rotation,
                                  realised_faps, stream_from_params)
 from tracker.fap.fapfile import read_fap
 from tracker.fap.interpret import Interpreter
-from tracker.fap.psnr import fap_psnr, psnr_arrays
+from tracker.fap.psnr import psnr_arrays
 from tracker.fap.tables import N_FAPS, PAPER_8_FAPS
 
 

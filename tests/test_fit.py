@@ -180,21 +180,6 @@ def test_fused_view_residuals_match_render_shading(clone, scene):
         assert torch.allclose(J[m], ref["J"][m, 0], atol=1e-8)
 
 
-def test_rotation_vector_near_pi():
-    from tracker.fit import continuous_rotation_vectors, rotation_vector
-
-    rng = np.random.default_rng(1)
-    ax = rng.normal(size=(200, 3))
-    ax /= np.linalg.norm(ax, axis=1, keepdims=True)
-    th = np.pi - 10.0 ** rng.uniform(-9, -1, 200)
-    R = so3_exp(ax * th[:, None])
-    assert np.allclose(so3_exp(rotation_vector(R)), R, atol=1e-9)
-    # a head turning through the half-turn: continuous vectors, same matrices
-    seq = so3_exp(np.array([np.pi, 0, 0]) + np.linspace(-0.1, 0.1, 21)[:, None] * [1, 0.2, 0])
-    w = continuous_rotation_vectors(seq)
-    assert np.allclose(so3_exp(w), seq, atol=1e-9) and np.abs(np.diff(w, axis=0)).max() < 0.02
-
-
 def test_grazing_triangles_match_render_raster(clone, scene):
     from render.raster import grazing_mask
     from tracker.fit import grazing_triangles

@@ -9,7 +9,7 @@ import torch
 
 from render.camera import sample_grid, so3_exp
 from render.raster import edge_mask, rasterize, visible_samples
-from render.shading import image_tensor, key_textures, residual_jacobian, surface_samples
+from render.shading import key_textures, residual_jacobian, surface_samples
 from tracker.cli import main
 from tracker.cli_render import bench_rig
 

@@ -161,17 +161,17 @@ def consonant_target(cons: str, vowel: np.ndarray, art: Articulator) -> np.ndarr
 
 
 def close_lips(art: Articulator, c: np.ndarray) -> np.ndarray:
-    """Adjust the lower-lip control so the lip gap is zero (secant iterations)."""
+    """Adjust the lower-lip control so the lip gap at the midline is zero."""
     c = np.array(c, dtype=np.float64)
     a, b = -3.0, 3.0
-    ga, gb = art.lip_gap(np.r_[c[:5], a]), art.lip_gap(np.r_[c[:5], b])
-    for _ in range(40):
+    ga = art.lip_gap(np.r_[c[:5], a])
+    for _ in range(40):                      # bisection on the lower-lip control
         mid = (a + b) / 2
         g = art.lip_gap(np.r_[c[:5], mid])
         if (g > 0) == (ga > 0):
             a, ga = mid, g
         else:
-            b, gb = mid, g
+            b = mid
         if abs(g) < 1e-4:
             break
     c[5] = (a + b) / 2

@@ -73,7 +73,7 @@ class Iteration:
 
     def samples(self, P, Rh, th):
         """Visibility pass of every view at the estimate → list of Samples."""
-        from render.raster import edge_mask, grazing_mask, rasterize, visible_samples
+        from render.raster import edge_mask, rasterize, visible_samples
         from render.shading import surface_samples
 
         Xw = self.clone.vertices(P) @ Rh.T + th

@@ -130,8 +130,8 @@ class State:
 
     @property
     def rotation(self) -> np.ndarray:
-        """(3,) axis-angle of R (`rotation_vector`)."""
-        return rotation_vector(self.R)
+        """(3,) axis-angle of R."""
+        return so3_log(self.R)
 
     def copy(self) -> "State":
         return State(self.P.copy(), self.R.copy(), self.t.copy())
@@ -144,28 +144,6 @@ class State:
     def world_vertices(self, clone: Clone) -> np.ndarray:
         """(V, 3) posed vertices."""
         return clone.vertices(self.P) @ self.R.T + self.t
-
-
-def rotation_vector(R: np.ndarray) -> np.ndarray:
-    """Axis-angle (..., 3) of rotations (..., 3, 3), accurate at every angle up to π (scipy's
-    quaternion route; render.camera.so3_log loses the axis norm within 1e-4 rad of π)."""
-    from scipy.spatial.transform import Rotation
-
-    R = np.asarray(R, np.float64)
-    return Rotation.from_matrix(R.reshape(-1, 3, 3)).as_rotvec().reshape(R.shape[:-1])
-
-
-def continuous_rotation_vectors(R: np.ndarray) -> np.ndarray:
-    """(F, 3, 3) → (F, 3) axis-angle vectors continuous in time (of ω and ω·(1 − 2π/|ω|), each
-    frame takes the one nearer the previous frame's)."""
-    w = rotation_vector(R)
-    for n in range(1, len(w)):
-        th = np.linalg.norm(w[n])
-        if th > 1e-9:
-            alt = w[n] * (1 - 2 * np.pi / th)
-            if np.linalg.norm(alt - w[n - 1]) < np.linalg.norm(w[n] - w[n - 1]):
-                w[n] = alt
-    return w
 
 
 def predict(prev: State, prev2: State | None, damping: float = 1.0) -> State:
@@ -686,7 +664,6 @@ class Fitter:
     def cost(self, pyramid, state: State, level_index: int) -> tuple[float, int]:
         """Mean Huber cost (fixed scale 0.05) of `state` at a pyramid level, and the sample count
         (for the initialisation search)."""
-        L = len(pyramid)
         level = self.level(level_index, self.stride_of(level_index))
         samples = self.samples(level, state)
         if sum(len(s[0]) for s in samples) < self.opt.min_samples:

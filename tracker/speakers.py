@@ -18,7 +18,7 @@ from render.clone import Clone
 from render.errors import FapcloneError
 from .articulation import Articulator, Style, capture_session
 from .build import PARAM_MEANINGS, PARAM_NAMES, Model, guided_pca
-from .head import CAVITY, LOWER_TEETH, SKIN, HeadMesh, Morphology, build_head
+from .head import SKIN, HeadMesh, Morphology, build_head
 from .paint import KEYS, paint_textures
 
 SPEAKER_VERSION = 1

@@ -34,7 +34,7 @@ import cv2
 import numpy as np
 from scipy.interpolate import PchipInterpolator
 
-from render.camera import Camera, look_at, so3_exp, so3_log
+from render.camera import Camera, look_at, so3_exp, so3_log_continuous
 from render.clone import Clone, atomic_write
 from render.errors import FapcloneError
 
@@ -205,19 +205,6 @@ def smooth_motion(n_frames: int, fps: float, rng: np.random.Generator, bound: fl
     return out
 
 
-def continuous_rotations(R: np.ndarray) -> np.ndarray:
-    """(F, 3, 3) rotations → (F, 3) axis-angle vectors continuous in time (each frame picks, of ω
-    and its equivalent ω·(1 − 2π/|ω|), the one nearer the previous frame's)."""
-    w = so3_log(R)
-    for n in range(1, len(w)):
-        th = np.linalg.norm(w[n])
-        if th > 1e-9:
-            alt = w[n] * (1 - 2 * np.pi / th)
-            if np.linalg.norm(alt - w[n - 1]) < np.linalg.norm(w[n] - w[n - 1]):
-                w[n] = alt
-    return w
-
-
 # --------------------------------------------------------------------- rig
 def face_box(clone: Clone) -> tuple[np.ndarray, np.ndarray]:
     """(3,) centre and (3,) size of the neutral feature points' box (whole vertex set if none)."""
@@ -304,7 +291,7 @@ def plan(clone: Clone, opt: SynthOptions) -> Recording:
         if s >= F:
             raise SynthError(f"blackout starts at frame {s} but the recording has {F} frames")
         black[s:s + c] = True
-    return Recording(cams, P, continuous_rotations(R), trans0 + dt, light_gains(F, opt.light_drift),
+    return Recording(cams, P, so3_log_continuous(R), trans0 + dt, light_gains(F, opt.light_drift),
                      black, phones)
 
 

@@ -34,11 +34,11 @@ from pathlib import Path
 
 import numpy as np
 
-from render.camera import Camera, so3_log
+from render.camera import Camera, so3_log, so3_log_continuous
 from render.clone import Clone, atomic_write
 from render.errors import FapcloneError
 
-from .fit import FitOptions, Fitter, State, continuous_rotation_vectors, predict, rough_state
+from .fit import FitOptions, Fitter, State, predict, rough_state
 
 STATUS_OK, STATUS_INIT, STATUS_LOST = 0, 1, 2
 STATUS_NAMES = ("ok", "init", "lost")
@@ -333,7 +333,7 @@ def track_videos(clone: Clone, cameras, video_paths, options: TrackOptions | Non
     if not rows["P"]:
         raise TrackError("the videos have no frames")
     F = len(rows["P"])
-    return {"P": np.array(rows["P"]), "rotation": continuous_rotation_vectors(np.array(rows["rotation"])),
+    return {"P": np.array(rows["P"]), "rotation": so3_log_continuous(np.array(rows["rotation"])),
             "translation": np.array(rows["translation"]), "residual": np.array(rows["residual"], np.float64),
             "iterations": np.array(rows["iterations"], np.int32), "status": np.array(rows["status"], np.int8),
             "fps": float(fps), "seconds": spent, "tracking_fps": F / spent if spent > 0 else 0.0,
