@@ -38,7 +38,8 @@ from render.camera import Camera, project_jacobian, sample_grid, scaled_camera, 
 from render.clone import Clone
 from render.errors import FapcloneError
 from render.raster import edge_mask, rasterize, visible_samples
-from render.shading import Samples, bilinear, blend_weights_jacobian, surface_samples
+from render.shading import (Samples, bilinear, blend_weights_jacobian, key_textures, surface_samples,
+                            texel_footprint)
 
 
 #: Smallest image side (pixels) of the top pyramid level.
@@ -198,38 +199,6 @@ class Level:
     textures: torch.Tensor   # (Ht, Wt, K, 1) pre-filtered key textures
 
 
-def _texel_footprint(clone: Clone, camera: Camera, state: State) -> float:
-    """Median texels (of the clone's textures) per image pixel, edge length, at a pose."""
-    Xw = state.world_vertices(clone)
-    f = clone.faces
-    ff = f[(camera.to_camera(Xw)[f, 2] > 1).all(1)]
-    uv = camera.project(Xw)
-    Ht, Wt = clone.textures.shape[1:3]
-    tuv = clone.uv * [Wt, Ht]
-
-    def area2(q):   # twice the triangle areas of 2-D points q (V, 2)
-        e1, e2 = q[ff[:, 1]] - q[ff[:, 0]], q[ff[:, 2]] - q[ff[:, 0]]
-        return np.abs(e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0])
-
-    a_img, a_tex = area2(uv), area2(tuv)
-    ok = (a_img > 1e-6) & (a_tex > 1e-9) & np.isfinite(a_img)
-    return float(np.sqrt(np.median(a_tex[ok] / a_img[ok]))) if ok.any() else 1.0
-
-
-def level_textures(clone: Clone, texels_per_pixel: float) -> torch.Tensor:
-    """(Ht', Wt', K, 1) grey key textures area-resized to about 1 texel per image pixel."""
-    K, Ht, Wt, _ = clone.textures.shape
-    s = min(1.0, 1.0 / max(texels_per_pixel, 1e-6))
-    size = (max(8, int(round(Wt * s))), max(8, int(round(Ht * s))))
-    out = []
-    for k in range(K):
-        g = cv2.cvtColor(clone.textures[k], cv2.COLOR_RGB2GRAY)
-        if size != (Wt, Ht):
-            g = cv2.resize(g, size, interpolation=cv2.INTER_AREA)
-        out.append(g.astype(np.float32) / 255.0)
-    return torch.from_numpy(np.ascontiguousarray(np.stack(out, -1)[..., None]))
-
-
 def vertex_normals_fast(X: np.ndarray, faces: np.ndarray, face_normals: np.ndarray | None = None) -> np.ndarray:
     """(V, 3) unit area-weighted vertex normals (bincount accumulation; `face_normals` (T, 3)
     unnormalised cross products when already computed)."""
@@ -373,8 +342,8 @@ class Fitter:
             cams = [c if index == 0 else scaled_camera(c, s) for c in self.cameras]
             cams = [Camera(c.K, c.dist, c.R, c.t, c.size, flip=c.flip, name=c.name) for c in cams]
             grids = [sample_grid(c, stride) for c in cams]
-            tpp = _texel_footprint(self.clone, cams[0], self.reference)
-            self._levels[key] = Level(s, cams, grids, stride, level_textures(self.clone, tpp))
+            tpp = texel_footprint(self.clone, cams[0], self.reference.world_vertices(self.clone))
+            self._levels[key] = Level(s, cams, grids, stride, key_textures(self.clone, 1, 1.0 / max(tpp, 1e-6)))
         return self._levels[key]
 
     def pyramid(self, images, levels: int | None = None) -> list[list[torch.Tensor]]:

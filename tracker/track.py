@@ -113,7 +113,8 @@ class Tracker:
         return self.fitter.pyramid(images, self.fitter.n_levels)
 
     def _search(self, pyr, around: State, half: float, depth_factors=None) -> State:
-        """Grid search of translations at the top pyramid level, then LM there from the best 3.
+        """Grid search of translations at the top pyramid level, then LM there from the best 3 (6 with
+        one view).
 
         x, y offsets in ±half; z in {−half, 0, half}, or with `depth_factors` (one view) the face
         moved along camera 0's ray by those factors of its distance.
@@ -135,7 +136,7 @@ class Tracker:
         cands.sort(key=lambda cs: cs[0])
         best = None
         its = self.opt.init_iterations
-        for c, s in cands[:3]:
+        for c, s in cands[:3 if depth_factors is None else 6]:    # one view: depth is ambiguous
             if not np.isfinite(c):
                 continue
             r = self.fitter.fit(pyr, s, None, levels=[top], iterations=[its])
@@ -160,7 +161,7 @@ class Tracker:
                 P0 = np.zeros(self.clone.n_params) if self.opt.init_P is None else np.asarray(self.opt.init_P)
                 return self._full_fit(pyr, State.from_pose(P0, pose[:3], pose[3:6]))
             start = self._search(pyr, rough_state(self.clone, self.cameras), self.opt.search_translation_mm,
-                                 (0.75, 0.85, 0.95, 1.05, 1.15, 1.3) if mono else None)
+                                 (0.75, 0.85, 0.93, 1.0, 1.07, 1.15, 1.3) if mono else None)
             return self._full_fit(pyr, start)
         res = self._full_fit(pyr, around)
         if not self._lost(res) and not self._jumped(res):
