@@ -237,17 +237,9 @@ def _dist14(cam: Camera) -> np.ndarray:
     return d
 
 
-def distort_jacobian(cam: Camera, xn):
-    """OpenCV distortion of normalised points and its Jacobian.
-
-    Args:
-        xn: (..., 2) undistorted normalised points (x/z, y/z), numpy array or torch tensor.
-    Returns:
-        xd: (..., 2) distorted normalised points (same values as `distort`);
-        J: (..., 2, 2) d xd / d xn.
-    """
+def _distort_parts(cam: Camera, x, y):
+    """Distorted (xd, yd) and the Jacobian entries (j_xx, j_xy, j_yx, j_yy) of normalised x, y."""
     k1, k2, p1, p2, k3, k4, k5, k6, s1, s2, s3, s4 = (float(v) for v in _dist14(cam)[:12])
-    x, y = xn[..., 0], xn[..., 1]
     xx, yy, xy = x * x, y * y, x * y
     r2 = xx + yy
     # terms with zero coefficients are skipped: the common 5-coefficient model costs half
@@ -275,6 +267,19 @@ def distort_jacobian(cam: Camera, xn):
         dpr, dpr_y = 2 * (s1 + 2 * s2 * r2), 2 * (s3 + 2 * s4 * r2)   # 2 d(prism)/d r2
         j_xx, j_xy = j_xx + dpr * x, j_xy + dpr * y
         j_yx, j_yy = j_yx + dpr_y * x, j_yy + dpr_y * y
+    return xd, yd, j_xx, j_xy, j_yx, j_yy
+
+
+def distort_jacobian(cam: Camera, xn):
+    """OpenCV distortion of normalised points and its Jacobian.
+
+    Args:
+        xn: (..., 2) undistorted normalised points (x/z, y/z), numpy array or torch tensor.
+    Returns:
+        xd: (..., 2) distorted normalised points (same values as `distort`);
+        J: (..., 2, 2) d xd / d xn.
+    """
+    xd, yd, j_xx, j_xy, j_yx, j_yy = _distort_parts(cam, xn[..., 0], xn[..., 1])
     xd2 = _stack([xd, yd], -1)
     J = _stack([_stack([j_xx, j_xy], -1), _stack([j_yx, j_yy], -1)], -2)
     return xd2, J
@@ -289,21 +294,17 @@ def project_jacobian(cam: Camera, Xc):
         uv: (..., 2) pixels (as `project_camera_points`, no NaN masking: the caller masks z <= 0);
         J: (..., 2, 3) d uv / d Xc.
     """
-    z = Xc[..., 2]
-    iz = 1.0 / z
+    iz = 1.0 / Xc[..., 2]
     x, y = Xc[..., 0] * iz, Xc[..., 1] * iz
-    xd, Jd = distort_jacobian(cam, _stack([x, y], -1))
+    xd, yd, j_xx, j_xy, j_yx, j_yy = _distort_parts(cam, x, y)
     fx, s, cx, fy, cy = (float(v) for v in (cam.K[0, 0], cam.K[0, 1], cam.K[0, 2], cam.K[1, 1], cam.K[1, 2]))
-    u = fx * xd[..., 0] + s * xd[..., 1] + cx
-    v = fy * xd[..., 1] + cy
+    u = fx * xd + s * yd + cx
+    v = fy * yd + cy
     # d uv / d xn = Kp · Jd, Kp = [[fx, s], [0, fy]]; d xn / d Xc = [[iz, 0, −x iz], [0, iz, −y iz]]
-    a00 = fx * Jd[..., 0, 0] + s * Jd[..., 1, 0]
-    a01 = fx * Jd[..., 0, 1] + s * Jd[..., 1, 1]
-    a10 = fy * Jd[..., 1, 0]
-    a11 = fy * Jd[..., 1, 1]
-    row0 = _stack([a00 * iz, a01 * iz, -(a00 * x + a01 * y) * iz], -1)
-    row1 = _stack([a10 * iz, a11 * iz, -(a10 * x + a11 * y) * iz], -1)
-    return _stack([u, v], -1), _stack([row0, row1], -2)
+    a00, a01 = (fx * j_xx + s * j_yx) * iz, (fx * j_xy + s * j_yy) * iz
+    a10, a11 = fy * j_yx * iz, fy * j_yy * iz
+    J = _stack([a00, a01, -(a00 * x + a01 * y), a10, a11, -(a10 * x + a11 * y)], -1)
+    return _stack([u, v], -1), J.reshape(*J.shape[:-1], 2, 3)
 
 
 def scaled_camera(cam: Camera, scale: float) -> Camera:
