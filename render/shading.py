@@ -28,6 +28,7 @@ import functools
 from dataclasses import dataclass
 
 import cv2
+import numba
 import numpy as np
 import torch
 
@@ -124,7 +125,52 @@ def bilinear(img: torch.Tensor, xy: torch.Tensor, grad: bool = False):
     Returns:
         val (N, C); inside (N,) bool (all four neighbours in the image); with grad, d (N, C, 2)
         = (d/dx, d/dy). Samples outside have val = 0 (and d = 0).
+
+    A compiled loop on CPU tensors; the torch version (differentiable) when a gradient is tracked
+    or the tensors live on another device.
     """
+    if img.requires_grad or xy.requires_grad or img.device.type != "cpu" or xy.device.type != "cpu":
+        return _bilinear_torch(img, xy, grad)
+    dt = torch.float64 if xy.dtype == torch.float64 else img.dtype
+    a = img.detach().to(dt).contiguous().numpy()
+    q = xy.detach().to(dt).contiguous().numpy()
+    val = np.empty((q.shape[0], a.shape[2]), a.dtype)
+    inside = np.empty(q.shape[0], np.bool_)
+    d = np.empty((q.shape[0], a.shape[2], 2) if grad else (0, a.shape[2], 2), a.dtype)
+    _bilinear_kernel(a, q, val, inside, d, grad)
+    out = (torch.from_numpy(val), torch.from_numpy(inside))
+    return out + (torch.from_numpy(d),) if grad else out
+
+
+@numba.njit(cache=True, nogil=True)
+def _bilinear_kernel(img, xy, val, inside, d, grad):  # pragma: no cover - compiled
+    H, W, C = img.shape
+    for n in range(xy.shape[0]):
+        x, y = xy[n, 0], xy[n, 1]
+        ok = x >= 0 and y >= 0 and x <= W - 1 and y <= H - 1
+        inside[n] = ok
+        if not ok:
+            for c in range(C):
+                val[n, c] = 0.0
+                if grad:
+                    d[n, c, 0] = 0.0
+                    d[n, c, 1] = 0.0
+            continue
+        x0, y0 = min(int(np.floor(x)), W - 2), min(int(np.floor(y)), H - 2)
+        fx, fy = x - x0, y - y0
+        for c in range(C):
+            a, b = img[y0, x0, c], img[y0, x0 + 1, c]
+            cc, dd = img[y0 + 1, x0, c], img[y0 + 1, x0 + 1, c]
+            top = a + fx * (b - a)
+            bot = cc + fx * (dd - cc)
+            val[n, c] = top + fy * (bot - top)
+            if grad:
+                d[n, c, 0] = (b - a) + fy * ((dd - cc) - (b - a))
+                d[n, c, 1] = bot - top
+
+
+def _bilinear_torch(img: torch.Tensor, xy: torch.Tensor, grad: bool = False):
+    """`bilinear` in torch ops (differentiable, any device): the reference of the compiled one."""
     H, W, C = img.shape
     x, y = xy[:, 0], xy[:, 1]
     inside = (x >= 0) & (y >= 0) & (x <= W - 1) & (y <= H - 1)

@@ -125,3 +125,18 @@ def test_key_texture_mipmap_and_texel_footprint(default_clone):
     small = Camera(K, cams[0].dist, cams[0].R, cams[0].t, (160, 120))
     assert 1.0 < f1 < 20.0
     assert texel_footprint(c, small, Xw) == pytest.approx(2 * f1, rel=0.05)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_compiled_bilinear_equals_torch_reference(dtype):
+    from render.shading import _bilinear_torch
+    rng = np.random.default_rng(2)
+    img = torch.tensor(rng.random((17, 23, 3)), dtype=dtype)
+    xy = torch.tensor(np.concatenate([rng.uniform(-2, 25, (500, 2)), [[0, 0], [22, 16], [22.0, 3.5], [-1e-9, 4]]]),
+                      dtype=dtype)
+    for grad in (False, True):
+        a, b = bilinear(img, xy, grad), _bilinear_torch(img, xy, grad)
+        assert len(a) == len(b) == (3 if grad else 2) and torch.equal(a[1], b[1])
+        tol = 1e-6 if dtype == torch.float32 else 1e-12
+        for u, v in ((a[0], b[0]),) + (((a[2], b[2]),) if grad else ()):
+            assert u.dtype == v.dtype and torch.allclose(u, v, atol=tol)
