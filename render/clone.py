@@ -13,7 +13,6 @@ from __future__ import annotations
 import json
 import os
 import tempfile
-import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -326,16 +325,24 @@ def publish(tmp: str | os.PathLike, path: str | os.PathLike) -> None:
     os.replace(tmp, path)
 
 
+def read_npz(path: str | os.PathLike, what: str, error=FapcloneError, keys=None) -> dict:
+    """All arrays (or only `keys`) of an .npz file as a dict; `error` with one line naming the
+    file when it is missing or unreadable (corrupted, truncated, pickled objects)."""
+    path = Path(path)
+    if not path.is_file():
+        raise error(f"{what} file not found: {path}")
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            return {k: z[k] for k in z.files if keys is None or k in keys}
+    except Exception as e:  # noqa: BLE001 - any unreadable file is the same user error
+        detail = str(e).splitlines()[0] if str(e) else ""
+        raise error(f"{path}: not a readable {what} file ({type(e).__name__}: {detail})") from None
+
+
 def load(path: str | os.PathLike) -> Clone:
     """Read and validate a clone file; CloneFileError (one line) on any problem."""
     path = Path(path)
-    if not path.is_file():
-        _fail(f"clone file not found: {path}")
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            data = {k: z[k] for k in z.files}
-    except (OSError, ValueError, zipfile.BadZipFile, EOFError, KeyError) as e:
-        _fail(f"{path}: not a readable clone file ({type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''})")
+    data = read_npz(path, "clone", CloneFileError)
     if "meta" not in data:
         _fail(f"{path}: not a clone file (no 'meta' entry)")
     try:

@@ -19,6 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
+from render.clone import read_npz
 from render.errors import FapcloneError
 
 PARAM_NAMES = ("jaw_open", "jaw_advance", "lip_protrusion", "lip_stretch",
@@ -166,13 +167,7 @@ def guided_pca(points: np.ndarray, labels, subsets: dict, neutral: str = "sil") 
 def load_capture(path: str | Path) -> tuple[np.ndarray, np.ndarray, dict, str]:
     """Read and validate a capture file; returns points, labels, subsets, neutral label."""
     path = Path(path)
-    if not path.is_file():
-        raise CaptureError(f"capture file not found: {path}")
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            data = {k: z[k] for k in z.files}
-    except Exception as e:  # noqa: BLE001 - any unreadable file is the same user error
-        raise CaptureError(f"{path}: not a readable capture file ({type(e).__name__})") from None
+    data = read_npz(path, "capture", CaptureError)
     for k in ("points", "labels", *SUBSETS):
         if k not in data:
             raise CaptureError(f"{path}: capture lacks '{k}'")

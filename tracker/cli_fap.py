@@ -3,12 +3,11 @@ from __future__ import annotations
 
 import sys
 import time
-import zipfile
 from pathlib import Path
 
 import numpy as np
 
-from render.clone import atomic_write
+from render.clone import atomic_write, read_npz
 from render.errors import FapcloneError
 
 from .cliutil import input_file, print_json
@@ -153,11 +152,7 @@ def cmd_psnr(args) -> int:
 
 def _load_params(path: str):
     p = input_file(path, "parameter")
-    try:
-        with np.load(p, allow_pickle=False) as z:
-            d = {k: z[k] for k in z.files}
-    except (OSError, ValueError, zipfile.BadZipFile, EOFError) as e:
-        raise FapcloneError(f"{p}: not a readable .npz ({type(e).__name__})") from None
+    d = read_npz(p, "parameter")
     if "P" not in d:
         raise FapcloneError(f"{p}: no array 'P' (N, p)")
     return d

@@ -11,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
+from render.clone import read_npz
 from render.errors import FapcloneError
 
 from .cliutil import input_file, print_json, progress
@@ -93,11 +94,7 @@ def load_sequence(path: str, clone) -> dict:
     p = input_file(path, "params")
     if p.suffix.lower() == ".fap":
         return load_fap_sequence(p, clone)
-    try:
-        with np.load(p, allow_pickle=False) as z:
-            data = {k: z[k] for k in z.files if k in ("P", "rotation", "translation", "fps")}
-    except Exception as e:  # noqa: BLE001 - any unreadable file is bad input
-        raise FapcloneError(f"{path}: not a readable .npz file ({type(e).__name__})") from None
+    data = read_npz(p, "params", keys=("P", "rotation", "translation", "fps"))
     if "P" not in data:
         raise FapcloneError(f"{path}: no 'P' array")
     P = np.asarray(data["P"], dtype=np.float64)

@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from render.camera import so3_exp, so3_log
-from render.clone import Clone
+from render.clone import Clone, read_npz
 from render.errors import FapcloneError
 
 from .track import STATUS_LOST
@@ -34,14 +34,8 @@ class EvaluateError(FapcloneError):
 
 def load_groundtruth(path) -> dict:
     """groundtruth.npz → dict of P, rotation, translation (+ blackout, gain, fps when present)."""
-    p = Path(path)
-    if not p.is_file():
-        raise EvaluateError(f"ground truth file not found: {path}")
-    try:
-        with np.load(p, allow_pickle=False) as z:
-            out = {k: z[k] for k in z.files if k in ("P", "rotation", "translation", "blackout", "gain", "fps")}
-    except Exception as e:  # noqa: BLE001
-        raise EvaluateError(f"{path}: not a readable ground truth .npz ({type(e).__name__})") from None
+    out = read_npz(path, "ground truth", EvaluateError,
+                   keys=("P", "rotation", "translation", "blackout", "gain", "fps"))
     for k in ("P", "rotation", "translation"):
         if k not in out:
             raise EvaluateError(f"{path}: ground truth lacks {k}")

@@ -26,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-from render.clone import atomic_write
+from render.clone import atomic_write, read_npz
 from render.errors import FapcloneError
 
 from .fap.codec import decode, encode
@@ -77,13 +77,7 @@ def load_params(path, clone) -> dict:
         dict P (F, p), rotation (F, 3) or None, fps, closures (K,) (empty without phones), source.
     """
     p = Path(path)
-    if not p.is_file():
-        raise ExperimentError(f"input file not found: {path}")
-    try:
-        with np.load(p, allow_pickle=False) as z:
-            d = {k: z[k] for k in z.files}
-    except Exception as e:  # noqa: BLE001 - any unreadable file is bad input
-        raise ExperimentError(f"{path}: not a readable .npz file ({type(e).__name__})") from None
+    d = read_npz(p, "input", ExperimentError)
     if "P" not in d:
         raise ExperimentError(f"{path}: no 'P' array (a groundtruth.npz or track .npz holds one)")
     P = np.asarray(d["P"], np.float64)

@@ -35,7 +35,7 @@ from pathlib import Path
 import numpy as np
 
 from render.camera import Camera, so3_log, so3_log_continuous
-from render.clone import Clone, atomic_write
+from render.clone import Clone, atomic_write, read_npz
 from render.errors import FapcloneError
 
 from .fit import FitOptions, Fitter, State, predict, rough_state
@@ -407,13 +407,7 @@ def _check_track(track: dict, where: str) -> dict:
 def load_track(path) -> dict:
     """Read and validate a track `.npz` → dict (the arrays, fps, clone, views, status_names)."""
     p = Path(path)
-    if not p.is_file():
-        raise TrackError(f"track file not found: {path}")
-    try:
-        with np.load(p, allow_pickle=False) as z:
-            data = {k: z[k] for k in z.files}
-    except Exception as e:  # noqa: BLE001 - any unreadable file is bad input
-        raise TrackError(f"{path}: not a readable track .npz ({type(e).__name__})") from None
+    data = read_npz(p, "track", TrackError)
     meta = {}
     if "meta" in data:
         try:
