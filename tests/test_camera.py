@@ -137,3 +137,22 @@ def test_so3_log_continuous_through_the_half_turn():
     seq = so3_exp(np.array([np.pi, 0, 0]) + np.linspace(-0.1, 0.1, 21)[:, None] * [1, 0.2, 0])
     w = so3_log_continuous(seq)
     assert np.allclose(so3_exp(w), seq, atol=1e-9) and np.abs(np.diff(w, axis=0)).max() < 0.02
+
+
+@pytest.mark.parametrize("dist", [
+    [-0.12, 0.03, 0.001, -0.002, -0.004],
+    [-0.1, 0.02, 0.0005, 0.001, 0.0, 0.05, -0.01, 0.002],
+    [0.05, -0.02, 0.001, 0.0, 0.003, 0.0, 0.0, 0.0, 0.001, -0.0005, 0.0008, 0.0002],
+])
+def test_distortion_matches_kornia(dist):
+    """kornia's OpenCV (Brown–Conrady) model is an independent reference for ours."""
+    import torch
+    from kornia.geometry.calibration import distort_points
+    from render.camera import Camera
+    K = np.array([[410.0, 0.0, 161.2], [0.0, 405.0, 118.7], [0.0, 0.0, 1.0]])
+    cam = Camera(K, dist, np.eye(3), np.zeros(3), (320, 240))
+    rng = np.random.default_rng(4)
+    X = np.c_[rng.uniform(-120, 120, (200, 2)), rng.uniform(300, 600, 200)]
+    ideal = X[:, :2] / X[:, 2:] * [K[0, 0], K[1, 1]] + K[:2, 2]
+    ref = distort_points(torch.from_numpy(ideal), torch.from_numpy(K), torch.tensor(dist, dtype=torch.float64))
+    np.testing.assert_allclose(cam.project(X), ref.numpy(), atol=1e-8)
