@@ -85,14 +85,6 @@ def so3_log_continuous(R: np.ndarray) -> np.ndarray:
     return w
 
 
-def orthonormalize(R: np.ndarray) -> np.ndarray:
-    """Closest rotation matrix to R (..., 3, 3) (SVD, det = +1)."""
-    U, _, Vt = np.linalg.svd(R)
-    d = np.sign(np.linalg.det(U @ Vt))
-    U[..., :, -1] *= d[..., None]
-    return U @ Vt
-
-
 # -------------------------------------------------------------------- camera
 @dataclass(frozen=True, eq=False)
 class Camera:

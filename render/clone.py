@@ -12,13 +12,13 @@ from __future__ import annotations
 
 import json
 import os
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from .errors import FapcloneError
+from .files import atomic_write, read_npz
 
 FORMAT_VERSION = 1
 FORMAT_NAME = "fapclone-clone"
@@ -299,44 +299,6 @@ def save(clone: Clone, path: str | os.PathLike) -> Path:
     arrays = {k: getattr(clone, k) for k in _ARRAYS}
     atomic_write(path, lambda f: np.savez_compressed(f, meta=np.array(json.dumps(meta)), **arrays))
     return path
-
-
-def atomic_write(path: Path, write) -> None:
-    """Call write(file object) on a temporary file beside `path`, then rename it onto `path`."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            write(f)
-        publish(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
-def publish(tmp: str | os.PathLike, path: str | os.PathLike) -> None:
-    """Move a finished temporary file onto `path`, with the permissions of a normal new file
-    (mkstemp makes 0600 files)."""
-    mask = os.umask(0)
-    os.umask(mask)
-    os.chmod(tmp, 0o666 & ~mask)
-    os.replace(tmp, path)
-
-
-def read_npz(path: str | os.PathLike, what: str, error=FapcloneError, keys=None) -> dict:
-    """All arrays (or only `keys`) of an .npz file as a dict; `error` with one line naming the
-    file when it is missing or unreadable (corrupted, truncated, pickled objects)."""
-    path = Path(path)
-    if not path.is_file():
-        raise error(f"{what} file not found: {path}")
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            return {k: z[k] for k in z.files if keys is None or k in keys}
-    except Exception as e:  # noqa: BLE001 - any unreadable file is the same user error
-        detail = str(e).splitlines()[0] if str(e) else ""
-        raise error(f"{path}: not a readable {what} file ({type(e).__name__}: {detail})") from None
 
 
 def load(path: str | os.PathLike) -> Clone:

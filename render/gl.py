@@ -281,7 +281,6 @@ class Renderer:
         self._mesh_P = None
         self._light = pyrender.DirectionalLight(color=np.ones(3), intensity=1.0)
         self._scene.add(self._light, pose=_light_pose(self.lighting.direction))
-        self._cam_node = None
         self._target_renderer = None      # one GL context for every view size (pyrender resizes it)
         self._canvases: dict[tuple, _Canvas] = {}
         self._backgrounds: dict[tuple[int, int], np.ndarray] = {}

@@ -79,14 +79,6 @@ _BUCKETS = (1, 2, 3, 4, 5, 6, 8, 10, 12, 16, 20, 24, 32, 48, 64, 96, 128, 192, 2
 _EPS = 1e-7
 
 
-def screen_vertices(camera: Camera, Xw: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(V, 2) distorted pixel positions and (V,) camera-frame z of world vertices (V, 3)."""
-    Xc = camera.to_camera(Xw)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        uv = project_camera_points(camera, Xc)
-    return uv, Xc[:, 2]
-
-
 def _triangle_setup(uv: np.ndarray, iz: np.ndarray, faces: np.ndarray, x0: np.ndarray, y0: np.ndarray):
     """Per triangle (T rows), the affine planes of the perspective-correct barycentric numerators
     q1 = b1/z1, q2 = b2/z2 and of 1/z over the pixel grid, relative to the corner (x0, y0).

@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from render.clone import read_npz
+from render.files import read_npz
 from render.errors import FapcloneError
 
 PARAM_NAMES = ("jaw_open", "jaw_advance", "lip_protrusion", "lip_stretch",

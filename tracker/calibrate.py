@@ -32,8 +32,8 @@ from typing import Callable
 import cv2
 import numpy as np
 
-from render.camera import Camera, so3_exp
-from render.clone import atomic_write
+from render.camera import Camera
+from render.files import atomic_write
 
 from .calibration import CalibrationError
 from .video import expand_source, natural_key
@@ -536,9 +536,6 @@ def calibrate_rig(board: Board | str, sources: list[list[str]], views: list[View
 
 
 # ------------------------------------------------------------------ synthetic views
-def board_pose(rvec, tvec) -> tuple[np.ndarray, np.ndarray]:
-    """(R (3, 3), t (3,)) of a board frame → world from an axis-angle and a translation (mm)."""
-    return so3_exp(np.asarray(rvec, np.float64)), np.asarray(tvec, np.float64)
 
 
 @lru_cache(maxsize=8)

@@ -31,7 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from render.camera import Camera
-from render.clone import atomic_write, publish
+from render.files import atomic_write, publish
 from render.errors import FapcloneError
 
 FORMAT = "fapclone-calibration"

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
-from render.clone import atomic_write
+from render.files import atomic_write
 from render.errors import FapcloneError
 from .cliutil import print_json
 

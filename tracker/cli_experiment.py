@@ -16,7 +16,7 @@ import json
 import sys
 from pathlib import Path
 
-from render.clone import atomic_write
+from render.files import atomic_write
 from render.errors import FapcloneError
 
 from .cliutil import print_json, progress

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from render.clone import atomic_write, read_npz
+from render.files import atomic_write, read_npz
 from render.errors import FapcloneError
 
 from .cliutil import input_file, print_json

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from render.clone import read_npz
+from render.files import read_npz
 from render.errors import FapcloneError
 
 from .cliutil import input_file, print_json, progress

@@ -22,7 +22,8 @@ from pathlib import Path
 import numpy as np
 
 from render.camera import so3_exp, so3_log
-from render.clone import Clone, read_npz
+from render.clone import Clone
+from render.files import read_npz
 from render.errors import FapcloneError
 
 from .track import STATUS_LOST

@@ -26,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-from render.clone import atomic_write, read_npz
+from render.files import atomic_write, read_npz
 from render.errors import FapcloneError
 
 from .fap.codec import decode, encode

@@ -35,7 +35,8 @@ import numpy as np
 from scipy.interpolate import PchipInterpolator
 
 from render.camera import Camera, look_at, so3_exp, so3_log_continuous
-from render.clone import Clone, atomic_write
+from render.clone import Clone
+from render.files import atomic_write
 from render.errors import FapcloneError
 
 #: Letters that make a viseme label a bilabial (held closure).

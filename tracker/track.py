@@ -35,7 +35,8 @@ from pathlib import Path
 import numpy as np
 
 from render.camera import Camera, so3_log, so3_log_continuous
-from render.clone import Clone, atomic_write, read_npz
+from render.clone import Clone
+from render.files import atomic_write, read_npz
 from render.errors import FapcloneError
 
 from .fit import FitOptions, Fitter, State, predict, rough_state

@@ -26,7 +26,7 @@ import cv2
 import numpy as np
 
 from render.camera import Camera
-from render.clone import publish
+from render.files import publish
 from render.errors import FapcloneError
 
 from .calibration import Calibration, CalibrationError, default_sources, read_calibration

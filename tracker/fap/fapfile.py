@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from render.clone import atomic_write
+from render.files import atomic_write
 
 from .errors import FapFileError
 from .stream import VALUE_LIMIT, FapStream

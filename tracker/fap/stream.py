@@ -69,12 +69,6 @@ class FapStream:
                 and np.array_equal(self.expression[m[:, 1]], other.expression[m[:, 1]]))
 
 
-def empty_stream(n: int, fps: float = 25.0, name: str = "") -> FapStream:
-    """A stream of frames 0..n−1 with nothing transmitted."""
-    return FapStream(fps, np.arange(n), np.zeros((n, N_FAPS), bool), np.zeros((n, N_FAPS), np.int64),
-                     np.zeros((n, 4), np.int64), np.zeros((n, 6), np.int64), name)
-
-
 def validate(s: FapStream) -> None:
     """FapError unless fps > 0, frame numbers increase, values fit and high-level fields are in range."""
     if not (np.isfinite(s.fps) and 0 < s.fps < 1e6):
