@@ -24,7 +24,7 @@ class Style:
     jaw_gain: float = 1.0
     protrusion_mm: float = 9.0
     rounding: float = 0.32        # relative narrowing of the mouth at full rounding
-    spread_mm: float = 5.0
+    spread_mm: float = 4.0        # outward motion of the mouth corners at full spreading
     upper_lip_mm: float = 4.0
     lower_lip_mm: float = 5.0
     condyle: tuple = (0.0, -8.0, 2.0)
@@ -82,7 +82,7 @@ class Articulator:
         lips = self.w_up + self.w_lo
         peri = self.w_peri
         mix = np.maximum(lips, 0.35 * peri)
-        narrow = 1.0 - st.rounding * prot * mix + 0.16 * spread * mix
+        narrow = 1.0 - st.rounding * prot * mix + st.spread_mm / m.mouth_half_width * spread * mix
         nx = x * narrow
         xr = np.abs(x) / m.mouth_half_width
         dz = st.protrusion_mm * prot * (lips + 0.35 * peri) * (1 - 0.5 * xr ** 2).clip(0) \
