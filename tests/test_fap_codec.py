@@ -6,7 +6,8 @@ from hypothesis import given, settings, strategies as st
 
 from tracker.fap import arith
 from tracker.fap.bitstream import PLANE_START, BitWriter, split_segments
-from tracker.fap.codec import decode, encode, fields_fps, frame_rate_fields, quantise
+from tracker.fap import codec
+from tracker.fap.codec import adaptive_bits, decode, encode, fields_fps, frame_rate_fields, quantise
 from tracker.fap.errors import FapError, FapStreamError
 from tracker.fap.fapfile import read_fap
 from tracker.fap.stream import FapStream
@@ -101,6 +102,37 @@ def test_arith_model_counts_like_the_standard():
     big = arith.new_model(3)
     arith.encode_block([big] * 20000, [1] * 20000)
     assert arith.cumul(big)[0] < arith.MAX_TOTAL
+
+
+@settings(max_examples=60, deadline=None)
+@given(n=st.integers(1, 3000), data=st.data())
+def test_adaptive_bits_is_the_coders_code_length(n, data):
+    """The encoder's cost model equals what the arithmetic coder writes (to the flush's bits)."""
+    syms = data.draw(st.lists(st.integers(0, n - 1), min_size=1, max_size=300))
+    k = codec._split(n)
+    models, flat = codec._flatten([(arith.new_model((n + (1 << k) - 1) >> k), k)] * len(syms), syms)
+    bits = len(arith.encode_block(models, flat))
+    assert abs(bits - adaptive_bits(np.array(syms), n)[0]) <= 3
+    cols = np.stack([np.array(syms), np.array(syms) % 7], 1)          # columns are independent
+    both = adaptive_bits(cols, [n, 7])
+    assert both[0] == adaptive_bits(cols[:, 0], n)[0] and both[1] == adaptive_bits(cols[:, 1], 7)[0]
+
+
+def test_range_flags_are_chosen_for_the_fewest_bits(shared_data, monkeypatch):
+    """Per segment the encoder sends new ranges only where they pay: never more bits than always
+    sending the tightest ranges (the former rule) or always keeping the defaults."""
+    rules = {"tight": lambda L, ml, defaults, markers: codec._tight_ranges(L, ml),
+             "default": lambda L, ml, defaults, markers: tuple(
+                 d if np.all(d >= t) else t for t, d in zip(codec._tight_ranges(L, ml), defaults))}
+    for s in samples(shared_data)[:3]:
+        for q in (1, 4, 16):
+            chosen = encode(s, q, 25).bits
+            for name, rule in rules.items():
+                with monkeypatch.context() as m:
+                    m.setattr(codec, "_choose_ranges", rule)
+                    other = encode(s, q, 25)
+                assert decode(other.data).stream.same_as(other.recon)
+                assert chosen <= other.bits, (s.name, q, name)
 
 
 def test_damaged_stream_resumes_at_next_i_plane(shared_data):

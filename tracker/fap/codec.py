@@ -19,8 +19,9 @@ intensities: quantised with qstep = fap_quant. Symbol = level − min level of t
 
 Project choices (not confirmed by a public source), documented in docs/fap.md:
 - ranges are re-based on the defaults at every I plane (each I plane is self-contained);
-- the encoder sends the tightest ranges covering each segment (flags unset where they equal
-  the defaults): small alphabets make the adaptive models learn fast;
+- per segment the encoder keeps the default ranges or sends the tightest covering ones, flag by
+  flag, whichever costs fewer bits (side information + exact adaptive code length,
+  `_choose_ranges`): small alphabets make the models learn fast but cost 5 bits per FAP;
 - a level range of more than 1024 symbols (e.g. fap_quant 0) is coded as a high part with the
   adaptive model and the low bits with a static uniform model;
 - after damage, the frame number of the resynchronising I plane is estimated from its time code
@@ -32,6 +33,7 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
+from scipy.special import gammaln
 
 from . import arith
 from .bitstream import (OBJECT_START, PLANE_START, SEQUENCE_END, BitError, BitReader, BitWriter,
@@ -280,7 +282,7 @@ def _encode_segment(w, s, a, b, q, fr_fields, fps, gender, rec_vals, rec_vis, re
         if len(over):
             b = a + 1 + int(over[0])
             L, R = L[:b - a], R[:b - a]
-    ranges = _choose_ranges(L, ml)
+    ranges = _choose_ranges(L, ml, _default_ranges(cols), sum(_range_markers(cols)))
     LV = RV = LE = RE = None
     if mask[0]:
         LV, RV = _fields_loop(s.viseme[a:b], VISEME_MAX, _VIS_QUANT, q)
@@ -318,7 +320,7 @@ def _encode_segment(w, s, a, b, q, fr_fields, fps, gender, rec_vals, rec_vis, re
     return b
 
 
-def _choose_ranges(L, ml):
+def _tight_ranges(L, ml):
     """Tightest range codes (imax, imin, pmax, pmin), (K,) each, covering the levels L (T, K)."""
     need = lambda lev: (ml < lev[:, None]).sum(1)  # noqa: E731
     out = []
@@ -328,6 +330,59 @@ def _choose_ranges(L, ml):
             continue
         out += [need(np.maximum(lev.max(0), 0)), need(np.maximum(-lev.min(0), 0))]
     return tuple(out)
+
+
+def _choose_ranges(L, ml, defaults, markers):
+    """Range codes (imax, imin, pmax, pmin), (K,) each, for the levels L (T, K) of one segment.
+
+    Each of the four is_*_new_* flags either keeps the defaults (1 bit, if they cover the levels)
+    or sends the tightest covering code of every FAP (1 + 5·K bits + markers, smaller alphabets).
+    The encoder picks, for the I pair and for the P pair, the combination with the fewest bits:
+    header bits plus the exact code length of the fresh adaptive models (`adaptive_bits`).
+    """
+    K = L.shape[1]
+    tight = _tight_ranges(L, ml)
+    out = []
+    for pair, lev in ((0, L[:1]), (1, L[1:])):
+        t, d = tight[2 * pair:2 * pair + 2], defaults[2 * pair:2 * pair + 2]
+        best = None
+        for keep in ((False, False), (False, True), (True, False), (True, True)):
+            if any(k and np.any(d[j] < t[j]) for j, k in enumerate(keep)):
+                continue                                  # the default does not cover the levels
+            codes = [d[j] if k else t[j] for j, k in enumerate(keep)]
+            hi, lo = ml[np.arange(K), codes[0]], ml[np.arange(K), codes[1]]
+            bits = (5 * K + markers) * keep.count(False)
+            bits += float(adaptive_bits(lev + lo, hi + lo + 1).sum())
+            if best is None or bits < best[0]:
+                best = (bits, codes)
+        out += best[1]
+    return tuple(np.asarray(c, np.int64) for c in out)
+
+
+def adaptive_bits(symbols, n) -> np.ndarray:
+    """Code length (bits) of each column of `symbols` (N, K) in 0..n_k−1 with a fresh adaptive
+    model of n_k symbols (n: (K,) or one int; a 1-D `symbols` is one column).
+
+    The model (frequencies start at 1, +1 per symbol) gives the sequence the probability
+    Π c_j! (m − 1)! / (N + m − 1)! (m symbols, counts c_j); alphabets over MAX_SYMBOLS add k
+    static low bits per symbol (`_split`). Halving at total 16383 is ignored (long segments only).
+    """
+    S = np.asarray(symbols, np.int64)
+    S = S[:, None] if S.ndim == 1 else S
+    N, K = S.shape
+    n = np.broadcast_to(np.asarray(n, np.int64), (K,))
+    k = np.zeros(K, np.int64)                                  # low bits split off, as `_split`
+    m = n.copy()
+    while np.any(m > MAX_SYMBOLS):
+        k += m > MAX_SYMBOLS
+        m = (n + (1 << k) - 1) >> k
+    if N == 0:
+        return np.zeros(K)
+    hi = S >> k
+    counts = np.bincount((hi + np.cumsum(m) - m).ravel(), minlength=int(m.sum()))
+    per_col = np.add.reduceat(gammaln(counts + 1.0), np.cumsum(m) - m) if K else np.zeros(0)
+    nats = gammaln(N + m) - gammaln(m) - per_col
+    return nats / math.log(2) + N * k
 
 
 def _write_skip(w, skip):
