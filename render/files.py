@@ -47,3 +47,12 @@ def read_npz(path: str | os.PathLike, what: str, error=FapcloneError, keys=None)
     except Exception as e:  # noqa: BLE001 - any unreadable file is the same user error
         detail = str(e).splitlines()[0] if str(e) else ""
         raise error(f"{path}: not a readable {what} file ({type(e).__name__}: {detail})") from None
+
+
+def numeric_array(a, what: str, error=FapcloneError) -> np.ndarray:
+    """`a` as a float64 array; `error` naming `what` when its values are not numbers (strings,
+    objects)."""
+    a = np.asarray(a)
+    if a.dtype.kind not in "biuf":
+        raise error(f"{what} must hold numbers, got dtype {a.dtype}")
+    return a.astype(np.float64)

@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from render.files import read_npz
+from render.files import numeric_array, read_npz
 from render.errors import FapcloneError
 
 PARAM_NAMES = ("jaw_open", "jaw_advance", "lip_protrusion", "lip_stretch",
@@ -171,7 +171,7 @@ def load_capture(path: str | Path) -> tuple[np.ndarray, np.ndarray, dict, str]:
     for k in ("points", "labels", *SUBSETS):
         if k not in data:
             raise CaptureError(f"{path}: capture lacks '{k}'")
-    P = np.asarray(data["points"], dtype=np.float64)
+    P = numeric_array(data["points"], f"{path}: points", CaptureError)
     if P.ndim != 3 or P.shape[2] != 3 or P.shape[0] < 8:
         raise CaptureError(f"{path}: points must be (N >= 8, n, 3), got {P.shape}")
     if not np.all(np.isfinite(P)):
@@ -181,7 +181,10 @@ def load_capture(path: str | Path) -> tuple[np.ndarray, np.ndarray, dict, str]:
         raise CaptureError(f"{path}: labels must be ({P.shape[0]},)")
     subsets = {}
     for k in SUBSETS:
-        idx = np.atleast_1d(data[k]).astype(np.int64)
+        idx = np.atleast_1d(numeric_array(data[k], f"{path}: subset '{k}'", CaptureError))
+        if idx.ndim != 1 or np.any(idx != np.round(idx)):
+            raise CaptureError(f"{path}: subset '{k}' must be a list of point indices")
+        idx = idx.astype(np.int64)
         if idx.size == 0 or idx.min() < 0 or idx.max() >= P.shape[1]:
             raise CaptureError(f"{path}: subset '{k}' is empty or indexes outside 0..{P.shape[1] - 1}")
         subsets[k] = idx

@@ -23,7 +23,7 @@ import numpy as np
 
 from render.camera import so3_exp, so3_log
 from render.clone import Clone
-from render.files import read_npz
+from render.files import numeric_array, read_npz
 from render.errors import FapcloneError
 
 from .track import STATUS_LOST
@@ -35,11 +35,22 @@ class EvaluateError(FapcloneError):
 
 def load_groundtruth(path) -> dict:
     """groundtruth.npz → dict of P, rotation, translation (+ blackout, gain, fps when present)."""
-    out = read_npz(path, "ground truth", EvaluateError,
+    raw = read_npz(path, "ground truth", EvaluateError,
                    keys=("P", "rotation", "translation", "blackout", "gain", "fps"))
     for k in ("P", "rotation", "translation"):
-        if k not in out:
+        if k not in raw:
             raise EvaluateError(f"{path}: ground truth lacks {k}")
+    out = {k: numeric_array(v, f"{path}: {k}", EvaluateError) for k, v in raw.items()}
+    F = len(out["P"]) if out["P"].ndim == 2 else -1
+    for k, shape in (("P", (F, out["P"].shape[-1] if out["P"].ndim else 0)), ("rotation", (F, 3)),
+                     ("translation", (F, 3))):
+        if F < 1 or out[k].shape != shape or not np.all(np.isfinite(out[k])):
+            raise EvaluateError(f"{path}: ground truth {k} must be finite {shape if F > 0 else '(F, p)'}, "
+                                f"got {out[k].shape}")
+    if "blackout" in out:
+        if out["blackout"].shape != (F,):
+            raise EvaluateError(f"{path}: ground truth blackout must be ({F},), got {out['blackout'].shape}")
+        out["blackout"] = out["blackout"] != 0
     return out
 
 

@@ -26,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-from render.files import atomic_write, read_npz
+from render.files import atomic_write, numeric_array, read_npz
 from render.errors import FapcloneError
 
 from .fap.codec import decode, encode
@@ -80,15 +80,16 @@ def load_params(path, clone) -> dict:
     d = read_npz(p, "input", ExperimentError)
     if "P" not in d:
         raise ExperimentError(f"{path}: no 'P' array (a groundtruth.npz or track .npz holds one)")
-    P = np.asarray(d["P"], np.float64)
+    P = numeric_array(d["P"], f"{path}: P", ExperimentError)
     if P.ndim != 2 or P.shape[1] != clone.n_params or len(P) < 2 or not np.all(np.isfinite(P)):
         raise ExperimentError(f"{path}: P must be finite (F >= 2, {clone.n_params}) for clone "
                               f"{clone.name!r}, got {P.shape}")
     rot = d.get("rotation")
     rot = np.asarray(rot, np.float64) if rot is not None and np.shape(rot) == (len(P), 3) else None
-    fps = float(np.asarray(d.get("fps", 25.0)).reshape(-1)[0])
-    if not (np.isfinite(fps) and fps > 0):
-        fps = 25.0
+    fps = numeric_array(d.get("fps", 25.0), f"{path}: fps", ExperimentError).reshape(-1)
+    if fps.shape != (1,) or not (np.isfinite(fps[0]) and fps[0] > 0):
+        raise ExperimentError(f"{path}: fps must be one positive number")
+    fps = float(fps[0])
     closures = np.zeros(0, np.int64)
     if "phones" in d and "phone_frames" in d:
         closures = closure_frames(d["phones"], d["phone_frames"])

@@ -36,7 +36,7 @@ import numpy as np
 
 from render.camera import Camera, so3_log, so3_log_continuous
 from render.clone import Clone
-from render.files import atomic_write, read_npz
+from render.files import atomic_write, numeric_array, read_npz
 from render.errors import FapcloneError
 
 from .fit import FitOptions, Fitter, State, predict, rough_state
@@ -383,14 +383,14 @@ def _check_track(track: dict, where: str) -> dict:
     missing = [k for k in _ARRAYS if k not in track]
     if missing:
         raise TrackError(f"{where}: track lacks {', '.join(missing)}")
-    P = np.asarray(track["P"], np.float64)
+    P = numeric_array(track["P"], f"{where}: P", TrackError)
     if P.ndim != 2 or len(P) == 0:
         raise TrackError(f"{where}: P must be (F, p) with F > 0, got {P.shape}")
     F = len(P)
     out = {"P": P}
     for k, shape in (("rotation", (F, 3)), ("translation", (F, 3)), ("residual", (F,)),
                      ("iterations", (F,)), ("status", (F,))):
-        a = np.asarray(track[k])
+        a = numeric_array(track[k], f"{where}: {k}", TrackError)
         if a.shape != shape:
             raise TrackError(f"{where}: {k} must be {shape}, got {a.shape}")
         out[k] = a
@@ -415,13 +415,18 @@ def load_track(path) -> dict:
             meta = json.loads(str(data["meta"]))
         except (ValueError, TypeError):
             raise TrackError(f"{path}: corrupted track metadata") from None
-        if meta.get("format") != TRACK_FORMAT:
-            raise TrackError(f"{path}: not a fapclone track (format {meta.get('format')!r})")
+        if not isinstance(meta, dict) or meta.get("format") != TRACK_FORMAT:
+            raise TrackError(f"{path}: not a fapclone track (format "
+                             f"{meta.get('format') if isinstance(meta, dict) else None!r})")
         if meta.get("version") != TRACK_VERSION:
             raise TrackError(f"{path}: unsupported track version {meta.get('version')!r}")
     out = _check_track(data, str(path))
-    out["fps"] = float(np.asarray(data.get("fps", 25.0)).reshape(-1)[0])
-    out["clone"] = meta.get("clone", "")
-    out["views"] = meta.get("views", [])
-    out["status_names"] = meta.get("status_names", list(STATUS_NAMES))
+    fps = numeric_array(data.get("fps", 25.0), f"{path}: fps", TrackError).reshape(-1)
+    if fps.shape != (1,) or not (np.isfinite(fps[0]) and fps[0] > 0):
+        raise TrackError(f"{path}: fps must be one positive number")
+    out["fps"] = float(fps[0])
+    views = meta.get("views", [])
+    out["clone"] = str(meta.get("clone", ""))
+    out["views"] = [str(v) for v in views] if isinstance(views, list) else []
+    out["status_names"] = list(STATUS_NAMES)
     return out
