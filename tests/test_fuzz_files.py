@@ -170,3 +170,33 @@ def test_zip_of_a_pickled_object_is_refused(tmp_path):
         z.writestr("meta.npy", buf.getvalue())
     with pytest.raises(FapcloneError, match="not a readable clone file"):
         clone_file.load(path)
+
+
+# ---------------------------------------------------------------- calibration
+@pytest.fixture(scope="module")
+def calibration_text(default_clone, tmp_path_factory):
+    from tracker.calibration import save_calibration
+    from tracker.synth import rig
+    path = tmp_path_factory.mktemp("fuzz") / "calib.json"
+    save_calibration(path, rig(default_clone)[0], {"synthetic": True})
+    return path.read_text()
+
+
+@FUZZ
+@given(data=st.data())
+def test_fuzz_calibration_document(calibration_text, tmp_path_factory, data):
+    """Whole calibration documents: top-level fields replaced, bytes mutated, as .json and .yml."""
+    from tracker.calibration import load_calibration
+    doc = json.loads(calibration_text)
+    if data.draw(st.booleans()):
+        key = data.draw(st.sampled_from(sorted(doc) + ["views"]))
+        doc[key] = data.draw(JSON)
+        raw = json.dumps(doc).encode()
+    else:
+        raw = mutate_bytes(calibration_text.encode(), data)
+    suffix = data.draw(st.sampled_from([".json", ".yml"]))
+    path = tmp_path_factory.mktemp("cal") / f"calib{suffix}"
+    path.write_bytes(raw)
+    cams = survives(load_calibration, path)
+    if cams is not None:
+        assert all(c.K.shape == (3, 3) and np.all(np.isfinite(c.K)) for c in cams)
