@@ -12,6 +12,7 @@ always describe the view's own image, after cropping and flipping.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
@@ -154,6 +155,18 @@ class Camera:
     def height(self) -> int:
         return self.size[1]
 
+    @cached_property
+    def _coefficients(self) -> tuple[float, ...]:
+        """fx, skew, cx, fy, cy, then k1 k2 p1 p2 k3 k4 k5 k6 s1 s2 s3 s4 (zero-padded), as floats
+        converted once rather than on every projection of the fitting loop (on its small tensors
+        the conversion is a measurable share of a projection)."""
+        d = np.zeros(14)
+        d[: self.dist.size] = self.dist
+        if np.any(d[12:]):
+            raise CameraError("tilted-sensor distortion (tauX, tauY) is not supported")
+        K = self.K
+        return tuple(float(v) for v in (K[0, 0], K[0, 1], K[0, 2], K[1, 1], K[1, 2], *d[:12]))
+
     @property
     def center(self) -> np.ndarray:
         """(3,) camera centre in world coordinates, −Rᵀt."""
@@ -170,16 +183,12 @@ class Camera:
 
 def distort(cam: Camera, xn: np.ndarray) -> np.ndarray:
     """Normalised image points (..., 2) → distorted normalised points (..., 2), OpenCV model."""
-    d = np.zeros(14)
-    d[: cam.dist.size] = cam.dist
-    k1, k2, p1, p2, k3, k4, k5, k6, s1, s2, s3, s4 = d[:12]
+    k1, k2, p1, p2, k3, k4, k5, k6, s1, s2, s3, s4 = cam._coefficients[5:]
     x, y = xn[..., 0], xn[..., 1]
     r2 = x * x + y * y
     radial = (1 + r2 * (k1 + r2 * (k2 + r2 * k3))) / (1 + r2 * (k4 + r2 * (k5 + r2 * k6)))
     xd = x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x) + s1 * r2 + s2 * r2 * r2
     yd = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y + s3 * r2 + s4 * r2 * r2
-    if np.any(d[12:]):
-        raise CameraError("tilted-sensor distortion (tauX, tauY) is not supported")
     return np.stack([xd, yd], -1)
 
 
@@ -215,23 +224,16 @@ def look_at(eye, target, up=(0.0, 1.0, 0.0)) -> tuple[np.ndarray, np.ndarray]:
 # return the same array type; the math is written once for both.
 def _stack(xs, axis):
     """np.stack / torch.stack, following the array type of xs[0]."""
-    if isinstance(xs[0], np.ndarray) or np.isscalar(xs[0]):
+    if isinstance(xs[0], (np.ndarray, np.generic, float)):
         return np.stack(xs, axis)
     import torch
     return torch.stack(xs, axis)
 
 
-def _dist14(cam: Camera) -> np.ndarray:
-    d = np.zeros(14)
-    d[: cam.dist.size] = cam.dist
-    if np.any(d[12:]):
-        raise CameraError("tilted-sensor distortion (tauX, tauY) is not supported")
-    return d
-
-
-def _distort_parts(cam: Camera, x, y):
-    """Distorted (xd, yd) and the Jacobian entries (j_xx, j_xy, j_yx, j_yy) of normalised x, y."""
-    k1, k2, p1, p2, k3, k4, k5, k6, s1, s2, s3, s4 = (float(v) for v in _dist14(cam)[:12])
+def _distortion(cam: Camera, x, y):
+    """Distorted (xd, yd) of normalised x, y, and a function giving the Jacobian entries
+    (j_xx, j_xy, j_yx, j_yy) (computed only when called)."""
+    k1, k2, p1, p2, k3, k4, k5, k6, s1, s2, s3, s4 = cam._coefficients[5:]
     xx, yy, xy = x * x, y * y, x * y
     r2 = xx + yy
     # terms with zero coefficients are skipped: the common 5-coefficient model costs half
@@ -243,23 +245,28 @@ def _distort_parts(cam: Camera, x, y):
         drad = (drad * den - radial * dden) / (den * den)
         radial = radial / den
     xd, yd = x * radial, y * radial
-    j_xx, j_yy = radial + 2 * xx * drad, radial + 2 * yy * drad
-    j_xy = 2 * xy * drad
-    j_yx = j_xy
     if p1 or p2:
         xd = xd + 2 * p1 * xy + p2 * (r2 + 2 * xx)
         yd = yd + p1 * (r2 + 2 * yy) + 2 * p2 * xy
-        j_xx = j_xx + 2 * p1 * y + 6 * p2 * x
-        j_yy = j_yy + 6 * p1 * y + 2 * p2 * x
-        j_xy = j_xy + 2 * p1 * x + 2 * p2 * y
-        j_yx = j_xy
     if s1 or s2 or s3 or s4:
         xd = xd + s1 * r2 + s2 * r2 * r2
         yd = yd + s3 * r2 + s4 * r2 * r2
-        dpr, dpr_y = 2 * (s1 + 2 * s2 * r2), 2 * (s3 + 2 * s4 * r2)   # 2 d(prism)/d r2
-        j_xx, j_xy = j_xx + dpr * x, j_xy + dpr * y
-        j_yx, j_yy = j_yx + dpr_y * x, j_yy + dpr_y * y
-    return xd, yd, j_xx, j_xy, j_yx, j_yy
+
+    def jacobian():
+        j_xx, j_yy = radial + 2 * xx * drad, radial + 2 * yy * drad
+        j_xy = 2 * xy * drad
+        if p1 or p2:
+            j_xx = j_xx + 2 * p1 * y + 6 * p2 * x
+            j_yy = j_yy + 6 * p1 * y + 2 * p2 * x
+            j_xy = j_xy + 2 * p1 * x + 2 * p2 * y
+        j_yx = j_xy
+        if s1 or s2 or s3 or s4:
+            dpr, dpr_y = 2 * (s1 + 2 * s2 * r2), 2 * (s3 + 2 * s4 * r2)   # 2 d(prism)/d r2
+            j_xx, j_xy = j_xx + dpr * x, j_xy + dpr * y
+            j_yx, j_yy = j_yx + dpr_y * x, j_yy + dpr_y * y
+        return j_xx, j_xy, j_yx, j_yy
+
+    return xd, yd, jacobian
 
 
 def distort_jacobian(cam: Camera, xn):
@@ -271,10 +278,10 @@ def distort_jacobian(cam: Camera, xn):
         xd: (..., 2) distorted normalised points (same values as `distort`);
         J: (..., 2, 2) d xd / d xn.
     """
-    xd, yd, j_xx, j_xy, j_yx, j_yy = _distort_parts(cam, xn[..., 0], xn[..., 1])
-    xd2 = _stack([xd, yd], -1)
+    xd, yd, jacobian = _distortion(cam, xn[..., 0], xn[..., 1])
+    j_xx, j_xy, j_yx, j_yy = jacobian()
     J = _stack([_stack([j_xx, j_xy], -1), _stack([j_yx, j_yy], -1)], -2)
-    return xd2, J
+    return _stack([xd, yd], -1), J
 
 
 def project_jacobian(cam: Camera, Xc):
@@ -288,8 +295,9 @@ def project_jacobian(cam: Camera, Xc):
     """
     iz = 1.0 / Xc[..., 2]
     x, y = Xc[..., 0] * iz, Xc[..., 1] * iz
-    xd, yd, j_xx, j_xy, j_yx, j_yy = _distort_parts(cam, x, y)
-    fx, s, cx, fy, cy = (float(v) for v in (cam.K[0, 0], cam.K[0, 1], cam.K[0, 2], cam.K[1, 1], cam.K[1, 2]))
+    xd, yd, jacobian = _distortion(cam, x, y)
+    j_xx, j_xy, j_yx, j_yy = jacobian()
+    fx, s, cx, fy, cy = cam._coefficients[:5]
     u = fx * xd + s * yd + cx
     v = fy * yd + cy
     # d uv / d xn = Kp · Jd, Kp = [[fx, s], [0, fy]]; d xn / d Xc = [[iz, 0, −x iz], [0, iz, −y iz]]
@@ -297,6 +305,35 @@ def project_jacobian(cam: Camera, Xc):
     a10, a11 = fy * j_yx * iz, fy * j_yy * iz
     J = _stack([a00, a01, -(a00 * x + a01 * y), a10, a11, -(a10 * x + a11 * y)], -1)
     return _stack([u, v], -1), J.reshape(*J.shape[:-1], 2, 3)
+
+
+def project_vjp(cam: Camera, Xc):
+    """Pixels of camera-frame points and the vector-Jacobian product of the projection.
+
+    The fitting loop's chain rule: g · d uv / d Xc without forming the (N, 2, 3) Jacobian of
+    `project_jacobian` (the same derivative, fewer operations).
+
+    Args:
+        Xc: (N, 3) camera-frame points (z > 0), numpy array or torch tensor.
+    Returns:
+        uv: (N, 2) pixels (as `project_jacobian`);
+        vjp: a function g (..., N, 2) (d/du, d/dv of a function of the pixel; leading dimensions
+        broadcast) → (..., N, 3) its derivative with respect to Xc.
+    """
+    iz = 1.0 / Xc[:, 2]
+    x, y = Xc[:, 0] * iz, Xc[:, 1] * iz
+    xd, yd, jacobian = _distortion(cam, x, y)
+    fx, s, cx, fy, cy = cam._coefficients[:5]
+
+    def vjp(g):
+        j_xx, j_xy, j_yx, j_yy = jacobian()
+        gx, gy = g[..., 0], g[..., 1]
+        hx, hy = gx * fx, gx * s + gy * fy                             # g · Kp
+        bx = (hx * j_xx + hy * j_yx) * iz
+        by = (hx * j_xy + hy * j_yy) * iz
+        return _stack([bx, by, -(bx * x + by * y)], -1)
+
+    return _stack([fx * xd + s * yd + cx, fy * yd + cy], -1), vjp
 
 
 def scaled_camera(cam: Camera, scale: float) -> Camera:

@@ -14,6 +14,7 @@ import json
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 
@@ -269,14 +270,38 @@ def validate(c: Clone) -> None:
         _fail("clone feature-point labels must be unique")
 
 
-def vertex_normals(X: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """(V, 3) unit area-weighted vertex normals of the mesh (X (V, 3), faces (T, 3))."""
+class FaceGeometry(NamedTuple):
+    """Per-triangle geometry of a posed mesh, computed once and shared by the views.
+
+    normals: (T, 3) unnormalised face normals (b − a) × (c − a) (length twice the area);
+    corner_sums: (T, 3) a + b + c (3 × the centroid).
+    """
+
+    normals: np.ndarray
+    corner_sums: np.ndarray
+
+
+def face_geometry(X: np.ndarray, faces: np.ndarray) -> FaceGeometry:
+    """Face normals and corner sums of the mesh X (V, 3), faces (T, 3)."""
     a, b, c = X[faces[:, 0]], X[faces[:, 1]], X[faces[:, 2]]
-    fn = np.cross(b - a, c - a)
-    n = np.zeros_like(X)
-    for k in range(3):
-        np.add.at(n, faces[:, k], fn)
-    return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+    return FaceGeometry(np.cross(b - a, c - a), a + b + c)
+
+
+def vertex_normals(X: np.ndarray, faces: np.ndarray, face_normals: np.ndarray | None = None) -> np.ndarray:
+    """(V, 3) unit area-weighted vertex normals of the mesh (X (V, 3), faces (T, 3)).
+
+    face_normals: the (T, 3) `FaceGeometry.normals` when already computed.
+    """
+    if face_normals is None:
+        face_normals = face_geometry(X, faces).normals
+    idx = np.asarray(faces).reshape(-1)
+    n = np.stack([np.bincount(idx, np.repeat(face_normals[:, j], 3), minlength=len(X)) for j in range(3)], 1)
+    return unit_rows(n)
+
+
+def unit_rows(x: np.ndarray) -> np.ndarray:
+    """(N, 3) rows of x (N, 3) scaled to unit length (zero rows stay zero)."""
+    return x / np.maximum(np.sqrt(np.einsum("ij,ij->i", x, x)), 1e-12)[:, None]
 
 
 # ------------------------------------------------------------------------ file

@@ -20,6 +20,7 @@ import numba
 import numpy as np
 
 from .camera import Camera, project_camera_points
+from .clone import FaceGeometry
 from .errors import FapcloneError
 
 #: Near plane, mm: triangles with a vertex closer than this to the camera are dropped.
@@ -266,15 +267,17 @@ def edge_mask(raster: Raster, depth_jump: float = 5.0) -> np.ndarray:
     return edge
 
 
-def grazing_mask(camera: Camera, Xw, faces, min_cos: float = 0.15) -> np.ndarray:
-    """(T,) bool: triangles seen at a grazing angle, |cos(normal, view ray)| < min_cos."""
-    Xw, faces = check_mesh(Xw, faces)
-    Xc = camera.to_camera(Xw)
-    a, b, c = Xc[faces[:, 0]], Xc[faces[:, 1]], Xc[faces[:, 2]]
-    n = np.cross(b - a, c - a)
-    ray = (a + b + c) / 3
-    cos = np.abs((n * ray).sum(1)) / np.maximum(np.linalg.norm(n, axis=1) * np.linalg.norm(ray, axis=1), 1e-300)
-    return cos < min_cos
+def grazing_mask(camera: Camera, geometry: FaceGeometry, min_cos: float = 0.15) -> np.ndarray:
+    """(T,) bool: triangles seen at a grazing angle, |cos(normal, view ray)| < min_cos.
+
+    Args:
+        geometry: the world-frame `render.clone.face_geometry(Xw, faces)` (shared by the views).
+    """
+    fn, csum = geometry
+    ray = csum - 3.0 * camera.center                              # 3 × (centroid − camera centre)
+    d = np.einsum("ij,ij->i", fn, ray)
+    # squared, no square roots: d² < min_cos² ‖n‖² ‖ray‖²
+    return d * d < min_cos ** 2 * np.einsum("ij,ij->i", fn, fn) * np.einsum("ij,ij->i", ray, ray)
 
 
 def visible_samples(raster: Raster, mask: np.ndarray | None = None,

@@ -32,8 +32,8 @@ import numba
 import numpy as np
 import torch
 
-from .camera import Camera, project_jacobian
-from .clone import Clone
+from .camera import Camera, project_vjp
+from .clone import Clone, unit_rows
 from .errors import FapcloneError
 
 LUMA = (0.299, 0.587, 0.114)
@@ -264,6 +264,12 @@ def surface_samples(clone: Clone, tri, bary, textures: torch.Tensor, pix=None,
     return Samples(tri, b.to(dtype), X0.to(dtype), M.to(dtype), tex.to(dtype), pix)
 
 
+def surface_normals(normals: np.ndarray, faces: np.ndarray, tri, bary) -> np.ndarray:
+    """(N, 3) unit normals of samples: barycentric interpolation of vertex normals (V, 3)
+    (`render.clone.vertex_normals`), faces (T, 3), tri (N,), bary (N, 3) (numpy)."""
+    return unit_rows(np.einsum("nk,nkc->nc", bary, normals[faces[tri]]))
+
+
 # ------------------------------------------------------------- blend weights
 def blend_weights_jacobian(clone: Clone, P: torch.Tensor):
     """The clone's texture weights w(P) = softmax(−‖P − P_k‖/σ) and their derivative.
@@ -299,6 +305,49 @@ def _as(x, dtype) -> torch.Tensor:
     return x.to(dtype) if isinstance(x, torch.Tensor) else torch.as_tensor(np.asarray(x), dtype=dtype)
 
 
+def observe(camera: Camera, image: torch.Tensor, A: torch.Tensor, th: torch.Tensor, jacobian: bool = True):
+    """The image side of a view's residual: the observed image at the projections of posed samples.
+
+    Args:
+        camera: the view's camera at the image's pyramid level; image: (H, W, C).
+        A: (N, 3) head-rotated model points R_h·X_m; th: (3,) head translation (X_world = A + th).
+        jacobian: also return the gradient.
+    Returns:
+        obs (N, C) bilinear samples; valid (N,) bool (in front of the camera, inside the image);
+        uv (N, 2) pixels; grad (N, C, 3) d obs / d X_world with jacobian, else None.
+    """
+    Rc = torch.as_tensor(camera.R, dtype=A.dtype, device=A.device)
+    tc = torch.as_tensor(camera.t, dtype=A.dtype, device=A.device)
+    Xc = (A + th) @ Rc.T + tc
+    valid = Xc[:, 2] > 1.0
+    Xc = torch.where(valid[:, None], Xc, torch.ones_like(Xc))
+    uv, vjp = project_vjp(camera, Xc)
+    if not jacobian:
+        obs, inside = bilinear(image, uv)
+        return obs, valid & inside, uv, None
+    obs, inside, dI = bilinear(image, uv, grad=True)                  # dI (N, C, 2)
+    grad = (vjp(dI.transpose(0, 1)) @ Rc).transpose(0, 1)             # chain rule to the world frame
+    return obs, valid & inside, uv, grad
+
+
+def pose_jacobian(grad: torch.Tensor, A: torch.Tensor, rotation: torch.Tensor, M: torch.Tensor,
+                  model_jacobian: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+    """Jacobian of residuals r = obs − model w.r.t. x = [P, δω, δt] (any number of views).
+
+    J = grad·(R_h·M | −[R_h X_m]× | I) − [d model/dP, 0, 0], 0 on invalid rows.
+
+    Args:
+        grad: (N, C, 3) d obs / d X_world (`observe`); A: (N, 3) R_h·X_m; rotation: (3, 3) R_h;
+        M: (N, 3, p) the samples' basis; model_jacobian: (N, C, p) d model / d P (shading fixed);
+        valid: (N,) bool.
+    Returns:
+        J (N, C, p + 6).
+    """
+    dP = torch.einsum("ncj,njp->ncp", grad @ rotation, M) - model_jacobian
+    dw = torch.cross(A[:, None, :].expand_as(grad), grad, dim=-1)    # (R_h X_m) × ∇
+    return torch.cat([dP, dw, grad], -1) * valid[:, None, None].to(grad.dtype)
+
+
 def residual_jacobian(camera: Camera, image: torch.Tensor, samples: Samples, clone: Clone, P,
                       rotation, translation, gain=None, bias=None, jacobian: bool = True):
     """Residuals of one view and their Jacobian w.r.t. x = [P, δω, δt].
@@ -332,32 +381,16 @@ def residual_jacobian(camera: Camera, image: torch.Tensor, samples: Samples, clo
     C = image.shape[-1]
     g = torch.ones(C, dtype=dt) if gain is None else _as(gain, dt).reshape(C)
     b = torch.zeros(C, dtype=dt) if bias is None else _as(bias, dt).reshape(C)
-    Rc, tc = torch.as_tensor(camera.R, dtype=dt), torch.as_tensor(camera.t, dtype=dt)
 
-    Xm = samples.X0 + samples.M @ P                                   # (N, 3) model frame
-    A = Xm @ Rh.T                                                     # R_h X_m
-    Xc = (A + th) @ Rc.T + tc                                         # camera frame
-    valid = Xc[:, 2] > 1.0
-    Xc = torch.where(valid[:, None], Xc, torch.ones_like(Xc))
-    if jacobian:
-        uv, Jp = project_jacobian(camera, Xc)                         # (N, 2), (N, 2, 3)
-        obs, inside, dI = bilinear(image, uv, grad=True)              # (N, C), (N, C, 2)
-    else:
-        uv, _ = project_jacobian(camera, Xc)
-        obs, inside = bilinear(image, uv)
-    valid = valid & inside
+    A = (samples.X0 + samples.M @ P) @ Rh.T                           # R_h X_m
+    obs, valid, uv, grad = observe(camera, image, A, th, jacobian)
     w, dw = blend_weights_jacobian(clone, P)
     model = torch.einsum("nkc,k->nc", samples.tex, w)                 # (N, C)
-    m = valid[:, None].to(dt)
-    r = (obs - (g * model + b)) * m
+    r = (obs - (g * model + b)) * valid[:, None].to(dt)
     out = {"r": r, "valid": valid, "model": model, "observed": obs, "uv": uv}
     if jacobian:
-        gw = torch.einsum("ncu,nuj->ncj", dI, Jp) @ Rc                # (N, C, 3) dI/dX_world
-        dP = torch.einsum("ncj,njp->ncp", gw @ Rh, samples.M)         # geometry through M
-        dP = dP - g[None, :, None] * torch.einsum("nkc,kp->ncp", samples.tex, dw)
-        dw_rot = torch.cross(A[:, None, :].expand_as(gw), gw, dim=-1)  # (R_h X_m) × ∇
-        J = torch.cat([dP, dw_rot, gw], -1) * m[..., None]
-        out["J"] = J
+        dmodel = g[None, :, None] * torch.einsum("nkc,kp->ncp", samples.tex, dw)
+        out["J"] = pose_jacobian(grad, A, Rh, samples.M, dmodel, valid)
     return out
 
 

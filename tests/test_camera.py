@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 import torch
 
-from render.camera import (Camera, CameraError, grid_to_image, look_at, project_jacobian, sample_grid,
-                           scaled_camera, so3_exp)
+from render.camera import (Camera, CameraError, grid_to_image, look_at, project_jacobian, project_vjp,
+                           sample_grid, scaled_camera, so3_exp)
 from render.errors import FapcloneError
 
 DISTS = {
@@ -67,6 +67,21 @@ def test_projection_jacobian_torch_autograd():
     assert np.allclose(uv.detach().numpy(), cam.project(checkerboard_and_cube()))
 
 
+@pytest.mark.parametrize("name", [""] + list(DISTS))
+def test_projection_vjp_is_g_times_the_jacobian(name):
+    """project_vjp = gᵀ·project_jacobian (numpy and torch, leading dimensions of g broadcast)."""
+    cam = camera(DISTS.get(name, ()), skew=0.7)
+    Xc = cam.to_camera(checkerboard_and_cube())
+    uv_ref, J = project_jacobian(cam, Xc)
+    g = np.random.default_rng(4).normal(size=(3, len(Xc), 2))
+    ref = np.einsum("cnu,nuj->cnj", g, J)
+    uv, vjp = project_vjp(cam, Xc)
+    assert np.array_equal(uv, uv_ref) and np.allclose(vjp(g), ref, rtol=1e-12, atol=1e-12 * np.abs(ref).max())
+    uv_t, vjp_t = project_vjp(cam, torch.from_numpy(Xc))
+    assert torch.equal(uv_t, torch.from_numpy(uv))
+    assert np.allclose(vjp_t(torch.from_numpy(g[0])).numpy(), ref[0], rtol=1e-12, atol=1e-12 * np.abs(ref).max())
+
+
 def test_scaled_camera_and_sample_grid():
     cam = camera(DISTS["k1k2p1p2k3"])
     X = checkerboard_and_cube()
@@ -102,6 +117,15 @@ def test_bad_camera(kwargs, msg):
         Camera(**args)
     with pytest.raises(CameraError):
         Camera(**args)
+
+
+def test_tilted_sensor_unsupported():
+    cam = camera(np.r_[DISTS["thin_prism"], 0.01, 0.0])
+    X = checkerboard_and_cube()
+    with pytest.raises(CameraError, match="tilted"):
+        cam.project(X)
+    with pytest.raises(CameraError, match="tilted"):
+        project_vjp(cam, cam.to_camera(X))
 
 
 def test_bad_scales():

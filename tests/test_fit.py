@@ -1,12 +1,11 @@
-"""tracker.fit: state algebra, normals, gradient of the fitting cost vs finite differences, priors,
-convergence from perturbed starts on lit OpenGL renders, options validation."""
+"""tracker.fit: state algebra, shading basis, gradient of the fitting cost vs finite differences,
+priors, convergence from perturbed starts on lit OpenGL renders, options validation."""
 import numpy as np
 import pytest
 import torch
 
 from render.camera import so3_exp, so3_log
-from tracker.fit import (FitError, FitOptions, Fitter, State, grey, predict, rough_state,
-                         shading_basis, vertex_normals_fast)
+from tracker.fit import FitError, FitOptions, Fitter, State, grey, predict, rough_state, shading_basis
 from tracker.speakers import get_clone
 
 
@@ -46,9 +45,7 @@ def test_state_step_and_prediction():
     assert np.allclose(State.from_pose(s1.P, s1.rotation, s1.t).R, s1.R, atol=1e-12)
 
 
-def test_vertex_normals_and_basis(clone):
-    n = vertex_normals_fast(clone.R0, clone.faces.astype(np.int64))
-    assert np.allclose(n, clone.vertex_normals(), atol=1e-9)
+def test_shading_basis():
     u = torch.nn.functional.normalize(torch.randn(50, 3, dtype=torch.float64), dim=1)
     assert shading_basis(u, 0).shape == (50, 1)
     B = shading_basis(u, 2)
@@ -157,51 +154,3 @@ def test_options_validation(clone, scene):
         F.pyramid([im[:50] for im in images])
     with pytest.raises(FitError):
         Fitter(clone, [])
-
-
-def test_fused_view_residuals_match_render_shading(clone, scene):
-    """The fitting loop's fused residual/Jacobian = render.shading.residual_jacobian (gain 1)."""
-    from render.shading import blend_weights_jacobian, residual_jacobian
-
-    cams, truth, images = scene
-    F = Fitter(clone, cams, FitOptions(dtype=torch.float64, levels=1, iterations=(1,), stride=(1,)))
-    pyr = F.pyramid(images)
-    lev = F.level(0, 1)
-    s = truth.step(np.r_[[0.1] * 6, 0.002, 0.0, -0.001, 0.3, 0.2, -0.1])
-    blend = blend_weights_jacobian(clone, torch.as_tensor(s.P))
-    for v, (S, _) in enumerate(F.samples(lev, s)):
-        o = F.view_residuals(lev.cameras[v], pyr[0][v], S, s, blend)
-        ref = residual_jacobian(lev.cameras[v], pyr[0][v], S, clone, s.P, s.R, s.t)
-        m = ref["valid"]
-        assert torch.equal(o["valid"], m)
-        assert torch.allclose((o["obs"] - o["T"])[m], ref["r"][m, 0], atol=1e-10)
-        J = o["G"].clone()
-        J[:, :6] -= o["Tp"]
-        assert torch.allclose(J[m], ref["J"][m, 0], atol=1e-8)
-
-
-def test_grazing_triangles_match_render_raster(clone, scene):
-    from render.raster import grazing_mask
-    from tracker.fit import grazing_triangles
-
-    cams, truth, _ = scene
-    Xw = truth.world_vertices(clone)
-    f = clone.faces.astype(np.int64)
-    for cam in cams:
-        assert np.array_equal(grazing_triangles(cam, Xw, f), grazing_mask(cam, Xw, f))
-
-
-@pytest.mark.parametrize("dist", [(), (-0.05, 0.02, 0.0005, -0.0004, 0.01), (0.1, -0.02, 0.001, 0.002, 0.0, 0.01, 0.0, 0.0)])
-def test_project5_matches_render_camera(dist):
-    from render.camera import Camera, project_jacobian
-    from tracker.fit import project5
-
-    K = np.array([[300.0, 0.5, 160.2], [0, 305.0, 119.7], [0, 0, 1]])
-    cam = Camera(K, dist, np.eye(3), np.zeros(3), (320, 240))
-    rng = np.random.default_rng(2)
-    Xc = torch.from_numpy(np.c_[rng.uniform(-80, 80, (40, 2)), rng.uniform(400, 700, 40)])
-    uv, chain = project5(cam, Xc)
-    uv_ref, J = project_jacobian(cam, Xc)
-    g = torch.from_numpy(rng.normal(size=(40, 2)))
-    assert torch.allclose(uv, uv_ref, atol=1e-9)
-    assert torch.allclose(chain(g), torch.einsum("nu,nuj->nj", g, J), rtol=1e-9, atol=1e-12)

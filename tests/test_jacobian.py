@@ -9,7 +9,7 @@ import torch
 
 from render.camera import sample_grid, so3_exp
 from render.raster import edge_mask, rasterize, visible_samples
-from render.shading import key_textures, residual_jacobian, surface_samples
+from render.shading import Samples, key_textures, residual_jacobian, surface_samples
 from tracker.cli import main
 from tracker.cli_render import bench_rig
 
@@ -72,6 +72,23 @@ def test_jacobian_vs_autograd(setup):
         (g,) = torch.autograd.grad((v * r).sum(), x, retain_graph=True)
         ref = v.numpy() @ J
         assert np.allclose(g.numpy(), ref, rtol=1e-8, atol=1e-10 * np.abs(ref).max())
+
+
+def test_colour_jacobian_is_three_grey_ones(setup):
+    """C = 3: each channel's residual and Jacobian = the grey path's on that channel."""
+    c, views, P, Rh, th = setup
+    tex3 = key_textures(c, 3)
+    gain, bias = [0.9, 1.1, 1.0], [0.05, -0.02, 0.0]
+    for cam, img, S1 in views:
+        S = surface_samples(c, S1.tri, S1.bary, tex3, dtype=torch.float64)
+        img3 = torch.cat([img, 1 - img, 0.5 * img], -1)
+        o = residual_jacobian(cam, img3, S, c, P, Rh, th, gain, bias)
+        for ch in range(3):
+            Sc = Samples(S.tri, S.bary, S.X0, S.M, S.tex[..., ch:ch + 1], S.pix)
+            oc = residual_jacobian(cam, img3[..., ch:ch + 1], Sc, c, P, Rh, th, gain[ch:ch + 1], bias[ch:ch + 1])
+            assert torch.equal(o["valid"], oc["valid"])
+            assert torch.allclose(o["r"][:, ch], oc["r"][:, 0], atol=1e-12)
+            assert torch.allclose(o["J"][:, ch], oc["J"][:, 0], rtol=1e-12, atol=1e-12 * float(oc["J"].abs().max()))
 
 
 def test_bench_render_cli():

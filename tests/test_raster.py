@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 
 from render.camera import Camera
+from render.clone import face_geometry, vertex_normals
 from render.errors import FapcloneError
 from render.raster import (edge_mask, grazing_mask, rasterize, rasterize_gl, rasterize_numpy,
                            visible_samples)
@@ -89,10 +90,42 @@ def test_edge_and_grazing_masks():
     tri, bary, pix = visible_samples(r, e)
     assert len(tri) == (~border).sum()
     assert np.allclose(bary.sum(1), 1) and np.all(r.tri_id[pix[:, 1], pix[:, 0]] == tri)
-    assert not grazing_mask(cam, X, F).any()
+    assert not grazing_mask(cam, face_geometry(X, F)).any()
     Xg = X.copy()
     Xg[:, 2] = 100.0 + X[:, 0] * 30       # nearly edge-on
-    assert grazing_mask(cam, Xg, F).all()
+    assert grazing_mask(cam, face_geometry(Xg, F)).all()
+
+
+def test_grazing_mask_vs_cosines(default_clone):
+    """The square-root-free test = |cos(normal, view ray)| < min_cos, from the camera frame."""
+    from tracker.cli_render import bench_rig
+    cams, Rh, th = bench_rig(default_clone, 320, 240)
+    Xw, F = default_clone.R0 @ Rh.T + th, default_clone.faces
+    for cam in cams:
+        Xc = cam.to_camera(Xw)
+        a, b, c = Xc[F[:, 0]], Xc[F[:, 1]], Xc[F[:, 2]]
+        n, ray = np.cross(b - a, c - a), (a + b + c) / 3
+        cos = np.abs((n * ray).sum(1)) / (np.linalg.norm(n, axis=1) * np.linalg.norm(ray, axis=1))
+        for min_cos in (0.15, 0.5):
+            mask = grazing_mask(cam, face_geometry(Xw, F), min_cos)
+            assert 0 < mask.sum() < len(F)
+            assert np.array_equal(mask, cos < min_cos)
+
+
+def test_vertex_normals_vs_accumulated_face_normals(default_clone):
+    from render.shading import surface_normals
+    X, F = default_clone.vertices(np.full(6, 0.5)), default_clone.faces
+    fn = np.cross(X[F[:, 1]] - X[F[:, 0]], X[F[:, 2]] - X[F[:, 0]])
+    ref = np.zeros_like(X)
+    for k in range(3):
+        np.add.at(ref, F[:, k], fn)
+    ref /= np.linalg.norm(ref, axis=1, keepdims=True)
+    n = vertex_normals(X, F)
+    assert np.allclose(n, ref, atol=1e-12)
+    assert np.array_equal(vertex_normals(X, F, face_geometry(X, F).normals), n)
+    assert np.array_equal(default_clone.vertex_normals(np.full(6, 0.5)), n)
+    t = np.arange(len(F))
+    assert np.allclose(surface_normals(n, F, t, np.eye(3)[t % 3]), n[F[t, t % 3]])   # at a corner
 
 
 def test_default_clone_exact_vs_opengl(default_clone):

@@ -34,12 +34,12 @@ import cv2
 import numpy as np
 import torch
 
-from render.camera import Camera, project_jacobian, sample_grid, scaled_camera, so3_exp, so3_log
-from render.clone import Clone
+from render.camera import Camera, sample_grid, scaled_camera, so3_exp, so3_log
+from render.clone import Clone, face_geometry, vertex_normals
 from render.errors import FapcloneError
-from render.raster import edge_mask, rasterize, visible_samples
-from render.shading import (Samples, bilinear, blend_weights_jacobian, key_textures, surface_samples,
-                            texel_footprint)
+from render.raster import edge_mask, grazing_mask, rasterize, visible_samples
+from render.shading import (Samples, blend_weights_jacobian, key_textures, observe, pose_jacobian,
+                            surface_normals, surface_samples, texel_footprint)
 
 
 #: Smallest image side (pixels) of the top pyramid level.
@@ -199,77 +199,6 @@ class Level:
     textures: torch.Tensor   # (Ht, Wt, K, 1) pre-filtered key textures
 
 
-def vertex_normals_fast(X: np.ndarray, faces: np.ndarray, face_normals: np.ndarray | None = None) -> np.ndarray:
-    """(V, 3) unit area-weighted vertex normals (bincount accumulation; `face_normals` (T, 3)
-    unnormalised cross products when already computed)."""
-    if face_normals is None:
-        a, b, c = X[faces[:, 0]], X[faces[:, 1]], X[faces[:, 2]]
-        face_normals = np.cross(b - a, c - a)
-    V = len(X)
-    idx = faces.reshape(-1)
-    n = np.stack([np.bincount(idx, np.repeat(face_normals[:, j], 3), minlength=V) for j in range(3)], 1)
-    return _unit(n)
-
-
-def project5(camera: Camera, Xc):
-    """Pixels of camera-frame points (N, 3) (torch) and the chain rule through the projection.
-
-    The fitting loop's specialisation of render.camera.project_jacobian for the common OpenCV
-    model k1 k2 p1 p2 k3 (falls back to it for other models): fewer operations, and no (N, 2, 3)
-    Jacobian is formed.
-    Returns: uv (N, 2); chain: a function g (N, 2) (d/du, d/dv of a function of the pixel) →
-    (N, 3) its derivative with respect to Xc.
-    """
-    d = camera.dist
-    if d.size > 5 and np.any(d[5:]):
-        uv, Jp = project_jacobian(camera, Xc)
-        return uv, lambda g: g[:, 0:1] * Jp[:, 0, :] + g[:, 1:2] * Jp[:, 1, :]
-    k1, k2, p1, p2, k3 = (float(v) for v in np.r_[d, np.zeros(5)][:5])
-    K = camera.K
-    fx, sk, cx, fy, cy = float(K[0, 0]), float(K[0, 1]), float(K[0, 2]), float(K[1, 1]), float(K[1, 2])
-    iz = 1.0 / Xc[:, 2]
-    x, y = Xc[:, 0] * iz, Xc[:, 1] * iz
-    xx, yy, xy = x * x, y * y, x * y
-    r2 = xx + yy
-    radial = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
-    drad = k1 + r2 * (2 * k2 + 3 * k3 * r2)
-    xd = x * radial + 2 * p1 * xy + p2 * (r2 + 2 * xx)
-    yd = y * radial + p1 * (r2 + 2 * yy) + 2 * p2 * xy
-    uv = torch.stack([fx * xd + sk * yd + cx, fy * yd + cy], 1)
-
-    def chain(g):
-        jxx = radial + 2 * xx * drad + 2 * p1 * y + 6 * p2 * x
-        jxy = 2 * xy * drad + 2 * p1 * x + 2 * p2 * y
-        jyy = radial + 2 * yy * drad + 6 * p1 * y + 2 * p2 * x
-        gx, gy = g[:, 0], g[:, 1]
-        # g · Kp · Jd, Kp = [[fx, s], [0, fy]], Jd symmetric [[jxx, jxy], [jxy, jyy]]
-        hx, hy = gx * fx, gx * sk + gy * fy
-        bx = (hx * jxx + hy * jxy) * iz
-        by = (hx * jxy + hy * jyy) * iz
-        return torch.stack([bx, by, -(bx * x + by * y)], 1)
-
-    return uv, chain
-
-
-def grazing_triangles(camera: Camera, Xw: np.ndarray, faces: np.ndarray, min_cos: float = 0.15) -> np.ndarray:
-    """(T,) bool: |cos(normal, view ray)| < min_cos (render.raster.grazing_mask without square
-    roots, from world-frame face normals that the fitting loop shares between views)."""
-    a, b, c = Xw[faces[:, 0]], Xw[faces[:, 1]], Xw[faces[:, 2]]
-    return _grazing(np.cross(b - a, c - a), a + b + c, camera.center, min_cos)
-
-
-def _grazing(fn: np.ndarray, csum: np.ndarray, centre: np.ndarray, min_cos: float = 0.15) -> np.ndarray:
-    """Grazing test of faces with normals fn (T, 3) and corner sums csum (T, 3) (3 × centroid)
-    seen from a camera centre (3,), all in the world frame."""
-    ray = csum - 3.0 * centre
-    d = np.einsum("ij,ij->i", fn, ray)
-    return d * d < min_cos ** 2 * np.einsum("ij,ij->i", fn, fn) * np.einsum("ij,ij->i", ray, ray)
-
-
-def _unit(x: np.ndarray) -> np.ndarray:
-    return x / np.maximum(np.sqrt(np.einsum("ij,ij->i", x, x)), 1e-12)[:, None]
-
-
 def shading_basis(n: torch.Tensor, order: int) -> torch.Tensor:
     """(N, B) monomials of unit normals n (N, 3): 1 | nx ny nz | nx² ny² nxny nxnz nynz."""
     cols = [torch.ones_like(n[:, 0])]
@@ -376,77 +305,31 @@ class Fitter:
         the level's sample grid, edges and grazing triangles dropped)."""
         Xw = state.world_vertices(self.clone)
         f = self._faces64
-        a, b, c = Xw[f[:, 0]], Xw[f[:, 1]], Xw[f[:, 2]]
-        fn = np.cross(b - a, c - a)                                      # world face normals
-        csum = a + b + c
-        nw = vertex_normals_fast(Xw, f, fn)
+        geometry = face_geometry(Xw, f)                                  # world frame, all views
+        nw = vertex_normals(Xw, f, geometry.normals)
         out = []
         for grid in level.grids:
             ras = rasterize(grid, Xw, f)
-            bad = _grazing(fn, csum, grid.center)
-            tri, bary, pix = visible_samples(ras, edge_mask(ras), bad)
+            tri, bary, pix = visible_samples(ras, edge_mask(ras), grazing_mask(grid, geometry))
             S = surface_samples(self.clone, tri, bary, level.textures, pix, dtype=self.opt.dtype)
             if self.device.type != "cpu":
                 S = Samples(S.tri, S.bary, *(x.to(self.device) for x in (S.X0, S.M, S.tex)), S.pix)
-            n = _unit(np.einsum("nk,nkc->nc", bary, nw[self._faces64[tri]]))
-            phi = shading_basis(torch.from_numpy(n).to(self.device, self.opt.dtype), self.opt.shading_order)
-            out.append((S, phi))
+            n = torch.from_numpy(surface_normals(nw, f, tri, bary))
+            out.append((S, shading_basis(n.to(self.device, self.opt.dtype), self.opt.shading_order)))
         return LevelSamples(out)
 
-    # -- residuals of one view
+    # -- one evaluation
     def _tensors(self, state: State):
         dt, dev = self.opt.dtype, self.device
         return tuple(torch.as_tensor(a, dtype=dt, device=dev) for a in (state.P, state.R, state.t))
 
-    def _observe(self, camera: Camera, image: torch.Tensor, A: torch.Tensor, th: torch.Tensor,
-                 jacobian: bool = True):
-        """The view's side of the residual: observed grey levels at the projections of the
-        posed samples R_h·X_m = A (N, 3), validity, and dI/dX_world (N, 3) with jacobian."""
-        dt, dev = self.opt.dtype, self.device
-        Rc = torch.as_tensor(camera.R, dtype=dt, device=dev)
-        tc = torch.as_tensor(camera.t, dtype=dt, device=dev)
-        Xc = (A + th) @ Rc.T + tc
-        valid = Xc[:, 2] > 1.0
-        Xc = torch.where(valid[:, None], Xc, torch.ones_like(Xc))
-        uv, chain = project5(camera, Xc)                                 # (N, 2), Jacobian terms
-        if jacobian:
-            obs, inside, dI = bilinear(image, uv, grad=True)
-            gw = chain(dI[:, 0, :]) @ Rc                                 # dI/dX_world
-        else:
-            obs, inside = bilinear(image, uv)
-            gw = None
-        return obs[:, 0], valid & inside, gw
-
-    def view_residuals(self, camera: Camera, image: torch.Tensor, S, state: State, blend,
-                       jacobian: bool = True) -> dict:
-        """Observed and model terms of one view at `state` (grey: the fitting loop's fused path
-        of render.shading.residual_jacobian; `evaluate` runs the same math batched over views).
-
-        Args:
-            camera: the level's camera; image: (H, W, 1); S: Samples; blend: (w (K,), dw (K, p)).
-        Returns:
-            dict: obs (N,), T (N,) blended texture, valid (N,) bool; with jacobian, G (N, n) the
-            Jacobian of obs (geometry through P, δω, δt) and Tp (N, p) dT/dP.
-        """
-        P, Rh, th = self._tensors(state)
-        A = (S.X0 + S.M @ P) @ Rh.T                                     # R_h X_m
-        obs, valid, gw = self._observe(camera, image, A, th, jacobian)
-        w, dw = blend
-        tex = S.tex[:, :, 0]                                             # (N, K)
-        out = {"T": tex @ w, "obs": obs, "valid": valid}
-        if jacobian:
-            dP = torch.einsum("nj,njp->np", gw @ Rh, S.M)
-            out["G"] = torch.cat([dP, torch.cross(A, gw, dim=1), gw], 1)
-            out["Tp"] = tex @ dw
-        return out
-
-    # -- one evaluation
     def evaluate(self, level: Level, images, samples, state: State, scale=None, weights=None,
                  jacobian: bool = True, shading=None):
         """Residuals of every view at `state`, shading solved (or given: `shading`, per view the
         (B + 1,) coefficients, shading then bias), Huber IRLS weights, normal equations.
 
-        r_s = obs_s − (s_v(n_s)·T_s + b_v); J_s = G_s − s_v(n_s)·[Tp_s, 0].
+        r_s = obs_s − (s_v(n_s)·T_s + b_v); J_s = d obs_s/dx − s_v(n_s)·[dT_s/dP, 0, 0]
+        (render.shading.observe and pose_jacobian, all views in one batch).
         Returns a dict: H (n, n), g (n,) (normalised by scale²; with jacobian), cost (Huber/scale²),
         scale, weights (per view (N,)), n (valid samples), rms (RMS residual), contrast (std of
         the observed samples), shading (per view coefficients).
@@ -455,7 +338,7 @@ class Fitter:
         p = self.p
         if not isinstance(samples, LevelSamples):
             samples = LevelSamples(list(samples))
-        rs, valids, coefs, obs_all, shades, gws = [], [], [], [], [], []
+        rs, valids, coefs, obs_all, shades, grads = [], [], [], [], [], []
         if any(samples.sizes):
             w_b, dw_b = (x.to(self.device) for x in
                          blend_weights_jacobian(self.clone, torch.as_tensor(state.P, dtype=dt)))
@@ -470,7 +353,8 @@ class Fitter:
                 coefs.append(None)
                 continue
             T = T_v[i]
-            obs, valid, gw = self._observe(cam, img, A_v[i], th, jacobian)
+            obs, valid, _, grad = observe(cam, img, A_v[i], th, jacobian)
+            obs = obs[:, 0]
             i += 1
             m = valid.to(dt)
             if shading is not None:
@@ -488,7 +372,7 @@ class Fitter:
             coefs.append(coef)
             obs_all.append(obs[valid])
             shades.append(shade)
-            gws.append(gw)
+            grads.append(grad)
         if not rs:
             return dict(H=np.zeros((p + 6, p + 6)), g=np.zeros(p + 6), cost=0.0, scale=scale or 1.0,
                         weights=[None] * len(samples), n=0, rms=float("inf"), contrast=0.0,
@@ -512,9 +396,8 @@ class Fitter:
         ws = list(torch.split(w, sizes))
         out["weights"] = [ws.pop(0) if c is not None else None for c in coefs]
         if jacobian:
-            gw = torch.cat(gws)
-            dP = torch.einsum("nj,njp->np", gw @ Rh, samples.M) - torch.cat(shades)[:, None] * (samples.tex @ dw_b)
-            J = torch.cat([dP, torch.cross(A_all, gw, dim=1), gw], 1) * valid.to(dt)[:, None]
+            dmodel = torch.cat(shades)[:, None] * (samples.tex @ dw_b)          # shading held fixed
+            J = pose_jacobian(torch.cat(grads), A_all, Rh, samples.M, dmodel[:, None], valid)[:, 0]
             Jw = J * w[:, None]
             out["H"] = (Jw.T @ J).double().cpu().numpy() / scale ** 2
             out["g"] = (Jw.T @ r).double().cpu().numpy() / scale ** 2
