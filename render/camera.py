@@ -269,21 +269,6 @@ def _distortion(cam: Camera, x, y):
     return xd, yd, jacobian
 
 
-def distort_jacobian(cam: Camera, xn):
-    """OpenCV distortion of normalised points and its Jacobian.
-
-    Args:
-        xn: (..., 2) undistorted normalised points (x/z, y/z), numpy array or torch tensor.
-    Returns:
-        xd: (..., 2) distorted normalised points (same values as `distort`);
-        J: (..., 2, 2) d xd / d xn.
-    """
-    xd, yd, jacobian = _distortion(cam, xn[..., 0], xn[..., 1])
-    j_xx, j_xy, j_yx, j_yy = jacobian()
-    J = _stack([_stack([j_xx, j_xy], -1), _stack([j_yx, j_yy], -1)], -2)
-    return _stack([xd, yd], -1), J
-
-
 def project_jacobian(cam: Camera, Xc):
     """Pixels of camera-frame points and the projection Jacobian, with distortion.
 

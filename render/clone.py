@@ -350,7 +350,10 @@ def load(path: str | os.PathLike) -> Clone:
             a = data[k]
             if a.dtype.kind not in "biuf":
                 _fail(f"{path}: clone array {k} has non-numeric dtype {a.dtype}")
-            arrays[k] = a.astype(_DTYPES.get(k, np.float64))
+            dtype = np.dtype(_DTYPES.get(k, np.float64))
+            if dtype.kind in "biu" and not np.all((a == np.round(a)) & (np.abs(a) < 2 ** 31)):
+                _fail(f"{path}: clone array {k} must hold integers")
+            arrays[k] = a.astype(dtype)
         return Clone(
             name=str(meta["name"]),
             texture_names=tuple(str(s) for s in meta["texture_names"]),

@@ -1,6 +1,6 @@
 """`fapclone bench render`: cost of one solver iteration of the fitting loop, and its Jacobian check.
 
-One iteration = for every view: visibility pass on the sample grid, edge/grazing masks, sample
+One iteration = for every view: visibility pass on the sample grid, edge mask, sample
 precomputation, residuals + analytic Jacobian, gain/bias, IRLS weights and the 12×12 normal
 equations. The scene: the default clone, front + profile (75°) views framing the face, OpenCV lens
 distortion; observed images are the clone's own texture rendered at a nearby posture and blurred.
