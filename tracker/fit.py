@@ -79,7 +79,7 @@ class FitOptions:
     """
 
     levels: int = 3
-    iterations: tuple[int, ...] = (1, 2, 2)
+    iterations: tuple[int, ...] = (0, 2, 2)
     stride: tuple[int, ...] = (1, 2, 2)
     blur: float = 0.6
     shading_order: int = 2
