@@ -378,9 +378,9 @@ def adaptive_bits(symbols, n) -> np.ndarray:
         m = (n + (1 << k) - 1) >> k
     if N == 0:
         return np.zeros(K)
-    hi = S >> k
-    counts = np.bincount((hi + np.cumsum(m) - m).ravel(), minlength=int(m.sum()))
-    per_col = np.add.reduceat(gammaln(counts + 1.0), np.cumsum(m) - m) if K else np.zeros(0)
+    cols = np.broadcast_to(np.arange(K), (N, K))
+    key, counts = np.unique(cols * (int(m.max()) + 1) + (S >> k), return_counts=True)  # per column
+    per_col = np.bincount(key // (int(m.max()) + 1), gammaln(counts + 1.0), minlength=K)
     nats = gammaln(N + m) - gammaln(m) - per_col
     return nats / math.log(2) + N * k
 
