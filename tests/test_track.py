@@ -8,7 +8,7 @@ import pytest
 
 from tracker.calibration import Calibration, read_calibration, save_calibration
 from tracker.cli import main
-from tracker.evaluate import evaluate, load_groundtruth
+from tracker.evaluate import evaluate, load_groundtruth, per_frame_errors
 from tracker.speakers import get_clone
 from tracker.synth import SynthOptions, synthesize
 from tracker.track import (STATUS_LOST, STATUS_NAMES, TrackError, TrackOptions, load_track,
@@ -100,6 +100,17 @@ def test_monocular_and_three_views(rec, clone):
                       TrackOptions(), progress=False)
     assert tr["views"] == ["front", "profile", "front"]
     assert evaluate(clone, tr, rec / "groundtruth.npz")["point_error_mm_mean"] < 0.8
+
+
+@pytest.mark.parametrize("seed", [1, 3])
+def test_first_frames_after_initialisation(tmp_path, clone, seed):
+    """The frames right after the first one are checked against its residual and re-fitted (from
+    the best capture viseme) when they jump: these two starts used to lose 0.5–1.9 mm there."""
+    rec = _record(tmp_path, "start", clone, seconds=0.4, seed=seed, width=320, height=240)
+    t = track_videos(clone, rec / "calib.json", [rec / "view0.mp4", rec / "view1.mp4"], progress=False)
+    frame_mm = per_frame_errors(clone, t, load_groundtruth(rec / "groundtruth.npz"))["point"].mean(1)
+    assert not np.any(t["status"] == STATUS_LOST)
+    assert frame_mm.max() < 0.3, np.round(frame_mm, 3)
 
 
 def test_blackout_is_lost_then_recovered(tmp_path, clone):

@@ -153,8 +153,9 @@ class Tracker:
 
     def initialise(self, pyr, around: State | None = None):
         """(Re)initialisation fit. First frame: from `init_pose`, else a search around the rough
-        state. Later (after a failure): a full fit from `around` (the last good state), and a
-        search around it when that fit is not good."""
+        state. Later (after a failure): a full fit from `around` (the last good state); when that
+        fit is not good, one from the capture viseme that suits the images best at `around`'s pose,
+        then one after a translation search around it; the lowest residual is kept."""
         mono = len(self.cameras) == 1
         if around is None:
             if self.opt.init_pose is not None:
@@ -165,11 +166,14 @@ class Tracker:
                                  (0.75, 0.85, 0.93, 1.0, 1.07, 1.15, 1.3) if mono else None)
             return self._full_fit(pyr, start)
         res = self._full_fit(pyr, around)
-        if not self._lost(res) and not self._jumped(res):
-            return res
-        start = self._search(pyr, around, self.opt.reinit_translation_mm)
-        alt = self._full_fit(pyr, start)
-        return alt if alt.residual < res.residual or not np.isfinite(res.residual) else res
+        for start in (lambda: self._viseme_start(pyr, around),
+                      lambda: self._search(pyr, around, self.opt.reinit_translation_mm)):
+            if not self._lost(res) and not self._jumped(res):
+                break
+            alt = self._full_fit(pyr, start())
+            if alt.residual < res.residual or not np.isfinite(res.residual):
+                res = alt
+        return res
 
     # -- checks
     def _lost(self, res) -> bool:
@@ -189,7 +193,7 @@ class Tracker:
                     or dr > self.opt.max_rotation_step_deg)
 
     def _jumped(self, res) -> bool:
-        if len(self.residuals) < 3:
+        if not self.residuals:
             return False
         return res.residual > self.opt.jump * float(np.median(self.residuals[-25:]))
 
@@ -245,7 +249,7 @@ class Tracker:
 
     def _suspect(self, res, factor: float | None = None) -> bool:
         f = self.opt.retry if factor is None else factor
-        return len(self.residuals) >= 3 and res.residual > f * float(np.median(self.residuals[-25:]))
+        return bool(self.residuals) and res.residual > f * float(np.median(self.residuals[-25:]))
 
     def _accept(self, res, status, reset_velocity=False):
         self.prev2 = None if reset_velocity else self.prev
