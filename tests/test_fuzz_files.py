@@ -67,7 +67,7 @@ def mutate_bytes(raw: bytes, data) -> bytes:
     return bytes(b)
 
 
-# ---------------------------------------------------------------- clone files
+# ------------------------------------------------------- clone and capture files
 @pytest.fixture(scope="module")
 def small_clone_arrays(default_clone, tmp_path_factory):
     """The default clone's arrays with 16² textures (fast to write and read again)."""
@@ -79,12 +79,21 @@ def small_clone_arrays(default_clone, tmp_path_factory):
     return arrays_of(path)
 
 
+@pytest.fixture(scope="module")
+def capture_arrays():
+    from tracker.speakers import make_capture
+    return {k: np.asarray(v) for k, v in make_capture("default").items()}
+
+
+@pytest.mark.parametrize("reader, arrays", [(clone_file.load, "small_clone_arrays"),
+                                             (build.load_capture, "capture_arrays")], ids=["clone", "capture"])
 @FUZZ
 @given(data=st.data())
-def test_fuzz_clone_arrays(small_clone_arrays, tmp_path_factory, data):
-    path = tmp_path_factory.mktemp("c") / "c.npz"
-    write_npz(path, mutate_field(small_clone_arrays, data))
-    survives(clone_file.load, path)
+def test_fuzz_file_arrays(reader, arrays, request, tmp_path_factory, data):
+    """One array replaced (wrong shape, dtype, non-finite, text) or dropped."""
+    path = tmp_path_factory.mktemp("a") / "f.npz"
+    write_npz(path, mutate_field(request.getfixturevalue(arrays), data))
+    survives(reader, path)
 
 
 @FUZZ
@@ -110,7 +119,7 @@ def test_fuzz_clone_bytes(small_clone_arrays, tmp_path_factory, data):
     survives(clone_file.load, path)
 
 
-# ------------------------------------------------- track, capture, ground truth
+# ----------------------------------------------------- track, ground truth
 @pytest.fixture(scope="module")
 def track_arrays(tmp_path_factory):
     F = 6
@@ -145,20 +154,6 @@ def test_fuzz_groundtruth(track_arrays, default_clone, tmp_path_factory, data):
     write_npz(path, mutate_field(truth, data))
     tr = {k: track_arrays[k] for k in ("P", "rotation", "translation", "status")}
     survives(lambda p: evaluate.evaluate(default_clone, tr, p), path)
-
-
-@pytest.fixture(scope="module")
-def capture_arrays():
-    from tracker.speakers import make_capture
-    return {k: np.asarray(v) for k, v in make_capture("default").items()}
-
-
-@FUZZ
-@given(data=st.data())
-def test_fuzz_capture_file(capture_arrays, tmp_path_factory, data):
-    path = tmp_path_factory.mktemp("k") / "cap.npz"
-    write_npz(path, mutate_field(capture_arrays, data))
-    survives(build.load_capture, path)
 
 
 def test_zip_of_a_pickled_object_is_refused(tmp_path):
