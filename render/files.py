@@ -56,3 +56,11 @@ def numeric_array(a, what: str, error=FapcloneError) -> np.ndarray:
     if a.dtype.kind not in "biuf":
         raise error(f"{what} must hold numbers, got dtype {a.dtype}")
     return a.astype(np.float64)
+
+
+def positive_number(a, what: str, error=FapcloneError) -> float:
+    """The one finite positive number held by `a` (a scalar or one-element array), else `error`."""
+    v = numeric_array(a, what, error).reshape(-1)
+    if v.shape != (1,) or not (np.isfinite(v[0]) and v[0] > 0):
+        raise error(f"{what} must be one positive number")
+    return float(v[0])

@@ -143,6 +143,16 @@ def _zbuffer(uv, z, faces, W, H, zbuf, tri, bary):  # pragma: no cover - compile
                     bary[y, x, 2] = q2 / s
 
 
+def _projected_mesh(camera: Camera, Xw, faces):
+    """The checked mesh's faces (T, 3), camera-frame vertices Xc (V, 3) and their pixels uv (V, 2)
+    (NaN/inf behind the camera): what every rasterizer starts from."""
+    Xw, faces = check_mesh(Xw, faces)
+    Xc = camera.to_camera(Xw)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        uv = project_camera_points(camera, Xc)
+    return faces, Xc, uv
+
+
 def rasterize(camera: Camera, Xw, faces) -> Raster:
     """Exact z-buffer visibility of a triangle mesh in one view (compiled loop over triangles).
 
@@ -153,11 +163,8 @@ def rasterize(camera: Camera, Xw, faces) -> Raster:
     Returns:
         Raster(tri_id (H, W) int32, bary (H, W, 3) float32, depth (H, W) float32).
     """
-    Xw, faces = check_mesh(Xw, faces)
+    faces, Xc, uv = _projected_mesh(camera, Xw, faces)
     W, H = camera.size
-    Xc = camera.to_camera(Xw)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        uv = project_camera_points(camera, Xc)
     depth = np.full((H, W), np.inf, np.float32)
     tri_id = np.full((H, W), -1, np.int32)
     bary = np.zeros((H, W, 3), np.float32)
@@ -171,12 +178,10 @@ def rasterize_numpy(camera: Camera, Xw, faces) -> Raster:
     Triangles are bucketed by bounding-box size; each bucket tests its B×B pixel centres by
     broadcasting, and a min-reduction on (depth bits << 32 | triangle) keys resolves the z-buffer.
     """
-    Xw, faces = check_mesh(Xw, faces)
+    faces, Xc, uv = _projected_mesh(camera, Xw, faces)
     W, H = camera.size
-    Xc = camera.to_camera(Xw)
     idx = np.flatnonzero(_front_facing(Xc, faces))
-    with np.errstate(divide="ignore", invalid="ignore"):
-        uv = project_camera_points(camera, Xc)
+    with np.errstate(divide="ignore"):
         iz = 1.0 / Xc[:, 2]
     f = faces[idx]
     tu, tv = uv[f, 0], uv[f, 1]                                   # (T', 3)
@@ -328,12 +333,9 @@ def rasterize_gl(camera: Camera, Xw, faces, renderer=None) -> Raster:
     """
     import pyrender
 
-    Xw, faces = check_mesh(Xw, faces)
+    faces, Xc, uv = _projected_mesh(camera, Xw, faces)
     W, H = camera.size
-    Xc = camera.to_camera(Xw)
     keep = np.flatnonzero(_front_facing(Xc, faces))
-    with np.errstate(divide="ignore", invalid="ignore"):
-        uv = project_camera_points(camera, Xc)
     z = Xc[:, 2]
     K = camera.K
     # camera-frame points whose undistorted pinhole projection is the distorted pixel

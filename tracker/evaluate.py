@@ -41,15 +41,16 @@ def load_groundtruth(path) -> dict:
         if k not in raw:
             raise EvaluateError(f"{path}: ground truth lacks {k}")
     out = {k: numeric_array(v, f"{path}: {k}", EvaluateError) for k, v in raw.items()}
-    F = len(out["P"]) if out["P"].ndim == 2 else -1
-    for k, shape in (("P", (F, out["P"].shape[-1] if out["P"].ndim else 0)), ("rotation", (F, 3)),
-                     ("translation", (F, 3))):
-        if F < 1 or out[k].shape != shape or not np.all(np.isfinite(out[k])):
-            raise EvaluateError(f"{path}: ground truth {k} must be finite {shape if F > 0 else '(F, p)'}, "
-                                f"got {out[k].shape}")
+    P = out["P"]
+    if P.ndim != 2 or len(P) == 0:
+        raise EvaluateError(f"{path}: ground truth P must be (F, p) with F > 0, got {P.shape}")
+    F = len(P)
+    for k, shape in (("P", P.shape), ("rotation", (F, 3)), ("translation", (F, 3)), ("blackout", (F,))):
+        if k in out and out[k].shape != shape:
+            raise EvaluateError(f"{path}: ground truth {k} must be {shape}, got {out[k].shape}")
+        if k in out and not np.all(np.isfinite(out[k])):
+            raise EvaluateError(f"{path}: ground truth {k} contains NaN or infinite values")
     if "blackout" in out:
-        if out["blackout"].shape != (F,):
-            raise EvaluateError(f"{path}: ground truth blackout must be ({F},), got {out['blackout'].shape}")
         out["blackout"] = out["blackout"] != 0
     return out
 

@@ -26,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-from render.files import atomic_write, numeric_array, read_npz
+from render.files import atomic_write, numeric_array, positive_number, read_npz
 from render.errors import FapcloneError
 
 from .fap.codec import decode, encode
@@ -86,10 +86,7 @@ def load_params(path, clone) -> dict:
                               f"{clone.name!r}, got {P.shape}")
     rot = d.get("rotation")
     rot = np.asarray(rot, np.float64) if rot is not None and np.shape(rot) == (len(P), 3) else None
-    fps = numeric_array(d.get("fps", 25.0), f"{path}: fps", ExperimentError).reshape(-1)
-    if fps.shape != (1,) or not (np.isfinite(fps[0]) and fps[0] > 0):
-        raise ExperimentError(f"{path}: fps must be one positive number")
-    fps = float(fps[0])
+    fps = positive_number(d.get("fps", 25.0), f"{path}: fps", ExperimentError)
     closures = np.zeros(0, np.int64)
     if "phones" in d and "phone_frames" in d:
         closures = closure_frames(d["phones"], d["phone_frames"])

@@ -36,7 +36,7 @@ import numpy as np
 
 from render.camera import Camera, so3_log, so3_log_continuous
 from render.clone import Clone
-from render.files import atomic_write, numeric_array, read_npz
+from render.files import atomic_write, numeric_array, positive_number, read_npz
 from render.errors import FapcloneError
 
 from .fit import FitOptions, Fitter, State, predict, rough_state
@@ -425,10 +425,7 @@ def load_track(path) -> dict:
         if meta.get("version") != TRACK_VERSION:
             raise TrackError(f"{path}: unsupported track version {meta.get('version')!r}")
     out = _check_track(data, str(path))
-    fps = numeric_array(data.get("fps", 25.0), f"{path}: fps", TrackError).reshape(-1)
-    if fps.shape != (1,) or not (np.isfinite(fps[0]) and fps[0] > 0):
-        raise TrackError(f"{path}: fps must be one positive number")
-    out["fps"] = float(fps[0])
+    out["fps"] = positive_number(data.get("fps", 25.0), f"{path}: fps", TrackError)
     views = meta.get("views", [])
     out["clone"] = str(meta.get("clone", ""))
     out["views"] = [str(v) for v in views] if isinstance(views, list) else []

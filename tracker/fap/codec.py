@@ -378,9 +378,9 @@ def adaptive_bits(symbols, n) -> np.ndarray:
         m = (n + (1 << k) - 1) >> k
     if N == 0:
         return np.zeros(K)
-    cols = np.broadcast_to(np.arange(K), (N, K))
-    key, counts = np.unique(cols * (int(m.max()) + 1) + (S >> k), return_counts=True)  # per column
-    per_col = np.bincount(key // (int(m.max()) + 1), gammaln(counts + 1.0), minlength=K)
+    stride = int(m.max()) + 1                                  # one key range per column
+    key, counts = np.unique(np.arange(K) * stride + (S >> k), return_counts=True)
+    per_col = np.bincount(key // stride, gammaln(counts + 1.0), minlength=K)
     nats = gammaln(N + m) - gammaln(m) - per_col
     return nats / math.log(2) + N * k
 
