@@ -64,3 +64,11 @@ def positive_number(a, what: str, error=FapcloneError) -> float:
     if v.shape != (1,) or not (np.isfinite(v[0]) and v[0] > 0):
         raise error(f"{what} must be one positive number")
     return float(v[0])
+
+
+def write_json(obj, path) -> Path:
+    """Write obj as indented JSON to `path` atomically."""
+    import json
+    path = Path(path)
+    atomic_write(path, lambda f: f.write((json.dumps(obj, indent=2) + "\n").encode()))
+    return path

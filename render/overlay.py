@@ -192,3 +192,12 @@ def side_by_side(images, labels=None, height: int | None = None, gap: int = 2,
         if gap and i < len(imgs) - 1:
             panels.append(np.full((H, gap, 3), gap_color, np.uint8))
     return np.concatenate(panels, axis=1)
+
+
+def overlay_frame(image, clone, camera, P, rotation, translation, alpha: float = 0.35) -> np.ndarray:
+    """(H, W, 3) uint8 RGB: the fitted wireframe blended at `alpha` over the image, then the lip
+    contours and feature points drawn opaque (render.overlay)."""
+    wire = draw_wireframe(image, clone, camera, P, rotation, translation)
+    img = (image * (1 - alpha) + wire * alpha + 0.5).astype(np.uint8)
+    img = draw_lip_contours(img, clone, camera, P, rotation, translation)
+    return draw_feature_points(img, clone, camera, P, rotation, translation)

@@ -25,11 +25,11 @@ def shared_data() -> Path:
 
 @pytest.fixture(scope="session")
 def default_clone():
-    from tracker.speakers import get_clone
+    from tracker.clones.speakers import get_clone
     return get_clone("default")
 
 
 @pytest.fixture(scope="session")
 def other_clone():
-    from tracker.speakers import get_clone
+    from tracker.clones.speakers import get_clone
     return get_clone("other")

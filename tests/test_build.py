@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 
 from render.camera import so3_exp
-from tracker.build import CaptureError, guided_pca, kabsch, load_capture, register
-from tracker.speakers import make_capture
+from tracker.clones.build import CaptureError, guided_pca, kabsch, load_capture, register
+from tracker.clones.speakers import make_capture
 
 
 def test_kabsch_recovers_a_rigid_motion():
@@ -50,7 +50,7 @@ def test_six_parameters_explain_more_than_96_percent(capture):
 
 
 def test_ict_facekit_build_reports_variance(shared_data):
-    from tracker.ict import ict_capture
+    from tracker.clones.ict import ict_capture
     cap = ict_capture(shared_data / "ict_facekit" / "ict_face_speech_subset.npz")
     assert cap["points"].shape[0] >= 34
     m = guided_pca(cap["points"], cap["labels"], cap)

@@ -9,7 +9,7 @@ import pytest
 from hypothesis import given, settings, strategies as st
 
 from render.camera import Camera, so3_exp
-from tracker.calibration import (CalibrationError, export_opencv, import_opencv, load_calibration,
+from tracker.rig.calibration import (CalibrationError, export_opencv, import_opencv, load_calibration,
                                  read_calibration, relative_pose, save_calibration)
 
 

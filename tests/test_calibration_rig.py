@@ -10,11 +10,11 @@ import numpy as np
 import pytest
 
 from render.camera import Camera, look_at, so3_exp
-from tracker.calibrate import (Detector, ViewSpec, calibrate_rig, parse_board, parse_roi, read_image_list,
+from tracker.rig.calibrate import (Detector, ViewSpec, calibrate_rig, parse_board, parse_roi, read_image_list,
                                render_board, write_board_image)
-from tracker.calibration import CalibrationError, read_calibration
+from tracker.rig.calibration import CalibrationError, read_calibration
 from tracker.cli import main
-from tracker.video import VideoWriter, open_views
+from tracker.rig.video import VideoWriter, open_views
 
 CHARUCO = "charuco:7x5:30:22:4X4_50"
 W, H = 640, 480

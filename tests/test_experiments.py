@@ -110,7 +110,7 @@ def test_load_params_errors(tmp_path, default_clone):
 def test_cli_rate_distortion_and_cross_clone(tmp_path, capsys, default_clone):
     src = ex.synthetic_params(default_clone, 8.0, 3)
     inp = tmp_path / "gt.npz"
-    from tracker.synth import plan, SynthOptions
+    from tracker.rig.synth import plan, SynthOptions
     rec = plan(default_clone, SynthOptions(seconds=8.0, seed=3))
     np.savez(inp, P=rec.P, rotation=rec.rotation, fps=25.0, phones=np.array([p[0] for p in rec.phones]),
              phone_frames=np.array([p[1:] for p in rec.phones]))

@@ -1,12 +1,12 @@
-"""tracker.fit: state algebra, shading basis, gradient of the fitting cost vs finite differences,
+"""tracker.tracking.fit: state algebra, shading basis, gradient of the fitting cost vs finite differences,
 priors, convergence from perturbed starts on lit OpenGL renders, options validation."""
 import numpy as np
 import pytest
 import torch
 
 from render.camera import so3_exp, so3_log
-from tracker.fit import FitError, FitOptions, Fitter, State, grey, predict, rough_state, shading_basis
-from tracker.speakers import get_clone
+from tracker.tracking.fit import FitError, FitOptions, Fitter, State, grey, predict, rough_state, shading_basis
+from tracker.clones.speakers import get_clone
 
 
 @pytest.fixture(scope="module")
@@ -18,7 +18,7 @@ def clone():
 def scene(clone):
     """Two views (160×120), a head pose, a posture and lit GL renders of it."""
     from render.gl import Renderer
-    from tracker.synth import rig
+    from tracker.rig.synth import rig
 
     cams, rot, trans = rig(clone, 160, 120)
     P = np.array([1.2, 0.4, -0.3, -0.5, 0.8, 0.6])
@@ -127,7 +127,7 @@ def test_black_image_has_no_contrast(clone, scene):
 
 
 def test_rough_state_near_the_rig_pose(clone):
-    from tracker.synth import rig
+    from tracker.rig.synth import rig
     cams, rot, trans = rig(clone, 320, 240)
     s = rough_state(clone, cams)
     assert np.linalg.norm(s.t - trans) < 5.0

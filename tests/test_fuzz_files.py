@@ -11,7 +11,10 @@ from hypothesis import HealthCheck, given, settings, strategies as st
 
 from render import clone as clone_file
 from render.errors import FapcloneError
-from tracker import build, evaluate, experiments, track
+from tracker.clones import build
+from tracker.tracking import evaluate
+from tracker import experiments
+from tracker.tracking import track
 
 FUZZ = settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 
@@ -81,7 +84,7 @@ def small_clone_arrays(default_clone, tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def capture_arrays():
-    from tracker.speakers import make_capture
+    from tracker.clones.speakers import make_capture
     return {k: np.asarray(v) for k, v in make_capture("default").items()}
 
 
@@ -170,8 +173,8 @@ def test_zip_of_a_pickled_object_is_refused(tmp_path):
 # ---------------------------------------------------------------- calibration
 @pytest.fixture(scope="module")
 def calibration_text(default_clone, tmp_path_factory):
-    from tracker.calibration import save_calibration
-    from tracker.synth import rig
+    from tracker.rig.calibration import save_calibration
+    from tracker.rig.synth import rig
     path = tmp_path_factory.mktemp("fuzz") / "calib.json"
     save_calibration(path, rig(default_clone)[0], {"synthetic": True})
     return path.read_text()
@@ -181,7 +184,7 @@ def calibration_text(default_clone, tmp_path_factory):
 @given(data=st.data())
 def test_fuzz_calibration_document(calibration_text, tmp_path_factory, data):
     """Whole calibration documents: top-level fields replaced, bytes mutated, as .json and .yml."""
-    from tracker.calibration import load_calibration
+    from tracker.rig.calibration import load_calibration
     doc = json.loads(calibration_text)
     if data.draw(st.booleans()):
         key = data.draw(st.sampled_from(sorted(doc) + ["views"]))

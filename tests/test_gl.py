@@ -169,7 +169,7 @@ def test_bad_input():
 
 def test_default_clone_lit_front_profile_png(tmp_path, default_clone):
     from render.overlay import project_feature_points
-    from tracker import synth
+    from tracker.rig import synth
 
     cams, rot, trans = synth.rig(default_clone)
     jaw = np.zeros(6)

@@ -11,7 +11,7 @@ from render.camera import sample_grid, so3_exp
 from render.raster import edge_mask, rasterize, visible_samples
 from render.shading import Samples, key_textures, residual_jacobian, surface_samples
 from tracker.cli import main
-from tracker.cli_render import bench_rig
+from tracker.benchmarks import bench_rig
 
 
 @pytest.fixture(scope="module")

@@ -98,7 +98,7 @@ def test_edge_and_grazing_masks():
 
 def test_grazing_mask_vs_cosines(default_clone):
     """The square-root-free test = |cos(normal, view ray)| < min_cos, from the camera frame."""
-    from tracker.cli_render import bench_rig
+    from tracker.benchmarks import bench_rig
     cams, Rh, th = bench_rig(default_clone, 320, 240)
     Xw, F = default_clone.R0 @ Rh.T + th, default_clone.faces
     for cam in cams:
@@ -129,7 +129,7 @@ def test_vertex_normals_vs_accumulated_face_normals(default_clone):
 
 
 def test_default_clone_exact_vs_opengl(default_clone):
-    from tracker.cli_render import bench_rig
+    from tracker.benchmarks import bench_rig
     c = default_clone
     cams, Rh, th = bench_rig(c, 320, 240)
     Xw = c.vertices(np.zeros(c.n_params)) @ Rh.T + th
@@ -147,7 +147,7 @@ def test_default_clone_exact_vs_opengl(default_clone):
 
 def test_compiled_and_numpy_rasterizers_agree(default_clone):
     from render.camera import sample_grid
-    from tracker.cli_render import bench_rig
+    from tracker.benchmarks import bench_rig
     c = default_clone
     cams, Rh, th = bench_rig(c, 320, 240)
     Xw = c.vertices(np.array(c.info["visemes"]["a"])) @ Rh.T + th

@@ -7,7 +7,7 @@ import torch
 from render.errors import FapcloneError
 from render.shading import (bilinear, blend_weights_jacobian, image_tensor, key_textures, residual_jacobian,
                             robust_weights, solve_gain_bias, surface_samples)
-from tracker.cli_render import Iteration, bench_rig, observed_images
+from tracker.benchmarks import Iteration, bench_rig, observed_images
 
 
 def test_bilinear_matches_opencv_and_its_derivative():
@@ -109,7 +109,7 @@ def test_bad_inputs(scene):
 def test_key_texture_mipmap_and_texel_footprint(default_clone):
     from render.camera import Camera
     from render.shading import texel_footprint
-    from tracker.cli_render import bench_rig
+    from tracker.benchmarks import bench_rig
     c = default_clone
     full, half = key_textures(c), key_textures(c, 1, 0.5)
     assert full.shape == (1024, 1024, 3, 1) and half.shape == (512, 512, 3, 1)

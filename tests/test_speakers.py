@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from tracker.speakers import SPEAKERS, generate_clone, get_clone
+from tracker.clones.speakers import SPEAKERS, generate_clone, get_clone
 from render.errors import FapcloneError
 
 REQUIRED_FP = (
@@ -61,8 +61,8 @@ def test_generation_is_deterministic():
 
 
 def test_bilabial_visemes_close_the_lips():
-    from tracker.speakers import make_capture
-    from tracker.build import register
+    from tracker.clones.speakers import make_capture
+    from tracker.clones.build import register
     c = get_clone("default")
     cap = make_capture("default")
     Y = register(cap["points"], cap["static"])

@@ -1,4 +1,5 @@
-"""Synthetic recordings (tracker/synth.py) and the `synth` / `play` commands (tracker/cli_play.py)."""
+"""Synthetic recordings (tracker/rig/synth.py), playback sequences (tracker/playback.py) and the `synth` /
+`play` commands."""
 from __future__ import annotations
 
 import json
@@ -9,8 +10,9 @@ import pytest
 
 from render.camera import so3_exp, so3_log
 from render.overlay import project_feature_points
-from tracker import cli_play, synth
-from tracker.calibration import load_calibration
+from tracker import playback
+from tracker.rig import synth
+from tracker.rig.calibration import load_calibration
 from tracker.cli import main
 
 
@@ -170,7 +172,7 @@ def test_play_fap_files(tmp_path, default_clone, shared_data):
     rot = synth.rig(default_clone)[1]
     rotation = np.array([so3_log(so3_exp(rot) @ so3_exp([0, a, 0])) for a in np.linspace(0, 0.2, 8)])
     write_fap(stream_from_params(default_clone, P, rotation, fps=25.0), tmp_path / "jaw.fap")
-    seq = cli_play.load_sequence(str(tmp_path / "jaw.fap"), default_clone)
+    seq = playback.load_sequence(str(tmp_path / "jaw.fap"), default_clone)
     assert np.abs(seq["P"][:, 0] - P[:, 0]).max() < 0.1
     np.testing.assert_allclose(so3_exp(seq["rotation"]), so3_exp(rotation), atol=1e-3)
     out = tmp_path / "jaw_fap.mp4"

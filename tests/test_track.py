@@ -1,4 +1,4 @@
-"""tracker.track / evaluate / cli_track: end-to-end tracking of short OpenGL-rendered recordings
+"""tracker.tracking.track / evaluate / cli_track: end-to-end tracking of short OpenGL-rendered recordings
 (160×120, σ = 2/255, mp4), track files, overlay, bench, and bad input (exit 2, no partial output)."""
 import json
 import shutil
@@ -6,12 +6,12 @@ import shutil
 import numpy as np
 import pytest
 
-from tracker.calibration import Calibration, read_calibration, save_calibration
+from tracker.rig.calibration import Calibration, read_calibration, save_calibration
 from tracker.cli import main
-from tracker.evaluate import evaluate, load_groundtruth, per_frame_errors
-from tracker.speakers import get_clone
-from tracker.synth import SynthOptions, synthesize
-from tracker.track import (STATUS_LOST, STATUS_NAMES, TrackError, TrackOptions, load_track,
+from tracker.tracking.evaluate import evaluate, load_groundtruth, per_frame_errors
+from tracker.clones.speakers import get_clone
+from tracker.rig.synth import SynthOptions, synthesize
+from tracker.tracking.track import (STATUS_LOST, STATUS_NAMES, TrackError, TrackOptions, load_track,
                            save_track, track_videos)
 
 SIZE = dict(width=160, height=120)
@@ -35,7 +35,7 @@ def rec(tmp_path_factory, clone):
 
 @pytest.fixture(scope="module")
 def tracked(rec, clone):
-    return track_videos(clone, rec / "calib.json", [rec / "view0.mp4", rec / "view1.mp4"], progress=False)
+    return track_videos(clone, rec / "calib.json", [rec / "view0.mp4", rec / "view1.mp4"])
 
 
 def _videos(rec):
@@ -92,12 +92,12 @@ def test_track_file_round_trip_and_errors(tracked, tmp_path):
 
 def test_monocular_and_three_views(rec, clone):
     cal = read_calibration(rec / "calib.json")
-    mono = track_videos(clone, Calibration([cal.cameras[0]], [0], {}), [rec / "view0.mp4"], progress=False)
+    mono = track_videos(clone, Calibration([cal.cameras[0]], [0], {}), [rec / "view0.mp4"])
     m = evaluate(clone, mono, rec / "groundtruth.npz")
     assert m["lost_frames"] == 0 and m["point_error_mm_mean"] < 3.0, m
     three = Calibration([cal.cameras[0], cal.cameras[1], cal.cameras[0]], [0, 1, 2], {})
     tr = track_videos(clone, three, [rec / "view0.mp4", rec / "view1.mp4", rec / "view0.mp4"],
-                      TrackOptions(), progress=False)
+                      TrackOptions())
     assert tr["views"] == ["front", "profile", "front"]
     assert evaluate(clone, tr, rec / "groundtruth.npz")["point_error_mm_mean"] < 0.8
 
@@ -107,7 +107,7 @@ def test_first_frames_after_initialisation(tmp_path, clone, seed):
     """The frames right after the first one are checked against its residual and re-fitted (from
     the best capture viseme) when they jump: these two starts used to lose 0.5–1.9 mm there."""
     rec = _record(tmp_path, "start", clone, seconds=0.4, seed=seed, width=320, height=240)
-    t = track_videos(clone, rec / "calib.json", [rec / "view0.mp4", rec / "view1.mp4"], progress=False)
+    t = track_videos(clone, rec / "calib.json", [rec / "view0.mp4", rec / "view1.mp4"])
     frame_mm = per_frame_errors(clone, t, load_groundtruth(rec / "groundtruth.npz"))["point"].mean(1)
     assert not np.any(t["status"] == STATUS_LOST)
     assert frame_mm.max() < 0.3, np.round(frame_mm, 3)
@@ -115,7 +115,7 @@ def test_first_frames_after_initialisation(tmp_path, clone, seed):
 
 def test_blackout_is_lost_then_recovered(tmp_path, clone):
     rec = _record(tmp_path, "black", clone, seconds=1.6, seed=5, blackout=(15, 5))
-    tr = track_videos(clone, rec / "calib.json", [rec / "view0.mp4", rec / "view1.mp4"], progress=False)
+    tr = track_videos(clone, rec / "calib.json", [rec / "view0.mp4", rec / "view1.mp4"])
     assert np.all(tr["status"][15:20] == STATUS_LOST)
     assert tr["status"][20] == 1                            # re-initialised on the first image back
     m = evaluate(clone, tr, rec / "groundtruth.npz", recovery_mm=1.0)   # 160×120: 1 px ≈ 1.8 mm

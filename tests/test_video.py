@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 from render.camera import Camera
-from tracker.calibration import Calibration, CalibrationError, save_calibration
-from tracker.video import VideoError, VideoWriter, find_drops, open_views
+from tracker.rig.calibration import Calibration, CalibrationError, save_calibration
+from tracker.rig.video import VideoError, VideoWriter, find_drops, open_views
 
 W, H = 64, 48
 
@@ -193,7 +193,7 @@ def test_streaming_reads_lazily(tmp_path):
 
 def test_real_grid_clips_read_in_lock_step(shared_data):
     """Two real MPEG-1 clips of the GRID corpus (360x288, 25 fps, 3 s) read frame by frame."""
-    from tracker.video import open_views
+    from tracker.rig.video import open_views
     clips = sorted((shared_data / "grid").glob("*.mpg"))
     assert len(clips) == 6
     mv = open_views([str(clips[0]), str(clips[1])])

@@ -26,14 +26,14 @@ from pathlib import Path
 
 import numpy as np
 
-from render.files import atomic_write, numeric_array, positive_number, read_npz
+from render.files import atomic_write, numeric_array, positive_number, read_npz, write_json
 from render.errors import FapcloneError
 
-from .fap.codec import decode, encode
-from .fap.convert import fap_matrix, realised_faps, stream_from_params
-from .fap.interpret import Interpreter
-from .fap.psnr import fap_psnr
-from .fap.tables import LIP_FAPS, PAPER_8_FAPS
+from tracker.fap.codec import decode, encode
+from tracker.fap.convert import fap_matrix, realised_faps, stream_from_params
+from tracker.fap.interpret import Interpreter
+from tracker.fap.psnr import fap_psnr
+from tracker.fap.tables import LIP_FAPS, PAPER_8_FAPS
 
 #: The standard's whole fap_quant range (0 is lossless).
 QUANTS = tuple(range(1, 32))
@@ -55,7 +55,7 @@ def synthetic_params(clone, seconds: float = 36.0, seed: int = 0, fps: float = 2
         dict P (F, p), rotation (F, 3), fps, closures (K,) int frame indices of bilabial closures,
         source (str).
     """
-    from .synth import SynthOptions, plan
+    from tracker.rig.synth import SynthOptions, plan
     opt = SynthOptions(seconds=seconds, seed=seed, fps=fps)
     rec = plan(clone, opt)
     return {"P": rec.P, "rotation": rec.rotation, "fps": float(fps),
@@ -65,13 +65,13 @@ def synthetic_params(clone, seconds: float = 36.0, seed: int = 0, fps: float = 2
 
 def closure_frames(labels, spans) -> np.ndarray:
     """(K,) sorted frame indices held by bilabial phones; labels (N,), spans (N, 2) first/last."""
-    from .synth import is_bilabial
+    from tracker.rig.synth import is_bilabial
     out = [np.arange(int(a), int(b) + 1) for lab, (a, b) in zip(labels, spans) if is_bilabial(str(lab))]
     return np.unique(np.concatenate(out)) if out else np.zeros(0, np.int64)
 
 
 def load_params(path, clone) -> dict:
-    """P and what goes with it from a groundtruth.npz (tracker.synth) or a track .npz (the tracker).
+    """P and what goes with it from a groundtruth.npz (tracker.rig.synth) or a track .npz (the tracker).
 
     Returns:
         dict P (F, p), rotation (F, 3) or None, fps, closures (K,) (empty without phones), source.
@@ -138,12 +138,12 @@ def kbps_at(kbps, psnr, level: float = TARGET_DB) -> tuple[float | None, bool]:
 
 
 def rate_distortion(clone, P: np.ndarray, fps: float = 25.0, quants=QUANTS, intra_period: int = 25,
-                    progress=None) -> dict:
+                    on_progress=None) -> dict:
     """Bit rate vs FAP PSNR of every curve (see the module docstring).
 
     Args:
         P: (F, p) parameters of `clone`; quants: fap_quant values (1..31);
-        progress: optional callable(n) called after each coded bitstream.
+        on_progress: optional callable(done, total) called after each coded bitstream.
     Returns:
         JSON-ready dict: measured_faps, subsets, frames, fps, intra_period, curves {name: {faps,
         fap_quant, kbps, psnr_db}}, regularization_gain_db (per quant), regularization_gain_db_median,
@@ -159,6 +159,7 @@ def rate_distortion(clone, P: np.ndarray, fps: float = 25.0, quants=QUANTS, intr
     sets = subsets(clone)
     curves = {n: {"faps": sets[n], "fap_quant": quants, "kbps": [], "psnr_db": []} for n in CURVES}
     coded = [("reference", ("reference", "regularised"))] + [(n, (n,)) for n in CURVES[2:]]
+    done, total = 0, len(coded) * len(quants)
     for name, outs in coded:
         stream = ref if name == "reference" else stream_from_params(clone, P, None, fps, sets[name], clone.name)
         for q in quants:
@@ -169,8 +170,9 @@ def rate_distortion(clone, P: np.ndarray, fps: float = 25.0, quants=QUANTS, intr
                 test = dec if out == "reference" else interp.interpret_stream(dec)[0]
                 curves[out]["kbps"].append(round(rate, 6))
                 curves[out]["psnr_db"].append(round(fap_psnr(ref, test, measured)[0], 4))
-            if progress is not None:
-                progress(1)
+            done += 1
+            if on_progress is not None:
+                on_progress(done, total)
     gain = np.subtract(curves["regularised"]["psnr_db"], curves["reference"]["psnr_db"])
     at = {n: kbps_at(c["kbps"], c["psnr_db"]) for n, c in curves.items()}
     return {"clone": clone.name, "measured_faps": measured, "n_measured_faps": len(measured),
@@ -307,7 +309,7 @@ def render_row(clone, P_frames: np.ndarray, width: int = 240, height: int = 180)
     from render.gl import Renderer
     from render.overlay import side_by_side
 
-    from .synth import rig
+    from tracker.rig.synth import rig
     cams, rot, trans = rig(clone, width, height)
     with Renderer(clone) as r:
         return [side_by_side([r.render(cam, p, rot, trans) for cam in cams]) for p in P_frames]
@@ -350,3 +352,30 @@ def json_ready(result: dict) -> dict:
     out = json.loads(json.dumps({k: v for k, v in result.items() if k != "clones"}))
     out["clones"] = {n: {k: v for k, v in d.items() if k != "P"} for n, d in result["clones"].items()}
     return out
+
+
+# ------------------------------------------------------------ runs with files
+def run_rate_distortion(clone, params: dict, out: Path, intra_period: int = 25, quants=None,
+                        on_progress=None) -> dict:
+    """Run the experiment and write rate_distortion.json/.png/.csv into `out`; returns the result.
+
+    `params`: `load_params` / `synthetic_params`' dict; on_progress(done, total) per bitstream.
+    """
+    res = rate_distortion(clone, params["P"], params["fps"], list(quants or QUANTS), intra_period,
+                          on_progress=on_progress)
+    res["source"] = params["source"]
+    write_json(res, out / "rate_distortion.json")
+    write_rd_csv(res, out / "rate_distortion.csv")
+    plot_rate_distortion(res, out / "rate_distortion.png")
+    return res
+
+
+def run_cross_clone(source, target, params: dict, out: Path, quant: int = 1) -> dict:
+    """Run the cross-clone experiment, write cross_clone.json/.png into `out`; returns the JSON result."""
+    res = cross_clone(source, [source, target], params["P"], params["closures"], params["fps"], quant)
+    frames = figure_frames(params["P"], params["closures"])
+    plot_cross_clone(res, [source, target], frames, out / "cross_clone.png", params["fps"])
+    js = json_ready(res)
+    js.update(source_params=params["source"], figure_frames=frames)
+    write_json(js, out / "cross_clone.json")
+    return js

@@ -20,7 +20,7 @@ Rig: camera 0 (front) is the world; camera 1 looks at the same face centre from 
 feature-point box so that the face fills most of the frame with room for the head motion. Small
 off-centre principal points and mild lens distortion make the calibration matter.
 
-Output folder: view0.mp4, view1.mp4, calib.json (`tracker.calibration.save_calibration`) and
+Output folder: view0.mp4, view1.mp4, calib.json (`tracker.rig.calibration.save_calibration`) and
 groundtruth.npz (see `write_groundtruth`).
 """
 from __future__ import annotations
@@ -322,17 +322,17 @@ def write_groundtruth(path: Path, clone: Clone, rec: Recording, opt: SynthOption
     return path
 
 
-def synthesize(clone: Clone, out_dir, opt: SynthOptions, speaker: str = "", progress=None) -> dict:
+def synthesize(clone: Clone, out_dir, opt: SynthOptions, speaker: str = "", on_frame=None) -> dict:
     """Render a synthetic two-view recording into `out_dir` (see the module docstring).
 
     Args:
-        progress: optional callable(n_done) called after each frame.
+        on_frame: optional callable(done, total) called after each frame.
     Returns:
         a summary dict (frames, fps, seconds_spent, frames_per_second, files).
     """
     from render.gl import Renderer
-    from tracker.calibration import save_calibration
-    from tracker.video import VideoWriter
+    from tracker.rig.calibration import save_calibration
+    from tracker.rig.video import VideoWriter
 
     out = Path(out_dir)
     if out.exists() and not out.is_dir():
@@ -352,8 +352,8 @@ def synthesize(clone: Clone, out_dir, opt: SynthOptions, speaker: str = "", prog
                                               gain=rec.gain[n])
                         img = degrade(img, rng, opt.noise, opt.blur)
                     w.write(cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
-                if progress is not None:
-                    progress(n + 1)
+                if on_frame is not None:
+                    on_frame(n + 1, opt.n_frames)
     except BaseException:
         for w in writers:
             w.abort()

@@ -11,17 +11,15 @@
 from __future__ import annotations
 
 import sys
-import time
 from pathlib import Path
 
-from render.errors import FapcloneError
 
-from .calibrate import ViewSpec, calibrate_rig, parse_board, parse_roi, read_image_list, source_files, \
+from tracker.rig.calibrate import ViewSpec, calibrate_rig, parse_board, parse_roi, read_image_list, source_files, \
     write_board_image
-from .calibration import CalibrationError, read_calibration, save_calibration
-from .cliutil import print_json
+from tracker.rig.calibration import CalibrationError, read_calibration, save_calibration
+from tracker.cli.util import print_json
 
-DEFAULT_BENCH_DATA = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "calib" / "opencv_stereo"
+DEFAULT_BENCH_DATA = Path(__file__).resolve().parents[2] / ".." / "shared" / "data" / "calib" / "opencv_stereo"
 
 
 def register(commands, bench) -> None:
@@ -151,17 +149,6 @@ def run_convert(args) -> int:
 
 
 def run_bench(args) -> int:
-    data = Path(args.data)
-    left, right = sorted(data.glob("left*.jpg")), sorted(data.glob("right*.jpg"))
-    if not left or not right:
-        raise FapcloneError(f"no leftNN.jpg / rightNN.jpg images in {data}")
-    times = []
-    for _ in range(max(1, args.repeat)):
-        t = time.perf_counter()
-        r = calibrate_rig("chessboard:9x6:1", [[str(f) for f in left], [str(f) for f in right]],
-                          warn=lambda m: None)
-        times.append(time.perf_counter() - t)
-    print_json({"bench": "calibrate", "images": len(left) + len(right), "seconds": min(times),
-                "images_per_s": (len(left) + len(right)) / min(times), "rms": r.rms,
-                "stereo_rms": r.stereo_rms[0], "baseline_squares": r.baselines_mm[0]})
+    from tracker.benchmarks import bench_calibrate
+    print_json(bench_calibrate(args.data, args.repeat))
     return 0

@@ -18,14 +18,14 @@ from render.errors import FapcloneError
 
 #: Modules that register commands, in help order. A module not yet present is skipped.
 COMMAND_MODULES = (
-    "tracker.cli_demo",
-    "tracker.cli_clone",
-    "tracker.cli_track",
-    "tracker.cli_calibrate",
-    "tracker.cli_play",
-    "tracker.cli_render",
-    "tracker.cli_fap",
-    "tracker.cli_experiment",
+    "tracker.cli.demo",
+    "tracker.cli.clone",
+    "tracker.cli.track",
+    "tracker.cli.calibrate",
+    "tracker.cli.play",
+    "tracker.cli.bench",
+    "tracker.cli.fap",
+    "tracker.cli.experiment",
 )
 
 

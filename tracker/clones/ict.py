@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from render.errors import FapcloneError
-from .articulation import CONSONANTS, CONTEXTS, VOWELS
+from tracker.clones.articulation import CONSONANTS, CONTEXTS, VOWELS
 
 #: Vowel mixtures of ICT blendshapes (weights in [0, 1]; _L/_R are applied to both sides).
 ICT_VOWELS = {

@@ -11,15 +11,13 @@ from __future__ import annotations
 
 import json
 import sys
-import tempfile
-import time
 from pathlib import Path
 
 import numpy as np
 
 from render.errors import FapcloneError
 
-from .cliutil import input_file, print_json, progress
+from tracker.cli.util import StageBars, input_file, print_json, progress_callback
 
 
 def register(commands, bench) -> None:
@@ -79,8 +77,8 @@ def solver_options(args, init_pose=None):
     """TrackOptions from the CLI arguments."""
     import torch
 
-    from .fit import FitOptions
-    from .track import TrackOptions
+    from tracker.tracking.fit import FitOptions
+    from tracker.tracking.track import TrackOptions
 
     dev = str(args.device)
     if dev.startswith("cuda") and not torch.cuda.is_available():
@@ -111,9 +109,9 @@ def parse_pose(spec):
 
 
 def cmd_track(args) -> int:
-    from .calibration import read_calibration
-    from .speakers import get_clone
-    from .track import save_track, track_videos
+    from tracker.rig.calibration import read_calibration
+    from tracker.clones.speakers import get_clone
+    from tracker.tracking.track import save_track, track_videos
 
     opt = solver_options(args, parse_pose(args.init_pose))
     for v in args.video:
@@ -121,7 +119,8 @@ def cmd_track(args) -> int:
             raise FapcloneError(f"video not found: {v}")
     cal = read_calibration(args.calib)
     clone = get_clone(args.clone)
-    track = track_videos(clone, cal, args.video, opt, progress=not args.quiet)
+    with progress_callback("track", disable=args.quiet) as bar:
+        track = track_videos(clone, cal, args.video, opt, on_frame=bar)
     save_track(args.output, track, csv=args.csv)
     status = track["status"]
     print_json({"frames": int(len(status)), "fps": round(track["tracking_fps"], 2),
@@ -131,93 +130,31 @@ def cmd_track(args) -> int:
 
 
 def cmd_overlay(args) -> int:
-    import cv2
-
-    from render.overlay import draw_model, draw_wireframe, side_by_side
-    from .calibration import read_calibration
-    from .speakers import get_clone
-    from .track import load_track
-    from .video import VideoWriter, open_views
+    from tracker.clones.speakers import get_clone
+    from tracker.playback import overlay_video
+    from tracker.rig.calibration import read_calibration
+    from tracker.tracking.track import load_track
 
     input_file(args.track, "track")
     cal = read_calibration(args.calib)
     clone = get_clone(args.clone)
     tr = load_track(args.track)
-    if tr["P"].shape[1] != clone.n_params or (tr["clone"] and tr["clone"] != clone.name):
-        raise FapcloneError(f"track {args.track} was made with clone {tr['clone'] or '?'!r} "
-                            f"({tr['P'].shape[1]} parameters), not {clone.name!r}")
-    with open_views(args.video, cal) as mv:
-        if mv.frame_count and mv.frame_count != len(tr["P"]):
-            raise FapcloneError(f"track has {len(tr['P'])} frames, the videos {mv.frame_count}")
-        writer = None
-        try:
-            with progress(len(tr["P"]), "overlay") as bar:
-                for n, views in enumerate(mv):
-                    if n >= len(tr["P"]):
-                        break
-                    panels = []
-                    for cam, bgr in zip(mv.cameras, views):
-                        rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
-                        pose = (tr["P"][n], tr["rotation"][n], tr["translation"][n])
-                        if not args.no_wireframe:   # a translucent mesh, so the video shows through
-                            wire = draw_wireframe(rgb.copy(), clone, cam, *pose)
-                            rgb = cv2.addWeighted(rgb, 1 - args.alpha, wire, args.alpha, 0)
-                        panels.append(draw_model(rgb, clone, cam, *pose, wireframe=False))
-                    frame = side_by_side(panels, labels=[f"{c.name} {n}" for c in mv.cameras])
-                    if writer is None:
-                        writer = VideoWriter(args.output, mv.fps, (frame.shape[1], frame.shape[0]))
-                    writer.write(cv2.cvtColor(frame, cv2.COLOR_RGB2BGR))
-                    bar.update(1)
-        except BaseException:
-            if writer is not None:
-                writer.abort()
-            raise
-        if writer is None:
-            raise FapcloneError("the videos have no frames")
-        writer.close()
-    print_json({"frames": n + 1, "output": args.output})
+    with progress_callback("overlay") as bar:
+        n = overlay_video(clone, cal, args.video, tr, args.output, args.alpha, not args.no_wireframe,
+                          on_frame=bar)
+    print_json({"frames": n, "output": args.output})
     return 0
 
 
 def cmd_bench_track(args) -> int:
-    import os
+    from tracker.benchmarks import bench_track
+    from tracker.cli.play import parse_blackout
+    from tracker.rig.synth import SynthOptions
 
-    from .calibration import read_calibration
-    from .cli_play import parse_blackout
-    from .evaluate import evaluate, load_groundtruth
-    from .speakers import get_clone
-    from .synth import SynthOptions, synthesize
-    from .track import save_track, track_videos
-
-    opt = solver_options(args)
-    clone = get_clone(args.speaker)
     sopt = SynthOptions(seconds=args.seconds, seed=args.seed, width=args.width, height=args.height,
                         noise=args.noise, light_drift=args.light_drift, blackout=parse_blackout(args.blackout))
-    with tempfile.TemporaryDirectory(prefix="fapclone-bench-track-") as tmp:
-        out = Path(args.keep) if args.keep else Path(tmp)
-        t0 = time.perf_counter()
-        with progress(sopt.n_frames, "synth", disable=args.json) as bar:
-            synthesize(clone, out, sopt, speaker=str(args.speaker), progress=lambda n: bar.update(1))
-        synth_s = time.perf_counter() - t0
-        cal = read_calibration(out / "calib.json")
-        videos = [str(out / "view0.mp4"), str(out / "view1.mp4")]
-        cams = cal
-        if args.monocular:
-            from .calibration import Calibration
-            cams = Calibration([cal.cameras[0]], [0], cal.info)
-            videos = videos[:1]
-        track = track_videos(clone, cams, videos, opt, progress=not args.json)
-        if args.keep:
-            save_track(out / "track.npz", track)
-        result = evaluate(clone, track, load_groundtruth(out / "groundtruth.npz"))
-    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else None
-    report = {"fps": round(track["tracking_fps"], 2), "fps_cpu": round(track["tracking_fps_cpu"], 2), **result,
-              "speaker": str(args.speaker), "width": args.width, "height": args.height,
-              "views": 1 if args.monocular else 2, "seconds": args.seconds, "noise": args.noise,
-              "blackout": args.blackout, "light_drift": args.light_drift,
-              "iterations_mean": float(np.mean(track["iterations"])), "retried_frames": track["retried_frames"],
-              "synth_seconds": round(synth_s, 2), "track_seconds": round(track["seconds"], 2),
-              "device": opt.fit.device, "load_average_1min": load}
+    with StageBars(disable=args.json) as bars:
+        report = bench_track(args.speaker, sopt, solver_options(args), args.monocular, args.keep, on_progress=bars)
     if args.json:
         print(json.dumps(report))
     else:

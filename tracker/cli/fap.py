@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -10,7 +9,7 @@ import numpy as np
 from render.files import atomic_write, read_npz
 from render.errors import FapcloneError
 
-from .cliutil import input_file, print_json
+from tracker.cli.util import input_file, print_json
 
 
 def register(commands, bench) -> None:
@@ -69,15 +68,11 @@ def register(commands, bench) -> None:
 # ---------------------------------------------------------------- helpers
 def read_stream(path: str):
     """A FapStream from a .fap (text) or .fba (bitstream) file, with decoder warnings printed."""
-    from .fap.codec import decode
-    from .fap.fapfile import read_fap
-    p = input_file(path, "FAP")
-    if p.suffix.lower() == ".fba" or p.read_bytes()[:4] == b"\x00\x00\x01\xba":
-        res = decode(p.read_bytes())
-        for w in res.warnings:
-            print(f"fapclone: warning: {p}: {w}", file=sys.stderr)
-        return res.stream
-    return read_fap(p)
+    from tracker.fap.io import read_stream as read
+    stream, warnings = read(input_file(path, "FAP"))
+    for w in warnings:
+        print(f"fapclone: warning: {path}: {w}", file=sys.stderr)
+    return stream
 
 
 def _print(args, d: dict) -> None:
@@ -89,7 +84,7 @@ def _print(args, d: dict) -> None:
 
 
 def _clone(spec):
-    from .speakers import get_clone
+    from tracker.clones.speakers import get_clone
     return get_clone(spec)
 
 
@@ -103,7 +98,7 @@ def cmd_info(args) -> int:
 
 
 def cmd_encode(args) -> int:
-    from .fap.codec import encode
+    from tracker.fap.codec import encode
     s = read_stream(args.input)
     res = encode(s, args.quant, args.intra_period)
     atomic_write(Path(args.output), lambda f: f.write(res.data))
@@ -113,8 +108,8 @@ def cmd_encode(args) -> int:
 
 
 def cmd_decode(args) -> int:
-    from .fap.codec import decode
-    from .fap.fapfile import write_fap
+    from tracker.fap.codec import decode
+    from tracker.fap.fapfile import write_fap
     p = input_file(args.input, "bitstream")
     res = decode(p.read_bytes())
     for w in res.warnings:
@@ -126,8 +121,8 @@ def cmd_decode(args) -> int:
 
 
 def cmd_interpret(args) -> int:
-    from .fap.fapfile import write_fap
-    from .fap.interpret import Interpreter
+    from tracker.fap.fapfile import write_fap
+    from tracker.fap.interpret import Interpreter
     s = read_stream(args.input)
     it = Interpreter(_clone(args.clone))
     out, P = it.interpret_stream(s)
@@ -141,7 +136,7 @@ def cmd_interpret(args) -> int:
 
 
 def cmd_psnr(args) -> int:
-    from .fap.psnr import fap_psnr
+    from tracker.fap.psnr import fap_psnr
     mean, per = fap_psnr(read_stream(args.ref), read_stream(args.test))
     if args.json:
         print_json({"psnr_db": mean, "per_fap": {str(k): v for k, v in per.items()}})
@@ -159,8 +154,8 @@ def _load_params(path: str):
 
 
 def cmd_from_params(args) -> int:
-    from .fap.convert import stream_from_params
-    from .fap.fapfile import write_fap
+    from tracker.fap.convert import stream_from_params
+    from tracker.fap.fapfile import write_fap
     d = _load_params(args.input)
     c = _clone(args.clone)
     P = np.atleast_2d(d["P"]).astype(np.float64)
@@ -177,53 +172,7 @@ def cmd_from_params(args) -> int:
 
 
 # ------------------------------------------------------------------ bench
-def bench_stream(clone, n: int, n_faps: int = 36, fps: float = 25.0, seed: int = 0):
-    """A smooth n-frame stream of `n_faps` FAPs: the clone's linear FAPs (strongest first) and head
-    rotation from a sinusoidal P trajectory, padded if needed with eyelid/eyebrow FAPs (sinusoids)."""
-    from .fap.convert import HEAD_FAPS, fap_matrix, stream_from_params
-    from .fap.stream import FapStream
-    A = fap_matrix(clone)
-    strength = np.abs(A).max(1)
-    order = [int(k) + 1 for k in np.argsort(-strength) if strength[k] > 0]
-    faps = sorted(order[:n_faps - 3] + list(HEAD_FAPS))
-    rng = np.random.default_rng(seed)
-    t = np.arange(n) / fps
-    freq = rng.uniform(0.5, 4.0, (1, clone.n_params))
-    ph = rng.uniform(0, 2 * np.pi, (1, clone.n_params))
-    P = 1.5 * np.sin(2 * np.pi * freq * t[:, None] + ph)
-    rot = 0.05 * np.sin(2 * np.pi * 0.3 * t[:, None] + np.array([0.0, 1.0, 2.0]))
-    s = stream_from_params(clone, P, rot, fps, faps, "bench")
-    extra = [k for k in (19, 20, 21, 22, 31, 32, 33, 34, 35, 36) if k not in faps][:max(0, n_faps - len(faps))]
-    masks, values = s.masks.copy(), s.values.copy()
-    for j, k in enumerate(extra):
-        masks[:, k - 1] = True
-        values[:, k - 1] = np.rint(100 * np.sin(2 * np.pi * (0.7 + 0.3 * j) * t)).astype(np.int64)
-    return FapStream(fps, s.frames, masks, values, s.viseme, s.expression, "bench")
-
-
 def cmd_bench(args) -> int:
-    from .fap.codec import decode, encode
-    from .fap.interpret import Interpreter
-    c = _clone("default")
-    s = bench_stream(c, args.frames)
-    t0 = time.perf_counter()
-    res = encode(s, args.quant, 25)
-    t1 = time.perf_counter()
-    dec = decode(res.data)
-    t2 = time.perf_counter()
-    assert dec.stream.same_as(res.recon)
-    it = Interpreter(c)
-    n = 200_000
-    vals = np.tile(s.values.astype(np.float64), (n // s.n_frames + 1, 1))[:n]
-    it.interpret(vals[:10], s.masks[0])  # warm the cache
-    t3 = time.perf_counter()
-    it.interpret(vals, s.masks[0])
-    t4 = time.perf_counter()
-    out = {"faps": len(s.active), "frames": s.n_frames, "fps": s.fps, "quant": args.quant,
-           "kbps": round(res.kbps(s.fps), 3),
-           "encode_frames_per_s": round(s.n_frames / (t1 - t0)),
-           "decode_frames_per_s": round(s.n_frames / (t2 - t1)),
-           "encode_decode_frames_per_s": round(s.n_frames / (t2 - t0)),
-           "interpret_frames_per_s": round(n / (t4 - t3))}
-    _print(args, out)
+    from tracker.benchmarks import bench_fap
+    _print(args, bench_fap(args.frames, args.quant))
     return 0

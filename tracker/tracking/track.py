@@ -1,6 +1,6 @@
-"""Tracking a sequence: the per-frame solver (`tracker.fit`) run over synchronised videos.
+"""Tracking a sequence: the per-frame solver (`tracker.tracking.fit`) run over synchronised videos.
 
-Per frame (streamed from `tracker.video.open_views`: memory does not grow with the length):
+Per frame (streamed from `tracker.rig.video.open_views`: memory does not grow with the length):
 
 1. predict the state from the last two frames (constant velocity) and fit from there, with the
    temporal term pulling towards the prediction (`Fitter.fit`);
@@ -39,7 +39,7 @@ from render.clone import Clone
 from render.files import atomic_write, numeric_array, positive_number, read_npz
 from render.errors import FapcloneError
 
-from .fit import FitOptions, Fitter, State, predict, rough_state
+from tracker.tracking.fit import FitOptions, Fitter, State, predict, rough_state
 
 STATUS_OK, STATUS_INIT, STATUS_LOST = 0, 1, 2
 STATUS_NAMES = ("ok", "init", "lost")
@@ -268,7 +268,7 @@ class Tracker:
 # ------------------------------------------------------------------ sequence
 def _cameras_of(cameras):
     """A list of Cameras from a calibration path, a Calibration or a list of Cameras."""
-    from .calibration import Calibration, read_calibration
+    from tracker.rig.calibration import Calibration, read_calibration
 
     if isinstance(cameras, (str, Path)):
         cameras = read_calibration(cameras)
@@ -290,7 +290,7 @@ def check_clone_matches(clone: Clone, calibration) -> None:
 
 
 def track_videos(clone: Clone, cameras, video_paths, options: TrackOptions | None = None,
-                 progress: bool = True) -> dict:
+                 on_frame=None) -> dict:
     """Track a clone in synchronised videos.
 
     Args:
@@ -299,7 +299,7 @@ def track_videos(clone: Clone, cameras, video_paths, options: TrackOptions | Non
             included, from the videos in order).
         video_paths: N video files / image globs (one per calibration source).
         options: TrackOptions.
-        progress: show a progress bar (frames, fps, ETA) on stderr.
+        on_frame: optional callable(done, total) after each frame (total None when unknown).
     Returns:
         dict: P (F, p), rotation (F, 3), translation (F, 3), residual (F,), iterations (F,) int32,
         status (F,) int8, fps (the videos' frame rate), seconds (wall time of the loop),
@@ -309,8 +309,7 @@ def track_videos(clone: Clone, cameras, video_paths, options: TrackOptions | Non
     Raises:
         TrackError / VideoError / CalibrationError on bad input (before any output is made).
     """
-    from .cliutil import progress as progress_bar
-    from .video import open_views
+    from tracker.rig.video import open_views
 
     if not isinstance(clone, Clone):
         raise TrackError("track_videos needs a Clone")
@@ -324,16 +323,16 @@ def track_videos(clone: Clone, cameras, video_paths, options: TrackOptions | Non
         cams = list(mv.cameras)
         tracker = Tracker(clone, cams, options)
         total = mv.frame_count if mv.frame_count and mv.frame_count > 0 else None
-        with progress_bar(total, "track", disable=not progress) as bar:
-            for images in mv:
-                state, res, status = tracker.step(images)
-                rows["P"].append(state.P)
-                rows["rotation"].append(state.R)
-                rows["translation"].append(state.t)
-                rows["residual"].append(np.nan if res is None else res.residual)
-                rows["iterations"].append(0 if res is None else res.iterations)
-                rows["status"].append(status)
-                bar.update(1)
+        for images in mv:
+            state, res, status = tracker.step(images)
+            rows["P"].append(state.P)
+            rows["rotation"].append(state.R)
+            rows["translation"].append(state.t)
+            rows["residual"].append(np.nan if res is None else res.residual)
+            rows["iterations"].append(0 if res is None else res.iterations)
+            rows["status"].append(status)
+            if on_frame is not None:
+                on_frame(len(rows["P"]), total)
         fps = mv.fps
     spent, cpu = time.perf_counter() - t0, time.process_time() - c0
     if not rows["P"]:

@@ -8,7 +8,7 @@ import numpy as np
 
 from render.files import atomic_write
 from render.errors import FapcloneError
-from .cliutil import print_json
+from tracker.cli.util import print_json
 
 
 def register(commands, bench) -> None:
@@ -43,7 +43,7 @@ def register(commands, bench) -> None:
 
 
 def _clone(spec):
-    from .speakers import get_clone
+    from tracker.clones.speakers import get_clone
     return get_clone(spec)
 
 
@@ -110,14 +110,14 @@ def cmd_export(a) -> int:
 
 def cmd_build(a) -> int:
     from render.clone import save
-    from .build import guided_pca, load_capture
+    from tracker.clones.build import guided_pca, load_capture
     path = Path(a.capture)
     points, labels, subsets, neutral = load_capture(path)
     model = guided_pca(points, labels, subsets, neutral=neutral)
     with np.load(path, allow_pickle=False) as z:
         speaker = str(z["speaker"]) if "speaker" in z.files else None
         faces = z["faces"] if "faces" in z.files else None
-    from .speakers import SPEAKERS, generic_clone, speaker_clone
+    from tracker.clones.speakers import SPEAKERS, generic_clone, speaker_clone
     if speaker in SPEAKERS:
         c = speaker_clone(speaker, model)
     else:
@@ -136,11 +136,11 @@ def cmd_build(a) -> int:
 
 def cmd_capture(a) -> int:
     if a.speaker == "ict":
-        from .ict import ict_capture
-        default = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "ict_facekit" / "ict_face_speech_subset.npz"
+        from tracker.clones.ict import ict_capture
+        default = Path(__file__).resolve().parents[2] / ".." / "shared" / "data" / "ict_facekit" / "ict_face_speech_subset.npz"
         cap = ict_capture(a.ict_file or default)
     else:
-        from .speakers import make_capture
+        from tracker.clones.speakers import make_capture
         cap = make_capture(a.speaker)
     atomic_write(Path(a.output), lambda f: np.savez_compressed(f, **cap))
     print(f"wrote {a.output}: {cap['points'].shape[0]} postures of {cap['points'].shape[1]} points",

@@ -26,7 +26,7 @@ from render.clone import Clone
 from render.files import numeric_array, read_npz
 from render.errors import FapcloneError
 
-from .track import STATUS_LOST
+from tracker.tracking.track import STATUS_LOST
 
 
 class EvaluateError(FapcloneError):
@@ -88,7 +88,7 @@ def evaluate(clone: Clone, track, truth, recovery_mm: float = 0.3) -> dict:
         dict: frames, point_error_mm_mean, point_error_mm_p99, p_rmse, p_rmse_per_param (list),
         rotation_error_deg_mean, translation_error_mm_mean, lost_frames, (recovery_frames).
     """
-    from .track import load_track
+    from tracker.tracking.track import load_track
 
     if isinstance(track, (str, Path)):
         track = load_track(track)

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from render.camera import so3_exp
-from .head import CAVITY, LOWER_TEETH, SKIN, UPPER_TEETH, HeadMesh, Morphology, _smooth
+from tracker.clones.head import CAVITY, LOWER_TEETH, SKIN, UPPER_TEETH, HeadMesh, Morphology, _smooth
 
 CONTROLS = ("jaw_angle", "jaw_slide", "protrusion", "spread", "upper_lip", "lower_lip")
 

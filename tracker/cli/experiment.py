@@ -7,19 +7,17 @@
                                     [--seed 0] [--source default] [--target other] [--quant 1]
 
 Without --input the parameters are the ground-truth trajectory of a synthetic recording of the
-clone (tracker.synth.plan, nothing rendered). Outputs (in --out, default the current folder):
+clone (tracker.rig.synth.plan, nothing rendered). Outputs (in --out, default the current folder):
 rate_distortion.json/.png/.csv, cross_clone.json/.png.
 """
 from __future__ import annotations
 
-import json
 import sys
 from pathlib import Path
 
-from render.files import atomic_write
 from render.errors import FapcloneError
 
-from .cliutil import print_json, progress
+from tracker.cli.util import print_json, progress_callback
 
 
 def register(commands, bench) -> None:
@@ -74,33 +72,12 @@ def _out_dir(path: str) -> Path:
 
 
 def _params(args, clone) -> dict:
-    from .experiments import load_params, synthetic_params
+    from tracker.experiments import load_params, synthetic_params
     if args.input is not None:
         return load_params(args.input, clone)
     if not (0 < args.seconds <= 3600):
         raise FapcloneError(f"--seconds must be in (0, 3600], got {args.seconds}")
     return synthetic_params(clone, args.seconds, args.seed)
-
-
-def write_json(obj, path: Path) -> Path:
-    atomic_write(path, lambda f: f.write((json.dumps(obj, indent=2) + "\n").encode()))
-    return path
-
-
-def run_rate_distortion(clone, params: dict, out: Path, intra_period: int = 25, quants=None,
-                        show_progress: bool = True) -> dict:
-    """Run the experiment and write rate_distortion.json/.png/.csv into `out`; returns the result."""
-    from .experiments import QUANTS, plot_rate_distortion, rate_distortion, write_rd_csv
-    quants = list(quants or QUANTS)
-    with progress(5 * len(quants) - len(quants), "rate-distortion", unit="bitstream",
-                  disable=not show_progress) as bar:
-        res = rate_distortion(clone, params["P"], params["fps"], quants, intra_period,
-                              progress=bar.update)
-    res["source"] = params["source"]
-    write_json(res, out / "rate_distortion.json")
-    write_rd_csv(res, out / "rate_distortion.csv")
-    plot_rate_distortion(res, out / "rate_distortion.png")
-    return res
 
 
 def summary_lines(res: dict) -> list[str]:
@@ -117,14 +94,16 @@ def summary_lines(res: dict) -> list[str]:
 
 
 def cmd_rate_distortion(args) -> int:
-    from .speakers import get_clone
+    from tracker.clones.speakers import get_clone
     if args.intra_period < 0:
         raise FapcloneError("--intra-period must be >= 0")
     quants = parse_quants(args.quants)
     clone = get_clone(args.clone)
     params = _params(args, clone)
     out = _out_dir(args.out)
-    res = run_rate_distortion(clone, params, out, args.intra_period, quants)
+    from tracker.experiments import run_rate_distortion
+    with progress_callback("rate-distortion", unit="bitstream") as bar:
+        res = run_rate_distortion(clone, params, out, args.intra_period, quants, on_progress=bar)
     if args.json:
         print_json(res)
     else:
@@ -133,25 +112,14 @@ def cmd_rate_distortion(args) -> int:
     return 0
 
 
-def run_cross_clone(source, target, params: dict, out: Path, quant: int = 1) -> dict:
-    """Run the cross-clone experiment, write cross_clone.json/.png into `out`; returns the JSON result."""
-    from .experiments import cross_clone, figure_frames, json_ready, plot_cross_clone
-    res = cross_clone(source, [source, target], params["P"], params["closures"], params["fps"], quant)
-    frames = figure_frames(params["P"], params["closures"])
-    plot_cross_clone(res, [source, target], frames, out / "cross_clone.png", params["fps"])
-    js = json_ready(res)
-    js.update(source_params=params["source"], figure_frames=frames)
-    write_json(js, out / "cross_clone.json")
-    return js
-
-
 def cmd_cross_clone(args) -> int:
-    from .speakers import get_clone
+    from tracker.clones.speakers import get_clone
     if not 1 <= args.quant <= 31:
         raise FapcloneError(f"--quant must be in 1..31, got {args.quant}")
     src, dst = get_clone(args.source), get_clone(args.target)
     params = _params(args, src)
     out = _out_dir(args.out)
+    from tracker.experiments import run_cross_clone
     res = run_cross_clone(src, dst, params, out, args.quant)
     if args.json:
         print_json(res)

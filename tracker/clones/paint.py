@@ -11,7 +11,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from .head import SKIN_V, HeadMesh, Morphology, texel_positions
+from tracker.clones.head import SKIN_V, HeadMesh, Morphology, texel_positions
 
 KEYS = ("a", "afa", "upu")
 

@@ -29,7 +29,7 @@ from render.camera import Camera
 from render.files import publish
 from render.errors import FapcloneError
 
-from .calibration import Calibration, CalibrationError, default_sources, read_calibration
+from tracker.rig.calibration import Calibration, CalibrationError, default_sources, read_calibration
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".ppm", ".pgm", ".webp")
 DEFAULT_FPS = 25.0

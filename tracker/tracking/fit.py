@@ -529,7 +529,7 @@ def rough_state(clone: Clone, cameras) -> State:
     """A rough first-frame estimate: neutral P, the face upright and facing camera 0, its centre
     where the optical axes of the views pass closest to each other (one view: at the depth where
     the face box fills 80 % of the image height)."""
-    from .synth import face_box
+    from tracker.rig.synth import face_box
 
     centre, size = face_box(clone)
     cam0 = cameras[0]

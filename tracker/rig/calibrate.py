@@ -35,8 +35,8 @@ import numpy as np
 from render.camera import Camera
 from render.files import atomic_write
 
-from .calibration import CalibrationError
-from .video import expand_source, natural_key
+from tracker.rig.calibration import CalibrationError
+from tracker.rig.video import expand_source, natural_key
 
 SUBPIX_CRITERIA = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, 30, 0.01)
 CALIB_CRITERIA = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, 100, 1e-7)

@@ -16,10 +16,10 @@ import numpy as np
 from render import clone as clone_file
 from render.clone import Clone
 from render.errors import FapcloneError
-from .articulation import Articulator, Style, capture_session
-from .build import PARAM_MEANINGS, PARAM_NAMES, Model, guided_pca
-from .head import SKIN, HeadMesh, Morphology, build_head
-from .paint import KEYS, paint_textures
+from tracker.clones.articulation import Articulator, Style, capture_session
+from tracker.clones.build import PARAM_MEANINGS, PARAM_NAMES, Model, guided_pca
+from tracker.clones.head import SKIN, HeadMesh, Morphology, build_head
+from tracker.clones.paint import KEYS, paint_textures
 
 SPEAKER_VERSION = 1
 #: Norm (mm per unit of every parameter) above which a row of M is articulation, not noise.
@@ -176,7 +176,7 @@ def generic_clone(name: str, model: Model, faces: np.ndarray | None) -> Clone:
     texture map a frontal planar projection with a neutral painted skin, no feature points.
     """
     from scipy.spatial import Delaunay
-    from .paint import _noise
+    from tracker.clones.paint import _noise
 
     X = model.R0
     if faces is None:

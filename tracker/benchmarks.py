@@ -1,0 +1,307 @@
+"""Benchmarks behind `fapclone bench …`: each times the code path the product runs and returns a dict
+(the CLI prints it as JSON).
+
+- `bench_render`: one solver iteration of the fitting loop (visibility + residual + Jacobian, 2 views)
+  and its Jacobian check against central differences.
+- `bench_fap`: codec (encode, decode) and interpretation throughput.
+- `bench_track`: synthesise a recording, track it, compare with the ground truth.
+- `bench_calibrate`: board detection and stereo calibration on real image pairs.
+
+The scene of `bench_render`: the default clone, front + profile (75°) views framing the face, OpenCV
+lens distortion; observed images are the clone's own texture rendered at a nearby posture and blurred.
+"""
+from __future__ import annotations
+
+import os
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from render.errors import FapcloneError
+
+
+def bench_rig(clone, width: int, height: int, profile_deg: float = 75.0):
+    """Front + profile cameras framing the face, and the head pose facing the front camera.
+
+    Returns: cameras [front, profile], R_h (3, 3), t_h (3,).
+    """
+    from render.camera import Camera, look_at
+
+    lo, hi = clone.R0.min(0), clone.R0.max(0)
+    centre = (lo + hi) / 2
+    distance = 500.0
+    f = 0.9 * min(width / (hi[0] - lo[0]), height / (hi[1] - lo[1])) * distance
+    Rh = np.diag([1.0, -1.0, -1.0])            # model +y up, +z forward → camera 0 y down, facing it
+    target = np.array([0.0, 0.0, distance])
+    th = target - Rh @ centre
+    a = np.radians(profile_deg)
+    eye = target + distance * np.array([np.sin(a), 0.0, -np.cos(a)])
+    R1, t1 = look_at(eye, target, up=(0.0, 1.0, 0.0))
+    K = np.array([[f, 0, (width - 1) / 2], [0, f, (height - 1) / 2], [0, 0, 1.0]])
+    dist = np.array([-0.05, 0.02, 0.0005, -0.0004, 0.0])
+    cams = [Camera(K, dist, np.eye(3), np.zeros(3), (width, height), name="front"),
+            Camera(K, dist, R1, t1, (width, height), name="profile")]
+    return cams, Rh, th
+
+
+class Iteration:
+    """The per-view work of one solver iteration, set up once for a clone and its images."""
+
+    def __init__(self, clone, cameras, images, stride: int = 1, channels: int = 1, dtype=None,
+                 texture_scale: float = 1.0):
+        import torch
+
+        from render.camera import sample_grid
+        from render.shading import image_tensor, key_textures
+
+        self.clone, self.cameras, self.stride = clone, cameras, stride
+        self.grids = [sample_grid(c, stride) for c in cameras]
+        self.images = [image_tensor(im, channels) for im in images]
+        self.textures = key_textures(clone, channels, texture_scale)
+        self.dtype = dtype or torch.float32
+        self.gain_bias = [(None, None)] * len(cameras)   # per view, carried to the next iteration
+
+    def samples(self, P, Rh, th):
+        """Visibility pass of every view at the estimate → list of Samples."""
+        from render.raster import edge_mask, rasterize, visible_samples
+        from render.shading import surface_samples
+
+        Xw = self.clone.vertices(P) @ Rh.T + th
+        out = []
+        for grid in self.grids:
+            ras = rasterize(grid, Xw, self.clone.faces)
+            tri, bary, pix = visible_samples(ras, edge_mask(ras))
+            out.append(surface_samples(self.clone, tri, bary, self.textures, pix, dtype=self.dtype))
+        return out
+
+    def __call__(self, P, Rh, th):
+        """One iteration: samples, residuals, Jacobians, gain/bias, IRLS weights, normal equations."""
+        from render.shading import normal_equations, residual_jacobian, robust_weights, solve_gain_bias
+
+        H = np.zeros((12, 12))
+        g = np.zeros(12)
+        n = 0
+        for v, (cam, img, S) in enumerate(zip(self.cameras, self.images, self.samples(P, Rh, th))):
+            gain, bias = self.gain_bias[v]
+            o = residual_jacobian(cam, img, S, self.clone, P, Rh, th, gain, bias, jacobian=True)
+            w = robust_weights(o["r"], o["valid"])
+            self.gain_bias[v] = solve_gain_bias(o["observed"], o["model"], w)
+            Hv, gv = normal_equations(o["r"], o["J"], w)
+            H += Hv.numpy()
+            g += gv.numpy()
+            n += len(S)
+        return H, g, n
+
+
+def observed_images(clone, cameras, P, Rh, th, channels: int = 3):
+    """Images of the clone's blended texture at P from each camera (numpy reference, blurred)."""
+    import cv2
+    import torch
+
+    from render.raster import rasterize
+    from render.shading import bilinear
+
+    Xw = clone.vertices(P) @ Rh.T + th
+    tex = clone.blended_texture(P).astype(np.float32) / 255.0
+    out = []
+    for cam in cameras:
+        ras = rasterize(cam, Xw, clone.faces)
+        img = np.full((cam.height, cam.width, 3), 0.2, np.float32)
+        m = ras.tri_id >= 0
+        uv = np.einsum("nk,nkc->nc", ras.bary[m].astype(np.float64), clone.uv[clone.faces[ras.tri_id[m]]])
+        Ht, Wt = tex.shape[:2]
+        xy = np.stack([uv[:, 0] * Wt - 0.5, uv[:, 1] * Ht - 0.5], 1).clip(0, [Wt - 1, Ht - 1])
+        img[m] = bilinear(torch.from_numpy(tex), torch.from_numpy(xy.astype(np.float32)))[0].numpy()
+        out.append(cv2.GaussianBlur(img, (0, 0), 1.0))
+    return out
+
+
+def jacobian_check(it: Iteration, P, Rh, th) -> float:
+    """Max over the 12 unknowns of ‖J − J_fd‖ / ‖J_fd‖ (central differences, float64), both views."""
+    import torch
+
+    from render.camera import so3_exp
+    from render.shading import residual_jacobian
+
+    S64 = [s.to(torch.float64) for s in it.samples(P, Rh, th)]
+    imgs = [im.double() for im in it.images]
+    eps = np.r_[[1e-5] * 6, [1e-7] * 3, [1e-5] * 3]
+
+    def stacked(x, jac=False):
+        Pp, R, t = P + x[:6], so3_exp(x[6:9]) @ Rh, th + x[9:]
+        outs = [residual_jacobian(c, im, s, it.clone, Pp, R, t, jacobian=jac)
+                for c, im, s in zip(it.cameras, imgs, S64)]
+        r = torch.cat([o["r"].reshape(-1) for o in outs]).numpy()
+        return (r, torch.cat([o["J"].reshape(-1, 12) for o in outs]).numpy()) if jac else r
+
+    _, J = stacked(np.zeros(12), jac=True)
+    worst = 0.0
+    for j in range(12):
+        e = np.zeros(12)
+        e[j] = eps[j]
+        fd = (stacked(e) - stacked(-e)) / (2 * eps[j])
+        worst = max(worst, float(np.linalg.norm(J[:, j] - fd) / max(np.linalg.norm(fd), 1e-300)))
+    return worst
+
+
+def bench_render(speaker="default", width: int = 320, height: int = 240, stride: int = 2,
+                 channels: int = 1, iterations: int = 40, threads: int = 1) -> dict:
+    """Median/p90 time of one solver iteration (`Iteration`) and the Jacobian's max relative error."""
+    import torch
+
+    from render.shading import texel_footprint
+    from tracker.clones.speakers import get_clone
+
+    if width < 16 or height < 16:
+        raise FapcloneError(f"--width/--height must be >= 16, got {width}x{height}")
+    if iterations < 1 or stride < 1:
+        raise FapcloneError("--iterations and --stride must be >= 1")
+    if threads > 0:
+        torch.set_num_threads(threads)
+    clone = get_clone(speaker)
+    cams, Rh, th = bench_rig(clone, width, height)
+    P = np.zeros(clone.n_params)
+    P[: min(2, clone.n_params)] = 0.5
+    images = observed_images(clone, cams, P + 0.2, Rh, th)
+    # textures at the views' mipmap level (about a texel per pixel), as the tracker samples them
+    scale = 1.0 / max(1.0, texel_footprint(clone, cams[0], clone.vertices(P) @ Rh.T + th))
+    it = Iteration(clone, cams, images, stride, channels, texture_scale=scale)
+    _, _, n = it(P, Rh, th)                                   # warm-up
+    times = []
+    for _ in range(iterations):
+        t0 = time.perf_counter()
+        it(P, Rh, th)
+        times.append(time.perf_counter() - t0)
+    rel = jacobian_check(it, P, Rh, th)
+    return {
+        "views": len(cams), "width": width, "height": height, "samples": n,
+        "stride": stride, "channels": channels,
+        "ms_per_iteration_median": round(1e3 * float(np.median(times)), 3),
+        "ms_per_iteration_p90": round(1e3 * float(np.percentile(times, 90)), 3),
+        "jacobian_max_rel_err": rel, "vertices": clone.n_vertices, "triangles": len(clone.faces),
+        "torch_threads": torch.get_num_threads(), "texture_size": list(it.textures.shape[:2]),
+    }
+
+
+# ------------------------------------------------------------------ FAP codec
+def bench_stream(clone, n: int, n_faps: int = 36, fps: float = 25.0, seed: int = 0):
+    """A smooth n-frame FapStream of `n_faps` FAPs: the clone's linear FAPs (strongest first) and head
+    rotation from a sinusoidal P trajectory, padded if needed with eyelid/eyebrow FAPs (sinusoids)."""
+    from tracker.fap.convert import HEAD_FAPS, fap_matrix, stream_from_params
+    from tracker.fap.stream import FapStream
+    A = fap_matrix(clone)
+    strength = np.abs(A).max(1)
+    order = [int(k) + 1 for k in np.argsort(-strength) if strength[k] > 0]
+    faps = sorted(order[:n_faps - 3] + list(HEAD_FAPS))
+    rng = np.random.default_rng(seed)
+    t = np.arange(n) / fps
+    freq = rng.uniform(0.5, 4.0, (1, clone.n_params))
+    ph = rng.uniform(0, 2 * np.pi, (1, clone.n_params))
+    P = 1.5 * np.sin(2 * np.pi * freq * t[:, None] + ph)
+    rot = 0.05 * np.sin(2 * np.pi * 0.3 * t[:, None] + np.array([0.0, 1.0, 2.0]))
+    s = stream_from_params(clone, P, rot, fps, faps, "bench")
+    extra = [k for k in (19, 20, 21, 22, 31, 32, 33, 34, 35, 36) if k not in faps][:max(0, n_faps - len(faps))]
+    masks, values = s.masks.copy(), s.values.copy()
+    for j, k in enumerate(extra):
+        masks[:, k - 1] = True
+        values[:, k - 1] = np.rint(100 * np.sin(2 * np.pi * (0.7 + 0.3 * j) * t)).astype(np.int64)
+    return FapStream(fps, s.frames, masks, values, s.viseme, s.expression, "bench")
+
+
+def bench_fap(frames: int = 2000, quant: int = 1, speaker="default") -> dict:
+    """Encode, decode and encode+decode frames/s of `bench_stream`, and batched interpretation frames/s."""
+    from tracker.clones.speakers import get_clone
+    from tracker.fap.codec import decode, encode
+    from tracker.fap.interpret import Interpreter
+    if frames < 1:
+        raise FapcloneError(f"--frames must be >= 1, got {frames}")
+    c = get_clone(speaker)
+    s = bench_stream(c, frames)
+    t0 = time.perf_counter()
+    res = encode(s, quant, 25)
+    t1 = time.perf_counter()
+    dec = decode(res.data)
+    t2 = time.perf_counter()
+    if not dec.stream.same_as(res.recon):
+        raise FapcloneError("bench fap: the decoded stream differs from the encoder's reconstruction")
+    it = Interpreter(c)
+    n = 200_000
+    vals = np.tile(s.values.astype(np.float64), (n // s.n_frames + 1, 1))[:n]
+    it.interpret(vals[:10], s.masks[0])  # warm the cache
+    t3 = time.perf_counter()
+    it.interpret(vals, s.masks[0])
+    t4 = time.perf_counter()
+    return {"faps": len(s.active), "frames": s.n_frames, "fps": s.fps, "quant": quant,
+            "kbps": round(res.kbps(s.fps), 3),
+            "encode_frames_per_s": round(s.n_frames / (t1 - t0)),
+            "decode_frames_per_s": round(s.n_frames / (t2 - t1)),
+            "encode_decode_frames_per_s": round(s.n_frames / (t2 - t0)),
+            "interpret_frames_per_s": round(n / (t4 - t3))}
+
+
+# ------------------------------------------------------------------ tracking
+def bench_track(speaker="default", synth=None, options=None, monocular: bool = False, keep=None,
+                on_progress=None) -> dict:
+    """Synthesise a recording (`SynthOptions`), track it (`TrackOptions`), evaluate against the truth.
+
+    Args:
+        on_progress: optional `on_progress(stage, n, total)` callback ("synth", "track").
+    Returns: tracking fps (wall and CPU), the `tracker.tracking.evaluate` figures, the settings.
+    """
+    from tracker.clones.speakers import get_clone
+    from tracker.rig.calibration import Calibration, read_calibration
+    from tracker.rig.synth import SynthOptions, synthesize
+    from tracker.tracking.evaluate import evaluate, load_groundtruth
+    from tracker.tracking.track import TrackOptions, save_track, track_videos
+
+    sopt = synth or SynthOptions(seconds=10.0, noise=2 / 255)
+    options = options or TrackOptions()
+    clone = get_clone(speaker)
+    def stage(name):
+        return None if on_progress is None else (lambda done, total: on_progress(name, done, total))
+
+    with tempfile.TemporaryDirectory(prefix="fapclone-bench-track-") as tmp:
+        out = Path(keep) if keep else Path(tmp)
+        t0 = time.perf_counter()
+        synthesize(clone, out, sopt, speaker=str(speaker), on_frame=stage("synth"))
+        synth_s = time.perf_counter() - t0
+        cal = read_calibration(out / "calib.json")
+        videos = [str(out / "view0.mp4"), str(out / "view1.mp4")]
+        cams = cal
+        if monocular:
+            cams = Calibration([cal.cameras[0]], [0], cal.info)
+            videos = videos[:1]
+        track = track_videos(clone, cams, videos, options, on_frame=stage("track"))
+        if keep:
+            save_track(out / "track.npz", track)
+        result = evaluate(clone, track, load_groundtruth(out / "groundtruth.npz"))
+    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else None
+    return {"fps": round(track["tracking_fps"], 2), "fps_cpu": round(track["tracking_fps_cpu"], 2), **result,
+            "speaker": str(speaker), "width": sopt.width, "height": sopt.height,
+            "views": 1 if monocular else 2, "seconds": sopt.seconds, "noise": sopt.noise,
+            "blackout": None if sopt.blackout is None else f"{sopt.blackout[0]}:{sopt.blackout[1]}",
+            "light_drift": sopt.light_drift,
+            "iterations_mean": float(np.mean(track["iterations"])), "retried_frames": track["retried_frames"],
+            "synth_seconds": round(synth_s, 2), "track_seconds": round(track["seconds"], 2),
+            "device": options.fit.device, "load_average_1min": load}
+
+
+# --------------------------------------------------------------- calibration
+def bench_calibrate(data, repeat: int = 3) -> dict:
+    """Best-of-`repeat` time of detecting a 9×6 chessboard and calibrating leftNN/rightNN.jpg pairs."""
+    from tracker.rig.calibrate import calibrate_rig
+    data = Path(data)
+    left, right = sorted(data.glob("left*.jpg")), sorted(data.glob("right*.jpg"))
+    if not left or not right:
+        raise FapcloneError(f"no leftNN.jpg / rightNN.jpg images in {data}")
+    times = []
+    for _ in range(max(1, repeat)):
+        t = time.perf_counter()
+        r = calibrate_rig("chessboard:9x6:1", [[str(f) for f in left], [str(f) for f in right]],
+                          warn=lambda m: None)
+        times.append(time.perf_counter() - t)
+    return {"bench": "calibrate", "images": len(left) + len(right), "seconds": min(times),
+            "images_per_s": (len(left) + len(right)) / min(times), "rms": r.rms,
+            "stereo_rms": r.stereo_rms[0], "baseline_squares": r.baselines_mm[0]}

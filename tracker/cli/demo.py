@@ -1,0 +1,61 @@
+"""`fapclone demo [--out DIR] [--quick]`: the whole system on the embedded `default` speaker
+(`tracker.demo.run_demo`; its steps are listed there)."""
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+from render.errors import FapcloneError
+
+from tracker.cli.util import StageBars
+
+
+def register(commands, bench) -> None:
+    p = commands.add_parser("demo", help="synthesise, track, code, decode, interpret, play back (the whole paper)")
+    p.add_argument("--out", default="demo", help="output folder (default: ./demo)")
+    p.add_argument("--quick", action="store_true", help="6 s instead of 36 s (≤ 3 min)")
+    p.add_argument("--seconds", type=float, default=None, help="recording length (overrides --quick)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--quant", type=int, default=1, help="fap_quant of speech.fba (1..31, default 1)")
+    p.add_argument("--json", action="store_true", help="print summary.json instead of the text summary")
+    p.set_defaults(func=cmd_demo)
+
+
+def summary_text(s: dict) -> str:
+    from tracker.cli.experiment import summary_lines
+    rd = s["rate_distortion"]
+    acc = s["tracking"]["accuracy"]
+    lines = [f"fapclone demo: {s['seconds']:g} s, {s['frames']} frames at {s['fps']:g} fps → {s['out']}",
+             f"  synthesis {s['synth_frames_per_s']} frames/s; tracking {s['tracking']['frames_per_s']} frames/s",
+             "  tracking accuracy: " + ", ".join(f"{k} {v}" for k, v in acc.items()
+                                                 if isinstance(v, (int, float)))[:300],
+             f"  speech.fba: {s['fap']['n_faps']} FAPs, fap_quant {s['fap']['quant']}, {s['fap']['kbps']} kbit/s;"
+             f" PSNR decoded {s['fap']['psnr']['decoded_db']} dB, interpreted {s['fap']['psnr']['interpreted_db']} dB"]
+    lines += summary_lines({**rd, "curves": rd["kbps_at_30db"], "seconds": s["seconds"],
+                            "source": "tracked stream"})[1:]
+    if s["cross_clone"]:
+        cc = s["cross_clone"]
+        lines.append(f"  cross-clone: {cc['closure_frames']} closure frames, lips closed on both: "
+                     f"{cc['lips_closed_on_all']} (max gap " +
+                     ", ".join(f"{n} {c['closure_gap_max_mm']:.2f} mm" for n, c in cc["clones"].items()) + ")")
+    lines.append(f"  total {s['total_seconds']:.0f} s; files: {', '.join(s['files'])}")
+    return "\n".join(lines)
+
+
+def cmd_demo(args) -> int:
+    seconds = args.seconds if args.seconds is not None else (6.0 if args.quick else 36.0)
+    if not 0 < seconds <= 600:
+        raise FapcloneError(f"--seconds must be in (0, 600], got {seconds}")
+    if not 1 <= args.quant <= 31:
+        raise FapcloneError(f"--quant must be in 1..31, got {args.quant}")
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise FapcloneError(f"output {out} exists and is not a folder")
+    out.mkdir(parents=True, exist_ok=True)
+    from tracker.demo import run_demo
+    with StageBars() as bars:
+        s = run_demo(out, seconds, args.seed, args.quant, on_progress=bars,
+                     on_step=lambda name: print(f"fapclone demo: {name} …", file=sys.stderr, flush=True))
+    print(json.dumps(s, indent=2) if args.json else summary_text(s))
+    return 0

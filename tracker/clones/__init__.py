@@ -1,0 +1,1 @@
+"""Clones: building (guided PCA), the procedural speakers, ICT captures."""

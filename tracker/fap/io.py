@@ -1,0 +1,22 @@
+"""Reading a FAP stream from either file form: ASCII `.fap` or the `.fba` low-delay bitstream."""
+from __future__ import annotations
+
+from pathlib import Path
+
+from .codec import decode
+from .fapfile import read_fap
+from .stream import FapStream
+
+#: First bytes of a `.fba` bitstream (the visual object sequence start code).
+FBA_MAGIC = b"\x00\x00\x01\xba"
+
+
+def read_stream(path) -> tuple[FapStream, list[str]]:
+    """(stream, decoder warnings) of a `.fap` or `.fba` file (by suffix, else by its first bytes)."""
+    p = Path(path)
+    with open(p, "rb") as f:
+        head = f.read(4)
+    if p.suffix.lower() == ".fba" or head == FBA_MAGIC:
+        res = decode(p.read_bytes())
+        return res.stream, list(res.warnings)
+    return read_fap(p), []

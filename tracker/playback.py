@@ -1,0 +1,132 @@
+"""Playback: parameter sequences rendered to video, and tracks drawn over their videos.
+
+- `load_sequence`: P (F, p) and the head pose per frame, from a track, a ground truth or any `.npz`
+  with a `P` array, or from a `.fap` stream interpreted by a clone (eq. 2, `load_fap_sequence`);
+- `play_video`: a sequence rendered by the lit OpenGL renderer (`render.gl`) to an `.mp4`;
+- `overlay_video`: the fitted model drawn over every view of a recording, side by side (Fig. 4).
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from render.errors import FapcloneError
+from render.files import read_npz
+
+from tracker.fap.convert import head_rotation
+from tracker.fap.fapfile import read_fap
+from tracker.fap.interpret import Interpreter
+
+
+def load_fap_sequence(path, clone) -> dict:
+    """A .fap file interpreted by the clone (eq. 2, `tracker.fap.interpret.Interpreter`): P (F, p),
+    head rotation from FAPs 48-50 when transmitted (else None), the file's fps."""
+    stream = read_fap(path)
+    P = Interpreter(clone).params(stream.values, stream.masks)
+    head = stream.masks[:, 47:50]
+    rotation = head_rotation(np.where(head, stream.values[:, 47:50], 0)) if head.any() else None
+    return {"P": P, "rotation": rotation, "translation": None, "fps": float(stream.fps)}
+
+
+def load_sequence(path, clone) -> dict:
+    """P (F, p), rotation (F, 3) | None, translation (F, 3) | None, fps | None from an .npz file
+    (keys P, rotation, translation, fps) or a .fap file (`load_fap_sequence`)."""
+    p = Path(path)
+    if not p.is_file():
+        raise FapcloneError(f"params file not found: {path}")
+    if p.suffix.lower() == ".fap":
+        return load_fap_sequence(p, clone)
+    data = read_npz(p, "params", keys=("P", "rotation", "translation", "fps"))
+    if "P" not in data:
+        raise FapcloneError(f"{path}: no 'P' array")
+    P = np.asarray(data["P"], dtype=np.float64)
+    if P.ndim != 2 or P.shape[1] != clone.n_params or len(P) == 0:
+        raise FapcloneError(f"{path}: P must be (F, {clone.n_params}) for clone {clone.name!r}, "
+                            f"got {P.shape}")
+    if not np.all(np.isfinite(P)):
+        raise FapcloneError(f"{path}: P contains NaN or infinite values")
+    out = {"P": P, "rotation": None, "translation": None, "fps": None}
+    for k in ("rotation", "translation"):
+        if k in data:
+            a = np.asarray(data[k], dtype=np.float64)
+            if a.shape != (len(P), 3) or not np.all(np.isfinite(a)):
+                raise FapcloneError(f"{path}: {k} must be ({len(P)}, 3) finite values, got {a.shape}")
+            out[k] = a
+    if "fps" in data:
+        fps = float(np.asarray(data["fps"]).reshape(-1)[0])
+        if np.isfinite(fps) and fps > 0:
+            out["fps"] = fps
+    return out
+
+
+def play_video(clone, seq: dict, camera, output, fps: float, base_pose, on_frame=None) -> int:
+    """Render `seq` (P, rotation | None, translation | None) through `camera` into `output` (.mp4).
+
+    `base_pose` (rotation (3,), translation (3,)) stands in for a missing rotation/translation.
+    Returns the number of frames written.
+    """
+    import cv2
+
+    from render.gl import Renderer
+    from tracker.rig.video import VideoWriter
+
+    F = len(seq["P"])
+    rot = seq["rotation"] if seq["rotation"] is not None else np.repeat(np.asarray(base_pose[0])[None], F, 0)
+    trans = seq["translation"] if seq["translation"] is not None else np.repeat(np.asarray(base_pose[1])[None], F, 0)
+    with Renderer(clone) as renderer, VideoWriter(Path(output), fps, camera.size) as writer:
+        for n in range(F):
+            img = renderer.render(camera, seq["P"][n], rot[n], trans[n])
+            writer.write(cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
+            if on_frame is not None:
+                on_frame(n + 1, F)
+    return F
+
+
+def overlay_video(clone, calibration, videos, track: dict, output, alpha: float = 0.35,
+                  wireframe: bool = True, on_frame=None) -> int:
+    """Draw `track` (load_track's dict) over its videos, the views side by side, into `output` (.mp4).
+
+    Returns the number of frames written. FapcloneError when the track does not fit the clone or the
+    videos (before anything is written).
+    """
+    import cv2
+
+    from render.overlay import draw_model, draw_wireframe, side_by_side
+    from tracker.rig.video import VideoWriter, open_views
+
+    if track["P"].shape[1] != clone.n_params or (track["clone"] and track["clone"] != clone.name):
+        raise FapcloneError(f"the track was made with clone {track['clone'] or '?'!r} "
+                            f"({track['P'].shape[1]} parameters), not {clone.name!r}")
+    F = len(track["P"])
+    with open_views(videos, calibration) as mv:
+        if mv.frame_count and mv.frame_count != F:
+            raise FapcloneError(f"track has {F} frames, the videos {mv.frame_count}")
+        writer = None
+        n = -1
+        try:
+            for n, views in enumerate(mv):
+                if n >= F:
+                    break
+                panels = []
+                pose = (track["P"][n], track["rotation"][n], track["translation"][n])
+                for cam, bgr in zip(mv.cameras, views):
+                    rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+                    if wireframe:   # a translucent mesh, so the video shows through
+                        wire = draw_wireframe(rgb.copy(), clone, cam, *pose)
+                        rgb = cv2.addWeighted(rgb, 1 - alpha, wire, alpha, 0)
+                    panels.append(draw_model(rgb, clone, cam, *pose, wireframe=False))
+                frame = side_by_side(panels, labels=[f"{c.name} {n}" for c in mv.cameras])
+                if writer is None:
+                    writer = VideoWriter(output, mv.fps, (frame.shape[1], frame.shape[0]))
+                writer.write(cv2.cvtColor(frame, cv2.COLOR_RGB2BGR))
+                if on_frame is not None:
+                    on_frame(n + 1, F)
+        except BaseException:
+            if writer is not None:
+                writer.abort()
+            raise
+        if writer is None:
+            raise FapcloneError("the videos have no frames")
+        writer.close()
+    return min(n + 1, F)

@@ -1,0 +1,1 @@
+"""Recording rigs: calibration, multi-view video I/O, synthetic recordings."""

@@ -1,0 +1,1 @@
+"""Tracking: the per-frame fit, the sequence loop, evaluation against ground truth."""
