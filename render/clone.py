@@ -24,8 +24,9 @@ from .files import atomic_write, read_npz
 FORMAT_VERSION = 1
 FORMAT_NAME = "fapclone-clone"
 
-#: Vertex part labels (`Clone.part`).
-PARTS = ("skin", "upper_teeth", "lower_teeth", "mouth_cavity", "eye")
+#: Vertex part labels (`Clone.part`). "skull": scalp, back of the head and ears of a clone built
+#: from video, static and textured by assumption (never part of a photometric fit).
+PARTS = ("skin", "upper_teeth", "lower_teeth", "mouth_cavity", "eye", "skull")
 
 
 class CloneFileError(FapcloneError):

@@ -305,3 +305,103 @@ def bench_calibrate(data, repeat: int = 3) -> dict:
     return {"bench": "calibrate", "images": len(left) + len(right), "seconds": min(times),
             "images_per_s": (len(left) + len(right)) / min(times), "rms": r.rms,
             "stereo_rms": r.stereo_rms[0], "baseline_squares": r.baselines_mm[0]}
+
+
+# ------------------------------------------------------------------ real video
+#: Targets of `bench real` (issue 11).
+REAL_TARGETS = {"lip_aperture_r": 0.9, "landmark_nme_lips": 0.03, "face_psnr_db": 28.0,
+                "tracking_fps": 15.0, "clone_seconds": 60.0}
+
+
+def _subset(track: dict, lo: int, hi: int) -> dict:
+    return {k: (v[lo:hi] if isinstance(v, np.ndarray) and v.ndim >= 1 and len(v) == len(track["P"]) else v)
+            for k, v in track.items()}
+
+
+def bench_real(videos, clone=None, transcripts=None, split: bool = False, fov_deg: float | None = None,
+               options=None, on_progress=None) -> dict:
+    """Build (or take) a clone, track each real clip with it and measure agreement (real_eval).
+
+    Args:
+        videos: clip paths; clone: a clone (name or file) for every clip, default each clip's own
+            built from the clip (`split`: from its first half, measured on its second half).
+        transcripts: `read_transcripts` CSV (default: transcripts.csv beside the first video, if any).
+        options: TrackOptions.
+    Returns: per clip metrics, the overall figures and the targets met.
+    """
+    import cv2
+
+    from tracker.clones.from_video import FromVideoOptions, clone_from_video
+    from tracker.clones.speakers import get_clone
+    from tracker.rig.calibration import DEFAULT_FOV_DEG, single_view_calibration
+    from tracker.rig.video import open_views
+    from tracker.tracking.real_eval import agreement, face_psnr, read_transcripts
+    from tracker.tracking.track import TrackOptions, track_videos
+
+    fov = DEFAULT_FOV_DEG if fov_deg is None else fov_deg
+    options = options or TrackOptions()
+    report = on_progress or (lambda stage, done, total: None)
+    if transcripts is None:
+        guess = Path(videos[0]).parent / "transcripts.csv"
+        transcripts = guess if guess.is_file() else None
+    texts = read_transcripts(transcripts) if transcripts else {}
+    fixed = get_clone(clone) if clone is not None else None
+    clips = []
+    for i, video in enumerate(videos):
+        cal = single_view_calibration(video, fov)
+        with open_views([str(video)]) as mv:
+            n_frames = mv.frame_count
+        half = n_frames // 2 if split else 0
+        build_s = None
+        if fixed is None:
+            t0 = time.perf_counter()
+            frames = (0, half) if split else None
+            c, rep = clone_from_video([video], options=FromVideoOptions(fov_deg=fov, frames=frames),
+                                      landmarker=options.landmarker,
+                                      on_progress=lambda s, d, t: report(f"clone {Path(video).stem}", d, t))
+            build_s = time.perf_counter() - t0
+        else:
+            c = fixed
+        track = track_videos(c, cal, [str(video)], options,
+                             on_frame=lambda d, t: report(f"track {Path(video).stem}", d, t))
+        lo = half
+        cam = cal.cameras[0]
+        with open_views([str(video)]) as mv:
+            rgb = (cv2.cvtColor(v[0], cv2.COLOR_BGR2RGB) for n, v in enumerate(mv) if n >= lo)
+            psnr = face_psnr(c, cam, _subset(track, lo, len(track["P"])), rgb)
+        name = Path(video).name
+        text = texts.get(name) or texts.get(Path(video).stem)
+        m = agreement(c, cam, _subset(track, lo, len(track["P"])), track["landmarks"][lo:], text, psnr)
+        m.update(video=str(video), clone=c.name, tracking_fps=round(track["tracking_fps"], 2),
+                 tracking_fps_cpu=round(track["tracking_fps_cpu"], 2),
+                 clone_seconds=None if build_s is None else round(build_s, 2),
+                 measured_frames=[lo, len(track["P"])])
+        clips.append(m)
+        report("clips", i + 1, len(videos))
+
+    def agg(key, fn=np.mean):
+        vals = [c[key] for c in clips if c.get(key) is not None and np.isfinite(c[key])]
+        return round(float(fn(vals)), 4) if vals else None
+
+    lips = [c["landmark_nme"].get("lips") for c in clips if "lips" in c["landmark_nme"]]
+    overall = {"lip_aperture_r_mean": agg("lip_aperture_r"), "lip_aperture_r_min": agg("lip_aperture_r", np.min),
+               "landmark_nme_lips_mean": round(float(np.mean(lips)), 5) if lips else None,
+               "landmark_nme_lips_max": round(float(np.max(lips)), 5) if lips else None,
+               "face_psnr_db_mean": agg("face_psnr_db"), "face_psnr_db_min": agg("face_psnr_db", np.min),
+               "tracking_fps_mean": agg("tracking_fps"), "tracking_fps_cpu_mean": agg("tracking_fps_cpu"),
+               "clone_seconds_max": agg("clone_seconds", np.max),
+               "closures_found": int(sum(c["closures_found"] for c in clips)),
+               "closures_expected": int(sum(c.get("closures_expected", 0) for c in clips)),
+               "frames_ok": int(sum(c["frames_ok"] for c in clips)),
+               "frames": int(sum(c["frames"] for c in clips))}
+    t = REAL_TARGETS
+    met = {"lip_aperture_r": overall["lip_aperture_r_min"] is not None and overall["lip_aperture_r_min"] >= t["lip_aperture_r"],
+           "landmark_nme_lips": overall["landmark_nme_lips_max"] is not None and overall["landmark_nme_lips_max"] <= t["landmark_nme_lips"],
+           "closures": all(c.get("all_closures_found", True) for c in clips),
+           "face_psnr_db": overall["face_psnr_db_min"] is not None and overall["face_psnr_db_min"] >= t["face_psnr_db"],
+           "tracking_fps": overall["tracking_fps_mean"] is not None and overall["tracking_fps_mean"] >= t["tracking_fps"]}
+    if fixed is None:
+        met["clone_seconds"] = overall["clone_seconds_max"] is not None and overall["clone_seconds_max"] <= t["clone_seconds"]
+    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else None
+    return {"clips": clips, "overall": overall, "targets": t, "targets_met": met, "split": split,
+            "fov_deg": fov, "load_average_1min": load}

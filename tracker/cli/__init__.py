@@ -20,6 +20,7 @@ from render.errors import FapcloneError
 COMMAND_MODULES = (
     "tracker.cli.demo",
     "tracker.cli.clone",
+    "tracker.cli.landmarks",
     "tracker.cli.track",
     "tracker.cli.calibrate",
     "tracker.cli.play",

@@ -35,6 +35,22 @@ def register(commands, bench) -> None:
     q.add_argument("--json", action="store_true")
     q.set_defaults(func=cmd_build)
 
+    q = sub.add_parser("from-video", help="build the clone of a real speaker from video (landmarks → "
+                                          "capture → guided PCA → mesh → textures)")
+    q.add_argument("videos", nargs="+", help="video(s) of the speaker, one view each")
+    q.add_argument("-o", "--output", required=True, help="clone .npz")
+    q.add_argument("--name", help="clone name (default: the first video's stem)")
+    q.add_argument("--fov-deg", type=float, default=None,
+                   help="horizontal field of view of the videos (default 30, see the README)")
+    q.add_argument("--iod-mm", type=float, default=None,
+                   help="the speaker's pupil distance in mm (default: MediaPipe's canonical 63.6 mm)")
+    q.add_argument("--frames", default=None, metavar="START:STOP", help="use only these frames of each video")
+    q.add_argument("--texture-size", type=int, default=1024, help="texture atlas side (default 1024)")
+    from tracker.cli.landmarks import add_landmarker_arg
+    add_landmarker_arg(q)
+    q.add_argument("--json", action="store_true", help="print the build report as JSON")
+    q.set_defaults(func=cmd_from_video)
+
     q = sub.add_parser("capture", help="write the simulated viseme capture of a speaker")
     q.add_argument("speaker", help="default, other, or ict (the ICT FaceKit mixtures)")
     q.add_argument("-o", "--output", required=True)
@@ -145,4 +161,46 @@ def cmd_capture(a) -> int:
     atomic_write(Path(a.output), lambda f: np.savez_compressed(f, **cap))
     print(f"wrote {a.output}: {cap['points'].shape[0]} postures of {cap['points'].shape[1]} points",
           file=sys.stderr)
+    return 0
+
+
+def parse_frames(spec: str | None):
+    """'START:STOP' → (start, stop); FapcloneError otherwise."""
+    if spec is None:
+        return None
+    try:
+        a, b = (int(v) for v in spec.split(":"))
+    except ValueError:
+        raise FapcloneError(f"--frames must be START:STOP (two integers), got {spec!r}") from None
+    if a < 0 or b <= a:
+        raise FapcloneError(f"--frames needs 0 <= START < STOP, got {spec!r}")
+    return a, b
+
+
+def cmd_from_video(a) -> int:
+    from render.clone import save
+    from tracker.clones.from_video import FromVideoOptions, clone_from_video
+    from tracker.cli.util import StageBars
+    from tracker.rig.calibration import DEFAULT_FOV_DEG
+
+    if not 128 <= a.texture_size <= 4096:
+        raise FapcloneError(f"--texture-size must be in 128..4096, got {a.texture_size}")
+    for v in a.videos:
+        if not Path(v).exists() and not any(ch in v for ch in "*?["):
+            raise FapcloneError(f"video not found: {v}")
+    opt = FromVideoOptions(fov_deg=DEFAULT_FOV_DEG if a.fov_deg is None else a.fov_deg, iod_mm=a.iod_mm,
+                           texture_size=a.texture_size, frames=parse_frames(a.frames))
+    with StageBars() as bars:
+        clone, rep = clone_from_video(a.videos, a.name, opt, landmarker=a.landmarker, on_progress=bars)
+    save(clone, a.output)
+    rep["output"] = a.output
+    if a.json:
+        print_json(rep)
+        return 0
+    print(f"clone {rep['name']}: {rep['frames']} frames of {len(rep['videos'])} video(s), "
+          f"{rep['vertices']} vertices, {rep['triangles']} triangles; wrote {a.output}")
+    for k, v in rep["variance_explained"].items():
+        print(f"  {k:18s} {100 * v:7.2f} %")
+    print(f"  {'total':18s} {100 * rep['total']:7.2f} %  (landmark noise floor {rep['noise_floor_mm']['jitter']:.2f} mm)")
+    print("  key frames: " + ", ".join(f"[{k}] {v['frame']}" for k, v in rep["key_frames"].items()))
     return 0

@@ -390,3 +390,34 @@ def import_opencv(*paths, size: tuple[int, int] | None = None) -> Calibration:
         if all(f"source_{i}" in nodes for i in range(1, len(cams) + 1)) else default_sources(cams)
     return Calibration(cams, _check_sources(cams, sources, where),
                        {"imported_from": [str(p) for p in paths]})
+
+
+# ------------------------------------------------------------ one uncalibrated view
+#: Horizontal field of view assumed for a single video without a calibration file. Talking-head
+#: recordings (GRID, studio interviews) are shot at about a metre with a moderate telephoto: the face
+#: spans a third of a 30° view there. A wrong guess mostly trades focal length against depth (the
+#: clone's size is fixed in mm), so the pose and P barely move; say --fov-deg for a wide webcam (60°+).
+DEFAULT_FOV_DEG = 30.0
+
+
+def pinhole_camera(size: tuple[int, int], fov_deg: float = DEFAULT_FOV_DEG, name: str = "view0") -> Camera:
+    """A pinhole camera at the image centre: horizontal field of view `fov_deg`, square pixels, no
+    distortion, at the world origin (it is camera 0)."""
+    w, h = int(size[0]), int(size[1])
+    if not (np.isfinite(fov_deg) and 1.0 <= fov_deg <= 170.0):
+        raise CalibrationError(f"--fov-deg must be in [1, 170] degrees, got {fov_deg}")
+    if w < 16 or h < 16:
+        raise CalibrationError(f"image too small for a camera: {w}x{h}")
+    f = 0.5 * w / np.tan(np.radians(fov_deg) / 2)
+    K = np.array([[f, 0.0, (w - 1) / 2], [0.0, f, (h - 1) / 2], [0.0, 0.0, 1.0]])
+    return Camera(K, np.zeros(0), np.eye(3), np.zeros(3), (w, h), name=name)
+
+
+def single_view_calibration(video, fov_deg: float = DEFAULT_FOV_DEG) -> Calibration:
+    """The Calibration of one uncalibrated video: `pinhole_camera` at the video's frame size."""
+    from tracker.rig.video import open_views
+    with open_views([str(video)]) as mv:
+        size = mv.sizes[0]
+    cam = pinhole_camera(size, fov_deg)
+    return Calibration([cam], [0], {"fov_deg": float(fov_deg), "assumed": True,
+                                    "note": "pinhole camera from --fov-deg, no calibration file"})

@@ -76,6 +76,9 @@ class FitOptions:
         dtype: torch dtype of the residual computation.
         device: torch device (the visibility pass stays on the CPU).
         threads: torch CPU threads (1 is fastest on a shared machine).
+        exclude_parts: clone parts (render.clone.PARTS) whose surface never counts in the residual
+            (it still occludes): the skull of a clone built from video is textured by assumption;
+            real-video tracking also leaves out the eyes (blinks are not speech).
     """
 
     levels: int = 3
@@ -96,6 +99,7 @@ class FitOptions:
     dtype: torch.dtype = torch.float32
     device: str = "cpu"
     threads: int = 1
+    exclude_parts: tuple[str, ...] = ("skull",)
 
     def __post_init__(self):
         L = int(self.levels)
@@ -110,6 +114,11 @@ class FitOptions:
             raise FitError(f"stride needs {L} positive steps (coarsest first), got {self.stride}")
         if self.shading_order not in (0, 1, 2):
             raise FitError(f"shading_order must be 0, 1 or 2, got {self.shading_order}")
+        from render.clone import PARTS
+        bad = [p for p in self.exclude_parts if p not in PARTS]
+        if bad:
+            raise FitError(f"unknown clone parts {bad} (known: {', '.join(PARTS)})")
+        object.__setattr__(self, "exclude_parts", tuple(self.exclude_parts))
         object.__setattr__(self, "iterations", its)
         object.__setattr__(self, "stride", st)
 
@@ -256,6 +265,9 @@ class Fitter:
         self.ranges = np.asarray(clone.param_ranges, np.float64)
         self.reference = reference or rough_state(clone, self.cameras)
         self._faces64 = clone.faces.astype(np.int64)
+        from render.clone import PARTS
+        excluded = np.isin(clone.part, [PARTS.index(p) for p in self.opt.exclude_parts])
+        self._excluded = excluded[self._faces64].any(1)                 # (T,) triangles left out
         # pyramid depth: the options' levels, fewer when the top level would be under MIN_TOP_PX
         w = min(min(c.size) for c in self.cameras)
         self.n_levels = max(1, min(self.opt.levels, 1 + int(np.floor(np.log2(max(w / MIN_TOP_PX, 1.0))))))
@@ -310,7 +322,7 @@ class Fitter:
         out = []
         for grid in level.grids:
             ras = rasterize(grid, Xw, f)
-            tri, bary, pix = visible_samples(ras, edge_mask(ras), grazing_mask(grid, geometry))
+            tri, bary, pix = visible_samples(ras, edge_mask(ras), grazing_mask(grid, geometry) | self._excluded)
             S = surface_samples(self.clone, tri, bary, level.textures, pix, dtype=self.opt.dtype)
             if self.device.type != "cpu":
                 S = Samples(S.tri, S.bary, *(x.to(self.device) for x in (S.X0, S.M, S.tex)), S.pix)
@@ -440,7 +452,7 @@ class Fitter:
 
     # -- the solver
     def fit(self, pyramid, init: State, prediction: State | None = None, levels=None,
-            iterations=None) -> FitResult:
+            iterations=None, extra=None) -> FitResult:
         """Fit one frame.
 
         Args:
@@ -449,6 +461,8 @@ class Fitter:
             prediction: the state the temporal term pulls to (None: no temporal term).
             levels: optional list of pyramid level indices to run, coarsest first (default all).
             iterations: optional per-level iteration counts (default the options').
+            extra: optional callable(state) → (H (n, n), g (n,), cost) of further quadratic terms
+                (Gauss-Newton form, like `prior_terms`), e.g. the landmarks of real video.
         """
         opt = self.opt
         L = len(pyramid)
@@ -478,6 +492,9 @@ class Fitter:
                 it += 1
                 ev = self.evaluate(level, images, samples, state, scale, weights)
                 Hp, gp, cp = self.prior_terms(state, prediction)
+                if extra is not None:
+                    He, ge, ce = extra(state)
+                    Hp, gp, cp = Hp + He, gp + ge, cp + ce
                 total += 1
                 if best is not None and ev["cost"] + cp > best[1]:
                     lam *= 10                                   # rejected: back to the best, damp more

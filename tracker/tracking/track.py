@@ -25,6 +25,7 @@ options); optional CSV with one row per frame.
 """
 from __future__ import annotations
 
+import contextlib
 import csv as csv_module
 import io
 import json
@@ -41,8 +42,8 @@ from render.errors import FapcloneError
 
 from tracker.tracking.fit import FitOptions, Fitter, State, predict, rough_state
 
-STATUS_OK, STATUS_INIT, STATUS_LOST = 0, 1, 2
-STATUS_NAMES = ("ok", "init", "lost")
+STATUS_OK, STATUS_INIT, STATUS_LOST, STATUS_FLAGGED = 0, 1, 2, 3
+STATUS_NAMES = ("ok", "init", "lost", "flagged")
 TRACK_FORMAT = "fapclone-track"
 TRACK_VERSION = 1
 
@@ -71,6 +72,15 @@ class TrackOptions:
             two or more views).
         reinit_translation_mm: half-width of the re-initialisation search.
         init_iterations: LM iterations per level when (re)initialising.
+        landmarks: "auto" (real video: on unless the calibration was written by `fapclone synth`),
+            "on" or "off": initialise, pull and check the fit with MediaPipe face landmarks
+            (tracker.tracking.real).
+        landmarker: the landmarker model file (tracker.landmarks.detect.resolve_model).
+        landmark_weight: weight of the landmark term in the photometric cost (0: initialise and
+            check only).
+        landmark_sigma: landmark noise, fraction of the inter-ocular distance.
+        flag_nme: feature-point error over the inter-ocular distance above which a frame is flagged.
+        flag_residual: photometric residual above this × the clip's median: flagged.
     """
 
     fit: FitOptions = field(default_factory=FitOptions)
@@ -86,6 +96,12 @@ class TrackOptions:
     search_translation_mm: float = 16.0
     reinit_translation_mm: float = 8.0
     init_iterations: int = 8
+    landmarks: str = "auto"
+    landmarker: str | None = None
+    landmark_weight: float = 1.0
+    landmark_sigma: float = 0.01
+    flag_nme: float = 0.05
+    flag_residual: float = 3.0
 
 
 # ------------------------------------------------------------ initialisation
@@ -289,6 +305,16 @@ def check_clone_matches(clone: Clone, calibration) -> None:
                          f"for clone {want!r})")
 
 
+def uses_landmarks(options: TrackOptions, calibration) -> bool:
+    """Whether a sequence is tracked with landmarks (TrackOptions.landmarks)."""
+    if options.landmarks not in ("auto", "on", "off"):
+        raise TrackError(f"landmarks must be auto, on or off, got {options.landmarks!r}")
+    if options.landmarks != "auto":
+        return options.landmarks == "on"
+    info = getattr(calibration, "info", None) or {}
+    return not info.get("clone")                 # synthetic recordings name their clone
+
+
 def track_videos(clone: Clone, cameras, video_paths, options: TrackOptions | None = None,
                  on_frame=None) -> dict:
     """Track a clone in synchronised videos.
@@ -305,7 +331,8 @@ def track_videos(clone: Clone, cameras, video_paths, options: TrackOptions | Non
         status (F,) int8, fps (the videos' frame rate), seconds (wall time of the loop),
         tracking_fps (frames per wall-clock second of the loop, decoding included), cpu_seconds and
         tracking_fps_cpu (the same per CPU second of this process: the speed on an unshared
-        machine), clone (name), views, param_names.
+        machine), clone (name), views, param_names; with landmarks also landmark_nme (F,) (NaN
+        without a face) and landmarks (F, 478, 3) of view 0 (NaN without a face).
     Raises:
         TrackError / VideoError / CalibrationError on bad input (before any output is made).
     """
@@ -319,9 +346,17 @@ def track_videos(clone: Clone, cameras, video_paths, options: TrackOptions | Non
     paths = [str(p) for p in ([video_paths] if isinstance(video_paths, (str, Path)) else video_paths)]
     rows = {k: [] for k in ("P", "rotation", "translation", "residual", "iterations", "status")}
     t0, c0 = time.perf_counter(), time.process_time()
-    with open_views(paths, cal) as mv:
+    landmarker = None
+    if uses_landmarks(options, cal):
+        from tracker.landmarks.detect import Landmarker
+        landmarker = Landmarker(options.landmarker)
+    with open_views(paths, cal) as mv, (landmarker or contextlib.nullcontext()):
         cams = list(mv.cameras)
-        tracker = Tracker(clone, cams, options)
+        if landmarker is not None:
+            from tracker.tracking.real import LandmarkTracker
+            tracker = LandmarkTracker(clone, cams, options, landmarker, fps=mv.fps)
+        else:
+            tracker = Tracker(clone, cams, options)
         total = mv.frame_count if mv.frame_count and mv.frame_count > 0 else None
         for images in mv:
             state, res, status = tracker.step(images)
@@ -338,7 +373,12 @@ def track_videos(clone: Clone, cameras, video_paths, options: TrackOptions | Non
     if not rows["P"]:
         raise TrackError("the videos have no frames")
     F = len(rows["P"])
-    return {"P": np.array(rows["P"]), "rotation": so3_log_continuous(np.array(rows["rotation"])),
+    extra = {}
+    if landmarker is not None:
+        nan = np.full((478, 3), np.nan, np.float32)
+        extra = {"landmark_nme": np.array(tracker.nme, np.float64),
+                 "landmarks": np.stack([nan if lm is None else lm for lm in tracker.landmarks])}
+    return {**extra, "P": np.array(rows["P"]), "rotation": so3_log_continuous(np.array(rows["rotation"])),
             "translation": np.array(rows["translation"]), "residual": np.array(rows["residual"], np.float64),
             "iterations": np.array(rows["iterations"], np.int32), "status": np.array(rows["status"], np.int8),
             "fps": float(fps), "seconds": spent, "tracking_fps": F / spent if spent > 0 else 0.0,
@@ -363,6 +403,11 @@ def save_track(path, track: dict, csv=None) -> Path:
             "views": list(track.get("views", [])), "status_names": list(STATUS_NAMES),
             "param_names": list(track.get("param_names", []))}
     arrays = {k: t[k] for k in _ARRAYS}
+    if "landmark_nme" in track:
+        nme = np.asarray(track["landmark_nme"], np.float64)
+        if nme.shape != t["status"].shape:
+            raise TrackError(f"{path}: landmark_nme must be ({len(t['status'])},), got {nme.shape}")
+        arrays["landmark_nme"] = nme
     arrays["fps"] = np.float64(track.get("fps", 25.0))
     arrays["meta"] = np.array(json.dumps(meta))
     path = Path(path)
@@ -429,4 +474,9 @@ def load_track(path) -> dict:
     out["clone"] = str(meta.get("clone", ""))
     out["views"] = [str(v) for v in views] if isinstance(views, list) else []
     out["status_names"] = list(STATUS_NAMES)
+    if "landmark_nme" in data:
+        nme = numeric_array(data["landmark_nme"], f"{path}: landmark_nme", TrackError).astype(np.float64)
+        if nme.shape != out["status"].shape:
+            raise TrackError(f"{path}: landmark_nme must be ({len(out['status'])},), got {nme.shape}")
+        out["landmark_nme"] = nme
     return out

@@ -1,0 +1,460 @@
+"""A clone of a real speaker built from video (`fapclone clone from-video`).
+
+The recipe (DESIGN.md, "Real video"), each step a function below:
+
+    1. landmarks      MediaPipe Face Landmarker on every frame (tracker.landmarks.detect);
+    2. frames         the usable ones: a face found, upright, not at the edge of the image;
+    3. capture        per frame the 478 landmarks back-projected through the view's camera: the
+                      face's distance from its size (a first similarity onto MediaPipe's canonical
+                      face, mm, gives mm per pixel, × the focal length), each landmark's depth from
+                      MediaPipe's relative z (at the scale of x); then a similarity (Umeyama) on
+                      the rigid set (`topology.STATIC`) onto the canonical face: the head frame,
+                      head motion removed, perspective undone as the tracker's camera will redo
+                      it; what remains is the speech motion plus noise (the noise floor: the
+                      jitter of the rigid points, reported);
+    4. model          the guided PCA of tracker.clones.build on that capture (the chin stands in for
+                      the lower-teeth point: no camera sees the teeth) → R0 + M·P, 6 parameters;
+    5. mesh           tracker.clones.face_mesh: the face topology opened at the mouth and eyes, inner
+                      mouth, teeth on the jaw, static skull and ears, feature points;
+    6. frame fits     the clone fitted to every frame's landmarks through the view's camera (pose by
+                      PnP, then P and pose by Gauss-Newton: tracker.tracking.landmark_fit);
+    7. key frames     the frames whose fitted P is nearest to [a] (jaw open), [afa] (lower lip raised
+                      with little jaw) and [upu] (lips protruded with little jaw), P normalised by
+                      the parameter std;
+    8. textures       each key texture sampled from its frame with visibility
+                      (tracker.clones.video_texture), unseen texels from the neutral frame, then
+                      the other key frames, then the mirror side, then inpainted; the skull and
+                      ears are painted with the hair and skin colours measured around the face.
+
+Scale: MediaPipe's canonical face (pupil distance 63.6 mm, an adult mean): a single uncalibrated
+view has no absolute scale. `iod_mm` rescales the clone so its pupils are that far apart.
+"""
+from __future__ import annotations
+
+import dataclasses
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from render.clone import PARTS, Clone
+from render.errors import FapcloneError
+
+from tracker.clones.build import PARAM_MEANINGS, PARAM_NAMES, guided_pca
+from tracker.clones.face_mesh import ATLAS, build_face_mesh
+from tracker.landmarks.topology import (CHIN, FACE_OVAL, INNER_LIP_LOWER, INNER_LIP_UPPER, LEFT_IRIS,
+                                        LIPS, LOWER_LIP, N_LANDMARKS, RIGHT_IRIS, STATIC, UPPER_LIP,
+                                        canonical_face, interocular_px)
+from tracker.clones.video_texture import fill_texture, mirror_texels, sample_view, texel_map
+
+KEYS = ("a", "afa", "upu")
+MOBILE_MM = 0.05
+#: Inner-lip gap over the eye-corner distance: below CLOSED the lips touch (GRID: ≤ 0.015 on /p/),
+#: a clip must open to at least MIN_OPEN somewhere to show the inner mouth.
+CLOSED = 0.02
+MIN_OPEN = 0.06
+#: Landmarks nearer than this (pixels) to the image border make a frame unusable.
+BORDER_PX = 2.0
+
+
+class FromVideoError(FapcloneError):
+    """A video that cannot give a clone (no face, too short, too static)."""
+
+
+@dataclass(frozen=True)
+class FromVideoOptions:
+    """Settings of `clone_from_video`.
+
+    fov_deg: horizontal field of view of uncalibrated videos; iod_mm: pupil distance to scale to
+    (None: the canonical face's 63.6 mm); texture_size: atlas side (texels); min_frames: fewest
+    usable frames; frames: optional (start, stop) frame range of every video (e.g. the first half).
+    """
+
+    fov_deg: float = 30.0
+    iod_mm: float | None = None
+    texture_size: int = 1024
+    min_frames: int = 20
+    frames: tuple[int, int] | None = None
+
+
+@dataclass
+class Capture:
+    """The viseme capture of step 3.
+
+    points: (N, 478, 3) head-frame shapes, mm; refs: N (video, frame) pairs; aperture: (N,)
+    inner-lip gap / eye-corner distance (detector); scale: (N,) mm per pixel; static_std_mm: RMS
+    temporal std of the rigid points; jitter_mm: white-noise std of the rigid points from second
+    differences (the landmark noise floor).
+    """
+
+    points: np.ndarray
+    refs: list
+    aperture: np.ndarray
+    scale: np.ndarray
+    static_std_mm: float
+    jitter_mm: float
+
+
+def clone_from_video(videos, name: str | None = None, options: FromVideoOptions | None = None,
+                     landmarker=None, landmarks=None, on_progress=None) -> tuple[Clone, dict]:
+    """Build a clone from one or more videos of the same speaker (one view each).
+
+    Args:
+        videos: video paths.
+        name: clone name (default: the first video's stem).
+        landmarker: model file for the landmarker (tracker.landmarks.detect.resolve_model).
+        landmarks: optional precomputed LandmarkTracks, one per video.
+        on_progress: optional callable(stage, done, total).
+    Returns:
+        (clone, report): the report gives the variance explained per parameter, the noise floor,
+        the key frames, the texture sources and the timings.
+    """
+    from tracker.landmarks.detect import Landmarker, detect_landmarks, resolve_model
+
+    opt = options or FromVideoOptions()
+    videos = [str(v) for v in ([videos] if isinstance(videos, (str, Path)) else videos)]
+    if not videos:
+        raise FromVideoError("clone from-video needs at least one video")
+    name = name or Path(videos[0]).stem
+    report_cb = on_progress or (lambda stage, done, total: None)
+    times = {}
+    t0 = time.perf_counter()
+    model_path = resolve_model(landmarker)
+    if landmarks is None:
+        landmarks = []
+        with Landmarker(model_path) as lm:
+            for v in videos:
+                landmarks.append(detect_landmarks(v, landmarker=lm,
+                                                  on_frame=lambda d, t: report_cb("landmarks", d, t)))
+    times["landmarks"] = time.perf_counter() - t0
+    canonical = canonical_face(model_path)
+    cameras = [_camera(tr, opt.fov_deg) for tr in landmarks]
+    refs = usable_frames(landmarks, opt)
+    t1 = time.perf_counter()
+    cap = landmark_capture(landmarks, refs, canonical.vertices, cameras)
+    _check_capture(cap, opt, videos)
+    if opt.iod_mm is not None:
+        cap.points *= _iod_scale(cap.points, opt.iod_mm)
+    labels, neutral = _labels(cap)
+    subsets = {"lower_teeth": np.array([CHIN]), "static": np.array(STATIC), "lips": np.array(LIPS),
+               "upper_lip": np.array(UPPER_LIP), "lower_lip": np.array(LOWER_LIP)}
+    model = guided_pca(cap.points, labels, subsets, neutral=neutral)
+    mesh = build_face_mesh(model.R0, model.M.reshape(N_LANDMARKS, 3, -1), canonical)
+    times["model"] = time.perf_counter() - t1
+    t2 = time.perf_counter()
+    clone = _assemble(name, mesh, model, cap, videos, opt, neutral)
+    states = fit_frames(clone, landmarks, refs, cameras, on_frame=lambda d, t: report_cb("fit", d, t))
+    P_fit = np.array([s.state.P for s in states])
+    keys = key_frames(P_fit, clone)
+    times["fit"] = time.perf_counter() - t2
+    t3 = time.perf_counter()
+    neutral_i = labels.index(neutral)
+    textures, sources = key_textures(clone, videos, cameras, refs, states, keys, neutral_i, opt.texture_size,
+                                     landmarks)
+    times["textures"] = time.perf_counter() - t3
+    key_post = P_fit[[keys[k] for k in KEYS]]
+    d = np.linalg.norm(key_post[:, None] - key_post[None], axis=-1)
+    sigma = max(0.5 * float(np.median(d[np.triu_indices(len(KEYS), 1)])), 0.1)
+    info = dict(clone.info)
+    info["key_frames"] = {k: {"video": refs[keys[k]][0], "frame": int(refs[keys[k]][1]),
+                              "P": [round(float(v), 4) for v in P_fit[keys[k]]]} for k in KEYS}
+    info["visemes"] = {"sil": [0.0] * clone.n_params, **{k: [float(v) for v in P_fit[keys[k]]] for k in KEYS}}
+    info["texture_sources"] = sources
+    clone = dataclasses.replace(clone, textures=textures, key_postures=key_post, blend_sigma=sigma, info=info)
+    times["total"] = time.perf_counter() - t0
+    rep = {"name": name, "videos": videos, "frames": len(refs), **model.report(),
+           "noise_floor_mm": {"static_std": round(cap.static_std_mm, 4), "jitter": round(cap.jitter_mm, 4)},
+           "residual_rms_mm": round(_residual_rms(model), 4),
+           "aperture_max": round(float(cap.aperture.max()), 4), "neutral_frame": _ref_dict(refs[neutral_i]),
+           "key_frames": info["key_frames"], "texture_sources": sources,
+           "landmark_fit_nme_median": round(float(np.median([s.nme for s in states])), 5),
+           "vertices": clone.n_vertices, "triangles": int(len(clone.faces)),
+           "fapu_mm": {k: round(v * 1024, 3) for k, v in clone.fapu().items() if k != "AU"},
+           "seconds": {k: round(v, 2) for k, v in times.items()}}
+    return clone, rep
+
+
+# ---------------------------------------------------------------- steps
+def _camera(track, fov_deg):
+    from tracker.rig.calibration import pinhole_camera
+    return pinhole_camera(track.size, fov_deg)
+
+
+def usable_frames(tracks, opt: FromVideoOptions) -> list[tuple[int, int]]:
+    """(video, frame) of every frame with a face inside the image (optionally in opt.frames)."""
+    refs = []
+    for v, tr in enumerate(tracks):
+        lo, hi = (0, tr.n_frames) if opt.frames is None else opt.frames
+        W, H = tr.size
+        for n in range(max(lo, 0), min(hi, tr.n_frames)):
+            if not tr.detected[n]:
+                continue
+            p = tr.points[n]
+            if (p[:, 0].min() < BORDER_PX or p[:, 1].min() < BORDER_PX or p[:, 0].max() > W - 1 - BORDER_PX
+                    or p[:, 1].max() > H - 1 - BORDER_PX):
+                continue
+            refs.append((v, n))
+    return refs
+
+
+def umeyama(src: np.ndarray, dst: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
+    """s, R, t minimising Σ‖s·R·src_i + t − dst_i‖² (src, dst (k, 3))."""
+    ms, md = src.mean(0), dst.mean(0)
+    a, b = src - ms, dst - md
+    U, S, Vt = np.linalg.svd(b.T @ a)
+    D = np.eye(3)
+    D[2, 2] = np.sign(np.linalg.det(U @ Vt))
+    R = U @ D @ Vt
+    s = float((S * np.diag(D)).sum() / (a ** 2).sum())
+    return s, R, md - s * R @ ms
+
+
+def back_project(points: np.ndarray, camera, mm_per_px: float) -> np.ndarray:
+    """(478, 3) camera-frame points (mm, OpenCV axes) of one frame's landmarks (pixels + relative
+    depth): the face at distance f·mm_per_px, each landmark at that distance plus its relative depth
+    in mm, on its pixel's ray (the camera's distortion is ignored: uncalibrated views have none)."""
+    K = camera.K
+    Z = K[0, 0] * mm_per_px + points[:, 2] * mm_per_px
+    x = (points[:, 0] - K[0, 2]) / K[0, 0]
+    y = (points[:, 1] - K[1, 2]) / K[1, 1]
+    return np.stack([x * Z, y * Z, Z], 1)
+
+
+def landmark_capture(tracks, refs, canonical_mm: np.ndarray, cameras) -> Capture:
+    """Step 3: every usable frame's landmarks in the head frame (see the module docstring)."""
+    static = np.array(STATIC)
+    flip = np.array([1.0, -1.0, -1.0])                       # OpenCV camera axes → y up, z to the camera
+    pts, scales, aper = [], [], []
+    for v, n in refs:
+        p = tracks[v].points[n].astype(np.float64)
+        X = p * flip                                         # weak perspective, pixels
+        s, _, _ = umeyama(X[static], canonical_mm[static])
+        Xc = back_project(p, cameras[v], s) * flip
+        s2, R, t = umeyama(Xc[static], canonical_mm[static])
+        pts.append(s2 * Xc @ R.T + t)
+        scales.append(s)
+        gap = np.linalg.norm(p[INNER_LIP_UPPER[5], :2] - p[INNER_LIP_LOWER[5], :2])
+        aper.append(gap / interocular_px(p))
+    Q = np.array(pts)
+    S = Q[:, static]
+    static_std = float(np.sqrt(((S - S.mean(0)) ** 2).sum(-1).mean()))
+    if len(Q) >= 3:
+        d2 = S[2:] - 2 * S[1:-1] + S[:-2]
+        jitter = float(np.sqrt((d2 ** 2).sum(-1).mean() / 6.0))    # white noise: var(d²x) = 6σ²
+    else:
+        jitter = float("nan")
+    return Capture(Q, list(refs), np.array(aper), np.array(scales), static_std, jitter)
+
+
+def _check_capture(cap: Capture, opt: FromVideoOptions, videos) -> None:
+    n = len(cap.refs)
+    if n < opt.min_frames:
+        raise FromVideoError(f"{', '.join(videos)}: {n} usable frames with a face (at least {opt.min_frames} "
+                             f"are needed to build a clone)")
+    if cap.aperture.max() < MIN_OPEN:
+        raise FromVideoError(f"{', '.join(videos)}: no open-mouth frame (largest inner-lip gap "
+                             f"{cap.aperture.max():.3f} of the eye-corner distance, {MIN_OPEN} needed): the "
+                             f"speaker must speak")
+    if cap.aperture.min() > 0.5 * MIN_OPEN:
+        raise FromVideoError(f"{', '.join(videos)}: the lips never close (smallest inner-lip gap "
+                             f"{cap.aperture.min():.3f}): no neutral posture")
+
+
+def _iod_scale(points: np.ndarray, iod_mm: float) -> float:
+    if not (np.isfinite(iod_mm) and 40.0 <= iod_mm <= 90.0):
+        raise FromVideoError(f"--iod-mm must be in [40, 90], got {iod_mm}")
+    d = np.linalg.norm(points[:, LEFT_IRIS] - points[:, RIGHT_IRIS], axis=-1)
+    return iod_mm / float(np.median(d))
+
+
+def _labels(cap: Capture) -> tuple[list[str], str]:
+    """Frame labels "v:frame" and the neutral one: among closed-lip frames, the one nearest the
+    median closed shape (lips and jaw)."""
+    labels = [f"{v}:{n}" for v, n in cap.refs]
+    closed = np.flatnonzero(cap.aperture <= max(CLOSED, np.quantile(cap.aperture, 0.05)))
+    if closed.size == 0:
+        closed = np.array([int(np.argmin(cap.aperture))])
+    pts = cap.points[closed][:, list(LIPS) + [CHIN]]
+    med = np.median(pts, 0)
+    best = closed[int(np.argmin(((pts - med) ** 2).sum((1, 2))))]
+    return labels, labels[best]
+
+
+def _residual_rms(model) -> float:
+    """RMS (mm per point) of the registered capture minus its 6-parameter reconstruction."""
+    N, n, _ = model.registered.shape
+    rec = model.R0.reshape(-1) + model.scores @ model.M.T
+    return float(np.sqrt(((model.registered.reshape(N, -1) - rec) ** 2).sum(1).mean() / n))
+
+
+def _ref_dict(ref) -> dict:
+    return {"video": int(ref[0]), "frame": int(ref[1])}
+
+
+def _assemble(name, mesh, model, cap: Capture, videos, opt, neutral) -> Clone:
+    """The clone with placeholder grey textures (replaced by `key_textures`)."""
+    V = len(mesh.R0)
+    M = mesh.M
+    mobile = np.linalg.norm(M.reshape(V, 3, -1), axis=(1, 2)) > MOBILE_MM
+    lo, hi = model.scores.min(0), model.scores.max(0)
+    pad = 0.15 * (hi - lo)
+    p = M.shape[1]
+    tex = np.full((len(KEYS), opt.texture_size, opt.texture_size, 3), 128, np.uint8)
+    info = {"source": "video", "videos": videos, "frames": len(cap.refs), "neutral": neutral,
+            "landmarks": {"topology": "mediapipe-478", "vertices": mesh.landmark_vertices.tolist()},
+            "camera": {"fov_deg": opt.fov_deg}, "param_std": [float(v) for v in model.scores.std(0)],
+            "variance_explained": model.report(),
+            "noise_floor_mm": {"static_std": cap.static_std_mm, "jitter": cap.jitter_mm}}
+    key_post = np.zeros((len(KEYS), p))
+    key_post[0, 0], key_post[1, 5], key_post[2, 2] = 1.0, -1.0, 1.0
+    return Clone(name=name, R0=mesh.R0, M=M, faces=mesh.faces, uv=mesh.uv, part=mesh.part, mobile=mobile,
+                 textures=tex, key_postures=key_post, texture_names=KEYS, blend_sigma=1.0,
+                 param_names=PARAM_NAMES, param_meanings=PARAM_MEANINGS,
+                 param_ranges=np.stack([lo - pad, hi + pad], 1), fp_labels=mesh.fp_labels,
+                 fp_vertices=mesh.fp_vertices, fp_weights=mesh.fp_weights, info=info)
+
+
+def fit_frames(clone: Clone, tracks, refs, cameras, on_frame=None) -> list:
+    """Step 6: the landmark fit of every usable frame (warm-started along each video)."""
+    from tracker.tracking.landmark_fit import fit_landmarks, landmark_model, pnp_pose
+
+    model = landmark_model(clone)
+    out = []
+    prev = None
+    for i, (v, n) in enumerate(refs):
+        lm = tracks[v].points[n]
+        cont = prev is not None and prev[0] == v and prev[1] == n - 1
+        init = prev[2].state if cont else pnp_pose(model, cameras[v], lm)
+        fit = fit_landmarks(clone, model, cameras[v], lm, init, iterations=15)
+        out.append(fit)
+        prev = (v, n, fit)
+        if on_frame is not None:
+            on_frame(i + 1, len(refs))
+    return out
+
+
+def key_frames(P: np.ndarray, clone: Clone) -> dict[str, int]:
+    """Step 7: indices of the [a], [afa], [upu] frames (see the module docstring)."""
+    std = np.maximum(P.std(0), 1e-9)
+    Z = (P - np.median(P, 0)) / std
+    jaw = Z[:, 0]
+    low_jaw = jaw <= np.median(jaw)
+    keys = {"a": int(np.argmax(jaw))}
+    score_upu = np.where(low_jaw, Z[:, 2], -np.inf)
+    score_upu[keys["a"]] = -np.inf
+    keys["upu"] = int(np.argmax(score_upu))
+    score_afa = np.where(low_jaw, -Z[:, 5] - 0.5 * np.abs(Z[:, 2]), -np.inf)
+    score_afa[[keys["a"], keys["upu"]]] = -np.inf
+    keys["afa"] = int(np.argmax(score_afa))
+    return keys
+
+
+def _frames_of(video: str, wanted: set[int]) -> dict[int, np.ndarray]:
+    """RGB frames of `video` at the wanted indices, read in one sequential pass."""
+    out = {}
+    cap = cv2.VideoCapture(video)
+    try:
+        n = 0
+        last = max(wanted)
+        while n <= last:
+            ok, f = cap.read()
+            if not ok or f is None:
+                break
+            if n in wanted:
+                out[n] = cv2.cvtColor(f, cv2.COLOR_BGR2RGB)
+            n += 1
+    finally:
+        cap.release()
+    missing = wanted - set(out)
+    if missing:
+        raise FromVideoError(f"{video}: cannot read frame(s) {sorted(missing)[:5]}")
+    return out
+
+
+def key_textures(clone: Clone, videos, cameras, refs, fits, keys: dict, neutral_i: int, size: int,
+                 tracks) -> tuple[np.ndarray, dict]:
+    """Step 8: the three key textures (K, size, size, 3) uint8 and where their texels came from."""
+    tmap = texel_map(clone, (size, size))
+    mirror = mirror_texels(clone, tmap)
+    order = [keys[k] for k in KEYS]
+    need = sorted(set(order + [neutral_i]))
+    wanted: dict[int, set[int]] = {}
+    for i in need:
+        v, n = refs[i]
+        wanted.setdefault(v, set()).add(n)
+    frames = {v: _frames_of(videos[v], ns) for v, ns in wanted.items()}
+    sample_parts = [PARTS.index(p) for p in ("skin", "eye", "mouth_cavity")]   # teeth: painted
+    samples = {}
+    for i in need:
+        v, n = refs[i]
+        st = fits[i].state
+        samples[i] = sample_view(clone, tmap, cameras[v], st.P, st.R, st.t, frames[v][n], sample_parts)
+    paint, colours = _painted_parts(clone, tmap, frames, refs, fits, cameras, keys, tracks)
+    textures, sources = [], {}
+    for k in KEYS:
+        i = keys[k]
+        chain = [samples[i], samples[neutral_i]] + [samples[keys[o]] for o in KEYS if o != k]
+        chain.append(paint)
+        img, rep = fill_texture(tmap, chain, mirror)
+        textures.append(img)
+        sources[k] = rep
+    sources["colours"] = colours
+    return np.stack(textures), sources
+
+
+def _painted_parts(clone, tmap, frames, refs, fits, cameras, keys, tracks):
+    """A texture painting the skull/ears (hair above the face oval, skin for the ears) and the
+    unseen inner mouth (the darkest inner-mouth colour seen, teeth ivory), and its mask."""
+    i = keys["a"]
+    v, n = refs[i]
+    img = frames[v][n]
+    lm = tracks[v].points[n]
+    top = lm[10, :2]
+    centre = lm[list(FACE_OVAL), :2].mean(0)
+    up = (top - centre) / max(np.linalg.norm(top - centre), 1e-6)
+    iod = float(interocular_px(lm))
+    hair_pts = top + up * 0.6 * iod + np.outer(np.linspace(-0.3, 0.3, 7) * iod, [up[1], -up[0]])
+    hair = _mean_colour(img, hair_pts)
+    cheek = _mean_colour(img, lm[[50, 280, 205, 425], :2])
+    inner = _inner_mouth_colour(img, lm)
+    part_of_texel = np.full(tmap.tri.shape, -1, np.int64)
+    cov = tmap.covered
+    part_of_texel[cov] = clone.part[clone.faces[tmap.tri[cov], 0]]
+    tex = np.zeros(tmap.tri.shape + (3,), np.float32)
+    mask = np.zeros(tmap.tri.shape, bool)
+    skull = part_of_texel == PARTS.index("skull")
+    u0, v0, u1, v1 = ATLAS["ears"]
+    ys, xs = np.nonzero(skull)
+    is_ear = (xs / tmap.tri.shape[1] >= u0) & (ys / tmap.tri.shape[0] >= v0)
+    tex[ys, xs] = np.where(is_ear[:, None], cheek, hair)
+    mask |= skull
+    for name, colour in (("mouth_cavity", inner), ("upper_teeth", (214, 204, 186)), ("lower_teeth", (206, 196, 178))):
+        m = part_of_texel == PARTS.index(name)
+        tex[m] = colour
+        mask |= m
+    return (tex, mask), {"hair": [round(float(c), 1) for c in hair], "skin": [round(float(c), 1) for c in cheek],
+                         "inner_mouth": [round(float(c), 1) for c in inner]}
+
+
+def _mean_colour(img: np.ndarray, pts: np.ndarray) -> np.ndarray:
+    H, W = img.shape[:2]
+    p = np.rint(pts).astype(int)
+    p[:, 0] = p[:, 0].clip(0, W - 1)
+    p[:, 1] = p[:, 1].clip(0, H - 1)
+    return np.median(img[p[:, 1], p[:, 0]].astype(np.float32), 0)
+
+
+def _inner_mouth_colour(img: np.ndarray, lm: np.ndarray) -> np.ndarray:
+    """Median colour of the darkest third of the pixels inside the inner-lip loop (the cavity)."""
+    loop = list(INNER_LIP_UPPER) + list(INNER_LIP_LOWER[-2:0:-1])
+    poly = np.rint(lm[loop, :2]).astype(np.int32)
+    m = np.zeros(img.shape[:2], np.uint8)
+    cv2.fillPoly(m, [poly], 1)
+    px = img[m > 0].astype(np.float32)
+    if len(px) < 5:
+        return np.array([60.0, 25.0, 30.0])
+    lum = px @ np.array([0.299, 0.587, 0.114])
+    dark = px[lum <= np.quantile(lum, 0.33)]
+    return np.median(dark, 0)

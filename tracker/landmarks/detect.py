@@ -1,0 +1,341 @@
+"""MediaPipe Face Landmarker (Tasks API, VIDEO mode) over a video, and landmark track files.
+
+`detect_landmarks(video)` runs the landmarker frame by frame and returns a `LandmarkTrack`: per frame
+478 landmarks (pixels + relative depth), the 52 blendshape scores, the facial transformation
+matrix and a detected flag. Settings and why:
+
+- `num_faces=2` (at most `max_faces`): with one face, MediaPipe's VIDEO mode switches on its own
+  landmark smoothing, which lags a frame and flattens fast lip events (a /p/ closure reads open);
+  with more it is off and identical to IMAGE mode. The largest face is kept; frames with several
+  faces are counted (`LandmarkTrack.multi_face_frames`).
+- Frames whose landmarks are upside down (eyes below the mouth: MediaPipe answers a flipped frame
+  with a confident, wrong face) are dropped as not detected.
+- The model file is found by `resolve_model`: `--landmarker PATH`, then `$FAPCLONE_LANDMARKER`,
+  then `~/.cache/fapclone/face_landmarker.task`, downloading it there once if absent.
+- MediaPipe's C++ logging goes straight to file descriptor 2 when the landmarker is created; it is
+  silenced there (and only there), so errors still reach the exception.
+
+mediapipe is imported only here (it costs ~0.7 s): see the README for how it is installed without
+the GUI OpenCV build it declares.
+"""
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import urllib.request
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from render.errors import FapcloneError
+from render.files import atomic_write, numeric_array, positive_number, read_npz
+
+from tracker.landmarks.topology import LEFT_EYE_UPPER, N_LANDMARKS, OUTER_LIP_LOWER, RIGHT_EYE_UPPER
+
+MODEL_ENV = "FAPCLONE_LANDMARKER"
+MODEL_NAME = "face_landmarker.task"
+MODEL_URL = ("https://storage.googleapis.com/mediapipe-models/face_landmarker/face_landmarker/float16/1/"
+             "face_landmarker.task")
+TRACK_FORMAT = "fapclone-landmarks"
+TRACK_VERSION = 1
+
+
+class LandmarkError(FapcloneError):
+    """No usable landmarker, or an unusable landmark file or video."""
+
+
+# ------------------------------------------------------------------ the model
+def default_model_path() -> Path:
+    return Path(os.environ.get("FAPCLONE_CACHE", Path.home() / ".cache" / "fapclone")) / MODEL_NAME
+
+
+def resolve_model(path=None, download: bool = True) -> Path:
+    """The landmarker model file: `path`, else $FAPCLONE_LANDMARKER, else the cache (downloaded once).
+
+    Raises LandmarkError with one line saying where to put the file when none can be had.
+    """
+    if path is not None:
+        p = Path(path)
+        if not p.is_file():
+            raise LandmarkError(f"landmarker model not found: {path}")
+        return p
+    env = os.environ.get(MODEL_ENV)
+    if env:
+        p = Path(env)
+        if not p.is_file():
+            raise LandmarkError(f"${MODEL_ENV} names {env}, which is not a file")
+        return p
+    p = default_model_path()
+    if p.is_file():
+        return p
+    if download:
+        try:
+            with urllib.request.urlopen(MODEL_URL, timeout=20) as r:
+                data = r.read()
+            if len(data) < 1_000_000 or data[:2] != b"PK":
+                raise OSError("not a model bundle")
+            atomic_write(p, lambda f: f.write(data))
+            return p
+        except OSError:
+            pass
+    raise LandmarkError(f"no face landmarker model: download {MODEL_URL} to {p}, or pass --landmarker "
+                        f"PATH, or set ${MODEL_ENV}")
+
+
+@contextlib.contextmanager
+def _quiet_fd2():
+    """Send file descriptor 2 to /dev/null (MediaPipe's C++ logs bypass sys.stderr)."""
+    import sys
+    try:
+        sys.stderr.flush()
+        saved = os.dup(2)
+    except (OSError, ValueError):
+        yield
+        return
+    null = os.open(os.devnull, os.O_WRONLY)
+    try:
+        os.dup2(null, 2)
+        yield
+    finally:
+        os.dup2(saved, 2)
+        os.close(saved)
+        os.close(null)
+
+
+def _import_mediapipe():
+    try:
+        import mediapipe as mp
+        from mediapipe.tasks.python import vision
+        from mediapipe.tasks.python.core.base_options import BaseOptions
+    except ImportError as e:
+        raise LandmarkError(f"mediapipe is not installed ({e}): pip install --no-deps mediapipe==1.2.2 "
+                            "certifi (see the README)") from None
+    return mp, vision, BaseOptions
+
+
+class Landmarker:
+    """A MediaPipe FaceLandmarker in VIDEO mode; use as a context manager.
+
+    Args:
+        model: model file (see `resolve_model`); max_faces: faces the detector may return (≥ 2
+            keeps MediaPipe's own smoothing off, see the module docstring).
+    """
+
+    def __init__(self, model=None, max_faces: int = 2):
+        mp, vision, BaseOptions = _import_mediapipe()
+        self._mp = mp
+        self.model = resolve_model(model)
+        opts = vision.FaceLandmarkerOptions(
+            base_options=BaseOptions(model_asset_path=str(self.model)),
+            running_mode=vision.RunningMode.VIDEO, num_faces=max(2, int(max_faces)),
+            output_face_blendshapes=True, output_facial_transformation_matrixes=True)
+        try:
+            with _quiet_fd2():
+                self._lm = vision.FaceLandmarker.create_from_options(opts)
+        except (RuntimeError, FileNotFoundError, ValueError, OSError) as e:
+            raise LandmarkError(f"{self.model}: not a usable face landmarker model ({str(e).splitlines()[0]})") \
+                from None
+        self._t = -1
+
+    def detect(self, rgb: np.ndarray, timestamp_ms: int | None = None):
+        """Faces of one (H, W, 3) uint8 RGB frame → list of (points (478, 3) px, blendshapes (52,),
+        names, matrix (4, 4)), largest face first. Timestamps must increase (default: +40 ms)."""
+        H, W = rgb.shape[:2]
+        t = self._t + 40 if timestamp_ms is None else max(int(timestamp_ms), self._t + 1)
+        self._t = t
+        img = self._mp.Image(image_format=self._mp.ImageFormat.SRGB, data=np.ascontiguousarray(rgb))
+        res = self._lm.detect_for_video(img, t)
+        faces = []
+        for k, lms in enumerate(res.face_landmarks):
+            pts = np.array([(p.x * W - 0.5, p.y * H - 0.5, p.z * W) for p in lms], np.float32)
+            bs = res.face_blendshapes[k] if res.face_blendshapes else []
+            names = tuple(c.category_name for c in bs)
+            scores = np.array([c.score for c in bs], np.float32)
+            mat = (np.asarray(res.facial_transformation_matrixes[k], np.float32)
+                   if res.facial_transformation_matrixes else np.full((4, 4), np.nan, np.float32))
+            faces.append((pts, scores, names, mat))
+        faces.sort(key=lambda f: -float(np.ptp(f[0][:, 0]) * np.ptp(f[0][:, 1])))
+        return faces
+
+    def close(self) -> None:
+        if getattr(self, "_lm", None) is not None:
+            self._lm.close()
+            self._lm = None
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+        return False
+
+    def __del__(self):
+        try:
+            self.close()
+        except Exception:  # noqa: BLE001 - interpreter shutdown
+            pass
+
+
+def upright(points: np.ndarray) -> bool:
+    """True when the eyes lie above the mouth in the image (MediaPipe answers upside-down faces)."""
+    eyes = points[list(RIGHT_EYE_UPPER + LEFT_EYE_UPPER), 1].mean()
+    mouth = points[list(OUTER_LIP_LOWER), 1].mean()
+    return bool(eyes < mouth)
+
+
+# ------------------------------------------------------------------ tracks
+@dataclass(frozen=True, eq=False)
+class LandmarkTrack:
+    """Landmarks of a video, frame by frame.
+
+    points: (F, 478, 3) float32 pixels (x right, y down) + relative depth z (px, smaller = nearer);
+        NaN where no face was detected.
+    blendshapes: (F, 52) float32 scores (NaN where not detected); blendshape_names: 52 names.
+    transforms: (F, 4, 4) float32 facial transformation matrices (canonical cm → MediaPipe's
+        virtual camera); detected: (F,) bool; n_faces: (F,) int16 faces the detector returned.
+    fps, size (W, H), source (the video), model (the model file).
+    """
+
+    points: np.ndarray
+    blendshapes: np.ndarray
+    blendshape_names: tuple[str, ...]
+    transforms: np.ndarray
+    detected: np.ndarray
+    n_faces: np.ndarray
+    fps: float
+    size: tuple[int, int]
+    source: str = ""
+    model: str = ""
+
+    @property
+    def n_frames(self) -> int:
+        return len(self.detected)
+
+    @property
+    def multi_face_frames(self) -> int:
+        return int((self.n_faces > 1).sum())
+
+    def blendshape(self, name: str) -> np.ndarray:
+        """(F,) scores of one blendshape (e.g. "jawOpen")."""
+        try:
+            return self.blendshapes[:, self.blendshape_names.index(name)]
+        except ValueError:
+            raise LandmarkError(f"no blendshape {name!r}") from None
+
+    def summary(self) -> dict:
+        return {"frames": self.n_frames, "detected": int(self.detected.sum()),
+                "missing": int((~self.detected).sum()), "multi_face_frames": self.multi_face_frames,
+                "fps": self.fps, "size": list(self.size), "source": self.source}
+
+
+def detect_landmarks(video, model=None, on_frame=None, landmarker: Landmarker | None = None) -> LandmarkTrack:
+    """Run the landmarker over every frame of `video` (a file or an image glob).
+
+    Args:
+        model: model file (`resolve_model`); landmarker: an open Landmarker to reuse instead.
+        on_frame: optional callable(done, total) after each frame.
+    Raises:
+        LandmarkError / VideoError on an unusable model or video; LandmarkError when no frame has
+        a face.
+    """
+    from tracker.rig.video import open_views
+
+    own = landmarker is None
+    lm = Landmarker(model) if own else landmarker
+    rows_p, rows_b, rows_m, det, nf = [], [], [], [], []
+    names: tuple[str, ...] = ()
+    try:
+        with open_views([str(video)]) as mv:
+            fps = float(mv.fps)
+            size = tuple(mv.sizes[0])
+            total = mv.frame_count if mv.frame_count and mv.frame_count > 0 else None
+            import cv2
+            for n, (bgr,) in enumerate(mv):
+                faces = lm.detect(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), int(round(1000.0 * n / fps)))
+                faces = [f for f in faces if upright(f[0])]
+                nf.append(len(faces))
+                if faces:
+                    pts, bs, nm, mat = faces[0]
+                    names = names or nm
+                    rows_p.append(pts)
+                    rows_b.append(bs if len(bs) == len(names) else np.full(len(names), np.nan, np.float32))
+                    rows_m.append(mat)
+                    det.append(True)
+                else:
+                    rows_p.append(None)
+                    rows_b.append(None)
+                    rows_m.append(None)
+                    det.append(False)
+                if on_frame is not None:
+                    on_frame(n + 1, total)
+    finally:
+        if own:
+            lm.close()
+    if not det:
+        raise LandmarkError(f"{video}: the video has no frames")
+    if not any(det):
+        raise LandmarkError(f"{video}: no face found in any of its {len(det)} frames")
+    F, B = len(det), max(len(names), 1)
+    nan_p = np.full((N_LANDMARKS, 3), np.nan, np.float32)
+    return LandmarkTrack(
+        points=np.stack([p if p is not None else nan_p for p in rows_p]),
+        blendshapes=np.stack([b if b is not None else np.full(B, np.nan, np.float32) for b in rows_b]),
+        blendshape_names=names, transforms=np.stack([m if m is not None else np.full((4, 4), np.nan, np.float32)
+                                                     for m in rows_m]),
+        detected=np.array(det, bool), n_faces=np.array(nf, np.int16), fps=fps,
+        size=(int(size[0]), int(size[1])), source=str(video), model=str(lm.model))
+
+
+def save_landmarks(path, track: LandmarkTrack) -> Path:
+    """Write a landmark track `.npz` atomically."""
+    meta = {"format": TRACK_FORMAT, "version": TRACK_VERSION, "blendshape_names": list(track.blendshape_names),
+            "size": list(track.size), "source": track.source, "model": track.model,
+            "conventions": "points: pixels x right, y down (pixel centres at integers), z relative depth "
+                           "in pixels (smaller = nearer); NaN where no face"}
+    arrays = {"points": track.points, "blendshapes": track.blendshapes, "transforms": track.transforms,
+              "detected": track.detected, "n_faces": track.n_faces, "fps": np.float64(track.fps),
+              "meta": np.array(json.dumps(meta))}
+    path = Path(path)
+    atomic_write(path, lambda f: np.savez_compressed(f, **arrays))
+    return path
+
+
+def load_landmarks(path) -> LandmarkTrack:
+    """Read and validate a landmark track `.npz` (LandmarkError with one line on any problem)."""
+    data = read_npz(path, "landmarks", LandmarkError)
+    try:
+        meta = json.loads(str(data["meta"]))
+    except (KeyError, ValueError, TypeError):
+        raise LandmarkError(f"{path}: not a fapclone landmark file (no valid metadata)") from None
+    if not isinstance(meta, dict) or meta.get("format") != TRACK_FORMAT:
+        raise LandmarkError(f"{path}: not a fapclone landmark file")
+    if meta.get("version") != TRACK_VERSION:
+        raise LandmarkError(f"{path}: unsupported landmark file version {meta.get('version')!r}")
+    for k in ("points", "blendshapes", "transforms", "detected", "n_faces"):
+        if k not in data:
+            raise LandmarkError(f"{path}: landmark file lacks '{k}'")
+    pts = numeric_array(data["points"], f"{path}: points", LandmarkError).astype(np.float32)
+    if pts.ndim != 3 or pts.shape[1:] != (N_LANDMARKS, 3) or len(pts) == 0:
+        raise LandmarkError(f"{path}: points must be (F, {N_LANDMARKS}, 3), got {pts.shape}")
+    F = len(pts)
+    det = numeric_array(data["detected"], f"{path}: detected", LandmarkError)
+    nf = numeric_array(data["n_faces"], f"{path}: n_faces", LandmarkError)
+    bs = numeric_array(data["blendshapes"], f"{path}: blendshapes", LandmarkError).astype(np.float32)
+    tf = numeric_array(data["transforms"], f"{path}: transforms", LandmarkError).astype(np.float32)
+    names = meta.get("blendshape_names", [])
+    if (det.shape != (F,) or nf.shape != (F,) or tf.shape != (F, 4, 4) or bs.ndim != 2 or len(bs) != F
+            or not isinstance(names, list) or len(names) != bs.shape[1]):
+        raise LandmarkError(f"{path}: landmark arrays disagree in length or shape")
+    det = det.astype(bool)
+    if not np.all(np.isfinite(pts[det])):
+        raise LandmarkError(f"{path}: detected frames hold NaN or infinite landmarks")
+    size = meta.get("size", [0, 0])
+    if not (isinstance(size, list) and len(size) == 2 and all(isinstance(s, int) and s > 0 for s in size)):
+        raise LandmarkError(f"{path}: invalid image size {size!r}")
+    return LandmarkTrack(points=pts, blendshapes=bs, blendshape_names=tuple(str(n) for n in names),
+                         transforms=tf, detected=det, n_faces=nf.astype(np.int16),
+                         fps=positive_number(data.get("fps", 25.0), f"{path}: fps", LandmarkError),
+                         size=(size[0], size[1]), source=str(meta.get("source", "")),
+                         model=str(meta.get("model", "")))

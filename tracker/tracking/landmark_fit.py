@@ -1,0 +1,259 @@
+"""Fitting a clone to detected face landmarks: the head pose by PnP, then pose and P together by
+Gauss-Newton on the reprojection error of the landmarks.
+
+This is the independent eye of real-video tracking (DESIGN.md, "Real video"): it initialises and
+re-initialises the photometric fit, pulls it as a soft prior, and checks it. The recipe:
+
+    correspondences (`landmark_model`): clone points X_i(P) = A_i + B_i·P matched to detector points
+        l_i = Σ_k W_ik·landmark_k; a clone built from video has one vertex per landmark (dense), any
+        other clone matches through its MPEG-4 feature points (`topology.FEATURE_POINTS`);
+    pose (`pnp_pose`): cv2.solvePnP on the clone points at the current P;
+    refinement (`fit_landmarks`): Levenberg–Marquardt on x = [P, δω, δt], residuals
+        r_i = π(R_c(R_h X_i(P) + t_h) + t_c) − l_i in units of `sigma` (a fraction of the
+        inter-ocular distance), Huber-weighted, plus the clone's prior on P (param_std) and, when
+        given, a temporal prior towards a prediction.
+
+Conventions as in `tracker.tracking.fit`: the head pose maps model → world, R_h ← exp([δω]×)·R_h.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from render.camera import Camera, project_camera_points, project_jacobian, so3_log
+from render.clone import Clone
+from render.errors import FapcloneError
+
+from tracker.landmarks.topology import (FACE_OVAL, FEATURE_POINTS, LEFT_EYE_LOWER, LEFT_EYE_UPPER,
+                                        N_LANDMARKS, N_MESH, RIGHT_EYE_LOWER, RIGHT_EYE_UPPER,
+                                        fp_weights_matrix, interocular_px)
+from tracker.tracking.fit import State
+
+#: Landmarks left out of the dense fit: the face oval (a silhouette contour that slides over the
+#: surface as the head turns) and the eyelid margins (blinks are not speech).
+EXCLUDED = frozenset(FACE_OVAL + RIGHT_EYE_UPPER[1:-1] + RIGHT_EYE_LOWER[1:-1] + LEFT_EYE_UPPER[1:-1]
+                     + LEFT_EYE_LOWER[1:-1])
+#: Key of the dense landmark → vertex map in a clone's info.
+INFO_KEY = "landmarks"
+
+
+class LandmarkFitError(FapcloneError):
+    """A clone without landmark correspondences, or unusable landmarks."""
+
+
+@dataclass(frozen=True)
+class LandmarkModel:
+    """Clone points matched to detector landmarks.
+
+    A: (L, 3) neutral clone points (mm, model frame); B: (L, 3, p) their articulation;
+    W: (L, 478) detector weights (l = W @ landmarks); labels: L names ("lm 13" or an FP label);
+    dense: whether the clone has one vertex per landmark.
+    """
+
+    A: np.ndarray
+    B: np.ndarray
+    W: np.ndarray
+    labels: tuple[str, ...]
+    dense: bool
+
+    def points(self, P: np.ndarray) -> np.ndarray:
+        """(L, 3) clone points at P."""
+        return self.A + self.B @ np.asarray(P, np.float64)
+
+    def detector(self, landmarks: np.ndarray) -> np.ndarray:
+        """(L, 2) detector points from (478, ≥2) landmarks."""
+        return self.W @ np.asarray(landmarks, np.float64)[:, :2]
+
+
+def landmark_vertices(clone: Clone) -> np.ndarray | None:
+    """(478,) clone vertex of each landmark for clones built from video, else None."""
+    spec = clone.info.get(INFO_KEY)
+    if not isinstance(spec, dict) or "vertices" not in spec:
+        return None
+    v = np.asarray(spec["vertices"], np.int64)
+    if v.shape != (N_LANDMARKS,) or v.min() < 0 or v.max() >= clone.n_vertices:
+        raise LandmarkFitError(f"clone {clone.name!r}: invalid landmark map in its metadata")
+    return v
+
+
+def landmark_model(clone: Clone) -> LandmarkModel:
+    """The clone's landmark correspondences: dense (every mesh landmark but `EXCLUDED`) for clones
+    built from video, else its feature points that have a landmark (FEATURE_POINTS)."""
+    verts = landmark_vertices(clone)
+    if verts is not None:
+        keep = np.array([k for k in range(N_MESH) if k not in EXCLUDED])
+        W = np.zeros((len(keep), N_LANDMARKS))
+        W[np.arange(len(keep)), keep] = 1.0
+        return LandmarkModel(clone.R0[verts[keep]], clone.M3[verts[keep]], W,
+                             tuple(f"lm {k}" for k in keep), True)
+    labels = [lab for lab in clone.fp_labels if lab in FEATURE_POINTS]
+    if len(labels) < 6:
+        raise LandmarkFitError(f"clone {clone.name!r} has {len(labels)} feature points with a face "
+                               f"landmark (at least 6 are needed)")
+    F0, MF = clone.fp_basis()
+    rows = [clone.fp_index(lab) for lab in labels]
+    return LandmarkModel(F0[rows], MF[rows], fp_weights_matrix(labels), tuple(labels), False)
+
+
+# --------------------------------------------------------------------- pose
+def pnp_pose(model: LandmarkModel, camera: Camera, landmarks: np.ndarray, P=None) -> State:
+    """Head pose (model → world) from the detector landmarks by cv2.solvePnP (SQPnP, then iterative
+    refinement) with the clone points at P (neutral by default)."""
+    P = np.zeros(model.B.shape[2]) if P is None else np.asarray(P, np.float64)
+    X = model.points(P)
+    uv = model.detector(landmarks)
+    dist = camera.dist if camera.dist.size else np.zeros(5)
+    ok, rvec, tvec = cv2.solvePnP(X, uv, camera.K, dist, flags=cv2.SOLVEPNP_SQPNP)
+    if not ok:
+        raise LandmarkFitError("PnP failed on the landmarks")
+    ok, rvec, tvec = cv2.solvePnP(X, uv, camera.K, dist, rvec, tvec, True, flags=cv2.SOLVEPNP_ITERATIVE)
+    Rpc = cv2.Rodrigues(rvec)[0]                  # model → camera
+    R = camera.R.T @ Rpc                          # model → world
+    t = camera.R.T @ (tvec.reshape(3) - camera.t)
+    return State(P.copy(), R, t)
+
+
+# --------------------------------------------------------------- refinement
+@dataclass(frozen=True)
+class LandmarkFit:
+    """Outcome of `fit_landmarks`.
+
+    state: the estimate; rms_px: RMS reprojection error (pixels, unweighted);
+    nme: mean point error over the inter-ocular distance; errors_px: (L,) per-point errors;
+    iterations: LM iterations run.
+    """
+
+    state: State
+    rms_px: float
+    nme: float
+    errors_px: np.ndarray
+    iterations: int
+
+
+def project_state(model: LandmarkModel, camera: Camera, state: State) -> np.ndarray:
+    """(L, 2) pixels of the clone's landmark points at `state`."""
+    Xw = model.points(state.P) @ state.R.T + state.t
+    return project_camera_points(camera, camera.to_camera(Xw))
+
+
+def residual_jacobian(model: LandmarkModel, camera: Camera, state: State, target: np.ndarray):
+    """Reprojection residuals (2L,) (pixels) and their Jacobian (2L, p + 6) with respect to
+    x = [P, δω, δt] (left rotation increment, as `State.step`)."""
+    Xm = model.points(state.P)
+    Am = Xm @ state.R.T                                       # R_h X_m
+    Xc = camera.to_camera(Am + state.t)
+    uv, Jp = project_jacobian(camera, Xc)                     # (L, 2), (L, 2, 3)
+    JR = Jp @ camera.R                                        # d uv / d X_w
+    p = model.B.shape[2]
+    J = np.empty((len(Xm), 2, p + 6))
+    J[:, :, :p] = JR @ (state.R @ model.B)                    # d X_w / dP = R_h B
+    # d(exp([δω]×) R_h X)/dδω = −[R_h X]×
+    hat = np.zeros((len(Am), 3, 3))
+    hat[:, 0, 1], hat[:, 0, 2], hat[:, 1, 2] = -Am[:, 2], Am[:, 1], -Am[:, 0]
+    hat[:, 1, 0], hat[:, 2, 0], hat[:, 2, 1] = Am[:, 2], -Am[:, 1], Am[:, 0]
+    J[:, :, p:p + 3] = -JR @ hat
+    J[:, :, p + 3:] = JR
+    return (uv - target).reshape(-1), J.reshape(-1, p + 6)
+
+
+def landmark_terms(model: LandmarkModel, camera: Camera, target: np.ndarray, state: State, sigma_px: float,
+                   huber: float = 2.0, weight: float = 1.0, jacobian: bool = True):
+    """The landmarks' share of a Gauss-Newton cost at `state`: residuals in units of `sigma_px`,
+    Huber-weighted (threshold `huber` sigmas), scaled by `weight`.
+
+    Args:
+        target: (L, 2) detector points of `model` (`LandmarkModel.detector`).
+    Returns:
+        H (p + 6, p + 6), g (p + 6,) (None without jacobian) and the cost
+        ½·Σ ρ(r/σ) · weight.
+    """
+    r, J = residual_jacobian(model, camera, state, target)
+    r = r / sigma_px
+    a = np.abs(r)
+    w = np.minimum(1.0, huber / np.maximum(a, 1e-12))
+    cost = weight * float(np.where(a <= huber, 0.5 * r * r, huber * a - 0.5 * huber * huber).sum())
+    if not jacobian:
+        return None, None, cost
+    J = J / sigma_px
+    Jw = J * (weight * w)[:, None]
+    return Jw.T @ J, Jw.T @ r, cost
+
+
+def fit_landmarks(clone: Clone, model: LandmarkModel, camera: Camera, landmarks: np.ndarray,
+                  init: State | None = None, prediction: State | None = None, sigma: float = 0.01,
+                  prior_std: float = 1.0, temporal_std: tuple[float, float, float] = (0.5, 2.0, 4.0),
+                  huber: float = 2.0, iterations: int = 10, fit_params: bool = True) -> LandmarkFit:
+    """Fit P and the head pose to one frame's landmarks.
+
+    Args:
+        landmarks: (478, ≥2) detector points, pixels.
+        init: starting state (default: PnP at neutral P).
+        prediction: optional state the temporal prior pulls to (stds: P in param_std, rotation in
+            degrees, translation in mm).
+        sigma: landmark noise, fraction of the inter-ocular distance (0.01 ≈ 0.5 px on GRID).
+        prior_std: Gaussian prior on P in units of the clone's param_std.
+        huber: Huber threshold in units of sigma.
+        fit_params: False fits the pose only (P held at init's).
+    """
+    lm = np.asarray(landmarks, np.float64)
+    if lm.shape[0] != N_LANDMARKS or not np.all(np.isfinite(lm[:, :2])):
+        raise LandmarkFitError(f"landmarks must be ({N_LANDMARKS}, 2+) finite values")
+    target = model.detector(lm)
+    iod = float(interocular_px(lm))
+    if not iod > 1.0:
+        raise LandmarkFitError("degenerate landmarks (no inter-ocular distance)")
+    s = sigma * iod
+    p = clone.n_params
+    std = np.asarray(clone.info.get("param_std", np.ones(p)), np.float64).reshape(-1)
+    std = std if std.shape == (p,) and np.all(std > 0) else np.ones(p)
+    state = init.copy() if init is not None else pnp_pose(model, camera, lm)
+    free = np.arange(p + 6) if fit_params else np.arange(p, p + 6)
+
+    def cost_terms(st: State, jac: bool):
+        H, g, cost = landmark_terms(model, camera, target, st, s, huber, jacobian=jac)
+        wp = 1.0 / (prior_std * std) ** 2                               # prior on P
+        cost += 0.5 * float((wp * st.P ** 2).sum())
+        if jac:
+            H[np.arange(p), np.arange(p)] += wp
+            g[:p] += wp * st.P
+        if prediction is not None:
+            ts_p, ts_r, ts_t = temporal_std
+            for sl, res, sd in ((slice(0, p), st.P - prediction.P, ts_p * std),
+                                (slice(p, p + 3), so3_log(st.R @ prediction.R.T), np.radians(ts_r)),
+                                (slice(p + 3, p + 6), st.t - prediction.t, ts_t)):
+                wt = 1.0 / np.broadcast_to(np.asarray(sd, np.float64), res.shape) ** 2
+                cost += 0.5 * float((wt * res ** 2).sum())
+                if jac:
+                    idx = np.arange(p + 6)[sl]
+                    H[idx, idx] += wt
+                    g[idx] += wt * res
+        return cost, H, g
+
+    lam = 1e-3
+    cost, H, g = cost_terms(state, True)
+    it = 0
+    for it in range(1, iterations + 1):
+        Hf, gf = H[np.ix_(free, free)], g[free]
+        D = np.diag(np.maximum(np.diag(Hf), 1e-9))
+        try:
+            d = -np.linalg.solve(Hf + lam * D, gf)
+        except np.linalg.LinAlgError:
+            break
+        dx = np.zeros(p + 6)
+        dx[free] = d
+        cand = state.step(dx)
+        c2, H2, g2 = cost_terms(cand, True)
+        if c2 <= cost:
+            converged = cost - c2 < 1e-6 * max(cost, 1.0)
+            state, cost, H, g = cand, c2, H2, g2
+            lam = max(lam * 0.3, 1e-7)
+            if converged:
+                break
+        else:
+            lam *= 10.0
+            if lam > 1e6:
+                break
+    err = np.linalg.norm(project_state(model, camera, state) - target, axis=1)
+    return LandmarkFit(state, float(np.sqrt((err ** 2).mean())), float(err.mean() / iod), err, it)

@@ -1,0 +1,155 @@
+"""Tracking real video: the photometric fit initialised, pulled and checked by face landmarks.
+
+Per frame (`LandmarkTracker.step`, the same interface as `tracker.tracking.track.Tracker`):
+
+    1. landmarks     MediaPipe on every view (`tracker.landmarks.detect.Landmarker`);
+    2. landmark fit  pose and P from the landmarks of view 0 (`landmark_fit.fit_landmarks`), from
+                     the constant-velocity prediction, or from PnP when the track (re)starts;
+    3. photometric   the analysis-by-synthesis fit (`Fitter.fit`) from there, the landmarks of every
+                     view kept in its cost as a soft term (`landmark_terms`, weight
+                     `TrackOptions.landmark_weight`); the skull and the eyes do not count in the
+                     residual (`FitOptions.exclude_parts`), so hair, background and blinks do not
+                     pull the fit, and the edge mask drops the silhouette;
+    4. status        `ok`; `init` when the track (re)started; `flagged` when the fitted feature
+                     points disagree with the detector (lips/eyes/nose/chin error over the
+                     inter-ocular distance above `TrackOptions.flag_nme`) or the photometric
+                     residual is above `flag_residual` × the clip's median so far; `lost` when no view has
+                     a face (the state is held).
+"""
+from __future__ import annotations
+
+import dataclasses
+
+import cv2
+import numpy as np
+
+from render.clone import Clone
+
+from tracker.landmarks.topology import NME_REGIONS, fp_weights_matrix, interocular_px
+from tracker.tracking.fit import Fitter, State, predict
+from tracker.tracking.landmark_fit import (LandmarkFitError, fit_landmarks, landmark_model, landmark_terms,
+                                           pnp_pose)
+
+#: Clone parts left out of the photometric residual on real video.
+REAL_EXCLUDED_PARTS = ("skull", "eye")
+
+
+def region_nme(clone: Clone, camera, state: State, landmarks: np.ndarray) -> dict[str, float]:
+    """Mean distance between the clone's projected feature points and the detector's, over the
+    inter-ocular distance, per region of `topology.NME_REGIONS` (regions the clone lacks are
+    skipped) and over all of them ("all")."""
+    iod = float(interocular_px(landmarks))
+    out, errs = {}, []
+    X = clone.feature_points(state.P) @ state.R.T + state.t
+    uv = camera.project(X)
+    for region, labels in NME_REGIONS.items():
+        have = [lab for lab in labels if lab in clone.fp_labels]
+        if not have:
+            continue
+        det = fp_weights_matrix(have) @ np.asarray(landmarks, np.float64)[:, :2]
+        e = np.linalg.norm(uv[[clone.fp_index(lab) for lab in have]] - det, axis=1) / iod
+        out[region] = float(e.mean())
+        errs.append(e)
+    out["all"] = float(np.concatenate(errs).mean()) if errs else float("nan")
+    return out
+
+
+class LandmarkTracker:
+    """Sequence state machine of real-video tracking (see the module docstring).
+
+    Args:
+        clone, cameras: the clone and its V views.
+        options: TrackOptions (its `fit` gets REAL_EXCLUDED_PARTS added).
+        landmarker: an open `tracker.landmarks.detect.Landmarker` (owned by the caller).
+    """
+
+    def __init__(self, clone: Clone, cameras, options, landmarker, fps: float = 25.0):
+        from tracker.tracking.track import STATUS_FLAGGED, STATUS_INIT, STATUS_LOST, STATUS_OK
+        self.status_codes = (STATUS_OK, STATUS_INIT, STATUS_LOST, STATUS_FLAGGED)
+        self.clone = clone
+        self.cameras = list(cameras)
+        self.opt = options
+        parts = tuple(dict.fromkeys(options.fit.exclude_parts + REAL_EXCLUDED_PARTS))
+        self.fitter = Fitter(clone, self.cameras, dataclasses.replace(options.fit, exclude_parts=parts))
+        self.model = landmark_model(clone)
+        self.landmarker = landmarker
+        self.fps = float(fps) if fps and fps > 0 else 25.0
+        self.prev: State | None = None
+        self.prev2: State | None = None
+        self.residuals: list[float] = []
+        self.frame = 0
+        self.retried = 0
+        self.nme: list[float] = []              # per frame, NaN without landmarks
+        self.landmarks: list[np.ndarray | None] = []
+
+    def _detect(self, images):
+        out = []
+        t = int(round(1000.0 * self.frame / self.fps))
+        for img in images:
+            faces = self.landmarker.detect(cv2.cvtColor(img, cv2.COLOR_BGR2RGB), t)
+            from tracker.landmarks.detect import upright
+            faces = [f for f in faces if upright(f[0])]
+            out.append(faces[0][0] if faces else None)
+        self.frame += 1
+        return out
+
+    def _extra(self, lms):
+        """The landmark term of every view with landmarks, for `Fitter.fit(extra=…)`."""
+        views = [(cam, self.model.detector(lm), self.opt.landmark_sigma * float(interocular_px(lm)))
+                 for cam, lm in zip(self.cameras, lms) if lm is not None]
+        w = self.opt.landmark_weight
+
+        def extra(state):
+            H = g = None
+            cost = 0.0
+            for cam, target, s in views:
+                Hv, gv, cv = landmark_terms(self.model, cam, target, state, s, weight=w)
+                H = Hv if H is None else H + Hv
+                g = gv if g is None else g + gv
+                cost += cv
+            return H, g, cost
+
+        return extra if views and w > 0 else None
+
+    def step(self, images):
+        """Track one frame of V images ((H, W, 3) BGR uint8). Returns (State, FitResult | None, status)."""
+        ok, init_code, lost, flagged = self.status_codes
+        lms = self._detect(images)
+        self.landmarks.append(lms[0])
+        pyr = self.fitter.pyramid(images)
+        pred = None if self.prev is None else predict(self.prev, self.prev2, self.opt.velocity_damping)
+        restart = pred is None
+        if lms[0] is not None:
+            try:
+                start = pred if pred is not None else pnp_pose(self.model, self.cameras[0], lms[0])
+                lm_fit = fit_landmarks(self.clone, self.model, self.cameras[0], lms[0], start, prediction=pred,
+                                       sigma=self.opt.landmark_sigma, iterations=8)
+                start = lm_fit.state
+            except LandmarkFitError:
+                start = pred
+        else:
+            start = pred
+        if start is None:                                   # no face and nothing to hold
+            self.nme.append(np.nan)
+            return State(np.zeros(self.clone.n_params), np.eye(3), np.zeros(3)), None, lost
+        res = self.fitter.fit(pyr, start, pred, extra=self._extra(lms))
+        status = init_code if restart else ok
+        nme = np.nan
+        if lms[0] is not None:
+            nme = region_nme(self.clone, self.cameras[0], res.state, lms[0])["all"]
+        self.nme.append(nme)
+        if res.samples < self.opt.fit.min_samples or not np.isfinite(res.residual):
+            self.prev2 = None
+            self.prev = None if self.prev is None else self.prev
+            return (self.prev or res.state).copy(), res, lost
+        if all(lm is None for lm in lms):
+            status = flagged                               # photometric only: cannot be checked
+        elif nme > self.opt.flag_nme:
+            status = flagged
+        elif self.residuals and res.residual > self.opt.flag_residual * float(np.median(self.residuals)):
+            status = flagged
+        if status != flagged:
+            self.residuals.append(res.residual)
+        self.prev2 = None if restart else self.prev
+        self.prev = res.state
+        return res.state, res, status

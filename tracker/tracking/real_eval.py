@@ -1,0 +1,185 @@
+"""Quality of a track on real video, without ground truth: agreement with the landmark detector,
+phonetics, and the re-rendered clone against the frames.
+
+- `lip_aperture_r`: Pearson r between the tracked inner-lip aperture (distance of FPs 2.2–2.3, mm)
+  and the detector's (inner-lip landmarks 13–14 over the eye-corner distance 33–263);
+- `landmark_nme`: mean distance between the projected feature points and the detector's, over the
+  inter-ocular distance, per region (`topology.NME_REGIONS`) and over all;
+- `closures_found` / `closures_expected`: lip-closure events of the tracked aperture
+  (`closure_events`) vs the bilabial consonants of the transcript (`bilabials`); without timings the
+  check is `closures_found >= closures_expected` (more events: other near-closures, e.g. /w/, /n/);
+- `face_psnr_db`: the clone re-rendered (its blended texture, unlit, through the same camera) against
+  the frame, over the pixels of its face surface (skin and lips; not the skull, eyes, teeth or inner
+  mouth) eroded by `MASK_EROSION_PX` (the silhouette's mixed pixels, half background, are not face),
+  RGB, peak 255;
+- `frames_ok`: frames with status ok.
+"""
+from __future__ import annotations
+
+import csv
+import re
+from pathlib import Path
+
+import numpy as np
+
+from render.clone import PARTS, Clone
+from render.errors import FapcloneError
+
+from tracker.landmarks.topology import INNER_LIP_LOWER, INNER_LIP_UPPER, interocular_px
+
+#: A closure: the tracked inner-lip aperture under this fraction of the clip's 95th percentile
+#: (or 1.5 mm, whichever is larger) for at least one frame.
+CLOSURE_FRACTION = 0.12
+CLOSURE_MIN_MM = 1.5
+#: An open mouth: the aperture above this fraction of its 95th percentile.
+OPEN_FRACTION = 0.3
+#: Pixels of the face mask's border left out of the PSNR.
+MASK_EROSION_PX = 2
+
+
+def bilabials(transcript: str) -> int:
+    """Bilabial consonants (/p b m/) of an English sentence, by spelling: p, b and m letters, a
+    double letter or a spelled letter name ("b", "p", "m") counting once per word part. GRID's
+    vocabulary (bin, blue, by, place, please, the letters) is read exactly this way."""
+    n = 0
+    for word in re.findall(r"[a-z]+", transcript.lower()):
+        n += len(re.findall(r"(p+|b+|m+)", word))
+    return n
+
+
+def read_transcripts(path) -> dict[str, str]:
+    """{video file name or utterance id: transcript} from a CSV with columns file, utterance_id,
+    transcript (GRID's `transcripts.csv`)."""
+    p = Path(path)
+    try:
+        with open(p, newline="") as f:
+            rows = list(csv.DictReader(f))
+    except (OSError, UnicodeDecodeError, csv.Error) as e:
+        raise FapcloneError(f"{path}: unreadable transcripts ({type(e).__name__})") from None
+    out = {}
+    for r in rows:
+        text = r.get("transcript")
+        if not text:
+            continue
+        for key in (r.get("file"), r.get("utterance_id")):
+            if key:
+                out[key] = text
+    if not out:
+        raise FapcloneError(f"{path}: no transcripts (columns file, utterance_id, transcript)")
+    return out
+
+
+def detector_aperture(landmarks: np.ndarray) -> np.ndarray:
+    """(F,) inner-lip gap over the eye-corner distance of (F, 478, ≥2) landmarks (NaN without)."""
+    lm = np.asarray(landmarks, np.float64)
+    gap = np.linalg.norm(lm[:, INNER_LIP_UPPER[5], :2] - lm[:, INNER_LIP_LOWER[5], :2], axis=1)
+    return gap / interocular_px(lm)
+
+
+def tracked_aperture(clone: Clone, P: np.ndarray) -> np.ndarray:
+    """(F,) distance of the inner-lip midpoints (FPs 2.2, 2.3), mm."""
+    F = clone.feature_points(np.asarray(P, np.float64))
+    return np.linalg.norm(F[:, clone.fp_index("2.2")] - F[:, clone.fp_index("2.3")], axis=1)
+
+
+def closure_events(aperture_mm: np.ndarray) -> list[tuple[int, int]]:
+    """Lip-closure events of a tracked aperture: runs (first, last frame) of closed lips with an
+    open mouth before and after them (a closing gesture of speech, not the closed mouth at rest
+    before or after the sentence)."""
+    a = np.asarray(aperture_mm, np.float64)
+    top = float(np.nanpercentile(a, 95))
+    closed = a <= max(CLOSURE_FRACTION * top, CLOSURE_MIN_MM)
+    opened = a > OPEN_FRACTION * top
+    runs, start = [], None
+    for n in range(len(a) + 1):
+        c = n < len(a) and closed[n]
+        if c and start is None:
+            start = n
+        if not c and start is not None:
+            if opened[:start].any() and opened[n:].any():
+                runs.append((start, n - 1))
+            start = None
+    return runs
+
+
+def face_psnr(clone: Clone, camera, track: dict, frames, renderer=None) -> np.ndarray:
+    """(F,) PSNR (dB) of the re-rendered clone against each frame over its face pixels.
+
+    frames: iterable of (H, W, 3) uint8 RGB frames of `camera`, in track order.
+    """
+    import cv2
+
+    from render.camera import so3_exp
+    from render.gl import Lighting, Renderer
+    from render.raster import rasterize
+
+    face = np.isin(clone.part, [PARTS.index("skin")])
+    keep_tri = face[clone.faces].all(1)
+    out = []
+    own = renderer is None
+    r = Renderer(clone, lighting=Lighting(ambient=1.0, diffuse=0.0)) if own else renderer
+    try:
+        for n, rgb in enumerate(frames):
+            if n >= len(track["P"]):
+                break
+            P, rot, t = track["P"][n], track["rotation"][n], track["translation"][n]
+            img = r.render(camera, P, rot, t)
+            Xw = clone.vertices(P) @ so3_exp(rot).T + t
+            ras = rasterize(camera, Xw, clone.faces)
+            m = ras.tri_id >= 0
+            m[m] = keep_tri[ras.tri_id[m]]
+            k = 2 * MASK_EROSION_PX + 1
+            m = cv2.erode(m.astype(np.uint8), np.ones((k, k), np.uint8)).astype(bool)
+            if m.sum() < 50:
+                out.append(np.nan)
+                continue
+            d = img[m].astype(np.float64) - rgb[m].astype(np.float64)
+            mse = float((d * d).mean())
+            out.append(10 * np.log10(255.0 ** 2 / max(mse, 1e-12)))
+    finally:
+        if own:
+            r.close()
+    return np.array(out)
+
+
+def agreement(clone: Clone, camera, track: dict, landmarks: np.ndarray, transcript: str | None = None,
+              psnr: np.ndarray | None = None) -> dict:
+    """The metrics of the module docstring for one clip.
+
+    Args:
+        track: `track_videos`' dict; landmarks: (F, 478, 3) detector landmarks of view 0.
+        transcript: the sentence (for the closures), psnr: `face_psnr`'s output.
+    """
+    from tracker.tracking.real import region_nme
+    from tracker.tracking.fit import State
+    from render.camera import so3_exp
+    from tracker.tracking.track import STATUS_NAMES
+
+    P = np.asarray(track["P"], np.float64)
+    lm = np.asarray(landmarks, np.float64)
+    have = np.all(np.isfinite(lm[:, :, :2]), axis=(1, 2))
+    ap_t = tracked_aperture(clone, P)
+    ap_d = detector_aperture(lm)
+    r = float(np.corrcoef(ap_t[have], ap_d[have])[0, 1]) if have.sum() > 2 else float("nan")
+    regions: dict[str, list[float]] = {}
+    for n in np.flatnonzero(have):
+        st = State(P[n], so3_exp(track["rotation"][n]), np.asarray(track["translation"][n], np.float64))
+        for k, v in region_nme(clone, camera, st, lm[n]).items():
+            regions.setdefault(k, []).append(v)
+    runs = closure_events(ap_t)
+    status = np.asarray(track["status"])
+    out = {"frames": int(len(P)), "frames_ok": int((status == 0).sum()),
+           "status_counts": {name: int((status == i).sum()) for i, name in enumerate(STATUS_NAMES)},
+           "lip_aperture_r": round(r, 4),
+           "landmark_nme": {k: round(float(np.mean(v)), 5) for k, v in regions.items()},
+           "closure_events": [list(map(int, e)) for e in runs],
+           "closures_found": len(runs)}
+    if transcript is not None:
+        out["transcript"] = transcript
+        out["closures_expected"] = bilabials(transcript)
+        out["all_closures_found"] = len(runs) >= out["closures_expected"]
+    if psnr is not None:
+        ok = np.isfinite(psnr)
+        out["face_psnr_db"] = round(float(np.mean(psnr[ok])), 3) if ok.any() else None
+        out["face_psnr_db_min"] = round(float(np.min(psnr[ok])), 3) if ok.any() else None
+    return out
