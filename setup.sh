@@ -8,3 +8,8 @@ PY=${PYTHON:-python3}
 .venv/bin/python -m pip install -q --upgrade pip >/dev/null 2>&1 || true
 .venv/bin/python -m pip install -q torch==2.13.0
 .venv/bin/python -m pip install -q -e ".[test]"
+# MediaPipe (face landmarks of real video) without its declared dependencies: mediapipe 1.2.x asks for
+# the GUI build opencv-contrib-python, which would install a second cv2 over the headless one. What it
+# really needs at run time (certifi, matplotlib, numpy) comes with the package above. Keep this its
+# own --no-deps step, after everything else: a later resolve of mediapipe would pull the GUI OpenCV.
+.venv/bin/python -m pip install -q --no-deps "mediapipe==1.2.2"

@@ -14,6 +14,9 @@ os.environ.setdefault("FAPCLONE_CACHE", tempfile.mkdtemp(prefix="fapclone-cache-
 
 ROOT = Path(__file__).resolve().parents[1]
 SHARED_DATA = (ROOT / ".." / "shared" / "data").resolve()
+#: The MediaPipe model the real-video tests use (never downloaded: the shared copy).
+LANDMARKER = SHARED_DATA / "models" / "face_landmarker.task"
+os.environ.setdefault("FAPCLONE_LANDMARKER", str(LANDMARKER))
 
 
 @pytest.fixture(scope="session")
@@ -33,3 +36,18 @@ def default_clone():
 def other_clone():
     from tracker.clones.speakers import get_clone
     return get_clone("other")
+
+
+@pytest.fixture(scope="session")
+def landmarker_model() -> Path:
+    """The shared MediaPipe Face Landmarker model (fails loudly when it is missing)."""
+    assert LANDMARKER.is_file(), f"MediaPipe model missing: {LANDMARKER}"
+    return LANDMARKER
+
+
+@pytest.fixture(scope="session")
+def grid(shared_data) -> Path:
+    """The shared GRID clips."""
+    d = shared_data / "grid"
+    assert (d / "pwij3p.mpg").is_file(), f"GRID clips missing in {d}"
+    return d

@@ -372,6 +372,10 @@ def bench_real(videos, clone=None, transcripts=None, split: bool = False, fov_de
         name = Path(video).name
         text = texts.get(name) or texts.get(Path(video).stem)
         m = agreement(c, cam, _subset(track, lo, len(track["P"])), track["landmarks"][lo:], text, psnr)
+        if split:   # bilabials have no timings: closures are counted over the whole clip
+            whole = agreement(c, cam, track, track["landmarks"], text)
+            m.update({k: whole[k] for k in ("closure_events", "closures_found", "closures_expected",
+                                            "all_closures_found") if k in whole})
         m.update(video=str(video), clone=c.name, tracking_fps=round(track["tracking_fps"], 2),
                  tracking_fps_cpu=round(track["tracking_fps_cpu"], 2),
                  clone_seconds=None if build_s is None else round(build_s, 2),

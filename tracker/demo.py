@@ -91,18 +91,34 @@ def _frames(path: Path):
 def videos_step(default, other, rec: Path, out: Path, track: dict, P_def, P_oth, rot_dec, fps: float,
                 on_progress=None) -> None:
     """side_by_side.mp4 (view 0 | default reconstructed | other) and overlay.mp4 (model on both views)."""
+    from tracker.rig.calibration import load_calibration
+    cams = load_calibration(rec / "calib.json")
+    views = zip(_frames(rec / "view0.mp4"), _frames(rec / "view1.mp4"))
+    write_videos(default, other, cams, views, out, track, P_def, P_oth, rot_dec, fps, on_progress=on_progress)
+
+
+def write_videos(clone, other, cams, views, out: Path, track: dict, P_self, P_oth, rot_dec, fps: float,
+                 lighting=None, on_progress=None) -> None:
+    """side_by_side.mp4 (view 0 | `clone` playing the decoded stream | `other` playing it) and
+    overlay.mp4 (the tracked model drawn on every view, the paper's Fig. 4).
+
+    Args:
+        cams: the V cameras; views: iterable of per-frame V-tuples of (H, W, 3) RGB images.
+        P_self, P_oth: (F, p) the interpreted P of each clone; rot_dec: (F, 3) the decoded head
+            rotation (FAPs 48–50), played with the tracked translation (FAPs carry none).
+        lighting: `render.gl.Lighting` of `clone` (a clone built from video has its lighting in its
+            textures: ambient 1, no diffuse); `other` keeps the renderer's default.
+    """
     import cv2
 
     from render.gl import Renderer
     from render.overlay import overlay_frame, side_by_side
 
-    from tracker.rig.calibration import load_calibration
     from tracker.rig.video import VideoWriter
 
-    cams = load_calibration(rec / "calib.json")
     cam = cams[0]
-    trans_o = placed_like(default, other, cam, track["translation"])
-    F = len(P_def)
+    trans_o = placed_like(clone, other, cam, track["translation"])
+    F = len(P_self)
     # one GL context at a time (pyrender's EGL platform terminates the display on delete): the
     # `other` renders come first, kept PNG-compressed in memory
     report = on_progress or (lambda stage, done, total: None)
@@ -111,18 +127,18 @@ def videos_step(default, other, rec: Path, out: Path, track: dict, P_def, P_oth,
         for n in range(F):
             other_png.append(cv2.imencode(".png", ro.render(cam, P_oth[n], rot_dec[n], trans_o[n]))[1])
             report("render other", n + 1, F)
-    labels = ["original (view 0)", "reconstructed: default", "interpreted by: other"]
-    views = zip(_frames(rec / "view0.mp4"), _frames(rec / "view1.mp4"))
+    labels = ["original (view 0)", f"reconstructed: {clone.name}", f"interpreted by: {other.name}"]
+    view_labels = ["tracked model, view 0"] + [f"view {v}" for v in range(1, len(cams))]
     sbs = overlay = None
     try:
-        with Renderer(default) as rd:
-            for n, (v0, v1) in zip(range(F), views):
-                a = rd.render(cam, P_def[n], rot_dec[n], track["translation"][n])
+        with Renderer(clone, lighting=lighting) as rd:
+            for n, frame in zip(range(F), views):
+                a = rd.render(cam, P_self[n], rot_dec[n], track["translation"][n])
                 b = cv2.imdecode(other_png[n], cv2.IMREAD_UNCHANGED)
-                img = side_by_side([v0, a, b], labels=labels)
+                img = side_by_side([frame[0], a, b], labels=labels)
                 pose = (track["P"][n], track["rotation"][n], track["translation"][n])
-                ov = side_by_side([overlay_frame(v, default, c, *pose) for v, c in zip((v0, v1), cams)],
-                                  labels=["tracked model, view 0", "view 1"])
+                ov = side_by_side([overlay_frame(v, clone, c, *pose) for v, c in zip(frame, cams)],
+                                  labels=view_labels[:len(cams)])
                 if sbs is None:
                     sbs = VideoWriter(out / "side_by_side.mp4", fps, (img.shape[1], img.shape[0]))
                     overlay = VideoWriter(out / "overlay.mp4", fps, (ov.shape[1], ov.shape[0]))
@@ -135,9 +151,37 @@ def videos_step(default, other, rec: Path, out: Path, track: dict, P_def, P_oth,
                 wtr.abort()
         raise
     if sbs is None:
-        raise FapcloneError(f"{rec / 'view0.mp4'}: no frame could be read")
+        raise FapcloneError("no frame could be read for the videos")
     sbs.close()
     overlay.close()
+
+
+def code_step(clone, track: dict, fps: float, out: Path, quant: int, interpreters) -> dict:
+    """speech.fap (the realised speech FAPs + head rotation 48–50), speech.fba (fap_quant `quant`,
+    an I plane a second), decoded and interpreted (eq. 2) by each clone of `interpreters`.
+
+    Returns: stream, enc (EncodeResult), dec (decoded stream), P (per interpreter name: (F, p)),
+    interpreted (the first interpreter's regenerated stream), rot_dec (F, 3), faps.
+    """
+    from tracker.fap.codec import decode, encode
+    from tracker.fap.convert import head_rotation, realised_faps, stream_from_params
+    from tracker.fap.fapfile import write_fap
+    from tracker.fap.interpret import Interpreter
+
+    faps = realised_faps(clone, head=True)
+    stream = stream_from_params(clone, track["P"], track["rotation"], fps, faps, "speech")
+    write_fap(stream, out / "speech.fap")
+    enc = encode(stream, quant, int(round(fps)))
+    atomic_write(out / "speech.fba", lambda f: f.write(enc.data))
+    dec = decode((out / "speech.fba").read_bytes()).stream
+    write_fap(dec, out / "decoded.fap")
+    P, interpreted = {}, None
+    for c in interpreters:
+        regen, P[c.name] = Interpreter(c).interpret_stream(dec)
+        interpreted = regen if interpreted is None else interpreted
+    rot_dec = head_rotation(np.where(dec.masks[:, 47:50], dec.values[:, 47:50], 0))
+    return {"stream": stream, "enc": enc, "dec": dec, "P": P, "interpreted": interpreted, "rot_dec": rot_dec,
+            "faps": faps}
 
 
 def run_demo(out: Path, seconds: float, seed: int = 0, quant: int = 1, on_step=None,
@@ -148,13 +192,10 @@ def run_demo(out: Path, seconds: float, seed: int = 0, quant: int = 1, on_step=N
         on_step: optional callable(name) when a step starts.
         on_progress: optional callable(stage, done, total) inside the long steps.
     """
-    from tracker.experiments import load_params, run_cross_clone, run_rate_distortion
-    from tracker.fap.codec import decode, encode
-    from tracker.fap.convert import head_rotation, realised_faps, stream_from_params
-    from tracker.fap.fapfile import write_fap
-    from tracker.fap.interpret import Interpreter
-    from tracker.fap.psnr import fap_psnr
     from tracker.clones.speakers import get_clone
+    from tracker.experiments import load_params, run_cross_clone, run_rate_distortion
+    from tracker.fap.convert import realised_faps
+    from tracker.fap.psnr import fap_psnr
 
     step = _Steps(on_step)
     report = on_progress or (lambda stage, done, total: None)
@@ -170,19 +211,12 @@ def run_demo(out: Path, seconds: float, seed: int = 0, quant: int = 1, on_step=N
         acc = accuracy_step(default, track, rec)
     fps = float(syn["fps"])
     with step("FAP code / decode / interpret"):
-        faps = realised_faps(default, head=True)
-        stream = stream_from_params(default, track["P"], track["rotation"], fps, faps, "speech")
-        write_fap(stream, out / "speech.fap")
-        enc = encode(stream, quant, 25)
-        atomic_write(out / "speech.fba", lambda f: f.write(enc.data))
-        dec = decode((out / "speech.fba").read_bytes()).stream
-        write_fap(dec, out / "decoded.fap")
+        coded = code_step(default, track, fps, out, quant, [default, other])
+        stream, enc, dec = coded["stream"], coded["enc"], coded["dec"]
+        P_def, P_oth, rot_dec, faps = coded["P"][default.name], coded["P"][other.name], coded["rot_dec"], coded["faps"]
         speech = realised_faps(default)
-        interp_d, P_def = Interpreter(default).interpret_stream(dec)
-        _, P_oth = Interpreter(other).interpret_stream(dec)
-        rot_dec = head_rotation(np.where(dec.masks[:, 47:50], dec.values[:, 47:50], 0))
         psnr = {"decoded_db": round(fap_psnr(stream, dec, speech)[0], 3),
-                "interpreted_db": round(fap_psnr(stream, interp_d, speech)[0], 3),
+                "interpreted_db": round(fap_psnr(stream, coded["interpreted"], speech)[0], 3),
                 "decoded_head_db": round(fap_psnr(stream, dec, [48, 49, 50])[0], 3)}
     with step("videos"):
         videos_step(default, other, rec, out, track, P_def, P_oth, rot_dec, fps, on_progress=report)
@@ -211,3 +245,77 @@ def run_demo(out: Path, seconds: float, seed: int = 0, quant: int = 1, on_step=N
     }
     write_json(summary, out / "summary.json")
     return summary
+
+
+# ------------------------------------------------------------------ real video
+def run_real_demo(video, out: Path, quant: int = 1, fov_deg: float | None = None, landmarker=None,
+                  transcripts=None, other_name: str = "other", on_step=None, on_progress=None) -> dict:
+    """The whole chain on one real clip, into `out`:
+
+        landmarks → clone from video                               speaker.npz
+          → track (landmark-guided, one uncalibrated view)          track.npz, track.csv
+          → FAP stream of the track, low-delay bitstream            speech.fap, speech.fba
+          → decode → interpret (eq. 2) with the speaker and `other` decoded.fap
+          → original | speaker's clone | other                      side_by_side.mp4
+          → the tracked model on the frames (Fig. 4)                overlay.mp4
+          → agreement with the detector, closures, face PSNR        real_metrics.json
+
+    Returns the metrics (also written to real_metrics.json).
+    """
+    from render.clone import save
+    from render.gl import Lighting
+
+    from tracker.clones.from_video import FromVideoOptions, clone_from_video
+    from tracker.clones.speakers import get_clone
+    from tracker.fap.convert import realised_faps
+    from tracker.fap.psnr import fap_psnr
+    from tracker.rig.calibration import DEFAULT_FOV_DEG, single_view_calibration
+    from tracker.tracking.real_eval import agreement, face_psnr, read_transcripts
+    from tracker.tracking.track import TrackOptions, save_track, track_videos
+
+    video = Path(video)
+    fov = DEFAULT_FOV_DEG if fov_deg is None else fov_deg
+    step = _Steps(on_step)
+    report = on_progress or (lambda stage, done, total: None)
+    stage = lambda name: (lambda done, total: report(name, done, total))  # noqa: E731
+    t_start = time.perf_counter()
+    other = get_clone(other_name)
+    with step("clone from video"):
+        clone, build = clone_from_video([video], options=FromVideoOptions(fov_deg=fov), landmarker=landmarker,
+                                        on_progress=report)
+        save(clone, out / "speaker.npz")
+    cal = single_view_calibration(video, fov)
+    with step("track"):
+        track = track_videos(clone, cal, [str(video)], TrackOptions(landmarker=landmarker),
+                             on_frame=stage("track"))
+        save_track(out / "track.npz", track, csv=out / "track.csv")
+    fps = float(track["fps"])
+    with step("FAP code / decode / interpret"):
+        coded = code_step(clone, track, fps, out, quant, [clone, other])
+        speech = realised_faps(clone)
+        psnr = {"decoded_db": round(fap_psnr(coded["stream"], coded["dec"], speech)[0], 3),
+                "interpreted_db": round(fap_psnr(coded["stream"], coded["interpreted"], speech)[0], 3)}
+    unlit = Lighting(ambient=1.0, diffuse=0.0)
+    with step("videos"):
+        write_videos(clone, other, cal.cameras, ((f,) for f in _frames(video)), out, track,
+                     coded["P"][clone.name], coded["P"][other.name], coded["rot_dec"], fps, lighting=unlit,
+                     on_progress=report)
+    with step("metrics"):
+        if transcripts is None and (video.parent / "transcripts.csv").is_file():
+            transcripts = video.parent / "transcripts.csv"
+        texts = read_transcripts(transcripts) if transcripts else {}
+        text = texts.get(video.name) or texts.get(video.stem)
+        face = face_psnr(clone, cal.cameras[0], track, _frames(video))
+        metrics = agreement(clone, cal.cameras[0], track, track["landmarks"], text, face)
+    metrics.update({
+        "video": str(video), "out": str(out), "frames": int(len(track["P"])), "fps": fps,
+        "clone": {k: build[k] for k in ("variance_explained", "total", "noise_floor_mm", "key_frames",
+                                        "seconds", "fapu_mm")},
+        "tracking_fps": round(float(track["tracking_fps"]), 3), "warnings": track.get("warnings", []),
+        "fap": {"faps": coded["faps"], "n_faps": len(coded["faps"]), "quant": quant,
+                "kbps": round(coded["enc"].kbps(fps), 4), "bits": coded["enc"].bits, "psnr": psnr},
+        "step_seconds": step.times, "total_seconds": round(time.perf_counter() - t_start, 2),
+    })
+    metrics["files"] = sorted(p.name for p in out.iterdir() if p.is_file()) + ["real_metrics.json"]
+    write_json(metrics, out / "real_metrics.json")
+    return metrics

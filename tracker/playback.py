@@ -84,15 +84,17 @@ def play_video(clone, seq: dict, camera, output, fps: float, base_pose, on_frame
 
 
 def overlay_video(clone, calibration, videos, track: dict, output, alpha: float = 0.35,
-                  wireframe: bool = True, on_frame=None) -> int:
+                  wireframe: bool = True, on_frame=None, landmarks=None) -> int:
     """Draw `track` (load_track's dict) over its videos, the views side by side, into `output` (.mp4).
+
+    `landmarks`: optional (F, 478, ≥2) detector landmarks drawn on view 0 (small yellow dots).
 
     Returns the number of frames written. FapcloneError when the track does not fit the clone or the
     videos (before anything is written).
     """
     import cv2
 
-    from render.overlay import draw_model, draw_wireframe, side_by_side
+    from render.overlay import draw_model, draw_points, draw_wireframe, side_by_side
     from tracker.rig.video import VideoWriter, open_views
 
     if track["P"].shape[1] != clone.n_params or (track["clone"] and track["clone"] != clone.name):
@@ -110,12 +112,15 @@ def overlay_video(clone, calibration, videos, track: dict, output, alpha: float 
                     break
                 panels = []
                 pose = (track["P"][n], track["rotation"][n], track["translation"][n])
-                for cam, bgr in zip(mv.cameras, views):
+                for v, (cam, bgr) in enumerate(zip(mv.cameras, views)):
                     rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
                     if wireframe:   # a translucent mesh, so the video shows through
                         wire = draw_wireframe(rgb.copy(), clone, cam, *pose)
                         rgb = cv2.addWeighted(rgb, 1 - alpha, wire, alpha, 0)
-                    panels.append(draw_model(rgb, clone, cam, *pose, wireframe=False))
+                    rgb = draw_model(rgb, clone, cam, *pose, wireframe=False)
+                    if v == 0 and landmarks is not None and n < len(landmarks):
+                        rgb = draw_points(rgb, np.asarray(landmarks[n])[:, :2], color=(0, 255, 255), radius=0.6)
+                    panels.append(rgb)
                 frame = side_by_side(panels, labels=[f"{c.name} {n}" for c in mv.cameras])
                 if writer is None:
                     writer = VideoWriter(output, mv.fps, (frame.shape[1], frame.shape[0]))

@@ -19,6 +19,15 @@ def register(commands, bench) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--quant", type=int, default=1, help="fap_quant of speech.fba (1..31, default 1)")
     p.add_argument("--json", action="store_true", help="print summary.json instead of the text summary")
+    p.add_argument("--real", default=None, metavar="VIDEO",
+                   help="run the real-video recipe on this clip instead (clone from video, track, FAPs, "
+                        "interpretation, videos, real_metrics.json)")
+    p.add_argument("--fov-deg", type=float, default=None, help="with --real: the clip's horizontal field of "
+                                                               "view (default 30)")
+    p.add_argument("--transcripts", default=None, help="with --real: transcripts CSV (default: "
+                                                       "transcripts.csv beside the clip)")
+    from tracker.cli.landmarks import add_landmarker_arg
+    add_landmarker_arg(p)
     p.set_defaults(func=cmd_demo)
 
 
@@ -43,7 +52,25 @@ def summary_text(s: dict) -> str:
     return "\n".join(lines)
 
 
+def real_summary_text(m: dict) -> str:
+    c = m["clone"]
+    lines = [f"fapclone demo --real: {m['video']}, {m['frames']} frames at {m['fps']:g} fps → {m['out']}",
+             f"  clone: {100 * c['total']:.2f} % of the variance in 6 parameters (landmark noise floor "
+             f"{c['noise_floor_mm']['jitter']:.2f} mm), built in {c['seconds']['total']:.1f} s",
+             f"  tracking {m['tracking_fps']} frames/s, {m['frames_ok']} frames ok; lip aperture r "
+             f"{m['lip_aperture_r']}, lip landmark error {m['landmark_nme'].get('lips')} of the inter-ocular distance",
+             f"  closures {m['closures_found']} / {m.get('closures_expected', '?')} bilabials; face PSNR "
+             f"{m.get('face_psnr_db')} dB",
+             f"  speech.fba: {m['fap']['n_faps']} FAPs, fap_quant {m['fap']['quant']}, {m['fap']['kbps']} kbit/s; "
+             f"PSNR decoded {m['fap']['psnr']['decoded_db']} dB, interpreted {m['fap']['psnr']['interpreted_db']} dB"]
+    lines += [f"  warning: {w}" for w in m["warnings"]]
+    lines.append(f"  total {m['total_seconds']:.0f} s; files: {', '.join(m['files'])}")
+    return "\n".join(lines)
+
+
 def cmd_demo(args) -> int:
+    if args.real is not None:
+        return _cmd_real(args)
     seconds = args.seconds if args.seconds is not None else (6.0 if args.quick else 36.0)
     if not 0 < seconds <= 600:
         raise FapcloneError(f"--seconds must be in (0, 600], got {seconds}")
@@ -58,4 +85,22 @@ def cmd_demo(args) -> int:
         s = run_demo(out, seconds, args.seed, args.quant, on_progress=bars,
                      on_step=lambda name: print(f"fapclone demo: {name} …", file=sys.stderr, flush=True))
     print(json.dumps(s, indent=2) if args.json else summary_text(s))
+    return 0
+
+
+def _cmd_real(args) -> int:
+    from tracker.demo import run_real_demo
+    if not 1 <= args.quant <= 31:
+        raise FapcloneError(f"--quant must be in 1..31, got {args.quant}")
+    if not Path(args.real).is_file():
+        raise FapcloneError(f"video not found: {args.real}")
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise FapcloneError(f"output {out} exists and is not a folder")
+    out.mkdir(parents=True, exist_ok=True)
+    with StageBars() as bars:
+        m = run_real_demo(args.real, out, args.quant, args.fov_deg, args.landmarker, args.transcripts,
+                          on_progress=bars,
+                          on_step=lambda name: print(f"fapclone demo: {name} …", file=sys.stderr, flush=True))
+    print(json.dumps(m, indent=2) if args.json else real_summary_text(m))
     return 0

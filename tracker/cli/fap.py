@@ -51,7 +51,8 @@ def register(commands, bench) -> None:
     q.set_defaults(func=cmd_psnr)
 
     q = sub.add_parser("from-params", help="FAP stream of per-frame P (and head pose) of a clone")
-    q.add_argument("input", help=".npz with P (N, p) and optional pose (N, 6) or (N, 3) axis-angle, fps")
+    q.add_argument("input", help="track.npz (`fapclone track`), or an .npz with P (N, p) and optional pose "
+                                 "(N, 6) or (N, 3) axis-angle, fps")
     q.add_argument("--clone", required=True)
     q.add_argument("-o", "--output", required=True)
     q.add_argument("--fps", type=float, default=None, help="frame rate (default: the file's, else 25)")
@@ -160,12 +161,12 @@ def cmd_from_params(args) -> int:
     c = _clone(args.clone)
     P = np.atleast_2d(d["P"]).astype(np.float64)
     rot = None
-    if "pose" in d:
-        pose = np.asarray(d["pose"], np.float64)
+    if "pose" in d or "rotation" in d:          # a params file's pose (N, 6 | 3) or a track's rotation (N, 3)
+        pose = np.asarray(d["pose"] if "pose" in d else d["rotation"], np.float64)
         if pose.shape[0] != len(P) or pose.shape[-1] not in (3, 6) or pose.ndim != 2:
             raise FapcloneError(f"pose must be (N, 6) or (N, 3) with N = {len(P)}, got {pose.shape}")
         rot = pose[:, :3]
-    fps = args.fps or (float(d["fps"]) if "fps" in d else 25.0)
+    fps = args.fps or (float(np.asarray(d["fps"]).reshape(-1)[0]) if "fps" in d else 25.0)
     s = stream_from_params(c, P, rot, fps, args.faps, Path(args.input).stem)
     write_fap(s, args.output)
     return 0

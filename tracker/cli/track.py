@@ -23,21 +23,26 @@ from tracker.cli.util import StageBars, input_file, print_json, progress_callbac
 def register(commands, bench) -> None:
     p = commands.add_parser("track", help="track P and the head pose in calibrated videos")
     p.add_argument("--clone", default="default", help="default, other or a clone .npz")
-    p.add_argument("--calib", required=True, help="calibration file")
-    p.add_argument("--video", action="append", required=True, help="video of a view (repeat per video)")
+    _view_args(p)
     p.add_argument("-o", "--output", required=True, help="output track .npz")
     p.add_argument("--csv", default=None, help="also write a CSV, one row per frame")
     p.add_argument("--init-pose", default=None, metavar="RX,RY,RZ,TX,TY,TZ",
                    help="first-frame head pose: axis-angle (rad) and translation (mm), model → world")
     _solver_args(p)
+    p.add_argument("--landmarks", choices=("auto", "on", "off"), default="auto",
+                   help="MediaPipe face landmarks to initialise, pull and check the fit (auto: on for real "
+                        "video, off for `fapclone synth` recordings)")
+    from tracker.cli.landmarks import add_landmarker_arg
+    add_landmarker_arg(p)
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_track)
 
     p = commands.add_parser("overlay", help="draw a track over its videos, views side by side (Fig. 4)")
     p.add_argument("--clone", default="default", help="default, other or a clone .npz")
-    p.add_argument("--calib", required=True, help="calibration file")
-    p.add_argument("--video", action="append", required=True, help="video of a view (repeat per video)")
+    _view_args(p)
     p.add_argument("--track", required=True, help="track .npz")
+    p.add_argument("--landmarks", default=None, metavar="LM.npz",
+                   help="also draw these landmarks (`fapclone landmarks`) on view 0")
     p.add_argument("-o", "--output", required=True, help="output video (.mp4)")
     p.add_argument("--no-wireframe", action="store_true", help="feature points and lips only")
     p.add_argument("--alpha", type=float, default=0.35, help="opacity of the wireframe (default 0.35)")
@@ -57,6 +62,29 @@ def register(commands, bench) -> None:
     q.add_argument("--json", action="store_true", help="print JSON only")
     _solver_args(q)
     q.set_defaults(func=cmd_bench_track)
+
+
+def _view_args(p) -> None:
+    p.add_argument("--calib", default=None,
+                   help="calibration file (optional with one video: a pinhole camera from --fov-deg)")
+    p.add_argument("--video", action="append", required=True, help="video of a view (repeat per video)")
+    p.add_argument("--fov-deg", type=float, default=None,
+                   help="horizontal field of view of a single uncalibrated video (default 30, see the README)")
+
+
+def view_calibration(args):
+    """The calibration of --calib, or of one uncalibrated --video (pinhole camera from --fov-deg)."""
+    from tracker.rig.calibration import DEFAULT_FOV_DEG, read_calibration, single_view_calibration
+    if args.calib is not None:
+        if args.fov_deg is not None:
+            raise FapcloneError("--fov-deg is for a video without --calib")
+        return read_calibration(args.calib)
+    if len(args.video) != 1:
+        raise FapcloneError(f"{len(args.video)} videos need a calibration file (--calib)")
+    v = args.video[0]
+    if not any(ch in v for ch in "*?[") and not Path(v).exists():
+        raise FapcloneError(f"video not found: {v}")
+    return single_view_calibration(v, DEFAULT_FOV_DEG if args.fov_deg is None else args.fov_deg)
 
 
 def _solver_args(p) -> None:
@@ -113,19 +141,28 @@ def cmd_track(args) -> int:
     from tracker.clones.speakers import get_clone
     from tracker.tracking.track import save_track, track_videos
 
+    import dataclasses
+
     opt = solver_options(args, parse_pose(args.init_pose))
+    opt = dataclasses.replace(opt, landmarks=args.landmarks, landmarker=args.landmarker)
     for v in args.video:
         if not any(ch in v for ch in "*?[") and not Path(v).exists():
             raise FapcloneError(f"video not found: {v}")
-    cal = read_calibration(args.calib)
+    cal = view_calibration(args)
     clone = get_clone(args.clone)
     with progress_callback("track", disable=args.quiet) as bar:
         track = track_videos(clone, cal, args.video, opt, on_frame=bar)
     save_track(args.output, track, csv=args.csv)
+    for w in track.get("warnings", []):
+        print(f"fapclone: warning: {w}", file=sys.stderr)
     status = track["status"]
-    print_json({"frames": int(len(status)), "fps": round(track["tracking_fps"], 2),
-                "lost_frames": int((status == 2).sum()), "init_frames": int((status == 1).sum()),
-                "residual_median": float(np.nanmedian(track["residual"])), "output": args.output})
+    out = {"frames": int(len(status)), "fps": round(track["tracking_fps"], 2),
+           "lost_frames": int((status == 2).sum()), "init_frames": int((status == 1).sum()),
+           "flagged_frames": int((status == 3).sum()),
+           "residual_median": float(np.nanmedian(track["residual"])), "output": args.output}
+    if "landmark_nme" in track and np.isfinite(track["landmark_nme"]).any():
+        out["landmark_nme_median"] = round(float(np.nanmedian(track["landmark_nme"])), 5)
+    print_json(out)
     return 0
 
 
@@ -136,12 +173,16 @@ def cmd_overlay(args) -> int:
     from tracker.tracking.track import load_track
 
     input_file(args.track, "track")
-    cal = read_calibration(args.calib)
+    cal = view_calibration(args)
     clone = get_clone(args.clone)
     tr = load_track(args.track)
+    lms = None
+    if args.landmarks is not None:
+        from tracker.landmarks.detect import load_landmarks
+        lms = load_landmarks(input_file(args.landmarks, "landmarks")).points
     with progress_callback("overlay") as bar:
         n = overlay_video(clone, cal, args.video, tr, args.output, args.alpha, not args.no_wireframe,
-                          on_frame=bar)
+                          on_frame=bar, landmarks=lms)
     print_json({"frames": n, "output": args.output})
     return 0
 

@@ -81,6 +81,9 @@ class TrackOptions:
         landmark_sigma: landmark noise, fraction of the inter-ocular distance.
         flag_nme: feature-point error over the inter-ocular distance above which a frame is flagged.
         flag_residual: photometric residual above this × the clip's median: flagged.
+        mismatch_nme: median feature-point error (over the inter-ocular distance) above which the
+            clone is reported not to match the face in the video (a clone built from the speaker
+            scores about 0.005 on GRID, `default` on a real person 0.024).
     """
 
     fit: FitOptions = field(default_factory=FitOptions)
@@ -102,6 +105,7 @@ class TrackOptions:
     landmark_sigma: float = 0.01
     flag_nme: float = 0.05
     flag_residual: float = 3.0
+    mismatch_nme: float = 0.015
 
 
 # ------------------------------------------------------------ initialisation
@@ -374,16 +378,39 @@ def track_videos(clone: Clone, cameras, video_paths, options: TrackOptions | Non
         raise TrackError("the videos have no frames")
     F = len(rows["P"])
     extra = {}
+    if landmarker is not None and all(lm is None for lm in tracker.landmarks):
+        raise TrackError(f"{paths[0]}: no face found in any of its {F} frames")
     if landmarker is not None:
         nan = np.full((478, 3), np.nan, np.float32)
         extra = {"landmark_nme": np.array(tracker.nme, np.float64),
                  "landmarks": np.stack([nan if lm is None else lm for lm in tracker.landmarks])}
+        extra["warnings"] = _landmark_warnings(clone, extra["landmark_nme"], np.array(rows["status"]), options)
     return {**extra, "P": np.array(rows["P"]), "rotation": so3_log_continuous(np.array(rows["rotation"])),
             "translation": np.array(rows["translation"]), "residual": np.array(rows["residual"], np.float64),
             "iterations": np.array(rows["iterations"], np.int32), "status": np.array(rows["status"], np.int8),
             "fps": float(fps), "seconds": spent, "tracking_fps": F / spent if spent > 0 else 0.0,
             "cpu_seconds": cpu, "tracking_fps_cpu": F / cpu if cpu > 0 else 0.0, "retried_frames": tracker.retried,
             "clone": clone.name, "views": [c.name for c in cams], "param_names": list(clone.param_names)}
+
+
+def _landmark_warnings(clone: Clone, nme: np.ndarray, status: np.ndarray, options: TrackOptions) -> list[str]:
+    """One-line warnings of a landmark-guided track: frames without a face, flagged frames, and a
+    clone that does not match the face."""
+    out = []
+    missing = int(np.isnan(nme).sum())
+    if missing:
+        out.append(f"no face found in {missing} of {len(nme)} frames")
+    flagged = int((status == STATUS_FLAGGED).sum())
+    if flagged:
+        out.append(f"{flagged} of {len(nme)} frames flagged (fit disagrees with the landmarks or fits far "
+                   f"worse than the clip's median)")
+    if np.isfinite(nme).any():
+        med = float(np.nanmedian(nme))
+        if med > options.mismatch_nme:
+            out.append(f"clone {clone.name!r} does not match the face in the video (median feature-point "
+                       f"error {100 * med:.1f}% of the inter-ocular distance, over {100 * options.mismatch_nme:.1f}%"
+                       f"): build the speaker's own clone with `fapclone clone from-video`")
+    return out
 
 
 # ---------------------------------------------------------------- track files

@@ -1,0 +1,327 @@
+"""Real video end to end on the shared GRID clips: MediaPipe landmarks, the canonical mesh, the
+landmark fit, a clone built from video, landmark-guided tracking with honest status, the metrics of
+`bench real`, and the CLI (landmarks, clone from-video, track without a calibration, demo --real).
+No mock of MediaPipe: the real model in ../shared/data/models."""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import cv2
+import numpy as np
+import pytest
+
+from render.clone import PARTS, load, save
+from render.errors import FapcloneError
+from tracker.cli import main
+from tracker.landmarks import topology as topo
+from tracker.landmarks.detect import (LandmarkError, Landmarker, detect_landmarks, load_landmarks,
+                                      resolve_model, save_landmarks, upright)
+from tracker.rig.calibration import pinhole_camera, single_view_calibration
+from tracker.tracking.landmark_fit import (fit_landmarks, landmark_model, pnp_pose, project_state,
+                                           residual_jacobian)
+from tracker.tracking.fit import State
+
+
+# ------------------------------------------------------------------ fixtures
+@pytest.fixture(scope="module")
+def pw_video(grid):
+    return grid / "pwij3p.mpg"
+
+
+@pytest.fixture(scope="module")
+def pw_landmarks(pw_video, landmarker_model):
+    return detect_landmarks(pw_video, landmarker_model)
+
+
+@pytest.fixture(scope="module")
+def pw_build(pw_video, pw_landmarks, landmarker_model):
+    from tracker.clones.from_video import FromVideoOptions, clone_from_video
+    return clone_from_video([pw_video], options=FromVideoOptions(texture_size=256), landmarker=landmarker_model,
+                            landmarks=[pw_landmarks])
+
+
+@pytest.fixture(scope="module")
+def pw_clone(pw_build):
+    return pw_build[0]
+
+
+@pytest.fixture(scope="module")
+def pw_track(pw_clone, pw_video):
+    from tracker.tracking.track import TrackOptions, track_videos
+    return track_videos(pw_clone, single_view_calibration(pw_video), [str(pw_video)], TrackOptions())
+
+
+def _gap(points):
+    return np.linalg.norm(points[:, 13, :2] - points[:, 14, :2], axis=1) / topo.interocular_px(points)
+
+
+# ----------------------------------------------------------------- landmarks
+def test_landmarks_of_a_grid_clip(pw_landmarks):
+    tr = pw_landmarks
+    assert tr.n_frames == 75 and tr.detected.all() and tr.size == (360, 288) and tr.fps == 25.0
+    assert tr.points.shape == (75, 478, 3) and tr.blendshapes.shape == (75, 52)
+    assert "jawOpen" in tr.blendshape_names and np.all(np.abs(tr.transforms[:, 3, 3] - 1) < 1e-5)
+    gap = _gap(tr.points)
+    # "place white in j three please": /p/ closures at frames ~10-12 and ~42-44, open in between
+    assert gap[10:13].min() < 0.015 and gap[42:45].min() < 0.015
+    assert gap[2:8].min() > 0.1 and gap.max() > 0.15
+    assert 40 < np.median(topo.interocular_px(tr.points)) < 100
+
+
+def test_landmark_file_round_trip_and_errors(pw_landmarks, tmp_path):
+    p = save_landmarks(tmp_path / "lm.npz", pw_landmarks)
+    back = load_landmarks(p)
+    assert np.array_equal(back.points, pw_landmarks.points) and back.blendshape_names == pw_landmarks.blendshape_names
+    bad = tmp_path / "bad.npz"
+    np.savez(bad, points=np.zeros((3, 10, 3)))
+    with pytest.raises(LandmarkError, match="metadata|landmark"):
+        load_landmarks(bad)
+    trunc = tmp_path / "trunc.npz"
+    trunc.write_bytes(p.read_bytes()[:100])
+    with pytest.raises(LandmarkError):
+        load_landmarks(trunc)
+
+
+def test_upside_down_faces_are_rejected(pw_video, landmarker_model):
+    cap = cv2.VideoCapture(str(pw_video))
+    ok, bgr = cap.read()
+    cap.release()
+    rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+    with Landmarker(landmarker_model) as lm:
+        upright_faces = lm.detect(rgb, 0)
+        flipped = lm.detect(np.ascontiguousarray(rgb[::-1]), 40)
+    assert upright_faces and upright(upright_faces[0][0])
+    assert all(not upright(f[0]) for f in flipped)        # MediaPipe answers, the check refuses
+
+
+def test_model_resolution_and_bad_models(tmp_path, monkeypatch, landmarker_model):
+    assert resolve_model(landmarker_model) == landmarker_model
+    with pytest.raises(LandmarkError, match="not found"):
+        resolve_model(tmp_path / "none.task")
+    monkeypatch.setenv("FAPCLONE_LANDMARKER", str(tmp_path / "none.task"))
+    with pytest.raises(LandmarkError, match="FAPCLONE_LANDMARKER"):
+        resolve_model()
+    monkeypatch.delenv("FAPCLONE_LANDMARKER")
+    monkeypatch.setenv("FAPCLONE_CACHE", str(tmp_path / "cache"))
+    with pytest.raises(LandmarkError, match="download .* to .*face_landmarker.task"):
+        resolve_model(download=False)
+    corrupt = tmp_path / "corrupt.task"
+    corrupt.write_bytes(b"PK\x03\x04" + bytes(1000))
+    with pytest.raises(LandmarkError, match="not a usable face landmarker model"):
+        Landmarker(corrupt)
+
+
+def test_canonical_mesh_from_the_model_bundle(landmarker_model, shared_data):
+    c = topo.canonical_face(landmarker_model)
+    obj = shared_data / "mediapipe" / "canonical_face_model.obj"
+    v, vt, f = [], [], []
+    for line in obj.read_text().splitlines():
+        s = line.split()
+        if s and s[0] == "v":
+            v.append([float(x) for x in s[1:4]])
+        elif s and s[0] == "vt":
+            vt.append([float(x) for x in s[1:3]])
+        elif s and s[0] == "f":
+            f.append([[int(i) - 1 for i in c_.split("/")[:2]] for c_ in s[1:4]])
+    v, vt, f = np.array(v) * 10.0, np.array(vt), np.array(f)
+    assert np.abs(c.vertices[:468] - v).max() < 1e-4
+    assert np.array_equal(c.triangles, f[:, :, 0])
+    uv_obj = np.zeros((468, 2))
+    uv_obj[f[:, :, 0].ravel()] = vt[f[:, :, 1].ravel()]
+    assert np.abs(c.uv - np.c_[uv_obj[:, 0], 1 - uv_obj[:, 1]]).max() < 1e-5     # v down here
+    # the triangles closing the mouth and the eyes lie on their loops
+    mouth = set(topo.INNER_LIP_UPPER + topo.INNER_LIP_LOWER)
+    assert set(c.triangles[list(topo.MOUTH_TRIANGLES)].ravel()) <= mouth
+    assert set(c.triangles[list(topo.EYE_TRIANGLES["left"])].ravel()) <= set(topo.LEFT_EYE_UPPER + topo.LEFT_EYE_LOWER)
+    # MPEG-4 axes: the face's left (263) at +x, up +y, towards the viewer +z
+    assert c.vertices[263, 0] > 0 > c.vertices[33, 0] and c.vertices[10, 1] > c.vertices[152, 1]
+    assert 60 < np.linalg.norm(c.vertices[473] - c.vertices[468]) < 67
+    with pytest.raises(FapcloneError, match="canonical face mesh"):
+        topo.canonical_face(obj)
+
+
+def test_feature_point_table():
+    for lab, spec in topo.FEATURE_POINTS.items():
+        assert abs(sum(w for _, w in spec) - 1) < 1e-9 and all(0 <= k < topo.N_LANDMARKS for k, _ in spec)
+    assert topo.fp_weights_matrix(["8.3", "2.2"]).sum(1).tolist() == [1.0, 1.0]
+
+
+# --------------------------------------------------------------- landmark fit
+def test_landmark_fit_jacobian_and_exact_recovery(default_clone):
+    c = default_clone
+    m = landmark_model(c)
+    assert not m.dense and len(m.labels) > 40
+    cam = pinhole_camera((360, 288), 30.0)
+    true = State(np.array([1.0, -0.5, 0.8, 0.3, -0.4, 0.6]),
+                 cv2.Rodrigues(np.array([np.pi + 0.05, 0.1, -0.03]))[0], np.array([5.0, -8.0, 900.0]))
+    uv = project_state(m, cam, true)
+    lm = np.zeros((478, 3))
+    # detector points of the FPs: give every landmark of a 1-landmark FP its projection
+    for i, lab in enumerate(m.labels):
+        spec = topo.FEATURE_POINTS[lab]
+        if len(spec) == 1:
+            lm[spec[0][0], :2] = uv[i]
+    one = [i for i, lab in enumerate(m.labels) if len(topo.FEATURE_POINTS[lab]) == 1]
+    m1 = type(m)(m.A[one], m.B[one], m.W[one], tuple(m.labels[i] for i in one), False)
+    fit = fit_landmarks(c, m1, cam, lm, pnp_pose(m1, cam, lm, true.P * 0.5), prior_std=1e3, iterations=30)
+    assert fit.rms_px < 1e-3 and np.abs(fit.state.P - true.P).max() < 1e-3
+    # the Jacobian against central differences
+    r, J = residual_jacobian(m, cam, true, uv)
+    Jn = np.zeros_like(J)
+    for j in range(12):
+        e = np.zeros(12)
+        e[j] = 1e-6
+        Jn[:, j] = (residual_jacobian(m, cam, true.step(e), uv)[0] - residual_jacobian(m, cam, true.step(-e), uv)[0]) / 2e-6
+    assert np.abs(J - Jn).max() < 1e-5 * np.abs(Jn).max()
+
+
+# ------------------------------------------------------------- clone from video
+def test_clone_from_video(pw_build, tmp_path):
+    clone, rep = pw_build
+    assert rep["frames"] == 75 and rep["total"] > 0.9              # variance explained by the 6 parameters
+    assert list(rep["variance_explained"]) == ["jaw_open", "jaw_advance", "lip_protrusion", "lip_stretch",
+                                               "upper_lip_raise", "lower_lip_lower"]
+    assert rep["variance_explained"]["jaw_open"] == max(rep["variance_explained"].values())
+    assert 0 < rep["noise_floor_mm"]["jitter"] < 0.5 and rep["landmark_fit_nme_median"] < 0.005
+    for part in ("skin", "upper_teeth", "lower_teeth", "mouth_cavity", "eye", "skull"):
+        assert (clone.part == PARTS.index(part)).any(), part
+    lower, upper = PARTS.index("lower_teeth"), PARTS.index("upper_teeth")
+    M3 = clone.M3
+    assert np.abs(M3[clone.part == lower]).max() > 0.1 and np.abs(M3[clone.part == upper]).max() == 0
+    assert np.abs(M3[clone.part == PARTS.index("skull")][:, :, :]).sum() > 0       # only the seam ring moves
+    # the [a] frame has the jaw open wider than the others
+    kp = clone.key_postures
+    assert clone.texture_names == ("a", "afa", "upu") and kp[0, 0] == kp[:, 0].max()
+    f = clone.fapu()
+    assert 55 < f["ES"] * 1024 < 75 and 40 < f["MW"] * 1024 < 65 and 12 < f["MNS"] * 1024 < 35
+    from tracker.fap.convert import realised_faps
+    assert {3, 4, 5, 6, 7, 16, 17, 51, 52, 53, 54} <= set(realised_faps(clone))
+    # an ordinary clone file: saved, loaded, exported
+    p = save(clone, tmp_path / "pw.npz")
+    back = load(p)
+    assert np.array_equal(back.R0, clone.R0) and back.info["landmarks"]["topology"] == "mediapipe-478"
+    assert main(["clone", "export", str(p), "-o", str(tmp_path / "pw.obj")]) == 0
+    assert (tmp_path / "pw.obj").stat().st_size > 10_000
+    # the key texture [a] holds the face: skin colours in the middle of the face region
+    tex = clone.textures[0]
+    assert 60 < tex[tex.shape[0] // 3, tex.shape[1] // 2].mean() < 250
+
+
+def test_clone_from_video_refuses_unusable_clips(pw_video, pw_landmarks, landmarker_model, tmp_path):
+    from tracker.clones.from_video import FromVideoError, FromVideoOptions, clone_from_video
+    with pytest.raises(FromVideoError, match="10 usable frames"):
+        clone_from_video([pw_video], options=FromVideoOptions(frames=(0, 10)), landmarks=[pw_landmarks],
+                         landmarker=landmarker_model)
+    with pytest.raises(FromVideoError, match="no open-mouth frame"):      # the closed mouth after speech
+        clone_from_video([pw_video], options=FromVideoOptions(frames=(56, 75), min_frames=10),
+                         landmarks=[pw_landmarks], landmarker=landmarker_model)
+
+
+# ------------------------------------------------------------------- tracking
+def test_tracking_real_video_agrees_with_the_detector(pw_clone, pw_track, pw_video):
+    from tracker.tracking.real_eval import agreement, read_transcripts
+    tr = pw_track
+    assert len(tr["P"]) == 75 and (tr["status"] == 0).sum() >= 70, tr["status"]
+    assert not any("does not match" in w for w in tr["warnings"]), tr["warnings"]
+    texts = read_transcripts(pw_video.parent / "transcripts.csv")
+    m = agreement(pw_clone, single_view_calibration(pw_video).cameras[0], tr, tr["landmarks"], texts["pwij3p"])
+    assert m["lip_aperture_r"] > 0.9, m
+    assert m["landmark_nme"]["lips"] < 0.03, m
+    assert m["closures_expected"] == 2 and m["all_closures_found"], m
+
+
+def test_a_clone_of_someone_else_is_reported(pw_video, default_clone):
+    from tracker.tracking.track import TrackOptions, track_videos
+    tr = track_videos(default_clone, single_view_calibration(pw_video), [str(pw_video)], TrackOptions())
+    assert np.nanmedian(tr["landmark_nme"]) > 0.015
+    assert any("does not match" in w for w in tr["warnings"])
+
+
+def test_face_psnr_of_the_own_clone(pw_clone, pw_track, pw_video):
+    from tracker.rig.video import open_views
+    from tracker.tracking.real_eval import face_psnr
+    with open_views([str(pw_video)]) as mv:
+        frames = [cv2.cvtColor(v[0], cv2.COLOR_BGR2RGB) for v in mv][:20]
+    psnr = face_psnr(pw_clone, single_view_calibration(pw_video).cameras[0], pw_track, frames)
+    assert len(psnr) == 20 and np.nanmean(psnr) > 28, psnr
+
+
+def test_bilabials_and_closures():
+    from tracker.tracking.real_eval import bilabials, closure_events
+    assert [bilabials(s) for s in ("bin blue at f two now", "place white in j three please",
+                                   "lay blue at x four now", "set blue in a one again")] == [2, 2, 1, 1]
+    a = np.array([0.5, 0.5, 8, 9, 0.4, 0.3, 9, 10, 8, 1.0, 9, 0.5, 0.5])
+    assert closure_events(a) == [(4, 5), (9, 9)]          # the closed mouth at rest is not an event
+
+
+# ------------------------------------------------------------------------ CLI
+def _run(*args, env_extra=None):
+    import os
+    env = dict(os.environ, **(env_extra or {}))
+    return subprocess.run([sys.executable, "-m", "tracker", *args], capture_output=True, text=True, env=env)
+
+
+def test_cli_landmarks_track_without_calibration_and_fap(pw_video, tmp_path, pw_clone):
+    lm = tmp_path / "lm.npz"
+    r = _run("landmarks", str(pw_video), "-o", str(lm), "--json", "--quiet")
+    assert r.returncode == 0, r.stderr
+    assert json.loads(r.stdout)["detected"] == 75 and load_landmarks(lm).n_frames == 75
+    cp = save(pw_clone, tmp_path / "pw.npz")
+    tp = tmp_path / "track.npz"
+    r = _run("track", "--clone", str(cp), "--video", str(pw_video), "-o", str(tp), "--quiet")
+    assert r.returncode == 0, r.stderr
+    out = json.loads(r.stdout)
+    assert out["frames"] == 75 and out["landmark_nme_median"] < 0.01
+    fap = tmp_path / "speech.fap"
+    assert main(["fap", "from-params", str(tp), "--clone", str(cp), "-o", str(fap)]) == 0
+    from tracker.fap.fapfile import read_fap
+    s = read_fap(fap)
+    assert s.n_frames == 75 and s.masks[:, 47:50].all()      # the head rotation of the track comes along
+    ov = tmp_path / "overlay.mp4"
+    assert main(["overlay", "--clone", str(cp), "--video", str(pw_video), "--track", str(tp),
+                 "--landmarks", str(lm), "-o", str(ov)]) == 0
+    assert cv2.VideoCapture(str(ov)).get(cv2.CAP_PROP_FRAME_COUNT) == 75
+
+
+def test_cli_real_video_bad_inputs(tmp_path, pw_video):
+    black = tmp_path / "black.mp4"
+    w = cv2.VideoWriter(str(black), cv2.VideoWriter_fourcc(*"mp4v"), 25, (160, 120))
+    for _ in range(8):
+        w.write(np.zeros((120, 160, 3), np.uint8))
+    w.release()
+    for args, msg in (
+            (("clone", "from-video", str(black), "-o", str(tmp_path / "c.npz")), "no face found"),
+            (("track", "--clone", "default", "--video", str(black), "-o", str(tmp_path / "t.npz")), "no face found"),
+            (("landmarks", str(black), "-o", str(tmp_path / "l.npz")), "no face found"),
+            (("clone", "from-video", str(pw_video), "--frames", "56:75", "-o", str(tmp_path / "c.npz")),
+             "19 usable frames"),
+            (("track", "--clone", "default", "--video", str(pw_video), "--video", str(pw_video), "-o",
+              str(tmp_path / "t.npz")), "need a calibration file"),
+            (("track", "--clone", "default", "--video", str(pw_video), "--fov-deg", "500", "-o",
+              str(tmp_path / "t.npz")), "fov-deg"),
+    ):
+        r = _run(*args)
+        assert r.returncode == 2, (args, r.stderr)
+        lines = [ln for ln in r.stderr.splitlines() if ln.startswith("fapclone:")]
+        assert lines and msg in lines[-1] and "Traceback" not in r.stderr, (args, r.stderr)
+    assert not any(tmp_path.glob("[ctl].npz"))
+    r = _run("landmarks", str(pw_video), "-o", str(tmp_path / "l.npz"),
+             env_extra={"FAPCLONE_LANDMARKER": str(tmp_path / "missing.task")})
+    assert r.returncode == 2 and "FAPCLONE_LANDMARKER" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_demo_real_end_to_end(pw_video, tmp_path):
+    out = tmp_path / "demo"
+    r = _run("demo", "--real", str(pw_video), "--out", str(out), "--json")
+    assert r.returncode == 0, r.stderr[-2000:]
+    m = json.loads(r.stdout)
+    for f in ("side_by_side.mp4", "overlay.mp4", "speech.fap", "speech.fba", "real_metrics.json", "speaker.npz"):
+        assert (out / f).is_file(), f
+    assert m["lip_aperture_r"] > 0.9 and m["all_closures_found"] and m["face_psnr_db"] > 28
+    assert m["fap"]["psnr"]["decoded_db"] > 40
+    cap = cv2.VideoCapture(str(out / "side_by_side.mp4"))
+    assert cap.get(cv2.CAP_PROP_FRAME_COUNT) == 75
+    ok, frame = cap.read()
+    assert ok and frame.shape[1] > 3 * 300          # original | speaker's clone | other
