@@ -137,7 +137,6 @@ def parse_pose(spec):
 
 
 def cmd_track(args) -> int:
-    from tracker.rig.calibration import read_calibration
     from tracker.clones.speakers import get_clone
     from tracker.tracking.track import save_track, track_videos
 
@@ -169,7 +168,6 @@ def cmd_track(args) -> int:
 def cmd_overlay(args) -> int:
     from tracker.clones.speakers import get_clone
     from tracker.playback import overlay_video
-    from tracker.rig.calibration import read_calibration
     from tracker.tracking.track import load_track
 
     input_file(args.track, "track")

@@ -277,7 +277,7 @@ def detect_landmarks(video, model=None, on_frame=None, landmarker: Landmarker | 
         raise LandmarkError(f"{video}: the video has no frames")
     if not any(det):
         raise LandmarkError(f"{video}: no face found in any of its {len(det)} frames")
-    F, B = len(det), max(len(names), 1)
+    B = max(len(names), 1)
     nan_p = np.full((N_LANDMARKS, 3), np.nan, np.float32)
     return LandmarkTrack(
         points=np.stack([p if p is not None else nan_p for p in rows_p]),
