@@ -15,7 +15,7 @@ NOTEBOOKS = sorted((ROOT / "notebooks").glob("*.ipynb"))
 
 def test_notebooks_present_without_outputs():
     assert [p.name for p in NOTEBOOKS] == ["01_model.ipynb", "02_tracking.ipynb", "03_rate_distortion.ipynb",
-                                           "04_cross_clone.ipynb"]
+                                           "04_cross_clone.ipynb", "05_real_video.ipynb"]
     for p in NOTEBOOKS:
         nb = nbformat.read(p, as_version=4)
         for cell in nb.cells:

@@ -22,6 +22,7 @@ COMMAND_MODULES = (
     "tracker.cli.clone",
     "tracker.cli.landmarks",
     "tracker.cli.track",
+    "tracker.cli.real",
     "tracker.cli.calibrate",
     "tracker.cli.play",
     "tracker.cli.bench",

@@ -25,6 +25,7 @@ import numpy as np
 
 from render.clone import Clone
 
+from tracker.landmarks.detect import upright
 from tracker.landmarks.topology import NME_REGIONS, fp_weights_matrix, interocular_px
 from tracker.tracking.fit import Fitter, State, predict
 from tracker.tracking.landmark_fit import (LandmarkFitError, fit_landmarks, landmark_model, landmark_terms,
@@ -87,7 +88,6 @@ class LandmarkTracker:
         t = int(round(1000.0 * self.frame / self.fps))
         for img in images:
             faces = self.landmarker.detect(cv2.cvtColor(img, cv2.COLOR_BGR2RGB), t)
-            from tracker.landmarks.detect import upright
             faces = [f for f in faces if upright(f[0])]
             out.append(faces[0][0] if faces else None)
         self.frame += 1
@@ -140,7 +140,6 @@ class LandmarkTracker:
         self.nme.append(nme)
         if res.samples < self.opt.fit.min_samples or not np.isfinite(res.residual):
             self.prev2 = None
-            self.prev = None if self.prev is None else self.prev
             return (self.prev or res.state).copy(), res, lost
         if all(lm is None for lm in lms):
             status = flagged                               # photometric only: cannot be checked

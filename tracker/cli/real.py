@@ -1,0 +1,55 @@
+"""`fapclone bench real --video V… [--clone C] [--split] --json`: tracking quality on real clips
+(tracker.benchmarks.bench_real; the metrics are described in tracker.tracking.real_eval)."""
+from __future__ import annotations
+
+import json
+import sys
+
+from render.errors import FapcloneError
+
+from tracker.cli.util import StageBars, print_json
+
+
+def register(commands, bench) -> None:
+    q = bench.add_parser("real", help="real clips: clone from video, landmark-guided tracking, agreement "
+                                      "with the detector, closures, face PSNR (JSON)")
+    q.add_argument("--video", action="append", required=True, help="a real clip (repeat per clip)")
+    q.add_argument("--clone", default=None, help="track every clip with this clone (default: each clip's own, "
+                                                 "built from it)")
+    q.add_argument("--split", action="store_true", help="build each clip's clone from its first half and "
+                                                        "measure on its second half")
+    q.add_argument("--transcripts", default=None, help="transcripts CSV (default: transcripts.csv beside the "
+                                                       "first clip)")
+    q.add_argument("--fov-deg", type=float, default=None, help="horizontal field of view (default 30)")
+    q.add_argument("--landmark-weight", type=float, default=None,
+                   help="weight of the landmark term in the photometric fit (default 1; 0: initialise "
+                        "and check only)")
+    from tracker.cli.landmarks import add_landmarker_arg
+    add_landmarker_arg(q)
+    q.add_argument("--json", action="store_true", help="print JSON only")
+    q.set_defaults(func=cmd_bench_real)
+
+
+def cmd_bench_real(args) -> int:
+    import dataclasses
+    from pathlib import Path
+
+    from tracker.benchmarks import bench_real
+    from tracker.tracking.track import TrackOptions
+
+    for v in args.video:
+        if not Path(v).is_file():
+            raise FapcloneError(f"video not found: {v}")
+    opt = TrackOptions(landmarker=args.landmarker)
+    if args.landmark_weight is not None:
+        if not args.landmark_weight >= 0:
+            raise FapcloneError(f"--landmark-weight must be >= 0, got {args.landmark_weight}")
+        opt = dataclasses.replace(opt, landmark_weight=args.landmark_weight)
+    with StageBars(disable=args.json) as bars:
+        res = bench_real(args.video, args.clone, args.transcripts, args.split, args.fov_deg, opt, on_progress=bars)
+    if args.json:
+        print(json.dumps(res))
+    else:
+        print_json(res)
+    sys.stdout.flush()
+    return 0
