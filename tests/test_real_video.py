@@ -232,6 +232,25 @@ def test_tracking_real_video_agrees_with_the_detector(pw_clone, pw_track, pw_vid
     assert m["closures_expected"] == 2 and m["all_closures_found"], m
 
 
+def test_a_face_lost_for_some_frames_is_held_then_found_again(pw_clone, pw_video, tmp_path):
+    from tracker.tracking.track import STATUS_LOST, TrackOptions, track_videos
+    cap = cv2.VideoCapture(str(pw_video))
+    out = tmp_path / "gap.mp4"
+    w = cv2.VideoWriter(str(out), cv2.VideoWriter_fourcc(*"mp4v"), 25, (360, 288))
+    n = 0
+    while True:
+        ok, f = cap.read()
+        if not ok or n >= 40:
+            break
+        w.write(np.zeros_like(f) if 20 <= n < 24 else f)
+        n += 1
+    w.release()
+    tr = track_videos(pw_clone, single_view_calibration(out), [str(out)], TrackOptions())
+    assert (tr["status"][20:24] == STATUS_LOST).all() and np.isnan(tr["landmark_nme"][20:24]).all()
+    assert (tr["status"][25:] == 0).all() and np.nanmax(tr["landmark_nme"][25:]) < 0.02
+    assert any("no face found in 4 of 40" in w for w in tr["warnings"])
+
+
 def test_a_clone_of_someone_else_is_reported(pw_video, default_clone):
     from tracker.tracking.track import TrackOptions, track_videos
     tr = track_videos(default_clone, single_view_calibration(pw_video), [str(pw_video)], TrackOptions())

@@ -194,6 +194,9 @@ def cmd_from_video(a) -> int:
         clone, rep = clone_from_video(a.videos, a.name, opt, landmarker=a.landmarker, on_progress=bars)
     save(clone, a.output)
     rep["output"] = a.output
+    if rep["multi_face_frames"]:
+        print(f"fapclone: warning: several faces in {rep['multi_face_frames']} frame(s): the largest was used",
+              file=sys.stderr)
     if a.json:
         print_json(rep)
         return 0

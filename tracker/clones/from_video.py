@@ -165,6 +165,7 @@ def clone_from_video(videos, name: str | None = None, options: FromVideoOptions 
     clone = dataclasses.replace(clone, textures=textures, key_postures=key_post, blend_sigma=sigma, info=info)
     times["total"] = time.perf_counter() - t0
     rep = {"name": name, "videos": videos, "frames": len(refs), **model.report(),
+           "multi_face_frames": int(sum(tr.multi_face_frames for tr in landmarks)),
            "noise_floor_mm": {"static_std": round(cap.static_std_mm, 4), "jitter": round(cap.jitter_mm, 4)},
            "residual_rms_mm": round(_residual_rms(model), 4),
            "aperture_max": round(float(cap.aperture.max()), 4), "neutral_frame": _ref_dict(refs[neutral_i]),

@@ -77,18 +77,21 @@ class LandmarkTracker:
         self.fps = float(fps) if fps and fps > 0 else 25.0
         self.prev: State | None = None
         self.prev2: State | None = None
+        self.restart = True                     # the next frame starts from PnP on its landmarks
         self.residuals: list[float] = []
         self.frame = 0
         self.retried = 0
         self.nme: list[float] = []              # per frame, NaN without landmarks
+        self.multi_face_frames = 0              # frames where view 0 showed several faces (largest kept)
         self.landmarks: list[np.ndarray | None] = []
 
     def _detect(self, images):
         out = []
         t = int(round(1000.0 * self.frame / self.fps))
-        for img in images:
+        for v, img in enumerate(images):
             faces = self.landmarker.detect(cv2.cvtColor(img, cv2.COLOR_BGR2RGB), t)
             faces = [f for f in faces if upright(f[0])]
+            self.multi_face_frames += v == 0 and len(faces) > 1
             out.append(faces[0][0] if faces else None)
         self.frame += 1
         return out
@@ -116,22 +119,26 @@ class LandmarkTracker:
         ok, init_code, lost, flagged = self.status_codes
         lms = self._detect(images)
         self.landmarks.append(lms[0])
+        if all(lm is None for lm in lms):            # no face: hold the last state, restart after
+            self.nme.append(np.nan)
+            self.restart = True
+            held = self.prev.copy() if self.prev is not None else \
+                State(np.zeros(self.clone.n_params), np.eye(3), np.zeros(3))
+            return held, None, lost
         pyr = self.fitter.pyramid(images)
-        pred = None if self.prev is None else predict(self.prev, self.prev2, self.opt.velocity_damping)
-        restart = pred is None
+        restart = self.prev is None or self.restart
+        pred = None if restart else predict(self.prev, self.prev2, self.opt.velocity_damping)
+        start = pred
         if lms[0] is not None:
             try:
-                start = pred if pred is not None else pnp_pose(self.model, self.cameras[0], lms[0])
-                lm_fit = fit_landmarks(self.clone, self.model, self.cameras[0], lms[0], start, prediction=pred,
-                                       sigma=self.opt.landmark_sigma, iterations=8)
-                start = lm_fit.state
+                init = pred if pred is not None else pnp_pose(self.model, self.cameras[0], lms[0])
+                start = fit_landmarks(self.clone, self.model, self.cameras[0], lms[0], init, prediction=pred,
+                                      sigma=self.opt.landmark_sigma, iterations=8).state
             except LandmarkFitError:
-                start = pred
-        else:
-            start = pred
-        if start is None:                                   # no face and nothing to hold
-            self.nme.append(np.nan)
-            return State(np.zeros(self.clone.n_params), np.eye(3), np.zeros(3)), None, lost
+                pass
+        if start is None:                                   # view 0 lost the face, another view has it
+            v, lm = next((v, lm) for v, lm in enumerate(lms) if lm is not None)
+            start = self.prev.copy() if self.prev is not None else pnp_pose(self.model, self.cameras[v], lm)
         res = self.fitter.fit(pyr, start, pred, extra=self._extra(lms))
         status = init_code if restart else ok
         nme = np.nan
@@ -139,16 +146,14 @@ class LandmarkTracker:
             nme = region_nme(self.clone, self.cameras[0], res.state, lms[0])["all"]
         self.nme.append(nme)
         if res.samples < self.opt.fit.min_samples or not np.isfinite(res.residual):
-            self.prev2 = None
+            self.restart = True
             return (self.prev or res.state).copy(), res, lost
-        if all(lm is None for lm in lms):
-            status = flagged                               # photometric only: cannot be checked
-        elif nme > self.opt.flag_nme:
+        if nme > self.opt.flag_nme or (self.residuals and res.residual > self.opt.flag_residual
+                                       * float(np.median(self.residuals))):
             status = flagged
-        elif self.residuals and res.residual > self.opt.flag_residual * float(np.median(self.residuals)):
-            status = flagged
-        if status != flagged:
+        else:
             self.residuals.append(res.residual)
         self.prev2 = None if restart else self.prev
         self.prev = res.state
+        self.restart = False
         return res.state, res, status

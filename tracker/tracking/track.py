@@ -385,6 +385,8 @@ def track_videos(clone: Clone, cameras, video_paths, options: TrackOptions | Non
         extra = {"landmark_nme": np.array(tracker.nme, np.float64),
                  "landmarks": np.stack([nan if lm is None else lm for lm in tracker.landmarks])}
         extra["warnings"] = _landmark_warnings(clone, extra["landmark_nme"], np.array(rows["status"]), options)
+        if tracker.multi_face_frames:
+            extra["warnings"].insert(0, f"several faces in {tracker.multi_face_frames} frame(s): the largest was tracked")
     return {**extra, "P": np.array(rows["P"]), "rotation": so3_log_continuous(np.array(rows["rotation"])),
             "translation": np.array(rows["translation"]), "residual": np.array(rows["residual"], np.float64),
             "iterations": np.array(rows["iterations"], np.int32), "status": np.array(rows["status"], np.int8),
