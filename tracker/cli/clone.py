@@ -45,7 +45,8 @@ def register(commands, bench) -> None:
     q.add_argument("--iod-mm", type=float, default=None,
                    help="the speaker's pupil distance in mm (default: MediaPipe's canonical 63.6 mm)")
     q.add_argument("--frames", default=None, metavar="START:STOP", help="use only these frames of each video")
-    q.add_argument("--texture-size", type=int, default=1024, help="texture atlas side (default 1024)")
+    q.add_argument("--texture-size", type=int, default=None,
+                   help="texture atlas side (default: about 3 texels per video pixel across the face, 256-2048)")
     from tracker.cli.landmarks import add_landmarker_arg
     add_landmarker_arg(q)
     q.add_argument("--json", action="store_true", help="print the build report as JSON")
@@ -183,7 +184,7 @@ def cmd_from_video(a) -> int:
     from tracker.cli.util import StageBars
     from tracker.rig.calibration import DEFAULT_FOV_DEG
 
-    if not 128 <= a.texture_size <= 4096:
+    if a.texture_size is not None and not 128 <= a.texture_size <= 4096:
         raise FapcloneError(f"--texture-size must be in 128..4096, got {a.texture_size}")
     for v in a.videos:
         if not Path(v).exists() and not any(ch in v for ch in "*?["):

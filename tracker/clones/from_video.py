@@ -57,6 +57,8 @@ CLOSED = 0.02
 MIN_OPEN = 0.06
 #: Landmarks nearer than this (pixels) to the image border make a frame unusable.
 BORDER_PX = 2.0
+#: Texels of the key textures per video pixel across the face (sharp after mipmapping at the video's scale).
+TEXELS_PER_PIXEL = 3.0
 
 
 class FromVideoError(FapcloneError):
@@ -68,13 +70,14 @@ class FromVideoOptions:
     """Settings of `clone_from_video`.
 
     fov_deg: horizontal field of view of uncalibrated videos; iod_mm: pupil distance to scale to
-    (None: the canonical face's 63.6 mm); texture_size: atlas side (texels); min_frames: fewest
+    (None: the canonical face's 63.6 mm); texture_size: atlas side in texels (None: the power of two
+    nearest `TEXELS_PER_PIXEL` × the face's width in the video, 256–2048); min_frames: fewest
     usable frames; frames: optional (start, stop) frame range of every video (e.g. the first half).
     """
 
     fov_deg: float = 30.0
     iod_mm: float | None = None
-    texture_size: int = 1024
+    texture_size: int | None = None
     min_frames: int = 20
     frames: tuple[int, int] | None = None
 
@@ -142,6 +145,7 @@ def clone_from_video(videos, name: str | None = None, options: FromVideoOptions 
                "upper_lip": np.array(UPPER_LIP), "lower_lip": np.array(LOWER_LIP)}
     model = guided_pca(cap.points, labels, subsets, neutral=neutral)
     mesh = build_face_mesh(model.R0, model.M.reshape(N_LANDMARKS, 3, -1), canonical)
+    size = opt.texture_size or atlas_size(landmarks, refs)
     times["model"] = time.perf_counter() - t1
     t2 = time.perf_counter()
     clone = _assemble(name, mesh, model, cap, videos, opt, neutral)
@@ -151,7 +155,7 @@ def clone_from_video(videos, name: str | None = None, options: FromVideoOptions 
     times["fit"] = time.perf_counter() - t2
     t3 = time.perf_counter()
     neutral_i = labels.index(neutral)
-    textures, sources = key_textures(clone, videos, cameras, refs, states, keys, neutral_i, opt.texture_size,
+    textures, sources = key_textures(clone, videos, cameras, refs, states, keys, neutral_i, size,
                                      landmarks)
     times["textures"] = time.perf_counter() - t3
     key_post = P_fit[[keys[k] for k in KEYS]]
@@ -178,6 +182,15 @@ def clone_from_video(videos, name: str | None = None, options: FromVideoOptions 
 
 
 # ---------------------------------------------------------------- steps
+def atlas_size(tracks, refs) -> int:
+    """The texture atlas side for these frames: the power of two nearest TEXELS_PER_PIXEL × the
+    median face width (landmark extent, pixels) over the face's share of the atlas width, 256–2048."""
+    widths = [np.ptp(tracks[v].points[n][:, 0]) for v, n in refs]
+    want = TEXELS_PER_PIXEL * float(np.median(widths)) / 0.9
+    return int(np.clip(2 ** round(np.log2(max(want, 1.0))), 256, 2048))
+
+
+
 def _camera(track, fov_deg):
     from tracker.rig.calibration import pinhole_camera
     return pinhole_camera(track.size, fov_deg)
@@ -302,7 +315,7 @@ def _assemble(name, mesh, model, cap: Capture, videos, opt, neutral) -> Clone:
     lo, hi = model.scores.min(0), model.scores.max(0)
     pad = 0.15 * (hi - lo)
     p = M.shape[1]
-    tex = np.full((len(KEYS), opt.texture_size, opt.texture_size, 3), 128, np.uint8)
+    tex = np.full((len(KEYS), 16, 16, 3), 128, np.uint8)
     info = {"source": "video", "videos": videos, "frames": len(cap.refs), "neutral": neutral,
             "landmarks": {"topology": "mediapipe-478", "vertices": mesh.landmark_vertices.tolist()},
             "camera": {"fov_deg": opt.fov_deg}, "param_std": [float(v) for v in model.scores.std(0)],
