@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from render.errors import FapcloneError
-from render.files import atomic_write, write_json
+from render.files import Outputs, atomic_write, write_json
 
 
 class _Steps:
@@ -144,10 +144,21 @@ def run_demo(out: Path, seconds: float, seed: int = 0, quant: int = 1, on_step=N
              on_progress=None) -> dict:
     """Run every step into `out`; returns the summary (also written to summary.json).
 
+    The steps read back what earlier steps wrote, so they work in a staging folder beside `out`
+    (`render.files.Outputs.folder`) whose files are all published into `out` at the end: a
+    failed or interrupted demo leaves `out` as it was.
+
     Args:
         on_step: optional callable(name) when a step starts.
         on_progress: optional callable(stage, done, total) inside the long steps.
     """
+    final = Path(out)
+    with Outputs() as outputs:
+        return _run_demo(outputs.folder(final), final, seconds, seed, quant, on_step, on_progress)
+
+
+def _run_demo(out: Path, final: Path, seconds: float, seed: int, quant: int, on_step, on_progress) -> dict:
+    """run_demo's steps, writing into the staging folder `out` (`final`: the folder's name to report)."""
     from tracker.experiments import load_params, run_cross_clone, run_rate_distortion
     from tracker.fap.codec import decode, encode
     from tracker.fap.convert import head_rotation, realised_faps, stream_from_params
@@ -188,13 +199,13 @@ def run_demo(out: Path, seconds: float, seed: int = 0, quant: int = 1, on_step=N
         videos_step(default, other, rec, out, track, P_def, P_oth, rot_dec, fps, on_progress=report)
     params = load_params(rec / "groundtruth.npz", default)
     tracked = {"P": np.asarray(track["P"], np.float64), "fps": fps, "closures": params["closures"],
-               "source": str(out / "track.npz")}
+               "source": str(final / "track.npz")}
     with step("rate-distortion"):
         rd = run_rate_distortion(default, tracked, out, on_progress=stage("rate-distortion"))
     with step("cross-clone"):
         cc = run_cross_clone(default, other, tracked, out, quant) if len(params["closures"]) else None
     summary = {
-        "out": str(out), "seconds": seconds, "frames": syn["frames"], "fps": fps,
+        "out": str(final), "seconds": seconds, "frames": syn["frames"], "fps": fps,
         "synth_frames_per_s": syn["frames_per_second"],
         "tracking": {"frames_per_s": round(float(track.get("tracking_fps", 0.0)), 3),
                      "frames_ok": int(np.sum(np.asarray(track["status"]) == 0)), "accuracy": acc},

@@ -12,7 +12,10 @@ from pathlib import Path
 import numpy as np
 
 from render.errors import FapcloneError
-from render.files import read_npz
+from render.files import positive_number, read_npz, real_array
+
+#: Frame rates accepted from a parameter file.
+MAX_FPS = 1000.0
 
 from tracker.fap.convert import head_rotation
 from tracker.fap.fapfile import read_fap
@@ -23,6 +26,8 @@ def load_fap_sequence(path, clone) -> dict:
     """A .fap file interpreted by the clone (eq. 2, `tracker.fap.interpret.Interpreter`): P (F, p),
     head rotation from FAPs 48-50 when transmitted (else None), the file's fps."""
     stream = read_fap(path)
+    if stream.n_frames == 0:
+        raise FapcloneError(f"{path}: the stream has no frames")
     P = Interpreter(clone).params(stream.values, stream.masks)
     head = stream.masks[:, 47:50]
     rotation = head_rotation(np.where(head, stream.values[:, 47:50], 0)) if head.any() else None
@@ -40,23 +45,13 @@ def load_sequence(path, clone) -> dict:
     data = read_npz(p, "params", keys=("P", "rotation", "translation", "fps"))
     if "P" not in data:
         raise FapcloneError(f"{path}: no 'P' array")
-    P = np.asarray(data["P"], dtype=np.float64)
-    if P.ndim != 2 or P.shape[1] != clone.n_params or len(P) == 0:
-        raise FapcloneError(f"{path}: P must be (F, {clone.n_params}) for clone {clone.name!r}, "
-                            f"got {P.shape}")
-    if not np.all(np.isfinite(P)):
-        raise FapcloneError(f"{path}: P contains NaN or infinite values")
+    P = real_array(data["P"], f"{path}: P", (None, clone.n_params))
     out = {"P": P, "rotation": None, "translation": None, "fps": None}
     for k in ("rotation", "translation"):
         if k in data:
-            a = np.asarray(data[k], dtype=np.float64)
-            if a.shape != (len(P), 3) or not np.all(np.isfinite(a)):
-                raise FapcloneError(f"{path}: {k} must be ({len(P)}, 3) finite values, got {a.shape}")
-            out[k] = a
+            out[k] = real_array(data[k], f"{path}: {k}", (len(P), 3))
     if "fps" in data:
-        fps = float(np.asarray(data["fps"]).reshape(-1)[0])
-        if np.isfinite(fps) and fps > 0:
-            out["fps"] = fps
+        out["fps"] = positive_number(data["fps"], f"{path}: fps", maximum=MAX_FPS)
     return out
 
 

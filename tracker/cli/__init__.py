@@ -3,18 +3,42 @@
 Each command group lives in its own module exposing `register(commands, bench)`, where both are
 argparse sub-parser collections: `commands` for top-level commands, `bench` for `fapclone bench …`.
 A command's handler is stored with `set_defaults(func=handler)`; it takes the parsed arguments and
-returns an exit status (0 or None for success).
+returns an exit status (0 or None for success). Declare file arguments with the types of
+`tracker.cli.util` (`input_path`, `output_path`, `output_folder`) and numbers with its validators
+(`integer`, `real`, …): the boundary below then checks outputs before the work starts.
 
-Any FapcloneError (bad input) is printed as one line on stderr with exit status 2; `--debug`
-shows the traceback instead. Ctrl-C exits with status 130.
+`main` is the one boundary between the library and the user (docs/reliability.md):
+
+- bad input: any FapcloneError, and any OSError (a read-only folder, an output that is a folder,
+  a full disk, a too-long name, a closed descriptor), is one line `fapclone: error: …` on stderr,
+  exit status 2; `--debug` shows the traceback instead. Usage errors are one line too.
+- outputs are checked before the work (`render.files.check_output`): writable, not a folder, not
+  one of the inputs, two outputs not the same file. Files are published by the library's
+  `render.files.Outputs` transactions: all of a result or nothing.
+- SIGINT, SIGTERM and SIGHUP raise KeyboardInterrupt in the main thread (once: a second signal
+  during the clean-up is ignored), so every open transaction removes its temporary files and
+  publishes nothing; exit status 128 + the signal number, one line `fapclone: interrupted`.
+- stdout is the command's report, delivered when the command has succeeded (so it never
+  announces a file that was not published); a reader that went away (a closed pipe: `| head -1`)
+  ends the command quietly with status 141 (128 + SIGPIPE), whatever PYTHONUNBUFFERED says.
+- native libraries' messages on descriptor 2 (FFmpeg "moov atom not found", OpenCV's writer
+  warnings, libjpeg, Mesa) are captured, never shown before our line; the readers turn the ones
+  that matter into their own messages. Python warnings print as one line `fapclone: warning: …`;
+  numpy's RuntimeWarnings are counted and reported in one line at the end of a successful command.
+  `--debug` shows everything as it comes.
 """
 from __future__ import annotations
 
 import argparse
 import importlib
+import io
+import os
+import signal
 import sys
+import threading
+import warnings
 
-from render.errors import FapcloneError
+from render.errors import FapcloneError, short_path
 
 #: Modules that register commands, in help order. A module not yet present is skipped.
 COMMAND_MODULES = (
@@ -28,13 +52,27 @@ COMMAND_MODULES = (
     "tracker.cli.experiment",
 )
 
+#: Exit statuses.
+EXIT_ERROR = 2
+EXIT_PIPE = 128 + signal.SIGPIPE
+#: Signals that end a command cleanly (temporary files removed, nothing published).
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
+
+
+class Parser(argparse.ArgumentParser):
+    """argparse with one-line usage errors (`fapclone: error: argument --fps: … (see fapclone play
+    --help)`), like every other refusal."""
+
+    def error(self, message):
+        self.exit(EXIT_ERROR, f"fapclone: error: {message} (see {self.prog} --help)\n")
+
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = Parser(
         prog="fapclone",
         description="Video-realistic 3D talking clones: track, code and interpret MPEG-4 FAPs.",
     )
-    parser.add_argument("--debug", action="store_true", help="show tracebacks on errors")
+    parser.add_argument("--debug", action="store_true", help="show tracebacks and native library messages")
     commands = parser.add_subparsers(dest="command", metavar="COMMAND")
     bench_parser = commands.add_parser("bench", help="benchmarks (print JSON)")
     bench = bench_parser.add_subparsers(dest="bench", metavar="BENCH")
@@ -52,26 +90,244 @@ def build_parser() -> argparse.ArgumentParser:
 
 def _usage(parser: argparse.ArgumentParser) -> int:
     parser.print_help(sys.stderr)
-    return 2
+    return EXIT_ERROR
 
+
+# ------------------------------------------------------------------ the boundary
+class Interrupted(KeyboardInterrupt):
+    """SIGINT, SIGTERM or SIGHUP received: unwinds like Ctrl-C."""
+
+    def __init__(self, signum: int):
+        super().__init__(signal.Signals(signum).name)
+        self.signum = signum
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    if not getattr(args, "func", None):
-        return _usage(parser)
+    """Run one command; returns its exit status (0 success, 2 bad input, 128+N signal N)."""
+    real_stdout = sys.stdout
+    report = io.StringIO()
+    sys.stdout = report
+    ok = False
     try:
-        status = args.func(args)
-        return int(status or 0)
-    except FapcloneError as e:
-        if args.debug:
-            raise
-        print(f"fapclone: error: {str(e).splitlines()[0] if str(e) else type(e).__name__}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print("fapclone: interrupted", file=sys.stderr)
-        return 130
+        with _Signals():
+            status, ok = _run(argv)
+    except KeyboardInterrupt as e:     # a signal outside the command (while parsing)
+        status = 128 + getattr(e, "signum", signal.SIGINT)
+        _say(_stopped(status - 128))
+    finally:
+        sys.stdout = real_stdout
+    return _deliver(report.getvalue() if ok else "", real_stdout, status)
+
+
+def _run(argv) -> tuple[int, bool]:
+    """(status, whether the report on stdout is to be delivered)."""
+    parser = build_parser()
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as e:            # --help (0) or a usage error (2, its line printed)
+        return (e.code if isinstance(e.code, int) else EXIT_ERROR), True
+    if not getattr(args, "func", None):
+        return _usage(parser), True
+    from tracker.cli.util import check_paths
+    with _NativeStderr(enabled=not args.debug), _Warnings() as warned:
+        try:
+            check_paths(args)
+            status = int(args.func(args) or 0)
+            warned.report()
+            return status, True
+        except KeyboardInterrupt as e:
+            signum = getattr(e, "signum", signal.SIGINT)
+            _say(_stopped(signum))
+            return 128 + signum, False
+        except BrokenPipeError:
+            _quiet_stream(sys.stderr)
+            return EXIT_PIPE, False
+        except (FapcloneError, OSError, MemoryError, RecursionError) as e:
+            if args.debug:
+                raise
+            _say(f"fapclone: error: {_message(e)}")
+            return EXIT_ERROR, False
+
+
+def _stopped(signum: int) -> str:
+    return ("fapclone: interrupted" if signum == signal.SIGINT else
+            f"fapclone: {signal.Signals(signum).name} received, stopped")
+
+
+def _message(e: BaseException) -> str:
+    """One line for an error."""
+    if isinstance(e, FapcloneError):
+        text = str(e).splitlines()[0] if str(e).strip() else type(e).__name__
+        return text
+    if isinstance(e, OSError):
+        name = e.filename if e.filename is not None else None
+        reason = e.strerror or str(e) or type(e).__name__
+        return f"{short_path(name)}: {reason}" if name is not None else reason
+    if isinstance(e, MemoryError):
+        return "not enough memory for this input"
+    if isinstance(e, RecursionError):
+        return "input nested too deeply"
+    return type(e).__name__
+
+
+def _say(line: str) -> None:
+    """Print one line on stderr; a stderr that went away is ignored."""
+    try:
+        print(line, file=sys.stderr, flush=True)
+    except (OSError, ValueError, AttributeError):
+        pass
+
+
+def _deliver(text: str, stream, status: int) -> int:
+    """Write the report on stdout; a closed stdout ends quietly with EXIT_PIPE."""
+    if not text:
+        return status
+    try:
+        if stream is None:
+            return EXIT_PIPE
+        stream.write(text)
+        stream.flush()
+    except (BrokenPipeError, ValueError):
+        _quiet_stream(stream)
+        return EXIT_PIPE
+    except OSError:
+        _quiet_stream(stream)
+        return EXIT_PIPE
+    return status
+
+
+def _quiet_stream(stream) -> None:
+    """Point a broken stream's descriptor at /dev/null, so the interpreter's final flush does
+    not print "Exception ignored … BrokenPipeError"."""
+    try:
+        fd = stream.fileno()
+    except (AttributeError, OSError, ValueError):
+        return
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, fd)
+        os.close(devnull)
+    except OSError:
+        pass
+
+
+class _Signals:
+    """STOP_SIGNALS raise Interrupted once in the main thread; previous handlers restored."""
+
+    def __init__(self):
+        self.old = {}
+        self.fired = False
+
+    def _handler(self, signum, frame):
+        if self.fired:          # already unwinding: let the clean-up finish
+            return
+        self.fired = True
+        raise Interrupted(signum)
+
+    def __enter__(self):
+        if threading.current_thread() is threading.main_thread():
+            for s in STOP_SIGNALS:
+                try:
+                    self.old[s] = signal.signal(s, self._handler)
+                except (OSError, ValueError):
+                    pass
+        return self
+
+    def __exit__(self, *exc):
+        for s, h in self.old.items():
+            signal.signal(s, h if h is not None else signal.SIG_DFL)
+        return False
+
+
+class _NativeStderr:
+    """Descriptor 2 → a temporary file for the command (native libraries' messages); Python's
+    sys.stderr keeps writing to the terminal through a duplicate of the original descriptor.
+    FAPCLONE_NATIVE_LOG=FILE keeps the messages (appended to FILE, with a Python traceback of
+    every thread should the process crash)."""
+
+    def __init__(self, enabled: bool = True):
+        self.enabled = enabled
+        self.saved = None
+
+    def __enter__(self):
+        if not self.enabled:
+            return self
+        import tempfile
+        log = os.environ.get("FAPCLONE_NATIVE_LOG")
+        try:
+            self.sink = open(log, "ab") if log else tempfile.TemporaryFile()
+            self.saved = os.dup(2)
+        except OSError:
+            self.saved = None
+            return self
+        if log:
+            import faulthandler
+            faulthandler.enable(self.sink, all_threads=True)
+        self.old_stderr = sys.stderr
+        self.new_stderr = None
+        try:
+            real = sys.stderr is not None and sys.stderr.fileno() == 2
+        except (AttributeError, OSError, ValueError):
+            real = False
+        if real:
+            sys.stderr.flush()
+            self.new_stderr = open(os.dup(self.saved), "w", buffering=1, encoding=sys.stderr.encoding,
+                                   errors="backslashreplace")
+            sys.stderr = self.new_stderr
+        os.dup2(self.sink.fileno(), 2)
+        return self
+
+    def __exit__(self, *exc):
+        if self.saved is None:
+            return False
+        try:
+            if sys.stderr is not None:
+                sys.stderr.flush()
+        except (OSError, ValueError):
+            pass
+        os.dup2(self.saved, 2)
+        os.close(self.saved)
+        if self.new_stderr is not None:
+            sys.stderr = self.old_stderr
+            try:
+                self.new_stderr.close()
+            except OSError:
+                pass
+        self.sink.close()
+        return False
+
+
+class _Warnings:
+    """Python warnings as one line each (`fapclone: warning: …`); numpy's RuntimeWarnings counted
+    and reported in one line by `report()` (called when the command succeeded)."""
+
+    def __init__(self):
+        self.numeric: list[str] = []
+
+    def _show(self, message, category, filename, lineno, file=None, line=None):
+        text = str(message).strip().splitlines()
+        text = text[0] if text else category.__name__
+        if issubclass(category, RuntimeWarning):
+            self.numeric.append(text)
+            return
+        _say(f"fapclone: warning: {text}")
+
+    def __enter__(self):
+        self.ctx = warnings.catch_warnings()
+        self.ctx.__enter__()
+        warnings.showwarning = self._show
+        return self
+
+    def report(self) -> None:
+        if self.numeric:
+            n = len(self.numeric)
+            _say(f"fapclone: warning: {n} numerical warning{'s' if n > 1 else ''} "
+                 f"(first: {self.numeric[0]}); results may hold NaN or clipped values")
+            self.numeric.clear()
+
+    def __exit__(self, *exc):
+        self.ctx.__exit__(*exc)
+        return False
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -7,19 +7,20 @@ distortion; observed images are the clone's own texture rendered at a nearby pos
 """
 from __future__ import annotations
 
-from tracker.cli.util import print_json
+from tracker.cli.util import IMAGE_EDGE, input_path, integer, print_json
 
 
 def register(commands, bench) -> None:
     q = bench.add_parser("render", help="one solver iteration: visibility + residual + Jacobian, 2 views")
-    q.add_argument("--speaker", default="default", help="speaker name or clone .npz (default: default)")
-    q.add_argument("--width", type=int, default=320)
-    q.add_argument("--height", type=int, default=240)
-    q.add_argument("--stride", type=int, default=2,
+    q.add_argument("--speaker", default="default", type=input_path,
+                   help="speaker name or clone .npz (default: default)")
+    q.add_argument("--width", type=IMAGE_EDGE, default=320)
+    q.add_argument("--height", type=IMAGE_EDGE, default=240)
+    q.add_argument("--stride", type=integer(1, 64), default=2,
                    help="sample grid step, pixels (default 2, the tracker's finest level)")
     q.add_argument("--channels", type=int, default=1, choices=(1, 3), help="1 grey (default) or 3 RGB")
-    q.add_argument("--iterations", type=int, default=40, help="timed iterations (default 40)")
-    q.add_argument("--threads", type=int, default=1,
+    q.add_argument("--iterations", type=integer(1, 100_000), default=40, help="timed iterations (default 40)")
+    q.add_argument("--threads", type=integer(0, 1024), default=1,
                    help="torch threads (default 1, as the tracker; 0: torch's choice)")
     q.add_argument("--json", action="store_true", help="print JSON only")
     q.set_defaults(func=cmd_bench_render)

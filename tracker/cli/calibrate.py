@@ -17,7 +17,11 @@ from pathlib import Path
 from tracker.rig.calibrate import ViewSpec, calibrate_rig, parse_board, parse_roi, read_image_list, source_files, \
     write_board_image
 from tracker.rig.calibration import CalibrationError, read_calibration, save_calibration
-from tracker.cli.util import print_json
+from tracker.cli.util import COUNT, input_path, integer, output_path, print_json, real
+
+#: Printing a board: resolution bounds and the largest image edge (an A0 sheet at 600 dpi).
+DPI_RANGE = (10.0, 2400.0)
+MAX_BOARD_PIXELS = 20_000
 
 DEFAULT_BENCH_DATA = Path(__file__).resolve().parents[2] / ".." / "shared" / "data" / "calib" / "opencv_stereo"
 
@@ -29,44 +33,48 @@ def register(commands, bench) -> None:
                                         "(the world). Subcommands: board (print a board), convert.")
     p.add_argument("--board", help="chessboard:COLSxROWS:SQUARE_MM (inner corners) or "
                                    "charuco:COLSxROWS:SQUARE_MM:MARKER_MM:DICT[:legacy] (squares)")
-    p.add_argument("--view", action="append", default=[], metavar="GLOB",
+    p.add_argument("--view", action="append", default=[], metavar="GLOB", type=input_path,
                    help="images of one camera (glob or folder); repeat per camera; the images of one "
                         "frame share the number in their file names")
-    p.add_argument("--image-list", metavar="XML", help="OpenCV image list (stereo_calib.xml: alternating views)")
-    p.add_argument("--n-views", type=int, default=2, help="views in --image-list (default 2)")
+    p.add_argument("--image-list", metavar="XML", type=input_path,
+                   help="OpenCV image list (stereo_calib.xml: alternating views)")
+    p.add_argument("--n-views", type=integer(1, 16), default=2, help="views in --image-list, 1..16 (default 2)")
     p.add_argument("--roi", action="append", default=[], metavar="X,Y,W,H[,flip]",
                    help="region of each view in its camera's frame; with one --view and several --roi, "
                         "all views are cut out of that camera (mirror rig); add ',flip' for a mirror view")
     p.add_argument("--names", help="comma-separated view names (default view0,view1,…)")
     p.add_argument("--dist-coeffs", type=int, default=5, choices=(0, 2, 4, 5, 8),
                    help="free distortion coefficients per view (default 5: k1 k2 p1 p2 k3; 8: rational)")
-    p.add_argument("--reject", type=float, default=3.0,
-                   help="drop images whose RMS exceeds this × the median and 1 px (default 3)")
+    p.add_argument("--reject", type=real(1, 1e6), default=3.0,
+                   help="drop images whose RMS exceeds this × the median and 1 px, >= 1 (default 3)")
     p.add_argument("--no-reject", action="store_true", help="keep every image (no outlier rejection)")
-    p.add_argument("--min-pairs", type=int, default=3, help="fewest usable images per view and pair (default 3)")
-    p.add_argument("--subpix", type=int, default=None, metavar="PX",
-                   help="chessboard cornerSubPix half-window (default adaptive: 0.4 × corner spacing)")
-    p.add_argument("-o", "--output", help="calibration file to write (.json, or OpenCV .yml/.yaml/.xml)")
+    p.add_argument("--min-pairs", type=COUNT, default=3, help="fewest usable images per view and pair (default 3)")
+    p.add_argument("--subpix", type=integer(1, 64), default=None, metavar="PX",
+                   help="chessboard cornerSubPix half-window, 1..64 px (default adaptive: 0.4 × corner spacing)")
+    p.add_argument("-o", "--output", type=output_path,
+                   help="calibration file to write (.json, or OpenCV .yml/.yaml/.xml)")
     p.add_argument("--json", action="store_true", help="print the result as JSON")
     p.set_defaults(func=run_calibrate)
     sub = p.add_subparsers(dest="calibrate_command", metavar="SUBCOMMAND")
 
     b = sub.add_parser("board", help="write a board at paper scale (.png with dpi, or .pdf)")
     b.add_argument("--board", required=True, help="board spec, as for calibrate")
-    b.add_argument("-o", "--output", required=True, help="board.png or board.pdf")
-    b.add_argument("--dpi", type=float, default=300.0, help="print resolution (default 300)")
-    b.add_argument("--margin-mm", type=float, default=10.0, help="white margin (default 10 mm)")
+    b.add_argument("-o", "--output", required=True, type=output_path, help="board.png or board.pdf")
+    b.add_argument("--dpi", type=real(*DPI_RANGE), default=300.0,
+                   help=f"print resolution, {DPI_RANGE[0]:g}..{DPI_RANGE[1]:g} (default 300)")
+    b.add_argument("--margin-mm", type=real(0, 1000), default=10.0, help="white margin, 0..1000 mm (default 10)")
     b.set_defaults(func=run_board)
 
     c = sub.add_parser("convert", help="convert a calibration file (JSON ↔ OpenCV YAML/XML)")
-    c.add_argument("input", help="calibration file (.json, .yml, .yaml, .xml)")
-    c.add_argument("output", help="output file; format by suffix")
+    c.add_argument("input", type=input_path, help="calibration file (.json, .yml, .yaml, .xml)")
+    c.add_argument("output", type=output_path, help="output file; format by suffix")
     c.add_argument("--json", action="store_true", help="print the views as JSON")
     c.set_defaults(func=run_convert)
 
     bp = bench.add_parser("calibrate", help="time board detection and stereo calibration (JSON)")
-    bp.add_argument("--data", default=str(DEFAULT_BENCH_DATA), help="folder with leftNN.jpg / rightNN.jpg")
-    bp.add_argument("--repeat", type=int, default=3)
+    bp.add_argument("--data", default=str(DEFAULT_BENCH_DATA), type=input_path,
+                    help="folder with leftNN.jpg / rightNN.jpg")
+    bp.add_argument("--repeat", type=integer(1, 100), default=3)
     bp.set_defaults(func=run_bench)
 
 
@@ -105,8 +113,6 @@ def run_calibrate(args) -> int:
     board = parse_board(args.board)
     sources, views = _rig_inputs(args)
     names = [n.strip() for n in args.names.split(",")] if args.names else None
-    if args.min_pairs < 1:
-        raise CalibrationError("--min-pairs must be >= 1")
     result = calibrate_rig(board, sources, views, names=names, dist_coeffs=args.dist_coeffs,
                            reject=None if args.no_reject else args.reject, min_pairs=args.min_pairs,
                            subpix_window=args.subpix, warn=_warn)
@@ -129,6 +135,10 @@ def run_calibrate(args) -> int:
 
 def run_board(args) -> int:
     board = parse_board(args.board)
+    edge = (max(board.size_mm) + 2 * args.margin_mm) * args.dpi / 25.4
+    if edge > MAX_BOARD_PIXELS:
+        raise CalibrationError(f"the board would be {edge:.0f} pixels wide at {args.dpi:g} dpi "
+                               f"(at most {MAX_BOARD_PIXELS}): lower --dpi")
     path = write_board_image(board, args.output, dpi=args.dpi, margin_mm=args.margin_mm)
     w, h = board.size_mm
     print(f"wrote {path}: {board.spec}, {w:g} x {h:g} mm board + {args.margin_mm:g} mm margins "

@@ -6,9 +6,9 @@ from pathlib import Path
 
 import numpy as np
 
-from render.files import atomic_write
+from render.files import Outputs, atomic_write
 from render.errors import FapcloneError
-from tracker.cli.util import print_json
+from tracker.cli.util import input_path, output_path, print_json, real
 
 
 def register(commands, bench) -> None:
@@ -17,28 +17,31 @@ def register(commands, bench) -> None:
     p.set_defaults(func=lambda a: (p.print_help(sys.stderr), 2)[1])
 
     q = sub.add_parser("info", help="vertices, triangles, parameters, textures, feature points, FAPU")
-    q.add_argument("clone", help="speaker name (default, other) or clone .npz")
+    q.add_argument("clone", type=input_path, help="speaker name (default, other) or clone .npz")
     q.add_argument("--json", action="store_true")
     q.set_defaults(func=cmd_info)
 
     q = sub.add_parser("export", help="write the clone (.npz) or a posture mesh (.obj/.ply/.glb)")
-    q.add_argument("clone")
-    q.add_argument("-o", "--output", required=True)
-    q.add_argument("--params", type=float, nargs="+", metavar="P", help="posture to export (default neutral)")
+    q.add_argument("clone", type=input_path)
+    q.add_argument("-o", "--output", required=True, type=output_path,
+                   help=".npz, or a mesh: .obj (with NAME.mtl and NAME_*.png beside it, published "
+                        "together), .ply, .glb, .gltf, .stl, .off")
+    q.add_argument("--params", type=real(-1e3, 1e3), nargs="+", metavar="P",
+                   help="posture to export, one value per parameter, each in [-1000, 1000] (default neutral)")
     q.add_argument("--viseme", help="export the posture of this capture viseme (e.g. a, upu)")
     q.set_defaults(func=cmd_export)
 
     q = sub.add_parser("build", help="guided PCA of a viseme capture → clone .npz")
-    q.add_argument("capture", help="capture .npz (points, labels, subsets)")
-    q.add_argument("-o", "--output", required=True)
+    q.add_argument("capture", type=input_path, help="capture .npz (points, labels, subsets)")
+    q.add_argument("-o", "--output", required=True, type=output_path)
     q.add_argument("--name", help="clone name (default: the capture's speaker or file stem)")
     q.add_argument("--json", action="store_true")
     q.set_defaults(func=cmd_build)
 
     q = sub.add_parser("capture", help="write the simulated viseme capture of a speaker")
     q.add_argument("speaker", help="default, other, or ict (the ICT FaceKit mixtures)")
-    q.add_argument("-o", "--output", required=True)
-    q.add_argument("--ict-file", default=None, help="ICT FaceKit .npz (for speaker 'ict')")
+    q.add_argument("-o", "--output", required=True, type=output_path)
+    q.add_argument("--ict-file", default=None, type=input_path, help="ICT FaceKit .npz (for speaker 'ict')")
     q.set_defaults(func=cmd_capture)
 
 
@@ -86,6 +89,9 @@ def cmd_export(a) -> int:
     out = Path(a.output)
     P = np.zeros(c.n_params)
     if a.params is not None:
+        if len(a.params) != c.n_params:
+            raise FapcloneError(f"--params needs {c.n_params} values for clone {c.name!r} "
+                                f"({', '.join(c.param_names)}), got {len(a.params)}")
         P = np.asarray(a.params, dtype=np.float64)
     if a.viseme:
         vis = c.info.get("visemes", {})
@@ -97,8 +103,8 @@ def cmd_export(a) -> int:
         save(c, out)
     elif suffix in (".obj", ".ply", ".glb", ".gltf", ".stl", ".off"):
         mesh = c.to_trimesh(P)
-        if suffix == ".obj":   # OBJ carries its texture in companion files: write into the folder
-            mesh.export(out)
+        if suffix == ".obj":
+            _export_obj(mesh, out)
         else:
             data = mesh.export(file_type=suffix[1:])
             atomic_write(out, lambda f: f.write(data if isinstance(data, bytes) else data.encode()))
@@ -108,15 +114,31 @@ def cmd_export(a) -> int:
     return 0
 
 
+def _export_obj(mesh, out: Path) -> None:
+    """OBJ with its material (`STEM.mtl`) and textures (`STEM_*.png`) beside it, all published
+    together (the folder is created)."""
+    from trimesh.exchange.obj import export_obj
+    mtl = f"{out.stem}.mtl"
+    text, files = export_obj(mesh, include_texture=True, return_texture=True, mtl_name=mtl)
+    renamed = {k: (k if k == mtl else f"{out.stem}_{k}") for k in files}
+    mtl_text = files.get(mtl, b"")
+    for k, new in renamed.items():
+        if k != mtl:
+            mtl_text = mtl_text.replace(k.encode(), new.encode())
+    files = {renamed[k]: (mtl_text if k == mtl else v) for k, v in files.items()}
+    with Outputs() as outs:
+        outs.write(out, lambda f: f.write(text.encode()))
+        for name, data in files.items():
+            outs.write(out.parent / name, lambda f, d=data: f.write(d))
+
+
 def cmd_build(a) -> int:
     from render.clone import save
-    from tracker.clones.build import guided_pca, load_capture
+    from tracker.clones.build import capture_extras, guided_pca, load_capture
     path = Path(a.capture)
     points, labels, subsets, neutral = load_capture(path)
+    speaker, faces = capture_extras(path, points.shape[1])
     model = guided_pca(points, labels, subsets, neutral=neutral)
-    with np.load(path, allow_pickle=False) as z:
-        speaker = str(z["speaker"]) if "speaker" in z.files else None
-        faces = z["faces"] if "faces" in z.files else None
     from tracker.clones.speakers import SPEAKERS, generic_clone, speaker_clone
     if speaker in SPEAKERS:
         c = speaker_clone(speaker, model)
@@ -137,8 +159,8 @@ def cmd_build(a) -> int:
 def cmd_capture(a) -> int:
     if a.speaker == "ict":
         from tracker.clones.ict import ict_capture
-        default = Path(__file__).resolve().parents[2] / ".." / "shared" / "data" / "ict_facekit" / "ict_face_speech_subset.npz"
-        cap = ict_capture(a.ict_file or default)
+        from tracker.clones.ict import DEFAULT_ICT_FILE
+        cap = ict_capture(a.ict_file or DEFAULT_ICT_FILE)
     else:
         from tracker.clones.speakers import make_capture
         cap = make_capture(a.speaker)

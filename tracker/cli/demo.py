@@ -8,16 +8,18 @@ from pathlib import Path
 
 from render.errors import FapcloneError
 
-from tracker.cli.util import StageBars
+from tracker.cli.util import SEED, StageBars, integer, output_folder, real
 
 
 def register(commands, bench) -> None:
     p = commands.add_parser("demo", help="synthesise, track, code, decode, interpret, play back (the whole paper)")
-    p.add_argument("--out", default="demo", help="output folder (default: ./demo)")
+    p.add_argument("--out", default="demo", type=output_folder,
+                   help="output folder (default: ./demo); every file is published at the end, or none")
     p.add_argument("--quick", action="store_true", help="6 s instead of 36 s (≤ 3 min)")
-    p.add_argument("--seconds", type=float, default=None, help="recording length (overrides --quick)")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--quant", type=int, default=1, help="fap_quant of speech.fba (1..31, default 1)")
+    p.add_argument("--seconds", type=real(0, 600, lo_open=True), default=None,
+                   help="recording length, at most 600 s (overrides --quick)")
+    p.add_argument("--seed", type=SEED, default=0)
+    p.add_argument("--quant", type=integer(1, 31), default=1, help="fap_quant of speech.fba (1..31, default 1)")
     p.add_argument("--json", action="store_true", help="print summary.json instead of the text summary")
     p.set_defaults(func=cmd_demo)
 
@@ -45,14 +47,9 @@ def summary_text(s: dict) -> str:
 
 def cmd_demo(args) -> int:
     seconds = args.seconds if args.seconds is not None else (6.0 if args.quick else 36.0)
-    if not 0 < seconds <= 600:
-        raise FapcloneError(f"--seconds must be in (0, 600], got {seconds}")
-    if not 1 <= args.quant <= 31:
-        raise FapcloneError(f"--quant must be in 1..31, got {args.quant}")
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         raise FapcloneError(f"output {out} exists and is not a folder")
-    out.mkdir(parents=True, exist_ok=True)
     from tracker.demo import run_demo
     with StageBars() as bars:
         s = run_demo(out, seconds, args.seed, args.quant, on_progress=bars,

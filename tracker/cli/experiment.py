@@ -16,8 +16,10 @@ import sys
 from pathlib import Path
 
 from render.errors import FapcloneError
+from render.files import Outputs
 
-from tracker.cli.util import print_json, progress_callback
+from tracker.cli.util import (INTRA_PERIOD, SEED, SECONDS, input_path, integer, output_folder, print_json,
+                              progress_callback)
 
 
 def register(commands, bench) -> None:
@@ -27,47 +29,50 @@ def register(commands, bench) -> None:
 
     q = sub.add_parser("rate-distortion", help="bit rate vs FAP PSNR of coded / interpreted FAPs (Fig. 7)")
     _common(q)
-    q.add_argument("--clone", default="default", help="clone of the parameters (default, other, .npz)")
-    q.add_argument("--intra-period", type=int, default=25, help="frames between I planes (0: first only)")
+    q.add_argument("--clone", default="default", type=input_path, help="clone of the parameters (default, other, .npz)")
+    q.add_argument("--intra-period", type=INTRA_PERIOD, default=25, help="frames between I planes (0: first only)")
     q.add_argument("--quants", default="1-31", help="fap_quant values: A-B or a comma list (default 1-31)")
     q.set_defaults(func=cmd_rate_distortion)
 
     q = sub.add_parser("cross-clone", help="one clone's stream played by another: lip closures (Fig. 6)")
     _common(q)
-    q.add_argument("--source", default="default", help="clone whose stream is coded")
-    q.add_argument("--target", default="other", help="clone that plays it")
-    q.add_argument("--quant", type=int, default=1, help="fap_quant of the coded stream (1..31)")
+    q.add_argument("--source", default="default", type=input_path, help="clone whose stream is coded")
+    q.add_argument("--target", default="other", type=input_path, help="clone that plays it")
+    q.add_argument("--quant", type=integer(1, 31), default=1, help="fap_quant of the coded stream (1..31)")
     q.set_defaults(func=cmd_cross_clone)
 
 
 def _common(q) -> None:
-    q.add_argument("--out", default=".", help="output folder (default: current)")
+    q.add_argument("--out", default=".", type=output_folder,
+                   help="output folder (default: current); its files are published together")
     q.add_argument("--json", action="store_true", help="print the result as JSON")
-    q.add_argument("--input", default=None, help="groundtruth.npz or track .npz (P per frame)")
-    q.add_argument("--seconds", type=float, default=36.0, help="synthetic trajectory length without --input")
-    q.add_argument("--seed", type=int, default=0, help="synthetic trajectory seed")
+    q.add_argument("--input", default=None, type=input_path, help="groundtruth.npz or track .npz (P per frame)")
+    q.add_argument("--seconds", type=SECONDS, default=36.0,
+                   help="synthetic trajectory length without --input, at most 3600 s")
+    q.add_argument("--seed", type=SEED, default=0, help="synthetic trajectory seed")
 
 
 def parse_quants(spec: str) -> list[int]:
-    """'1-31' or '1,4,8' → fap_quant list; FapcloneError on anything else or outside 1..31."""
+    """'1-31' or '1,4,8' → the sorted distinct fap_quant values (a repeated value is measured once);
+    FapcloneError on anything else or outside 1..31."""
+    shown = spec if len(spec) <= 40 else spec[:37] + "..."
     try:
         if "-" in spec:
             a, b = (int(v) for v in spec.split("-"))
-            qs = list(range(a, b + 1))
+            qs = list(range(a, b + 1)) if 1 <= a <= b <= 31 else [0]
         else:
             qs = [int(v) for v in spec.split(",")]
     except ValueError:
-        raise FapcloneError(f"--quants must be A-B or a comma list of integers, got {spec!r}") from None
+        raise FapcloneError(f"--quants must be A-B or a comma list of integers, got {shown!r}") from None
     if not qs or any(not 1 <= q <= 31 for q in qs):
-        raise FapcloneError(f"--quants must lie in 1..31, got {spec!r}")
-    return qs
+        raise FapcloneError(f"--quants must lie in 1..31, got {shown!r}")
+    return sorted(set(qs))
 
 
 def _out_dir(path: str) -> Path:
     out = Path(path)
     if out.exists() and not out.is_dir():
         raise FapcloneError(f"output {out} exists and is not a folder")
-    out.mkdir(parents=True, exist_ok=True)
     return out
 
 
@@ -75,8 +80,6 @@ def _params(args, clone) -> dict:
     from tracker.experiments import load_params, synthetic_params
     if args.input is not None:
         return load_params(args.input, clone)
-    if not (0 < args.seconds <= 3600):
-        raise FapcloneError(f"--seconds must be in (0, 3600], got {args.seconds}")
     return synthetic_params(clone, args.seconds, args.seed)
 
 
@@ -95,14 +98,12 @@ def summary_lines(res: dict) -> list[str]:
 
 def cmd_rate_distortion(args) -> int:
     from tracker.clones.speakers import get_clone
-    if args.intra_period < 0:
-        raise FapcloneError("--intra-period must be >= 0")
     quants = parse_quants(args.quants)
     clone = get_clone(args.clone)
     params = _params(args, clone)
     out = _out_dir(args.out)
     from tracker.experiments import run_rate_distortion
-    with progress_callback("rate-distortion", unit="bitstream") as bar:
+    with progress_callback("rate-distortion", unit="bitstream") as bar, Outputs():   # .json/.csv/.png together
         res = run_rate_distortion(clone, params, out, args.intra_period, quants, on_progress=bar)
     if args.json:
         print_json(res)
@@ -114,13 +115,12 @@ def cmd_rate_distortion(args) -> int:
 
 def cmd_cross_clone(args) -> int:
     from tracker.clones.speakers import get_clone
-    if not 1 <= args.quant <= 31:
-        raise FapcloneError(f"--quant must be in 1..31, got {args.quant}")
     src, dst = get_clone(args.source), get_clone(args.target)
     params = _params(args, src)
     out = _out_dir(args.out)
     from tracker.experiments import run_cross_clone
-    res = run_cross_clone(src, dst, params, out, args.quant)
+    with Outputs():                                   # .json and .png together
+        res = run_cross_clone(src, dst, params, out, args.quant)
     if args.json:
         print_json(res)
     else:

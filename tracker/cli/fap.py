@@ -6,10 +6,14 @@ from pathlib import Path
 
 import numpy as np
 
-from render.files import atomic_write, read_npz
+from render.files import Outputs, atomic_write, positive_number, read_npz, real_array
 from render.errors import FapcloneError
 
-from tracker.cli.util import input_file, print_json
+from tracker.cli.util import (COUNT, FAP_QUANT, FPS, INTRA_PERIOD, input_file, input_path, integer,
+                              output_path, print_json)
+
+#: The largest frame rate of a FAP stream taken from a file.
+MAX_STREAM_FPS = 1000.0
 
 
 def register(commands, bench) -> None:
@@ -18,60 +22,66 @@ def register(commands, bench) -> None:
     p.set_defaults(func=lambda a: (p.print_help(sys.stderr), 2)[1])
 
     q = sub.add_parser("info", help="version, name, fps, frames, active FAPs, mask changes (.fap or .fba)")
-    q.add_argument("file")
+    q.add_argument("file", type=input_path)
     q.add_argument("--json", action="store_true")
     q.set_defaults(func=cmd_info)
 
     q = sub.add_parser("encode", help="code a .fap file as a low-delay .fba bitstream")
-    q.add_argument("input")
-    q.add_argument("-o", "--output", required=True)
-    q.add_argument("--quant", type=int, default=1, help="fap_quant 0..31 (0: lossless; default 1)")
-    q.add_argument("--intra-period", type=int, default=25, help="frames between I planes (0: only when needed)")
+    q.add_argument("input", type=input_path)
+    q.add_argument("-o", "--output", required=True, type=output_path)
+    q.add_argument("--quant", type=FAP_QUANT, default=1, help="fap_quant 0..31 (0: lossless; default 1)")
+    q.add_argument("--intra-period", type=INTRA_PERIOD, default=25,
+                   help="frames between I planes (0: only when needed; at most 100000)")
     q.add_argument("--json", action="store_true")
     q.set_defaults(func=cmd_encode)
 
     q = sub.add_parser("decode", help="decode a .fba bitstream to a .fap file")
-    q.add_argument("input")
-    q.add_argument("-o", "--output", required=True)
+    q.add_argument("input", type=input_path)
+    q.add_argument("-o", "--output", required=True, type=output_path)
     q.add_argument("--json", action="store_true")
     q.set_defaults(func=cmd_decode)
 
     q = sub.add_parser("interpret", help="interpret FAPs with a clone (eq. 2) and regenerate every FAP")
-    q.add_argument("input")
-    q.add_argument("--clone", required=True, help="speaker name or clone .npz")
-    q.add_argument("-o", "--output", required=True)
-    q.add_argument("--params", help="also write the recovered P (N, p) to this .npz")
+    q.add_argument("input", type=input_path)
+    q.add_argument("--clone", required=True, type=input_path, help="speaker name or clone .npz")
+    q.add_argument("-o", "--output", required=True, type=output_path)
+    q.add_argument("--params", type=output_path, help="also write the recovered P (N, p) to this .npz "
+                                                      "(published together with the .fap)")
     q.add_argument("--json", action="store_true")
     q.set_defaults(func=cmd_interpret)
 
     q = sub.add_parser("psnr", help="FAP PSNR of TEST against REF")
-    q.add_argument("ref")
-    q.add_argument("test")
+    q.add_argument("ref", type=input_path)
+    q.add_argument("test", type=input_path)
     q.add_argument("--json", action="store_true")
     q.set_defaults(func=cmd_psnr)
 
     q = sub.add_parser("from-params", help="FAP stream of per-frame P (and head pose) of a clone")
-    q.add_argument("input", help=".npz with P (N, p) and optional pose (N, 6) or (N, 3) axis-angle, fps")
-    q.add_argument("--clone", required=True)
-    q.add_argument("-o", "--output", required=True)
-    q.add_argument("--fps", type=float, default=None, help="frame rate (default: the file's, else 25)")
-    q.add_argument("--faps", type=int, nargs="+", help="only these FAP numbers")
+    q.add_argument("input", type=input_path,
+                   help=".npz with P (N, p) and optional pose (N, 6) or (N, 3) axis-angle, fps")
+    q.add_argument("--clone", required=True, type=input_path)
+    q.add_argument("-o", "--output", required=True, type=output_path)
+    q.add_argument("--fps", type=FPS, default=None, help="frame rate in (0, 1000] (default: the file's, else 25)")
+    q.add_argument("--faps", type=integer(1, 68), nargs="+", help="only these FAP numbers")
     q.set_defaults(func=cmd_from_params)
 
     b = bench.add_parser("fap", help="codec and interpretation throughput (36 FAPs, 25 fps)")
-    b.add_argument("--frames", type=int, default=2000)
-    b.add_argument("--quant", type=int, default=1)
+    b.add_argument("--frames", type=COUNT, default=2000)
+    b.add_argument("--quant", type=FAP_QUANT, default=1)
     b.add_argument("--json", action="store_true")
     b.set_defaults(func=cmd_bench)
 
 
 # ---------------------------------------------------------------- helpers
-def read_stream(path: str):
-    """A FapStream from a .fap (text) or .fba (bitstream) file, with decoder warnings printed."""
+def read_stream(path: str, need_frames: bool = False):
+    """A FapStream from a .fap (text) or .fba (bitstream) file, with decoder warnings printed;
+    FapcloneError when `need_frames` and the stream has none."""
     from tracker.fap.io import read_stream as read
     stream, warnings = read(input_file(path, "FAP"))
     for w in warnings:
         print(f"fapclone: warning: {path}: {w}", file=sys.stderr)
+    if need_frames and stream.n_frames == 0:
+        raise FapcloneError(f"{path}: the stream has no frames")
     return stream
 
 
@@ -123,12 +133,13 @@ def cmd_decode(args) -> int:
 def cmd_interpret(args) -> int:
     from tracker.fap.fapfile import write_fap
     from tracker.fap.interpret import Interpreter
-    s = read_stream(args.input)
+    s = read_stream(args.input, need_frames=True)
     it = Interpreter(_clone(args.clone))
     out, P = it.interpret_stream(s)
-    write_fap(out, args.output)
-    if args.params:
-        atomic_write(Path(args.params), lambda f: np.savez(f, P=P, frames=out.frames, fps=out.fps))
+    with Outputs():                   # the .fap and the P file together, or neither
+        write_fap(out, args.output)
+        if args.params:
+            atomic_write(Path(args.params), lambda f: np.savez(f, P=P, frames=out.frames, fps=out.fps))
     if args.json:
         print_json({"frames": out.n_frames, "regenerated_faps": [int(k) + 1 for k in np.flatnonzero(it.realised)],
                     "output": args.output})
@@ -158,14 +169,20 @@ def cmd_from_params(args) -> int:
     from tracker.fap.fapfile import write_fap
     d = _load_params(args.input)
     c = _clone(args.clone)
-    P = np.atleast_2d(d["P"]).astype(np.float64)
+    P = d["P"][None] if np.ndim(d["P"]) == 1 else d["P"]      # one frame
+    P = real_array(P, f"{args.input}: P", (None, c.n_params))
     rot = None
     if "pose" in d:
-        pose = np.asarray(d["pose"], np.float64)
-        if pose.shape[0] != len(P) or pose.shape[-1] not in (3, 6) or pose.ndim != 2:
-            raise FapcloneError(f"pose must be (N, 6) or (N, 3) with N = {len(P)}, got {pose.shape}")
+        pose = real_array(d["pose"], f"{args.input}: pose", (len(P), None))
+        if pose.shape[1] not in (3, 6):
+            raise FapcloneError(f"{args.input}: pose must be ({len(P)}, 6) or ({len(P)}, 3), got {pose.shape}")
         rot = pose[:, :3]
-    fps = args.fps or (float(d["fps"]) if "fps" in d else 25.0)
+    if args.fps is not None:
+        fps = args.fps
+    elif "fps" in d:
+        fps = positive_number(d["fps"], f"{args.input}: fps", maximum=MAX_STREAM_FPS)
+    else:
+        fps = 25.0
     s = stream_from_params(c, P, rot, fps, args.faps, Path(args.input).stem)
     write_fap(s, args.output)
     return 0

@@ -11,36 +11,44 @@ from __future__ import annotations
 
 from render.errors import FapcloneError
 
-from tracker.cli.util import input_file, print_json, progress_callback
+from tracker.cli.util import (FPS, IMAGE_EDGE, SEED, SECONDS, input_file, input_path, integer, output_folder,
+                              output_path, print_json, progress_callback, real)
+
+#: The largest frame number a --blackout may name (an hour at 240 fps).
+MAX_FRAME = 3600 * 240
 
 
 def register(commands, bench) -> None:
+    from tracker.rig.synth import MAX_BLUR, MAX_FPS
     p = commands.add_parser("synth", help="render a synthetic two-view recording with ground truth")
-    p.add_argument("--speaker", default="default", help="default, other or a clone .npz")
-    p.add_argument("--seconds", type=float, default=2.0)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--out", required=True, help="output folder")
-    p.add_argument("--width", type=int, default=320)
-    p.add_argument("--height", type=int, default=240)
-    p.add_argument("--fps", type=float, default=25.0)
-    p.add_argument("--noise", type=float, default=0.0, help="Gaussian noise std, fraction of full scale")
-    p.add_argument("--blur", type=float, default=0.0, help="Gaussian blur sigma, pixels")
+    p.add_argument("--speaker", default="default", type=input_path, help="default, other or a clone .npz")
+    p.add_argument("--seconds", type=SECONDS, default=2.0, help="length, at most 3600 s (default 2)")
+    p.add_argument("--seed", type=SEED, default=0)
+    p.add_argument("--out", required=True, type=output_folder,
+                   help="output folder (its four files are published together)")
+    p.add_argument("--width", type=IMAGE_EDGE, default=320, help="16..4096 (default 320)")
+    p.add_argument("--height", type=IMAGE_EDGE, default=240, help="16..4096 (default 240)")
+    p.add_argument("--fps", type=real(1, MAX_FPS), default=25.0, help=f"1..{MAX_FPS:g} (default 25)")
+    p.add_argument("--noise", type=real(0, 1, hi_open=True), default=0.0,
+                   help="Gaussian noise std, fraction of full scale, [0, 1)")
+    p.add_argument("--blur", type=real(0, MAX_BLUR), default=0.0, help=f"Gaussian blur sigma, 0..{MAX_BLUR:g} pixels")
     p.add_argument("--blackout", default=None, metavar="START:COUNT", help="black frames")
-    p.add_argument("--light-drift", type=float, default=0.0, metavar="G",
-                   help="lighting gain drifting from 1-G to 1+G")
-    p.add_argument("--profile-deg", type=float, default=75.0, help="profile camera azimuth (60-90)")
+    p.add_argument("--light-drift", type=real(0, 1, hi_open=True), default=0.0, metavar="G",
+                   help="lighting gain drifting from 1-G to 1+G, [0, 1)")
+    p.add_argument("--profile-deg", type=real(0, 120, lo_open=True), default=75.0,
+                   help="profile camera azimuth, (0, 120] (default 75)")
     p.set_defaults(func=cmd_synth)
 
     p = commands.add_parser("play", help="render a P/pose sequence (.npz, .fap) of a clone to a video")
-    p.add_argument("--clone", default="default", help="default, other or a clone .npz")
-    p.add_argument("--params", required=True, help="groundtruth.npz / track.npz (P, rotation, translation)"
-                                                    " or a .fap file")
-    p.add_argument("--calib", default=None, help="calibration file (default: the synthetic rig)")
-    p.add_argument("--view", type=int, default=0, help="view of the calibration to render")
-    p.add_argument("--width", type=int, default=320, help="image width without --calib")
-    p.add_argument("--height", type=int, default=240, help="image height without --calib")
-    p.add_argument("--fps", type=float, default=None, help="frame rate (default: the file's, else 25)")
-    p.add_argument("-o", "--output", required=True, help="output video (.mp4)")
+    p.add_argument("--clone", default="default", type=input_path, help="default, other or a clone .npz")
+    p.add_argument("--params", required=True, type=input_path,
+                   help="groundtruth.npz / track.npz (P, rotation, translation) or a .fap file")
+    p.add_argument("--calib", default=None, type=input_path, help="calibration file (default: the synthetic rig)")
+    p.add_argument("--view", type=integer(0, 255), default=0, help="view of the calibration to render")
+    p.add_argument("--width", type=IMAGE_EDGE, default=320, help="image width without --calib (16..4096)")
+    p.add_argument("--height", type=IMAGE_EDGE, default=240, help="image height without --calib (16..4096)")
+    p.add_argument("--fps", type=FPS, default=None, help="frame rate in (0, 1000] (default: the file's, else 25)")
+    p.add_argument("-o", "--output", required=True, type=output_path, help="output video (.mp4)")
     p.set_defaults(func=cmd_play)
 
 
@@ -51,7 +59,10 @@ def parse_blackout(spec: str | None) -> tuple[int, int] | None:
     try:
         s, c = (int(v) for v in spec.split(":"))
     except ValueError:
-        raise FapcloneError(f"--blackout must be START:COUNT (two integers), got {spec!r}") from None
+        s = c = -1
+    if not (0 <= s <= MAX_FRAME and 1 <= c <= MAX_FRAME):
+        raise FapcloneError(f"--blackout must be START:COUNT, integers with 0 <= START and 1 <= COUNT "
+                            f"(each at most {MAX_FRAME}), got {spec[:40]!r}")
     return s, c
 
 
@@ -85,13 +96,11 @@ def cmd_play(args) -> int:
         cam = cams[args.view]
         _, rot0, trans0 = rig(clone, cam.width, cam.height)
     else:
-        if args.width < 16 or args.height < 16:
-            raise FapcloneError(f"image size must be at least 16x16, got {args.width}x{args.height}")
         cams, rot0, trans0 = rig(clone, args.width, args.height)
         if not 0 <= args.view < len(cams):
             raise FapcloneError(f"--view {args.view}: the default rig has {len(cams)} views")
         cam = cams[args.view]
-    fps = args.fps or seq["fps"] or 25.0
+    fps = args.fps if args.fps is not None else (seq["fps"] or 25.0)
     with progress_callback("play") as bar:
         F = play_video(clone, seq, cam, args.output, fps, (rot0, trans0), on_frame=bar)
     print_json({"frames": F, "fps": fps, "size": list(cam.size), "output": str(args.output)})

@@ -1,7 +1,7 @@
 """`fapclone track`, `fapclone overlay` and `fapclone bench track`.
 
     fapclone track --clone C --calib calib.json --video v0.mp4 [--video v1.mp4 …] -o track.npz
-                   [--csv FILE] [--init-pose RX,RY,RZ,TX,TY,TZ] [--device cpu|cuda] [--levels 2]
+                   [--csv FILE] [--init-pose RX,RY,RZ,TX,TY,TZ] [--device cpu|cuda] [--levels 3]
     fapclone overlay --clone C --calib calib.json --video v0.mp4 [--video v1.mp4] --track track.npz
                    -o overlay.mp4
     fapclone bench track [--json] [--seconds 10] [--speaker default] [--width 320 --height 240]
@@ -15,18 +15,26 @@ from pathlib import Path
 
 import numpy as np
 
-from render.errors import FapcloneError
+from render.errors import FapcloneError, short_path
 
-from tracker.cli.util import StageBars, input_file, print_json, progress_callback
+from tracker.cli.util import (IMAGE_EDGE, OPACITY, SEED, SECONDS, StageBars, input_file, input_path, int_list,
+                              integer, output_folder, output_path, print_json, progress_callback, real)
+
+#: Bounds of the solver arguments: pyramid levels (as FitOptions), iterations per level, stride.
+MAX_LEVELS = 5
+MAX_ITERATIONS = 100
+MAX_STRIDE = 64
 
 
 def register(commands, bench) -> None:
     p = commands.add_parser("track", help="track P and the head pose in calibrated videos")
-    p.add_argument("--clone", default="default", help="default, other or a clone .npz")
-    p.add_argument("--calib", required=True, help="calibration file")
-    p.add_argument("--video", action="append", required=True, help="video of a view (repeat per video)")
-    p.add_argument("-o", "--output", required=True, help="output track .npz")
-    p.add_argument("--csv", default=None, help="also write a CSV, one row per frame")
+    p.add_argument("--clone", default="default", type=input_path, help="default, other or a clone .npz")
+    p.add_argument("--calib", required=True, type=input_path, help="calibration file")
+    p.add_argument("--video", action="append", required=True, type=input_path,
+                   help="video of a view (repeat per video)")
+    p.add_argument("-o", "--output", required=True, type=output_path, help="output track .npz")
+    p.add_argument("--csv", default=None, type=output_path,
+                   help="also write a CSV, one row per frame (published together with the .npz)")
     p.add_argument("--init-pose", default=None, metavar="RX,RY,RZ,TX,TY,TZ",
                    help="first-frame head pose: axis-angle (rad) and translation (mm), model → world")
     _solver_args(p)
@@ -34,43 +42,48 @@ def register(commands, bench) -> None:
     p.set_defaults(func=cmd_track)
 
     p = commands.add_parser("overlay", help="draw a track over its videos, views side by side (Fig. 4)")
-    p.add_argument("--clone", default="default", help="default, other or a clone .npz")
-    p.add_argument("--calib", required=True, help="calibration file")
-    p.add_argument("--video", action="append", required=True, help="video of a view (repeat per video)")
-    p.add_argument("--track", required=True, help="track .npz")
-    p.add_argument("-o", "--output", required=True, help="output video (.mp4)")
+    p.add_argument("--clone", default="default", type=input_path, help="default, other or a clone .npz")
+    p.add_argument("--calib", required=True, type=input_path, help="calibration file")
+    p.add_argument("--video", action="append", required=True, type=input_path,
+                   help="video of a view (repeat per video)")
+    p.add_argument("--track", required=True, type=input_path, help="track .npz")
+    p.add_argument("-o", "--output", required=True, type=output_path, help="output video (.mp4)")
     p.add_argument("--no-wireframe", action="store_true", help="feature points and lips only")
-    p.add_argument("--alpha", type=float, default=0.35, help="opacity of the wireframe (default 0.35)")
+    p.add_argument("--alpha", type=OPACITY, default=0.35, help="opacity of the wireframe, 0..1 (default 0.35)")
     p.set_defaults(func=cmd_overlay)
 
     q = bench.add_parser("track", help="synthesise, track and compare with the ground truth")
-    q.add_argument("--speaker", default="default", help="default, other or a clone .npz")
-    q.add_argument("--seconds", type=float, default=10.0)
-    q.add_argument("--seed", type=int, default=0)
-    q.add_argument("--width", type=int, default=320)
-    q.add_argument("--height", type=int, default=240)
-    q.add_argument("--noise", type=float, default=2 / 255, help="noise std, fraction of full scale")
+    q.add_argument("--speaker", default="default", type=input_path, help="default, other or a clone .npz")
+    q.add_argument("--seconds", type=SECONDS, default=10.0)
+    q.add_argument("--seed", type=SEED, default=0)
+    q.add_argument("--width", type=IMAGE_EDGE, default=320)
+    q.add_argument("--height", type=IMAGE_EDGE, default=240)
+    q.add_argument("--noise", type=real(0, 1, hi_open=True), default=2 / 255, help="noise std, fraction of full scale")
     q.add_argument("--monocular", action="store_true", help="track the front view only")
     q.add_argument("--blackout", default=None, metavar="START:COUNT")
-    q.add_argument("--light-drift", type=float, default=0.0, metavar="G")
-    q.add_argument("--keep", default=None, help="keep the recording and track in this folder")
+    q.add_argument("--light-drift", type=real(0, 1, hi_open=True), default=0.0, metavar="G")
+    q.add_argument("--keep", default=None, type=output_folder,
+                   help="keep the recording and track in this folder (published at the end)")
     q.add_argument("--json", action="store_true", help="print JSON only")
     _solver_args(q)
     q.set_defaults(func=cmd_bench_track)
 
 
+#: FitOptions' defaults as the help states them (importing the fitter here would load torch for
+#: every command; tests/test_cli_robustness.py checks that these match FitOptions).
+HELP_DEFAULTS = {"levels": "3", "iterations": "0,2,2", "stride": "1,2,2"}
+
+
 def _solver_args(p) -> None:
     p.add_argument("--device", default="cpu", help="torch device: cpu (default) or cuda")
-    p.add_argument("--levels", type=int, default=None, help="pyramid levels (default 2)")
-    p.add_argument("--iterations", default=None, metavar="N,N", help="LM iterations per level, coarsest first")
-    p.add_argument("--stride", default=None, metavar="S,S", help="sample stride per level, coarsest first")
-
-
-def _ints(spec, what):
-    try:
-        return tuple(int(v) for v in spec.split(","))
-    except ValueError:
-        raise FapcloneError(f"--{what} must be comma-separated integers, got {spec!r}") from None
+    p.add_argument("--levels", type=integer(1, MAX_LEVELS), default=None,
+                   help=f"pyramid levels, 1..{MAX_LEVELS} (default {HELP_DEFAULTS['levels']})")
+    p.add_argument("--iterations", type=int_list(0, MAX_ITERATIONS, MAX_LEVELS), default=None, metavar="N,N",
+                   help=f"LM iterations per level, coarsest first, each 0..{MAX_ITERATIONS} "
+                        f"(default {HELP_DEFAULTS['iterations']})")
+    p.add_argument("--stride", type=int_list(1, MAX_STRIDE, MAX_LEVELS), default=None, metavar="S,S",
+                   help=f"sample stride per level, coarsest first, each 1..{MAX_STRIDE} "
+                        f"(default {HELP_DEFAULTS['stride']})")
 
 
 def solver_options(args, init_pose=None):
@@ -87,8 +100,7 @@ def solver_options(args, init_pose=None):
         raise FapcloneError(f"--device must be cpu or cuda, got {dev!r}")
     base = FitOptions()
     levels = base.levels if args.levels is None else args.levels
-    its = _ints(args.iterations, "iterations") if args.iterations else None
-    st = _ints(args.stride, "stride") if args.stride else None
+    its, st = args.iterations, args.stride
     if levels != base.levels:
         its = its or tuple(([1] * max(0, levels - 2) + [2, 2])[-levels:])
         st = st or tuple([1] * (levels - 1) + [2])
@@ -103,8 +115,9 @@ def parse_pose(spec):
         v = [float(x) for x in spec.split(",")]
     except ValueError:
         v = []
-    if len(v) != 6 or not np.all(np.isfinite(v)):
-        raise FapcloneError(f"--init-pose must be 6 numbers RX,RY,RZ,TX,TY,TZ, got {spec!r}")
+    if len(v) != 6 or not np.all(np.isfinite(v)) or np.abs(v[:3]).max() > 4 * np.pi or np.abs(v[3:]).max() > 1e5:
+        raise FapcloneError(f"--init-pose must be 6 numbers RX,RY,RZ,TX,TY,TZ (|R| <= 4 pi rad, |T| <= 1e5 mm), "
+                            f"got {spec[:60]!r}")
     return tuple(v)
 
 
@@ -116,7 +129,7 @@ def cmd_track(args) -> int:
     opt = solver_options(args, parse_pose(args.init_pose))
     for v in args.video:
         if not any(ch in v for ch in "*?[") and not Path(v).exists():
-            raise FapcloneError(f"video not found: {v}")
+            raise FapcloneError(f"video not found: {short_path(v)}")
     cal = read_calibration(args.calib)
     clone = get_clone(args.clone)
     with progress_callback("track", disable=args.quiet) as bar:
@@ -153,8 +166,14 @@ def cmd_bench_track(args) -> int:
 
     sopt = SynthOptions(seconds=args.seconds, seed=args.seed, width=args.width, height=args.height,
                         noise=args.noise, light_drift=args.light_drift, blackout=parse_blackout(args.blackout))
-    with StageBars(disable=args.json) as bars:
-        report = bench_track(args.speaker, sopt, solver_options(args), args.monocular, args.keep, on_progress=bars)
+    from contextlib import nullcontext
+
+    from render.files import Outputs
+    # --keep: the recording and the track are staged and published at the end (a pipeline that
+    # reads back what it writes cannot run inside a plain Outputs block)
+    with (Outputs() if args.keep else nullcontext()) as outs, StageBars(disable=args.json) as bars:
+        keep = outs.folder(args.keep) if args.keep else None
+        report = bench_track(args.speaker, sopt, solver_options(args), args.monocular, keep, on_progress=bars)
     if args.json:
         print(json.dumps(report))
     else:

@@ -1,14 +1,171 @@
-"""Small helpers shared by the CLI modules: JSON printing, atomic output paths, progress bars."""
+"""Helpers shared by the CLI modules: argument types and validators, JSON printing, progress bars.
+
+Argument types (argparse `type=`), one place for every command:
+
+- files: `input_path` (a file the command reads), `output_path` (a file it writes),
+  `output_folder` (a folder it writes into). They return str subclasses; before the handler runs,
+  `check_paths` refuses outputs that cannot be written (read-only folder, a folder where a file is
+  expected, a path under a file, a too-long name), outputs that are one of the inputs, and two
+  outputs naming the same file — so a long computation never ends on "cannot write".
+- numbers: `integer(lo, hi)`, `real(lo, hi)` (finite; `lo_open`/`hi_open` for strict bounds),
+  and the named ones below (`SEED`, `FPS`, `OPACITY`, …). A bad value is the one-line usage error
+  `fapclone CMD: error: argument --fps: must be a number in (0, 1000], got 'nan'`.
+"""
 from __future__ import annotations
 
+import argparse
 import json
+import math
+import os
 import sys
 from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
 
-from render.errors import FapcloneError
+from render.errors import FapcloneError, short_path
+
+
+# ------------------------------------------------------------ file arguments
+class InputPath(str):
+    """A path the command reads (from `input_path`)."""
+
+
+class OutputPath(str):
+    """A file the command writes (from `output_path`)."""
+
+
+class OutputFolder(str):
+    """A folder the command writes into (from `output_folder`)."""
+
+
+def input_path(text: str) -> InputPath:
+    """argparse type of a file the command reads (a clone name, a glob are fine too)."""
+    return InputPath(text)
+
+
+def output_path(text: str) -> OutputPath:
+    """argparse type of a file the command writes."""
+    if not text:
+        raise argparse.ArgumentTypeError("the output path is empty")
+    return OutputPath(text)
+
+
+def output_folder(text: str) -> OutputFolder:
+    """argparse type of a folder the command writes into."""
+    if not text:
+        raise argparse.ArgumentTypeError("the output folder is empty")
+    return OutputFolder(text)
+
+
+def _values(args, kind) -> list[str]:
+    out = []
+    for v in vars(args).values():
+        for x in (v if isinstance(v, (list, tuple)) else [v]):
+            if isinstance(x, kind):
+                out.append(str(x))
+    return out
+
+
+def check_paths(args) -> None:
+    """Fail fast on the outputs named by the arguments (see the module docstring)."""
+    from render.files import check_output
+
+    inputs = [p for p in _values(args, InputPath) if os.path.lexists(p)]
+    files = _values(args, OutputPath)
+    seen: dict[str, str] = {}
+    for f in files:
+        key = os.path.realpath(f)
+        if key in seen and not _is_device(f):
+            raise FapcloneError(f"two outputs name the same file: {short_path(f)}")
+        seen[key] = f
+        check_output(f, inputs)
+    for d in _values(args, OutputFolder):
+        check_output(d, inputs, folder=True)
+
+
+def _is_device(path: str) -> bool:
+    try:
+        return not os.path.isfile(path) and os.path.exists(path) and not os.path.isdir(path)
+    except OSError:
+        return False
+
+
+# ------------------------------------------------------------ number arguments
+def integer(lo: int | None = None, hi: int | None = None):
+    """argparse type: an integer in [lo, hi] (None: unbounded on that side)."""
+    def parse(text: str) -> int:
+        try:
+            v = int(text, 10)
+        except (TypeError, ValueError):
+            v = None
+        if v is None or (lo is not None and v < lo) or (hi is not None and v > hi):
+            raise argparse.ArgumentTypeError(f"must be an integer {_range(lo, hi)}, got {_shown(text)}")
+        return v
+    parse.__name__ = "integer"
+    return parse
+
+
+def real(lo: float | None = None, hi: float | None = None, lo_open: bool = False, hi_open: bool = False):
+    """argparse type: a finite number in [lo, hi] ("(" / ")" with lo_open / hi_open)."""
+    def parse(text: str) -> float:
+        try:
+            v = float(text)
+        except (TypeError, ValueError):
+            v = math.nan
+        ok = math.isfinite(v) and (lo is None or (v > lo if lo_open else v >= lo)) and \
+            (hi is None or (v < hi if hi_open else v <= hi))
+        if not ok:
+            raise argparse.ArgumentTypeError(f"must be a number {_interval(lo, hi, lo_open, hi_open)}, "
+                                             f"got {_shown(text)}")
+        return v
+    parse.__name__ = "number"
+    return parse
+
+
+def int_list(lo: int, hi: int, max_items: int = 256):
+    """argparse type: comma-separated integers, each in [lo, hi], at most max_items."""
+    one = integer(lo, hi)
+
+    def parse(text: str) -> tuple[int, ...]:
+        items = text.split(",")
+        if not text or len(items) > max_items:
+            raise argparse.ArgumentTypeError(f"must be 1 to {max_items} comma-separated integers, "
+                                             f"got {_shown(text)}")
+        return tuple(one(t.strip()) for t in items)
+    parse.__name__ = "integer list"
+    return parse
+
+
+def _shown(text: str) -> str:
+    return repr(text if len(text) <= 40 else text[:37] + "...")
+
+
+def _range(lo, hi) -> str:
+    if lo is not None and hi is not None:
+        return f"in {lo}..{hi}"
+    return f">= {lo}" if lo is not None else (f"<= {hi}" if hi is not None else "")
+
+
+def _interval(lo, hi, lo_open, hi_open) -> str:
+    if lo is None and hi is None:
+        return "(finite)"
+    if hi is None:
+        return f"{'>' if lo_open else '>='} {lo:g}"
+    if lo is None:
+        return f"{'<' if hi_open else '<='} {hi:g}"
+    return f"in {'(' if lo_open else '['}{lo:g}, {hi:g}{')' if hi_open else ']'}"
+
+
+#: The named validators (bounds documented in docs/reliability.md).
+SEED = integer(0, 2 ** 32 - 1)
+FPS = real(0, 1000, lo_open=True)                 # frames per second
+OPACITY = real(0, 1)                              # overlay alpha
+IMAGE_EDGE = integer(16, 4096)                    # pixels
+SECONDS = real(0, 3600, lo_open=True)             # a recording's length
+FAP_QUANT = integer(0, 31)
+INTRA_PERIOD = integer(0, 100_000)
+COUNT = integer(1, 1_000_000)                     # frames, repetitions
 
 
 def print_json(obj) -> None:

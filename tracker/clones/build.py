@@ -192,3 +192,23 @@ def load_capture(path: str | Path) -> tuple[np.ndarray, np.ndarray, dict, str]:
         raise CaptureError(f"{path}: at least 3 static points are needed for registration")
     neutral = str(data["neutral"]) if "neutral" in data else "sil"
     return P, labels, subsets, neutral
+
+
+def capture_extras(path: str | Path, n_points: int) -> tuple[str | None, np.ndarray | None]:
+    """The optional `speaker` name and `faces` (T, 3) point indices of a capture file (checked)."""
+    path = Path(path)
+    data = read_npz(path, "capture", CaptureError, keys=("speaker", "faces"))
+    speaker = None
+    if "speaker" in data:
+        sp = np.asarray(data["speaker"])
+        if sp.shape != () or sp.dtype.kind not in "US":
+            raise CaptureError(f"{path}: speaker must be one name")
+        speaker = str(sp)
+    faces = None
+    if "faces" in data:
+        f = numeric_array(data["faces"], f"{path}: faces", CaptureError)
+        if f.ndim != 2 or f.shape[1] != 3 or len(f) == 0 or np.any(f != np.round(f)) \
+                or f.min() < 0 or f.max() >= n_points:
+            raise CaptureError(f"{path}: faces must be (T, 3) point indices in 0..{n_points - 1}")
+        faces = f.astype(np.int64)
+    return speaker, faces

@@ -12,7 +12,14 @@ from pathlib import Path
 import numpy as np
 
 from render.errors import FapcloneError
+from render.files import read_npz, real_array
 from tracker.clones.articulation import CONSONANTS, CONTEXTS, VOWELS
+
+#: The ICT FaceKit face area in the shared data folder (`fapclone clone capture ict`'s default).
+DEFAULT_ICT_FILE = Path(__file__).resolve().parents[2] / ".." / "shared" / "data" / "ict_facekit" / \
+    "ict_face_speech_subset.npz"
+#: Arrays an ICT file must hold.
+ICT_KEYS = ("neutral", "blend_deltas", "blend_names", "landmarks68", "tris")
 
 #: Vowel mixtures of ICT blendshapes (weights in [0, 1]; _L/_R are applied to both sides).
 ICT_VOWELS = {
@@ -52,17 +59,29 @@ def _consonant(cons: str, v: dict) -> dict:
     raise ValueError(cons)
 
 
+def _read_ict(path: Path):
+    """(neutral (V, 3) mm, deltas (B, V, 3) mm, names (B,), landmarks68 (68,), tris (T, 3)) of an
+    ICT file, checked; FapcloneError naming the file and the first problem."""
+    z = read_npz(path, "ICT FaceKit", keys=ICT_KEYS)
+    missing = [k for k in ICT_KEYS if k not in z]
+    if missing:
+        raise FapcloneError(f"{path}: not an ICT FaceKit file (no {', '.join(missing)})")
+    neutral = real_array(z["neutral"], f"{path}: neutral", (None, 3)) * 10.0
+    V = len(neutral)
+    deltas = real_array(z["blend_deltas"], f"{path}: blend_deltas", (None, V, 3)) * 10.0
+    names = [str(n) for n in np.asarray(z["blend_names"]).reshape(-1)]
+    if len(names) != len(deltas):
+        raise FapcloneError(f"{path}: {len(names)} blend_names for {len(deltas)} blend_deltas")
+    lm = real_array(z["landmarks68"], f"{path}: landmarks68", (68,), bounds=(0, V - 1))
+    tris = real_array(z["tris"], f"{path}: tris", (None, 3), bounds=(0, V - 1))
+    if np.any(lm != np.round(lm)) or np.any(tris != np.round(tris)):
+        raise FapcloneError(f"{path}: landmarks68 and tris must hold vertex indices (integers)")
+    return neutral, deltas, names, lm.astype(np.int64), tris.astype(np.int64)
+
+
 def ict_capture(path: str | Path, seed: int = 0, noise_mm: float = 0.1) -> dict:
     """Capture dict (as `fapclone clone capture` writes) from the ICT FaceKit file at `path`."""
-    path = Path(path)
-    if not path.is_file():
-        raise FapcloneError(f"ICT FaceKit file not found: {path}")
-    with np.load(path, allow_pickle=False) as z:
-        neutral = z["neutral"].astype(np.float64) * 10.0
-        deltas = z["blend_deltas"].astype(np.float64) * 10.0
-        names = [str(n) for n in z["blend_names"]]
-        lm = z["landmarks68"].astype(np.int64)
-        tris = z["tris"].astype(np.int64)
+    neutral, deltas, names, lm, tris = _read_ict(Path(path))
     index = {n: i for i, n in enumerate(names)}
 
     def shape(mix: dict, rng) -> np.ndarray:

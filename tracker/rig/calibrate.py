@@ -36,7 +36,7 @@ from render.camera import Camera
 from render.files import atomic_write
 
 from tracker.rig.calibration import CalibrationError
-from tracker.rig.video import expand_source, natural_key
+from tracker.rig.video import expand_source, natural_key, read_image
 
 SUBPIX_CRITERIA = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, 30, 0.01)
 CALIB_CRITERIA = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, 100, 1e-7)
@@ -468,11 +468,17 @@ def calibrate_rig(board: Board | str, sources: list[list[str]], views: list[View
     rejected: list[dict] = []
     sizes: list[tuple[int, int] | None] = [None] * len(views)
     for files in frames:
-        images = [cv2.imread(f, cv2.IMREAD_COLOR) for f in files]
+        read = [read_image(f) for f in files]      # libjpeg's complaints captured, not printed
+        images = [im for im, _ in read]
         bad = [f for f, im in zip(files, images) if im is None]
         if bad:
             warn(f"skipping unreadable image(s): {', '.join(bad)}")
             rejected.append({"files": files, "reason": "unreadable"})
+            continue
+        damaged = [f"{f} ({why})" for f, (_, why) in zip(files, read) if why]
+        if damaged:
+            warn(f"skipping damaged image(s): {', '.join(damaged)}")
+            rejected.append({"files": files, "reason": "damaged"})
             continue
         row = []
         for vi, v in enumerate(views):

@@ -23,15 +23,13 @@ from __future__ import annotations
 
 import json
 import math
-import os
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from render.camera import Camera
-from render.files import atomic_write, publish
+from render.files import Outputs, atomic_write
 from render.errors import FapcloneError
 
 FORMAT = "fapclone-calibration"
@@ -136,7 +134,9 @@ def read_calibration(path) -> Calibration:
         return import_opencv(path)
     try:
         doc = json.loads(path.read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+    except RecursionError:
+        raise CalibrationError(f"{path}: not a calibration file (JSON nested too deeply)") from None
+    except (OSError, ValueError) as e:          # JSONDecodeError, UnicodeDecodeError, huge integers
         raise CalibrationError(f"{path}: not a readable JSON calibration file ({_first_line(e)})") from None
     return calibration_from_dict(doc, str(path))
 
@@ -180,6 +180,7 @@ def calibration_from_dict(doc, where: str = "calibration") -> Calibration:
             name = v.get("name", f"view{i}")
             if not isinstance(name, str):
                 raise CalibrationError("name must be a string")
+            _check_magnitudes(K, dist, t, size)
             cameras.append(Camera(K=K, dist=dist, R=R, t=t, size=size, roi=roi, flip=flip, name=name))
         except FapcloneError as e:
             raise CalibrationError(f"{label}: {_first_line(e)}") from None
@@ -189,6 +190,30 @@ def calibration_from_dict(doc, where: str = "calibration") -> Calibration:
     elif any(s is None for s in sources):
         raise CalibrationError(f"{where}: \"source\" given for some views only")
     return Calibration(cameras, _check_sources(cameras, sources, where), info)
+
+
+#: Plausibility bounds of a view: focal lengths at most MAX_FOCAL_FACTOR × the image's largest edge
+#: (a 1000× telephoto), image edges, |t| (mm) and distortion coefficients.
+MAX_FOCAL_FACTOR = 1000.0
+MAX_IMAGE_EDGE = 65536
+MAX_TRANSLATION_MM = 1e7
+MAX_DISTORTION = 1e4
+
+
+def _check_magnitudes(K, dist, t, size) -> None:
+    """CalibrationError for values that are finite but absurd (they would overflow projections)."""
+    if min(size) <= 0 or max(size) > MAX_IMAGE_EDGE:
+        raise CalibrationError(f"size must be 1..{MAX_IMAGE_EDGE} pixels a side, got {list(size)}")
+    f_max = MAX_FOCAL_FACTOR * max(size)
+    if not (0 < K[0, 0] <= f_max and 0 < K[1, 1] <= f_max):
+        raise CalibrationError(f"focal lengths must be in (0, {f_max:g}] pixels ({MAX_FOCAL_FACTOR:g} x the "
+                               f"image size), got fx {K[0, 0]:g}, fy {K[1, 1]:g}")
+    if np.abs(K[:2, 2]).max() > f_max or abs(K[0, 1]) > f_max:
+        raise CalibrationError("principal point or skew out of range")
+    if np.abs(t).max() > MAX_TRANSLATION_MM:
+        raise CalibrationError(f"t must be within ±{MAX_TRANSLATION_MM:g} mm")
+    if dist.size and np.abs(dist).max() > MAX_DISTORTION:
+        raise CalibrationError(f"distortion coefficients must be within ±{MAX_DISTORTION:g}")
 
 
 def _array(value, shape, what) -> np.ndarray:
@@ -263,12 +288,9 @@ def export_opencv(path, cameras: list[Camera], sources: list[int] | None = None)
         raise CalibrationError(f"OpenCV FileStorage export holds 1 or 2 views, got {len(cameras)}")
     sources = _check_sources(cameras, default_sources(cameras) if sources is None else list(sources),
                              str(path))
-    suffix = "".join(path.suffixes[-2:]) if path.name.lower().endswith(".gz") else path.suffix
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=suffix, dir=path.parent)
-    os.close(fd)
-    try:
-        fs = cv2.FileStorage(tmp, cv2.FILE_STORAGE_WRITE)
+    with Outputs() as out:
+        tmp = out.path(path)                 # same suffix (.yml.gz too): FileStorage decides by the name
+        fs = cv2.FileStorage(str(tmp), cv2.FILE_STORAGE_WRITE)
         if not fs.isOpened():
             raise CalibrationError(f"{path}: cannot write OpenCV FileStorage")
         c0 = cameras[0]
@@ -298,11 +320,6 @@ def export_opencv(path, cameras: list[Camera], sources: list[int] | None = None)
             fs.write(f"name_{i}", c.name or f"view{i - 1}")
             fs.write(f"source_{i}", int(sources[i - 1]))
         fs.release()
-        publish(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
     return path
 
 
@@ -381,6 +398,8 @@ def import_opencv(*paths, size: tuple[int, int] | None = None) -> Calibration:
         cams = []
         for i, (K, D, R, t) in enumerate(zip(Ks, Ds, Rs, ts), 1):
             roi, flip, name = view_extra(i)
+            _check_magnitudes(np.asarray(K, float), np.asarray(D, float).reshape(-1), np.asarray(t, float),
+                              tuple(int(v) for v in view_size(i)))
             cams.append(Camera(K=K, dist=D, R=R, t=t, size=view_size(i), roi=roi, flip=flip, name=name))
     except CalibrationError:
         raise

@@ -32,17 +32,22 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-from scipy.interpolate import PchipInterpolator
 
 from render.camera import Camera, look_at, so3_exp, so3_log_continuous
 from render.clone import Clone
-from render.files import atomic_write
+from render.files import Outputs, atomic_write
 from render.errors import FapcloneError
 
 #: Letters that make a viseme label a bilabial (held closure).
 BILABIAL_LETTERS = ("p", "b", "m")
 #: groundtruth.npz stores `points` only under this many float32 values.
 MAX_POINT_VALUES = 64_000_000 // 4
+#: Upper bounds of the options, so that no input makes the tool run for days: an hour of video,
+#: 4096-pixel frames, a blur of 50 pixels (a larger kernel only costs time), 240 fps.
+MAX_SECONDS = 3600.0
+MAX_EDGE = 4096
+MAX_BLUR = 50.0
+MAX_FPS = 240.0
 
 
 class SynthError(FapcloneError):
@@ -87,17 +92,23 @@ class SynthOptions:
 
     def __post_init__(self):
         checks = [
-            (np.isfinite(self.seconds) and self.seconds > 0, f"seconds must be > 0, got {self.seconds}"),
-            (np.isfinite(self.fps) and 1 <= self.fps <= 240, f"fps must be in 1..240, got {self.fps}"),
-            (self.width >= 16 and self.height >= 16, f"image size must be at least 16x16, got "
-                                                     f"{self.width}x{self.height}"),
+            (np.isfinite(self.seconds) and 0 < self.seconds <= MAX_SECONDS,
+             f"seconds must be in (0, {MAX_SECONDS:g}], got {self.seconds}"),
+            (np.isfinite(self.fps) and 1 <= self.fps <= MAX_FPS, f"fps must be in 1..{MAX_FPS:g}, got {self.fps}"),
+            (16 <= self.width <= MAX_EDGE and 16 <= self.height <= MAX_EDGE,
+             f"image size must be 16..{MAX_EDGE} pixels a side, got {self.width}x{self.height}"),
             (np.isfinite(self.noise) and 0 <= self.noise < 1, f"noise must be in [0, 1), got {self.noise}"),
-            (np.isfinite(self.blur) and self.blur >= 0, f"blur must be >= 0, got {self.blur}"),
+            (np.isfinite(self.blur) and 0 <= self.blur <= MAX_BLUR,
+             f"blur must be in [0, {MAX_BLUR:g}] pixels, got {self.blur}"),
             (np.isfinite(self.light_drift) and 0 <= self.light_drift < 1,
              f"light drift must be in [0, 1), got {self.light_drift}"),
-            (0 < self.profile_deg <= 120, f"profile angle must be in (0, 120] degrees, got {self.profile_deg}"),
-            (self.distance > 100, f"camera distance must be > 100 mm, got {self.distance}"),
-            (0 < self.rate[0] <= self.rate[1], f"phone rate must be 0 < min <= max, got {self.rate}"),
+            (np.isfinite(self.profile_deg) and 0 < self.profile_deg <= 120,
+             f"profile angle must be in (0, 120] degrees, got {self.profile_deg}"),
+            (np.isfinite(self.distance) and 100 < self.distance <= 1e5,
+             f"camera distance must be in (100, 1e5] mm, got {self.distance}"),
+            (np.all(np.isfinite(self.rate)) and 0 < self.rate[0] <= self.rate[1] <= 100,
+             f"phone rate must be 0 < min <= max <= 100, got {self.rate}"),
+            (0 <= self.seed < 2 ** 63, f"seed must be in 0..2^63-1, got {self.seed}"),
         ]
         for ok, msg in checks:
             if not ok:
@@ -182,6 +193,7 @@ def speech_trajectory(clone: Clone, n_frames: int, fps: float, rng: np.random.Ge
     co[inner] = (1 - coarticulation) * vals[inner] + coarticulation * 0.5 * (vals[inner - 1] + vals[inner + 1])
     if len(times) < 2 or n_frames == 1:
         return np.repeat(neutral[None], n_frames, 0), phones
+    from scipy.interpolate import PchipInterpolator
     P = PchipInterpolator(times, co, axis=0)(np.arange(n_frames) / fps)
     for label, n0, n1 in phones:   # exact at held closures (PCHIP is flat there, snap the rounding)
         if is_bilabial(label) or label == "sil":
@@ -325,6 +337,9 @@ def write_groundtruth(path: Path, clone: Clone, rec: Recording, opt: SynthOption
 def synthesize(clone: Clone, out_dir, opt: SynthOptions, speaker: str = "", on_frame=None) -> dict:
     """Render a synthetic two-view recording into `out_dir` (see the module docstring).
 
+    The four files are published together when everything is written (`render.files.Outputs`):
+    an exception or a signal leaves `out_dir` as it was.
+
     Args:
         on_frame: optional callable(done, total) called after each frame.
     Returns:
@@ -340,11 +355,12 @@ def synthesize(clone: Clone, out_dir, opt: SynthOptions, speaker: str = "", on_f
     rec = plan(clone, opt)
     rng = np.random.default_rng([opt.seed, 1])
     t0 = time.perf_counter()
-    writers = [VideoWriter(out / f"view{i}.mp4", opt.fps, (opt.width, opt.height)) for i in range(2)]
-    try:
-        with Renderer(clone, texture_size=opt.texture_size) as renderer:
+    with Outputs():
+        with VideoWriter(out / "view0.mp4", opt.fps, (opt.width, opt.height)) as w0, \
+                VideoWriter(out / "view1.mp4", opt.fps, (opt.width, opt.height)) as w1, \
+                Renderer(clone, texture_size=opt.texture_size) as renderer:
             for n in range(len(rec.P)):
-                for cam, w in zip(rec.cameras, writers):
+                for cam, w in zip(rec.cameras, (w0, w1)):
                     if rec.blackout[n]:
                         img = np.zeros((opt.height, opt.width, 3), np.uint8)
                     else:
@@ -354,16 +370,10 @@ def synthesize(clone: Clone, out_dir, opt: SynthOptions, speaker: str = "", on_f
                     w.write(cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
                 if on_frame is not None:
                     on_frame(n + 1, opt.n_frames)
-    except BaseException:
-        for w in writers:
-            w.abort()
-        raise
-    for w in writers:
-        w.close()
-    spent = time.perf_counter() - t0
-    save_calibration(out / "calib.json", rec.cameras,
-                     {"synthetic": True, "speaker": speaker, "clone": clone.name, "seed": opt.seed})
-    write_groundtruth(out / "groundtruth.npz", clone, rec, opt, speaker)
+        spent = time.perf_counter() - t0
+        save_calibration(out / "calib.json", rec.cameras,
+                         {"synthetic": True, "speaker": speaker, "clone": clone.name, "seed": opt.seed})
+        write_groundtruth(out / "groundtruth.npz", clone, rec, opt, speaker)
     return {"frames": len(rec.P), "fps": opt.fps, "width": opt.width, "height": opt.height,
             "seconds_spent": round(spent, 3), "frames_per_second": round(len(rec.P) / spent, 2),
             "out": str(out), "files": ["view0.mp4", "view1.mp4", "calib.json", "groundtruth.npz"]}

@@ -17,7 +17,6 @@ from __future__ import annotations
 import glob
 import os
 import re
-import tempfile
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
@@ -26,14 +25,18 @@ import cv2
 import numpy as np
 
 from render.camera import Camera
-from render.files import publish
-from render.errors import FapcloneError
+from render.errors import FapcloneError, NativeMessages, short_path
+from render.files import Outputs, output_error
 
 from tracker.rig.calibration import Calibration, CalibrationError, default_sources, read_calibration
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".ppm", ".pgm", ".webp")
 DEFAULT_FPS = 25.0
 FPS_TOLERANCE = 0.005   # relative
+#: Frame rates a video may be written at (OpenCV's writers misbehave outside).
+MAX_FPS = 1000.0
+#: Largest frame edge written (pixels).
+MAX_FRAME_EDGE = 16384
 
 
 class VideoError(FapcloneError):
@@ -70,6 +73,16 @@ def expand_source(spec: str) -> list[str] | None:
     return sorted(files, key=natural_key)
 
 
+def read_image(path: str, quiet: NativeMessages | None = None) -> tuple[np.ndarray | None, str]:
+    """(H, W, 3) uint8 BGR image of a file (None when unreadable) and what the decoder complained
+    about ("" when nothing: libjpeg's "Premature end of JPEG file" means a truncated file decoded
+    with a grey end). The decoder's own message is captured, never printed."""
+    quiet = quiet or NativeMessages()
+    with quiet:
+        img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    return img, quiet.first_line
+
+
 def _frame_number(path: str) -> int | None:
     m = re.findall(r"\d+", Path(path).stem)
     return int(m[-1]) if m else None
@@ -99,16 +112,23 @@ class _Video:
 
     def __init__(self, path: str):
         if not Path(path).is_file():
-            raise VideoError(f"video not found: {path}")
+            raise VideoError(f"video not found: {short_path(path)}")
         self.name = path
-        self.cap = cv2.VideoCapture(path)
+        self.quiet = NativeMessages()       # FFmpeg's messages ("moov atom not found") captured
+        self.damaged, self.first_damage = 0, ""
+        with self.quiet:
+            self.cap = cv2.VideoCapture(path)
         if not self.cap.isOpened():
-            raise VideoError(f"cannot read video {path}")
-        self.fps = float(self.cap.get(cv2.CAP_PROP_FPS)) or None
-        self.frame_count = int(self.cap.get(cv2.CAP_PROP_FRAME_COUNT))
-        ok, first = self.cap.read()
+            detail = f" ({self.quiet.first_line})" if self.quiet.first_line else ""
+            raise VideoError(f"cannot read video {short_path(path)}{detail}")
+        fps = float(self.cap.get(cv2.CAP_PROP_FPS))
+        self.fps = fps if np.isfinite(fps) and 0 < fps <= MAX_FPS else None
+        self.frame_count = max(0, int(self.cap.get(cv2.CAP_PROP_FRAME_COUNT)))
+        with self.quiet:
+            ok, first = self.cap.read()
         if not ok or first is None:
-            raise VideoError(f"cannot decode a frame of {path}")
+            detail = f" ({self.quiet.first_line})" if self.quiet.first_line else ""
+            raise VideoError(f"cannot decode a frame of {short_path(path)}{detail}")
         self.size = (first.shape[1], first.shape[0])
         self._pending = (first, self.cap.get(cv2.CAP_PROP_POS_MSEC))
 
@@ -116,7 +136,11 @@ class _Video:
         if self._pending is not None:
             out, self._pending = self._pending, None
             return out
-        ok, frame = self.cap.read()
+        with self.quiet:
+            ok, frame = self.cap.read()
+        if self.quiet.text:
+            self.damaged += 1
+            self.first_damage = self.first_damage or self.quiet.first_line
         if not ok or frame is None:
             return None
         if (frame.shape[1], frame.shape[0]) != self.size:
@@ -125,6 +149,7 @@ class _Video:
 
     def close(self):
         self.cap.release()
+        self.quiet.close()
 
 
 class _Images:
@@ -132,6 +157,8 @@ class _Images:
 
     def __init__(self, spec: str, files: list[str], fps: float | None):
         self.name = spec
+        self.quiet = NativeMessages()
+        self.damaged, self.first_damage = 0, ""
         self.files = files
         self.fps = fps
         self.frame_count = len(files)
@@ -145,9 +172,12 @@ class _Images:
         self._i = 0
 
     def _load(self, f):
-        img = cv2.imread(f, cv2.IMREAD_COLOR)
+        img, damage = read_image(f, self.quiet)
         if img is None:
-            raise VideoError(f"cannot read image {f}")
+            raise VideoError(f"cannot read image {short_path(f)}" + (f" ({damage})" if damage else ""))
+        if damage:
+            self.damaged += 1
+            self.first_damage = self.first_damage or f"{f}: {damage}"
         return img
 
     def read(self):
@@ -162,7 +192,7 @@ class _Images:
         return img, float(self.numbers[self._i - 1])
 
     def close(self):
-        pass
+        self.quiet.close()
 
 
 # ------------------------------------------------------------------ reader
@@ -288,10 +318,19 @@ class MultiView:
                 ended = [s.name for s, f in zip(self.sources, frames) if f is None]
                 warnings.warn(f"{', '.join(ended)} ended at frame {self.index} before the other "
                               f"source(s); stopping there", stacklevel=2)
+            self._warn_damage()
             return None
         self.index += 1
         return [self._cut(frames[si], cam) for si, cam in
                 zip(self._view_source, self.cameras or [None] * len(self._view_source))]
+
+    def _warn_damage(self) -> None:
+        """One warning per source whose decoder complained (counted, decoded frames used)."""
+        for s in self.sources:
+            if s.damaged and not getattr(s, "_warned", False):
+                s._warned = True
+                warnings.warn(f"{s.name}: {s.damaged} damaged frame(s) decoded anyway "
+                              f"(first: {s.first_damage})", stacklevel=3)
 
     @staticmethod
     def _cut(frame: np.ndarray, cam: Camera | None) -> np.ndarray:
@@ -353,37 +392,58 @@ def open_views(paths_or_globs, calibration=None, fps: float | None = None, drops
 FOURCC = {".mp4": "mp4v", ".m4v": "mp4v", ".mov": "mp4v", ".avi": "MJPG", ".mkv": "MJPG"}
 
 
-class VideoWriter:
-    """Atomic video writer: frames go to a temporary file beside `path`, renamed on a clean close.
+def _disk_full(path) -> bool:
+    try:
+        st = os.statvfs(os.path.dirname(os.path.abspath(path)))
+    except OSError:
+        return False
+    return st.f_bavail * st.f_frsize < 64 * 1024
 
-    Use as a context manager; an exception inside the block discards the partial file.
+
+class VideoWriter:
+    """Atomic video writer: frames go to a temporary file beside `path`, published on a clean close.
+
+    Use as a context manager; an exception inside the block discards the partial file. Inside an
+    open `render.files.Outputs` block the video joins it (published with the other files).
+    `close()` checks what OpenCV wrote — OpenCV's writers fail silently, e.g. on a full disk —
+    by reopening the file: a video that does not hold every frame written is refused
+    (VideoError), never published.
 
     Args:
         path: output video (.mp4/.mov: 'mp4v'; .avi/.mkv: 'MJPG').
-        fps: frame rate.
-        size: (width, height) of every frame.
+        fps: frame rate, in (0, MAX_FPS].
+        size: (width, height) of every frame, each in 1..MAX_FRAME_EDGE.
     """
 
     def __init__(self, path, fps: float, size: tuple[int, int], fourcc: str | None = None):
         self.path = Path(path)
         suffix = self.path.suffix.lower()
         if fourcc is None and suffix not in FOURCC:
-            raise VideoError(f"{path}: unknown video suffix (use {', '.join(FOURCC)})")
-        if not fps or fps <= 0:
-            raise VideoError(f"{path}: fps must be positive, got {fps}")
+            raise VideoError(f"{short_path(path)}: unknown video suffix (use {', '.join(FOURCC)})")
+        try:
+            fps = float(fps)
+        except (TypeError, ValueError):
+            fps = float("nan")
+        if not (np.isfinite(fps) and 0 < fps <= MAX_FPS):
+            raise VideoError(f"{short_path(path)}: fps must be in (0, {MAX_FPS:g}], got {fps}")
         self.size = (int(size[0]), int(size[1]))
-        if min(self.size) <= 0:
-            raise VideoError(f"{path}: size must be positive, got {size}")
-        self.fps = float(fps)
+        if not all(0 < v <= MAX_FRAME_EDGE for v in self.size):
+            raise VideoError(f"{short_path(path)}: frame size must be 1..{MAX_FRAME_EDGE} pixels, got {size}")
+        self.fps = fps
         self.count = 0
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        fd, self._tmp = tempfile.mkstemp(prefix=f".{self.path.stem}.", suffix=suffix, dir=self.path.parent)
-        os.close(fd)
-        self._w = cv2.VideoWriter(self._tmp, cv2.VideoWriter_fourcc(*(fourcc or FOURCC[suffix])),
-                                  self.fps, self.size)
+        self._quiet = NativeMessages()      # OpenCV/FFmpeg writer messages, captured
+        self._noise = ""
+        self._out = Outputs()               # joins the open transaction, if any
+        self._tmp = self._out.path(self.path)
+        self._out.pending(self._tmp)
+        with self._quiet:
+            self._w = cv2.VideoWriter(str(self._tmp), cv2.VideoWriter_fourcc(*(fourcc or FOURCC[suffix])),
+                                      self.fps, self.size)
         if not self._w.isOpened():
-            os.unlink(self._tmp)
-            raise VideoError(f"cannot open a video writer for {path}")
+            self._w = None
+            self._out.abort()
+            detail = f" ({self._quiet.first_line})" if self._quiet.first_line else ""
+            raise VideoError(f"cannot open a video writer for {short_path(path)}{detail}")
 
     def write(self, frame: np.ndarray) -> None:
         """Append a frame: (H, W, 3) BGR or (H, W) grey, uint8 or float in [0, 1]."""
@@ -393,26 +453,64 @@ class VideoWriter:
         if f.ndim == 2:
             f = cv2.cvtColor(f, cv2.COLOR_GRAY2BGR)
         if f.ndim != 3 or f.shape[2] != 3 or (f.shape[1], f.shape[0]) != self.size:
-            raise VideoError(f"{self.path}: frame of shape {frame.shape} does not match the video's "
-                             f"{self.size[0]}x{self.size[1]} BGR")
-        self._w.write(np.ascontiguousarray(f))
+            raise VideoError(f"{short_path(self.path)}: frame of shape {frame.shape} does not match the "
+                             f"video's {self.size[0]}x{self.size[1]} BGR")
+        with self._quiet:
+            self._w.write(np.ascontiguousarray(f))
+        self._noise = self._noise or self._quiet.first_line
         self.count += 1
 
     def close(self) -> Path:
-        """Finish the file and move it onto `path`."""
-        if self._w is not None:
-            self._w.release()
+        """Finish the file, check it holds every frame, and publish it (or hand it to the open
+        transaction)."""
+        if self._w is None:
+            return self.path
+        try:
+            with self._quiet:
+                self._w.release()
+            self._noise = self._noise or self._quiet.first_line
             self._w = None
-            publish(self._tmp, self.path)
+            self._check()
+        except BaseException:
+            self.abort()
+            raise
+        self._out.finished(self._tmp)
+        self._out.commit()
+        self._quiet.close()
         return self.path
+
+    def _check(self) -> None:
+        """VideoError unless the temporary file reopens with `count` frames."""
+        why = ""
+        try:
+            size = os.path.getsize(self._tmp)
+        except OSError as e:
+            raise output_error(self.path, e) from None
+        if self.count == 0:
+            why = "no frame was written"
+        elif size == 0:
+            why = "the file is empty (disk full?)"
+        else:
+            with self._quiet:
+                cap = cv2.VideoCapture(str(self._tmp))
+                n = int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) if cap.isOpened() else 0
+                cap.release()
+            if n != self.count:
+                why = f"the video holds {n} of the {self.count} frames written"
+        if why and _disk_full(self._tmp):
+            why = f"no space left on the device ({why})"
+        if why:
+            detail = f"; {self._noise}" if self._noise else ""
+            raise VideoError(f"cannot write {short_path(self.path)}: {why}{detail}")
 
     def abort(self) -> None:
         """Discard the partial file."""
-        if self._w is not None:
-            self._w.release()
+        if getattr(self, "_w", None) is not None:
+            with self._quiet:
+                self._w.release()
             self._w = None
-        if os.path.exists(self._tmp):
-            os.unlink(self._tmp)
+        self._out.abort()
+        self._quiet.close()
 
     def __enter__(self):
         return self

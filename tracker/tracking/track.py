@@ -36,7 +36,7 @@ import numpy as np
 
 from render.camera import Camera, so3_log, so3_log_continuous
 from render.clone import Clone
-from render.files import atomic_write, numeric_array, positive_number, read_npz
+from render.files import Outputs, numeric_array, positive_number, read_npz
 from render.errors import FapcloneError
 
 from tracker.tracking.fit import FitOptions, Fitter, State, predict, rough_state
@@ -351,7 +351,8 @@ _ARRAYS = ("P", "rotation", "translation", "residual", "iterations", "status")
 
 
 def save_track(path, track: dict, csv=None) -> Path:
-    """Write a track `.npz` atomically (and optionally a CSV, one row per frame).
+    """Write a track `.npz` (and optionally a CSV, one row per frame), both published together
+    (`render.files.Outputs`): after an error neither is created or changed.
 
     Args:
         path: output .npz.
@@ -366,20 +367,25 @@ def save_track(path, track: dict, csv=None) -> Path:
     arrays["fps"] = np.float64(track.get("fps", 25.0))
     arrays["meta"] = np.array(json.dumps(meta))
     path = Path(path)
-    atomic_write(path, lambda f: np.savez_compressed(f, **arrays))
-    if csv is not None:
-        buf = io.StringIO()
-        w = csv_module.writer(buf)
-        p = t["P"].shape[1]
-        names = list(track.get("param_names") or [f"P{i + 1}" for i in range(p)])
-        w.writerow(["frame", "status", "residual", "iterations", *names, "rx", "ry", "rz", "tx", "ty", "tz"])
-        for n in range(len(t["P"])):
-            w.writerow([n, STATUS_NAMES[int(t["status"][n])], f"{t['residual'][n]:.6g}", int(t["iterations"][n]),
-                        *(f"{v:.6g}" for v in t["P"][n]), *(f"{v:.8g}" for v in t["rotation"][n]),
-                        *(f"{v:.6g}" for v in t["translation"][n])])
-        data = buf.getvalue().encode()
-        atomic_write(Path(csv), lambda f: f.write(data))
+    with Outputs() as out:
+        out.write(path, lambda f: np.savez_compressed(f, **arrays))
+        if csv is not None:
+            out.write(Path(csv), lambda f: f.write(_csv_text(track, t)))
     return path
+
+
+def _csv_text(track: dict, t: dict) -> bytes:
+    """The CSV form of a checked track: frame, status, residual, iterations, P names…, rx ry rz, tx ty tz."""
+    buf = io.StringIO()
+    w = csv_module.writer(buf)
+    p = t["P"].shape[1]
+    names = list(track.get("param_names") or [f"P{i + 1}" for i in range(p)])
+    w.writerow(["frame", "status", "residual", "iterations", *names, "rx", "ry", "rz", "tx", "ty", "tz"])
+    for n in range(len(t["P"])):
+        w.writerow([n, STATUS_NAMES[int(t["status"][n])], f"{t['residual'][n]:.6g}", int(t["iterations"][n]),
+                    *(f"{v:.6g}" for v in t["P"][n]), *(f"{v:.8g}" for v in t["rotation"][n]),
+                    *(f"{v:.6g}" for v in t["translation"][n])])
+    return buf.getvalue().encode()
 
 
 def _check_track(track: dict, where: str) -> dict:
