@@ -19,7 +19,7 @@ from typing import NamedTuple
 import numpy as np
 
 from .errors import FapcloneError
-from .files import atomic_write, read_npz
+from .files import Outputs, atomic_write, read_npz
 
 FORMAT_VERSION = 1
 FORMAT_NAME = "fapclone-clone"
@@ -199,6 +199,57 @@ class Clone:
         uv[:, 1] = 1.0 - uv[:, 1]  # trimesh/OBJ: v grows upwards
         visual = trimesh.visual.TextureVisuals(uv=uv, image=Image.fromarray(img))
         return trimesh.Trimesh(self.vertices(P), self.faces, visual=visual, process=False)
+
+
+#: Mesh formats of `export_mesh` (trimesh exporters).
+MESH_SUFFIXES = (".obj", ".ply", ".glb", ".gltf", ".stl", ".off")
+
+
+def export_mesh(clone: Clone, path: str | os.PathLike, P: np.ndarray | None = None) -> list[Path]:
+    """Write the textured posture P (neutral if None) as a mesh, format by suffix (MESH_SUFFIXES).
+
+    .obj and .gltf carry companion files (material, texture, buffers); they are written beside the
+    mesh as `STEM_<name>` (`STEM.mtl` for the material), the references inside rewritten, and every
+    file is published together (`render.files.Outputs`; the folder is created). Returns the paths.
+    """
+    path = Path(path)
+    suffix = path.suffix.lower()
+    if suffix not in MESH_SUFFIXES:
+        raise FapcloneError(f"unsupported mesh format {suffix!r} (use {', '.join(MESH_SUFFIXES)})")
+    mesh = clone.to_trimesh(P)
+    if suffix == ".obj":
+        from trimesh.exchange.obj import export_obj
+        mtl = f"{path.stem}.mtl"
+        text, files = export_obj(mesh, include_texture=True, return_texture=True, mtl_name=mtl)
+        main, files = _rename_companions(text.encode(), files, path.stem, keep=(mtl,), refer_in=(mtl,))
+    else:
+        data = mesh.export(file_type=suffix[1:])
+        if isinstance(data, dict):                          # gltf: model.gltf + buffers
+            main_name = next(k for k in data if k.endswith(suffix))
+            main, files = _rename_companions(data.pop(main_name), data, path.stem)
+        else:
+            main, files = (data if isinstance(data, bytes) else data.encode()), {}
+    with Outputs() as out:
+        written = [out.write(path, lambda f: f.write(main))]
+        for name, blob in files.items():
+            written.append(out.write(path.parent / name, lambda f, b=blob: f.write(b)))
+    return written
+
+
+def _rename_companions(main: bytes, files: dict, stem: str, keep=(), refer_in=()):
+    """Companion files named `STEM_<name>` (but `keep`), references rewritten in `main` and in
+    the companions named in `refer_in`."""
+    new = {k: (k if k in keep else f"{stem}_{k}") for k in files}
+    def rewrite(b):
+        b = b if isinstance(b, bytes) else str(b).encode()
+        for k, v in new.items():
+            if k != v:
+                b = b.replace(k.encode(), v.encode())
+        return b
+    main = rewrite(main)
+    out = {new[k]: (rewrite(v) if k in refer_in else (v if isinstance(v, bytes) else str(v).encode()))
+           for k, v in files.items()}
+    return main, out
 
 
 # ---------------------------------------------------------------------- checks

@@ -537,6 +537,13 @@ def read_npz(path: str | os.PathLike, what: str, error=FapcloneError, keys=None)
         raise error(f"{short_path(path)}: not a readable {what} file ({type(e).__name__}: {detail})") from None
 
 
+#: Bounds of per-frame values read from files (parameter and pose sequences): |P| in units of the
+#: capture's standard deviation (a clone's useful range is a few units), axis-angle |rotation| in
+#: radians (unwrapped sequences may exceed pi), |translation| in mm. Beyond them a render or a
+#: projection overflows.
+SEQUENCE_BOUNDS = {"P": 1e3, "rotation": 1e3, "translation": 1e6}
+
+
 def numeric_array(a, what: str, error=FapcloneError) -> np.ndarray:
     """`a` as a float64 array; `error` naming `what` when its values are not real numbers (strings,
     objects, complex numbers)."""

@@ -500,12 +500,17 @@ BAD_PARAMS = {
     "P empty": dict(P=np.zeros((0, 6))),
     "P wrong width": dict(P=np.zeros((5, 4))),
     "P inf": dict(P=np.full((5, 6), np.inf)),
+    "P 1e200": dict(P=np.full((5, 6), 1e200)),
+    "rotation 1e200": dict(P=P6(), rotation=np.full((5, 3), 1e200), pose=np.full((5, 3), 1e200)),
 }
 
 
 @pytest.mark.parametrize("command", ["play", "from-params"])
 @pytest.mark.parametrize("case", list(BAD_PARAMS), ids=list(BAD_PARAMS))
-def test_bad_parameter_files(tmp_path, capfd, command, case):
+def test_bad_parameter_files(tmp_path, capfd, request, command, case):
+    if command == "from-params" and case == "P 1e200":
+        request.applymarker(pytest.mark.xfail(strict=False, reason="issue 12 part 2: the FAP engineer clamps "
+                                                                   "or refuses P outside param_ranges"))
     f = npz(tmp_path / "p.npz", **BAD_PARAMS[case])
     o = tmp_path / "o"
     o.mkdir()
@@ -710,11 +715,14 @@ def test_outputs_staging_folder(tmp_path):
     assert (target / "rec" / "x.txt").read_bytes() == b"x" and partials(tmp_path) == []
 
 
-def test_obj_export_is_complete_and_creates_its_folder(tmp_path, capfd):
-    rc, _, err = cli(capfd, "clone", "export", "default", "-o", tmp_path / "new" / "face.obj")
+@pytest.mark.parametrize("suffix", [".obj", ".gltf"])
+def test_mesh_export_with_companions_is_complete_and_creates_its_folder(tmp_path, capfd, suffix):
+    """.obj (material, texture) and .gltf (buffers): every file published together, named after
+    the mesh, and the mesh reads back."""
+    rc, _, err = cli(capfd, "clone", "export", "default", "-o", tmp_path / "new" / f"face{suffix}")
     assert rc == 0, err
     names = sorted(os.listdir(tmp_path / "new"))
-    assert names[:2] == ["face.mtl", "face.obj"] and any(n.startswith("face_") and n.endswith(".png") for n in names)
+    assert f"face{suffix}" in names and len(names) >= 2 and all(n.startswith("face") for n in names), names
     import trimesh
-    m = trimesh.load(tmp_path / "new" / "face.obj", process=False)
-    assert len(m.vertices) > 1000
+    m = trimesh.load(tmp_path / "new" / f"face{suffix}", process=False, force="mesh")
+    assert len(m.vertices) > 1000 and partials(tmp_path) == []

@@ -26,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-from render.files import atomic_write, numeric_array, positive_number, read_npz, write_json
+from render.files import SEQUENCE_BOUNDS, atomic_write, numeric_array, positive_number, read_npz, real_array, write_json
 from render.errors import FapcloneError
 
 from tracker.fap.codec import decode, encode
@@ -84,9 +84,14 @@ def load_params(path, clone) -> dict:
     if P.ndim != 2 or P.shape[1] != clone.n_params or len(P) < 2 or not np.all(np.isfinite(P)):
         raise ExperimentError(f"{path}: P must be finite (F >= 2, {clone.n_params}) for clone "
                               f"{clone.name!r}, got {P.shape}")
+    if np.abs(P).max() > SEQUENCE_BOUNDS["P"]:
+        raise ExperimentError(f"{path}: P has values beyond ±{SEQUENCE_BOUNDS['P']:g}")
     rot = d.get("rotation")
     rot = np.asarray(rot, np.float64) if rot is not None and np.shape(rot) == (len(P), 3) else None
-    fps = positive_number(d.get("fps", 25.0), f"{path}: fps", ExperimentError)
+    if rot is not None:
+        rot = real_array(rot, f"{path}: rotation", error=ExperimentError,
+                         bounds=(-SEQUENCE_BOUNDS["rotation"], SEQUENCE_BOUNDS["rotation"]))
+    fps = positive_number(d.get("fps", 25.0), f"{path}: fps", ExperimentError, maximum=1000.0)
     closures = np.zeros(0, np.int64)
     if "phones" in d and "phone_frames" in d:
         closures = closure_frames(d["phones"], d["phone_frames"])

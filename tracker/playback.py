@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from render.errors import FapcloneError
-from render.files import positive_number, read_npz, real_array
+from render.files import SEQUENCE_BOUNDS, positive_number, read_npz, real_array
 
 #: Frame rates accepted from a parameter file.
 MAX_FPS = 1000.0
@@ -45,14 +45,18 @@ def load_sequence(path, clone) -> dict:
     data = read_npz(p, "params", keys=("P", "rotation", "translation", "fps"))
     if "P" not in data:
         raise FapcloneError(f"{path}: no 'P' array")
-    P = real_array(data["P"], f"{path}: P", (None, clone.n_params))
+    P = real_array(data["P"], f"{path}: P", (None, clone.n_params), bounds=_bounds("P"))
     out = {"P": P, "rotation": None, "translation": None, "fps": None}
     for k in ("rotation", "translation"):
         if k in data:
-            out[k] = real_array(data[k], f"{path}: {k}", (len(P), 3))
+            out[k] = real_array(data[k], f"{path}: {k}", (len(P), 3), bounds=_bounds(k))
     if "fps" in data:
         out["fps"] = positive_number(data["fps"], f"{path}: fps", maximum=MAX_FPS)
     return out
+
+
+def _bounds(key: str) -> tuple[float, float]:
+    return -SEQUENCE_BOUNDS[key], SEQUENCE_BOUNDS[key]
 
 
 def play_video(clone, seq: dict, camera, output, fps: float, base_pose, on_frame=None) -> int:

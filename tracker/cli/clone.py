@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
-from render.files import Outputs, atomic_write
+from render.files import atomic_write
 from render.errors import FapcloneError
 from tracker.cli.util import input_path, output_path, print_json, real
 
@@ -84,7 +84,7 @@ def cmd_info(a) -> int:
 
 
 def cmd_export(a) -> int:
-    from render.clone import save
+    from render.clone import MESH_SUFFIXES, export_mesh, save
     c = _clone(a.clone)
     out = Path(a.output)
     P = np.zeros(c.n_params)
@@ -98,38 +98,15 @@ def cmd_export(a) -> int:
         if a.viseme not in vis:
             raise FapcloneError(f"clone {c.name!r} has no viseme {a.viseme!r} (known: {', '.join(vis)})")
         P = np.asarray(vis[a.viseme])
-    suffix = out.suffix.lower()
-    if suffix == ".npz":
+    if out.suffix.lower() == ".npz":
         save(c, out)
-    elif suffix in (".obj", ".ply", ".glb", ".gltf", ".stl", ".off"):
-        mesh = c.to_trimesh(P)
-        if suffix == ".obj":
-            _export_obj(mesh, out)
-        else:
-            data = mesh.export(file_type=suffix[1:])
-            atomic_write(out, lambda f: f.write(data if isinstance(data, bytes) else data.encode()))
+    elif out.suffix.lower() in MESH_SUFFIXES:
+        export_mesh(c, out, P)
     else:
-        raise FapcloneError(f"unsupported export format {suffix!r} (use .npz, .obj, .ply, .glb)")
+        raise FapcloneError(f"unsupported export format {out.suffix.lower()!r} (use .npz, "
+                            f"{', '.join(MESH_SUFFIXES)})")
     print(f"wrote {out}", file=sys.stderr)
     return 0
-
-
-def _export_obj(mesh, out: Path) -> None:
-    """OBJ with its material (`STEM.mtl`) and textures (`STEM_*.png`) beside it, all published
-    together (the folder is created)."""
-    from trimesh.exchange.obj import export_obj
-    mtl = f"{out.stem}.mtl"
-    text, files = export_obj(mesh, include_texture=True, return_texture=True, mtl_name=mtl)
-    renamed = {k: (k if k == mtl else f"{out.stem}_{k}") for k in files}
-    mtl_text = files.get(mtl, b"")
-    for k, new in renamed.items():
-        if k != mtl:
-            mtl_text = mtl_text.replace(k.encode(), new.encode())
-    files = {renamed[k]: (mtl_text if k == mtl else v) for k, v in files.items()}
-    with Outputs() as outs:
-        outs.write(out, lambda f: f.write(text.encode()))
-        for name, data in files.items():
-            outs.write(out.parent / name, lambda f, d=data: f.write(d))
 
 
 def cmd_build(a) -> int:

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
-from render.files import Outputs, atomic_write, positive_number, read_npz, real_array
+from render.files import SEQUENCE_BOUNDS, Outputs, atomic_write, positive_number, read_npz, real_array
 from render.errors import FapcloneError
 
 from tracker.cli.util import (COUNT, FAP_QUANT, FPS, INTRA_PERIOD, input_file, input_path, integer,
@@ -176,7 +176,8 @@ def cmd_from_params(args) -> int:
         pose = real_array(d["pose"], f"{args.input}: pose", (len(P), None))
         if pose.shape[1] not in (3, 6):
             raise FapcloneError(f"{args.input}: pose must be ({len(P)}, 6) or ({len(P)}, 3), got {pose.shape}")
-        rot = pose[:, :3]
+        rot = real_array(pose[:, :3], f"{args.input}: pose rotation",
+                         bounds=(-SEQUENCE_BOUNDS["rotation"], SEQUENCE_BOUNDS["rotation"]))
     if args.fps is not None:
         fps = args.fps
     elif "fps" in d:

@@ -36,7 +36,7 @@ import numpy as np
 
 from render.camera import Camera, so3_log, so3_log_continuous
 from render.clone import Clone
-from render.files import Outputs, numeric_array, positive_number, read_npz
+from render.files import SEQUENCE_BOUNDS, Outputs, numeric_array, positive_number, read_npz
 from render.errors import FapcloneError
 
 from tracker.tracking.fit import FitOptions, Fitter, State, predict, rough_state
@@ -406,6 +406,8 @@ def _check_track(track: dict, where: str) -> dict:
     for k in ("P", "rotation", "translation"):
         if not np.all(np.isfinite(out[k])):
             raise TrackError(f"{where}: {k} contains NaN or infinite values")
+        if np.abs(out[k]).max() > SEQUENCE_BOUNDS[k]:
+            raise TrackError(f"{where}: {k} has values beyond ±{SEQUENCE_BOUNDS[k]:g}")
     out["iterations"] = out["iterations"].astype(np.int32)
     out["status"] = out["status"].astype(np.int8)
     if np.any((out["status"] < 0) | (out["status"] >= len(STATUS_NAMES))):
