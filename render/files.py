@@ -28,7 +28,8 @@ The rules (docs/reliability.md says how each is tested):
   Nested blocks publish with the outermost one.
 - Files appear only when the outermost block ends: do not read them back inside it. A pipeline
   that reads back what it wrote (the demo) writes into `Outputs.folder(target)`, a staging folder
-  whose whole tree is published into `target` at the end.
+  (hidden, inside `target`) whose whole tree is published into `target` at the end; files written
+  there by nested transactions are published into it at once.
 - Publishing renames the files back to back with SIGINT/SIGTERM deferred; if one rename fails, the
   ones already done are undone (replaced files restored from hard-link backups).
 - Targets that are not regular files: a character device or FIFO (`/dev/null`, `/dev/stdout`, a
@@ -234,6 +235,7 @@ class Outputs:
         self._made: list[Path] = []                   # folders created for targets
         self._parent: Outputs | None = _active.get()  # a transaction used without `with` joins it too
         self._token = None
+        self._done = False
 
     # -- the block
     def __enter__(self) -> "Outputs":
@@ -271,13 +273,14 @@ class Outputs:
 
     def folder(self, target) -> Path:
         """A staging folder for the folder `target`: fill it freely (read back too); its files are
-        moved into `target` (created if needed, other files there untouched) when the
-        transaction is published, or removed with it."""
+        moved into `target` (other files there untouched) when the transaction is published, or
+        removed with it. The staging folder is a hidden `.fapclone-staging.*.partial` inside
+        `target` (made if missing, and removed again on failure)."""
         target = Path(target)
         check_output(target, folder=True)
-        base = self._prepare_folder(target.parent if str(target.parent) else Path("."))
+        self._prepare_folder(target)
         try:
-            staging = Path(tempfile.mkdtemp(prefix=f".{target.name[:NAME_KEEP]}.", suffix=PARTIAL, dir=base))
+            staging = Path(tempfile.mkdtemp(prefix=".fapclone-staging.", suffix=PARTIAL, dir=target))
         except OSError as e:
             raise output_error(target, e) from None
         self._folders.append((staging, target))
@@ -299,12 +302,17 @@ class Outputs:
 
     # -- ending
     def commit(self) -> None:
-        """Publish every file (or hand them to the enclosing transaction)."""
-        if self._parent is not None:
-            self._parent._adopt(self)
+        """Publish every file, or hand them to the innermost enclosing transaction still open (a
+        writer closed after its block ended publishes by itself)."""
+        parent = self._parent
+        while parent is not None and parent._done:
+            parent = parent._parent
+        if parent is not None:
+            parent._adopt(self)
         else:
             self._publish()
         self._entries, self._folders, self._made = {}, [], []
+        self._done = True
 
     def abort(self) -> None:
         """Remove every temporary file and staging folder, and the folders made for them."""
@@ -319,6 +327,7 @@ class Outputs:
                 except OSError:
                     pass
         self._entries, self._folders, self._made = {}, [], []
+        self._done = True
 
     # -- internals
     def _entry_of(self, tmp) -> _Entry:

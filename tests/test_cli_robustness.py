@@ -50,6 +50,17 @@ def partials(folder: Path) -> list[str]:
     return [str(p) for p in folder.rglob("*") if ".partial" in p.name or ".fapclone-probe" in p.name]
 
 
+def visible_lines(text: str) -> list[str]:
+    """The lines a terminal shows: a progress bar redrawn with carriage returns and cleared at the
+    end (tqdm, leave=False) leaves nothing."""
+    out = []
+    for line in text.split("\n"):
+        seg = line.split("\r")[-1].strip()
+        if seg:
+            out.append(seg)
+    return out
+
+
 def cli(capfd, *args) -> tuple[int, str, str]:
     capfd.readouterr()
     rc = main([str(a) for a in args])
@@ -58,7 +69,7 @@ def cli(capfd, *args) -> tuple[int, str, str]:
 
 
 def assert_refused(rc, out, err, contains: str | None = None):
-    lines = err.strip().splitlines()
+    lines = visible_lines(err)
     assert rc == 2, (rc, err)
     assert len(lines) == 1, err
     assert lines[0].startswith("fapclone"), err
@@ -82,9 +93,17 @@ def env() -> dict:
     return e
 
 
+def _text(p: subprocess.CompletedProcess) -> subprocess.CompletedProcess:
+    """stdout/stderr decoded without newline translation (a progress bar's '\r' stays '\r')."""
+    p.stdout = p.stdout.decode("utf-8", "replace") if isinstance(p.stdout, bytes) else p.stdout
+    p.stderr = p.stderr.decode("utf-8", "replace") if isinstance(p.stderr, bytes) else p.stderr
+    return p
+
+
 def run_sub(args, **kw) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "tracker", *map(str, args)], capture_output=True, text=True,
-                          env=kw.pop("env", env()), cwd=kw.pop("cwd", None), timeout=kw.pop("timeout", 120), **kw)
+    return _text(subprocess.run([sys.executable, "-m", "tracker", *map(str, args)], capture_output=True,
+                                env=kw.pop("env", env()), cwd=kw.pop("cwd", None), timeout=kw.pop("timeout", 120),
+                                **kw))
 
 
 # ---------------------------------------------------------------- fixtures
@@ -147,14 +166,14 @@ def full_disk(tmp_path: Path, args: list, preexisting: dict | None = None, size:
     cmd = [str(a).replace("{full}", str(mnt)) for a in args]
     e = env()
     e["LISTER"] = lister
-    r = subprocess.run(["unshare", "-m", "sh", "-c", script, "sh", sys.executable, "-m", "tracker", *cmd],
-                       capture_output=True, text=True, env=e, timeout=180)
+    r = _text(subprocess.run(["unshare", "-m", "sh", "-c", script, "sh", sys.executable, "-m", "tracker", *cmd],
+                             capture_output=True, env=e, timeout=180))
     found = json.loads(listing.read_text())
     return r, {k: (bytes.fromhex(v) if k in (preexisting or {}) else v) for k, v in found.items()}
 
 
 def one_line_error(r: subprocess.CompletedProcess, contains: str | None = None):
-    lines = r.stderr.strip().splitlines()
+    lines = visible_lines(r.stderr)
     assert r.returncode == 2, (r.returncode, r.stderr[-2000:])
     assert len(lines) == 1 and lines[0].startswith("fapclone") and "Traceback" not in r.stderr, r.stderr[-2000:]
     assert r.stdout == ""
@@ -354,7 +373,7 @@ def handlers_installed(pid: int) -> bool:
 def interrupt_at_random(args, sig, cwd: Path, expected_s: float, rng: random.Random):
     """Start the command, wait until the boundary catches signals, send `sig` after a random delay
     in [0, expected_s]; returns (returncode, stderr, delay)."""
-    errf = open(cwd / "stderr.txt", "w+")
+    errf = open(cwd / "stderr.txt", "w+", newline="")
     e = env()
     e["FAPCLONE_NATIVE_LOG"] = str(cwd.parent / f"{cwd.name}-native.log")   # kept for a post-mortem
     p = subprocess.Popen([sys.executable, "-m", "tracker", *map(str, args)], stdout=subprocess.DEVNULL,
@@ -400,7 +419,7 @@ def test_signal_at_a_random_moment(work, tmp_path, command, sig, seed):
     else:
         assert rc == 128 + sig, (rc, err[-2000:])
         assert present == set(), present                 # nothing published
-        assert err.strip().splitlines()[-1].startswith("fapclone: "), err[-500:]
+        assert visible_lines(err)[-1].startswith("fapclone: "), err[-500:]
 
 
 @pytest.mark.parametrize("unbuffered", [False, True], ids=["buffered", "unbuffered"])
@@ -447,7 +466,7 @@ def test_truncated_jpegs_are_counted_warnings(shared_data, tmp_path, capfd):
     rc, out, err = cli(capfd, "calibrate", "--board", "chessboard:9x6:25", "--view", tmp_path / "left*.jpg",
                        "--view", tmp_path / "right*.jpg", "-o", tmp_path / "c.json", "--json")
     assert rc == 0 and "Premature end" not in err.replace("(Premature end of JPEG file)", "")
-    assert all(line.startswith("fapclone: warning: ") for line in err.strip().splitlines()), err
+    assert all(line.startswith("fapclone: warning: ") for line in visible_lines(err)), err
     assert err.count("damaged") == 2
     assert json.loads(out)["output"] == str(tmp_path / "c.json")
 
@@ -469,7 +488,7 @@ def test_numpy_warnings_are_one_counted_line(capfd):
     finally:
         cli_module.build_parser = parser
     assert rc == 0 and out == "report\n"
-    lines = err.strip().splitlines()
+    lines = visible_lines(err)
     assert len(lines) == 1 and lines[0].startswith("fapclone: warning: 2 numerical warnings"), err
 
 
@@ -656,7 +675,7 @@ def test_fap_frame_number_2_31(tmp_path, capfd):
     mask = " ".join(["0"] * 2 + ["1"] + ["0"] * 65)
     f.write_text(f"2.1 big 25 {2 ** 31}\n{mask}\n0 10\n{mask}\n{2 ** 31 - 1} 10\n")
     p = run_sub(["fap", "encode", f, "-o", tmp_path / "big.fba"], timeout=5)     # hangs today
-    assert p.returncode in (0, 2) and "Traceback" not in p.stderr and len(p.stderr.strip().splitlines()) <= 1
+    assert p.returncode in (0, 2) and "Traceback" not in p.stderr and len(visible_lines(p.stderr)) <= 1
 
 
 @pytest.mark.xfail(strict=False, reason="issue 12 part 2: the FAP engineer clamps or refuses P outside param_ranges")

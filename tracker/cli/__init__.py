@@ -15,8 +15,8 @@ returns an exit status (0 or None for success). Declare file arguments with the 
 - outputs are checked before the work (`render.files.check_output`): writable, not a folder, not
   one of the inputs, two outputs not the same file. Files are published by the library's
   `render.files.Outputs` transactions: all of a result or nothing.
-- SIGINT, SIGTERM and SIGHUP raise KeyboardInterrupt in the main thread (once: a second signal
-  during the clean-up is ignored), so every open transaction removes its temporary files and
+- SIGINT, SIGTERM and SIGHUP raise KeyboardInterrupt in the main thread (never inside an import:
+  delivered again once it is over), so every open transaction removes its temporary files and
   publishes nothing; exit status 128 + the signal number, one line `fapclone: interrupted`.
 - stdout is the command's report, delivered when the command has succeeded (so it never
   announces a file that was not published); a reader that went away (a closed pipe: `| head -1`)
@@ -212,16 +212,26 @@ def _quiet_stream(stream) -> None:
 
 
 class _Signals:
-    """STOP_SIGNALS raise Interrupted once in the main thread; previous handlers restored."""
+    """STOP_SIGNALS raise Interrupted in the main thread; previous handlers restored on exit.
+
+    Never in the middle of an import: an exception there leaves half-initialised modules behind
+    (networkx then fails with "Algorithm already exists", torch may abort) and some libraries
+    swallow it in `except:` around their imports. A signal that arrives during an import is
+    delivered again every RETRY_S seconds until the import is over. The clean-up itself is
+    protected by `render.files.uninterrupted`, so a second signal cannot cut it.
+    """
+
+    RETRY_S = 0.05
 
     def __init__(self):
         self.old = {}
-        self.fired = False
 
     def _handler(self, signum, frame):
-        if self.fired:          # already unwinding: let the clean-up finish
+        if _importing(frame):
+            t = threading.Timer(self.RETRY_S, os.kill, (os.getpid(), signum))
+            t.daemon = True
+            t.start()
             return
-        self.fired = True
         raise Interrupted(signum)
 
     def __enter__(self):
@@ -237,6 +247,15 @@ class _Signals:
         for s, h in self.old.items():
             signal.signal(s, h if h is not None else signal.SIG_DFL)
         return False
+
+
+def _importing(frame) -> bool:
+    """True when `frame` (or a caller) is executing an import."""
+    while frame is not None:
+        if frame.f_code.co_filename.startswith("<frozen importlib"):
+            return True
+        frame = frame.f_back
+    return False
 
 
 class _NativeStderr:

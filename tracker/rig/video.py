@@ -26,7 +26,7 @@ import numpy as np
 
 from render.camera import Camera
 from render.errors import FapcloneError, NativeMessages, short_path
-from render.files import Outputs, output_error
+from render.files import Outputs, current, output_error, uninterrupted
 
 from tracker.rig.calibration import Calibration, CalibrationError, default_sources, read_calibration
 
@@ -433,7 +433,10 @@ class VideoWriter:
         self.count = 0
         self._quiet = NativeMessages()      # OpenCV/FFmpeg writer messages, captured
         self._noise = ""
-        self._out = Outputs()               # joins the open transaction, if any
+        # the open transaction holds the temporary file (its abort removes it whatever happens
+        # here); without one, a private transaction published by close()
+        self._own = current() is None
+        self._out = Outputs() if self._own else current()
         self._tmp = self._out.path(self.path)
         self._out.pending(self._tmp)
         with self._quiet:
@@ -441,7 +444,11 @@ class VideoWriter:
                                       self.fps, self.size)
         if not self._w.isOpened():
             self._w = None
-            self._out.abort()
+            full = _disk_full(self._tmp)
+            self._out.discard(self._tmp)
+            if full:
+                raise VideoError(f"cannot write {short_path(path)}: no space left on the device "
+                                 f"(the video writer did not open)")
             detail = f" ({self._quiet.first_line})" if self._quiet.first_line else ""
             raise VideoError(f"cannot open a video writer for {short_path(path)}{detail}")
 
@@ -475,7 +482,9 @@ class VideoWriter:
             self.abort()
             raise
         self._out.finished(self._tmp)
-        self._out.commit()
+        if self._own:
+            self._out.commit()
+        self._tmp = None                    # closed: abort() no longer discards it
         self._quiet.close()
         return self.path
 
@@ -505,12 +514,14 @@ class VideoWriter:
 
     def abort(self) -> None:
         """Discard the partial file."""
-        if getattr(self, "_w", None) is not None:
-            with self._quiet:
-                self._w.release()
-            self._w = None
-        self._out.abort()
-        self._quiet.close()
+        with uninterrupted():
+            if getattr(self, "_w", None) is not None:
+                with self._quiet:
+                    self._w.release()
+                self._w = None
+            if self._tmp is not None:
+                self._out.discard(self._tmp)
+            self._quiet.close()
 
     def __enter__(self):
         return self
