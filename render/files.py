@@ -116,6 +116,8 @@ def _classify(path: Path) -> _Target:
     try:
         st = os.stat(path)
     except FileNotFoundError:
+        if str(path).startswith(("/dev/fd/", "/proc/self/fd/")):
+            raise output_error(path, "not an open file descriptor") from None
         real = Path(os.path.realpath(path)) if os.path.islink(path) else path   # dangling link
         return _Target(real, False, False)
     except OSError as e:             # parent is a file, name too long, symlink loop, no permission

@@ -246,7 +246,7 @@ def test_name_too_long(work, out, capfd):
 
 def test_closed_descriptor(work, out, capfd):
     fd = 1000 + random.randrange(1000)
-    refused(capfd, out, "fap", "decode", work / "s.fba", "-o", f"/dev/fd/{fd}", contains=f"/dev/fd/{fd}")
+    refused(capfd, out, "fap", "decode", work / "s.fba", "-o", f"/dev/fd/{fd}", contains="not an open file descriptor")
 
 
 def test_immutable_folder(work, out, capfd):
