@@ -389,6 +389,9 @@ class Outputs:
         """Take over a finished nested transaction's files (files inside a staging folder of ours
         are published there at once: the folder is the unit)."""
         direct = {k: e for k, e in child._entries.items() if self._staging_of(e.target.path)}
+        if any(not e.ready for e in direct.values()):
+            child.abort()
+            raise OutputError("cannot publish a file whose writer was not closed")
         for k, e in child._entries.items():
             if k not in direct:
                 old = self._entries.pop(k, None)

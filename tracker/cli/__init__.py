@@ -321,13 +321,14 @@ class _Warnings:
     and reported in one line by `report()` (called when the command succeeded)."""
 
     def __init__(self):
-        self.numeric: list[str] = []
+        self.numeric, self.first = 0, ""
 
     def _show(self, message, category, filename, lineno, file=None, line=None):
         text = str(message).strip().splitlines()
         text = text[0] if text else category.__name__
         if issubclass(category, RuntimeWarning):
-            self.numeric.append(text)
+            self.numeric += 1
+            self.first = self.first or text
             return
         _say(f"fapclone: warning: {text}")
 
@@ -339,10 +340,10 @@ class _Warnings:
 
     def report(self) -> None:
         if self.numeric:
-            n = len(self.numeric)
+            n = self.numeric
             _say(f"fapclone: warning: {n} numerical warning{'s' if n > 1 else ''} "
-                 f"(first: {self.numeric[0]}); results may hold NaN or clipped values")
-            self.numeric.clear()
+                 f"(first: {self.first}); results may hold NaN or clipped values")
+            self.numeric, self.first = 0, ""
 
     def __exit__(self, *exc):
         self.ctx.__exit__(*exc)

@@ -186,7 +186,7 @@ def input_file(path: str, what: str = "input") -> Path:
     """Path of an existing file, or FapcloneError naming it."""
     p = Path(path)
     if not p.is_file():
-        raise FapcloneError(f"{what} file not found: {path}")
+        raise FapcloneError(f"{what} file not found: {short_path(path)}")
     return p
 
 
