@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from render.errors import FapcloneError
-from render.files import atomic_write, write_json
+from render.files import Outputs, atomic_write, write_json
 
 
 class _Steps:
@@ -188,10 +188,21 @@ def run_demo(out: Path, seconds: float, seed: int = 0, quant: int = 1, on_step=N
              on_progress=None) -> dict:
     """Run every step into `out`; returns the summary (also written to summary.json).
 
+    The steps read back what earlier steps wrote, so they work in a staging folder beside `out`
+    (`render.files.Outputs.folder`) whose files are all published into `out` at the end: a
+    failed or interrupted demo leaves `out` as it was.
+
     Args:
         on_step: optional callable(name) when a step starts.
         on_progress: optional callable(stage, done, total) inside the long steps.
     """
+    final = Path(out)
+    with Outputs() as outputs:
+        return _run_demo(outputs.folder(final), final, seconds, seed, quant, on_step, on_progress)
+
+
+def _run_demo(out: Path, final: Path, seconds: float, seed: int, quant: int, on_step, on_progress) -> dict:
+    """run_demo's steps, writing into the staging folder `out` (`final`: the folder's name to report)."""
     from tracker.clones.speakers import get_clone
     from tracker.experiments import load_params, run_cross_clone, run_rate_distortion
     from tracker.fap.convert import realised_faps
@@ -222,13 +233,13 @@ def run_demo(out: Path, seconds: float, seed: int = 0, quant: int = 1, on_step=N
         videos_step(default, other, rec, out, track, P_def, P_oth, rot_dec, fps, on_progress=report)
     params = load_params(rec / "groundtruth.npz", default)
     tracked = {"P": np.asarray(track["P"], np.float64), "fps": fps, "closures": params["closures"],
-               "source": str(out / "track.npz")}
+               "source": str(final / "track.npz")}
     with step("rate-distortion"):
         rd = run_rate_distortion(default, tracked, out, on_progress=stage("rate-distortion"))
     with step("cross-clone"):
         cc = run_cross_clone(default, other, tracked, out, quant) if len(params["closures"]) else None
     summary = {
-        "out": str(out), "seconds": seconds, "frames": syn["frames"], "fps": fps,
+        "out": str(final), "seconds": seconds, "frames": syn["frames"], "fps": fps,
         "synth_frames_per_s": syn["frames_per_second"],
         "tracking": {"frames_per_s": round(float(track.get("tracking_fps", 0.0)), 3),
                      "frames_ok": int(np.sum(np.asarray(track["status"]) == 0)), "accuracy": acc},
@@ -260,8 +271,18 @@ def run_real_demo(video, out: Path, quant: int = 1, fov_deg: float | None = None
           → the tracked model on the frames (Fig. 4)                overlay.mp4
           → agreement with the detector, closures, face PSNR        real_metrics.json
 
-    Returns the metrics (also written to real_metrics.json).
+    Returns the metrics (also written to real_metrics.json). Every file appears at the end, or none
+    (a staging folder, as `run_demo`).
     """
+    final = Path(out)
+    with Outputs() as outputs:
+        return _run_real_demo(video, outputs.folder(final), final, quant, fov_deg, landmarker, transcripts,
+                              other_name, on_step, on_progress)
+
+
+def _run_real_demo(video, out: Path, final: Path, quant, fov_deg, landmarker, transcripts, other_name,
+                   on_step, on_progress) -> dict:
+    """run_real_demo's steps, writing into the staging folder `out` (`final`: the name to report)."""
     from render.clone import save
     from render.gl import Lighting
 
@@ -308,7 +329,7 @@ def run_real_demo(video, out: Path, quant: int = 1, fov_deg: float | None = None
         face = face_psnr(clone, cal.cameras[0], track, _frames(video))
         metrics = agreement(clone, cal.cameras[0], track, track["landmarks"], text, face)
     metrics.update({
-        "video": str(video), "out": str(out), "frames": int(len(track["P"])), "fps": fps,
+        "video": str(video), "out": str(final), "frames": int(len(track["P"])), "fps": fps,
         "clone": {k: build[k] for k in ("variance_explained", "total", "noise_floor_mm", "key_frames",
                                         "seconds", "fapu_mm")},
         "tracking_fps": round(float(track["tracking_fps"]), 3), "warnings": track.get("warnings", []),

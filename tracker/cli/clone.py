@@ -8,7 +8,7 @@ import numpy as np
 
 from render.files import atomic_write
 from render.errors import FapcloneError
-from tracker.cli.util import print_json
+from tracker.cli.util import IOD_MM, FOV_DEG, input_path, integer, output_path, print_json, real
 
 
 def register(commands, bench) -> None:
@@ -17,35 +17,38 @@ def register(commands, bench) -> None:
     p.set_defaults(func=lambda a: (p.print_help(sys.stderr), 2)[1])
 
     q = sub.add_parser("info", help="vertices, triangles, parameters, textures, feature points, FAPU")
-    q.add_argument("clone", help="speaker name (default, other) or clone .npz")
+    q.add_argument("clone", type=input_path, help="speaker name (default, other) or clone .npz")
     q.add_argument("--json", action="store_true")
     q.set_defaults(func=cmd_info)
 
     q = sub.add_parser("export", help="write the clone (.npz) or a posture mesh (.obj/.ply/.glb)")
-    q.add_argument("clone")
-    q.add_argument("-o", "--output", required=True)
-    q.add_argument("--params", type=float, nargs="+", metavar="P", help="posture to export (default neutral)")
+    q.add_argument("clone", type=input_path)
+    q.add_argument("-o", "--output", required=True, type=output_path,
+                   help=".npz, or a mesh: .obj (with NAME.mtl and NAME_*.png beside it, published "
+                        "together), .ply, .glb, .gltf, .stl, .off")
+    q.add_argument("--params", type=real(-1e3, 1e3), nargs="+", metavar="P",
+                   help="posture to export, one value per parameter, each in [-1000, 1000] (default neutral)")
     q.add_argument("--viseme", help="export the posture of this capture viseme (e.g. a, upu)")
     q.set_defaults(func=cmd_export)
 
     q = sub.add_parser("build", help="guided PCA of a viseme capture → clone .npz")
-    q.add_argument("capture", help="capture .npz (points, labels, subsets)")
-    q.add_argument("-o", "--output", required=True)
+    q.add_argument("capture", type=input_path, help="capture .npz (points, labels, subsets)")
+    q.add_argument("-o", "--output", required=True, type=output_path)
     q.add_argument("--name", help="clone name (default: the capture's speaker or file stem)")
     q.add_argument("--json", action="store_true")
     q.set_defaults(func=cmd_build)
 
     q = sub.add_parser("from-video", help="build the clone of a real speaker from video (landmarks → "
                                           "capture → guided PCA → mesh → textures)")
-    q.add_argument("videos", nargs="+", help="video(s) of the speaker, one view each")
-    q.add_argument("-o", "--output", required=True, help="clone .npz")
+    q.add_argument("videos", nargs="+", type=input_path, help="video(s) of the speaker, one view each")
+    q.add_argument("-o", "--output", required=True, type=output_path, help="clone .npz")
     q.add_argument("--name", help="clone name (default: the first video's stem)")
-    q.add_argument("--fov-deg", type=float, default=None,
+    q.add_argument("--fov-deg", type=FOV_DEG, default=None,
                    help="horizontal field of view of the videos (default 30, see the README)")
-    q.add_argument("--iod-mm", type=float, default=None,
+    q.add_argument("--iod-mm", type=IOD_MM, default=None,
                    help="the speaker's pupil distance in mm (default: MediaPipe's canonical 63.6 mm)")
     q.add_argument("--frames", default=None, metavar="START:STOP", help="use only these frames of each video")
-    q.add_argument("--texture-size", type=int, default=None,
+    q.add_argument("--texture-size", type=integer(128, 4096), default=None,
                    help="texture atlas side (default: about 3 texels per video pixel across the face, 256-2048)")
     from tracker.cli.landmarks import add_landmarker_arg
     add_landmarker_arg(q)
@@ -54,8 +57,8 @@ def register(commands, bench) -> None:
 
     q = sub.add_parser("capture", help="write the simulated viseme capture of a speaker")
     q.add_argument("speaker", help="default, other, or ict (the ICT FaceKit mixtures)")
-    q.add_argument("-o", "--output", required=True)
-    q.add_argument("--ict-file", default=None, help="ICT FaceKit .npz (for speaker 'ict')")
+    q.add_argument("-o", "--output", required=True, type=output_path)
+    q.add_argument("--ict-file", default=None, type=input_path, help="ICT FaceKit .npz (for speaker 'ict')")
     q.set_defaults(func=cmd_capture)
 
 
@@ -98,42 +101,38 @@ def cmd_info(a) -> int:
 
 
 def cmd_export(a) -> int:
-    from render.clone import save
+    from render.clone import MESH_SUFFIXES, export_mesh, save
     c = _clone(a.clone)
     out = Path(a.output)
     P = np.zeros(c.n_params)
     if a.params is not None:
+        if len(a.params) != c.n_params:
+            raise FapcloneError(f"--params needs {c.n_params} values for clone {c.name!r} "
+                                f"({', '.join(c.param_names)}), got {len(a.params)}")
         P = np.asarray(a.params, dtype=np.float64)
     if a.viseme:
         vis = c.info.get("visemes", {})
         if a.viseme not in vis:
             raise FapcloneError(f"clone {c.name!r} has no viseme {a.viseme!r} (known: {', '.join(vis)})")
         P = np.asarray(vis[a.viseme])
-    suffix = out.suffix.lower()
-    if suffix == ".npz":
+    if out.suffix.lower() == ".npz":
         save(c, out)
-    elif suffix in (".obj", ".ply", ".glb", ".gltf", ".stl", ".off"):
-        mesh = c.to_trimesh(P)
-        if suffix == ".obj":   # OBJ carries its texture in companion files: write into the folder
-            mesh.export(out)
-        else:
-            data = mesh.export(file_type=suffix[1:])
-            atomic_write(out, lambda f: f.write(data if isinstance(data, bytes) else data.encode()))
+    elif out.suffix.lower() in MESH_SUFFIXES:
+        export_mesh(c, out, P)
     else:
-        raise FapcloneError(f"unsupported export format {suffix!r} (use .npz, .obj, .ply, .glb)")
+        raise FapcloneError(f"unsupported export format {out.suffix.lower()!r} (use .npz, "
+                            f"{', '.join(MESH_SUFFIXES)})")
     print(f"wrote {out}", file=sys.stderr)
     return 0
 
 
 def cmd_build(a) -> int:
     from render.clone import save
-    from tracker.clones.build import guided_pca, load_capture
+    from tracker.clones.build import capture_extras, guided_pca, load_capture
     path = Path(a.capture)
     points, labels, subsets, neutral = load_capture(path)
+    speaker, faces = capture_extras(path, points.shape[1])
     model = guided_pca(points, labels, subsets, neutral=neutral)
-    with np.load(path, allow_pickle=False) as z:
-        speaker = str(z["speaker"]) if "speaker" in z.files else None
-        faces = z["faces"] if "faces" in z.files else None
     from tracker.clones.speakers import SPEAKERS, generic_clone, speaker_clone
     if speaker in SPEAKERS:
         c = speaker_clone(speaker, model)
@@ -154,8 +153,8 @@ def cmd_build(a) -> int:
 def cmd_capture(a) -> int:
     if a.speaker == "ict":
         from tracker.clones.ict import ict_capture
-        default = Path(__file__).resolve().parents[2] / ".." / "shared" / "data" / "ict_facekit" / "ict_face_speech_subset.npz"
-        cap = ict_capture(a.ict_file or default)
+        from tracker.clones.ict import DEFAULT_ICT_FILE
+        cap = ict_capture(a.ict_file or DEFAULT_ICT_FILE)
     else:
         from tracker.clones.speakers import make_capture
         cap = make_capture(a.speaker)
@@ -184,8 +183,6 @@ def cmd_from_video(a) -> int:
     from tracker.cli.util import StageBars
     from tracker.rig.calibration import DEFAULT_FOV_DEG
 
-    if a.texture_size is not None and not 128 <= a.texture_size <= 4096:
-        raise FapcloneError(f"--texture-size must be in 128..4096, got {a.texture_size}")
     for v in a.videos:
         if not Path(v).exists() and not any(ch in v for ch in "*?["):
             raise FapcloneError(f"video not found: {v}")

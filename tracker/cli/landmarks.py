@@ -4,19 +4,19 @@ from __future__ import annotations
 
 import sys
 
-from tracker.cli.util import print_json, progress_callback
+from tracker.cli.util import input_path, output_path, print_json, progress_callback
 
 
 def add_landmarker_arg(p) -> None:
-    p.add_argument("--landmarker", default=None, metavar="PATH",
+    p.add_argument("--landmarker", default=None, metavar="PATH", type=input_path,
                    help="face_landmarker.task (default: $FAPCLONE_LANDMARKER, then "
                         "~/.cache/fapclone/face_landmarker.task, downloaded once)")
 
 
 def register(commands, bench) -> None:
     p = commands.add_parser("landmarks", help="MediaPipe face landmarks, blendshapes and head transform per frame")
-    p.add_argument("video", help="video file (or image glob)")
-    p.add_argument("-o", "--output", required=True, help="landmark track .npz")
+    p.add_argument("video", type=input_path, help="video file (or image glob)")
+    p.add_argument("-o", "--output", required=True, type=output_path, help="landmark track .npz")
     add_landmarker_arg(p)
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     p.add_argument("--quiet", action="store_true", help="no progress bar")

@@ -7,21 +7,21 @@ import sys
 
 from render.errors import FapcloneError
 
-from tracker.cli.util import StageBars, print_json
+from tracker.cli.util import FOV_DEG, WEIGHT, StageBars, input_path, print_json
 
 
 def register(commands, bench) -> None:
     q = bench.add_parser("real", help="real clips: clone from video, landmark-guided tracking, agreement "
                                       "with the detector, closures, face PSNR (JSON)")
-    q.add_argument("--video", action="append", required=True, help="a real clip (repeat per clip)")
-    q.add_argument("--clone", default=None, help="track every clip with this clone (default: each clip's own, "
+    q.add_argument("--video", action="append", required=True, type=input_path, help="a real clip (repeat per clip)")
+    q.add_argument("--clone", default=None, type=input_path, help="track every clip with this clone (default: each clip's own, "
                                                  "built from it)")
     q.add_argument("--split", action="store_true", help="build each clip's clone from its first half and "
                                                         "measure on its second half")
-    q.add_argument("--transcripts", default=None, help="transcripts CSV (default: transcripts.csv beside the "
+    q.add_argument("--transcripts", default=None, type=input_path, help="transcripts CSV (default: transcripts.csv beside the "
                                                        "first clip)")
-    q.add_argument("--fov-deg", type=float, default=None, help="horizontal field of view (default 30)")
-    q.add_argument("--landmark-weight", type=float, default=None,
+    q.add_argument("--fov-deg", type=FOV_DEG, default=None, help="horizontal field of view, degrees (default 30)")
+    q.add_argument("--landmark-weight", type=WEIGHT, default=None,
                    help="weight of the landmark term in the photometric fit (default 1; 0: initialise "
                         "and check only)")
     from tracker.cli.landmarks import add_landmarker_arg
@@ -42,8 +42,6 @@ def cmd_bench_real(args) -> int:
             raise FapcloneError(f"video not found: {v}")
     opt = TrackOptions(landmarker=args.landmarker)
     if args.landmark_weight is not None:
-        if not args.landmark_weight >= 0:
-            raise FapcloneError(f"--landmark-weight must be >= 0, got {args.landmark_weight}")
         opt = dataclasses.replace(opt, landmark_weight=args.landmark_weight)
     with StageBars(disable=args.json) as bars:
         res = bench_real(args.video, args.clone, args.transcripts, args.split, args.fov_deg, opt, on_progress=bars)

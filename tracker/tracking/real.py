@@ -1,5 +1,16 @@
 """Tracking real video: the photometric fit initialised, pulled and checked by face landmarks.
 
+Two trackers, by clone:
+
+- a clone built from video (one vertex per landmark: `landmark_fit.landmark_vertices`) is tracked
+  by `LandmarkTracker`, below;
+- any other clone (the procedural speakers, ICT) matches the landmarks only approximately, through
+  its feature points: it is tracked by the photometric `tracker.tracking.track.Tracker` as on
+  synthetic video, and `CheckedTracker` checks every frame against the landmarks (status and the
+  mismatch warning), so `default` on a real person is reported, not silently trusted.
+
+`LandmarkTracker`, per frame (the same interface as `Tracker`):
+
 Per frame (`LandmarkTracker.step`, the same interface as `tracker.tracking.track.Tracker`):
 
     1. landmarks     MediaPipe on every view (`tracker.landmarks.detect.Landmarker`);
@@ -157,3 +168,40 @@ class LandmarkTracker:
         self.prev = res.state
         self.restart = False
         return res.state, res, status
+
+
+class CheckedTracker:
+    """A photometric `Tracker` whose frames are checked against the landmarks of view 0: flagged
+    when the fitted feature points disagree with the detector by more than `flag_nme`."""
+
+    def __init__(self, tracker, landmarker, fps: float = 25.0):
+        from tracker.tracking.track import STATUS_FLAGGED, STATUS_LOST
+        self.inner = tracker
+        self.clone, self.cameras, self.opt = tracker.clone, tracker.cameras, tracker.opt
+        self.landmarker = landmarker
+        self.fps = float(fps) if fps and fps > 0 else 25.0
+        self.frame = 0
+        self.nme: list[float] = []
+        self.landmarks: list[np.ndarray | None] = []
+        self.multi_face_frames = 0
+        self.codes = (STATUS_LOST, STATUS_FLAGGED)
+
+    @property
+    def retried(self) -> int:
+        return self.inner.retried
+
+    def step(self, images):
+        lost, flagged = self.codes
+        faces = self.landmarker.detect(cv2.cvtColor(images[0], cv2.COLOR_BGR2RGB),
+                                       int(round(1000.0 * self.frame / self.fps)))
+        self.frame += 1
+        faces = [f for f in faces if upright(f[0])]
+        self.multi_face_frames += len(faces) > 1
+        lm = faces[0][0] if faces else None
+        self.landmarks.append(lm)
+        state, res, status = self.inner.step(images)
+        nme = np.nan if lm is None else region_nme(self.clone, self.cameras[0], state, lm)["all"]
+        self.nme.append(nme)
+        if status != lost and (lm is None or nme > self.opt.flag_nme):
+            status = flagged
+        return state, res, status
