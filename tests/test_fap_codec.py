@@ -201,3 +201,18 @@ def test_fuzz_random_bytes(raw):
             decode(blob)
         except FapError:
             pass
+
+
+def test_bitstreams_are_pinned():
+    """The .fba bytes of ~170 streams (samples, FAP 1/2, quants 0..31, intra periods 0/10/25, gaps,
+    mask changes, 29.97 fps, split alphabets, the bench stream) equal those the first coder wrote
+    (tests/fba_pinned.py; inputs are pinned too, so a changed input is told from a changed coder)."""
+    import json
+    import fba_pinned
+    want = json.loads(fba_pinned.PINNED.read_text())
+    got = fba_pinned.digests()
+    assert got.keys() == want.keys()
+    changed_inputs = [k for k in got if k.startswith("input ") and got[k] != want[k]]
+    assert not changed_inputs, changed_inputs
+    changed = [k for k in got if got[k] != want[k]]
+    assert not changed, changed
