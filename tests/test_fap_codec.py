@@ -110,7 +110,11 @@ def test_adaptive_bits_is_the_coders_code_length(n, data):
     """The encoder's cost model equals what the arithmetic coder writes (to the flush's bits)."""
     syms = data.draw(st.lists(st.integers(0, n - 1), min_size=1, max_size=300))
     k = codec._split(n)
-    models, flat = codec._flatten([(arith.new_model((n + (1 << k) - 1) >> k), k)] * len(syms), syms)
+    m = arith.new_model((n + (1 << k) - 1) >> k)           # one model for the column
+    models, flat = [], []
+    for s in syms:
+        models += [m, 1 << k] if k else [m]
+        flat += [s >> k, s & ((1 << k) - 1)] if k else [s]
     bits = len(arith.encode_block(models, flat))
     assert abs(bits - adaptive_bits(np.array(syms), n)[0]) <= 3
     cols = np.stack([np.array(syms), np.array(syms) % 7], 1)          # columns are independent
@@ -160,14 +164,47 @@ def test_not_a_stream():
         decode(b"\x00\x00\x01\xba\x00\x00\x01\xb1")
 
 
-def test_encoder_refuses_out_of_range_values(shared_data):
-    s = samples(shared_data)[1]
-    v = s.values.copy()
-    v[0, 2] = 4 * 1860 * 2
-    with pytest.raises(FapStreamError, match="FAP 3"):
-        encode(FapStream(s.fps, s.frames, s.masks, v, s.viseme, s.expression), 1)
+def test_encoder_clamps_what_the_stream_cannot_carry(shared_data):
+    """Out-of-range values are coded as the nearest value the bitstream carries, and counted."""
+    from tracker.fap.codec import value_limits
+    s = with_high_level(samples(shared_data)[1])
+    v, vis, exp = s.values.copy(), s.viseme.copy(), s.expression.copy()
+    v[0, 2] = 4 * 1860 * 2                                  # FAP 3, QP 4: beyond 31·60·QP
+    v[3, 47] = -10 ** 7                                      # FAP 48, QP 128
+    vis[1, 0], exp[2, 1], exp[4, 3] = 20, -5, 64             # viseme_select1, intensities
+    wild = FapStream(s.fps, s.frames, s.masks, v, vis, exp)
+    for q in (0, 1, 7):
+        res = encode(wild, q, 25)
+        assert res.clamped == {"FAP 3 (open_jaw)": 1, "FAP 48 (head_pitch)": 1, "viseme_select1": 1,
+                               "expression_intensity1": 1, "expression_intensity2": 1}
+        lim = value_limits(q)
+        tame = FapStream(s.fps, s.frames, s.masks, np.clip(v, -lim, lim), np.clip(vis, 0, [14, 14, 63, 1]),
+                         np.clip(exp, 0, [6, 63, 6, 63, 1, 1]))
+        same = encode(tame, q, 25)
+        assert same.clamped == {} and same.data == res.data
+        d = decode(res.data)
+        assert d.warnings == [] and d.stream.same_as(res.recon)
+        assert res.recon.viseme[1, 0] == 14 and res.recon.expression[2, 1] == 0
+        step = 4 * q or 1
+        assert abs(res.recon.values[0, 2] - 4 * 1860) <= step // 2 + step * (q > 0)
+    assert encode(s, 3, 25).clamped == {}
     with pytest.raises(FapError):
         encode(s, 32)
+
+
+def test_skip_frames_are_bounded(shared_data):
+    """A frame number 2^31 − 1 is refused at once (its skip_frames would take 573 Mbit), gaps of
+    up to millions of frames cost their nibbles only."""
+    s = samples(shared_data)[4]
+    one = FapStream(s.fps, [2 ** 31 - 1], s.masks[:1], s.values[:1], s.viseme[:1], s.expression[:1])
+    with pytest.raises(FapStreamError, match="skip"):
+        encode(one, 1)
+    far = FapStream(s.fps, [3, 1_000_000, 5_000_000], s.masks[:3], s.values[:3], s.viseme[:3],
+                    s.expression[:3])
+    res = encode(far, 1, 25)
+    assert 4 * (5_000_000 // 15) < res.bits < 4 * (5_000_000 // 15) + 4000
+    d = decode(res.data)
+    assert d.warnings == [] and d.stream.frames.tolist() == [3, 1_000_000, 5_000_000]
 
 
 @settings(max_examples=200, deadline=None)

@@ -210,8 +210,16 @@ def bench_stream(clone, n: int, n_faps: int = 36, fps: float = 25.0, seed: int =
     return FapStream(fps, s.frames, masks, values, s.viseme, s.expression, "bench")
 
 
-def bench_fap(frames: int = 2000, quant: int = 1, speaker="default") -> dict:
-    """Encode, decode and encode+decode frames/s of `bench_stream`, and batched interpretation frames/s."""
+def bench_fap(frames: int = 2000, quant: int = 20, speaker="default", repeat: int = 3,
+              interpret_frames: int = 200_000) -> dict:
+    """Encode, decode and encode+decode frames/s of `bench_stream` (36 FAPs, 25 fps, intra period
+    25), and interpretation frames/s of `interpret_frames` frames batched (per-frame masks, as
+    `Interpreter.interpret_stream` passes them).
+
+    The compiled loops are loaded (or compiled) by a first call on 50 frames (`warmup_s`); each
+    figure is the best of `repeat` runs, as wall time (`*_frames_per_s`) and as this process's
+    CPU time (`*_cpu_frames_per_s`: less sensitive to a shared machine's load, `load_avg`).
+    """
     from tracker.clones.speakers import get_clone
     from tracker.fap.codec import decode, encode
     from tracker.fap.interpret import Interpreter
@@ -219,26 +227,39 @@ def bench_fap(frames: int = 2000, quant: int = 1, speaker="default") -> dict:
         raise FapcloneError(f"--frames must be >= 1, got {frames}")
     c = get_clone(speaker)
     s = bench_stream(c, frames)
-    t0 = time.perf_counter()
-    res = encode(s, quant, 25)
-    t1 = time.perf_counter()
-    dec = decode(res.data)
-    t2 = time.perf_counter()
-    if not dec.stream.same_as(res.recon):
+    w0 = time.perf_counter()
+    decode(encode(bench_stream(c, 50), quant, 25).data)
+    warmup = time.perf_counter() - w0
+
+    def best(fn):
+        wall = cpu = np.inf
+        for _ in range(repeat):
+            t, p = time.perf_counter(), time.process_time()
+            out = fn()
+            wall, cpu = min(wall, time.perf_counter() - t), min(cpu, time.process_time() - p)
+        return out, wall, cpu
+
+    res, e_wall, e_cpu = best(lambda: encode(s, quant, 25))
+    dec, d_wall, d_cpu = best(lambda: decode(res.data))
+    if not dec.stream.same_as(res.recon) or dec.warnings:
         raise FapcloneError("bench fap: the decoded stream differs from the encoder's reconstruction")
     it = Interpreter(c)
-    n = 200_000
-    vals = np.tile(s.values.astype(np.float64), (n // s.n_frames + 1, 1))[:n]
-    it.interpret(vals[:10], s.masks[0])  # warm the cache
-    t3 = time.perf_counter()
-    it.interpret(vals, s.masks[0])
-    t4 = time.perf_counter()
+    n = int(interpret_frames)
+    reps = n // s.n_frames + 1
+    vals = np.tile(s.values.astype(np.float64), (reps, 1))[:n]
+    masks = np.tile(s.masks, (reps, 1))[:n]
+    it.interpret(vals[:10], masks[:10])
+    _, i_wall, i_cpu = best(lambda: it.interpret(vals, masks))
+    rate = lambda k, t: round(k / t)  # noqa: E731
     return {"faps": len(s.active), "frames": s.n_frames, "fps": s.fps, "quant": quant,
-            "kbps": round(res.kbps(s.fps), 3),
-            "encode_frames_per_s": round(s.n_frames / (t1 - t0)),
-            "decode_frames_per_s": round(s.n_frames / (t2 - t1)),
-            "encode_decode_frames_per_s": round(s.n_frames / (t2 - t0)),
-            "interpret_frames_per_s": round(n / (t4 - t3))}
+            "kbps": round(res.kbps(s.fps), 3), "i_planes": int(res.intra.sum()),
+            "encode_frames_per_s": rate(frames, e_wall), "decode_frames_per_s": rate(frames, d_wall),
+            "encode_decode_frames_per_s": rate(frames, e_wall + d_wall),
+            "interpret_frames_per_s": rate(n, i_wall),
+            "encode_cpu_frames_per_s": rate(frames, e_cpu), "decode_cpu_frames_per_s": rate(frames, d_cpu),
+            "encode_decode_cpu_frames_per_s": rate(frames, e_cpu + d_cpu),
+            "interpret_cpu_frames_per_s": rate(n, i_cpu),
+            "warmup_s": round(warmup, 3), "load_avg": round(os.getloadavg()[0], 2)}
 
 
 # ------------------------------------------------------------------ tracking

@@ -60,7 +60,7 @@ def register(commands, bench) -> None:
 
     b = bench.add_parser("fap", help="codec and interpretation throughput (36 FAPs, 25 fps)")
     b.add_argument("--frames", type=int, default=2000)
-    b.add_argument("--quant", type=int, default=1)
+    b.add_argument("--quant", type=int, default=20, help="fap_quant (default 20, issue 13's setting)")
     b.add_argument("--json", action="store_true")
     b.set_defaults(func=cmd_bench)
 

@@ -24,31 +24,52 @@ Project choices (not confirmed by a public source), documented in docs/fap.md:
   `_choose_ranges`): small alphabets make the models learn fast but cost 5 bits per FAP;
 - a level range of more than 1024 symbols (e.g. fap_quant 0) is coded as a high part with the
   adaptive model and the low bits with a static uniform model;
-- after damage, the frame number of the resynchronising I plane is estimated from its time code
-  (exact when I planes fall on whole seconds).
+- values the bitstream cannot carry are clamped by the encoder and counted
+  (`EncodeResult.clamped`): high-level fields to their ranges, low-level FAPs to the largest
+  range (31·60 levels, `value_limits`); the skip_frames fields of a stream are bounded
+  (`MAX_SKIP_BITS`);
+- a segment behind a damaged start code is decoded all the same when its bits decode cleanly;
+  frame numbers after a loss come from the I planes' time codes (numbering.py).
+
+Implementation: per segment, the decisions (where it ends, its ranges) are taken in Python on
+arrays; the closed-loop quantiser (`_levels`), the range costs (`_choose`), the writing of a
+segment (`_write_segment`) and the reading of an I header and of planes (`_read_i_header`,
+`_read_planes`) are compiled (numba), the arithmetic coder itself is arith.encode_plane /
+decode_plane. tests/test_fap_codec.py pins the bytes of ~170 streams written by the first (pure
+Python) coder.
 """
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
 
+import numba
 import numpy as np
 from scipy.special import gammaln
 
 from . import arith
-from .bitstream import (OBJECT_START, PLANE_START, SEQUENCE_END, BitError, BitReader, BitWriter,
-                        split_segments)
+from .arith import decode_plane, encode_plane, reset
+from .bitstream import (OBJECT_START, PLANE_START, SEQUENCE_END, ZERO_RUN, pack, put_bit,
+                        put_bits, put_start_code, segments, unprotect)
 from .errors import FapStreamError
+from .numbering import Piece, place, second
 from .stream import FapStream
-from .tables import EXPRESSION_MAX, FAPS, GROUPS, N_FAPS, VISEME_MAX
+from .tables import (EXPRESSION_FIELDS, EXPRESSION_MAX, FAPS, GROUPS, N_FAPS, VISEME_FIELDS,
+                     VISEME_MAX)
 
 MAX_SYMBOLS = 1024
 RANGE_UNIT = 60
+#: Most bits the skip_frames fields of one stream may take beyond their first bit (4 Mbit:
+#: ≈ 15.7 M skipped frame numbers): a frame number 2^31 − 1 would take 573 Mbit.
+MAX_SKIP_BITS = 1 << 22
 _QP = np.array([f.qp for f in FAPS], np.int64)
 _R_DEF_I = np.array([math.ceil((f.i_range or 0) / RANGE_UNIT) for f in FAPS], np.int64)
 _R_DEF_P = np.array([math.ceil((f.p_range or 0) / RANGE_UNIT) for f in FAPS], np.int64)
 _VIS_QUANT = (False, False, True, False)  # blend is quantised
 _EXP_QUANT = (False, True, False, True, False, False)
+_GROUP = np.array([f.group for f in FAPS], np.int64)
+_GROUP_START = np.array([GROUPS[g][0] - 1 for g in range(1, 11)] + [N_FAPS], np.int64)
+_NO_TOP = 1 << 62
 
 
 @dataclass
@@ -57,6 +78,7 @@ class EncodeResult:
     recon: FapStream
     frame_bits: np.ndarray  # (N,) bits of each plane (start codes and stuffing included)
     intra: np.ndarray  # (N,) bool, I planes
+    clamped: dict = field(default_factory=dict)  # {field: values clamped to what the stream carries}
 
     @property
     def bits(self) -> int:
@@ -73,6 +95,10 @@ class DecodeResult:
     stream: FapStream
     warnings: list[str] = field(default_factory=list)
     intra: np.ndarray | None = None
+    #: (N,) bool: frame number estimated after damage (the time codes left it open, numbering.py).
+    estimated: np.ndarray | None = None
+    #: Frame numbers missing where damage was detected (a lower bound where `estimated`).
+    lost_frames: int = 0
 
 
 # --------------------------------------------------------------------- shared
@@ -96,6 +122,15 @@ def field_levels(top: int, q: int) -> int:
     return top if q == 0 else (2 * top + q) // (2 * q)
 
 
+def value_limits(q: int) -> np.ndarray:
+    """(68,) largest |value| of each low-level FAP the bitstream carries at fap_quant q: the
+    largest whose level fits the largest range, 31·60 levels (0 for FAP 1/2)."""
+    top = max_levels(np.arange(N_FAPS), q)[:, 31]
+    lim = top if q == 0 else (_QP * q * (2 * top + 1) - 1) // 2
+    lim[:2] = 0
+    return lim
+
+
 def _split(n: int) -> int:
     """Low bits split off an alphabet of n symbols so the adaptive part has ≤ MAX_SYMBOLS."""
     k = 0
@@ -104,72 +139,14 @@ def _split(n: int) -> int:
     return k
 
 
-class _Coder:
-    """Alphabets of one segment: per coded item (fields, then FAPs) min level and size for I and P."""
-
-    def __init__(self, mask, q, ranges):
-        self.mask, self.q = mask, q
-        self.cols = np.flatnonzero(mask[2:]) + 2
-        self.blocks = []  # (kind, offsets (n,), sizes I (n,), sizes P (n,))
-        if mask[0]:
-            self.blocks.append(("vis",) + self._fields(VISEME_MAX, _VIS_QUANT))
-        if mask[1]:
-            self.blocks.append(("exp",) + self._fields(EXPRESSION_MAX, _EXP_QUANT))
-        if len(self.cols):
-            ml = max_levels(self.cols, q)
-            k = np.arange(len(self.cols))
-            imax, imin, pmax, pmin = (ml[k, r] for r in ranges)
-            self.blocks.append(("fap", (imin, pmin), imax + imin + 1, pmax + pmin + 1))
-
-    def _fields(self, tops, quant):
-        lv = np.array([field_levels(t, self.q) if qq else t for t, qq in zip(tops, quant)])
-        pmin = lv + np.array(quant, int)
-        return (np.zeros(len(lv), np.int64), pmin), lv + 1, 2 * pmin + 1
-
-    def models(self, b, intra):
-        kind, (imin, pmin), ni, npp = self.blocks[b]
-        sizes = ni if intra else npp
-        out = []
-        for n in sizes.tolist():
-            k = _split(n)
-            out.append((arith.new_model((n + (1 << k) - 1) >> k), k))
-        return out
-
-
-def _flatten(models, syms):
-    if all(k == 0 for _, k in models):
-        return [m for m, _ in models], syms
-    fm, fs = [], []
-    for (m, k), s in zip(models, syms):
-        fm.append(m)
-        fs.append(s >> k)
-        if k:
-            fm.append(1 << k)
-            fs.append(s & ((1 << k) - 1))
-    return fm, fs
-
-
-def _unflatten(models, syms):
-    if all(k == 0 for _, k in models):
-        return syms
-    out, i = [], 0
-    for _, k in models:
-        if k:
-            out.append((syms[i] << k) | syms[i + 1])
-            i += 2
-        else:
-            out.append(syms[i])
-            i += 1
-    return out
-
-
-def _flat_models(models):
-    out = []
-    for m, k in models:
-        out.append(m)
-        if k:
-            out.append(1 << k)
-    return out
+def _splits(n: np.ndarray) -> np.ndarray:
+    """`_split` of every alphabet size in n."""
+    k = np.zeros(n.shape, np.int64)
+    while True:
+        over = (n + (1 << k) - 1) >> k > MAX_SYMBOLS
+        if not over.any():
+            return k
+        k += over
 
 
 def frame_rate_fields(fps: float) -> tuple[int, int, int]:
@@ -196,237 +173,106 @@ def fields_fps(fr: int, s: int, off: int) -> float:
     return fps * 1000 / 1001 if off else fps
 
 
-# -------------------------------------------------------------------- encoder
-def encode(stream: FapStream, quant: int = 0, intra_period: int = 25, gender: int = 0) -> EncodeResult:
-    """Code a FapStream; the result holds the bytes and the decoder's exact reconstruction."""
-    if not 0 <= int(quant) <= 31:
-        raise FapStreamError(f"fap_quant must be 0..31, got {quant}")
-    if intra_period < 0:
-        raise FapStreamError("intra period must be >= 0 (0: only when needed)")
-    if stream.n_frames == 0:
-        raise FapStreamError("cannot encode an empty FAP stream")
-    q = int(quant)
-    fr_fields = frame_rate_fields(stream.fps)
-    fps = fields_fps(*fr_fields)
-    n = stream.n_frames
-    w = BitWriter()
-    w.start_code(OBJECT_START)
-    rec_vals = np.zeros((n, N_FAPS), np.int64)
-    rec_vis = np.zeros((n, 4), np.int64)
-    rec_exp = np.zeros((n, 6), np.int64)
-    frame_bits = np.zeros(n, np.int64)
-    intra = np.zeros(n, bool)
-    changes = set(stream.mask_changes())
-    a = 0
-    while a < n:
-        b = a + 1
-        while b < n and b not in changes and (intra_period == 0 or b - a < intra_period):
-            b += 1
-        b = _encode_segment(w, stream, a, b, q, fr_fields, fps, gender, rec_vals, rec_vis, rec_exp,
-                            frame_bits)
-        intra[a] = True
-        a = b
-    w.start_code(SEQUENCE_END)
-    recon = FapStream(fps, stream.frames.copy(), stream.masks.copy(), rec_vals,
-                      np.clip(rec_vis, 0, VISEME_MAX), np.clip(rec_exp, 0, EXPRESSION_MAX),
-                      stream.name, "2.1")
-    return EncodeResult(w.to_bytes(), recon, frame_bits, intra)
+# --------------------------------------------------------- what a segment codes
+@dataclass
+class _Items:
+    """What a segment codes, item by item (viseme fields, expression fields, FAPs), for I and P
+    planes: symbol = level + offset, alphabet size, low bits split off, reconstruction step, and
+    (raw high-level fields) the largest value the decoder accepts (−1: unchecked)."""
+    cols: np.ndarray        # (K,) FAP columns
+    blocks: np.ndarray      # (B,) item index ending each block (a flush after each)
+    off_i: np.ndarray
+    off_p: np.ndarray
+    n_i: np.ndarray
+    n_p: np.ndarray
+    k_i: np.ndarray
+    k_p: np.ndarray
+    step: np.ndarray
+    top: np.ndarray
+    nvis: int
+    nexp: int
+    mask: np.ndarray        # (68,)
+
+    @property
+    def n(self) -> int:
+        return len(self.step)
 
 
-def _closed_loop(X, qstep):
-    """Levels (T, K) and reconstruction (T, K) of integer data X: I first row, P after."""
-    T = len(X)
-    L = np.empty_like(X)
-    R = np.empty_like(X)
-    if qstep is None:
-        L[0] = X[0]
-        L[1:] = np.diff(X, axis=0)
-        return L, X.copy()
-    r = quantise(X[0], qstep) * qstep
-    L[0] = r // qstep
-    R[0] = r
-    for t in range(1, T):
-        lv = quantise(X[t] - r, qstep)
-        r = r + lv * qstep
-        L[t] = lv
-        R[t] = r
-    return L, R
+@dataclass
+class _Plan:
+    """Everything about coding a segment that depends on its mask and fap_quant only."""
+    mask: np.ndarray
+    q: int
+    cols: np.ndarray          # (K,) masked low-level FAP columns
+    step: np.ndarray          # (K,) their reconstruction step (QP·q; 1 at q = 0)
+    ml: np.ndarray            # (K, 32) largest level of each range code
+    top: np.ndarray           # (K,) largest level
+    defaults: np.ndarray      # (4, K) default range codes (imax, imin, pmax, pmin)
+    markers: np.ndarray       # (K,) bool: a marker bit before the FAP's range
+    mask_bits: np.ndarray     # the I header's 10 group masks (uint8 bits)
+    high: tuple               # (off_i, off_p, n_i, n_p, step, top) of the FAP 1/2 fields
+    blocks: list              # block ends of the FAP 1/2 fields
+    items: dict = field(default_factory=dict)   # ranges bytes → _Items
 
 
-def _fields_loop(V, tops, quant, q):
-    """Levels/reconstruction of high-level fields (T, F): raw fields exact, quantised ones by q."""
-    L = np.empty_like(V)
-    R = np.empty_like(V)
-    for j, qq in enumerate(quant):
-        if qq and q:
-            L[:, j:j + 1], R[:, j:j + 1] = _closed_loop(V[:, j:j + 1], q)
-        else:
-            L[:, j:j + 1], R[:, j:j + 1] = _closed_loop(V[:, j:j + 1], None)
-    return L, R
+_PLANS: dict = {}
 
 
-def _encode_segment(w, s, a, b, q, fr_fields, fps, gender, rec_vals, rec_vis, rec_exp, frame_bits):
-    """Code frames a..b−1 (possibly fewer, returned) as one I plane and P planes."""
-    mask = s.masks[a]
+def _plan(mask: np.ndarray, q: int) -> _Plan:
+    key = (mask.tobytes(), q)
+    p = _PLANS.get(key)
+    if p is not None:
+        return p
     cols = np.flatnonzero(mask[2:]) + 2
-    qstep = _QP[cols] * q if q else None
-    L, R = _closed_loop(s.values[a:b][:, cols], qstep)
     ml = max_levels(cols, q)
-    top = ml[:, 31]
-    if len(cols) and np.any(np.abs(L[0]) > top):
-        j = int(np.argmax(np.abs(L[0]) > top))
-        raise FapStreamError(f"frame {s.frames[a]}: FAP {cols[j] + 1} value {s.values[a, cols[j]]} "
-                             f"is outside the codable range ±{RANGE_UNIT * 31}·QP")
-    if len(cols) and b - a > 1:
-        over = np.flatnonzero((np.abs(L[1:]) > top).any(1))
-        if len(over):
-            b = a + 1 + int(over[0])
-            L, R = L[:b - a], R[:b - a]
-    ranges = _choose_ranges(L, ml, _default_ranges(cols), sum(_range_markers(cols)))
-    LV = RV = LE = RE = None
-    if mask[0]:
-        LV, RV = _fields_loop(s.viseme[a:b], VISEME_MAX, _VIS_QUANT, q)
-        rec_vis[a:b] = RV
-    if mask[1]:
-        LE, RE = _fields_loop(s.expression[a:b], EXPRESSION_MAX, _EXP_QUANT, q)
-        rec_exp[a:b] = RE
-    rec_vals[a:b, cols] = R
-    coder = _Coder(mask, q, ranges)
-    data = {"vis": LV, "exp": LE, "fap": L}
-    syms = []
-    for kind, (imin, pmin), _, _ in coder.blocks:
-        lev = data[kind]
-        sy = lev.copy()
-        sy[0] += imin
-        sy[1:] += pmin
-        syms.append(sy.tolist())
-    for t in range(b - a):
-        i = a + t
-        start = w.n_bits
-        skip = int(s.frames[i] - (s.frames[i - 1] if i > 0 else -1) - 1)
-        if t == 0:
-            _write_i_header(w, s.frames[i], fps, fr_fields, skip, q, mask, gender, ranges, cols)
-            models = [coder.models(k, True) for k in range(len(coder.blocks))]
-        else:
-            w.write(0, 1)
-            w.write(1, 2)
-            _write_skip(w, skip)
-            if t == 1:
-                models = [coder.models(k, False) for k in range(len(coder.blocks))]
-        for k in range(len(coder.blocks)):
-            fm, fs = _flatten(models[k], syms[k][t])
-            w.write_bits(arith.encode_block(fm, fs))
-        frame_bits[i] = w.n_bits - start
-    return b
-
-
-def _tight_ranges(L, ml):
-    """Tightest range codes (imax, imin, pmax, pmin), (K,) each, covering the levels L (T, K)."""
-    need = lambda lev: (ml < lev[:, None]).sum(1)  # noqa: E731
-    out = []
-    for lev in (L[:1], L[1:]):
-        if lev.size == 0:
-            out += [np.zeros(L.shape[1], np.int64)] * 2
-            continue
-        out += [need(np.maximum(lev.max(0), 0)), need(np.maximum(-lev.min(0), 0))]
-    return tuple(out)
-
-
-def _choose_ranges(L, ml, defaults, markers):
-    """Range codes (imax, imin, pmax, pmin), (K,) each, for the levels L (T, K) of one segment.
-
-    Each of the four is_*_new_* flags either keeps the defaults (1 bit, if they cover the levels)
-    or sends the tightest covering code of every FAP (1 + 5·K bits + markers, smaller alphabets).
-    The encoder picks, for the I pair and for the P pair, the combination with the fewest bits:
-    header bits plus the exact code length of the fresh adaptive models (`adaptive_bits`).
-    """
-    K = L.shape[1]
-    tight = _tight_ranges(L, ml)
-    out = []
-    for pair, lev in ((0, L[:1]), (1, L[1:])):
-        t, d = tight[2 * pair:2 * pair + 2], defaults[2 * pair:2 * pair + 2]
-        best = None
-        for keep in ((False, False), (False, True), (True, False), (True, True)):
-            if any(k and np.any(d[j] < t[j]) for j, k in enumerate(keep)):
-                continue                                  # the default does not cover the levels
-            codes = [d[j] if k else t[j] for j, k in enumerate(keep)]
-            hi, lo = ml[np.arange(K), codes[0]], ml[np.arange(K), codes[1]]
-            bits = (5 * K + markers) * keep.count(False)
-            bits += float(adaptive_bits(lev + lo, hi + lo + 1).sum())
-            if best is None or bits < best[0]:
-                best = (bits, codes)
-        out += best[1]
-    return tuple(np.asarray(c, np.int64) for c in out)
-
-
-def adaptive_bits(symbols, n) -> np.ndarray:
-    """Code length (bits) of each column of `symbols` (N, K) in 0..n_k−1 with a fresh adaptive
-    model of n_k symbols (n: (K,) or one int; a 1-D `symbols` is one column).
-
-    The model (frequencies start at 1, +1 per symbol) gives the sequence the probability
-    Π c_j! (m − 1)! / (N + m − 1)! (m symbols, counts c_j); alphabets over MAX_SYMBOLS add k
-    static low bits per symbol (`_split`). Halving at total 16383 is ignored (long segments only).
-    """
-    S = np.asarray(symbols, np.int64)
-    S = S[:, None] if S.ndim == 1 else S
-    N, K = S.shape
-    n = np.broadcast_to(np.asarray(n, np.int64), (K,))
-    k = np.zeros(K, np.int64)                                  # low bits split off, as `_split`
-    m = n.copy()
-    while np.any(m > MAX_SYMBOLS):
-        k += m > MAX_SYMBOLS
-        m = (n + (1 << k) - 1) >> k
-    if N == 0:
-        return np.zeros(K)
-    stride = int(m.max()) + 1                                  # one key range per column
-    key, counts = np.unique(np.arange(K) * stride + (S >> k), return_counts=True)
-    per_col = np.bincount(key // stride, gammaln(counts + 1.0), minlength=K)
-    nats = gammaln(N + m) - gammaln(m) - per_col
-    return nats / math.log(2) + N * k
-
-
-def _write_skip(w, skip):
-    if skip <= 0:
-        w.write(0, 1)
-        return
-    w.write(1, 1)
-    while skip >= 15:
-        w.write(15, 4)
-        skip -= 15
-    w.write(skip, 4)
-
-
-def _write_i_header(w, frame, fps, fr_fields, skip, q, mask, gender, ranges, cols):
-    w.start_code(PLANE_START)
-    w.write(1, 1)
-    w.write(1, 2)
-    w.write(1, 1)
-    fr, sec, off = fr_fields
-    w.write(fr, 8), w.write(sec, 4), w.write(off, 1)
-    w.write(1, 1)
-    t = int(frame // fps) if fps > 0 else 0
-    w.write((t // 3600) % 32, 5), w.write((t // 60) % 60, 6), w.write(1, 1), w.write(t % 60, 6)
-    _write_skip(w, skip)
-    w.write(q, 5)
+    bits = []
     for g in range(1, 11):
-        bits = [bool(mask[f - 1]) for f in GROUPS[g]]
-        w.write(1, 1)
-        if not any(bits):
-            w.write(0, 2)
-        elif all(bits):
-            w.write(3, 2)
-        else:
-            w.write(1, 2)
-            w.write_bits("".join("1" if x else "0" for x in bits))
-    w.write(gender & 1, 1)
-    w.write(0, 1)
-    defaults = _default_ranges(cols)
-    for r, d in zip(ranges, defaults):
-        if np.array_equal(r, d):
-            w.write(0, 1)
-            continue
-        w.write(1, 1)
-        _write_ranges(w, cols, r)
+        m = [int(mask[f - 1]) for f in GROUPS[g]]
+        bits += [1] + ([0, 0] if not any(m) else [1, 1] if all(m) else [0, 1] + m)
+    high, blocks = [], []
+    for on, tops, quant in ((mask[0], VISEME_MAX, _VIS_QUANT), (mask[1], EXPRESSION_MAX, _EXP_QUANT)):
+        if on:
+            lv = np.array([field_levels(t, q) if qq else t for t, qq in zip(tops, quant)], np.int64)
+            pmin = lv + np.array(quant, np.int64)
+            raw = ~np.array(quant) | (q == 0)
+            high.append((np.zeros(len(lv), np.int64), pmin, lv + 1, 2 * pmin + 1,
+                         np.array([q if (qq and q) else 1 for qq in quant], np.int64),
+                         np.where(raw, np.array(tops, np.int64), -1)))
+            blocks.append((blocks[-1] if blocks else 0) + len(lv))
+    high = tuple(np.concatenate([h[j] for h in high]) if high else np.zeros(0, np.int64)
+                 for j in range(6))
+    p = _Plan(mask.copy(), q, cols, _QP[cols] * q if q else np.ones(len(cols), np.int64), ml,
+              ml[:, 31].copy(), np.stack(_default_ranges(cols)), np.array(_range_markers(cols), bool),
+              np.array(bits, np.uint8), high, blocks)
+    if len(_PLANS) > 4096:
+        _PLANS.clear()
+    _PLANS[key] = p
+    return p
+
+
+def _items(plan: _Plan, ranges: np.ndarray) -> _Items:
+    """The items of a segment with range codes `ranges` (4, K)."""
+    key = ranges.tobytes()
+    it = plan.items.get(key)
+    if it is not None:
+        return it
+    off_i, off_p, n_i, n_p, step, top = plan.high
+    blocks = list(plan.blocks)
+    K = len(plan.cols)
+    if K:
+        k = np.arange(K)
+        imax, imin, pmax, pmin = (plan.ml[k, r] for r in ranges)
+        off_i, off_p = np.concatenate([off_i, imin]), np.concatenate([off_p, pmin])
+        n_i, n_p = np.concatenate([n_i, imax + imin + 1]), np.concatenate([n_p, pmax + pmin + 1])
+        step = np.concatenate([step, plan.step])
+        top = np.concatenate([top, np.full(K, -1, np.int64)])
+        blocks.append(len(step))
+    it = _Items(plan.cols, np.array(blocks, np.int64), off_i, off_p, n_i, n_p, _splits(n_i),
+                _splits(n_p), step, top, 4 * bool(plan.mask[0]), 6 * bool(plan.mask[1]), plan.mask)
+    if len(plan.items) > 256:
+        plan.items.clear()
+    plan.items[key] = it
+    return it
 
 
 def _default_ranges(cols):
@@ -444,208 +290,774 @@ def _range_markers(cols):
     return out
 
 
-def _write_ranges(w, cols, r):
-    for mk, v in zip(_range_markers(cols), r.tolist()):
-        if mk:
-            w.write(1, 1)
-        w.write(v, 5)
+# -------------------------------------------------------------------- encoder
+def encode(stream: FapStream, quant: int = 0, intra_period: int = 25, gender: int = 0) -> EncodeResult:
+    """Code a FapStream; the result holds the bytes and the decoder's exact reconstruction.
+
+    Values the bitstream cannot carry are clamped (`value_limits`, the high-level field ranges)
+    and counted per field in `EncodeResult.clamped`. FapStreamError for a bad quant, an empty
+    stream, an uncodable frame rate, or frame numbers whose skips exceed `MAX_SKIP_BITS`.
+    """
+    if not 0 <= int(quant) <= 31:
+        raise FapStreamError(f"fap_quant must be 0..31, got {quant}")
+    if intra_period < 0:
+        raise FapStreamError("intra period must be >= 0 (0: only when needed)")
+    if stream.n_frames == 0:
+        raise FapStreamError("cannot encode an empty FAP stream")
+    q = int(quant)
+    fr_fields = frame_rate_fields(stream.fps)
+    fps = fields_fps(*fr_fields)
+    n = stream.n_frames
+    skips = np.diff(stream.frames, prepend=-1) - 1
+    skip_bits = np.where(skips > 0, 4 * (skips // 15 + 1), 0)
+    if skip_bits.sum() > MAX_SKIP_BITS:
+        raise FapStreamError(
+            f"frame numbers {stream.frames[0]}..{stream.frames[-1]} skip {skips.sum()} frames: "
+            f"their skip_frames fields would take {skip_bits.sum()} bits, more than the encoder's "
+            f"limit of {MAX_SKIP_BITS} (renumber the frames from 0)")
+    values, vis, exp, clamped = _clamp(stream, q)
+    ends = np.array(stream.mask_changes() + [n], np.int64)
+    buf = np.empty(_capacity(stream, skip_bits), np.uint8)
+    st = np.zeros(2, np.int64)
+    put_start_code(buf, st, OBJECT_START)
+    rec_vals = np.zeros((n, N_FAPS), np.int64)
+    rec_vis = np.zeros((n, 4), np.int64)
+    rec_exp = np.zeros((n, 6), np.int64)
+    frame_bits = np.zeros(n, np.int64)
+    intra = np.zeros(n, bool)
+    a = 0
+    while a < n:
+        b = int(ends[np.searchsorted(ends, a, side="right")])
+        if intra_period:
+            b = min(b, a + intra_period)
+        b = _encode_segment(buf, st, stream, values, vis, exp, skips, a, b, q, fr_fields, fps,
+                            gender, rec_vals, rec_vis, rec_exp, frame_bits)
+        intra[a] = True
+        a = b
+    put_start_code(buf, st, SEQUENCE_END)
+    recon = FapStream(fps, stream.frames.copy(), stream.masks.copy(), rec_vals,
+                      np.clip(rec_vis, 0, VISEME_MAX), np.clip(rec_exp, 0, EXPRESSION_MAX),
+                      stream.name, "2.1")
+    return EncodeResult(pack(buf[:st[0]]), recon, frame_bits, intra, clamped)
+
+
+def _capacity(s: FapStream, skip_bits: np.ndarray) -> int:
+    """An upper bound of the bits the stream takes (before packing)."""
+    items = 10 * s.n_frames + int(s.masks.sum())
+    bits = items * (2 * 17 + 2) + s.n_frames * 64 + int(skip_bits.sum())   # symbols, P headers
+    bits += (s.n_frames + 2) * (48 + 64 + 30 + 4 * (N_FAPS * 6 + 1))       # start codes, I headers
+    return bits + bits // ZERO_RUN + 64
+
+
+def _clamp(s: FapStream, q: int):
+    """(values, viseme, expression, {field: count}) with what the bitstream cannot carry clamped."""
+    counts = {}
+    lim = value_limits(q)
+    values = s.values
+    over = (np.abs(values) > lim) & s.masks
+    over[:, :2] = False
+    if over.any():
+        values = np.clip(values, -lim, lim)
+        for c in np.flatnonzero(over.any(0)):
+            counts[f"FAP {c + 1} ({FAPS[c].name})"] = int(over[:, c].sum())
+    out = []
+    for arr, tops, names, col in ((s.viseme, VISEME_MAX, VISEME_FIELDS, 0),
+                                  (s.expression, EXPRESSION_MAX, EXPRESSION_FIELDS, 1)):
+        top = np.array(tops)
+        bad = ((arr < 0) | (arr > top)) & s.masks[:, col:col + 1]
+        if bad.any():
+            arr = np.clip(arr, 0, top)
+            for j in np.flatnonzero(bad.any(0)):
+                counts[names[j]] = int(bad[:, j].sum())
+        out.append(arr)
+    return values, out[0], out[1], counts
+
+
+@numba.njit(cache=True, nogil=True)
+def _levels(X, step, top):
+    """(L, R, cut) of integer data X (T, K): levels and reconstruction of the closed loop (I first
+    row, P after: each P level quantises the difference to the previous reconstruction), and the
+    first row t ≥ 1 with a level beyond `top` (K,) (T if none)."""
+    T, K = X.shape
+    L = np.empty_like(X)
+    R = np.empty_like(X)
+    cut = T
+    for t in range(T):
+        for k in range(K):
+            s = step[k]
+            r = R[t - 1, k] if t else 0
+            d = X[t, k] - r
+            a = abs(d)
+            lv = 0 if 2 * a <= s else (2 * a + s) // (2 * s)
+            if d < 0:
+                lv = -lv
+            L[t, k] = lv
+            R[t, k] = r + lv * s
+            if t and cut == T and abs(lv) > top[k]:
+                cut = t
+    return L, R, cut
+
+
+def _encode_segment(buf, st, s, values, vis, exp, skips, a, b, q, fr_fields, fps, gender,
+                    rec_vals, rec_vis, rec_exp, frame_bits):
+    """Code frames a..b−1 (possibly fewer, returned) as one I plane and P planes."""
+    plan = _plan(s.masks[a], q)
+    L, R, cut = _levels(values[a:b][:, plan.cols], plan.step, plan.top)
+    b = a + cut
+    L, R = L[:cut], R[:cut]
+    ranges = np.stack(_choose_ranges(L, plan.ml, plan.defaults, int(plan.markers.sum())))
+    parts = []
+    for on, src, dst, quant in ((plan.mask[0], vis, rec_vis, _VIS_QUANT),
+                                (plan.mask[1], exp, rec_exp, _EXP_QUANT)):
+        if on:
+            step = np.array([q if (qq and q) else 1 for qq in quant], np.int64)
+            LF, RF, _ = _levels(src[a:b], step, np.full(len(quant), _NO_TOP))
+            dst[a:b] = RF
+            parts.append(LF)
+    rec_vals[a:b, plan.cols] = R
+    parts.append(L)
+    it = _items(plan, ranges)
+    lev = np.concatenate(parts, 1) if len(parts) > 1 else L
+    fr, sec, off = fr_fields
+    _write_segment(buf, st, fr, sec, off, second(s.frames[a], fps), int(skips[a]), q,
+                   plan.mask_bits, gender & 1, ranges, (ranges != plan.defaults).any(1),
+                   plan.markers, lev[0] + it.off_i, it.n_i, it.k_i, lev[1:] + it.off_p, it.n_p,
+                   it.k_p, it.blocks, skips[a + 1:b],
+                   *arith.Models((it.n_p + (1 << it.k_p) - 1) >> it.k_p).arrays(), frame_bits[a:b])
+    return b
+
+
+@numba.njit(cache=True, nogil=True)
+def _put_skip(buf, st, skip):
+    if skip <= 0:
+        put_bit(buf, st, 0)
+        return
+    put_bit(buf, st, 1)
+    while skip >= 15:
+        put_bits(buf, st, 15, 4)
+        skip -= 15
+    put_bits(buf, st, skip, 4)
+
+
+@numba.njit(cache=True, nogil=True)
+def _write_segment(buf, st, fr, sec, off, t, skip, q, mask_bits, gender, ranges, new, markers,
+                   sym_i, n_i, k_i, sym_p, n_p, k_p, blocks, skips, freq, tree, tot, size,
+                   frame_bits):
+    """Write one segment: the plane start code, the I plane (header, then its blocks coded with
+    fresh models: static uniform ones), the P planes (adaptive models, one per item).
+
+    t: the I plane's time in seconds; ranges (4, K), new (4,) bool: range codes and which are
+    sent; sym_i (C,) / sym_p (T−1, C): symbols of each item, n_*: their alphabet sizes, k_*: low
+    bits split off; blocks: item index ending each block; skips (T−1,): the P planes' skip_frames.
+    """
+    s0 = st[0]
+    put_start_code(buf, st, PLANE_START)
+    put_bits(buf, st, 0b1011, 4)                  # is_intra, paramset 01, is_frame_rate
+    put_bits(buf, st, fr, 8)
+    put_bits(buf, st, sec, 4)
+    put_bits(buf, st, off, 1)
+    put_bit(buf, st, 1)                           # is_time_code
+    put_bits(buf, st, (t // 3600) % 32, 5)
+    put_bits(buf, st, (t // 60) % 60, 6)
+    put_bit(buf, st, 1)                           # marker
+    put_bits(buf, st, t % 60, 6)
+    _put_skip(buf, st, skip)
+    put_bits(buf, st, q, 5)
+    for b in mask_bits:
+        put_bit(buf, st, b)
+    put_bit(buf, st, gender)
+    put_bit(buf, st, 0)                           # coding_type: predictive
+    for j in range(4):
+        put_bit(buf, st, 1 if new[j] else 0)
+        if new[j]:
+            for c in range(len(markers)):
+                if markers[c]:
+                    put_bit(buf, st, 1)
+                put_bits(buf, st, ranges[j, c], 5)
+    encode_plane(buf, st, sym_i, n_i, k_i, False, blocks, freq, tree, tot, size)
+    frame_bits[0] = st[0] - s0
+    reset(freq, tree, tot, size)
+    for p in range(sym_p.shape[0]):
+        s0 = st[0]
+        put_bits(buf, st, 0b001, 3)               # is_intra 0, paramset 01
+        _put_skip(buf, st, skips[p])
+        encode_plane(buf, st, sym_p[p], n_p, k_p, True, blocks, freq, tree, tot, size)
+        frame_bits[p + 1] = st[0] - s0
+
+
+# --------------------------------------------------------------- range choice
+def _tight_ranges(L, ml):
+    """Tightest range codes (imax, imin, pmax, pmin), (K,) each, covering the levels L (T, K)."""
+    return tuple(_tight(np.ascontiguousarray(L), ml))
+
+
+@numba.njit(cache=True, nogil=True)
+def _tight(L, ml):
+    T, K = L.shape
+    out = np.zeros((4, K), np.int64)
+    for pair in range(2):
+        if pair == 0:
+            t0, t1 = 0, min(T, 1)
+        else:
+            t0, t1 = 1, T
+        if t1 <= t0:
+            continue
+        for k in range(K):
+            hi, lo = 0, 0
+            for t in range(t0, t1):
+                hi = max(hi, L[t, k])
+                lo = max(lo, -L[t, k])
+            for r in range(32):
+                out[2 * pair, k] += ml[k, r] < hi
+                out[2 * pair + 1, k] += ml[k, r] < lo
+    return out
+
+
+def _choose_ranges(L, ml, defaults, markers):
+    """Range codes (imax, imin, pmax, pmin), (K,) each, for the levels L (T, K) of one segment.
+
+    Each of the four is_*_new_* flags either keeps the defaults (1 bit, if they cover the levels)
+    or sends the tightest covering code of every FAP (1 + 5·K bits + markers, smaller alphabets).
+    The encoder picks, for the I pair and for the P pair, the combination with the fewest bits:
+    header bits plus the exact code length of the fresh adaptive models (`adaptive_bits`).
+    """
+    L = np.ascontiguousarray(L)
+    out = _choose(L, ml, np.asarray(defaults, np.int64).reshape(4, -1), 5 * L.shape[1] + markers,
+                  _gammaln_table(len(L) + MAX_SYMBOLS + 2))
+    return tuple(out)
+
+
+_GAMMALN = np.zeros(0)
+
+
+def _gammaln_table(n: int) -> np.ndarray:
+    """gammaln(0..n−1): scipy's values (the choice between nearly equal costs depends on their
+    last bits, and the bitstreams are pinned)."""
+    global _GAMMALN
+    if len(_GAMMALN) < n:
+        _GAMMALN = gammaln(np.arange(max(n, 2 * len(_GAMMALN), 4096), dtype=np.float64))
+    return _GAMMALN
+
+
+@numba.njit(cache=True, nogil=True)
+def _choose(L, ml, defaults, side_bits, G):
+    """(4, K) range codes with the fewest bits for the I pair (row 0 of L) and the P pair (rows 1:),
+    each pair trying (new, new), (new, default), (default, new), (default, default) in this order
+    (ties keep the first); a default is allowed only where it covers the levels."""
+    T, K = L.shape
+    tight = _tight(L, ml)
+    out = np.empty((4, K), np.int64)
+    codes = np.empty((2, K), np.int64)
+    lo = np.empty(K, np.int64)
+    n = np.empty(K, np.int64)
+    bits_col = np.empty(K)
+    for pair in range(2):
+        lev = np.empty((K, 0), np.int64)
+        if pair == 0:
+            lev = L[:min(T, 1)].T.copy()
+        elif T > 1:
+            lev = np.sort(L[1:].T.copy())
+        best = np.inf
+        for combo in range(4):
+            ok = True
+            nnew = 0
+            for j in range(2):
+                r = 2 * pair + j
+                if (combo >> (1 - j)) & 1:
+                    for c in range(K):
+                        if defaults[r, c] < tight[r, c]:
+                            ok = False
+                        codes[j, c] = defaults[r, c]
+                else:
+                    nnew += 1
+                    for c in range(K):
+                        codes[j, c] = tight[r, c]
+            if not ok:
+                continue
+            for c in range(K):
+                lo[c] = ml[c, codes[1, c]]
+                n[c] = ml[c, codes[0, c]] + lo[c] + 1
+            total = float(side_bits * nnew)
+            if lev.shape[1]:
+                _column_bits(lev, lo, n, G, bits_col)
+                total += _pairwise_sum(bits_col, 0, K)
+            if total < best:
+                best = total
+                out[2 * pair:2 * pair + 2] = codes
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
+def _pairwise_sum(a, lo, n):
+    """np.sum(a[lo:lo+n]) exactly, for n ≤ 128 (≥ the 66 low-level FAPs): numpy's pairwise
+    summation, which below 128 terms is 8 interleaved partial sums (recursion above that is not
+    written: numba's cache cannot load callers of recursive functions)."""
+    if n < 8:
+        r = 0.0
+        for i in range(n):
+            r += a[lo + i]
+        return r
+    r0, r1, r2, r3 = a[lo], a[lo + 1], a[lo + 2], a[lo + 3]
+    r4, r5, r6, r7 = a[lo + 4], a[lo + 5], a[lo + 6], a[lo + 7]
+    i = 8
+    while i < n - n % 8:
+        r0 += a[lo + i]
+        r1 += a[lo + i + 1]
+        r2 += a[lo + i + 2]
+        r3 += a[lo + i + 3]
+        r4 += a[lo + i + 4]
+        r5 += a[lo + i + 5]
+        r6 += a[lo + i + 6]
+        r7 += a[lo + i + 7]
+        i += 8
+    r = ((r0 + r1) + (r2 + r3)) + ((r4 + r5) + (r6 + r7))
+    while i < n:
+        r += a[lo + i]
+        i += 1
+    return r
+
+
+@numba.njit(cache=True, nogil=True)
+def _column_bits(S, lo, n, G, out):
+    """out[k] = code length (bits) of column k of S + lo[k] with a fresh adaptive model of n[k]
+    symbols (see `adaptive_bits`); S (K, N): each column's symbols in increasing order (the
+    counts are summed in symbol order, as numpy's bincount over sorted keys sums them); G:
+    gammaln table."""
+    K, N = S.shape
+    for c in range(K):
+        k = 0
+        while (n[c] + (1 << k) - 1) >> k > MAX_SYMBOLS:
+            k += 1
+        m = (n[c] + (1 << k) - 1) >> k
+        acc = 0.0
+        run = 0
+        for t in range(N):
+            run += 1
+            if t == N - 1 or (S[c, t + 1] + lo[c]) >> k != (S[c, t] + lo[c]) >> k:
+                acc += G[run + 1]
+                run = 0
+        nats = G[N + m] - G[m] - acc
+        out[c] = nats / math.log(2) + N * k
+
+
+def adaptive_bits(symbols, n) -> np.ndarray:
+    """Code length (bits) of each column of `symbols` (N, K) in 0..n_k−1 with a fresh adaptive
+    model of n_k symbols (n: (K,) or one int; a 1-D `symbols` is one column).
+
+    The model (frequencies start at 1, +1 per symbol) gives the sequence the probability
+    Π c_j! (m − 1)! / (N + m − 1)! (m symbols, counts c_j); alphabets over MAX_SYMBOLS add k
+    static low bits per symbol (`_split`). Halving at total 16383 is ignored (long segments only).
+    """
+    S = np.asarray(symbols, np.int64)
+    S = S[:, None] if S.ndim == 1 else S
+    N, K = S.shape
+    n = np.ascontiguousarray(np.broadcast_to(np.asarray(n, np.int64), (K,)))
+    out = np.zeros(K)
+    if N:
+        _column_bits(np.sort(S.T), np.zeros(K, np.int64), n, _gammaln_table(N + int(n.max()) + 2),
+                     out)
+    return out
 
 
 # -------------------------------------------------------------------- decoder
+_OK, _FULL, _INTRA, _END = 0, 1, 2, 10
+_ERRORS = {11: "fba_paramset_mask is not 'FAPs only'",
+           12: "decoded symbol outside its range",
+           13: "decoded viseme or expression field out of range",
+           14: "P plane without a preceding I plane",
+           15: "invalid arithmetic-coded data",
+           21: "missing marker bit in the time code",
+           22: "invalid time code",
+           23: "missing marker bit before a group mask",
+           24: "DCT coding (coding_type 1) is not supported",
+           25: "missing marker bit in the ranges",
+           26: "first I plane carries no frame rate",
+           27: "frame rate 0"}
+
+
 def decode(data: bytes) -> DecodeResult:
     """Decode a .fba stream. Damage is reported in `warnings`; decoding resumes at the next I plane.
 
-    FapStreamError when the data holds no fba_object_start_code or no decodable frame.
+    Frame numbers are never counted across a loss: after damage they come from the I planes' time
+    codes (numbering.py); `lost_frames` counts the numbers missing, `estimated` flags numbers the
+    time codes leave open. A segment behind a damaged start code is decoded all the same when its
+    bits decode cleanly. FapStreamError when the data holds no start code or no decodable frame.
     """
-    segs = split_segments(bytes(data))
-    if not any(c == OBJECT_START for c, _, _ in segs):
+    data = bytes(data)
+    segs = segments(data)
+    codes = [c for c, *_ in segs]
+    if OBJECT_START not in codes and PLANE_START not in codes:
         raise FapStreamError("not an FBA stream (no fba_object_start_code 0x000001BA)")
-    st = _DecState()
-    for code, off, bits in segs:
+    dec = _Decoder(data)
+    if OBJECT_START not in codes:
+        dec.warn("no fba_object_start_code 0x000001BA (damaged?); decoding the planes")
+    ended = False
+    for i, (code, off, bits, damaged) in enumerate(segs):
+        end = segs[i + 1][1] if i + 1 < len(segs) else len(data)
         if code == PLANE_START:
-            st.segment(off, bits)
+            dec.segment(off, bits, damaged)
         elif code == SEQUENCE_END:
+            ended = True
             break
-        elif code == OBJECT_START or (code is None and not bits):
-            continue
+        elif code == OBJECT_START:
+            if len(bits) and not _only_stuffing(bits):
+                dec.salvage(off + 4, end, f"byte {off + 4}: {end - off - 4} bytes after the "
+                            "fba_object_start_code (a damaged plane start code?)")
         elif code is None:
-            st.warn(f"ignored {len(bits) // 8} bytes before the first start code")
+            dec.salvage(0, end, f"{end} bytes before the first start code")
+        elif code == -1:
+            dec.loss(f"byte {off}: a start code cut by the end of the data")
         else:
-            st.lost = True
-            st.warn(f"byte {off}: unknown start code 0x{code:08X}; skipped to the next start code")
-    if not st.frames:
-        raise FapStreamError("no decodable frame in the FBA stream" +
-                             (f" ({st.warnings[0]})" if st.warnings else ""))
-    n = len(st.frames)
-    order = np.argsort(np.array(st.frames), kind="stable")
-    frames = np.array(st.frames)[order]
-    keep = np.concatenate([[True], np.diff(frames) > 0])
-    if not keep.all():
-        st.warn("repeated frame numbers after resynchronisation were dropped")
-    sel = order[keep]
-    stream = FapStream(st.fps, frames[keep], np.array(st.masks)[sel], np.array(st.vals).reshape(n, N_FAPS)[sel],
-                       np.array(st.vis).reshape(n, 4)[sel], np.array(st.exp).reshape(n, 6)[sel])
-    return DecodeResult(stream, st.warnings, np.array(st.intra)[sel])
+            dec.salvage(off + 4, end, f"byte {off}: unknown start code 0x{code:08X}")
+    if not ended:
+        dec.warn("no sequence end code: the stream may have been cut after its last frame")
+    return dec.result()
 
 
-class _DecState:
-    def __init__(self):
-        self.frames, self.masks, self.vals, self.vis, self.exp, self.intra = [], [], [], [], [], []
+def _only_stuffing(bits) -> bool:
+    return len(bits) < 8 and bool(np.all(bits == 1))
+
+
+#: A plane segment holds at least this many bytes (an I header without frame rate or time code).
+_MIN_SEGMENT = 6
+
+
+class _Decoder:
+    """Decodes segments into pieces (numbering.Piece), then numbers them (numbering.place)."""
+
+    def __init__(self, data: bytes):
+        self.data = data
+        self.pieces: list[Piece] = []
         self.warnings: list[str] = []
+        self.lost = False               # planes may have been lost since the last piece
         self.fps = None
-        self.prev = -1
-        self.lost = False  # frames may have been lost since self.prev
 
     def warn(self, msg):
         self.warnings.append(msg)
 
-    def segment(self, off, bits):
-        r = BitReader(bits)
-        ctx = None
-        count = 0
-        try:
-            while r.left and not r.only_stuffing_left():
-                ctx = self._plane(r, ctx)
-                count += 1
-        except (BitError, IndexError, ValueError) as e:
-            where = f"frame {self.prev}" if count else "its first plane"
-            self.lost = True
-            self.warn(f"damaged data in the segment at byte {off} (bit {r.pos} of it, after "
-                      f"{where}): {e}; resuming at the next I plane")
+    def loss(self, msg):
+        self.warn(msg)
+        self.lost = True
 
-    def _plane(self, r, ctx):
-        intra = r.read(1)
-        if r.read(2) != 1:
-            raise BitError("fba_paramset_mask is not 'FAPs only'")
-        if intra:
-            fps, tcode = self._i_fields(r)
-        elif ctx is None:
-            raise BitError("P plane without a preceding I plane")
-        skip = self._skip(r)
-        if intra:
-            ctx = self._i_header(r, fps)
-            frame = self.prev + 1 + skip
-            if self.lost and tcode is not None:
-                frame = max(self.prev + 1, math.ceil(tcode * ctx["fps"] - 1e-9))
-                self.warn(f"resynchronised at an I plane, frame number {frame} estimated from "
-                          "its time code")
-            self.lost = False
-        else:
-            frame = self.prev + 1 + skip
-        if frame > 2 ** 31:
-            raise BitError("frame number out of range")
-        coder, q = ctx["coder"], ctx["q"]
-        if intra:
-            ctx["models"] = [coder.models(k, True) for k in range(len(coder.blocks))]
-        elif ctx["t"] == 1:
-            ctx["models"] = [coder.models(k, False) for k in range(len(coder.blocks))]
-        padded = r.bits + "0" * arith.PREREAD
-        out = {}
-        for k, (kind, (imin, pmin), ni, npp) in enumerate(coder.blocks):
-            models = ctx["models"][k]
-            sy, pos = arith.decode_block(padded, r.pos, _flat_models(models))
-            if pos > len(r.bits):
-                raise BitError("unexpected end of data")
-            r.pos = pos
-            sy = np.array(_unflatten(models, sy), np.int64)
-            if np.any(sy >= (ni if intra else npp)):
-                raise BitError("decoded symbol outside its range")
-            out[kind] = sy - (imin if intra else pmin)
-        ctx["t"] += 1
-        self._reconstruct(ctx, out, intra, q)
-        self.frames.append(frame)
-        self.prev = frame
-        self.intra.append(bool(intra))
-        if self.fps is None:
-            self.fps = ctx["fps"]
-        return ctx
-
-    def _reconstruct(self, ctx, out, intra, q):
-        mask, coder = ctx["mask"], ctx["coder"]
-        cols = coder.cols
-        vals = np.zeros(N_FAPS, np.int64)
-        vis = np.zeros(4, np.int64)
-        exp = np.zeros(6, np.int64)
-        if len(cols):
-            qstep = _QP[cols] * q if q else 1
-            lev = out["fap"]
-            ctx["rv"] = lev * qstep if intra else ctx["rv"] + lev * qstep
-            vals[cols] = ctx["rv"]
-        for key, tops, quant, dst in (("vis", VISEME_MAX, _VIS_QUANT, vis),
-                                      ("exp", EXPRESSION_MAX, _EXP_QUANT, exp)):
-            if key not in out:
+    def salvage(self, start, end, what):
+        """Bytes start..end not behind a valid plane start code (a damaged one): decoded as a
+        plane segment if they, or they less their first 1..4 bytes, decode cleanly to the end;
+        else skipped, a loss if they could have held a plane."""
+        arr = np.frombuffer(self.data, np.uint8)
+        for b in range(start, min(start + 5, end)):
+            bits, damaged = unprotect(np.unpackbits(arr[b:end]), 0)
+            if damaged or len(bits) < 8 * _MIN_SEGMENT or not bits[0]:
                 continue
-            step = np.array([q if (qq and q) else 1 for qq in quant])
-            lev = out[key]
-            ctx[key] = lev * step if intra else ctx[key] + lev * step
-            raw = ~np.array(quant) | (q == 0)
-            if np.any(raw & ((ctx[key] < 0) | (ctx[key] > np.array(tops)))):
-                raise BitError(f"decoded {key} field out of range")
-            dst[:] = np.clip(ctx[key], 0, tops)
-        self.masks.append(mask.copy())
-        self.vals.append(vals)
-        self.vis.append(vis)
-        self.exp.append(exp)
+            trial = _Decoder(self.data)
+            trial.fps = self.fps
+            if trial.segment(b, bits, False, strict=True):
+                n = sum(len(p.rel) for p in trial.pieces)
+                self.warn(f"{what}: the {n} frames after it decode cleanly and are kept")
+                self.warnings += trial.warnings
+                trial.pieces[0].after_loss = self.lost
+                self.pieces += trial.pieces
+                self.lost = False
+                self.fps = self.fps or trial.fps
+                return
+        if end - start >= _MIN_SEGMENT:
+            self.loss(f"{what}; skipped to the next start code")
+        else:
+            self.warn(f"{what}; ignored")
 
-    def _i_fields(self, r):
-        fps = None
-        if r.read(1):
-            fr, sec, off = r.read(8), r.read(4), r.read(1)
-            fps = fields_fps(fr, sec, off)
-            if fps <= 0:
-                raise BitError("frame rate 0")
-        tcode = None
-        if r.read(1):
-            h, m = r.read(5), r.read(6)
-            if not r.read(1):
-                raise BitError("missing marker bit in the time code")
-            sec = r.read(6)
-            if m > 59 or sec > 59:
-                raise BitError("invalid time code")
-            tcode = h * 3600 + m * 60 + sec
-        return fps, tcode
-
-    @staticmethod
-    def _skip(r):
-        if not r.read(1):
-            return 0
-        total = 0
+    def segment(self, off, bits, damaged, strict=False) -> bool:
+        """Decode one plane segment (I planes, each followed by P planes) into pieces; on damage
+        keep what decoded before it and warn. strict: keep nothing unless every plane decodes."""
+        pos, found, err = 0, [], None
+        mask = np.zeros(N_FAPS, np.bool_)
+        ranges = np.zeros((4, N_FAPS), np.int64)
         while True:
-            v = r.read(4)
-            total += v
-            if v != 15:
-                return total
+            if found and (pos == len(bits) or (not damaged and _only_stuffing(bits[pos:]))):
+                break
+            status, pos, fr, sec, foff, has_fps, tcode, skip, q, new = _read_i_header(
+                bits, pos, mask, ranges, _GROUP, _GROUP_START)
+            if not status:
+                fps = fields_fps(fr, sec, foff) if has_fps else self.fps
+                status = 26 if fps is None else 27 if fps <= 0 else 0
+            if status:
+                err = status
+                break
+            if self.fps is not None and abs(fps - self.fps) > 1e-9:
+                self.warn(f"frame rate changes from {self.fps} to {fps}; keeping {self.fps}")
+                fps = self.fps
+            self.fps = self.fps or fps
+            plan = _plan(mask, q)
+            K = len(plan.cols)
+            codes = np.where(np.array([(new >> (3 - j)) & 1 for j in range(4)], bool)[:, None],
+                             ranges[:, :K], plan.defaults)
+            it = _items(plan, codes)
+            rec, sk, status, pos = self._planes(bits, damaged, pos, skip, it)
+            if len(rec):
+                found.append((off, skip, None if tcode < 0 else tcode, fps, it, rec, sk))
+            if status == _INTRA:
+                continue
+            if status != _OK:
+                err = status
+            break
+        if strict and (err is not None or not found):
+            return False
+        for p in found:
+            self._add(*p)
+        if err is not None:
+            why = _ERRORS.get(err) or ("start-code emulation (23 zero bits) inside a segment"
+                                       if damaged else "unexpected end of data")
+            n = sum(len(p[5]) for p in found)
+            self.loss(f"damaged data in the segment at byte {off} (bit {pos} of it, after {n} "
+                      f"decoded planes): {why}; resuming at the next I plane")
+        return True
 
-    def _i_header(self, r, fps):
-        if fps is None:
-            fps = self.fps
-        if fps is None:
-            raise BitError("first I plane carries no frame rate")
-        if self.fps is not None and abs(fps - self.fps) > 1e-9:
-            self.warn(f"frame rate changes from {self.fps} to {fps}; keeping {self.fps}")
-        q = r.read(5)
-        mask = np.zeros(N_FAPS, bool)
-        for g in range(1, 11):
-            if not r.read(1):
-                raise BitError(f"missing marker bit before the mask of group {g}")
-            mt = r.read(2)
-            ids = np.array(GROUPS[g]) - 1
-            if mt == 3:
-                mask[ids] = True
-            elif mt:
-                mask[ids] = [bool(r.read(1)) for _ in ids]
-        r.read(1)  # suggested_gender
-        if r.read(1):
-            raise BitError("DCT coding (coding_type 1) is not supported")
-        cols = np.flatnonzero(mask[2:]) + 2
-        ranges = list(_default_ranges(cols))
-        marks = _range_markers(cols)
-        for j in range(4):
-            if r.read(1):
-                vals = []
-                for mk in marks:
-                    if mk and not r.read(1):
-                        raise BitError("missing marker bit in the ranges")
-                    vals.append(r.read(5))
-                ranges[j] = np.array(vals, np.int64)
-        return {"fps": fps, "q": q, "mask": mask, "coder": _Coder(mask, q, ranges), "t": 0}
+    def _planes(self, bits, damaged, pos, skip, it):
+        """(reconstructed items (n, C), skips (n,), status, position) of the I plane at pos and
+        the P planes after it (`_read_planes`, in chunks)."""
+        models = arith.Models((it.n_p + (1 << it.k_p) - 1) >> it.k_p)
+        rv = np.zeros(it.n, np.int64)
+        recs, sks, t, first = [], [], 0, skip
+        while True:
+            cap = max(16, min(1 << 15, (len(bits) - pos) // 4 + 2))
+            rec = np.empty((cap, it.n), np.int64)
+            sk = np.empty(cap, np.int64)
+            status, m, pos = _read_planes(bits, damaged, pos, first, t, it.n_i, it.k_i, it.off_i,
+                                          it.n_p, it.k_p, it.off_p, it.step, it.top, it.blocks,
+                                          *models.arrays(), rv, rec, sk)
+            recs.append(rec[:m])
+            sks.append(sk[:m])
+            t += m
+            first = -1
+            if status != _FULL:
+                if len(recs) == 1:
+                    return recs[0], sks[0], status, pos
+                return np.concatenate(recs), np.concatenate(sks), status, pos
+
+    def _add(self, off, skip, tcode, fps, it, rec, sk):
+        n = len(rec)
+        rel = np.cumsum(sk + 1) - (sk[0] + 1)
+        vals = np.zeros((n, N_FAPS), np.int64)
+        vals[:, it.cols] = rec[:, it.nvis + it.nexp:]
+        vis = np.zeros((n, 4), np.int64)
+        exp = np.zeros((n, 6), np.int64)
+        if it.nvis:
+            vis[:] = np.clip(rec[:, :4], 0, VISEME_MAX)
+        if it.nexp:
+            exp[:] = np.clip(rec[:, it.nvis:it.nvis + 6], 0, EXPRESSION_MAX)
+        self.pieces.append(Piece(off, int(skip), tcode, rel, np.broadcast_to(it.mask, (n, N_FAPS)),
+                                 vals, vis, exp, fps, self.lost))
+        self.lost = False
+
+    def result(self) -> DecodeResult:
+        if not self.pieces:
+            raise FapStreamError("no decodable frame in the FBA stream" +
+                                 (f" ({self.warnings[0]})" if self.warnings else ""))
+        frames, estimated, lost = place(self.pieces, self.warnings)
+        keep = frames >= 0
+        if not keep.any():
+            raise FapStreamError(f"no decodable frame in the FBA stream ({self.warnings[-1]})")
+        cat = lambda name: np.concatenate([getattr(p, name) for p in self.pieces])[keep]  # noqa: E731
+        intra = np.concatenate([np.arange(len(p.rel)) == 0 for p in self.pieces])[keep]
+        stream = FapStream(self.pieces[0].fps, frames[keep], cat("masks"), cat("vals"), cat("vis"),
+                           cat("exp"))
+        return DecodeResult(stream, self.warnings, intra, estimated[keep], lost)
+
+
+@numba.njit(cache=True, nogil=True)
+def _read_field(bits, pos, n):
+    v = 0
+    for i in range(n):
+        v = 2 * v + bits[pos + i]
+    return v
+
+
+@numba.njit(cache=True, nogil=True)
+def _read_i_header(bits, pos, mask, ranges, group, group_start):
+    """Read an I plane's header at bits[pos] (its is_intra bit) up to its coded blocks.
+
+    Fills mask (68,) and, for each range set sent, ranges[j, :K] (K masked low-level FAPs).
+    Returns (status, position, frame_rate, seconds, frequency_offset, has frame rate, time code
+    seconds (−1: none), skip_frames, fap_quant, sent range sets as 4 bits (imax first)); status
+    0, or _END (data ends) or an `_ERRORS` code.
+    """
+    n = len(bits)
+    fr = sec = off = has_fps = skip = q = new = 0
+    tcode = -1
+    if pos + 4 > n:
+        return _END, pos, fr, sec, off, has_fps, tcode, skip, q, new
+    if bits[pos] == 0:
+        return 14, pos, fr, sec, off, has_fps, tcode, skip, q, new
+    if _read_field(bits, pos + 1, 2) != 1:
+        return 11, pos, fr, sec, off, has_fps, tcode, skip, q, new
+    p = pos + 3
+    if bits[p]:
+        if p + 14 > n:
+            return _END, pos, fr, sec, off, has_fps, tcode, skip, q, new
+        has_fps = 1
+        fr, sec, off = _read_field(bits, p + 1, 8), _read_field(bits, p + 9, 4), bits[p + 13]
+        p += 14
+    else:
+        p += 1
+    if p + 1 > n:
+        return _END, pos, fr, sec, off, has_fps, tcode, skip, q, new
+    if bits[p]:
+        if p + 19 > n:
+            return _END, pos, fr, sec, off, has_fps, tcode, skip, q, new
+        h, m = _read_field(bits, p + 1, 5), _read_field(bits, p + 6, 6)
+        if bits[p + 12] == 0:
+            return 21, pos, fr, sec, off, has_fps, tcode, skip, q, new
+        s = _read_field(bits, p + 13, 6)
+        if m > 59 or s > 59:
+            return 22, pos, fr, sec, off, has_fps, tcode, skip, q, new
+        tcode = h * 3600 + m * 60 + s
+        p += 19
+    else:
+        p += 1
+    if p + 1 > n:
+        return _END, pos, fr, sec, off, has_fps, tcode, skip, q, new
+    if bits[p]:
+        p += 1
+        while True:
+            if p + 4 > n:
+                return _END, pos, fr, sec, off, has_fps, tcode, skip, q, new
+            v = _read_field(bits, p, 4)
+            p += 4
+            skip += v
+            if v != 15:
+                break
+    else:
+        p += 1
+    if p + 5 > n:
+        return _END, pos, fr, sec, off, has_fps, tcode, skip, q, new
+    q = _read_field(bits, p, 5)
+    p += 5
+    for g in range(10):
+        if p + 3 > n:
+            return _END, pos, fr, sec, off, has_fps, tcode, skip, q, new
+        if bits[p] == 0:
+            return 23, pos, fr, sec, off, has_fps, tcode, skip, q, new
+        mt = _read_field(bits, p + 1, 2)
+        p += 3
+        for c in range(group_start[g], group_start[g + 1]):
+            if mt == 0:
+                mask[c] = False
+            elif mt == 3:
+                mask[c] = True
+            else:
+                if p + 1 > n:
+                    return _END, pos, fr, sec, off, has_fps, tcode, skip, q, new
+                mask[c] = bits[p] == 1
+                p += 1
+    if p + 2 > n:
+        return _END, pos, fr, sec, off, has_fps, tcode, skip, q, new
+    if bits[p + 1]:
+        return 24, pos, fr, sec, off, has_fps, tcode, skip, q, new
+    p += 2                                        # suggested_gender, coding_type
+    for j in range(4):
+        if p + 1 > n:
+            return _END, pos, fr, sec, off, has_fps, tcode, skip, q, new
+        sent = bits[p]
+        p += 1
+        new = 2 * new + sent
+        if not sent:
+            continue
+        count = 0
+        last = -1
+        k = 0
+        for c in range(2, 68):
+            if not mask[c]:
+                continue
+            count = count + 1 if group[c] == last else 1
+            last = group[c]
+            if count % 4 == 0:
+                if p + 1 > n:
+                    return _END, pos, fr, sec, off, has_fps, tcode, skip, q, new
+                if bits[p] == 0:
+                    return 25, pos, fr, sec, off, has_fps, tcode, skip, q, new
+                p += 1
+            if p + 5 > n:
+                return _END, pos, fr, sec, off, has_fps, tcode, skip, q, new
+            ranges[j, k] = _read_field(bits, p, 5)
+            p += 5
+            k += 1
+    return 0, p, fr, sec, off, has_fps, tcode, skip, q, new
+
+
+@numba.njit(cache=True, nogil=True)
+def _read_planes(bits, damaged, pos, first_skip, t0, n_i, k_i, off_i, n_p, k_p, off_p, step, top,
+                 blocks, freq, tree, tot, size, rv, rec, skips):
+    """Decode planes from bits[pos:] into rec (rows: reconstructed items) and skips.
+
+    first_skip ≥ 0: an I plane whose header was read (its skip_frames) starts at pos; else P
+    planes continue a segment whose t0 planes were decoded (rv: their reconstruction).
+    Returns (status, planes decoded, position): status _OK at the end of the payload (or the
+    stuffing before a start code), _FULL when rec is full, _INTRA at an I plane (not read), or
+    an error code (`_ERRORS`) for the plane that failed (not counted).
+    """
+    n = len(bits)
+    C = len(step)
+    sym = np.empty(C, np.int64)
+    t = t0
+    out = 0
+    while True:
+        left = n - pos
+        intra = first_skip >= 0
+        if not intra:
+            if left == 0:
+                return _OK, out, pos
+            if left < 8 and not damaged:
+                ones = True
+                for i in range(pos, n):
+                    if bits[i] == 0:
+                        ones = False
+                if ones:
+                    return _OK, out, pos
+        if out == rec.shape[0]:
+            return _FULL, out, pos
+        if intra:
+            skip = first_skip
+            first_skip = -1
+        else:
+            if bits[pos]:
+                return _INTRA, out, pos
+            if left < 4:
+                return 10, out, pos
+            if _read_field(bits, pos + 1, 2) != 1:
+                return 11, out, pos
+            p = pos + 3
+            skip = 0
+            if bits[p]:
+                p += 1
+                while True:
+                    if p + 4 > n:
+                        return 10, out, pos
+                    v = _read_field(bits, p, 4)
+                    p += 4
+                    skip += v
+                    if v != 15:
+                        break
+            else:
+                p += 1
+            if t == 0:
+                return 14, out, pos
+            pos = p
+            if t == 1:
+                reset(freq, tree, tot, size)
+        if intra:
+            status, pos = decode_plane(bits, pos, sym, n_i, k_i, False, blocks, freq, tree, tot, size)
+        else:
+            status, pos = decode_plane(bits, pos, sym, n_p, k_p, True, blocks, freq, tree, tot, size)
+        if status != 0:
+            return (15, 12, 10)[status - 1], out, pos
+        for j in range(C):
+            lev = sym[j] - (off_i[j] if intra else off_p[j])
+            v = lev * step[j] if intra else rv[j] + lev * step[j]
+            if top[j] >= 0 and (v < 0 or v > top[j]):
+                return 13, out, pos
+            rec[out, j] = v
+        for j in range(C):
+            rv[j] = rec[out, j]
+        skips[out] = skip
+        out += 1
+        t += 1
+
+

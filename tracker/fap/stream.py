@@ -7,6 +7,10 @@ Arrays are indexed by frame and by FAP number − 1 (column 0 = FAP 1 … column
         and 1 are unused, the high-level FAPs live in `viseme` and `expression`).
     viseme: (N, 4) int64 (select1, select2, blend, def); expression: (N, 6) int64 (select1,
         intensity1, select2, intensity2, init_face, def), meaningful where FAP 1 / 2 is masked.
+
+Values outside the standard's ranges (high-level fields outside VISEME_MAX / EXPRESSION_MAX, a
+low-level FAP beyond the largest coding range, ±31·60·QP) are kept as they are: real files carry
+them. `out_of_range` counts them per field (readers warn with it); the .fba encoder clamps them.
 """
 from __future__ import annotations
 
@@ -15,7 +19,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .errors import FapError
-from .tables import EXPRESSION_MAX, N_FAPS, VISEME_MAX
+from .tables import EXPRESSION_FIELDS, EXPRESSION_MAX, FAPS, N_FAPS, VISEME_FIELDS, VISEME_MAX
 
 #: Largest |value| a stream may hold (the .fba codec's own limit is lower: 1860·QP).
 VALUE_LIMIT = 2 ** 31 - 1
@@ -70,17 +74,38 @@ class FapStream:
 
 
 def validate(s: FapStream) -> None:
-    """FapError unless fps > 0, frame numbers increase, values fit and high-level fields are in range."""
+    """FapError unless fps > 0, frame numbers increase and every value fits in ±VALUE_LIMIT."""
     if not (np.isfinite(s.fps) and 0 < s.fps < 1e6):
         raise FapError(f"frame rate must be positive, got {s.fps}")
     if s.n_frames and (s.frames[0] < 0 or np.any(np.diff(s.frames) <= 0)):
         raise FapError("frame numbers must be >= 0 and strictly increasing")
-    if np.any(np.abs(s.values) > VALUE_LIMIT):
-        raise FapError(f"FAP values must fit in ±{VALUE_LIMIT}")
-    for arr, top, col, what in ((s.viseme, VISEME_MAX, 0, "viseme"),
-                                (s.expression, EXPRESSION_MAX, 1, "expression")):
-        rows = arr[s.masks[:, col]]
-        bad = (rows < 0) | (rows > np.array(top))
-        if bad.any():
-            i, j = np.argwhere(bad)[0]
-            raise FapError(f"{what} field {j + 1} must be in 0..{top[j]}, got {rows[i, j]}")
+    if s.n_frames and s.frames[-1] > VALUE_LIMIT:
+        raise FapError(f"frame numbers must fit in {VALUE_LIMIT}")
+    for arr in (s.values, s.viseme, s.expression):
+        if np.any(np.abs(arr) > VALUE_LIMIT):
+            raise FapError(f"FAP values must fit in ±{VALUE_LIMIT}")
+
+
+#: Largest |value| of each low-level FAP in the standard's largest coding range (31·60·QP).
+FAP_LIMIT = np.array([0, 0] + [31 * 60 * f.qp for f in FAPS[2:]], np.int64)
+
+
+def out_of_range(s: FapStream) -> dict[str, tuple[int, str]]:
+    """{field: (count, range)} of the transmitted values outside the standard's ranges: FAP 1/2
+    fields (VISEME_MAX, EXPRESSION_MAX; minimum 0) and low-level FAPs beyond ±FAP_LIMIT."""
+    out = {}
+    for arr, tops, names, col in ((s.viseme, VISEME_MAX, VISEME_FIELDS, 0),
+                                  (s.expression, EXPRESSION_MAX, EXPRESSION_FIELDS, 1)):
+        bad = ((arr < 0) | (arr > np.array(tops))) & s.masks[:, col:col + 1]
+        for j in np.flatnonzero(bad.any(0)):
+            out[names[j]] = (int(bad[:, j].sum()), f"0..{tops[j]}")
+    bad = (np.abs(s.values) > FAP_LIMIT) & s.masks
+    for c in np.flatnonzero(bad[:, 2:].any(0)) + 2:
+        out[f"FAP {c + 1} ({FAPS[c].name})"] = (int(bad[:, c].sum()), f"±{FAP_LIMIT[c]}")
+    return out
+
+
+def range_warnings(s: FapStream) -> list[str]:
+    """One line per field with values outside the standard's range (`out_of_range`)."""
+    return [f"{field}: {n} value{'s' if n > 1 else ''} outside {rng} (read as they are)"
+            for field, (n, rng) in out_of_range(s).items()]
