@@ -155,6 +155,141 @@ def test_damaged_stream_resumes_at_next_i_plane(shared_data):
     for f in list(range(25)) + list(range(50, s.n_frames)):
         assert np.array_equal(d.stream.values[got[f]], rec.values[f])
     assert len(got) < s.n_frames
+    assert not d.estimated[:25].any() and d.estimated[d.stream.frames >= 50].all()
+    assert d.unconfirmed[(d.stream.frames > 25) & (d.stream.frames < 50)].all()
+
+
+def signed(s: FapStream) -> FapStream:
+    """s with FAP 3 sent everywhere, carrying a value unique to each frame number."""
+    m = s.masks.copy()
+    m[:, 2] = True
+    v = s.values.copy()
+    v[:, 2] = (s.frames * 7919) % 1999 - 999
+    return FapStream(s.fps, s.frames, m, v * m, s.viseme, s.expression)
+
+
+def source_frame(s: FapStream):
+    """decoded row → the source frame number whose row it equals (None: no source row)."""
+    rows = {(s.masks[i].tobytes(), (s.values[i] * s.masks[i]).tobytes()): int(s.frames[i])
+            for i in range(s.n_frames)}
+    return lambda d, i: rows.get((d.masks[i].tobytes(), (d.values[i] * d.masks[i]).tobytes()))
+
+
+def test_issue_12_first_plane_start_code_damaged(shared_data):
+    """Issue 12 part 3: with the first plane's start code damaged the old decoder dropped frames
+    0-24 and renumbered the rest from 0, silently. Now the segment is decoded all the same."""
+    s = samples(shared_data)[1]                       # anger.fap, 108 frames
+    data = encode(s, 2, 25).data
+    assert data[4:8] == b"\x00\x00\x01\xbb"
+    for pos, byte in ((7, 0xFF), (6, 0x02), (5, 0x10), (4, 0x80)):
+        bad = bytearray(data)
+        bad[pos] = byte
+        d = decode(bytes(bad))
+        assert d.stream.same_as(decode(data).stream), pos
+        assert len(d.warnings) == 1 and "decode cleanly and are kept" in d.warnings[0], d.warnings
+        assert "0x-" not in d.warnings[0] and not d.estimated.any() and d.lost_frames == 0
+
+
+def test_lost_segments_keep_frame_numbers(shared_data):
+    """Frames after a lost segment keep their numbers (time codes); the loss is counted."""
+    s = signed(samples(shared_data)[1])               # anger.fap
+    res = encode(s, 0, 25)
+    starts = [off for code, off, _ in split_segments(res.data) if code == PLANE_START]
+    whose = source_frame(res.recon)
+    first_gone = res.data[:starts[0]] + res.data[starts[1]:]          # a segment and its start code
+    header_hit = bytearray(res.data)
+    header_hit[starts[0] + 6] ^= 0xFF                                 # the first plane's header
+    middle_gone = res.data[:starts[2]] + res.data[starts[3]:]
+    for data, missing in ((first_gone, range(25)), (bytes(header_hit), range(25)),
+                          (middle_gone, range(50, 75))):
+        d = decode(data)
+        assert d.warnings
+        kept = d.stream.frames.tolist()
+        assert kept == [f for f in range(108) if f not in missing]
+        assert all(whose(d.stream, i) == f for i, f in enumerate(kept))
+        assert d.lost_frames == len(missing)
+        assert any(str(len(missing)) in w for w in d.warnings)
+    cut = decode(res.data[:starts[3]])                                # cut at a segment boundary
+    assert cut.stream.frames[-1] == 74 and any("sequence end" in w for w in cut.warnings)
+
+
+def test_warnings_are_clean(shared_data):
+    """No internal message ('string index out of range') or negative start code in warnings."""
+    s = samples(shared_data)[4]
+    data = encode(with_high_level(s), 1, 8).data
+    msgs = []
+    for cut in range(10, len(data), 7):
+        try:
+            msgs += decode(data[:cut]).warnings
+        except FapStreamError as e:
+            msgs.append(str(e))
+    assert any("cut by the end" in m for m in msgs) and any("unexpected end" in m for m in msgs)
+    assert not any("index" in m or "0x-" in m for m in msgs)
+
+
+_DAMAGE = st.lists(st.tuples(st.sampled_from(["code", "zero", "flip", "trunc", "segment"]),
+                             st.integers(0, 10 ** 6), st.integers(1, 255)), min_size=1, max_size=3)
+
+
+def _damage(data: bytes, ops, segments_too: bool) -> bytes:
+    b = bytearray(data)
+    for op, i, x in ops:
+        starts = [off for code, off, _ in split_segments(bytes(b)) if code == PLANE_START]
+        if op == "segment" and not segments_too:
+            op = "code"
+        if op == "code" and starts:
+            j = starts[i % len(starts)] + x % 4
+            b[j] ^= x
+        elif op == "segment" and len(starts) > 1:
+            k = i % (len(starts) - 1)
+            del b[starts[k]:starts[k + 1]]
+        elif op == "zero":
+            j = i % len(b)
+            b[j:j + 3 + x % 8] = bytes(min(3 + x % 8, len(b) - j))
+        elif op == "flip":
+            b[i % len(b)] ^= 1 << (x % 8)
+        elif op == "trunc":
+            del b[max(8, i % len(b)):]
+    return bytes(b)
+
+
+@settings(max_examples=120, deadline=None)
+@given(which=st.sampled_from(["anger", "beg"]), intra=st.sampled_from([25, 10]), ops=_DAMAGE)
+def test_fuzz_damage_never_renumbers_silently(shared_data, which, intra, ops):
+    """Damage never yields a frame at a wrong number unless it is flagged (`estimated`: placed
+    from time codes that leave the number open; `unconfirmed`: decoded before detected damage in
+    its segment); lost frames always leave a warning. Whole segments lost are seen by the time
+    codes only when segments span a second or more (anger at intra period 25)."""
+    s = signed(read_fap(shared_data / "fap_samples" / "xface" / f"{which}.fap"))
+    res = encode(s, 0, intra)
+    bad = _damage(res.data, ops, segments_too=(which, intra) == ("anger", 25))
+    try:
+        d = decode(bad)
+    except FapError:
+        return
+    whose = source_frame(res.recon)
+    flagged = d.estimated | d.unconfirmed
+    for i, g in enumerate(d.stream.frames):
+        f = whose(d.stream, i)
+        assert f is None or f == g or flagged[i], (i, int(g), f)
+    if not set(s.frames.tolist()) <= set(d.stream.frames.tolist()):
+        assert d.warnings
+
+
+@settings(max_examples=60, deadline=None)
+@given(ops=st.lists(st.tuples(st.sampled_from(["code", "segment", "trunc"]),
+                              st.integers(0, 10 ** 6), st.integers(1, 255)), min_size=1, max_size=3))
+def test_fuzz_lost_segments_whole_seconds(shared_data, ops):
+    """With I planes on whole seconds (intra period = fps, no mask change) lost and damaged
+    segments never move a frame, flagged or not."""
+    s = signed(samples(shared_data)[1])
+    res = encode(s, 0, 25)
+    try:
+        d = decode(_damage(res.data, ops, True))
+    except FapError:
+        return
+    whose = source_frame(res.recon)
+    assert all(whose(d.stream, i) == g for i, g in enumerate(d.stream.frames) if not d.unconfirmed[i])
 
 
 def test_not_a_stream():

@@ -99,6 +99,9 @@ class DecodeResult:
     estimated: np.ndarray | None = None
     #: Frame numbers missing where damage was detected (a lower bound where `estimated`).
     lost_frames: int = 0
+    #: (N,) bool: decoded from a segment before damage was detected in it (numbers and values
+    #: unchecked: the damage may lie before the point where it was detected).
+    unconfirmed: np.ndarray | None = None
 
 
 # --------------------------------------------------------------------- shared
@@ -771,7 +774,7 @@ class _Decoder:
         mask = np.zeros(N_FAPS, np.bool_)
         ranges = np.zeros((4, N_FAPS), np.int64)
         while True:
-            if found and (pos == len(bits) or (not damaged and _only_stuffing(bits[pos:]))):
+            if found and not damaged and (pos == len(bits) or _only_stuffing(bits[pos:])):
                 break
             status, pos, fr, sec, foff, has_fps, tcode, skip, q, new = _read_i_header(
                 bits, pos, mask, ranges, _GROUP, _GROUP_START)
@@ -781,9 +784,6 @@ class _Decoder:
             if status:
                 err = status
                 break
-            if self.fps is not None and abs(fps - self.fps) > 1e-9:
-                self.warn(f"frame rate changes from {self.fps} to {fps}; keeping {self.fps}")
-                fps = self.fps
             self.fps = self.fps or fps
             plan = _plan(mask, q)
             K = len(plan.cols)
@@ -802,6 +802,8 @@ class _Decoder:
             return False
         for p in found:
             self._add(*p)
+        if err is not None and found:
+            self.pieces[-1].damaged = True
         if err is not None:
             why = _ERRORS.get(err) or ("start-code emulation (23 zero bits) inside a segment"
                                        if damaged else "unexpected end of data")
@@ -851,15 +853,27 @@ class _Decoder:
         if not self.pieces:
             raise FapStreamError("no decodable frame in the FBA stream" +
                                  (f" ({self.warnings[0]})" if self.warnings else ""))
-        frames, estimated, lost = place(self.pieces, self.warnings)
+        fps = self._frame_rate()
+        frames, estimated, unconfirmed, lost = place(self.pieces, self.warnings)
         keep = frames >= 0
         if not keep.any():
             raise FapStreamError(f"no decodable frame in the FBA stream ({self.warnings[-1]})")
         cat = lambda name: np.concatenate([getattr(p, name) for p in self.pieces])[keep]  # noqa: E731
         intra = np.concatenate([np.arange(len(p.rel)) == 0 for p in self.pieces])[keep]
-        stream = FapStream(self.pieces[0].fps, frames[keep], cat("masks"), cat("vals"), cat("vis"),
-                           cat("exp"))
-        return DecodeResult(stream, self.warnings, intra, estimated[keep], lost)
+        stream = FapStream(fps, frames[keep], cat("masks"), cat("vals"), cat("vis"), cat("exp"))
+        return DecodeResult(stream, self.warnings, intra, estimated[keep], lost, unconfirmed[keep])
+
+    def _frame_rate(self) -> float:
+        """The frame rate most I planes carry (the others are damaged): set on every piece."""
+        rates = [p.fps for p in self.pieces]
+        fps = max(set(rates), key=lambda r: (rates.count(r), -rates.index(r)))
+        odd = sum(abs(r - fps) > 1e-9 for r in rates)
+        if odd:
+            self.warn(f"{odd} I planes carry another frame rate than {fps:g} (damaged?); "
+                      f"using {fps:g}")
+            for p in self.pieces:
+                p.fps = fps
+        return fps
 
 
 @numba.njit(cache=True, nogil=True)
@@ -1003,7 +1017,7 @@ def _read_planes(bits, damaged, pos, first_skip, t0, n_i, k_i, off_i, n_p, k_p, 
         intra = first_skip >= 0
         if not intra:
             if left == 0:
-                return _OK, out, pos
+                return (_END if damaged else _OK), out, pos
             if left < 8 and not damaged:
                 ones = True
                 for i in range(pos, n):

@@ -1,17 +1,23 @@
 """Frame numbers of decoded .fba planes, across damage.
 
-Within an unbroken run of planes the numbers are exact: each plane's skip_frames counts the frames
-since the previous one. Across a loss (damage detected inside a segment, a segment skipped) they
-are not counted on: the run after the loss is placed by the time codes of its I planes (seconds,
-`int(frame // fps)` modulo 32 hours, as codec.py writes them). Each time code gives its plane's
-second; the run's planes keep their exact relative numbers, so the run's first number must lie in
-every I plane's second (shifted by its offset) and beyond the frames before. `place`:
+Within a run of planes decoded without a loss the numbers are exact: each plane's skip_frames
+counts the frames since the previous one. Across a loss they are not counted on: the run after it
+is placed by the time codes of its I planes (seconds, `int(frame // fps)` modulo 32 hours, as
+codec.py writes them). Each time code gives its plane's second; the run's planes keep their exact
+relative numbers, so the run's first number must lie in every I plane's second (shifted by its
+offset) and after the confirmed frames before it. `place`:
 - one number left: exact;
-- several: the first of them (the start of the time-code second; exact when the first I plane
-  after the loss starts its second, as the encoder's do with intra period = fps and neither a mask
-  change nor a range overflow), flagged `estimated` and announced with the range it may lie in;
-- a time code contradicting the numbers before it (undetected damage) starts a new run there;
-  frames decoded before a loss that are numbered beyond the next run's time code are dropped.
+- several: the first of them, flagged `estimated` (the start of the time-code second: exact when
+  the first I plane after the loss starts its second, as the encoder's I planes do with intra
+  period = fps and neither a mask change nor a range overflow), the range in the warning;
+- the P planes decoded from a segment before damage was detected in it are kept but flagged
+  `unconfirmed` (the damage may lie before the point where it was detected: their numbers and
+  values may be wrong), are not used to place what follows, and are dropped where they collide
+  with it;
+- a whole segment missing (start code included) shows only in the time codes: an I plane whose
+  time code is later than its counted number starts a run placed by its time codes (unless the
+  next I plane's time code agrees with the count: then that one time code is damaged); a time code
+  earlier than the confirmed frames before it is damaged itself, and is not used.
 Every loss is a warning counting the frame numbers missing.
 """
 from __future__ import annotations
@@ -40,6 +46,7 @@ class Piece:
     exp: np.ndarray              # (n, 6)
     fps: float
     after_loss: bool             # planes may have been lost before it
+    damaged: bool = False        # damage was detected after its planes (P planes unconfirmed)
 
 
 def second(f: int, fps: float) -> int:
@@ -78,26 +85,31 @@ class _Run:
         self.fps = pieces[0].fps
         self.offset = pieces[0].offset
 
-    def candidates(self, lo: int, hi: int) -> tuple[int, int, int]:
-        """(a, b, k): the first plane's numbers a..b within lo..hi allowed by the time codes of
-        the pieces before piece k; k = len(pieces) when none conflicts."""
+    def candidates(self, lo: int, hi: int) -> tuple[int, int, int, bool]:
+        """(a, b, k, early): the first plane's numbers a..b within lo..hi allowed by the time codes
+        of the pieces before piece k; k = len(pieces) when none conflicts, else early tells
+        whether piece k's time code is earlier than a..b allows (else later)."""
         a, b = lo, hi
         for k, (s, p) in enumerate(zip(self.starts, self.pieces)):
             if p.tcode is None:
                 continue
             t_min = second(a + s, self.fps)
-            T = p.tcode + TIME_WRAP * -(-(t_min - p.tcode) // TIME_WRAP)
+            T = p.tcode + TIME_WRAP * round((t_min - p.tcode) / TIME_WRAP)
             f0, f1 = second_span(T, self.fps)
             na, nb = max(a, f0 - s), min(b, f1 - s)
             if na > nb:
-                return a, b, k
+                return a, b, k, f1 - s < a
             a, b = na, nb
-        return a, b, len(self.pieces)
+        return a, b, len(self.pieces), False
 
     def split(self, k: int) -> tuple["_Run", "_Run"]:
         """(pieces before k, pieces from k on as a run after a loss)."""
         tail = [replace(self.pieces[k], after_loss=True)] + self.pieces[k + 1:]
         return _Run(self.pieces[:k]), _Run(tail)
+
+    def unconfirmed(self) -> np.ndarray:
+        """(n,) bool: P planes of pieces after which damage was detected."""
+        return np.concatenate([np.full(len(p.rel), p.damaged) & (p.rel > 0) for p in self.pieces])
 
 
 def _runs(pieces: list[Piece]) -> list[_Run]:
@@ -110,70 +122,115 @@ def _runs(pieces: list[Piece]) -> list[_Run]:
     return [_Run(g) for g in groups]
 
 
-def place(pieces: list[Piece], warnings: list[str]) -> tuple[np.ndarray, np.ndarray, int]:
+@dataclass
+class _Placed:
+    frames: np.ndarray       # (n,) numbers, −1 dropped
+    estimated: np.ndarray    # (n,) bool
+    unconfirmed: np.ndarray  # (n,) bool
+    offset: int
+
+
+def place(pieces: list[Piece], warnings: list[str]):
     """(frame numbers (N,) of the pieces' planes in order, −1 where dropped; estimated (N,) bool;
-    frame numbers missing after losses). Appends what it did to `warnings` (module docstring)."""
+    unconfirmed (N,) bool; frame numbers missing after losses). Appends what it did to
+    `warnings` (module docstring)."""
     queue = _runs(pieces)
-    done: list[tuple[np.ndarray, np.ndarray]] = []
+    done: list[_Placed] = []
     lost = 0
     while queue:
         run = queue.pop(0)
-        last = _last(done)
+        sure = _last(done, confirmed=True)
         if not run.after_loss:
-            a, b, k = run.candidates(last + 1 + run.skip, last + 1 + run.skip)
-            if k == 0:
-                warnings.append(f"byte {run.offset}: the time code contradicts the frame number "
-                                "(undetected damage); numbering from the time code")
+            first = _last(done) + 1 + run.skip
+            a, b, k, early = run.candidates(first, first)
+            if k == 0 and not early and _conflict_free(run, first) > 1:
+                warnings.append(f"byte {run.offset}: the time code is later than the counted frame "
+                                f"number {first}, unlike the next one (damaged?); it is not used")
+                a = b = first
+                k = _conflict_free(run, first)
+            elif k == 0 and not early:               # a whole segment lost before it
                 queue.insert(0, _Run([replace(run.pieces[0], after_loss=True)] + run.pieces[1:]))
+                warnings.append(f"byte {run.offset}: the time code is later than the counted frame "
+                                f"number {first}: frames were lost before it (a whole segment?)")
                 continue
-        else:
-            a, b, k = run.candidates(last + 1 + run.skip, VALUE_LIMIT)
             if k == 0:
-                n = _drop_from(done, run.candidates(0, VALUE_LIMIT)[0])
-                warnings.append(f"byte {run.offset}: {n} frames decoded before it are numbered "
-                                "beyond its time code (undetected damage) and were dropped")
-                last = _last(done)
-                a, b, k = run.candidates(last + 1, VALUE_LIMIT)
-        if 0 < k < len(run.pieces):
+                warnings.append(f"byte {run.offset}: the time code is earlier than the frame number "
+                                f"{first} counted to it (damaged?); the time code is not used")
+                a = b = first
+                k = _conflict_free(run, first)
+        else:
+            lo = sure + 1 + run.skip
+            a, b, k, early = run.candidates(lo, VALUE_LIMIT)
+            if k == 0:                               # earlier than the confirmed frames before it
+                warnings.append(f"byte {run.offset}: the time code is earlier than the frames "
+                                "before it (damaged?); the time code is not used")
+                a, b = lo, VALUE_LIMIT
+                k = _conflict_free(run, lo)
+        if k < len(run.pieces):
             warnings.append(f"byte {run.pieces[k].offset}: the time code contradicts the frame "
-                            "numbers before it (undetected damage); numbering from the time codes")
+                            "numbers counted to it (damage or a lost segment); numbering from the "
+                            "time codes")
             run, tail = run.split(k)
             queue.insert(0, tail)
-        exact = a == b or not run.after_loss
         if run.after_loss:
-            gap = a - last - 1
-            lost += gap
-            if not exact:
-                warnings.append(f"{len(run.rel)} frames after the damage are numbered from {a}, an "
-                                f"estimate: their time codes allow a start anywhere in {a}..{b} "
-                                f"(frame numbers missing: {gap} to {b - last - 1})")
-            elif gap:
-                warnings.append(f"frames {last + 1}..{a - 1} missing after the damage ({gap} frame "
-                                f"numbers); numbering resumes at {a}, from the time codes")
-            else:
-                warnings.append(f"no frame missing after the damage; numbering resumes at {a}")
+            lost += _announce(run, a, b, _last(done), warnings)
         f = a + run.rel
         over = f > VALUE_LIMIT
         if over.any():
             warnings.append(f"{int(over.sum())} frames numbered beyond {VALUE_LIMIT} were dropped")
             f = np.where(over, -1, f)
-        done.append((f, np.full(len(f), not exact)))
-    return np.concatenate([f for f, _ in done]), np.concatenate([e for _, e in done]), lost
+        dropped, where = _drop_unconfirmed(done, int(f[f >= 0][0]) if (f >= 0).any() else VALUE_LIMIT)
+        if dropped:
+            warnings.append(f"{dropped} frames decoded before the damage in the segment at byte "
+                            f"{where} collide with the numbers after it and were dropped")
+        unconf = run.unconfirmed()
+        done.append(_Placed(f, np.full(len(f), a != b), unconf, run.offset))
+    return (np.concatenate([p.frames for p in done]), np.concatenate([p.estimated for p in done]),
+            np.concatenate([p.unconfirmed for p in done]), lost)
 
 
-def _last(done) -> int:
-    for f, _ in reversed(done):
-        kept = f[f >= 0]
+def _conflict_free(run: _Run, first: int) -> int:
+    """Index of the first piece after the first whose time code contradicts numbering from first."""
+    if len(run.pieces) == 1:
+        return 1
+    k = _Run(run.pieces[1:]).candidates(first + run.starts[1], first + run.starts[1])[2]
+    return k + 1
+
+
+def _announce(run: _Run, a: int, b: int, last: int, warnings: list[str]) -> int:
+    """Warn where a run after a loss was placed; returns the frame numbers missing before it."""
+    gap = max(0, a - last - 1)
+    if a != b:
+        top = "?" if b >= VALUE_LIMIT else b
+        warnings.append(f"{len(run.rel)} frames after the damage are numbered from {a}, an "
+                        f"estimate: their time codes allow a start anywhere in {a}..{top} "
+                        f"({gap} or more frame numbers missing before them)")
+    elif gap:
+        warnings.append(f"frames {last + 1}..{a - 1} missing after the damage ({gap} frame "
+                        f"numbers); numbering resumes at {a}, from the time codes")
+    else:
+        warnings.append(f"no frame missing after the damage; numbering resumes at {a}")
+    return gap
+
+
+def _last(done: list[_Placed], confirmed: bool = False) -> int:
+    for p in reversed(done):
+        sel = p.frames >= 0
+        if confirmed:
+            sel &= ~p.unconfirmed
+        kept = p.frames[sel]
         if len(kept):
             return int(kept[-1])
     return -1
 
 
-def _drop_from(done, first: int) -> int:
-    """Drop (−1) the frames numbered ≥ first; returns how many."""
-    n = 0
-    for f, _ in done:
-        sel = f >= first
-        n += int(sel.sum())
-        f[sel] = -1
-    return n
+def _drop_unconfirmed(done: list[_Placed], first: int) -> tuple[int, int]:
+    """Drop (−1) the unconfirmed frames numbered ≥ first; (how many, offset of their segment)."""
+    n, where = 0, -1
+    for p in done:
+        sel = p.unconfirmed & (p.frames >= first)
+        if sel.any():
+            n += int(sel.sum())
+            p.frames[sel] = -1
+            where = p.offset
+    return n, where
