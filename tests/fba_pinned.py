@@ -117,11 +117,13 @@ def sha(b: bytes) -> str:
 def digests() -> dict:
     """{case: sha256 of the .fba} and {'input ' + stream: sha256 of its .fap text}."""
     from tracker.fap.codec import encode
-    out, inputs = {}, {}
+    out, inputs, streams = {}, {}, {}
     for name, make, q, ip, gender in cases():
-        s = make()
-        inputs["input " + name.split(" q")[0]] = sha(format_fap(s).encode())
-        out[name] = sha(encode(s, q, ip, gender).data)
+        key = "input " + name.split(" q")[0]
+        if key not in streams:
+            streams[key] = make()
+            inputs[key] = sha(format_fap(streams[key]).encode())
+        out[name] = sha(encode(streams[key], q, ip, gender).data)
     return {**inputs, **out}
 
 

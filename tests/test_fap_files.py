@@ -136,3 +136,71 @@ def test_fuzz_mutated_sample(shared_data, data):
         parse_fap(text)
     except FapError:
         pass
+
+
+# ------------------------------------------------------------ values beyond the standard's ranges
+DATA = __import__("pathlib").Path(__file__).parent / "data" / "fap"
+
+
+def test_samples_hold_no_value_out_of_range(shared_data):
+    from tracker.fap.stream import out_of_range
+    for f in sample_files(shared_data):
+        assert out_of_range(read_fap(f)) == {}, f
+
+
+def test_out_of_range_fields_are_read_as_they_are():
+    """Issue 12 part 4: FAP 1/2 fields and low-level FAPs outside the standard's ranges are read
+    as written, counted per field in one warning."""
+    from tracker.fap.stream import out_of_range, range_warnings
+    s = read_fap(DATA / "out_of_range_fields.fap")
+    assert s.n_frames == 6
+    assert s.viseme[:, 0].tolist() == [1, 15, 14, 3, 3, 0] and s.viseme[3].tolist() == [3, 3, 100, 2]
+    assert s.expression[2].tolist() == [7, -1, 0, 0, 0, 1] and s.expression[4, 1] == -63
+    assert s.values[2, 2] == 8000 and s.values[3, 50] == -5000
+    assert out_of_range(s) == {
+        "viseme_select1": (1, "0..14"), "viseme_select2": (1, "0..14"), "viseme_blend": (3, "0..63"),
+        "viseme_def": (1, "0..1"), "expression_select1": (1, "0..6"),
+        "expression_intensity1": (2, "0..63"), "expression_intensity2": (1, "0..63"),
+        "init_face": (1, "0..1"), "FAP 3 (open_jaw)": (1, "±7440"),
+        "FAP 51 (lower_t_midlip_o)": (1, "±3720")}
+    (w,) = range_warnings(s)
+    assert w.startswith("13 values outside") and "expression_intensity1 2 (range 0..63)" in w
+    t = parse_fap(format_fap(s))
+    assert t.same_as(s)                                        # written back as they are
+    n = read_fap(DATA / "negative_intensity.fap")
+    assert n.n_frames == 40 and set(n.expression[:, 1].tolist()) == {-1}
+    assert set(out_of_range(n)) == {"expression_intensity1", "expression_intensity2"}
+    assert out_of_range(n)["expression_intensity1"] == (40, "0..63")
+
+
+def test_a_value_that_is_no_number_is_still_refused():
+    with pytest.raises(FapFileError, match=r"not_a_number.fap:5: '2O' is not an integer"):
+        read_fap(DATA / "not_a_number.fap")
+    with pytest.raises(FapFileError, match=":3:.*out of range"):
+        parse_fap("2.1 x 25 1\n" + mask(3) + "\n0 99999999999\n", "f.fap")
+
+
+def test_cli_tolerant_reading(tmp_path, capsys):
+    """info/interpret use the values as they are (one warning); encode clamps and counts them."""
+    import json
+    from tracker.cli import main
+    src = DATA / "out_of_range_fields.fap"
+    assert main(["fap", "info", str(src)]) == 0
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "13 values outside the standard's ranges" in err
+    fba = tmp_path / "o.fba"
+    assert main(["fap", "encode", str(src), "-o", str(fba), "--quant", "2", "--json"]) == 0
+    out = capsys.readouterr()
+    info = json.loads(out.out)
+    assert info["clamped"] == 13 and info["clamped_per_field"]["viseme_blend"] == 3
+    assert "13 values clamped" in out.err
+    dec = tmp_path / "d.fap"
+    assert main(["fap", "decode", str(fba), "-o", str(dec)]) == 0
+    d = read_fap(dec)
+    assert d.viseme[:, 0].tolist() == [1, 14, 14, 3, 3, 0] and d.expression[2, 1] == 0
+    assert d.values[2, 2] == 4 * 2 * ((1860 + 1) // 2)       # the largest FAP 3 level at quant 2
+    out = tmp_path / "i.fap"
+    assert main(["fap", "interpret", str(DATA / "negative_intensity.fap"), "--clone", "default",
+                 "-o", str(out)]) == 0
+    assert capsys.readouterr().err.count("\n") == 1
+    assert set(read_fap(out).expression[:, 1].tolist()) == {-1}     # passed through as they are

@@ -134,3 +134,29 @@ def test_cli_end_to_end(default_clone, other_clone, shared_data, tmp_path, capsy
     assert main(["fap", "decode", str(bad), "-o", str(tmp_path / "x.fap")]) == 2
     sample = sorted((shared_data / "fap_samples" / "xface").glob("*.fap"))[0]
     assert main(["fap", "encode", str(sample), "-o", str(tmp_path / "x.fba"), "--quant", "4"]) == 0
+
+
+def test_from_params_clamps_p_outside_the_ranges(default_clone, tmp_path, capsys):
+    """Issue 12 part 2: P = 1e30 used to become INT64_MIN FAPs in a .fap fapclone refused to read.
+    Now P is clamped to the clone's parameter ranges (as interpret clamps), with a warning."""
+    import pytest
+    from tracker.fap.convert import clamp_params
+    from tracker.fap.errors import FapError
+    c = default_clone
+    P = random_P(c, 6, seed=2)
+    P[2, 0], P[3, 1], P[4] = 1e30, -1e30, 50.0
+    np.savez(tmp_path / "p.npz", P=P)
+    fap = tmp_path / "p.fap"
+    assert main(["fap", "from-params", str(tmp_path / "p.npz"), "--clone", "default", "-o", str(fap)]) == 0
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "8 values of P outside" in err
+    s = read_fap(fap)
+    Pc, counts = clamp_params(c, P)
+    assert sum(counts.values()) == 8
+    assert s.same_as(stream_from_params(c, Pc))
+    assert np.abs(s.values).max() < 10 ** 5
+    P2 = Interpreter(c).params(s.values, s.masks)
+    lo, hi = c.param_ranges.T
+    assert np.all(P2 >= lo - 1e-9) and np.all(P2 <= hi + 1e-9)
+    with pytest.raises(FapError, match="beyond"):
+        stream_from_params(c, P)                              # the library without clamp refuses

@@ -102,8 +102,13 @@ def cmd_encode(args) -> int:
     s = read_stream(args.input)
     res = encode(s, args.quant, args.intra_period)
     atomic_write(Path(args.output), lambda f: f.write(res.data))
+    if res.clamped:
+        print(f"fapclone: warning: {args.input}: {sum(res.clamped.values())} values clamped to what "
+              "the bitstream carries (" + ", ".join(f"{k}: {v}" for k, v in res.clamped.items()) + ")",
+              file=sys.stderr)
     _print(args, {"frames": s.n_frames, "bits": res.bits, "kbps": round(res.kbps(s.fps), 4),
-                  "i_planes": int(res.intra.sum()), "quant": args.quant, "output": args.output})
+                  "i_planes": int(res.intra.sum()), "quant": args.quant, "output": args.output,
+                  "clamped": sum(res.clamped.values()), "clamped_per_field": res.clamped})
     return 0
 
 
@@ -116,7 +121,9 @@ def cmd_decode(args) -> int:
         print(f"fapclone: warning: {p}: {w}", file=sys.stderr)
     write_fap(res.stream, args.output)
     if args.json:
-        print_json({"frames": res.stream.n_frames, "warnings": res.warnings, "output": args.output})
+        print_json({"frames": res.stream.n_frames, "warnings": res.warnings, "output": args.output,
+                    "lost_frames": res.lost_frames, "estimated_frames": int(res.estimated.sum()),
+                    "unconfirmed_frames": int(res.unconfirmed.sum())})
     return 0
 
 
@@ -166,7 +173,12 @@ def cmd_from_params(args) -> int:
             raise FapcloneError(f"pose must be (N, 6) or (N, 3) with N = {len(P)}, got {pose.shape}")
         rot = pose[:, :3]
     fps = args.fps or (float(d["fps"]) if "fps" in d else 25.0)
-    s = stream_from_params(c, P, rot, fps, args.faps, Path(args.input).stem)
+    s = stream_from_params(c, P, rot, fps, args.faps, Path(args.input).stem, clamp=True)
+    clamped = s.info.get("clamped_params")
+    if clamped:
+        print(f"fapclone: warning: {args.input}: {sum(clamped.values())} values of P outside the "
+              f"clone's parameter ranges were clamped to them, as interpret does ("
+              + ", ".join(f"{k}: {v}" for k, v in clamped.items()) + ")", file=sys.stderr)
     write_fap(s, args.output)
     return 0
 

@@ -18,7 +18,7 @@ import numpy as np
 from render.camera import so3_exp, so3_log
 
 from .errors import FapError
-from .stream import FapStream
+from .stream import VALUE_LIMIT, FapStream
 from .tables import FAPS, HEAD_FAPS, N_FAPS
 
 #: Orientation (model → world) of a frontal neutral head facing camera 0.
@@ -100,11 +100,37 @@ def head_rotation(faps: np.ndarray, R_ref: np.ndarray = FRONTAL) -> np.ndarray:
     return so3_log(np.asarray(R_ref) @ R)
 
 
+def param_bounds(clone, margin: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """(lo, hi) (p,) each: the clone's parameter ranges widened by `margin` of their span (what
+    Interpreter and `stream_from_params(clamp=True)` clamp P to)."""
+    lo, hi = clone.param_ranges[:, 0], clone.param_ranges[:, 1]
+    span = hi - lo
+    return lo - margin * span, hi + margin * span
+
+
+def clamp_params(clone, P: np.ndarray) -> tuple[np.ndarray, dict[str, int]]:
+    """(P clamped to the clone's parameter ranges, {parameter: values clamped})."""
+    P = np.atleast_2d(np.asarray(P, np.float64))
+    lo, hi = param_bounds(clone)
+    out = (P < lo) | (P > hi)
+    names = list(clone.param_names)
+    counts = {(names[j] if j < len(names) else f"P{j}"): int(out[:, j].sum())
+              for j in np.flatnonzero(out.any(0))}
+    return np.clip(P, lo, hi), counts
+
+
 def stream_from_params(clone, P: np.ndarray, rotation: np.ndarray | None = None, fps: float = 25.0,
                        faps: list[int] | None = None, name: str = "",
-                       R_ref: np.ndarray = FRONTAL) -> FapStream:
+                       R_ref: np.ndarray = FRONTAL, clamp: bool = False) -> FapStream:
     """An integer FapStream (frames 0..N−1) of the FAPs the clone realises, or of `faps` (those of
-    them the clone can produce: any non-zero row of A, and 48–50 when rotations are given)."""
+    them the clone can produce: any non-zero row of A, and 48–50 when rotations are given).
+
+    clamp: clamp P to the clone's parameter ranges first (`clamp_params`, as Interpreter does);
+    the counts go to `info["clamped_params"]`. FapError if a FAP does not fit in ±VALUE_LIMIT.
+    """
+    clamped = {}
+    if clamp:
+        P, clamped = clamp_params(clone, P)
     values, mask = faps_from_params(clone, P, rotation, R_ref)
     if faps is not None:  # explicit FAPs: any linear one (even below REALISED_TOL) or 48-50
         faps = np.asarray(faps, int)
@@ -117,6 +143,13 @@ def stream_from_params(clone, P: np.ndarray, rotation: np.ndarray | None = None,
         values[:, lin] = np.atleast_2d(P) @ A[lin].T
         mask = sel & (lin | mask)
     n = len(values)
-    ints = np.where(mask, np.rint(values), 0).astype(np.int64)
-    return FapStream(fps, np.arange(n), np.broadcast_to(mask, (n, N_FAPS)), ints,
-                     np.zeros((n, 4), np.int64), np.zeros((n, 6), np.int64), name or clone.name)
+    values = np.where(mask, np.rint(values), 0)
+    if np.any(np.abs(values) > VALUE_LIMIT):
+        k = int(np.argmax((np.abs(values) > VALUE_LIMIT).any(0)))
+        raise FapError(f"FAP {k + 1} reaches {np.abs(values[:, k]).max():.3g}, beyond ±{VALUE_LIMIT} "
+                       "(P far outside the clone's parameter ranges?)")
+    s = FapStream(fps, np.arange(n), np.broadcast_to(mask, (n, N_FAPS)), values.astype(np.int64),
+                  np.zeros((n, 4), np.int64), np.zeros((n, 6), np.int64), name or clone.name)
+    if clamped:
+        s.info["clamped_params"] = clamped
+    return s

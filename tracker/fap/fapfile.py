@@ -8,8 +8,10 @@ Accepted variants: CRLF, tabs, trailing spaces, blank lines; a name with spaces 
 (first token = version, last two = fps and nframes); version 2.0/2.1/2.2; 69-entry masks (the
 trailing entry ignored); FAP 1/2 with a single value (read as select1, other fields 0, blend 63);
 frames numbered from 1 with nframes = last frame number (renumbered from 0); mid-stream mask
-changes; no header (fps 25) or a one-number header (a version if it is 2.x, else the fps).
-Anything else raises FapFileError naming the line.
+changes; no header (fps 25) or a one-number header (a version if it is 2.x, else the fps); values
+outside the standard's ranges (FAP 1/2 fields, low-level FAPs beyond ±31·60·QP: kept as they are,
+counted by `stream.out_of_range`). Anything else (a token that is not an integer, an integer
+beyond ±(2^31 − 1), a line that does not fit its mask) raises FapFileError naming the line.
 """
 from __future__ import annotations
 

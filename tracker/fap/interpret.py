@@ -21,7 +21,7 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-from .convert import REALISED_TOL, fap_matrix
+from .convert import REALISED_TOL, fap_matrix, param_bounds
 from .errors import FapError
 from .stream import FapStream
 from .tables import N_FAPS
@@ -39,9 +39,7 @@ class Interpreter:
         p = clone.n_params
         self.prior = np.zeros(p) if prior is None else np.asarray(prior, np.float64).reshape(p)
         self.cond_max = float(cond_max)
-        lo, hi = clone.param_ranges[:, 0], clone.param_ranges[:, 1]
-        span = hi - lo
-        self.lo, self.hi = lo - margin * span, hi + margin * span
+        self.lo, self.hi = param_bounds(clone, margin)
         self.clamp = clamp
         self._cache: dict[bytes, tuple[np.ndarray, np.ndarray, np.ndarray, bool]] = {}
         self._full: dict[bytes, tuple[np.ndarray, np.ndarray]] = {}

@@ -106,6 +106,9 @@ def out_of_range(s: FapStream) -> dict[str, tuple[int, str]]:
 
 
 def range_warnings(s: FapStream) -> list[str]:
-    """One line per field with values outside the standard's range (`out_of_range`)."""
-    return [f"{field}: {n} value{'s' if n > 1 else ''} outside {rng} (read as they are)"
-            for field, (n, rng) in out_of_range(s).items()]
+    """[] or one line counting, per field, the values outside the standard's range (`out_of_range`)."""
+    bad = out_of_range(s)
+    if not bad:
+        return []
+    return [f"{sum(n for n, _ in bad.values())} values outside the standard's ranges, read as they "
+            "are: " + ", ".join(f"{k} {n} (range {r})" for k, (n, r) in bad.items())]
