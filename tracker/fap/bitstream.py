@@ -5,8 +5,8 @@ writer inserts a '1' so the payload never holds 23 zeros, the prefix of a start 
 (0x000001XX) are byte-aligned: before one the writer stuffs '1' bits to the byte boundary (project
 choice: '1's, so stuffing can never be read as a P frame, whose first bit is 0).
 
-Reader: `split_segments` finds the byte-aligned start codes and returns each payload with its
-emulation-prevention bits removed; a `BitReader` reads fields from one payload.
+Reader: `segments` finds the byte-aligned start codes and returns each payload with its
+emulation-prevention bits removed (the codec's compiled readers parse the payloads).
 
 Bits live in uint8 arrays of 0/1 (one bit a byte). The compiled writer (`put_bit`, `put_bits`,
 `put_start_code`) works on a buffer `buf` and a state `st` = [bits written, trailing zeros]; the
@@ -177,42 +177,3 @@ def to_str(bits: np.ndarray) -> str:
 def split_segments(data: bytes) -> list[tuple[int, int, str]]:
     """`segments` with the payloads as '0'/'1' strings, a damaged one ending in "!"."""
     return [(c, off, to_str(b) + ("!" if dmg else "")) for c, off, b, dmg in segments(data)]
-
-
-class BitReader:
-    """Reads fields from one segment's payload bits; BitError past the end or at a damaged spot.
-
-    `bits`: uint8 0/1 array (or a '0'/'1' string, a trailing "!" marking damage).
-    """
-
-    def __init__(self, bits, damaged: bool = False):
-        if isinstance(bits, str):
-            damaged = damaged or bits.endswith("!")
-            bits = np.frombuffer(bits.rstrip("!").encode(), np.uint8) - 48
-        self.bits = bits
-        self.damaged = damaged
-        self._s = to_str(bits)
-        self.pos = 0
-
-    @property
-    def left(self) -> int:
-        return len(self.bits) - self.pos
-
-    def error(self) -> str:
-        return ("start-code emulation (23 zero bits) inside a segment" if self.damaged
-                else "unexpected end of data")
-
-    def read(self, n: int) -> int:
-        if not n:
-            return 0
-        end = self.pos + n
-        if end > len(self.bits):
-            raise BitError(self.error())
-        v = int(self._s[self.pos:end], 2)
-        self.pos = end
-        return v
-
-    def only_stuffing_left(self) -> bool:
-        """True when what is left is the '1' stuffing before the next start code (< 8 bits)."""
-        rest = self._s[self.pos:]
-        return len(rest) < 8 and rest == "1" * len(rest) and not self.damaged
