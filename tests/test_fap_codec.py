@@ -63,6 +63,15 @@ def test_closed_loop_error_is_half_a_step(shared_data):
 def test_quantiser_rule():
     d = np.array([-7, -6, -5, -2, -1, 0, 1, 2, 3, 5, 6, 7])
     assert quantise(d, 4).tolist() == [-2, -2, -1, 0, 0, 0, 0, 0, 1, 1, 2, 2]
+    X = np.random.default_rng(0).integers(-500, 500, (30, 5))          # the compiled closed loop
+    step = np.array([1, 2, 4, 7, 40])
+    L, R, cut = codec._levels(X, step, np.full(5, 10 ** 9))
+    r = np.zeros(5, np.int64)
+    for t in range(30):
+        assert np.array_equal(L[t], quantise(X[t] - r, step))
+        r = r + L[t] * step
+        assert np.array_equal(R[t], r)
+    assert cut == 30 and codec._levels(X, step, np.full(5, 3))[2] == 1
 
 
 def test_frame_rate_fields():
