@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings, strategies as st
 
-from tracker.fap import arith
+from tracker.fap import arith, planes
 from tracker.fap.bitstream import PLANE_START, BitWriter, split_segments
 from tracker.fap import codec
 from tracker.fap.codec import adaptive_bits, decode, encode, fields_fps, frame_rate_fields, quantise
@@ -402,16 +402,16 @@ def test_bitstreams_are_pinned():
 @settings(max_examples=12, deadline=None)
 @given(n=st.integers(1, 3000), data=st.data())
 def test_compiled_coder_equals_the_reference(n, data):
-    """arith.encode_plane/decode_plane (numba: Fenwick models, split low bits, emulation
+    """planes.encode_plane/decode_plane (numba: Fenwick models, split low bits, emulation
     prevention) write the reference coder's bits and read its symbols back, over planes long
     enough to halve the models (total 16383)."""
     k = codec._split(n)
     m = (n + (1 << k) - 1) >> k
-    planes = data.draw(st.integers(1, 40))
+    n_planes = data.draw(st.integers(1, 40))
     hot = data.draw(st.integers(0, n - 1))
     rng = np.random.default_rng(data.draw(st.integers(0, 2 ** 32 - 1)))
-    reps = 17000 // planes if m < 60 else 1                 # small alphabets: reach the halving
-    syms = np.where(rng.random((planes * reps, 2)) < 0.7, hot, rng.integers(0, n, (planes * reps, 2)))
+    reps = 17000 // n_planes if m < 60 else 1                 # small alphabets: reach the halving
+    syms = np.where(rng.random((n_planes * reps, 2)) < 0.7, hot, rng.integers(0, n, (n_planes * reps, 2)))
     ref = [arith.new_model(m), arith.new_model(m)]
     w = BitWriter()
     for row in syms:
@@ -420,18 +420,18 @@ def test_compiled_coder_equals_the_reference(n, data):
             fm += [ref[j], 1 << k] if k else [ref[j]]
             fs += [s >> k, s & ((1 << k) - 1)] if k else [s]
         w.write_bits(arith.encode_block(fm, fs))
-    models = arith.Models(np.array([m, m]))
-    arith.reset(*models.arrays())
+    models = planes.Models(np.array([m, m]))
+    planes.reset(*models.arrays())
     buf, st_ = np.zeros(w.n_bits + 64, np.uint8), np.zeros(2, np.int64)
     sizes, low, blocks = np.array([n, n]), np.array([k, k]), np.array([2])
     for row in syms:
-        arith.encode_plane(buf, st_, row, sizes, low, True, blocks, *models.arrays())
+        planes.encode_plane(buf, st_, row, sizes, low, True, blocks, *models.arrays())
     assert np.array_equal(buf[:st_[0]], w.bits())
     from tracker.fap.bitstream import unprotect
     bits, damaged = unprotect(buf[:st_[0]], 0)
-    arith.reset(*models.arrays())
+    planes.reset(*models.arrays())
     out, pos = np.zeros(2, np.int64), 0
     for row in syms:
-        status, pos = arith.decode_plane(bits, pos, out, sizes, low, True, blocks, *models.arrays())
-        assert status == arith.DECODED and out.tolist() == row.tolist()
+        status, pos = planes.decode_plane(bits, pos, out, sizes, low, True, blocks, *models.arrays())
+        assert status == planes.DECODED and out.tolist() == row.tolist()
     assert pos == len(bits)

@@ -32,10 +32,9 @@ Project choices (not confirmed by a public source), documented in docs/fap.md:
   frame numbers after a loss come from the I planes' time codes (numbering.py).
 
 Implementation: per segment, the decisions (where it ends, its ranges) are taken in Python on
-arrays; the closed-loop quantiser (`_levels`), the range costs (`_choose`), the writing of a
-segment (`_write_segment`) and the reading of an I header and of planes (`_read_i_header`,
-`_read_planes`) are compiled (numba), the arithmetic coder itself is arith.encode_plane /
-decode_plane. tests/test_fap_codec.py pins the bytes of ~170 streams written by the first (pure
+arrays; the closed-loop quantiser (`_levels`) and the range costs (`_choose`) are compiled here,
+the writing of a segment, the reading of an I header and of planes, and the arithmetic coder in
+planes.py (numba). tests/test_fap_codec.py pins the bytes of ~170 streams written by the first (pure
 Python) coder.
 """
 from __future__ import annotations
@@ -47,12 +46,11 @@ import numba
 import numpy as np
 from scipy.special import gammaln
 
-from . import arith
-from .arith import decode_plane, encode_plane, reset
-from .bitstream import (OBJECT_START, PLANE_START, SEQUENCE_END, ZERO_RUN, pack, put_bit,
-                        put_bits, put_start_code, segments, unprotect)
+from .bitstream import OBJECT_START, PLANE_START, SEQUENCE_END, ZERO_RUN, pack, segments, unprotect
 from .errors import FapStreamError
 from .numbering import Piece, place, second
+from .planes import (ERRORS, FULL, INTRA, OK, Models, put_start_code, read_i_header, read_planes,
+                     write_segment)
 from .stream import FapStream
 from .tables import (EXPRESSION_FIELDS, EXPRESSION_MAX, FAPS, GROUPS, N_FAPS, VISEME_FIELDS,
                      VISEME_MAX)
@@ -422,70 +420,12 @@ def _encode_segment(buf, st, s, values, vis, exp, skips, a, b, q, fr_fields, fps
     it = _items(plan, ranges)
     lev = np.concatenate(parts, 1) if len(parts) > 1 else L
     fr, sec, off = fr_fields
-    _write_segment(buf, st, fr, sec, off, second(s.frames[a], fps), int(skips[a]), q,
+    write_segment(buf, st, fr, sec, off, second(s.frames[a], fps), int(skips[a]), q,
                    plan.mask_bits, gender & 1, ranges, (ranges != plan.defaults).any(1),
                    plan.markers, lev[0] + it.off_i, it.n_i, it.k_i, lev[1:] + it.off_p, it.n_p,
                    it.k_p, it.blocks, skips[a + 1:b],
-                   *arith.Models((it.n_p + (1 << it.k_p) - 1) >> it.k_p).arrays(), frame_bits[a:b])
+                   *Models((it.n_p + (1 << it.k_p) - 1) >> it.k_p).arrays(), frame_bits[a:b])
     return b
-
-
-@numba.njit(cache=True, nogil=True)
-def _put_skip(buf, st, skip):
-    if skip <= 0:
-        put_bit(buf, st, 0)
-        return
-    put_bit(buf, st, 1)
-    while skip >= 15:
-        put_bits(buf, st, 15, 4)
-        skip -= 15
-    put_bits(buf, st, skip, 4)
-
-
-@numba.njit(cache=True, nogil=True)
-def _write_segment(buf, st, fr, sec, off, t, skip, q, mask_bits, gender, ranges, new, markers,
-                   sym_i, n_i, k_i, sym_p, n_p, k_p, blocks, skips, freq, tree, tot, size,
-                   frame_bits):
-    """Write one segment: the plane start code, the I plane (header, then its blocks coded with
-    fresh models: static uniform ones), the P planes (adaptive models, one per item).
-
-    t: the I plane's time in seconds; ranges (4, K), new (4,) bool: range codes and which are
-    sent; sym_i (C,) / sym_p (T−1, C): symbols of each item, n_*: their alphabet sizes, k_*: low
-    bits split off; blocks: item index ending each block; skips (T−1,): the P planes' skip_frames.
-    """
-    s0 = st[0]
-    put_start_code(buf, st, PLANE_START)
-    put_bits(buf, st, 0b1011, 4)                  # is_intra, paramset 01, is_frame_rate
-    put_bits(buf, st, fr, 8)
-    put_bits(buf, st, sec, 4)
-    put_bits(buf, st, off, 1)
-    put_bit(buf, st, 1)                           # is_time_code
-    put_bits(buf, st, (t // 3600) % 32, 5)
-    put_bits(buf, st, (t // 60) % 60, 6)
-    put_bit(buf, st, 1)                           # marker
-    put_bits(buf, st, t % 60, 6)
-    _put_skip(buf, st, skip)
-    put_bits(buf, st, q, 5)
-    for b in mask_bits:
-        put_bit(buf, st, b)
-    put_bit(buf, st, gender)
-    put_bit(buf, st, 0)                           # coding_type: predictive
-    for j in range(4):
-        put_bit(buf, st, 1 if new[j] else 0)
-        if new[j]:
-            for c in range(len(markers)):
-                if markers[c]:
-                    put_bit(buf, st, 1)
-                put_bits(buf, st, ranges[j, c], 5)
-    encode_plane(buf, st, sym_i, n_i, k_i, False, blocks, freq, tree, tot, size)
-    frame_bits[0] = st[0] - s0
-    reset(freq, tree, tot, size)
-    for p in range(sym_p.shape[0]):
-        s0 = st[0]
-        put_bits(buf, st, 0b001, 3)               # is_intra 0, paramset 01
-        _put_skip(buf, st, skips[p])
-        encode_plane(buf, st, sym_p[p], n_p, k_p, True, blocks, freq, tree, tot, size)
-        frame_bits[p + 1] = st[0] - s0
 
 
 # --------------------------------------------------------------- range choice
@@ -663,21 +603,6 @@ def adaptive_bits(symbols, n) -> np.ndarray:
 
 
 # -------------------------------------------------------------------- decoder
-_OK, _FULL, _INTRA, _END = 0, 1, 2, 10
-_ERRORS = {11: "fba_paramset_mask is not 'FAPs only'",
-           12: "decoded symbol outside its range",
-           13: "decoded viseme or expression field out of range",
-           14: "P plane without a preceding I plane",
-           15: "invalid arithmetic-coded data",
-           21: "missing marker bit in the time code",
-           22: "invalid time code",
-           23: "missing marker bit before a group mask",
-           24: "DCT coding (coding_type 1) is not supported",
-           25: "missing marker bit in the ranges",
-           26: "first I plane carries no frame rate",
-           27: "frame rate 0"}
-
-
 def decode(data: bytes) -> DecodeResult:
     """Decode a .fba stream. Damage is reported in `warnings`; decoding resumes at the next I plane.
 
@@ -776,7 +701,7 @@ class _Decoder:
         while True:
             if found and not damaged and (pos == len(bits) or _only_stuffing(bits[pos:])):
                 break
-            status, pos, fr, sec, foff, has_fps, tcode, skip, q, new = _read_i_header(
+            status, pos, fr, sec, foff, has_fps, tcode, skip, q, new = read_i_header(
                 bits, pos, mask, ranges, _GROUP, _GROUP_START)
             if not status:
                 fps = fields_fps(fr, sec, foff) if has_fps else self.fps
@@ -793,9 +718,9 @@ class _Decoder:
             rec, sk, status, pos = self._planes(bits, damaged, pos, skip, it)
             if len(rec):
                 found.append((off, skip, None if tcode < 0 else tcode, fps, it, rec, sk))
-            if status == _INTRA:
+            if status == INTRA:
                 continue
-            if status != _OK:
+            if status != OK:
                 err = status
             break
         if strict and (err is not None or not found):
@@ -805,7 +730,7 @@ class _Decoder:
         if err is not None and found:
             self.pieces[-1].damaged = True
         if err is not None:
-            why = _ERRORS.get(err) or ("start-code emulation (23 zero bits) inside a segment"
+            why = ERRORS.get(err) or ("start-code emulation (23 zero bits) inside a segment"
                                        if damaged else "unexpected end of data")
             n = sum(len(p[5]) for p in found)
             self.loss(f"damaged data in the segment at byte {off} (bit {pos} of it, after {n} "
@@ -814,22 +739,22 @@ class _Decoder:
 
     def _planes(self, bits, damaged, pos, skip, it):
         """(reconstructed items (n, C), skips (n,), status, position) of the I plane at pos and
-        the P planes after it (`_read_planes`, in chunks)."""
-        models = arith.Models((it.n_p + (1 << it.k_p) - 1) >> it.k_p)
+        the P planes after it (`planes.read_planes`, in chunks)."""
+        models = Models((it.n_p + (1 << it.k_p) - 1) >> it.k_p)
         rv = np.zeros(it.n, np.int64)
         recs, sks, t, first = [], [], 0, skip
         while True:
             cap = max(16, min(1 << 15, (len(bits) - pos) // 4 + 2))
             rec = np.empty((cap, it.n), np.int64)
             sk = np.empty(cap, np.int64)
-            status, m, pos = _read_planes(bits, damaged, pos, first, t, it.n_i, it.k_i, it.off_i,
+            status, m, pos = read_planes(bits, damaged, pos, first, t, it.n_i, it.k_i, it.off_i,
                                           it.n_p, it.k_p, it.off_p, it.step, it.top, it.blocks,
                                           *models.arrays(), rv, rec, sk)
             recs.append(rec[:m])
             sks.append(sk[:m])
             t += m
             first = -1
-            if status != _FULL:
+            if status != FULL:
                 if len(recs) == 1:
                     return recs[0], sks[0], status, pos
                 return np.concatenate(recs), np.concatenate(sks), status, pos
@@ -874,204 +799,3 @@ class _Decoder:
             for p in self.pieces:
                 p.fps = fps
         return fps
-
-
-@numba.njit(cache=True, nogil=True)
-def _read_field(bits, pos, n):
-    v = 0
-    for i in range(n):
-        v = 2 * v + bits[pos + i]
-    return v
-
-
-@numba.njit(cache=True, nogil=True)
-def _read_i_header(bits, pos, mask, ranges, group, group_start):
-    """Read an I plane's header at bits[pos] (its is_intra bit) up to its coded blocks.
-
-    Fills mask (68,) and, for each range set sent, ranges[j, :K] (K masked low-level FAPs).
-    Returns (status, position, frame_rate, seconds, frequency_offset, has frame rate, time code
-    seconds (−1: none), skip_frames, fap_quant, sent range sets as 4 bits (imax first)); status
-    0, or _END (data ends) or an `_ERRORS` code.
-    """
-    n = len(bits)
-    fr = sec = off = has_fps = skip = q = new = 0
-    tcode = -1
-    if pos + 4 > n:
-        return _END, pos, fr, sec, off, has_fps, tcode, skip, q, new
-    if bits[pos] == 0:
-        return 14, pos, fr, sec, off, has_fps, tcode, skip, q, new
-    if _read_field(bits, pos + 1, 2) != 1:
-        return 11, pos, fr, sec, off, has_fps, tcode, skip, q, new
-    p = pos + 3
-    if bits[p]:
-        if p + 14 > n:
-            return _END, pos, fr, sec, off, has_fps, tcode, skip, q, new
-        has_fps = 1
-        fr, sec, off = _read_field(bits, p + 1, 8), _read_field(bits, p + 9, 4), bits[p + 13]
-        p += 14
-    else:
-        p += 1
-    if p + 1 > n:
-        return _END, pos, fr, sec, off, has_fps, tcode, skip, q, new
-    if bits[p]:
-        if p + 19 > n:
-            return _END, pos, fr, sec, off, has_fps, tcode, skip, q, new
-        h, m = _read_field(bits, p + 1, 5), _read_field(bits, p + 6, 6)
-        if bits[p + 12] == 0:
-            return 21, pos, fr, sec, off, has_fps, tcode, skip, q, new
-        s = _read_field(bits, p + 13, 6)
-        if m > 59 or s > 59:
-            return 22, pos, fr, sec, off, has_fps, tcode, skip, q, new
-        tcode = h * 3600 + m * 60 + s
-        p += 19
-    else:
-        p += 1
-    if p + 1 > n:
-        return _END, pos, fr, sec, off, has_fps, tcode, skip, q, new
-    if bits[p]:
-        p += 1
-        while True:
-            if p + 4 > n:
-                return _END, pos, fr, sec, off, has_fps, tcode, skip, q, new
-            v = _read_field(bits, p, 4)
-            p += 4
-            skip += v
-            if v != 15:
-                break
-    else:
-        p += 1
-    if p + 5 > n:
-        return _END, pos, fr, sec, off, has_fps, tcode, skip, q, new
-    q = _read_field(bits, p, 5)
-    p += 5
-    for g in range(10):
-        if p + 3 > n:
-            return _END, pos, fr, sec, off, has_fps, tcode, skip, q, new
-        if bits[p] == 0:
-            return 23, pos, fr, sec, off, has_fps, tcode, skip, q, new
-        mt = _read_field(bits, p + 1, 2)
-        p += 3
-        for c in range(group_start[g], group_start[g + 1]):
-            if mt == 0:
-                mask[c] = False
-            elif mt == 3:
-                mask[c] = True
-            else:
-                if p + 1 > n:
-                    return _END, pos, fr, sec, off, has_fps, tcode, skip, q, new
-                mask[c] = bits[p] == 1
-                p += 1
-    if p + 2 > n:
-        return _END, pos, fr, sec, off, has_fps, tcode, skip, q, new
-    if bits[p + 1]:
-        return 24, pos, fr, sec, off, has_fps, tcode, skip, q, new
-    p += 2                                        # suggested_gender, coding_type
-    for j in range(4):
-        if p + 1 > n:
-            return _END, pos, fr, sec, off, has_fps, tcode, skip, q, new
-        sent = bits[p]
-        p += 1
-        new = 2 * new + sent
-        if not sent:
-            continue
-        count = 0
-        last = -1
-        k = 0
-        for c in range(2, 68):
-            if not mask[c]:
-                continue
-            count = count + 1 if group[c] == last else 1
-            last = group[c]
-            if count % 4 == 0:
-                if p + 1 > n:
-                    return _END, pos, fr, sec, off, has_fps, tcode, skip, q, new
-                if bits[p] == 0:
-                    return 25, pos, fr, sec, off, has_fps, tcode, skip, q, new
-                p += 1
-            if p + 5 > n:
-                return _END, pos, fr, sec, off, has_fps, tcode, skip, q, new
-            ranges[j, k] = _read_field(bits, p, 5)
-            p += 5
-            k += 1
-    return 0, p, fr, sec, off, has_fps, tcode, skip, q, new
-
-
-@numba.njit(cache=True, nogil=True)
-def _read_planes(bits, damaged, pos, first_skip, t0, n_i, k_i, off_i, n_p, k_p, off_p, step, top,
-                 blocks, freq, tree, tot, size, rv, rec, skips):
-    """Decode planes from bits[pos:] into rec (rows: reconstructed items) and skips.
-
-    first_skip ≥ 0: an I plane whose header was read (its skip_frames) starts at pos; else P
-    planes continue a segment whose t0 planes were decoded (rv: their reconstruction).
-    Returns (status, planes decoded, position): status _OK at the end of the payload (or the
-    stuffing before a start code), _FULL when rec is full, _INTRA at an I plane (not read), or
-    an error code (`_ERRORS`) for the plane that failed (not counted).
-    """
-    n = len(bits)
-    C = len(step)
-    sym = np.empty(C, np.int64)
-    t = t0
-    out = 0
-    while True:
-        left = n - pos
-        intra = first_skip >= 0
-        if not intra:
-            if left == 0:
-                return (_END if damaged else _OK), out, pos
-            if left < 8 and not damaged:
-                ones = True
-                for i in range(pos, n):
-                    if bits[i] == 0:
-                        ones = False
-                if ones:
-                    return _OK, out, pos
-        if out == rec.shape[0]:
-            return _FULL, out, pos
-        if intra:
-            skip = first_skip
-            first_skip = -1
-        else:
-            if bits[pos]:
-                return _INTRA, out, pos
-            if left < 4:
-                return 10, out, pos
-            if _read_field(bits, pos + 1, 2) != 1:
-                return 11, out, pos
-            p = pos + 3
-            skip = 0
-            if bits[p]:
-                p += 1
-                while True:
-                    if p + 4 > n:
-                        return 10, out, pos
-                    v = _read_field(bits, p, 4)
-                    p += 4
-                    skip += v
-                    if v != 15:
-                        break
-            else:
-                p += 1
-            if t == 0:
-                return 14, out, pos
-            pos = p
-            if t == 1:
-                reset(freq, tree, tot, size)
-        if intra:
-            status, pos = decode_plane(bits, pos, sym, n_i, k_i, False, blocks, freq, tree, tot, size)
-        else:
-            status, pos = decode_plane(bits, pos, sym, n_p, k_p, True, blocks, freq, tree, tot, size)
-        if status != 0:
-            return (15, 12, 10)[status - 1], out, pos
-        for j in range(C):
-            lev = sym[j] - (off_i[j] if intra else off_p[j])
-            v = lev * step[j] if intra else rv[j] + lev * step[j]
-            if top[j] >= 0 and (v < 0 or v > top[j]):
-                return 13, out, pos
-            rec[out, j] = v
-        for j in range(C):
-            rv[j] = rec[out, j]
-        skips[out] = skip
-        out += 1
-        t += 1
-
-
