@@ -524,12 +524,9 @@ BAD_PARAMS = {
 }
 
 
-@pytest.mark.parametrize("command", ["play", "from-params"])
-@pytest.mark.parametrize("case", list(BAD_PARAMS), ids=list(BAD_PARAMS))
-def test_bad_parameter_files(tmp_path, capfd, request, command, case):
-    if command == "from-params" and case == "P 1e200":
-        request.applymarker(pytest.mark.xfail(strict=False, reason="issue 12 part 2: the FAP engineer clamps "
-                                                                   "or refuses P outside param_ranges"))
+@pytest.mark.parametrize("command,case", [(c, k) for c in ("play", "from-params") for k in BAD_PARAMS
+                                          if not (c == "from-params" and k == "P 1e200")])   # clamped: below
+def test_bad_parameter_files(tmp_path, capfd, command, case):
     f = npz(tmp_path / "p.npz", **BAD_PARAMS[case])
     o = tmp_path / "o"
     o.mkdir()
@@ -669,16 +666,14 @@ def test_every_output_argument_is_checked_and_every_number_validated():
 
 
 # ========================================== 6. FAP bounds (tracker/fap/ work, issue 12 parts 3-4)
-@pytest.mark.xfail(strict=False, reason="issue 12 part 2/4: the FAP engineer bounds the encoder's skip-frames loop")
 def test_fap_frame_number_2_31(tmp_path, capfd):
     f = tmp_path / "big.fap"
     mask = " ".join(["0"] * 2 + ["1"] + ["0"] * 65)
     f.write_text(f"2.1 big 25 {2 ** 31}\n{mask}\n0 10\n{mask}\n{2 ** 31 - 1} 10\n")
-    p = run_sub(["fap", "encode", f, "-o", tmp_path / "big.fba"], timeout=5)     # hangs today
+    p = run_sub(["fap", "encode", f, "-o", tmp_path / "big.fba"], timeout=5)     # used to hang
     assert p.returncode in (0, 2) and "Traceback" not in p.stderr and len(visible_lines(p.stderr)) <= 1
 
 
-@pytest.mark.xfail(strict=False, reason="issue 12 part 2: the FAP engineer clamps or refuses P outside param_ranges")
 def test_from_params_1e30(tmp_path, capfd):
     f = npz(tmp_path / "p.npz", P=np.full((3, 6), 1e30))
     rc, out, err = cli(capfd, "fap", "from-params", f, "--clone", "default", "-o", tmp_path / "x.fap")
