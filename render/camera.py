@@ -183,12 +183,8 @@ class Camera:
 
 def distort(cam: Camera, xn: np.ndarray) -> np.ndarray:
     """Normalised image points (..., 2) → distorted normalised points (..., 2), OpenCV model."""
-    k1, k2, p1, p2, k3, k4, k5, k6, s1, s2, s3, s4 = cam._coefficients[5:]
-    x, y = xn[..., 0], xn[..., 1]
-    r2 = x * x + y * y
-    radial = (1 + r2 * (k1 + r2 * (k2 + r2 * k3))) / (1 + r2 * (k4 + r2 * (k5 + r2 * k6)))
-    xd = x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x) + s1 * r2 + s2 * r2 * r2
-    yd = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y + s3 * r2 + s4 * r2 * r2
+    xn = np.asarray(xn, dtype=np.float64)
+    xd, yd, _, _ = distortion_terms(xn[..., 0], xn[..., 1], cam._coefficients[5:])
     return np.stack([xd, yd], -1)
 
 
@@ -220,8 +216,9 @@ def look_at(eye, target, up=(0.0, 1.0, 0.0)) -> tuple[np.ndarray, np.ndarray]:
 
 
 # ------------------------------------------------- projection Jacobian, pyramid
-# The functions below accept numpy arrays or torch tensors (the fitting loop runs in torch) and
-# return the same array type; the math is written once for both.
+# The functions below accept numpy arrays or torch tensors (torch: the tests' autograd references)
+# and return the same array type; the math is written once for both, and the fitting loop's
+# compiled kernels (render.shading) compile the same `distortion_terms`/`distortion_jacobian`.
 def _stack(xs, axis):
     """np.stack / torch.stack, following the array type of xs[0]."""
     if isinstance(xs[0], (np.ndarray, np.generic, float)):
@@ -230,43 +227,65 @@ def _stack(xs, axis):
     return torch.stack(xs, axis)
 
 
-def _distortion(cam: Camera, x, y):
-    """Distorted (xd, yd) of normalised x, y, and a function giving the Jacobian entries
-    (j_xx, j_xy, j_yx, j_yy) (computed only when called)."""
-    k1, k2, p1, p2, k3, k4, k5, k6, s1, s2, s3, s4 = cam._coefficients[5:]
+def distortion_terms(x, y, c):
+    """OpenCV distortion of normalised points: xd, yd and the radial factor and its derivative.
+
+    The one formula of the lens model, plain arithmetic so that it runs on numpy arrays, torch
+    tensors and, compiled (`numba.njit(distortion_terms)`), on the scalars of the fitting loop's
+    kernels. Terms with zero coefficients are skipped: the common 5-coefficient model costs half.
+
+    Args:
+        x, y: normalised coordinates (any shape, or scalars).
+        c: the 12 coefficients k1 k2 p1 p2 k3 k4 k5 k6 s1 s2 s3 s4 (`Camera._coefficients[5:]`).
+    Returns:
+        xd, yd, radial, drad (d radial / d r², both for `distortion_jacobian`).
+    """
+    k1, k2, p1, p2, k3, k4, k5, k6, s1, s2, s3, s4 = c[0], c[1], c[2], c[3], c[4], c[5], c[6], c[7], c[8], c[9], c[10], c[11]
     xx, yy, xy = x * x, y * y, x * y
     r2 = xx + yy
-    # terms with zero coefficients are skipped: the common 5-coefficient model costs half
     radial = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
     drad = k1 + r2 * (2 * k2 + 3 * k3 * r2)                   # d radial / d r2
-    if k4 or k5 or k6:
+    if k4 != 0 or k5 != 0 or k6 != 0:
         den = 1 + r2 * (k4 + r2 * (k5 + r2 * k6))
         dden = k4 + r2 * (2 * k5 + 3 * k6 * r2)
         drad = (drad * den - radial * dden) / (den * den)
         radial = radial / den
     xd, yd = x * radial, y * radial
-    if p1 or p2:
+    if p1 != 0 or p2 != 0:
         xd = xd + 2 * p1 * xy + p2 * (r2 + 2 * xx)
         yd = yd + p1 * (r2 + 2 * yy) + 2 * p2 * xy
-    if s1 or s2 or s3 or s4:
+    if s1 != 0 or s2 != 0 or s3 != 0 or s4 != 0:
         xd = xd + s1 * r2 + s2 * r2 * r2
         yd = yd + s3 * r2 + s4 * r2 * r2
+    return xd, yd, radial, drad
 
-    def jacobian():
-        j_xx, j_yy = radial + 2 * xx * drad, radial + 2 * yy * drad
-        j_xy = 2 * xy * drad
-        if p1 or p2:
-            j_xx = j_xx + 2 * p1 * y + 6 * p2 * x
-            j_yy = j_yy + 6 * p1 * y + 2 * p2 * x
-            j_xy = j_xy + 2 * p1 * x + 2 * p2 * y
-        j_yx = j_xy
-        if s1 or s2 or s3 or s4:
-            dpr, dpr_y = 2 * (s1 + 2 * s2 * r2), 2 * (s3 + 2 * s4 * r2)   # 2 d(prism)/d r2
-            j_xx, j_xy = j_xx + dpr * x, j_xy + dpr * y
-            j_yx, j_yy = j_yx + dpr_y * x, j_yy + dpr_y * y
-        return j_xx, j_xy, j_yx, j_yy
 
-    return xd, yd, jacobian
+def distortion_jacobian(x, y, radial, drad, c):
+    """(j_xx, j_xy, j_yx, j_yy) = d(xd, yd)/d(x, y) from `distortion_terms`' radial, drad (same
+    array types; compiled alike)."""
+    p1, p2, s1, s2, s3, s4 = c[2], c[3], c[8], c[9], c[10], c[11]
+    xx, yy, xy = x * x, y * y, x * y
+    r2 = xx + yy
+    j_xx, j_yy = radial + 2 * xx * drad, radial + 2 * yy * drad
+    j_xy = 2 * xy * drad
+    if p1 != 0 or p2 != 0:
+        j_xx = j_xx + 2 * p1 * y + 6 * p2 * x
+        j_yy = j_yy + 6 * p1 * y + 2 * p2 * x
+        j_xy = j_xy + 2 * p1 * x + 2 * p2 * y
+    j_yx = j_xy
+    if s1 != 0 or s2 != 0 or s3 != 0 or s4 != 0:
+        dpr, dpr_y = 2 * (s1 + 2 * s2 * r2), 2 * (s3 + 2 * s4 * r2)   # 2 d(prism)/d r2
+        j_xx, j_xy = j_xx + dpr * x, j_xy + dpr * y
+        j_yx, j_yy = j_yx + dpr_y * x, j_yy + dpr_y * y
+    return j_xx, j_xy, j_yx, j_yy
+
+
+def _distortion(cam: Camera, x, y):
+    """Distorted (xd, yd) of normalised x, y, and a function giving the Jacobian entries
+    (j_xx, j_xy, j_yx, j_yy) (computed only when called)."""
+    c = cam._coefficients[5:]
+    xd, yd, radial, drad = distortion_terms(x, y, c)
+    return xd, yd, lambda: distortion_jacobian(x, y, radial, drad, c)
 
 
 def project_jacobian(cam: Camera, Xc):

@@ -16,6 +16,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import NamedTuple
 
+import numba
 import numpy as np
 
 from .errors import FapcloneError
@@ -281,10 +282,41 @@ class FaceGeometry(NamedTuple):
     corner_sums: np.ndarray
 
 
+@numba.njit(cache=True, nogil=True)
+def _face_geometry_kernel(X, faces, fn, csum):  # pragma: no cover - compiled
+    for t in range(faces.shape[0]):
+        i, j, k = faces[t, 0], faces[t, 1], faces[t, 2]
+        u0, u1, u2 = X[j, 0] - X[i, 0], X[j, 1] - X[i, 1], X[j, 2] - X[i, 2]
+        v0, v1, v2 = X[k, 0] - X[i, 0], X[k, 1] - X[i, 1], X[k, 2] - X[i, 2]
+        fn[t, 0] = u1 * v2 - u2 * v1
+        fn[t, 1] = u2 * v0 - u0 * v2
+        fn[t, 2] = u0 * v1 - u1 * v0
+        for d in range(3):
+            csum[t, d] = X[i, d] + X[j, d] + X[k, d]
+
+
+@numba.njit(cache=True, nogil=True)
+def _vertex_normals_kernel(faces, fn, out):  # pragma: no cover - compiled
+    out[:] = 0.0
+    for t in range(faces.shape[0]):
+        for c in range(3):
+            v = faces[t, c]
+            for d in range(3):
+                out[v, d] += fn[t, d]
+    for v in range(out.shape[0]):
+        s = 1.0 / max(np.sqrt(out[v, 0] ** 2 + out[v, 1] ** 2 + out[v, 2] ** 2), 1e-12)
+        for d in range(3):
+            out[v, d] *= s
+
+
 def face_geometry(X: np.ndarray, faces: np.ndarray) -> FaceGeometry:
-    """Face normals and corner sums of the mesh X (V, 3), faces (T, 3)."""
-    a, b, c = X[faces[:, 0]], X[faces[:, 1]], X[faces[:, 2]]
-    return FaceGeometry(np.cross(b - a, c - a), a + b + c)
+    """Face normals and corner sums of the mesh X (V, 3), faces (T, 3) (a compiled loop: the
+    fitting loop's visibility pass calls it every level)."""
+    X = np.ascontiguousarray(X, np.float64)
+    faces = np.ascontiguousarray(faces, np.int64)
+    fn, csum = np.empty((len(faces), 3)), np.empty((len(faces), 3))
+    _face_geometry_kernel(X, faces, fn, csum)
+    return FaceGeometry(fn, csum)
 
 
 def vertex_normals(X: np.ndarray, faces: np.ndarray, face_normals: np.ndarray | None = None) -> np.ndarray:
@@ -294,9 +326,9 @@ def vertex_normals(X: np.ndarray, faces: np.ndarray, face_normals: np.ndarray | 
     """
     if face_normals is None:
         face_normals = face_geometry(X, faces).normals
-    idx = np.asarray(faces).reshape(-1)
-    n = np.stack([np.bincount(idx, np.repeat(face_normals[:, j], 3), minlength=len(X)) for j in range(3)], 1)
-    return unit_rows(n)
+    out = np.empty((len(X), 3))
+    _vertex_normals_kernel(np.ascontiguousarray(faces, np.int64), np.ascontiguousarray(face_normals, np.float64), out)
+    return out
 
 
 def unit_rows(x: np.ndarray) -> np.ndarray:

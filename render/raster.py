@@ -1,7 +1,8 @@
 """Visibility pass: which triangle, at which barycentrics and depth, every pixel of a view sees.
 
 Three rasterizers with one output (`Raster`):
-- `rasterize`: an exact z-buffer compiled with numba (the one the tracker uses, ~1 ms a view);
+- `rasterize`: an exact z-buffer compiled with numba (the one the tracker uses, ~0.3 ms a view at
+  160×120), vertices projected by a compiled loop over `render.camera.distortion_terms`;
 - `rasterize_numpy`: the same z-buffer vectorised in numpy (reference, no compilation);
 - `rasterize_gl`: a pyrender (OpenGL, EGL offscreen) id pass with flat per-triangle id colours, whose
   ids are validated by recomputed barycentrics (multisampling blends ids at edges: those are dropped).
@@ -19,7 +20,7 @@ from typing import NamedTuple
 import numba
 import numpy as np
 
-from .camera import Camera, project_camera_points
+from .camera import Camera, distortion_terms, project_camera_points
 from .clone import FaceGeometry
 from .errors import FapcloneError
 
@@ -45,7 +46,7 @@ class Raster(NamedTuple):
 
 
 def check_mesh(Xw, faces) -> tuple[np.ndarray, np.ndarray]:
-    """Xw (V, 3) float64 and faces (T, 3) int64, or RasterError."""
+    """Xw (V, 3) float64 and faces (T, 3) int64 (no copy when they already are), or RasterError."""
     Xw = np.asarray(Xw, dtype=np.float64)
     faces = np.asarray(faces)
     if Xw.ndim != 2 or Xw.shape[1] != 3:
@@ -54,9 +55,9 @@ def check_mesh(Xw, faces) -> tuple[np.ndarray, np.ndarray]:
         raise RasterError(f"faces must be (T, 3) integers, got {faces.shape} {faces.dtype}")
     if faces.size and (faces.min() < 0 or faces.max() >= len(Xw)):
         raise RasterError(f"faces index vertices outside 0..{len(Xw) - 1}")
-    if not np.all(np.isfinite(Xw)):
+    if not np.isfinite(Xw).all():
         raise RasterError("vertices contain NaN or infinite values")
-    return Xw, faces.astype(np.int64)
+    return Xw, faces.astype(np.int64, copy=False)
 
 
 def front_facing(camera: Camera, Xw: np.ndarray, faces: np.ndarray) -> np.ndarray:
@@ -153,6 +154,30 @@ def _projected_mesh(camera: Camera, Xw, faces):
     return faces, Xc, uv
 
 
+_distort = numba.njit(nogil=True)(distortion_terms)
+
+
+@numba.njit(cache=True, nogil=True)
+def _project_kernel(Xw, Rc, tc, cam, uv, z):  # pragma: no cover - compiled
+    """Camera-frame depth z (V,) and distorted pixels uv (V, 2) of world points (NaN behind the
+    camera), as `render.camera.project_camera_points`."""
+    fx, sk, cx, fy, cy = cam[0], cam[1], cam[2], cam[3], cam[4]
+    c = cam[5:]
+    for v in range(Xw.shape[0]):
+        x0, x1, x2 = Xw[v, 0], Xw[v, 1], Xw[v, 2]
+        X = Rc[0, 0] * x0 + Rc[0, 1] * x1 + Rc[0, 2] * x2 + tc[0]
+        Y = Rc[1, 0] * x0 + Rc[1, 1] * x1 + Rc[1, 2] * x2 + tc[1]
+        Z = Rc[2, 0] * x0 + Rc[2, 1] * x1 + Rc[2, 2] * x2 + tc[2]
+        z[v] = Z
+        if Z > 1e-9:
+            xd, yd, _, _ = _distort(X / Z, Y / Z, c)
+            uv[v, 0] = fx * xd + sk * yd + cx
+            uv[v, 1] = fy * yd + cy
+        else:
+            uv[v, 0] = np.nan
+            uv[v, 1] = np.nan
+
+
 def rasterize(camera: Camera, Xw, faces) -> Raster:
     """Exact z-buffer visibility of a triangle mesh in one view (compiled loop over triangles).
 
@@ -163,12 +188,15 @@ def rasterize(camera: Camera, Xw, faces) -> Raster:
     Returns:
         Raster(tri_id (H, W) int32, bary (H, W, 3) float32, depth (H, W) float32).
     """
-    faces, Xc, uv = _projected_mesh(camera, Xw, faces)
+    Xw, faces = check_mesh(Xw, faces)
     W, H = camera.size
+    uv, z = np.empty((len(Xw), 2)), np.empty(len(Xw))
+    _project_kernel(np.ascontiguousarray(Xw), np.ascontiguousarray(camera.R), np.ascontiguousarray(camera.t),
+                    np.array(camera._coefficients), uv, z)
     depth = np.full((H, W), np.inf, np.float32)
     tri_id = np.full((H, W), -1, np.int32)
     bary = np.zeros((H, W, 3), np.float32)
-    _zbuffer(uv, np.ascontiguousarray(Xc[:, 2]), faces, W, H, depth, tri_id, bary)
+    _zbuffer(uv, z, np.ascontiguousarray(faces), W, H, depth, tri_id, bary)
     return Raster(tri_id, bary, depth)
 
 
@@ -247,29 +275,45 @@ def rasterize_numpy(camera: Camera, Xw, faces) -> Raster:
     return Raster(tri_id.reshape(H, W), bary.reshape(H, W, 3), depth.reshape(H, W))
 
 
+@numba.njit(cache=True, nogil=True)
+def _edge_kernel(tri, depth, depth_jump, edge):  # pragma: no cover - compiled
+    H, W = tri.shape
+    for y in range(H):
+        for x in range(W):
+            if tri[y, x] < 0:
+                edge[y, x] = False
+                continue
+            d = depth[y, x]
+            e = x == 0 or y == 0 or x == W - 1 or y == H - 1            # the border is a silhouette
+            if not e:
+                for yy, xx in ((y, x - 1), (y, x + 1), (y - 1, x), (y + 1, x)):
+                    if tri[yy, xx] < 0 or not abs(depth[yy, xx] - d) <= depth_jump:
+                        e = True
+                        break
+            edge[y, x] = e
+
+
 def edge_mask(raster: Raster, depth_jump: float = 5.0) -> np.ndarray:
     """(H, W) bool: covered pixels on a silhouette or occlusion edge.
 
     A covered pixel is an edge when one of its 4 neighbours is empty, or lies more than
-    `depth_jump` mm nearer or farther (another surface); inner triangle edges are not edges.
+    `depth_jump` mm nearer or farther (another surface), or it is on the image border; inner
+    triangle edges are not edges. (A compiled loop.)
     """
-    tri, depth = raster.tri_id, raster.depth
-    cov = tri >= 0
-    d = np.where(cov, depth, np.inf)
-    edge = np.zeros_like(cov)
-    for a, b in (((slice(None), slice(1, None)), (slice(None), slice(None, -1))),
-                 ((slice(1, None), slice(None)), (slice(None, -1), slice(None)))):
-        with np.errstate(invalid="ignore"):
-            jump = ~(np.abs(d[a] - d[b]) <= depth_jump)     # inf − x and inf − inf count as jumps
-        edge[a] |= jump
-        edge[b] |= jump
-    edge &= cov
-    # the image border is a silhouette too
-    edge[0, :] |= cov[0, :]
-    edge[-1, :] |= cov[-1, :]
-    edge[:, 0] |= cov[:, 0]
-    edge[:, -1] |= cov[:, -1]
+    edge = np.empty(raster.tri_id.shape, np.bool_)
+    _edge_kernel(np.ascontiguousarray(raster.tri_id), np.ascontiguousarray(raster.depth), float(depth_jump), edge)
     return edge
+
+
+@numba.njit(cache=True, nogil=True)
+def _grazing_kernel(fn, csum, centre, c2, out):  # pragma: no cover - compiled
+    for t in range(fn.shape[0]):
+        r0 = csum[t, 0] - 3.0 * centre[0]                               # 3 × (centroid − camera centre)
+        r1 = csum[t, 1] - 3.0 * centre[1]
+        r2 = csum[t, 2] - 3.0 * centre[2]
+        n0, n1, n2 = fn[t, 0], fn[t, 1], fn[t, 2]
+        d = n0 * r0 + n1 * r1 + n2 * r2
+        out[t] = d * d < c2 * (n0 * n0 + n1 * n1 + n2 * n2) * (r0 * r0 + r1 * r1 + r2 * r2)
 
 
 def grazing_mask(camera: Camera, geometry: FaceGeometry, min_cos: float = 0.15) -> np.ndarray:
@@ -277,17 +321,34 @@ def grazing_mask(camera: Camera, geometry: FaceGeometry, min_cos: float = 0.15) 
 
     Args:
         geometry: the world-frame `render.clone.face_geometry(Xw, faces)` (shared by the views).
+    Squared, no square roots: d² < min_cos² ‖n‖² ‖ray‖² (a compiled loop).
     """
     fn, csum = geometry
-    ray = csum - 3.0 * camera.center                              # 3 × (centroid − camera centre)
-    d = np.einsum("ij,ij->i", fn, ray)
-    # squared, no square roots: d² < min_cos² ‖n‖² ‖ray‖²
-    return d * d < min_cos ** 2 * np.einsum("ij,ij->i", fn, fn) * np.einsum("ij,ij->i", ray, ray)
+    out = np.empty(len(fn), np.bool_)
+    _grazing_kernel(np.ascontiguousarray(fn, np.float64), np.ascontiguousarray(csum, np.float64),
+                    np.ascontiguousarray(camera.center), float(min_cos) ** 2, out)
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
+def _visible_kernel(tri_id, bary, drop, bad, tri, b, pix):  # pragma: no cover - compiled
+    H, W = tri_id.shape
+    n = 0
+    for y in range(H):
+        for x in range(W):
+            t = tri_id[y, x]
+            if t < 0 or (drop.shape[0] and drop[y, x]) or (bad.shape[0] and bad[t]):
+                continue
+            tri[n] = t
+            b[n, 0], b[n, 1], b[n, 2] = bary[y, x, 0], bary[y, x, 1], bary[y, x, 2]
+            pix[n, 0], pix[n, 1] = x, y
+            n += 1
+    return n
 
 
 def visible_samples(raster: Raster, mask: np.ndarray | None = None,
                     bad_triangles: np.ndarray | None = None):
-    """The visible surface samples of a view: one per covered pixel of `raster`.
+    """The visible surface samples of a view: one per covered pixel of `raster`, in raster order.
 
     Rasterize on `render.camera.sample_grid(camera, stride)` to get the fitting loop's samples (cell
     centres of the image, every `stride` pixels).
@@ -299,17 +360,17 @@ def visible_samples(raster: Raster, mask: np.ndarray | None = None,
     Returns:
         tri (N,) int64, bary (N, 3) float64, pix (N, 2) int64 raster pixel (x, y).
     """
-    keep = raster.tri_id >= 0
-    if mask is not None:
-        if mask.shape != keep.shape:
-            raise RasterError(f"mask must be {keep.shape}, got {mask.shape}")
-        keep &= ~mask
-    ys, xs = np.nonzero(keep)
-    t = raster.tri_id[ys, xs].astype(np.int64)
-    if bad_triangles is not None:
-        ok = ~np.asarray(bad_triangles)[t]
-        ys, xs, t = ys[ok], xs[ok], t[ok]
-    return t, raster.bary[ys, xs].astype(np.float64), np.stack([xs, ys], 1).astype(np.int64)
+    tri_id = np.ascontiguousarray(raster.tri_id)
+    if mask is not None and mask.shape != tri_id.shape:
+        raise RasterError(f"mask must be {tri_id.shape}, got {mask.shape}")
+    drop = np.zeros((0, 0), np.bool_) if mask is None else np.ascontiguousarray(mask, np.bool_)
+    bad = np.zeros(0, np.bool_) if bad_triangles is None else np.ascontiguousarray(bad_triangles, np.bool_)
+    if bad.shape[0] and tri_id.size and tri_id.max() >= bad.shape[0]:
+        raise RasterError(f"bad_triangles has {bad.shape[0]} entries, the raster sees triangle {tri_id.max()}")
+    N = int((tri_id >= 0).sum())
+    tri, b, pix = np.empty(N, np.int64), np.empty((N, 3)), np.empty((N, 2), np.int64)
+    n = _visible_kernel(tri_id, np.ascontiguousarray(raster.bary), drop, bad, tri, b, pix)
+    return tri[:n], b[:n], pix[:n]
 
 
 # ------------------------------------------------------------ OpenGL id pass

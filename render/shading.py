@@ -1,42 +1,65 @@
-"""Shading on visible samples, residuals and their analytic Jacobian (torch).
+"""The fitting loop's model, once: visible surface samples, their shading, the residual, its analytic
+Jacobian, the IRLS weights and the normal equations (numpy + numba).
 
 Deferred rendering: a visibility pass (`render.raster`) gives, per view, the visible surface samples
-(triangle, barycentrics) at the current estimate; everything here is a smooth function of the 12
-unknowns on that fixed sample set:
+(triangle, barycentrics) at the current estimate; everything here is a smooth function of the
+n = p + 6 unknowns on that fixed sample set:
 
-    X_s   = R_h · Σ_k b_k (R0 + M·P)[f_k] + t_h              model → world (head pose)
-    r_s   = I_v(π_v(X_s)) − (g_v · T(uv_s; P) + b_v)          residual, (N, C)
-    T(uv; P) = Σ_k w_k(P) T_k(uv)                             blended texture (clone's blend law)
+    X_s      = R_h · Σ_k b_k (R0 + M·P)[f_k] + t_h            model → world (head pose)
+    r_s      = I_v(π_v(X_s)) − (s_v(n_s) · T(uv_s; P) + b_v)   residual, grey levels in [0, 1]
+    T(uv; P) = Σ_k w_k(P) T_k(uv)                              blended key textures (clone's blend law)
+    s_v(n)   = a_v · φ(n)                                      per-view shading field
 
-I_v is bilinearly sampled (any pyramid level: pass the level's camera, `render.camera.scaled_camera`),
-the key-texture colours T_k(uv_s) are sampled once per visibility pass (`surface_samples`).
-g_v, b_v (per channel) are solved in closed form (`solve_gain_bias`) and held fixed in the Jacobian.
+I_v is the view's grey image (ITU-R BT.601 luma), sampled bilinearly at the projection π_v (OpenCV
+lens model, `render.camera`; any pyramid level: pass the level's camera). The key-texture values
+T_k(uv_s) and the monomials φ(n_s) of the world normal (order 0: 1; 1: + nx ny nz; 2: + nx² ny² nxny
+nxnz nynz) are computed once per visibility pass (`surface_samples`). The shading coefficients a_v
+and the bias b_v are solved in closed form at every evaluation (`solve_shading`; order 0 is a plain
+gain and bias) and held fixed in the Jacobian.
 
-Unknowns, in this order (12 for p = 6): x = [P (p), δω (3), δt (3)], with the head pose updated as
-R_h ← exp([δω]×)·R_h, t_h ← t_h + δt (left-multiplied increment in the world frame), so that
-dX/dδω = −[R_h·X_m]× and dX/dδt = I.
+Unknowns, in this order: x = [P (p), δω (3), δt (3)], the head pose updated as R_h ← exp([δω]×)·R_h,
+t_h ← t_h + δt (left-multiplied increment in the world frame), so that dX/dδω = −[R_h·X_m]× and
+dX/dδt = I. The image gradient is the exact derivative of the bilinear interpolant (the Jacobian is
+that of the function being minimised); samples sit at the centres of bilinear cells
+(`render.camera.sample_grid`), where the interpolant is smooth.
 
-Channels: C = 1 (grey, ITU-R BT.601 luma, the default: 3× cheaper than colour and the tracker's
-choice) or C = 3 (RGB); images and textures are float in [0, 1].
-The image gradient is the exact derivative of the bilinear interpolant (the Jacobian is that of the
-function being minimised; it agrees with autograd to rounding). Blur the pyramid levels for a smooth
-basin of convergence.
+One evaluation (`evaluate`, what each Levenberg–Marquardt iteration of `tracker.tracking.fit` runs):
+per view a compiled loop over the samples (projection, bilinear sample and gradient, blended texture,
+Jacobian rows), the shading solve, then over all views the robust scale, Huber IRLS weights, the cost
+and the Gauss–Newton normal equations. `jacobian_error` checks the Jacobian of that same code against
+central differences.
+
+Arrays are numpy, float64 for geometry and the per-sample rows, float32 images; the compiled loops
+(numba, `cache=True`: compiled once per install, in `render/__pycache__`) release the GIL.
+Note: numba's cache does not see edits of `render.camera.distortion_terms`, which these kernels
+compile in; after changing it, delete `render/__pycache__/shading.*.nb*`.
+torch is only needed for the differentiable `bilinear` reference (tests, autograd).
 """
 from __future__ import annotations
 
 import functools
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import cv2
 import numba
 import numpy as np
-import torch
 
-from .camera import Camera, project_vjp
-from .clone import Clone, unit_rows
+from .camera import Camera, distortion_jacobian, distortion_terms, so3_exp
+from .clone import Clone
 from .errors import FapcloneError
 
 LUMA = (0.299, 0.587, 0.114)
+#: Huber threshold in units of the robust residual scale (95 % efficiency on Gaussian residuals).
+HUBER = 1.345
+#: 1.4826 · median |r| estimates the standard deviation of Gaussian residuals (MAD scale).
+MAD_TO_STD = 1.4826
+#: Smallest robust residual scale, grey levels (a perfect fit must not make the weights blow up).
+MIN_SCALE = 1e-3
+#: Near plane, mm (as render.raster.NEAR): samples closer to a camera are invalid.
+NEAR = 1.0
+
+_distort = numba.njit(nogil=True)(distortion_terms)
+_distort_jacobian = numba.njit(nogil=True)(distortion_jacobian)
 
 
 class ShadingError(FapcloneError):
@@ -52,27 +75,7 @@ def to_grey(img):
     return g.astype(np.float32)[..., None]
 
 
-def image_tensor(img, channels: int = 1) -> torch.Tensor:
-    """An observed image as the (H, W, C) float32 tensor the residual samples.
-
-    Args:
-        img: (H, W), (H, W, 1) or (H, W, 3) array, uint8 (0..255) or float (0..1).
-        channels: 1 (grey) or 3 (RGB).
-    """
-    a = np.asarray(img)
-    if a.ndim == 2:
-        a = a[..., None]
-    if a.ndim != 3 or a.shape[2] not in (1, 3):
-        raise ShadingError(f"image must be (H, W), (H, W, 1) or (H, W, 3), got {a.shape}")
-    if channels == 1 and a.shape[2] == 3:
-        return torch.from_numpy(to_grey(a))
-    if channels != a.shape[2]:
-        raise ShadingError(f"cannot make a {channels}-channel image from {a.shape[2]} channels")
-    a = a.astype(np.float32) / 255.0 if a.dtype == np.uint8 else a.astype(np.float32)
-    return torch.from_numpy(np.ascontiguousarray(a))
-
-
-def key_textures(clone: Clone, channels: int = 1, scale: float = 1.0) -> torch.Tensor:
+def key_textures(clone: Clone, channels: int = 1, scale: float = 1.0) -> np.ndarray:
     """(Ht, Wt, K, C) float32 key textures in [0, 1] (grey for C = 1), texture k at [:, :, k].
 
     Interleaved so that one bilinear lookup reads all K textures. `scale` < 1 area-resizes them
@@ -91,7 +94,7 @@ def key_textures(clone: Clone, channels: int = 1, scale: float = 1.0) -> torch.T
         if size != (Wt, Ht):
             t = cv2.resize(t, size, interpolation=cv2.INTER_AREA).reshape(size[1], size[0], channels)
         out.append(t)
-    return torch.from_numpy(np.ascontiguousarray(np.stack(out, 2)))
+    return np.ascontiguousarray(np.stack(out, 2))
 
 
 def texel_footprint(clone: Clone, camera: Camera, Xw: np.ndarray) -> float:
@@ -115,62 +118,74 @@ def texel_footprint(clone: Clone, camera: Camera, Xw: np.ndarray) -> float:
     return float(np.sqrt(np.median(a_tex[ok] / a_img[ok]))) if ok.any() else 1.0
 
 
-def bilinear(img: torch.Tensor, xy: torch.Tensor, grad: bool = False):
-    """Bilinear samples of an image at pixel positions (pixel centres at integers).
-
-    Args:
-        img: (H, W, C) tensor.
-        xy: (N, 2) positions (x, y), any float dtype (the result has img's dtype unless xy is wider).
-        grad: also return the exact derivative of the interpolant.
-    Returns:
-        val (N, C); inside (N,) bool (all four neighbours in the image); with grad, d (N, C, 2)
-        = (d/dx, d/dy). Samples outside have val = 0 (and d = 0).
-
-    A compiled loop on CPU tensors; the torch version (differentiable) when a gradient is tracked
-    or the tensors live on another device.
-    """
-    if img.requires_grad or xy.requires_grad or img.device.type != "cpu" or xy.device.type != "cpu":
-        return _bilinear_torch(img, xy, grad)
-    dt = torch.float64 if xy.dtype == torch.float64 else img.dtype
-    a = img.detach().to(dt).contiguous().numpy()
-    q = xy.detach().to(dt).contiguous().numpy()
-    val = np.empty((q.shape[0], a.shape[2]), a.dtype)
-    inside = np.empty(q.shape[0], np.bool_)
-    d = np.empty((q.shape[0], a.shape[2], 2) if grad else (0, a.shape[2], 2), a.dtype)
-    _bilinear_kernel(a, q, val, inside, d, grad)
-    out = (torch.from_numpy(val), torch.from_numpy(inside))
-    return out + (torch.from_numpy(d),) if grad else out
+# ----------------------------------------------------------------- bilinear
+@numba.njit(cache=True, nogil=True)
+def _bilinear_at(img, c, x, y):  # pragma: no cover - compiled
+    """Value and exact derivative (d/dx, d/dy) of the bilinear interpolant of channel c of img
+    (H, W, C) at (x, y), and whether all four neighbours are in the image (else zeros)."""
+    H, W = img.shape[0], img.shape[1]
+    if not (x >= 0 and y >= 0 and x <= W - 1 and y <= H - 1):
+        return 0.0, 0.0, 0.0, False
+    x0, y0 = min(int(np.floor(x)), W - 2), min(int(np.floor(y)), H - 2)
+    fx, fy = x - x0, y - y0
+    a, b = img[y0, x0, c], img[y0, x0 + 1, c]
+    cc, dd = img[y0 + 1, x0, c], img[y0 + 1, x0 + 1, c]
+    top = a + fx * (b - a)
+    bot = cc + fx * (dd - cc)
+    return top + fy * (bot - top), (b - a) + fy * ((dd - cc) - (b - a)), bot - top, True
 
 
 @numba.njit(cache=True, nogil=True)
 def _bilinear_kernel(img, xy, val, inside, d, grad):  # pragma: no cover - compiled
-    H, W, C = img.shape
+    C = img.shape[2]
     for n in range(xy.shape[0]):
-        x, y = xy[n, 0], xy[n, 1]
-        ok = x >= 0 and y >= 0 and x <= W - 1 and y <= H - 1
-        inside[n] = ok
-        if not ok:
-            for c in range(C):
-                val[n, c] = 0.0
-                if grad:
-                    d[n, c, 0] = 0.0
-                    d[n, c, 1] = 0.0
-            continue
-        x0, y0 = min(int(np.floor(x)), W - 2), min(int(np.floor(y)), H - 2)
-        fx, fy = x - x0, y - y0
         for c in range(C):
-            a, b = img[y0, x0, c], img[y0, x0 + 1, c]
-            cc, dd = img[y0 + 1, x0, c], img[y0 + 1, x0 + 1, c]
-            top = a + fx * (b - a)
-            bot = cc + fx * (dd - cc)
-            val[n, c] = top + fy * (bot - top)
+            v, gx, gy, ok = _bilinear_at(img, c, xy[n, 0], xy[n, 1])
+            val[n, c] = v
             if grad:
-                d[n, c, 0] = (b - a) + fy * ((dd - cc) - (b - a))
-                d[n, c, 1] = bot - top
+                d[n, c, 0] = gx
+                d[n, c, 1] = gy
+        inside[n] = ok
 
 
-def _bilinear_torch(img: torch.Tensor, xy: torch.Tensor, grad: bool = False):
+def bilinear(img, xy, grad: bool = False):
+    """Bilinear samples of an image at pixel positions (pixel centres at integers).
+
+    Args:
+        img: (H, W, C) numpy array or torch tensor.
+        xy: (N, 2) positions (x, y), any float dtype (the result has img's dtype unless xy is wider).
+        grad: also return the exact derivative of the interpolant.
+    Returns:
+        val (N, C); inside (N,) bool (all four neighbours in the image); with grad, d (N, C, 2)
+        = (d/dx, d/dy). Samples outside have val = 0 (and d = 0). Same array type as img.
+
+    A compiled loop; torch tensors that track a gradient or live on another device go through the
+    differentiable torch version (the reference the compiled loop is tested against).
+    """
+    is_numpy = isinstance(img, np.ndarray)
+    if not is_numpy and (img.requires_grad or xy.requires_grad or img.device.type != "cpu"
+                         or xy.device.type != "cpu"):
+        return _bilinear_torch(img, xy, grad)
+    a = img if is_numpy else img.detach().numpy()
+    q = xy if isinstance(xy, np.ndarray) else xy.detach().numpy()
+    dt = np.float64 if q.dtype == np.float64 else a.dtype
+    a = np.ascontiguousarray(a, dt)
+    q = np.ascontiguousarray(q, dt)
+    val = np.empty((q.shape[0], a.shape[2]), a.dtype)
+    inside = np.empty(q.shape[0], np.bool_)
+    d = np.empty((q.shape[0], a.shape[2], 2) if grad else (0, a.shape[2], 2), a.dtype)
+    _bilinear_kernel(a, q, val, inside, d, grad)
+    out = (val, inside) + ((d,) if grad else ())
+    if is_numpy:
+        return out
+    import torch
+    return tuple(torch.from_numpy(o) for o in out)
+
+
+def _bilinear_torch(img, xy, grad: bool = False):
     """`bilinear` in torch ops (differentiable, any device): the reference of the compiled one."""
+    import torch
+
     H, W, C = img.shape
     x, y = xy[:, 0], xy[:, 1]
     inside = (x >= 0) & (y >= 0) & (x <= W - 1) & (y <= H - 1)
@@ -196,255 +211,595 @@ def _bilinear_torch(img: torch.Tensor, xy: torch.Tensor, grad: bool = False):
 
 
 # ------------------------------------------------------------------ samples
+def basis_size(order: int) -> int:
+    """Number B of shading monomials of `order` (0: 1, 1: 4, 2: 9)."""
+    if order not in (0, 1, 2):
+        raise ShadingError(f"shading order must be 0, 1 or 2, got {order}")
+    return (1, 4, 9)[order]
+
+
+@numba.njit(cache=True, nogil=True)
+def _basis_row(nx, ny, nz, order, out):  # pragma: no cover - compiled
+    out[0] = 1.0
+    if order >= 1:
+        out[1], out[2], out[3] = nx, ny, nz
+    if order >= 2:
+        out[4], out[5], out[6], out[7], out[8] = nx * nx, ny * ny, nx * ny, nx * nz, ny * nz
+
+
+@numba.njit(cache=True, nogil=True)
+def _basis_kernel(n, order, out):  # pragma: no cover - compiled
+    for i in range(n.shape[0]):
+        _basis_row(n[i, 0], n[i, 1], n[i, 2], order, out[i])
+
+
+def shading_basis(n: np.ndarray, order: int) -> np.ndarray:
+    """(N, B) monomials φ of unit normals n (N, 3): 1 | nx ny nz | nx² ny² nxny nxnz nynz."""
+    n = np.ascontiguousarray(n, np.float64)
+    out = np.empty((n.shape[0], basis_size(order)))
+    _basis_kernel(n, order, out)
+    return out
+
+
 @dataclass
 class Samples:
-    """The visible surface samples of one view, fixed for one visibility pass.
+    """The visible surface samples of one view, fixed for one visibility pass (numpy).
 
     Attributes:
-        tri: (N,) int64 triangle index; bary: (N, 3) barycentrics (float64 tensors).
+        tri: (N,) int64 triangle index; bary: (N, 3) float64 barycentrics.
         X0: (N, 3) neutral model position Σ_k b_k R0[f_k]; M: (N, 3, p) its basis, X_m = X0 + M·P.
-        tex: (N, K, C) key-texture colours T_k(uv_s).
-        pix: (N, 2) int pixel where the visibility pass saw the sample (diagnostics).
+        tex: (N, K) grey key-texture values T_k(uv_s).
+        basis: (N, B) shading monomials φ(n_s) of the world normal (B = 1: a plain gain).
+        pix: (N, 2) int64 pixel (x, y) of the sample grid where the visibility pass saw the sample.
     """
 
-    tri: torch.Tensor
-    bary: torch.Tensor
-    X0: torch.Tensor
-    M: torch.Tensor
-    tex: torch.Tensor
-    pix: torch.Tensor
+    tri: np.ndarray
+    bary: np.ndarray
+    X0: np.ndarray
+    M: np.ndarray
+    tex: np.ndarray
+    basis: np.ndarray
+    pix: np.ndarray
 
     def __len__(self) -> int:
         return int(self.tri.shape[0])
 
-    def to(self, dtype: torch.dtype) -> "Samples":
-        """The same samples with float tensors in `dtype` (float32 for speed, float64 for checks)."""
-        return Samples(self.tri, self.bary.to(dtype), self.X0.to(dtype), self.M.to(dtype),
-                       self.tex.to(dtype), self.pix)
+
+@functools.lru_cache(maxsize=4)
+def _faces64(clone: Clone) -> np.ndarray:
+    return np.ascontiguousarray(clone.faces, np.int64)
 
 
 @functools.lru_cache(maxsize=4)
-def _face_table(clone: Clone):
-    """(T, 3, 3 + 3p + 2) per triangle corner: R0 | M rows | uv (one gather per sample), in
-    float64 and float32."""
-    f = clone.faces.astype(np.int64)
+def _vertex_table(clone: Clone) -> np.ndarray:
+    """(V, 3 + 3p + 2) float64 per vertex: R0 | M rows (x, y, z) | uv (gathered by the samples)."""
     V, p = clone.n_vertices, clone.n_params
-    per_vertex = np.concatenate([clone.R0, clone.M.reshape(V, 3 * p), clone.uv], 1)
-    t64 = torch.from_numpy(np.ascontiguousarray(per_vertex[f]))
-    return {torch.float64: t64, torch.float32: t64.float()}
+    return np.ascontiguousarray(np.concatenate([clone.R0, clone.M.reshape(V, 3 * p), clone.uv], 1))
 
 
-def surface_samples(clone: Clone, tri, bary, textures: torch.Tensor, pix=None,
-                    dtype: torch.dtype = torch.float32) -> Samples:
-    """Precompute what the residual needs of each visible sample.
+@numba.njit(cache=True, nogil=True)
+def _sample_normal(normals, faces, t, b0, b1, b2):  # pragma: no cover - compiled
+    """Unit normal of a sample: barycentric interpolation of its triangle's vertex normals."""
+    f0, f1, f2 = faces[t, 0], faces[t, 1], faces[t, 2]
+    nx = b0 * normals[f0, 0] + b1 * normals[f1, 0] + b2 * normals[f2, 0]
+    ny = b0 * normals[f0, 1] + b1 * normals[f1, 1] + b2 * normals[f2, 1]
+    nz = b0 * normals[f0, 2] + b1 * normals[f1, 2] + b2 * normals[f2, 2]
+    s = 1.0 / max(np.sqrt(nx * nx + ny * ny + nz * nz), 1e-12)
+    return nx * s, ny * s, nz * s
 
-    Args:
-        clone: the clone (R0, M, faces, uv).
-        tri: (N,) triangle indices; bary: (N, 3) barycentrics (numpy or torch).
-        textures: (Ht, Wt, K, C) key textures (`key_textures`).
-        pix: optional (N, 2) pixels (kept for diagnostics).
-        dtype: float dtype of the result.
-    """
-    tri = torch.as_tensor(np.asarray(tri), dtype=torch.int64)
-    b = torch.as_tensor(np.asarray(bary), dtype=torch.float64)
-    if tri.ndim != 1 or b.shape != (tri.shape[0], 3):
-        raise ShadingError(f"samples need tri (N,) and bary (N, 3), got {tuple(tri.shape)} {tuple(b.shape)}")
-    table = _face_table(clone)[torch.float64 if dtype == torch.float64 else torch.float32]
-    if len(tri) and (tri.min() < 0 or tri.max() >= len(table)):
-        raise ShadingError(f"sample triangles outside 0..{len(table) - 1}")
-    p = clone.n_params
-    corners = table.index_select(0, tri)                              # (N, 3, 3 + 3p + 2)
-    bt = b.to(table.dtype)
-    row = bt[:, 0:1] * corners[:, 0] + bt[:, 1:2] * corners[:, 1] + bt[:, 2:3] * corners[:, 2]
-    X0, M, uv = row[:, :3], row[:, 3:3 + 3 * p].reshape(-1, 3, p), row[:, 3 + 3 * p:]
-    Ht, Wt, K, C = textures.shape
-    xy = torch.stack([(uv[:, 0] * Wt - 0.5).clamp(0, Wt - 1), (uv[:, 1] * Ht - 0.5).clamp(0, Ht - 1)], 1)
-    tex = bilinear(textures.reshape(Ht, Wt, K * C), xy.to(textures.dtype))[0].reshape(-1, K, C)
-    pix = torch.zeros((len(tri), 2), dtype=torch.int64) if pix is None else torch.as_tensor(np.asarray(pix))
-    return Samples(tri, b.to(dtype), X0.to(dtype), M.to(dtype), tex.to(dtype), pix)
+
+@numba.njit(cache=True, nogil=True)
+def _normals_kernel(normals, faces, tri, bary, out):  # pragma: no cover - compiled
+    for n in range(tri.shape[0]):
+        out[n, 0], out[n, 1], out[n, 2] = _sample_normal(normals, faces, tri[n], bary[n, 0], bary[n, 1], bary[n, 2])
 
 
 def surface_normals(normals: np.ndarray, faces: np.ndarray, tri, bary) -> np.ndarray:
     """(N, 3) unit normals of samples: barycentric interpolation of vertex normals (V, 3)
-    (`render.clone.vertex_normals`), faces (T, 3), tri (N,), bary (N, 3) (numpy)."""
-    return unit_rows(np.einsum("nk,nkc->nc", bary, normals[faces[tri]]))
+    (`render.clone.vertex_normals`), faces (T, 3), tri (N,), bary (N, 3) (what `surface_samples`
+    computes for the shading basis)."""
+    tri = np.ascontiguousarray(tri, np.int64)
+    out = np.empty((len(tri), 3))
+    _normals_kernel(np.ascontiguousarray(normals, np.float64), np.ascontiguousarray(faces, np.int64), tri,
+                    np.ascontiguousarray(bary, np.float64), out)
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
+def _samples_kernel(tri, bary, table, faces, normals, tex, order, X0, M, texv, basis):  # pragma: no cover
+    p = M.shape[2]
+    K = tex.shape[2]
+    Ht, Wt = tex.shape[0], tex.shape[1]
+    F = table.shape[1]
+    row = np.empty(F)
+    for n in range(tri.shape[0]):
+        t = tri[n]
+        b0, b1, b2 = bary[n, 0], bary[n, 1], bary[n, 2]
+        f0, f1, f2 = faces[t, 0], faces[t, 1], faces[t, 2]
+        for j in range(F):
+            row[j] = b0 * table[f0, j] + b1 * table[f1, j] + b2 * table[f2, j]
+        for i in range(3):
+            X0[n, i] = row[i]
+            for j in range(p):
+                M[n, i, j] = row[3 + i * p + j]
+        u, v = row[3 + 3 * p], row[4 + 3 * p]
+        x = min(max(u * Wt - 0.5, 0.0), Wt - 1.0)
+        y = min(max(v * Ht - 0.5, 0.0), Ht - 1.0)
+        for k in range(K):
+            texv[n, k] = _bilinear_at(tex, k, x, y)[0]
+        if normals.shape[0] == 0:
+            basis[n, 0] = 1.0
+            continue
+        nx, ny, nz = _sample_normal(normals, faces, t, b0, b1, b2)
+        _basis_row(nx, ny, nz, order, basis[n])
+
+
+def surface_samples(clone: Clone, tri, bary, textures: np.ndarray, pix=None, normals=None,
+                    order: int = 0) -> Samples:
+    """Precompute what the residual needs of each visible sample (one compiled gather).
+
+    Args:
+        clone: the clone (R0, M, faces, uv).
+        tri: (N,) triangle indices; bary: (N, 3) barycentrics.
+        textures: (Ht, Wt, K, 1) or (Ht, Wt, K) grey key textures (`key_textures`).
+        pix: optional (N, 2) sample-grid pixels (kept for diagnostics and masks).
+        normals: (V, 3) unit vertex normals of the posed mesh in the world frame
+            (`render.clone.vertex_normals`): the samples' normals are their barycentric
+            interpolation, renormalised. Required for order > 0.
+        order: shading order (0, 1, 2) of the basis φ.
+    """
+    tri = np.ascontiguousarray(tri, np.int64)
+    b = np.ascontiguousarray(bary, np.float64)
+    if tri.ndim != 1 or b.shape != (tri.shape[0], 3):
+        raise ShadingError(f"samples need tri (N,) and bary (N, 3), got {tri.shape} {b.shape}")
+    table = _vertex_table(clone)
+    faces = _faces64(clone)
+    if len(tri) and (tri.min() < 0 or tri.max() >= len(faces)):
+        raise ShadingError(f"sample triangles outside 0..{len(faces) - 1}")
+    B = basis_size(order)
+    if order > 0 and normals is None:
+        raise ShadingError("a shading order above 0 needs the vertex normals")
+    tex = np.asarray(textures)
+    tex = tex[..., 0] if tex.ndim == 4 else tex
+    if tex.ndim != 3 or tex.shape[2] != len(clone.textures):
+        raise ShadingError(f"textures must be (Ht, Wt, K[, 1]) grey with K = {len(clone.textures)}, "
+                           f"got {np.shape(textures)}")
+    nrm = np.zeros((0, 3)) if normals is None else np.ascontiguousarray(normals, np.float64)
+    N, p = len(tri), clone.n_params
+    X0, M = np.empty((N, 3)), np.empty((N, 3, p))
+    texv, basis = np.empty((N, tex.shape[2])), np.empty((N, B))
+    _samples_kernel(tri, b, table, faces, nrm,
+                    np.ascontiguousarray(tex), order, X0, M, texv, basis)
+    pix = np.zeros((N, 2), np.int64) if pix is None else np.asarray(pix, np.int64)
+    return Samples(tri, b, X0, M, texv, basis, pix)
 
 
 # ------------------------------------------------------------- blend weights
-def blend_weights_jacobian(clone: Clone, P: torch.Tensor):
+def blend_weights_jacobian(clone: Clone, P):
     """The clone's texture weights w(P) = softmax(−‖P − P_k‖/σ) and their derivative.
 
     Args:
-        P: (p,) tensor.
+        P: (p,) numpy array or torch tensor (the same formula serves both; torch: differentiable).
     Returns:
-        w: (K,) weights; dw: (K, p) d w / d P.
+        w: (K,) weights; dw: (K, p) d w / d P (same array type as P).
     """
-    keys = torch.as_tensor(clone.key_postures, dtype=P.dtype)
+    if isinstance(P, np.ndarray):
+        keys = clone.key_postures
+    else:
+        import torch
+        keys = torch.as_tensor(clone.key_postures, dtype=P.dtype, device=P.device)
     diff = P[None, :] - keys                                          # (K, p)
-    d = torch.sqrt((diff * diff).sum(-1) + 1e-12)
-    w = torch.softmax(-d / clone.blend_sigma, dim=0)
+    d = ((diff * diff).sum(-1) + 1e-12) ** 0.5
+    z = -d / clone.blend_sigma
+    z = z - z.max()
+    e = np.exp(z) if isinstance(z, np.ndarray) else z.exp()
+    w = e / e.sum()
     dz = -diff / (clone.blend_sigma * d[:, None])                     # d z_k / d P
-    dw = w[:, None] * (dz - (w[:, None] * dz).sum(0, keepdim=True))
+    dw = w[:, None] * (dz - (w[:, None] * dz).sum(0)[None, :])
     return w, dw
 
 
 # ------------------------------------------------------- residual, Jacobian
-def check_view(camera: Camera, image: torch.Tensor, samples: Samples) -> None:
-    """ShadingError when the image does not match the camera or the samples' channels."""
-    if image.ndim != 3:
-        raise ShadingError(f"image tensor must be (H, W, C), got {tuple(image.shape)}")
-    H, W, C = image.shape
-    if (W, H) != tuple(camera.size):
-        raise ShadingError(f"image size {W}x{H} does not match camera {camera.name!r} size "
-                           f"{camera.size[0]}x{camera.size[1]} (pass the pyramid level's camera)")
-    if samples.tex.shape[-1] != C:
-        raise ShadingError(f"image has {C} channels, samples' textures {samples.tex.shape[-1]}")
+@dataclass
+class View:
+    """One view at one pyramid level: its camera (the level's), its observed grey image (H, W)
+    float32 and the visible samples of the current visibility pass."""
+
+    camera: Camera
+    image: np.ndarray
+    samples: Samples
 
 
-def _as(x, dtype) -> torch.Tensor:
-    return x.to(dtype) if isinstance(x, torch.Tensor) else torch.as_tensor(np.asarray(x), dtype=dtype)
+@dataclass
+class Evaluation:
+    """One evaluation of the fitting cost over all views (`evaluate`).
 
-
-def observe(camera: Camera, image: torch.Tensor, A: torch.Tensor, th: torch.Tensor, jacobian: bool = True):
-    """The image side of a view's residual: the observed image at the projections of posed samples.
-
-    Args:
-        camera: the view's camera at the image's pyramid level; image: (H, W, C).
-        A: (N, 3) head-rotated model points R_h·X_m; th: (3,) head translation (X_world = A + th).
-        jacobian: also return the gradient.
-    Returns:
-        obs (N, C) bilinear samples; valid (N,) bool (in front of the camera, inside the image);
-        uv (N, 2) pixels; grad (N, C, 3) d obs / d X_world with jacobian, else None.
+    Attributes:
+        cost: Huber cost Σ ρ(r_s) / scale² over the valid samples.
+        scale: the robust residual scale used (grey levels).
+        n: number of valid samples; rms: RMS residual over them (inf when none);
+        contrast: std of the observed grey levels at the valid samples.
+        shading: per view the (B + 1,) coefficients (a_v, then the bias b_v), None for an empty view.
+        weights: per view the (N_v,) IRLS weights (0 on invalid samples), None for an empty view.
+        r: (N,) residuals of all views in order (0 where invalid); valid: (N,) bool.
+        H: (n, n) Gauss–Newton matrix JᵀWJ / scale², g: (n,) JᵀWr / scale² (None without jacobian).
+        J: (N, n) Jacobian rows dr/dx, shading held fixed (0 on invalid rows; None without jacobian).
     """
-    Rc = torch.as_tensor(camera.R, dtype=A.dtype, device=A.device)
-    tc = torch.as_tensor(camera.t, dtype=A.dtype, device=A.device)
-    Xc = (A + th) @ Rc.T + tc
-    valid = Xc[:, 2] > 1.0
-    Xc = torch.where(valid[:, None], Xc, torch.ones_like(Xc))
-    uv, vjp = project_vjp(camera, Xc)
-    if not jacobian:
-        obs, inside = bilinear(image, uv)
-        return obs, valid & inside, uv, None
-    obs, inside, dI = bilinear(image, uv, grad=True)                  # dI (N, C, 2)
-    grad = (vjp(dI.transpose(0, 1)) @ Rc).transpose(0, 1)             # chain rule to the world frame
-    return obs, valid & inside, uv, grad
+
+    cost: float
+    scale: float
+    n: int
+    rms: float
+    contrast: float
+    shading: list
+    weights: list
+    r: np.ndarray
+    valid: np.ndarray
+    H: np.ndarray | None = None
+    g: np.ndarray | None = None
+    J: np.ndarray | None = None
+    sizes: list = field(default_factory=list)
 
 
-def pose_jacobian(grad: torch.Tensor, A: torch.Tensor, rotation: torch.Tensor, M: torch.Tensor,
-                  model_jacobian: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
-    """Jacobian of residuals r = obs − model w.r.t. x = [P, δω, δt] (any number of views).
+def check_view(view: View, p: int) -> None:
+    """ShadingError when a view's image does not match its camera or its samples the p unknowns."""
+    im = view.image
+    if not isinstance(im, np.ndarray) or im.ndim != 2:
+        raise ShadingError(f"image must be an (H, W) grey numpy array, got {getattr(im, 'shape', type(im))}")
+    H, W = im.shape
+    if (W, H) != tuple(view.camera.size):
+        raise ShadingError(f"image size {W}x{H} does not match camera {view.camera.name!r} size "
+                           f"{view.camera.size[0]}x{view.camera.size[1]} (pass the pyramid level's camera)")
+    if view.samples.M.shape[2] != p:
+        raise ShadingError(f"P must have {view.samples.M.shape[2]} values, got {p}")
 
-    J = grad·(R_h·M | −[R_h X_m]× | I) − [d model/dP, 0, 0], 0 on invalid rows.
+
+@numba.njit(cache=True, nogil=True)
+def _shading_row(basis, n, t, o, sw, D, od):  # pragma: no cover - compiled
+    """Row n of the weighted design of `solve_shading`: D[n] = √w·[t·φ_n, 1], od[n] = √w·o."""
+    B = basis.shape[1]
+    for i in range(B):
+        D[n, i] = sw * t * basis[n, i]
+    D[n, B] = sw
+    od[n] = sw * o
+
+
+@numba.njit(cache=True, nogil=True)
+def _rows_kernel(X0, M, tex, basis, P, Rh, th, w, Rc, tc, cam, img, jac, weights, solve,
+                 obs, T, valid, J, D, od):  # pragma: no cover - compiled
+    """Per sample of one view: observed value, blended texture, validity, with `jac` the image side
+    of the Jacobian row d obs/dx; with `solve` the weighted design rows of the shading solve
+    (`weights`, or 1 on valid samples when empty; zero rows where invalid)."""
+    N, p, K = X0.shape[0], P.shape[0], w.shape[0]
+    fx, sk, cx, fy, cy = cam[0], cam[1], cam[2], cam[3], cam[4]
+    c = cam[5:]
+    for n in range(N):
+        xm0 = X0[n, 0]
+        xm1 = X0[n, 1]
+        xm2 = X0[n, 2]
+        for j in range(p):
+            xm0 += M[n, 0, j] * P[j]
+            xm1 += M[n, 1, j] * P[j]
+            xm2 += M[n, 2, j] * P[j]
+        a0 = Rh[0, 0] * xm0 + Rh[0, 1] * xm1 + Rh[0, 2] * xm2           # A = R_h X_m
+        a1 = Rh[1, 0] * xm0 + Rh[1, 1] * xm1 + Rh[1, 2] * xm2
+        a2 = Rh[2, 0] * xm0 + Rh[2, 1] * xm1 + Rh[2, 2] * xm2
+        w0, w1, w2 = a0 + th[0], a1 + th[1], a2 + th[2]
+        X = Rc[0, 0] * w0 + Rc[0, 1] * w1 + Rc[0, 2] * w2 + tc[0]
+        Y = Rc[1, 0] * w0 + Rc[1, 1] * w1 + Rc[1, 2] * w2 + tc[1]
+        Z = Rc[2, 0] * w0 + Rc[2, 1] * w1 + Rc[2, 2] * w2 + tc[2]
+        t = 0.0
+        for k in range(K):
+            t += tex[n, k] * w[k]
+        T[n] = t
+        x = y = iz = rad = drad = val = gu = gv = 0.0
+        ok = Z > NEAR
+        if ok:
+            iz = 1.0 / Z
+            x, y = X * iz, Y * iz
+            xd, yd, rad, drad = _distort(x, y, c)
+            val, gu, gv, ok = _bilinear_at(img, 0, fx * xd + sk * yd + cx, fy * yd + cy)
+        valid[n] = ok
+        if solve:
+            _shading_row(basis, n, t, val, (np.sqrt(weights[n]) if weights.shape[0] else 1.0) if ok else 0.0, D, od)
+        if not ok:
+            obs[n] = 0.0
+            if jac:
+                for j in range(J.shape[1]):
+                    J[n, j] = 0.0
+            continue
+        obs[n] = val
+        if not jac:
+            continue
+        jxx, jxy, jyx, jyy = _distort_jacobian(x, y, rad, drad, c)
+        hx, hy = gu * fx, gu * sk + gv * fy                            # ∇I · K
+        bx = (hx * jxx + hy * jyx) * iz                                # d obs / d X_c
+        by = (hx * jxy + hy * jyy) * iz
+        bz = -(bx * x + by * y)
+        g0 = Rc[0, 0] * bx + Rc[1, 0] * by + Rc[2, 0] * bz            # world frame: R_cᵀ ∇
+        g1 = Rc[0, 1] * bx + Rc[1, 1] * by + Rc[2, 1] * bz
+        g2 = Rc[0, 2] * bx + Rc[1, 2] * by + Rc[2, 2] * bz
+        m0 = Rh[0, 0] * g0 + Rh[1, 0] * g1 + Rh[2, 0] * g2             # model frame: R_hᵀ ∇
+        m1 = Rh[0, 1] * g0 + Rh[1, 1] * g1 + Rh[2, 1] * g2
+        m2 = Rh[0, 2] * g0 + Rh[1, 2] * g1 + Rh[2, 2] * g2
+        for j in range(p):
+            J[n, j] = m0 * M[n, 0, j] + m1 * M[n, 1, j] + m2 * M[n, 2, j]
+        J[n, p] = a1 * g2 - a2 * g1                                    # (R_h X_m) × ∇
+        J[n, p + 1] = a2 * g0 - a0 * g2
+        J[n, p + 2] = a0 * g1 - a1 * g0
+        J[n, p + 3] = g0
+        J[n, p + 4] = g1
+        J[n, p + 5] = g2
+
+
+@numba.njit(cache=True, nogil=True)
+def _residual_kernel(obs, T, valid, basis, tex, dw, coef, jac, J, r):  # pragma: no cover - compiled
+    """r = (obs − (φ·a)·T − b)·valid and, with jac, the model side of J: J[:, :p] −= (φ·a)·dT/dP,
+    dT/dP = Σ_k T_k dw_k/dP."""
+    B = basis.shape[1]
+    K, p = dw.shape[0], dw.shape[1]
+    for n in range(obs.shape[0]):
+        if not valid[n]:
+            r[n] = 0.0
+            continue
+        shade = 0.0
+        for i in range(B):
+            shade += basis[n, i] * coef[i]
+        r[n] = obs[n] - shade * T[n] - coef[B]
+        if jac:
+            for j in range(p):
+                d = 0.0
+                for k in range(K):
+                    d += tex[n, k] * dw[k, j]
+                J[n, j] -= shade * d
+
+
+@numba.njit(cache=True, nogil=True)
+def _robust_weight(a, c, kind):  # pragma: no cover - compiled
+    """IRLS weight of |r| = a with threshold c: Huber (kind 0) min(1, c/a), Tukey (1) (1 − (a/c)²)²."""
+    if kind == 0:
+        return 1.0 if a <= c else c / a
+    return (1.0 - (a / c) ** 2) ** 2 if a < c else 0.0
+
+
+@numba.njit(cache=True, nogil=True)
+def _weights_kernel(a, valid, c, kind, w):  # pragma: no cover - compiled
+    for n in range(a.shape[0]):
+        w[n] = _robust_weight(a[n], c, kind) if valid[n] else 0.0
+
+
+@numba.njit(cache=True, nogil=True)
+def _irls_kernel(r, valid, obs, c, w, stats):  # pragma: no cover - compiled
+    """Huber weights w and the sums stats = [Σρ, n, Σr², Σobs, Σobs²] over the valid samples."""
+    for n in range(r.shape[0]):
+        if not valid[n]:
+            w[n] = 0.0
+            continue
+        a = abs(r[n])
+        w[n] = _robust_weight(a, c, 0)
+        stats[0] += 0.5 * a * a if a <= c else c * a - 0.5 * c * c
+        stats[1] += 1.0
+        stats[2] += r[n] * r[n]
+        stats[3] += obs[n]
+        stats[4] += obs[n] * obs[n]
+
+
+def _camera_constants(camera: Camera):
+    """(R (3, 3), t (3,), [fx, skew, cx, fy, cy, k1 … s4] (17,)) of a camera, cached on it."""
+    cc = camera.__dict__.get("_kernel_constants")
+    if cc is None:
+        cc = (np.ascontiguousarray(camera.R), np.ascontiguousarray(camera.t),
+              np.array(camera._coefficients, np.float64))
+        object.__setattr__(camera, "_kernel_constants", cc)
+    return cc
+
+
+def _solve_shading_system(D: np.ndarray, od: np.ndarray) -> np.ndarray:
+    """Least squares D·c ≈ od of weighted design rows D (N, B + 1) (products in D's dtype, float64
+    solve), with the ridge of `solve_shading` towards the identity shading a = e_0 (not on the
+    bias)."""
+    G = (D.T @ D).astype(np.float64)
+    rhs = (D.T @ od).astype(np.float64)
+    B = len(G) - 1
+    ridge = 1e-9 * (G.diagonal().max() + 1e-12)
+    a0 = np.zeros(B + 1)
+    a0[0] = 1.0
+    b = rhs - G @ a0                                  # solve for the step from a0
+    G[np.arange(B), np.arange(B)] += ridge
+    try:
+        return a0 + np.linalg.solve(G, b)
+    except np.linalg.LinAlgError:
+        return a0
+
+
+@numba.njit(cache=True, nogil=True)
+def _design_kernel(observed, model, basis, weights, D, od):  # pragma: no cover - compiled
+    for n in range(model.shape[0]):
+        _shading_row(basis, n, model[n], observed[n], np.sqrt(weights[n]), D, od)
+
+
+def solve_shading(observed: np.ndarray, model: np.ndarray, basis: np.ndarray, weights: np.ndarray,
+                  dtype=np.float64) -> np.ndarray:
+    """Shading coefficients a (B,) and bias b minimising Σ w (observed − (φ·a)·model − b)².
+
+    Closed-form weighted least squares with a tiny ridge (1e-9 of the Gram matrix's largest
+    diagonal entry) pulling a towards the identity shading (a = e_0: s ≡ 1), so that a model
+    without contrast gets gain 1 and the bias takes the difference. (`evaluate` writes the same
+    weighted design rows in its compiled sample pass.)
 
     Args:
-        grad: (N, C, 3) d obs / d X_world (`observe`); A: (N, 3) R_h·X_m; rotation: (3, 3) R_h;
-        M: (N, 3, p) the samples' basis; model_jacobian: (N, C, p) d model / d P (shading fixed);
-        valid: (N,) bool.
+        observed, model: (N,); basis: (N, B) φ (column 0 the constant 1); weights: (N,) ≥ 0.
+        dtype: of the design rows and their products (`evaluate` uses its `dtype`, float32 in
+            the tracker: coefficients to ~1e-6).
     Returns:
-        J (N, C, p + 6).
+        (B + 1,) float64: a, then b.
     """
-    dP = torch.einsum("ncj,njp->ncp", grad @ rotation, M) - model_jacobian
-    dw = torch.cross(A[:, None, :].expand_as(grad), grad, dim=-1)    # (R_h X_m) × ∇
-    return torch.cat([dP, dw, grad], -1) * valid[:, None, None].to(grad.dtype)
+    basis = np.ascontiguousarray(basis, np.float64)
+    N, B = basis.shape
+    D, od = np.empty((N, B + 1), dtype), np.empty(N, dtype)
+    _design_kernel(*(np.ascontiguousarray(x, np.float64) for x in (observed, model)), basis,
+                   np.ascontiguousarray(weights, np.float64), D, od)
+    return _solve_shading_system(D, od)
 
 
-def residual_jacobian(camera: Camera, image: torch.Tensor, samples: Samples, clone: Clone, P,
-                      rotation, translation, gain=None, bias=None, jacobian: bool = True):
-    """Residuals of one view and their Jacobian w.r.t. x = [P, δω, δt].
+def robust_scale(r: np.ndarray, valid: np.ndarray) -> float:
+    """MAD scale 1.4826 · median |r| over the valid samples, at least MIN_SCALE (1.0 when none)."""
+    a = np.abs(r[valid])
+    return max(MAD_TO_STD * float(np.median(a)), MIN_SCALE) if a.size else 1.0
+
+
+def robust_weights(r: np.ndarray, valid: np.ndarray, kind: str = "huber", scale=None, k: float | None = None):
+    """IRLS weights of residuals r (N,) or (N, C) (|r| the norm over channels); invalid rows get 0.
+
+    kind "huber": w = min(1, k·σ/|r|), k = 1.345 (default; what `evaluate` uses); "tukey":
+    w = (1 − (r/(kσ))²)² for |r| < kσ, k = 4.685. σ = `scale`, or `robust_scale` (MAD).
+    Returns (N,) weights in [0, 1].
+    """
+    r = np.asarray(r, np.float64)
+    a = np.abs(r) if r.ndim == 1 else np.linalg.norm(r, axis=1)
+    valid = np.asarray(valid, np.bool_)
+    scale = robust_scale(a, valid) if scale is None else max(float(scale), 1e-12)
+    if kind not in ("huber", "tukey"):
+        raise ShadingError(f"robust weights must be 'huber' or 'tukey', got {kind!r}")
+    c = (HUBER if kind == "huber" else 4.685) if k is None else k
+    w = np.empty(len(a))
+    _weights_kernel(np.ascontiguousarray(a), valid, c * scale, 0 if kind == "huber" else 1, w)
+    return w
+
+
+@numba.njit(cache=True, nogil=True)
+def _weighted_rows(J, r, w, Js, rs):  # pragma: no cover - compiled
+    for n in range(J.shape[0]):
+        sw = np.sqrt(w[n])
+        rs[n] = sw * r[n]
+        for j in range(J.shape[1]):
+            Js[n, j] = sw * J[n, j]
+
+
+def normal_equations(r: np.ndarray, J: np.ndarray, w: np.ndarray):
+    """Gauss–Newton system of ½ Σ w r²: H = Jᵀ W J (n, n), g = Jᵀ W r (n,), returned in float64.
+
+    Args: r (N,), J (N, n), w (N,). Products in J's dtype (float32 in the fitting loop: a third
+    of the float64 time). The step is δx = −H⁻¹ g.
+    """
+    J = np.ascontiguousarray(J)
+    Js, rs = np.empty_like(J), np.empty(len(J), J.dtype)
+    _weighted_rows(J, np.ascontiguousarray(r, np.float64), np.ascontiguousarray(w, np.float64), Js, rs)
+    return (Js.T @ Js).astype(np.float64), (Js.T @ rs).astype(np.float64)
+
+
+def evaluate(views, clone: Clone, P, R, t, scale=None, weights=None, shading=None,
+             huber: float = HUBER, jacobian: bool = True, dtype=np.float32) -> Evaluation:
+    """The fitting cost of all views at the state (P, R_h, t_h), its normal equations and diagnostics.
+
+    Steps: per view the compiled sample pass (`_rows_kernel`: the residual's image side, blended
+    texture, Jacobian rows, and the shading system weighted by `weights` or the valid samples),
+    the shading solve (`solve_shading`'s system; or the given `shading`), the residuals
+    r = obs − (φ·a)·T − b and J = d obs/dx − (φ·a)·[dT/dP, 0, 0] (shading held fixed,
+    `_residual_kernel`); over all views the robust scale (`robust_scale`, unless given), the Huber
+    weights (`robust_weights`' formula) and cost (`_irls_kernel`) and `normal_equations`.
 
     Args:
-        camera: the view's camera at the image's pyramid level.
-        image: (H, W, C) observed image (`image_tensor`), float.
-        samples: the view's visible samples (`surface_samples`); their dtype sets the compute dtype.
+        views: V `View`s (camera, image, samples) of one pyramid level.
         clone: the clone (blend law).
-        P: (p,) parameters; rotation: (3, 3) head rotation R_h (model → world); translation: (3,) t_h.
-        gain, bias: (C,) per-view photometric correction (default 1, 0).
-        jacobian: also return J.
+        P: (p,) parameters; R: (3, 3) head rotation R_h (model → world); t: (3,) t_h.
+        scale: residual scale (None: MAD of this evaluation's residuals).
+        weights: per view (N_v,) weights of the shading solve (the IRLS weights of the level's
+            best evaluation), or None / None entries for the valid samples.
+        shading: per view (B + 1,) coefficients to use instead of solving them.
+        huber: Huber threshold in units of the scale.
+        jacobian: also compute J, H and g.
+        dtype: of J and the normal-equation products (float32 or float64; the per-sample
+            arithmetic is float64 either way).
     Returns:
-        r: (N, C) residuals (0 where invalid); valid: (N,) bool (in front of the camera, inside the
-        image); with jacobian, J: (N, C, n) with n = p + 6 (0 on invalid rows). Also `model`
-        (N, C) = T(uv; P), the blended texture, for `solve_gain_bias`.
-        Returned as a dict {"r", "valid", "model", "observed" (N, C), "uv" (N, 2) projected
-        pixels, "J"?}.
+        Evaluation.
     """
-    check_view(camera, image, samples)
-    dt = samples.X0.dtype
-    p = samples.M.shape[-1]
-    P = _as(P, dt).reshape(-1)
-    if P.shape[0] != p:
-        raise ShadingError(f"P must have {p} values, got {P.shape[0]}")
-    Rh = _as(rotation, dt)
-    th = _as(translation, dt).reshape(-1)
-    if Rh.shape != (3, 3) or th.shape != (3,):
-        raise ShadingError(f"head pose needs a (3, 3) rotation and a (3,) translation, got "
-                           f"{tuple(Rh.shape)} {tuple(th.shape)}")
-    C = image.shape[-1]
-    g = torch.ones(C, dtype=dt) if gain is None else _as(gain, dt).reshape(C)
-    b = torch.zeros(C, dtype=dt) if bias is None else _as(bias, dt).reshape(C)
-
-    A = (samples.X0 + samples.M @ P) @ Rh.T                           # R_h X_m
-    obs, valid, uv, grad = observe(camera, image, A, th, jacobian)
-    w, dw = blend_weights_jacobian(clone, P)
-    model = torch.einsum("nkc,k->nc", samples.tex, w)                 # (N, C)
-    r = (obs - (g * model + b)) * valid[:, None].to(dt)
-    out = {"r": r, "valid": valid, "model": model, "observed": obs, "uv": uv}
+    P = np.ascontiguousarray(P, np.float64).reshape(-1)
+    R = np.ascontiguousarray(R, np.float64)
+    t = np.ascontiguousarray(t, np.float64).reshape(-1)
+    p = len(P)
+    n_x = p + 6
+    if p != clone.n_params:
+        raise ShadingError(f"P must have {clone.n_params} values, got {p}")
+    if R.shape != (3, 3) or t.shape != (3,):
+        raise ShadingError(f"head pose needs a (3, 3) rotation and a (3,) translation, got {R.shape} {t.shape}")
+    wb, dwb = blend_weights_jacobian(clone, P)
+    sizes = [len(view.samples) for view in views]
+    N = sum(sizes)
+    obs, T, r, valid = np.empty(N), np.empty(N), np.empty(N), np.empty(N, np.bool_)
+    J = np.empty((N if jacobian else 0, n_x), dtype)
+    coefs, i = [], 0
+    for v, view in enumerate(views):
+        check_view(view, p)
+        S, sl = view.samples, slice(i, i + sizes[v])
+        i += sizes[v]
+        if sizes[v] == 0:
+            coefs.append(None)
+            continue
+        given = shading is not None and shading[v] is not None
+        sw = weights[v] if weights is not None and weights[v] is not None else np.zeros(0)
+        rows = 0 if given else sizes[v]
+        D, od = np.empty((rows, S.basis.shape[1] + 1), dtype), np.empty(rows, dtype)
+        Rc, tc, cam = _camera_constants(view.camera)
+        Jv = J[sl] if jacobian else J
+        _rows_kernel(S.X0, S.M, S.tex, S.basis, P, R, t, wb, Rc, tc, cam, view.image[..., None], jacobian,
+                     sw, not given, obs[sl], T[sl], valid[sl], Jv, D, od)
+        coef = np.asarray(shading[v], np.float64) if given else _solve_shading_system(D, od)
+        _residual_kernel(obs[sl], T[sl], valid[sl], S.basis, S.tex, dwb, coef, jacobian, Jv, r[sl])
+        coefs.append(coef)
+    if scale is None:
+        scale = robust_scale(r, valid)
+    w, stats = np.empty(N), np.zeros(5)
+    k = huber * scale
+    _irls_kernel(r, valid, obs, k, w, stats)
+    n = int(stats[1])
+    mean = stats[3] / max(n, 1)
+    ev = Evaluation(cost=stats[0] / scale ** 2, scale=float(scale), n=n,
+                    rms=float(np.sqrt(stats[2] / n)) if n else float("inf"),
+                    contrast=float(np.sqrt(max(stats[4] / n - mean * mean, 0.0))) if n > 1 else 0.0,
+                    shading=coefs, weights=_split(w, coefs, sizes), r=r, valid=valid, sizes=sizes)
     if jacobian:
-        dmodel = g[None, :, None] * torch.einsum("nkc,kp->ncp", samples.tex, dw)
-        out["J"] = pose_jacobian(grad, A, Rh, samples.M, dmodel, valid)
+        H, g = normal_equations(r, J, w)
+        ev.H, ev.g, ev.J = H / scale ** 2, g / scale ** 2, J
+    return ev
+
+
+def _split(x: np.ndarray, coefs, sizes):
+    """Per view slices of the concatenated x (None for empty views)."""
+    out, i = [], 0
+    for c, s in zip(coefs, sizes):
+        out.append(None if c is None else x[i:i + s])
+        i += s
     return out
 
 
-def solve_gain_bias(observed: torch.Tensor, model: torch.Tensor, weights: torch.Tensor | None = None):
-    """Per-channel gain and bias minimising Σ w (observed − (g·model + b))² (closed form).
+def jacobian_error(views, clone: Clone, P, R, t, eps=None, dtype=np.float32) -> float:
+    """Max over the n unknowns of ‖J_j − J_fd,j‖ / ‖J_fd,j‖: the Jacobian of `evaluate` against
+    central differences of its own residuals (shading and scale of the first evaluation held fixed,
+    rows whose validity changes left out).
 
     Args:
-        observed, model: (N, C); weights: (N,) ≥ 0 (0 for invalid samples), default all 1.
-    Returns:
-        g (C,), b (C,) — (1, 0) where the model has no contrast.
+        eps: (n,) steps; default 1e-5 for P and δt (mm), 1e-7 for δω (rad).
+        dtype: of the Jacobian checked (the tracker's float32 by default).
     """
-    w = torch.ones(observed.shape[0], dtype=observed.dtype) if weights is None else weights.to(observed.dtype)
-    sw = w.sum().clamp(min=1e-12)
-    mm = (w[:, None] * model).sum(0) / sw
-    mo = (w[:, None] * observed).sum(0) / sw
-    dm, do = model - mm, observed - mo
-    var = (w[:, None] * dm * dm).sum(0)
-    cov = (w[:, None] * dm * do).sum(0)
-    ok = var > 1e-12 * sw
-    g = torch.where(ok, cov / torch.where(ok, var, torch.ones_like(var)), torch.ones_like(var))
-    return g, mo - g * mm
+    P = np.asarray(P, np.float64)
+    p = len(P)
+    eps = np.r_[[1e-5] * p, [1e-7] * 3, [1e-5] * 3] if eps is None else np.asarray(eps, np.float64)
+    ev0 = evaluate(views, clone, P, R, t, jacobian=False)
+    ev = evaluate(views, clone, P, R, t, scale=ev0.scale, shading=ev0.shading, dtype=dtype)
 
+    def residuals(dx):
+        e = evaluate(views, clone, P + dx[:p], so3_exp(dx[p:p + 3]) @ R, t + dx[p + 3:], scale=ev0.scale,
+                     shading=ev0.shading, jacobian=False)
+        return e.r, e.valid
 
-def robust_weights(r: torch.Tensor, valid: torch.Tensor, kind: str = "huber", scale=None):
-    """IRLS weights of residuals r (N, C) (invalid rows get 0).
-
-    kind "huber": w = min(1, k/|r|), k = 1.345 σ; "tukey": w = (1 − (r/c)²)² for |r| < c, c = 4.685 σ.
-    σ = `scale`, or 1.4826 · the median absolute residual over the valid samples (robust, MAD).
-    |r| is the norm over channels. Returns (N,) weights in [0, 1].
-    """
-    a = r.norm(dim=-1) if r.shape[-1] > 1 else r[:, 0].abs()
-    if scale is None:
-        av = a[valid]
-        scale = 1.4826 * float(av.median()) if av.numel() else 1.0
-    scale = max(float(scale), 1e-6)
-    if kind == "huber":
-        k = 1.345 * scale
-        w = torch.clamp(k / a.clamp(min=1e-12), max=1.0)
-    elif kind == "tukey":
-        c = 4.685 * scale
-        w = torch.clamp(1 - (a / c) ** 2, min=0) ** 2
-    else:
-        raise ShadingError(f"robust weights must be 'huber' or 'tukey', got {kind!r}")
-    return w * valid.to(w.dtype)
-
-
-def normal_equations(r: torch.Tensor, J: torch.Tensor, w: torch.Tensor):
-    """Gauss-Newton system of Σ w ‖r‖²: H = Jᵀ W J (n, n), g = Jᵀ W r (n,), in float64.
-
-    Args: r (N, C), J (N, C, n), w (N,).  The step is δx = −H⁻¹ g.
-    """
-    Jf = J.reshape(-1, J.shape[-1])
-    wf = w[:, None].expand(r.shape).reshape(-1).to(J.dtype)
-    Jw = Jf * wf[:, None]
-    H = (Jw.T @ Jf).double()
-    g = (Jw.T @ r.reshape(-1)).double()
-    return H, g
+    worst = 0.0
+    for j in range(p + 6):
+        dx = np.zeros(p + 6)
+        dx[j] = eps[j]
+        (rp, vp), (rm, vm) = residuals(dx), residuals(-dx)
+        keep = vp & vm & ev.valid
+        fd = (rp - rm)[keep] / (2 * eps[j])
+        err = np.linalg.norm(ev.J[keep, j] - fd) / max(np.linalg.norm(fd), 1e-300)
+        worst = max(worst, float(err))
+    return worst

@@ -2,7 +2,6 @@
 priors, convergence from perturbed starts on lit OpenGL renders, options validation."""
 import numpy as np
 import pytest
-import torch
 
 from render.camera import so3_exp, so3_log
 from tracker.tracking.fit import FitError, FitOptions, Fitter, State, grey, predict, rough_state, shading_basis
@@ -46,10 +45,11 @@ def test_state_step_and_prediction():
 
 
 def test_shading_basis():
-    u = torch.nn.functional.normalize(torch.randn(50, 3, dtype=torch.float64), dim=1)
+    u = np.random.default_rng(0).normal(size=(50, 3))
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
     assert shading_basis(u, 0).shape == (50, 1)
     B = shading_basis(u, 2)
-    assert B.shape == (50, 9) and torch.allclose(B[:, 1:4], u) and torch.allclose(B[:, 0], torch.ones(50, dtype=torch.float64))
+    assert B.shape == (50, 9) and np.allclose(B[:, 1:4], u) and np.allclose(B[:, 0], np.ones(50))
 
 
 def test_grey_conventions():
@@ -65,26 +65,26 @@ def test_gradient_matches_finite_differences(clone, scene):
     """g of the normal equations = the exact gradient of the Huber cost (shading, scale and
     samples fixed), all 12 unknowns, float64."""
     cams, truth, images = scene
-    F = Fitter(clone, cams, FitOptions(dtype=torch.float64, levels=1, iterations=(1,), stride=(1,)))
+    F = Fitter(clone, cams, FitOptions(dtype=np.float64, levels=1, iterations=(1,), stride=(1,)))
     pyr = F.pyramid(images)
     lev = F.level(0, 1)
     s = truth.step(np.r_[0.3, -0.2, 0.1, 0.2, -0.3, 0.2, 0.004, -0.003, 0.002, 0.6, -0.5, 0.4])
     S = F.samples(lev, s)
     ev = F.evaluate(lev, pyr[0], S, s)
-    fixed = dict(scale=ev["scale"], shading=ev["shading"], jacobian=False)
+    fixed = dict(scale=ev.scale, shading=ev.shading, jacobian=False)
     eps = np.r_[[1e-4] * 6, [1e-6] * 3, [1e-4] * 3]
     fd = np.zeros(12)
     for j in range(12):
         e = np.zeros(12)
         e[j] = eps[j]
-        cp = F.evaluate(lev, pyr[0], S, s.step(e), **fixed)["cost"]
-        cm = F.evaluate(lev, pyr[0], S, s.step(-e), **fixed)["cost"]
+        cp = F.evaluate(lev, pyr[0], S, s.step(e), **fixed).cost
+        cm = F.evaluate(lev, pyr[0], S, s.step(-e), **fixed).cost
         fd[j] = (cp - cm) / (2 * eps[j])
-    ev2 = F.evaluate(lev, pyr[0], S, s, scale=ev["scale"], shading=ev["shading"])
-    rel = np.abs(ev2["g"] - fd) / (np.abs(fd) + 1e-3 * np.abs(fd).max())
-    assert rel.max() < 2e-2, (ev2["g"], fd)
+    ev2 = F.evaluate(lev, pyr[0], S, s, scale=ev.scale, shading=ev.shading)
+    rel = np.abs(ev2.g - fd) / (np.abs(fd) + 1e-3 * np.abs(fd).max())
+    assert rel.max() < 2e-2, (ev2.g, fd)
     # Gauss-Newton H is symmetric positive semi-definite
-    H = ev2["H"]
+    H = ev2.H
     assert np.allclose(H, H.T) and np.linalg.eigvalsh(H).min() > -1e-6 * np.abs(H).max()
 
 
@@ -154,3 +154,37 @@ def test_options_validation(clone, scene):
         F.pyramid([im[:50] for im in images])
     with pytest.raises(FitError):
         Fitter(clone, [])
+
+
+def test_sample_masks_drop_samples(clone, scene):
+    """The real-video hook: a per-view image mask given with the frame drops the samples outside it
+    at every level (here: the left half of view 0; nothing at all: no samples, face lost)."""
+    cams, truth, images = scene
+    F = Fitter(clone, cams)
+    lev = F.level(0, F.stride_of(0))
+    full = F.samples(lev, truth)
+    H, W = images[0].shape[:2]
+    left = np.zeros((H, W), bool)
+    left[:, : W // 2] = True
+    pyr = F.pyramid(images, masks=[left, None])
+    S = F.samples(lev, truth, pyr.masks[0])
+    x_img = S[0].pix[:, 0] * lev.stride + 0.5
+    assert 0 < len(S[0]) < len(full[0]) and np.all(x_img < W / 2)
+    assert len(S[1]) == len(full[1])
+    assert F.fit(pyr, truth).samples > 0
+    res = F.fit(F.pyramid(images, masks=[np.zeros((H, W), bool)] * 2), truth)
+    assert res.samples == 0 and not np.isfinite(res.residual)
+    with pytest.raises(FitError):
+        F.pyramid(images, masks=[left])
+    with pytest.raises(FitError):
+        F.pyramid(images, masks=[left[:-1], None])
+
+
+def test_dtype_and_device_options():
+    import torch
+    assert FitOptions(dtype=torch.float64).dtype is np.float64 and FitOptions().dtype is np.float32
+    assert FitOptions(dtype="float64").dtype is np.float64
+    with pytest.raises(FitError):
+        FitOptions(dtype=np.int32)
+    with pytest.raises(FitError, match="CPU"):
+        FitOptions(device="cuda")

@@ -1,13 +1,14 @@
-"""Shading on visible samples: bilinear sampling, blend weights, gain/bias, robust weights, errors."""
+"""Shading on visible samples: bilinear sampling, blend weights, the shading solve, robust weights,
+the evaluation's residual on a rendered scene, errors."""
 import cv2
 import numpy as np
 import pytest
 import torch
 
 from render.errors import FapcloneError
-from render.shading import (bilinear, blend_weights_jacobian, image_tensor, key_textures, residual_jacobian,
-                            robust_weights, solve_gain_bias, surface_samples)
-from tracker.benchmarks import Iteration, bench_rig, observed_images
+from render.shading import (View, bilinear, blend_weights_jacobian, evaluate, key_textures, normal_equations,
+                            robust_weights, shading_basis, solve_shading, surface_samples)
+from tracker.benchmarks import bench_rig, observed_images
 
 
 def test_bilinear_matches_opencv_and_its_derivative():
@@ -39,22 +40,40 @@ def test_blend_weights_jacobian(default_clone):
 
 
 def test_gain_bias_closed_form():
+    """Order 0 of the shading solve is a gain and a bias per view (here: per channel)."""
     rng = np.random.default_rng(1)
-    model = torch.from_numpy(rng.random((400, 3)))
-    obs = 0.8 * model + torch.tensor([0.05, -0.02, 0.1]) + 1e-3 * torch.from_numpy(rng.normal(size=(400, 3)))
+    model = rng.random((400, 3))
+    bias = np.array([0.05, -0.02, 0.1])
+    obs = 0.8 * model + bias + 1e-3 * rng.normal(size=(400, 3))
     obs[:20] = 5.0                      # outliers given zero weight
-    w = torch.ones(400, dtype=torch.float64)
+    w = np.ones(400)
     w[:20] = 0
-    g, b = solve_gain_bias(obs, model, w)
-    assert torch.allclose(g, torch.full((3,), 0.8, dtype=torch.float64), atol=2e-3)
-    assert torch.allclose(b, torch.tensor([0.05, -0.02, 0.1], dtype=torch.float64), atol=2e-3)
-    g, b = solve_gain_bias(obs, torch.ones_like(model), w)   # no contrast: identity gain
-    assert torch.allclose(g, torch.ones(3, dtype=torch.float64))
+    ones = np.ones((400, 1))
+    for c in range(3):
+        g, b = solve_shading(obs[:, c], model[:, c], ones, w)
+        assert abs(g - 0.8) < 2e-3 and abs(b - bias[c]) < 2e-3
+        g, b = solve_shading(obs[:, c], np.ones(400), ones, w)     # no contrast: identity gain
+        assert np.isclose(g, 1.0)                                    # (the old torch.allclose tolerance)
+
+
+def test_quadratic_shading_field_recovered():
+    """Order 2: observed = (φ(n)·a)·T + b is solved exactly from the samples' normals."""
+    rng = np.random.default_rng(2)
+    n = rng.normal(size=(500, 3))
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    phi = shading_basis(n, 2)
+    assert phi.shape == (500, 9) and np.allclose(phi[:, 0], 1) and np.allclose(phi[:, 1:4], n)
+    a = np.array([0.9, 0.1, -0.05, 0.2, 0.03, -0.02, 0.01, 0.04, -0.03])
+    T = rng.random(500)
+    coef = solve_shading((phi @ a) * T + 0.07, T, phi, np.ones(500))
+    assert np.allclose(coef, np.r_[a, 0.07], atol=1e-6)
+    coef32 = solve_shading((phi @ a) * T + 0.07, T, phi, np.ones(500), np.float32)    # the tracker's
+    assert np.allclose(coef32, np.r_[a, 0.07], atol=1e-4)
 
 
 def test_robust_weights():
-    r = torch.tensor([[0.01], [-0.02], [0.015], [1.0], [-0.012]], dtype=torch.float64)
-    valid = torch.tensor([True, True, True, True, False])
+    r = np.array([[0.01], [-0.02], [0.015], [1.0], [-0.012]])
+    valid = np.array([True, True, True, True, False])
     h = robust_weights(r, valid, "huber")
     t = robust_weights(r, valid, "tukey")
     assert h[0] == 1 and 0 < h[3] < 0.1 and h[4] == 0
@@ -63,47 +82,64 @@ def test_robust_weights():
         robust_weights(r, valid, "cauchy")
 
 
+def test_normal_equations():
+    rng = np.random.default_rng(3)
+    J, r, w = rng.normal(size=(300, 12)), rng.normal(size=300), rng.random(300)
+    H, g = normal_equations(r, J, w)
+    assert np.allclose(H, J.T @ (w[:, None] * J)) and np.allclose(g, J.T @ (w * r))
+    H32, g32 = normal_equations(r, J.astype(np.float32), w)
+    assert H32.dtype == np.float64 and np.allclose(H32, H, rtol=1e-5, atol=1e-4)
+
+
 @pytest.fixture(scope="module")
 def scene(default_clone):
+    """The tracker's Fitter (one level, every pixel, gain/bias shading) on images of the clone."""
+    from tracker.tracking.fit import FitOptions, Fitter, State
     c = default_clone
     cams, Rh, th = bench_rig(c, 160, 120)
     P = np.zeros(c.n_params)
     imgs = observed_images(c, cams, P, Rh, th)
-    return c, cams, Rh, th, P, imgs
+    F = Fitter(c, cams, FitOptions(levels=1, iterations=(1,), stride=(1,), shading_order=0))
+    return c, cams, Rh, th, P, imgs, F, State(P, Rh, th)
 
 
 def test_residual_small_at_truth_and_grows_off_it(scene):
-    c, cams, Rh, th, P, imgs = scene
-    it = Iteration(c, cams, imgs, stride=1, channels=3)
-    S = it.samples(P, Rh, th)
+    from tracker.tracking.fit import State
+    c, cams, Rh, th, P, imgs, F, truth = scene
+    pyr = F.pyramid([im[..., ::-1] for im in imgs])
+    lev = F.level(0, 1)
+    S = F.samples(lev, truth)
     med = []
     for dP in (0.0, 1.5):
         Pq = P.copy()
         Pq[0] += dP
-        o = residual_jacobian(cams[0], it.images[0], S[0], c, Pq, Rh, th + [dP * 5, 0, 0], jacobian=False)
-        v = o["valid"]
-        assert v.float().mean() > 0.95
-        med.append(float(o["r"][v].abs().mean()))
+        ev = F.evaluate(lev, pyr[0], S, State(Pq, Rh, th + [dP * 5, 0, 0]), jacobian=False)
+        n0 = ev.sizes[0]
+        v = ev.valid[:n0]
+        assert v.mean() > 0.95
+        med.append(float(np.abs(ev.r[:n0][v]).mean()))
     assert med[0] < 0.05 and med[1] > 1.3 * med[0], med
 
 
 def test_bad_inputs(scene):
-    c, cams, Rh, th, P, imgs = scene
+    c, cams, Rh, th, P, imgs, F, truth = scene
     tex = key_textures(c)
-    img = image_tensor(imgs[0])
+    img = np.ascontiguousarray(imgs[0][..., 0])
     S = surface_samples(c, np.array([0, 1]), np.full((2, 3), 1 / 3), tex)
     with pytest.raises(FapcloneError, match="does not match camera"):
-        residual_jacobian(cams[0], image_tensor(imgs[0][:-1]), S, c, P, Rh, th)
+        evaluate([View(cams[0], img[:-1], S)], c, P, Rh, th)
     with pytest.raises(FapcloneError, match="P must have 6"):
-        residual_jacobian(cams[0], img, S, c, P[:5], Rh, th)
+        evaluate([View(cams[0], img, S)], c, P[:5], Rh, th)
     with pytest.raises(FapcloneError, match="rotation"):
-        residual_jacobian(cams[0], img, S, c, P, Rh[:2], th)
-    with pytest.raises(FapcloneError, match="channels"):
-        residual_jacobian(cams[0], image_tensor(imgs[0], 3), S, c, P, Rh, th)
+        evaluate([View(cams[0], img, S)], c, P, Rh[:2], th)
+    with pytest.raises(FapcloneError, match="grey"):
+        evaluate([View(cams[0], imgs[0], S)], c, P, Rh, th)
     with pytest.raises(FapcloneError, match="outside"):
         surface_samples(c, np.array([len(c.faces)]), np.full((1, 3), 1 / 3), tex)
-    with pytest.raises(FapcloneError):
-        image_tensor(np.zeros((4, 4, 2)))
+    with pytest.raises(FapcloneError, match="normals"):
+        surface_samples(c, np.array([0]), np.full((1, 3), 1 / 3), tex, order=2)
+    with pytest.raises(FapcloneError, match="channels"):
+        key_textures(c, 2)
 
 
 def test_key_texture_mipmap_and_texel_footprint(default_clone):

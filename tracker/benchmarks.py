@@ -1,13 +1,14 @@
 """Benchmarks behind `fapclone bench …`: each times the code path the product runs and returns a dict
 (the CLI prints it as JSON).
 
-- `bench_render`: one solver iteration of the fitting loop (visibility + residual + Jacobian, 2 views)
-  and its Jacobian check against central differences.
+- `bench_iteration`: one Levenberg–Marquardt evaluation of the tracker (`Fitter.evaluate`), one LM
+  iteration and one visibility pass at the tracker's settings, and the Jacobian of that evaluation
+  against central differences.
 - `bench_fap`: codec (encode, decode) and interpretation throughput.
 - `bench_track`: synthesise a recording, track it, compare with the ground truth.
 - `bench_calibrate`: board detection and stereo calibration on real image pairs.
 
-The scene of `bench_render`: the default clone, front + profile (75°) views framing the face, OpenCV
+The scene of `bench_iteration`: the default clone, front + profile (75°) views framing the face, OpenCV
 lens distortion; observed images are the clone's own texture rendered at a nearby posture and blurred.
 """
 from __future__ import annotations
@@ -46,59 +47,9 @@ def bench_rig(clone, width: int, height: int, profile_deg: float = 75.0):
     return cams, Rh, th
 
 
-class Iteration:
-    """The per-view work of one solver iteration, set up once for a clone and its images."""
-
-    def __init__(self, clone, cameras, images, stride: int = 1, channels: int = 1, dtype=None,
-                 texture_scale: float = 1.0):
-        import torch
-
-        from render.camera import sample_grid
-        from render.shading import image_tensor, key_textures
-
-        self.clone, self.cameras, self.stride = clone, cameras, stride
-        self.grids = [sample_grid(c, stride) for c in cameras]
-        self.images = [image_tensor(im, channels) for im in images]
-        self.textures = key_textures(clone, channels, texture_scale)
-        self.dtype = dtype or torch.float32
-        self.gain_bias = [(None, None)] * len(cameras)   # per view, carried to the next iteration
-
-    def samples(self, P, Rh, th):
-        """Visibility pass of every view at the estimate → list of Samples."""
-        from render.raster import edge_mask, rasterize, visible_samples
-        from render.shading import surface_samples
-
-        Xw = self.clone.vertices(P) @ Rh.T + th
-        out = []
-        for grid in self.grids:
-            ras = rasterize(grid, Xw, self.clone.faces)
-            tri, bary, pix = visible_samples(ras, edge_mask(ras))
-            out.append(surface_samples(self.clone, tri, bary, self.textures, pix, dtype=self.dtype))
-        return out
-
-    def __call__(self, P, Rh, th):
-        """One iteration: samples, residuals, Jacobians, gain/bias, IRLS weights, normal equations."""
-        from render.shading import normal_equations, residual_jacobian, robust_weights, solve_gain_bias
-
-        H = np.zeros((12, 12))
-        g = np.zeros(12)
-        n = 0
-        for v, (cam, img, S) in enumerate(zip(self.cameras, self.images, self.samples(P, Rh, th))):
-            gain, bias = self.gain_bias[v]
-            o = residual_jacobian(cam, img, S, self.clone, P, Rh, th, gain, bias, jacobian=True)
-            w = robust_weights(o["r"], o["valid"])
-            self.gain_bias[v] = solve_gain_bias(o["observed"], o["model"], w)
-            Hv, gv = normal_equations(o["r"], o["J"], w)
-            H += Hv.numpy()
-            g += gv.numpy()
-            n += len(S)
-        return H, g, n
-
-
 def observed_images(clone, cameras, P, Rh, th, channels: int = 3):
     """Images of the clone's blended texture at P from each camera (numpy reference, blurred)."""
     import cv2
-    import torch
 
     from render.raster import rasterize
     from render.shading import bilinear
@@ -113,76 +64,83 @@ def observed_images(clone, cameras, P, Rh, th, channels: int = 3):
         uv = np.einsum("nk,nkc->nc", ras.bary[m].astype(np.float64), clone.uv[clone.faces[ras.tri_id[m]]])
         Ht, Wt = tex.shape[:2]
         xy = np.stack([uv[:, 0] * Wt - 0.5, uv[:, 1] * Ht - 0.5], 1).clip(0, [Wt - 1, Ht - 1])
-        img[m] = bilinear(torch.from_numpy(tex), torch.from_numpy(xy.astype(np.float32)))[0].numpy()
+        img[m] = bilinear(tex, xy.astype(np.float32))[0]
         out.append(cv2.GaussianBlur(img, (0, 0), 1.0))
     return out
 
 
-def jacobian_check(it: Iteration, P, Rh, th) -> float:
-    """Max over the 12 unknowns of ‖J − J_fd‖ / ‖J_fd‖ (central differences, float64), both views."""
-    import torch
+def iteration_setup(speaker="default", width: int = 320, height: int = 240, options=None):
+    """The scene of `bench_iteration`: a Fitter at the tracker's settings (or `options`), the frame's
+    pyramid and the state it is evaluated at (P = 0.5 on the first two parameters; the images show
+    P + 0.2). Returns (fitter, pyramid, state)."""
+    import cv2
 
-    from render.camera import so3_exp
-    from render.shading import residual_jacobian
-
-    S64 = [s.to(torch.float64) for s in it.samples(P, Rh, th)]
-    imgs = [im.double() for im in it.images]
-    eps = np.r_[[1e-5] * 6, [1e-7] * 3, [1e-5] * 3]
-
-    def stacked(x, jac=False):
-        Pp, R, t = P + x[:6], so3_exp(x[6:9]) @ Rh, th + x[9:]
-        outs = [residual_jacobian(c, im, s, it.clone, Pp, R, t, jacobian=jac)
-                for c, im, s in zip(it.cameras, imgs, S64)]
-        r = torch.cat([o["r"].reshape(-1) for o in outs]).numpy()
-        return (r, torch.cat([o["J"].reshape(-1, 12) for o in outs]).numpy()) if jac else r
-
-    _, J = stacked(np.zeros(12), jac=True)
-    worst = 0.0
-    for j in range(12):
-        e = np.zeros(12)
-        e[j] = eps[j]
-        fd = (stacked(e) - stacked(-e)) / (2 * eps[j])
-        worst = max(worst, float(np.linalg.norm(J[:, j] - fd) / max(np.linalg.norm(fd), 1e-300)))
-    return worst
-
-
-def bench_render(speaker="default", width: int = 320, height: int = 240, stride: int = 2,
-                 channels: int = 1, iterations: int = 40, threads: int = 1) -> dict:
-    """Median/p90 time of one solver iteration (`Iteration`) and the Jacobian's max relative error."""
-    import torch
-
-    from render.shading import texel_footprint
     from tracker.clones.speakers import get_clone
+    from tracker.tracking.fit import FitOptions, Fitter, State
 
-    if width < 16 or height < 16:
-        raise FapcloneError(f"--width/--height must be >= 16, got {width}x{height}")
-    if iterations < 1 or stride < 1:
-        raise FapcloneError("--iterations and --stride must be >= 1")
-    if threads > 0:
-        torch.set_num_threads(threads)
     clone = get_clone(speaker)
     cams, Rh, th = bench_rig(clone, width, height)
     P = np.zeros(clone.n_params)
     P[: min(2, clone.n_params)] = 0.5
-    images = observed_images(clone, cams, P + 0.2, Rh, th)
-    # textures at the views' mipmap level (about a texel per pixel), as the tracker samples them
-    scale = 1.0 / max(1.0, texel_footprint(clone, cams[0], clone.vertices(P) @ Rh.T + th))
-    it = Iteration(clone, cams, images, stride, channels, texture_scale=scale)
-    _, _, n = it(P, Rh, th)                                   # warm-up
+    frames = [cv2.cvtColor(np.clip(im * 255 + 0.5, 0, 255).astype(np.uint8), cv2.COLOR_RGB2BGR)
+              for im in observed_images(clone, cams, P + 0.2, Rh, th)]    # as a video reader gives them
+    fitter = Fitter(clone, cams, options or FitOptions())
+    return fitter, fitter.pyramid(frames), State(P, Rh, th)
+
+
+def _median_ms(f, repeat: int) -> tuple[float, float]:
     times = []
-    for _ in range(iterations):
+    for _ in range(repeat):
         t0 = time.perf_counter()
-        it(P, Rh, th)
+        f()
         times.append(time.perf_counter() - t0)
-    rel = jacobian_check(it, P, Rh, th)
-    return {
-        "views": len(cams), "width": width, "height": height, "samples": n,
-        "stride": stride, "channels": channels,
-        "ms_per_iteration_median": round(1e3 * float(np.median(times)), 3),
-        "ms_per_iteration_p90": round(1e3 * float(np.percentile(times, 90)), 3),
-        "jacobian_max_rel_err": rel, "vertices": clone.n_vertices, "triangles": len(clone.faces),
-        "torch_threads": torch.get_num_threads(), "texture_size": list(it.textures.shape[:2]),
-    }
+    return round(1e3 * float(np.median(times)), 3), round(1e3 * float(np.percentile(times, 90)), 3)
+
+
+def bench_iteration(speaker="default", width: int = 320, height: int = 240, repeat: int = 40,
+                    options=None) -> dict:
+    """Cost of one Levenberg–Marquardt evaluation of the tracker (`Fitter.evaluate`, i.e.
+    `render.shading.evaluate`, with the Jacobian, at the finest pyramid level), of one whole LM
+    iteration (evaluation + priors + damped solve + step) and of one visibility pass
+    (`Fitter.samples`), at the tracker's default settings (`FitOptions()`); the Jacobian of that
+    same evaluation against central differences (`render.shading.jacobian_error`); the same
+    figures at the middle level.
+
+    The scene: `bench_rig` (front + profile views with lens distortion), images of the clone's own
+    blended texture at a nearby posture, blurred (`observed_images`), 8-bit as from a video.
+    """
+    from render.shading import View, jacobian_error
+
+    if width < 16 or height < 16:
+        raise FapcloneError(f"--width/--height must be >= 16, got {width}x{height}")
+    if repeat < 1:
+        raise FapcloneError(f"--iterations must be >= 1, got {repeat}")
+    fitter, pyr, state = iteration_setup(speaker, width, height, options)
+    out = {"views": len(fitter.cameras), "width": width, "height": height,
+           "shading_order": fitter.opt.shading_order, "levels": []}
+    for li in (0, 1) if len(pyr) > 1 else (0,):
+        level = fitter.level(li, fitter.stride_of(li))
+        samples = fitter.samples(level, state)
+        first = fitter.evaluate(level, pyr[li], samples, state)                 # a level's first evaluation
+        vis, vis90 = _median_ms(lambda: fitter.samples(level, state), max(5, repeat // 4))
+        ev, ev90 = _median_ms(lambda: fitter.evaluate(level, pyr[li], samples, state, first.scale,
+                                                      first.weights), repeat)
+        it, _ = _median_ms(lambda: fitter._levenberg_marquardt(level, pyr[li], samples, state, state, 1), repeat)
+        views = [View(c, im, S) for c, im, S in zip(level.cameras, pyr[li], samples)]
+        row = {"level": li, "stride": level.stride, "image_size": list(level.cameras[0].size),
+               "samples": sum(len(S) for S in samples), "valid_samples": first.n,
+               "ms_per_evaluation_median": ev, "ms_per_evaluation_p90": ev90,
+               "ms_per_iteration_median": it, "ms_visibility_median": vis, "ms_visibility_p90": vis90,
+               "jacobian_max_rel_err": jacobian_error(views, fitter.clone, state.P, state.R, state.t,
+                                                      dtype=fitter.opt.dtype)}
+        out["levels"].append(row)
+    finest = out["levels"][0]
+    out.update({k: finest[k] for k in ("samples", "stride", "ms_per_evaluation_median", "ms_per_evaluation_p90",
+                                       "ms_per_iteration_median", "ms_visibility_median", "jacobian_max_rel_err")})
+    out.update({"vertices": fitter.clone.n_vertices, "triangles": len(fitter.clone.faces),
+                "texture_size": list(fitter.level(0, fitter.stride_of(0)).textures.shape[:2]),
+                "load_average_1min": os.getloadavg()[0] if hasattr(os, "getloadavg") else None})
+    return out
 
 
 # ------------------------------------------------------------------ FAP codec

@@ -1,9 +1,13 @@
-"""`fapclone bench render`: cost of one solver iteration of the fitting loop (`tracker.benchmarks`).
+"""`fapclone bench iteration` (alias `bench render`): the cost of one Levenberg–Marquardt evaluation
+of the tracker (`tracker.benchmarks.bench_iteration`).
 
-One iteration = for every view: visibility pass on the sample grid, edge mask, sample
-precomputation, residuals + analytic Jacobian, gain/bias, IRLS weights and the 12×12 normal
-equations. The scene: the default clone, front + profile (75°) views framing the face, OpenCV lens
-distortion; observed images are the clone's own texture rendered at a nearby posture and blurred.
+One evaluation = `Fitter.evaluate` at the tracker's default settings, both views: the compiled
+sample pass (projection, bilinear sample and gradient, blended texture, Jacobian rows), the
+per-view shading solve, Huber IRLS weights and the 12×12 normal equations; also one whole LM
+iteration (+ priors, damped solve) and one visibility pass (`Fitter.samples`), at the finest and
+the middle pyramid level, and the Jacobian of that evaluation against central differences. The
+scene: the default clone, front + profile (75°) views framing the face, OpenCV lens distortion;
+observed images are the clone's own texture rendered at a nearby posture and blurred.
 """
 from __future__ import annotations
 
@@ -11,22 +15,17 @@ from tracker.cli.util import print_json
 
 
 def register(commands, bench) -> None:
-    q = bench.add_parser("render", help="one solver iteration: visibility + residual + Jacobian, 2 views")
+    q = bench.add_parser("iteration", aliases=["render"],
+                         help="one LM evaluation of the tracker (residual, Jacobian, shading, normal equations)")
     q.add_argument("--speaker", default="default", help="speaker name or clone .npz (default: default)")
     q.add_argument("--width", type=int, default=320)
     q.add_argument("--height", type=int, default=240)
-    q.add_argument("--stride", type=int, default=2,
-                   help="sample grid step, pixels (default 2, the tracker's finest level)")
-    q.add_argument("--channels", type=int, default=1, choices=(1, 3), help="1 grey (default) or 3 RGB")
-    q.add_argument("--iterations", type=int, default=40, help="timed iterations (default 40)")
-    q.add_argument("--threads", type=int, default=1,
-                   help="torch threads (default 1, as the tracker; 0: torch's choice)")
+    q.add_argument("--iterations", type=int, default=40, help="timed evaluations (default 40)")
     q.add_argument("--json", action="store_true", help="print JSON only")
-    q.set_defaults(func=cmd_bench_render)
+    q.set_defaults(func=cmd_bench_iteration)
 
 
-def cmd_bench_render(args) -> int:
-    from tracker.benchmarks import bench_render
-    print_json(bench_render(args.speaker, args.width, args.height, args.stride, args.channels,
-                            args.iterations, args.threads))
+def cmd_bench_iteration(args) -> int:
+    from tracker.benchmarks import bench_iteration
+    print_json(bench_iteration(args.speaker, args.width, args.height, args.iterations))
     return 0

@@ -1,7 +1,7 @@
 """`fapclone track`, `fapclone overlay` and `fapclone bench track`.
 
     fapclone track --clone C --calib calib.json --video v0.mp4 [--video v1.mp4 …] -o track.npz
-                   [--csv FILE] [--init-pose RX,RY,RZ,TX,TY,TZ] [--device cpu|cuda] [--levels 2]
+                   [--csv FILE] [--init-pose RX,RY,RZ,TX,TY,TZ] [--device cpu] [--levels 3]
     fapclone overlay --clone C --calib calib.json --video v0.mp4 [--video v1.mp4] --track track.npz
                    -o overlay.mp4
     fapclone bench track [--json] [--seconds 10] [--speaker default] [--width 320 --height 240]
@@ -60,7 +60,7 @@ def register(commands, bench) -> None:
 
 
 def _solver_args(p) -> None:
-    p.add_argument("--device", default="cpu", help="torch device: cpu (default) or cuda")
+    p.add_argument("--device", default="cpu", help="cpu (the only device: the fitting loop is compiled numba code)")
     p.add_argument("--levels", type=int, default=None, help="pyramid levels (default 2)")
     p.add_argument("--iterations", default=None, metavar="N,N", help="LM iterations per level, coarsest first")
     p.add_argument("--stride", default=None, metavar="S,S", help="sample stride per level, coarsest first")
@@ -75,16 +75,12 @@ def _ints(spec, what):
 
 def solver_options(args, init_pose=None):
     """TrackOptions from the CLI arguments."""
-    import torch
-
     from tracker.tracking.fit import FitOptions
     from tracker.tracking.track import TrackOptions
 
     dev = str(args.device)
-    if dev.startswith("cuda") and not torch.cuda.is_available():
-        raise FapcloneError("--device cuda: no CUDA device is available")
-    if dev != "cpu" and not dev.startswith("cuda"):
-        raise FapcloneError(f"--device must be cpu or cuda, got {dev!r}")
+    if dev != "cpu":
+        raise FapcloneError(f"--device {dev}: the fitting loop runs on the CPU only (compiled numba loops)")
     base = FitOptions()
     levels = base.levels if args.levels is None else args.levels
     its = _ints(args.iterations, "iterations") if args.iterations else None

@@ -32,7 +32,6 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-from scipy.interpolate import PchipInterpolator
 
 from render.camera import Camera, look_at, so3_exp, so3_log_continuous
 from render.clone import Clone
@@ -182,6 +181,8 @@ def speech_trajectory(clone: Clone, n_frames: int, fps: float, rng: np.random.Ge
     co[inner] = (1 - coarticulation) * vals[inner] + coarticulation * 0.5 * (vals[inner - 1] + vals[inner + 1])
     if len(times) < 2 or n_frames == 1:
         return np.repeat(neutral[None], n_frames, 0), phones
+    from scipy.interpolate import PchipInterpolator   # here: the tracker imports this module (face_box)
+
     P = PchipInterpolator(times, co, axis=0)(np.arange(n_frames) / fps)
     for label, n0, n1 in phones:   # exact at held closures (PCHIP is flat there, snap the rounding)
         if is_bilabial(label) or label == "sil":

@@ -4,11 +4,13 @@ The algorithm (DESIGN.md, "Rendering and fitting"), per frame, coarse to fine ov
 
     for each level (coarsest first):
         visibility pass of every view at the estimate (render.raster, on the level's sample grid;
-        silhouette/occlusion edges and grazing triangles dropped) → fixed surface samples
+        silhouette/occlusion edges, grazing triangles and masked-out pixels dropped) → fixed
+        surface samples (render.shading.surface_samples)
         repeat (Levenberg–Marquardt on x = [P (p), δω (3), δt (3)]):
-            r_s = I_v(π_v(X_s)) − (s_v(n_s)·T(uv_s; P) + b_v)     residual + analytic Jacobian
-            s_v, b_v: per-view shading field and bias, closed-form weighted least squares
-            IRLS (Huber) weights, Gauss-Newton normal equations
+            one evaluation (render.shading.evaluate):
+                r_s = I_v(π_v(X_s)) − (s_v(n_s)·T(uv_s; P) + b_v)     residual + analytic Jacobian
+                s_v, b_v: per-view shading field and bias, closed-form weighted least squares
+                Huber IRLS weights, Gauss–Newton normal equations
             + prior on P (Gaussian, clone's param_std, soft barrier outside param_ranges)
             + temporal term towards the constant-velocity prediction
             step δx = −(H + λ·diag H)⁻¹ g, R ← exp([δω]×)·R, t ← t + δt
@@ -16,15 +18,19 @@ The algorithm (DESIGN.md, "Rendering and fitting"), per frame, coarse to fine ov
 Shading model: the recordings are lit (ambient + Lambert, `render.gl`), so an observed pixel is the
 texture times a smooth function of the surface normal. Each view fits s_v(n) = a·φ(n) with φ the
 monomials of the world normal up to `shading_order` (0: a plain gain, 1: 1 + linear, 2: + quadratic)
-and a bias b_v. The shading of a sample is held fixed in the Jacobian (like the gain of
-render.shading), and the sample normals are refreshed with the visibility.
+and a bias b_v. The shading of a sample is held fixed in the Jacobian, and the sample normals are
+refreshed with the visibility.
 
 Images are grey (BT.601 luma) float32 in [0, 1]; a level's image is the frame area-resized by
 2^−level and lightly blurred; the key textures are pre-filtered to the level's texel footprint so the
 model is compared with the observation at the same scale (GL mipmapping does the same).
 
-Torch runs single-threaded by default on CPU: on a loaded 2-core machine torch's intra-op threads
-spin and make these small tensors ~30× slower.
+Sample masks (the hook for real video, e.g. a face region from landmarks): `Fitter.pyramid(images,
+masks=...)` takes per view an optional (H, W) image-space mask (non-zero = use); samples whose
+sample-grid cell is mostly outside it are dropped in every visibility pass of that frame.
+
+Everything runs on the CPU in numpy and compiled numba loops (render.shading, render.raster);
+torch is not imported.
 """
 from __future__ import annotations
 
@@ -32,14 +38,13 @@ from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
-import torch
 
 from render.camera import Camera, sample_grid, scaled_camera, so3_exp, so3_log
 from render.clone import Clone, face_geometry, vertex_normals
 from render.errors import FapcloneError
 from render.raster import edge_mask, grazing_mask, rasterize, visible_samples
-from render.shading import (Samples, blend_weights_jacobian, key_textures, observe, pose_jacobian,
-                            surface_normals, surface_samples, texel_footprint)
+from render.shading import (HUBER, Evaluation, Samples, View, evaluate, key_textures, shading_basis,  # noqa: F401
+                            surface_samples, texel_footprint)
 
 
 #: Smallest image side (pixels) of the top pyramid level.
@@ -73,9 +78,12 @@ class FitOptions:
         min_samples: fewer visible samples than this over all views = face lost.
         extra_iterations: up to this many more iterations per level while the last one lowered
             the cost by more than `extra_gain` per sample (in units of the residual scale²).
-        dtype: torch dtype of the residual computation.
-        device: torch device (the visibility pass stays on the CPU).
-        threads: torch CPU threads (1 is fastest on a shared machine).
+        dtype: dtype of the Jacobian rows and of the normal-equation products (numpy dtype or
+            its name; a torch dtype is read by name): float32 (default: half the memory traffic,
+            the Jacobian check still holds to ~1e-7) or float64 (for checks). The per-sample
+            arithmetic is float64, the normal equations are solved in float64.
+        device: "cpu", the only one: the loop is numpy + compiled numba code.
+            (The torch-era field `threads` is gone: nothing in the loop uses torch.)
     """
 
     levels: int = 3
@@ -83,7 +91,7 @@ class FitOptions:
     stride: tuple[int, ...] = (1, 2, 2)
     blur: float = 0.6
     shading_order: int = 2
-    huber: float = 1.345
+    huber: float = HUBER
     prior_std: float = 1.0
     barrier_std: float = 0.05
     barrier_margin: float = 0.1
@@ -93,9 +101,8 @@ class FitOptions:
     min_samples: int = 100
     extra_iterations: int = 4
     extra_gain: float = 0.02
-    dtype: torch.dtype = torch.float32
+    dtype: object = np.float32
     device: str = "cpu"
-    threads: int = 1
 
     def __post_init__(self):
         L = int(self.levels)
@@ -110,8 +117,18 @@ class FitOptions:
             raise FitError(f"stride needs {L} positive steps (coarsest first), got {self.stride}")
         if self.shading_order not in (0, 1, 2):
             raise FitError(f"shading_order must be 0, 1 or 2, got {self.shading_order}")
+        if str(self.device) != "cpu":
+            raise FitError(f"device {self.device!r}: the fitting loop runs on the CPU only (compiled numba "
+                           f"loops; at ~10k samples a frame a GPU would wait on kernel launches)")
+        try:
+            dt = np.dtype(str(self.dtype).removeprefix("torch.") if not isinstance(self.dtype, type) else self.dtype)
+        except TypeError:
+            dt = None
+        if dt not in (np.float32, np.float64):
+            raise FitError(f"dtype must be float32 or float64, got {self.dtype!r}")
         object.__setattr__(self, "iterations", its)
         object.__setattr__(self, "stride", st)
+        object.__setattr__(self, "dtype", dt.type)
 
 
 # -------------------------------------------------------------------- state
@@ -196,32 +213,29 @@ class Level:
     cameras: list
     grids: list
     stride: int
-    textures: torch.Tensor   # (Ht, Wt, K, 1) pre-filtered key textures
+    textures: np.ndarray   # (Ht, Wt, K, 1) grey key textures pre-filtered to the level
 
 
-def shading_basis(n: torch.Tensor, order: int) -> torch.Tensor:
-    """(N, B) monomials of unit normals n (N, 3): 1 | nx ny nz | nx² ny² nxny nxnz nynz."""
-    cols = [torch.ones_like(n[:, 0])]
-    if order >= 1:
-        cols += [n[:, 0], n[:, 1], n[:, 2]]
-    if order >= 2:
-        cols += [n[:, 0] ** 2, n[:, 1] ** 2, n[:, 0] * n[:, 1], n[:, 0] * n[:, 2], n[:, 1] * n[:, 2]]
-    return torch.stack(cols, 1)
+class Pyramid(list):
+    """Per level (0 = full resolution), per view, the (H, W) float32 grey image of a frame; `masks`
+    per level per view the (H, W) float32 coverage of the frame's sample mask (None: no mask)."""
+
+    def __init__(self, levels, masks=None):
+        super().__init__(levels)
+        self.masks = masks if masks is not None else [[None] * len(lv) for lv in levels]
 
 
-class LevelSamples(list):
-    """Per view (Samples, shading basis φ (N_v, B)) of one visibility pass, plus the views'
-    model-side arrays concatenated for batched evaluation: X0 (N, 3), M (N, 3, p), tex (N, K)
-    (grey), sizes (V,) the N_v."""
+def grid_mask(coverage: np.ndarray, stride: int, grid: Camera) -> np.ndarray:
+    """(Hg, Wg) bool of the sample-grid cells (`render.camera.sample_grid(level camera, stride)`)
+    at least half covered by a level's mask `coverage` (H, W) in [0, 1].
 
-    def __init__(self, views):
-        super().__init__(views)
-        self.sizes = [len(S) for S, _ in views]
-        full = [S for S, _ in views if len(S)]
-        if full:
-            self.X0 = torch.cat([S.X0 for S in full])
-            self.M = torch.cat([S.M for S in full])
-            self.tex = torch.cat([S.tex[:, :, 0] for S in full])
+    Grid pixel (i, j) is the image point (stride·i + 0.5, stride·j + 0.5): the centre of the 2×2
+    pixels from (stride·i, stride·j).
+    """
+    c = coverage
+    cell = 0.25 * (c[:-1, :-1] + c[1:, :-1] + c[:-1, 1:] + c[1:, 1:])
+    Wg, Hg = grid.size
+    return cell[::stride, ::stride][:Hg, :Wg] >= 0.5
 
 
 # ------------------------------------------------------------------- fitter
@@ -242,14 +256,6 @@ class Fitter:
         if not self.cameras:
             raise FitError("fitting needs at least one camera")
         self.opt = options or FitOptions()
-        try:
-            self.device = torch.device(self.opt.device)
-        except (RuntimeError, TypeError):
-            raise FitError(f"unknown torch device {self.opt.device!r}") from None
-        if self.device.type == "cuda" and not torch.cuda.is_available():
-            raise FitError("no CUDA device is available (use --device cpu)")
-        if self.device.type == "cpu" and self.opt.threads:
-            torch.set_num_threads(int(self.opt.threads))
         self.p = clone.n_params
         std = np.asarray(clone.info.get("param_std", np.ones(self.p)), np.float64).reshape(-1)
         self.param_std = std if std.shape == (self.p,) and np.all(std > 0) else np.ones(self.p)
@@ -275,168 +281,110 @@ class Fitter:
             self._levels[key] = Level(s, cams, grids, stride, key_textures(self.clone, 1, 1.0 / max(tpp, 1e-6)))
         return self._levels[key]
 
-    def pyramid(self, images, levels: int | None = None) -> list[list[torch.Tensor]]:
-        """Per level (0 = full), per view, the (H, W, 1) float32 image tensor.
+    def pyramid(self, images, levels: int | None = None, masks=None) -> Pyramid:
+        """Per level (0 = full), per view, the (H, W) float32 grey image (`Pyramid`).
 
         Args:
             images: V images ((H, W, 3) BGR uint8 or (H, W) grey float).
+            levels: number of levels (default `n_levels`).
+            masks: optional per view (H, W) sample mask of the frame (bool or [0, 1]; non-zero =
+                use; None entries = no mask): samples outside it are dropped (`grid_mask`).
         """
         L = levels or self.n_levels
         if len(images) != len(self.cameras):
             raise FitError(f"{len(images)} images for {len(self.cameras)} cameras")
+        if masks is not None and len(masks) != len(self.cameras):
+            raise FitError(f"{len(masks)} masks for {len(self.cameras)} cameras")
         out = [[] for _ in range(L)]
-        for cam, img in zip(self.cameras, images):
+        cover = [[] for _ in range(L)]
+        for v, (cam, img) in enumerate(zip(self.cameras, images)):
             g = grey(img)
             if (g.shape[1], g.shape[0]) != tuple(cam.size):
                 raise FitError(f"view {cam.name!r}: image {g.shape[1]}x{g.shape[0]}, calibrated for "
                                f"{cam.size[0]}x{cam.size[1]}")
+            m = None if masks is None or masks[v] is None else self._mask(masks[v], cam)
             cur = g
             for lev in range(L):
                 if lev > 0:
                     size = scaled_camera(cam, 0.5 ** lev).size
                     cur = cv2.resize(g, size, interpolation=cv2.INTER_AREA)
                 b = cv2.GaussianBlur(cur, (0, 0), self.opt.blur) if self.opt.blur > 0 else cur
-                out[lev].append(torch.from_numpy(np.ascontiguousarray(b)[..., None]).to(self.device))
-        return out
+                out[lev].append(np.ascontiguousarray(b, np.float32))
+                cover[lev].append(None if m is None else
+                                  (m if lev == 0 else cv2.resize(m, cur.shape[::-1], interpolation=cv2.INTER_AREA)))
+        return Pyramid(out, cover)
+
+    @staticmethod
+    def _mask(mask, cam: Camera) -> np.ndarray:
+        m = np.asarray(mask)
+        if m.shape != (cam.size[1], cam.size[0]):
+            raise FitError(f"view {cam.name!r}: mask {m.shape[::-1]}, image {cam.size[0]}x{cam.size[1]}")
+        return (m > 0).astype(np.float32) if m.dtype == bool or m.dtype.kind in "iu" else np.clip(m, 0, 1).astype(np.float32)
 
     # -- visibility
-    def samples(self, level: Level, state: State):
-        """Per view (Samples, shading basis φ (N, B)) at the estimate (render.raster visibility on
-        the level's sample grid, edges and grazing triangles dropped)."""
+    def samples(self, level: Level, state: State, masks=None) -> list[Samples]:
+        """Per view the visible `Samples` at the estimate (render.raster visibility on the level's
+        sample grid; edges, grazing triangles and, with `masks` (per view the level's mask
+        coverage, `Pyramid.masks[level]`), masked-out cells dropped), with their shading basis."""
         Xw = state.world_vertices(self.clone)
         f = self._faces64
         geometry = face_geometry(Xw, f)                                  # world frame, all views
         nw = vertex_normals(Xw, f, geometry.normals)
         out = []
-        for grid in level.grids:
+        for v, grid in enumerate(level.grids):
             ras = rasterize(grid, Xw, f)
-            tri, bary, pix = visible_samples(ras, edge_mask(ras), grazing_mask(grid, geometry))
-            S = surface_samples(self.clone, tri, bary, level.textures, pix, dtype=self.opt.dtype)
-            if self.device.type != "cpu":
-                S = Samples(S.tri, S.bary, *(x.to(self.device) for x in (S.X0, S.M, S.tex)), S.pix)
-            n = torch.from_numpy(surface_normals(nw, f, tri, bary))
-            out.append((S, shading_basis(n.to(self.device, self.opt.dtype), self.opt.shading_order)))
-        return LevelSamples(out)
+            drop = edge_mask(ras)
+            if masks is not None and masks[v] is not None:
+                drop |= ~grid_mask(masks[v], level.stride, grid)
+            tri, bary, pix = visible_samples(ras, drop, grazing_mask(grid, geometry))
+            out.append(surface_samples(self.clone, tri, bary, level.textures, pix, nw, self.opt.shading_order))
+        return out
 
     # -- one evaluation
-    def _tensors(self, state: State):
-        dt, dev = self.opt.dtype, self.device
-        return tuple(torch.as_tensor(a, dtype=dt, device=dev) for a in (state.P, state.R, state.t))
-
     def evaluate(self, level: Level, images, samples, state: State, scale=None, weights=None,
-                 jacobian: bool = True, shading=None):
-        """Residuals of every view at `state`, shading solved (or given: `shading`, per view the
-        (B + 1,) coefficients, shading then bias), Huber IRLS weights, normal equations.
+                 jacobian: bool = True, shading=None) -> Evaluation:
+        """`render.shading.evaluate` of the level's views at `state`: residuals, shading solved
+        (or given: `shading`, per view the (B + 1,) coefficients), Huber IRLS weights (`scale`:
+        the robust scale, None = this evaluation's MAD), normal equations (with `jacobian`).
 
-        r_s = obs_s − (s_v(n_s)·T_s + b_v); J_s = d obs_s/dx − s_v(n_s)·[dT_s/dP, 0, 0]
-        (render.shading.observe and pose_jacobian, all views in one batch).
-        Returns a dict: H (n, n), g (n,) (normalised by scale²; with jacobian), cost (Huber/scale²),
-        scale, weights (per view (N,)), n (valid samples), rms (RMS residual), contrast (std of
-        the observed samples), shading (per view coefficients).
+        Args:
+            level: `level(...)`; images: the level's images (`pyramid[index]`); samples: the
+                level's `samples(...)`; weights: per view shading-solve weights (IRLS weights of
+                the level's best evaluation) or None.
         """
-        dt = self.opt.dtype
-        p = self.p
-        if not isinstance(samples, LevelSamples):
-            samples = LevelSamples(list(samples))
-        rs, valids, coefs, obs_all, shades, grads = [], [], [], [], [], []
-        if any(samples.sizes):
-            w_b, dw_b = (x.to(self.device) for x in
-                         blend_weights_jacobian(self.clone, torch.as_tensor(state.P, dtype=dt)))
-            P, Rh, th = self._tensors(state)
-            A_all = (samples.X0 + samples.M @ P) @ Rh.T                   # (N, 3) R_h X_m, all views
-            T_all = samples.tex @ w_b
-            sizes = [n for n in samples.sizes if n]
-            A_v, T_v = torch.split(A_all, sizes), torch.split(T_all, sizes)
-        i = 0
-        for v, (cam, img, (S, phi)) in enumerate(zip(level.cameras, images, samples)):
-            if len(S) == 0:
-                coefs.append(None)
-                continue
-            T = T_v[i]
-            obs, valid, _, grad = observe(cam, img, A_v[i], th, jacobian)
-            obs = obs[:, 0]
-            i += 1
-            m = valid.to(dt)
-            if shading is not None:
-                coef = torch.as_tensor(np.asarray(shading[v]), dtype=dt, device=self.device)
-            else:
-                wv = m if weights is None or weights[v] is None else weights[v]
-                A = torch.cat([T[:, None] * phi, torch.ones_like(T)[:, None]], 1)  # (N, B + 1)
-                Aw = A * wv[:, None]
-                G = (Aw.T @ A).double()
-                G += 1e-9 * torch.eye(G.shape[0], dtype=G.dtype, device=G.device) * (G.diagonal().max() + 1e-12)
-                coef = torch.linalg.solve(G, (Aw.T @ obs).double()).to(dt)
-            shade = phi @ coef[:-1]
-            rs.append((obs - shade * T - coef[-1]) * m)
-            valids.append(valid)
-            coefs.append(coef)
-            obs_all.append(obs[valid])
-            shades.append(shade)
-            grads.append(grad)
-        if not rs:
-            return dict(H=np.zeros((p + 6, p + 6)), g=np.zeros(p + 6), cost=0.0, scale=scale or 1.0,
-                        weights=[None] * len(samples), n=0, rms=float("inf"), contrast=0.0,
-                        shading=coefs)
-        r = torch.cat(rs)
-        valid = torch.cat(valids)
-        rv = r[valid]
-        n_valid = int(rv.numel())
-        if scale is None:
-            scale = max(1.4826 * float(rv.abs().median()), 1e-3) if n_valid else 1.0
-        k = self.opt.huber * scale
-        a = r.abs()
-        w = torch.clamp(k / a.clamp(min=1e-12), max=1.0) * valid.to(dt)
-        rho = torch.where(a <= k, 0.5 * a * a, k * a - 0.5 * k * k) * valid.to(dt)
-        cost = float(rho.sum()) / scale ** 2
-        out = dict(cost=cost, scale=scale, n=n_valid,
-                   rms=float(torch.sqrt((rv * rv).mean())) if n_valid else float("inf"),
-                   contrast=float(torch.cat(obs_all).std()) if n_valid > 1 else 0.0,
-                   shading=[None if c is None else c.cpu().numpy() for c in coefs])
-        sizes = [len(x) for x in rs]
-        ws = list(torch.split(w, sizes))
-        out["weights"] = [ws.pop(0) if c is not None else None for c in coefs]
-        if jacobian:
-            dmodel = torch.cat(shades)[:, None] * (samples.tex @ dw_b)          # shading held fixed
-            J = pose_jacobian(torch.cat(grads), A_all, Rh, samples.M, dmodel[:, None], valid)[:, 0]
-            Jw = J * w[:, None]
-            out["H"] = (Jw.T @ J).double().cpu().numpy() / scale ** 2
-            out["g"] = (Jw.T @ r).double().cpu().numpy() / scale ** 2
-        return out
+        views = [View(c, im, S) for c, im, S in zip(level.cameras, images, samples)]
+        return evaluate(views, self.clone, state.P, state.R, state.t, scale=scale, weights=weights,
+                        shading=shading, huber=self.opt.huber, jacobian=jacobian, dtype=self.opt.dtype)
 
     # -- priors
     def prior_terms(self, state: State, prediction: State | None):
         """Quadratic terms (H (n, n), g (n,), cost) of the P prior, the range barrier and the
-        temporal term (Gauss-Newton form of ½·Σ(residual/std)²·2 = Σ(residual/std)²)."""
+        temporal term (Gauss–Newton form of ½·Σ(residual/std)²; all diagonal)."""
         p, opt = self.p, self.opt
-        n = p + 6
-        H = np.zeros((n, n))
-        g = np.zeros(n)
-        cost = 0.0
-
-        def add(sl, r, std):
-            nonlocal cost
-            w = 1.0 / np.asarray(std, np.float64) ** 2
-            idx = np.arange(n)[sl]
-            H[idx, idx] += w
-            g[idx] += w * r
-            cost += float(0.5 * (w * r * r).sum())
-
+        h = np.zeros(p + 6)
+        g = np.zeros(p + 6)
         sp = self.param_std
-        add(slice(0, p), state.P, opt.prior_std * sp)
-        lo, hi = self.ranges[:, 0], self.ranges[:, 1]
+        w = 1.0 / (opt.prior_std * sp) ** 2                              # Gaussian prior on P
+        h[:p] += w
+        g[:p] += w * state.P
+        cost = 0.5 * float(w @ (state.P * state.P))
+        lo, hi = self.ranges[:, 0], self.ranges[:, 1]                    # barrier outside the ranges
         m = opt.barrier_margin * (hi - lo)
         over = np.maximum(state.P - (hi + m), 0) + np.minimum(state.P - (lo - m), 0)
-        bstd = opt.barrier_std * sp
-        wb = (over != 0) / bstd ** 2
-        H[np.arange(p), np.arange(p)] += wb
+        wb = (over != 0) / (opt.barrier_std * sp) ** 2
+        h[:p] += wb
         g[:p] += wb * over
-        cost += float(0.5 * (wb * over * over).sum())
-        if prediction is not None:
+        cost += 0.5 * float(wb @ (over * over))
+        if prediction is not None:                                       # temporal term
             ts_p, ts_r, ts_t = opt.temporal_std
-            add(slice(0, p), state.P - prediction.P, ts_p * sp)
-            add(slice(p, p + 3), so3_log(state.R @ prediction.R.T), np.radians(ts_r))
-            add(slice(p + 3, p + 6), state.t - prediction.t, ts_t)
-        return H, g, cost
+            d = np.concatenate([state.P - prediction.P, so3_log(state.R @ prediction.R.T),
+                                state.t - prediction.t])
+            wt = np.concatenate([1.0 / (ts_p * sp) ** 2, np.full(3, 1.0 / np.radians(ts_r) ** 2),
+                                 np.full(3, 1.0 / ts_t ** 2)])
+            h += wt
+            g += wt * d
+            cost += 0.5 * float(wt @ (d * d))
+        return np.diag(h), g, cost
 
     # -- the solver
     def fit(self, pyramid, init: State, prediction: State | None = None, levels=None,
@@ -444,7 +392,7 @@ class Fitter:
         """Fit one frame.
 
         Args:
-            pyramid: `Fitter.pyramid(images)`.
+            pyramid: `Fitter.pyramid(images)` (its masks, if any, apply).
             init: starting estimate (the prediction, usually).
             prediction: the state the temporal term pulls to (None: no temporal term).
             levels: optional list of pyramid level indices to run, coarsest first (default all).
@@ -454,7 +402,7 @@ class Fitter:
         L = len(pyramid)
         lv = list(range(L - 1, -1, -1)) if levels is None else list(levels)
         its = list(opt.iterations[-len(lv):]) if iterations is None else list(iterations)
-        strides = {i: s for i, s in enumerate(reversed(opt.stride))}
+        masks = getattr(pyramid, "masks", None)
         state = init.copy()
         total = 0
         converged = False
@@ -463,50 +411,56 @@ class Fitter:
         for li, n_it in zip(lv, its):
             if n_it <= 0:
                 continue
-            level = self.level(li, strides.get(li, 1))
-            images = pyramid[li]
-            samples = self.samples(level, state)
-            nsamp = sum(len(s[0]) for s in samples)
+            level = self.level(li, self.stride_of(li))
+            samples = self.samples(level, state, None if masks is None else masks[li])
+            nsamp = sum(len(S) for S in samples)
             if nsamp < opt.min_samples:
                 continue
-            lam = opt.lm_lambda
-            scale, weights, best = None, None, None
-            converged = False
-            gain = 0.0
-            it = 0
-            while it < n_it or (it < n_it + opt.extra_iterations and gain > opt.extra_gain):
-                it += 1
-                ev = self.evaluate(level, images, samples, state, scale, weights)
-                Hp, gp, cp = self.prior_terms(state, prediction)
-                total += 1
-                if best is not None and ev["cost"] + cp > best[1]:
-                    lam *= 10                                   # rejected: back to the best, damp more
-                    gain = np.inf
-                else:
-                    lam = max(lam * 0.1, 1e-7)
-                    if best is not None:
-                        gain = (best[1] - ev["cost"] - cp) / max(ev["n"], 1)
-                    best = (state, ev["cost"] + cp, ev["H"] + Hp, ev["g"] + gp, ev)
-                scale, weights = best[4]["scale"], best[4]["weights"]
-                H, gg = best[2], best[3]
-                D = np.diag(np.maximum(np.diag(H), 1e-12))
-                try:
-                    dx = -np.linalg.solve(H + lam * D, gg)
-                except np.linalg.LinAlgError:
-                    break
-                if not np.all(np.isfinite(dx)):
-                    break
-                state = best[0].step(dx)
-                if (np.abs(dx[:self.p] / self.param_std).max() < opt.tol[0]
-                        and np.abs(dx[self.p:self.p + 3]).max() < opt.tol[1]
-                        and np.abs(dx[self.p + 3:]).max() < opt.tol[2]):
-                    converged = True
-                    break
-            ev = best[4] if best is not None else ev
+            state, ev, n_run, converged = self._levenberg_marquardt(level, pyramid[li], samples, state,
+                                                                    prediction, n_it)
+            total += n_run
         if ev is None:
             return FitResult(state, float("inf"), total, nsamp, float("inf"), False)
-        return FitResult(state, ev["rms"], total, nsamp, float(ev["cost"] / max(ev["n"], 1)), converged,
-                         ev["contrast"], ev["shading"])
+        return FitResult(state, ev.rms, total, nsamp, float(ev.cost / max(ev.n, 1)), converged,
+                         ev.contrast, ev.shading)
+
+    def _levenberg_marquardt(self, level: Level, images, samples, state: State, prediction, n_it: int):
+        """LM iterations on one level's fixed samples, lazy acceptance: a step that raises the cost
+        is undone at the next evaluation and λ grows ×10. Returns (state, the best Evaluation,
+        evaluations run, converged)."""
+        opt = self.opt
+        lam = opt.lm_lambda
+        scale, weights, best = None, None, None
+        converged = False
+        gain = 0.0
+        it = 0
+        while it < n_it or (it < n_it + opt.extra_iterations and gain > opt.extra_gain):
+            it += 1
+            ev = self.evaluate(level, images, samples, state, scale, weights)
+            Hp, gp, cp = self.prior_terms(state, prediction)
+            if best is not None and ev.cost + cp > best.total:
+                lam *= 10                                   # rejected: back to the best, damp more
+                gain = np.inf
+            else:
+                lam = max(lam * 0.1, 1e-7)
+                if best is not None:
+                    gain = (best.total - ev.cost - cp) / max(ev.n, 1)
+                best = _Best(state, ev.cost + cp, ev.H + Hp, ev.g + gp, ev)
+            scale, weights = best.ev.scale, best.ev.weights
+            D = np.diag(np.maximum(np.diag(best.H), 1e-12))
+            try:
+                dx = -np.linalg.solve(best.H + lam * D, best.g)
+            except np.linalg.LinAlgError:
+                break
+            if not np.all(np.isfinite(dx)):
+                break
+            state = best.state.step(dx)
+            if (np.abs(dx[:self.p] / self.param_std).max() < opt.tol[0]
+                    and np.abs(dx[self.p:self.p + 3]).max() < opt.tol[1]
+                    and np.abs(dx[self.p + 3:]).max() < opt.tol[2]):
+                converged = True
+                break
+        return state, best.ev, it, converged
 
     def stride_of(self, level_index: int) -> int:
         """Sample stride of pyramid level `level_index` (0 = full resolution)."""
@@ -517,11 +471,24 @@ class Fitter:
         """Mean Huber cost (fixed scale 0.05) of `state` at a pyramid level, and the sample count
         (for the initialisation search)."""
         level = self.level(level_index, self.stride_of(level_index))
-        samples = self.samples(level, state)
-        if sum(len(s[0]) for s in samples) < self.opt.min_samples:
+        masks = getattr(pyramid, "masks", None)
+        samples = self.samples(level, state, None if masks is None else masks[level_index])
+        if sum(len(S) for S in samples) < self.opt.min_samples:
             return float("inf"), 0
         ev = self.evaluate(level, pyramid[level_index], samples, state, scale=0.05, jacobian=False)
-        return ev["cost"] / max(ev["n"], 1), ev["n"]
+        return ev.cost / max(ev.n, 1), ev.n
+
+
+@dataclass
+class _Best:
+    """The accepted state of a level's LM iterations: its total cost (data + priors), the
+    combined normal equations and its Evaluation."""
+
+    state: State
+    total: float
+    H: np.ndarray
+    g: np.ndarray
+    ev: Evaluation
 
 
 # ------------------------------------------------------------ rough pose

@@ -240,11 +240,11 @@ class Tracker:
         cands = [P for P in cands if P.shape == (p,) and np.all(np.isfinite(P))]
         top = len(pyr) - 1
         level = self.fitter.level(top, self.fitter.stride_of(top))
-        samples = self.fitter.samples(level, pose)
+        samples = self.fitter.samples(level, pose, pyr.masks[top])
         costs = []
         for P in cands:
             ev = self.fitter.evaluate(level, pyr[top], samples, State(P, pose.R, pose.t), scale=0.05, jacobian=False)
-            costs.append(ev["cost"] / max(ev["n"], 1))
+            costs.append(ev.cost / max(ev.n, 1))
         return State(cands[int(np.argmin(costs))].copy(), pose.R.copy(), pose.t.copy())
 
     def _suspect(self, res, factor: float | None = None) -> bool:
