@@ -206,7 +206,8 @@ def bench_track(speaker="default", synth=None, options=None, monocular: bool = F
 
     Args:
         on_progress: optional `on_progress(stage, n, total)` callback ("synth", "track").
-    Returns: tracking fps (wall and CPU), the `tracker.tracking.evaluate` figures, the settings.
+    Returns: tracking fps (wall and CPU; whole loop and steady, i.e. after the first frame), the
+    first frame's time, the `tracker.tracking.evaluate` figures, the settings, the load average.
     """
     from tracker.clones.speakers import get_clone
     from tracker.rig.calibration import Calibration, read_calibration
@@ -236,7 +237,10 @@ def bench_track(speaker="default", synth=None, options=None, monocular: bool = F
             save_track(out / "track.npz", track)
         result = evaluate(clone, track, load_groundtruth(out / "groundtruth.npz"))
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else None
-    return {"fps": round(track["tracking_fps"], 2), "fps_cpu": round(track["tracking_fps_cpu"], 2), **result,
+    return {"fps": round(track["tracking_fps"], 2), "fps_cpu": round(track["tracking_fps_cpu"], 2),
+            "fps_steady": round(track["steady_fps"], 2), "fps_steady_cpu": round(track["steady_fps_cpu"], 2),
+            "first_frame_seconds": round(track["first_frame_seconds"], 3),
+            "first_frame_cpu_seconds": round(track["first_frame_cpu_seconds"], 3), **result,
             "speaker": str(speaker), "width": sopt.width, "height": sopt.height,
             "views": 1 if monocular else 2, "seconds": sopt.seconds, "noise": sopt.noise,
             "blackout": None if sopt.blackout is None else f"{sopt.blackout[0]}:{sopt.blackout[1]}",

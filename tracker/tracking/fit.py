@@ -266,6 +266,7 @@ class Fitter:
         w = min(min(c.size) for c in self.cameras)
         self.n_levels = max(1, min(self.opt.levels, 1 + int(np.floor(np.log2(max(w / MIN_TOP_PX, 1.0))))))
         self._levels: dict[tuple[int, int], Level] = {}
+        self._sizes: dict[tuple[int, int], tuple[int, int]] = {}
 
     # -- pyramid
     def level(self, index: int, stride: int) -> Level:
@@ -306,13 +307,19 @@ class Fitter:
             cur = g
             for lev in range(L):
                 if lev > 0:
-                    size = scaled_camera(cam, 0.5 ** lev).size
-                    cur = cv2.resize(g, size, interpolation=cv2.INTER_AREA)
+                    cur = cv2.resize(g, self._level_size(v, lev), interpolation=cv2.INTER_AREA)
                 b = cv2.GaussianBlur(cur, (0, 0), self.opt.blur) if self.opt.blur > 0 else cur
                 out[lev].append(np.ascontiguousarray(b, np.float32))
                 cover[lev].append(None if m is None else
                                   (m if lev == 0 else cv2.resize(m, cur.shape[::-1], interpolation=cv2.INTER_AREA)))
         return Pyramid(out, cover)
+
+    def _level_size(self, view: int, index: int) -> tuple[int, int]:
+        """(width, height) of pyramid level `index` of a view (`scaled_camera`'s rounding), cached."""
+        key = (view, index)
+        if key not in self._sizes:
+            self._sizes[key] = scaled_camera(self.cameras[view], 0.5 ** index).size
+        return self._sizes[key]
 
     @staticmethod
     def _mask(mask, cam: Camera) -> np.ndarray:

@@ -305,7 +305,9 @@ def track_videos(clone: Clone, cameras, video_paths, options: TrackOptions | Non
         status (F,) int8, fps (the videos' frame rate), seconds (wall time of the loop),
         tracking_fps (frames per wall-clock second of the loop, decoding included), cpu_seconds and
         tracking_fps_cpu (the same per CPU second of this process: the speed on an unshared
-        machine), clone (name), views, param_names.
+        machine), first_frame_seconds / first_frame_cpu_seconds (opening the videos and the first
+        frame's initialisation), steady_fps / steady_fps_cpu (the frames after the first),
+        retried_frames (frames that asked for second opinions), clone (name), views, param_names.
     Raises:
         TrackError / VideoError / CalibrationError on bad input (before any output is made).
     """
@@ -325,6 +327,8 @@ def track_videos(clone: Clone, cameras, video_paths, options: TrackOptions | Non
         total = mv.frame_count if mv.frame_count and mv.frame_count > 0 else None
         for images in mv:
             state, res, status = tracker.step(images)
+            if not rows["P"]:
+                t1, c1 = time.perf_counter(), time.process_time()        # the first frame is done
             rows["P"].append(state.P)
             rows["rotation"].append(state.R)
             rows["translation"].append(state.t)
@@ -334,15 +338,19 @@ def track_videos(clone: Clone, cameras, video_paths, options: TrackOptions | Non
             if on_frame is not None:
                 on_frame(len(rows["P"]), total)
         fps = mv.fps
-    spent, cpu = time.perf_counter() - t0, time.process_time() - c0
+    t2, c2 = time.perf_counter(), time.process_time()
+    spent, cpu = t2 - t0, c2 - c0
     if not rows["P"]:
         raise TrackError("the videos have no frames")
     F = len(rows["P"])
+    steady, steady_cpu = (F - 1) / max(t2 - t1, 1e-9), (F - 1) / max(c2 - c1, 1e-9)
     return {"P": np.array(rows["P"]), "rotation": so3_log_continuous(np.array(rows["rotation"])),
             "translation": np.array(rows["translation"]), "residual": np.array(rows["residual"], np.float64),
             "iterations": np.array(rows["iterations"], np.int32), "status": np.array(rows["status"], np.int8),
             "fps": float(fps), "seconds": spent, "tracking_fps": F / spent if spent > 0 else 0.0,
             "cpu_seconds": cpu, "tracking_fps_cpu": F / cpu if cpu > 0 else 0.0, "retried_frames": tracker.retried,
+            "first_frame_seconds": t1 - t0, "first_frame_cpu_seconds": c1 - c0,
+            "steady_fps": steady if F > 1 else 0.0, "steady_fps_cpu": steady_cpu if F > 1 else 0.0,
             "clone": clone.name, "views": [c.name for c in cams], "param_names": list(clone.param_names)}
 
 
