@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import json
 import os
+import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import NamedTuple
@@ -161,10 +162,7 @@ class Clone:
         Returns:
             (..., K) weights summing to 1, same array type as P.
         """
-        try:
-            import torch
-        except ImportError:  # pragma: no cover - torch is a dependency
-            torch = None
+        torch = sys.modules.get("torch")          # a tensor implies torch is imported: never import it here
         if torch is not None and isinstance(P, torch.Tensor):
             keys = torch.as_tensor(self.key_postures, dtype=P.dtype, device=P.device)
             d = torch.sqrt(((P[..., None, :] - keys) ** 2).sum(-1) + 1e-12)
