@@ -455,21 +455,54 @@ def check_view(view: View, p: int) -> None:
 
 
 @numba.njit(cache=True, nogil=True)
-def _shading_row(basis, n, t, o, sw, D, od):  # pragma: no cover - compiled
-    """Row n of the weighted design of `solve_shading`: D[n] = √w·[t·φ_n, 1], od[n] = √w·o."""
+def _shading_row(basis, n, t, D):  # pragma: no cover - compiled
+    """Row n of the design of `solve_shading`: D[n] = [t·φ_n, 1]."""
     B = basis.shape[1]
     for i in range(B):
-        D[n, i] = sw * t * basis[n, i]
-    D[n, B] = sw
-    od[n] = sw * o
+        D[n, i] = t * basis[n, i]
+    D[n, B] = 1.0
+
+
+@numba.njit(cache=True, nogil=True, fastmath=True)
+def _gram_kernel(A, w, b, G, rhs):  # pragma: no cover - compiled
+    """G = Σ_n w_n A_n A_nᵀ (m, m), rhs = Σ_n w_n A_n b_n (m,), float64 sums over the rows of A
+    (N, m), in blocks of 256 rows copied transposed so that the inner sums vectorise. (A BLAS
+    product was 2–5× slower in the tracker: OpenBLAS's threads spin on a busy machine.)"""
+    N, m = A.shape
+    BS = 256
+    blk = np.empty((m, BS))
+    wblk = np.empty((m, BS))
+    G[:] = 0.0
+    rhs[:] = 0.0
+    for s in range(0, N, BS):
+        L = min(BS, N - s)
+        for k in range(L):
+            wk = w[s + k]
+            for i in range(m):
+                a = A[s + k, i]
+                blk[i, k] = a
+                wblk[i, k] = wk * a
+        for i in range(m):
+            acc = 0.0
+            for k in range(L):
+                acc += wblk[i, k] * b[s + k]
+            rhs[i] += acc
+            for j in range(i, m):
+                acc = 0.0
+                for k in range(L):
+                    acc += wblk[i, k] * blk[j, k]
+                G[i, j] += acc
+    for i in range(m):
+        for j in range(i):
+            G[i, j] = G[j, i]
 
 
 @numba.njit(cache=True, nogil=True)
 def _rows_kernel(X0, M, tex, basis, P, Rh, th, w, Rc, tc, cam, img, jac, weights, solve,
-                 obs, T, valid, J, D, od):  # pragma: no cover - compiled
+                 obs, T, valid, J, D, ws):  # pragma: no cover - compiled
     """Per sample of one view: observed value, blended texture, validity, with `jac` the image side
-    of the Jacobian row d obs/dx; with `solve` the weighted design rows of the shading solve
-    (`weights`, or 1 on valid samples when empty; zero rows where invalid)."""
+    of the Jacobian row d obs/dx; with `solve` the design row D and weight ws of the shading solve
+    (`weights`, or 1 on valid samples when empty; 0 where invalid)."""
     N, p, K = X0.shape[0], P.shape[0], w.shape[0]
     fx, sk, cx, fy, cy = cam[0], cam[1], cam[2], cam[3], cam[4]
     c = cam[5:]
@@ -501,7 +534,8 @@ def _rows_kernel(X0, M, tex, basis, P, Rh, th, w, Rc, tc, cam, img, jac, weights
             val, gu, gv, ok = _bilinear_at(img, 0, fx * xd + sk * yd + cx, fy * yd + cy)
         valid[n] = ok
         if solve:
-            _shading_row(basis, n, t, val, (np.sqrt(weights[n]) if weights.shape[0] else 1.0) if ok else 0.0, D, od)
+            _shading_row(basis, n, t, D)
+            ws[n] = (weights[n] if weights.shape[0] else 1.0) if ok else 0.0
         if not ok:
             obs[n] = 0.0
             if jac:
@@ -594,13 +628,13 @@ def _camera_constants(camera: Camera):
     return cc
 
 
-def _solve_shading_system(D: np.ndarray, od: np.ndarray) -> np.ndarray:
-    """Least squares D·c ≈ od of weighted design rows D (N, B + 1) (products in D's dtype, float64
-    solve), with the ridge of `solve_shading` towards the identity shading a = e_0 (not on the
+def _solve_shading_system(D: np.ndarray, w: np.ndarray, observed: np.ndarray) -> np.ndarray:
+    """Weighted least squares D·c ≈ observed (design rows D (N, B + 1), weights w), float64 sums
+    and solve, with the ridge of `solve_shading` towards the identity shading a = e_0 (not on the
     bias)."""
-    G = (D.T @ D).astype(np.float64)
-    rhs = (D.T @ od).astype(np.float64)
-    B = len(G) - 1
+    B = D.shape[1] - 1
+    G, rhs = np.empty((B + 1, B + 1)), np.empty(B + 1)
+    _gram_kernel(D, w, observed, G, rhs)
     ridge = 1e-9 * (G.diagonal().max() + 1e-12)
     a0 = np.zeros(B + 1)
     a0[0] = 1.0
@@ -613,9 +647,9 @@ def _solve_shading_system(D: np.ndarray, od: np.ndarray) -> np.ndarray:
 
 
 @numba.njit(cache=True, nogil=True)
-def _design_kernel(observed, model, basis, weights, D, od):  # pragma: no cover - compiled
+def _design_kernel(model, basis, D):  # pragma: no cover - compiled
     for n in range(model.shape[0]):
-        _shading_row(basis, n, model[n], observed[n], np.sqrt(weights[n]), D, od)
+        _shading_row(basis, n, model[n], D)
 
 
 def solve_shading(observed: np.ndarray, model: np.ndarray, basis: np.ndarray, weights: np.ndarray,
@@ -625,21 +659,21 @@ def solve_shading(observed: np.ndarray, model: np.ndarray, basis: np.ndarray, we
     Closed-form weighted least squares with a tiny ridge (1e-9 of the Gram matrix's largest
     diagonal entry) pulling a towards the identity shading (a = e_0: s ≡ 1), so that a model
     without contrast gets gain 1 and the bias takes the difference. (`evaluate` writes the same
-    weighted design rows in its compiled sample pass.)
+    design rows in its compiled sample pass.)
 
     Args:
         observed, model: (N,); basis: (N, B) φ (column 0 the constant 1); weights: (N,) ≥ 0.
-        dtype: of the design rows and their products (`evaluate` uses its `dtype`, float32 in
-            the tracker: coefficients to ~1e-6).
+        dtype: of the stored design rows (`evaluate` uses its `dtype`, float32 in the tracker:
+            coefficients to ~1e-6); the sums are float64.
     Returns:
         (B + 1,) float64: a, then b.
     """
     basis = np.ascontiguousarray(basis, np.float64)
     N, B = basis.shape
-    D, od = np.empty((N, B + 1), dtype), np.empty(N, dtype)
-    _design_kernel(*(np.ascontiguousarray(x, np.float64) for x in (observed, model)), basis,
-                   np.ascontiguousarray(weights, np.float64), D, od)
-    return _solve_shading_system(D, od)
+    D = np.empty((N, B + 1), dtype)
+    _design_kernel(np.ascontiguousarray(model, np.float64), basis, D)
+    return _solve_shading_system(D, np.ascontiguousarray(weights, np.float64),
+                                 np.ascontiguousarray(observed, np.float64))
 
 
 def robust_scale(r: np.ndarray, valid: np.ndarray) -> float:
@@ -667,25 +701,15 @@ def robust_weights(r: np.ndarray, valid: np.ndarray, kind: str = "huber", scale=
     return w
 
 
-@numba.njit(cache=True, nogil=True)
-def _weighted_rows(J, r, w, Js, rs):  # pragma: no cover - compiled
-    for n in range(J.shape[0]):
-        sw = np.sqrt(w[n])
-        rs[n] = sw * r[n]
-        for j in range(J.shape[1]):
-            Js[n, j] = sw * J[n, j]
-
-
 def normal_equations(r: np.ndarray, J: np.ndarray, w: np.ndarray):
-    """Gauss–Newton system of ½ Σ w r²: H = Jᵀ W J (n, n), g = Jᵀ W r (n,), returned in float64.
+    """Gauss–Newton system of ½ Σ w r²: H = Jᵀ W J (n, n), g = Jᵀ W r (n,), float64 sums.
 
-    Args: r (N,), J (N, n), w (N,). Products in J's dtype (float32 in the fitting loop: a third
-    of the float64 time). The step is δx = −H⁻¹ g.
+    Args: r (N,), J (N, n) (float32 rows in the fitting loop), w (N,). The step is δx = −H⁻¹ g.
     """
-    J = np.ascontiguousarray(J)
-    Js, rs = np.empty_like(J), np.empty(len(J), J.dtype)
-    _weighted_rows(J, np.ascontiguousarray(r, np.float64), np.ascontiguousarray(w, np.float64), Js, rs)
-    return (Js.T @ Js).astype(np.float64), (Js.T @ rs).astype(np.float64)
+    n = J.shape[1]
+    H, g = np.empty((n, n)), np.empty(n)
+    _gram_kernel(np.ascontiguousarray(J), np.ascontiguousarray(w, np.float64), np.ascontiguousarray(r, np.float64), H, g)
+    return H, g
 
 
 def evaluate(views, clone: Clone, P, R, t, scale=None, weights=None, shading=None,
@@ -739,12 +763,12 @@ def evaluate(views, clone: Clone, P, R, t, scale=None, weights=None, shading=Non
         given = shading is not None and shading[v] is not None
         sw = weights[v] if weights is not None and weights[v] is not None else np.zeros(0)
         rows = 0 if given else sizes[v]
-        D, od = np.empty((rows, S.basis.shape[1] + 1), dtype), np.empty(rows, dtype)
+        D, ws = np.empty((rows, S.basis.shape[1] + 1), dtype), np.empty(rows)
         Rc, tc, cam = _camera_constants(view.camera)
         Jv = J[sl] if jacobian else J
         _rows_kernel(S.X0, S.M, S.tex, S.basis, P, R, t, wb, Rc, tc, cam, view.image[..., None], jacobian,
-                     sw, not given, obs[sl], T[sl], valid[sl], Jv, D, od)
-        coef = np.asarray(shading[v], np.float64) if given else _solve_shading_system(D, od)
+                     sw, not given, obs[sl], T[sl], valid[sl], Jv, D, ws)
+        coef = np.asarray(shading[v], np.float64) if given else _solve_shading_system(D, ws, obs[sl])
         _residual_kernel(obs[sl], T[sl], valid[sl], S.basis, S.tex, dwb, coef, jacobian, Jv, r[sl])
         coefs.append(coef)
     if scale is None:

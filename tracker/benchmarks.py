@@ -88,13 +88,16 @@ def iteration_setup(speaker="default", width: int = 320, height: int = 240, opti
     return fitter, fitter.pyramid(frames), State(P, Rh, th)
 
 
-def _median_ms(f, repeat: int) -> tuple[float, float]:
-    times = []
+def _median_ms(f, repeat: int) -> tuple[float, float, float]:
+    """Median and p90 wall time and median CPU time (this process) of f(), ms."""
+    wall, cpu = [], []
     for _ in range(repeat):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         f()
-        times.append(time.perf_counter() - t0)
-    return round(1e3 * float(np.median(times)), 3), round(1e3 * float(np.percentile(times, 90)), 3)
+        wall.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
+    return (round(1e3 * float(np.median(wall)), 3), round(1e3 * float(np.percentile(wall, 90)), 3),
+            round(1e3 * float(np.median(cpu)), 3))
 
 
 def bench_iteration(speaker="default", width: int = 320, height: int = 240, repeat: int = 40,
@@ -104,7 +107,8 @@ def bench_iteration(speaker="default", width: int = 320, height: int = 240, repe
     iteration (evaluation + priors + damped solve + step) and of one visibility pass
     (`Fitter.samples`), at the tracker's default settings (`FitOptions()`); the Jacobian of that
     same evaluation against central differences (`render.shading.jacobian_error`); the same
-    figures at the middle level.
+    figures at the middle level. Wall and CPU (`time.process_time`) medians: on a shared machine
+    the CPU figure is the one to compare.
 
     The scene: `bench_rig` (front + profile views with lens distortion), images of the clone's own
     blended texture at a nearby posture, blurred (`observed_images`), 8-bit as from a video.
@@ -122,21 +126,25 @@ def bench_iteration(speaker="default", width: int = 320, height: int = 240, repe
         level = fitter.level(li, fitter.stride_of(li))
         samples = fitter.samples(level, state)
         first = fitter.evaluate(level, pyr[li], samples, state)                 # a level's first evaluation
-        vis, vis90 = _median_ms(lambda: fitter.samples(level, state), max(5, repeat // 4))
-        ev, ev90 = _median_ms(lambda: fitter.evaluate(level, pyr[li], samples, state, first.scale,
-                                                      first.weights), repeat)
-        it, _ = _median_ms(lambda: fitter._levenberg_marquardt(level, pyr[li], samples, state, state, 1), repeat)
+        vis, vis90, vis_cpu = _median_ms(lambda: fitter.samples(level, state), max(5, repeat // 4))
+        ev, ev90, ev_cpu = _median_ms(lambda: fitter.evaluate(level, pyr[li], samples, state, first.scale,
+                                                              first.weights), repeat)
+        it, _, it_cpu = _median_ms(lambda: fitter._levenberg_marquardt(level, pyr[li], samples, state, state, 1),
+                                   repeat)
         views = [View(c, im, S) for c, im, S in zip(level.cameras, pyr[li], samples)]
         row = {"level": li, "stride": level.stride, "image_size": list(level.cameras[0].size),
                "samples": sum(len(S) for S in samples), "valid_samples": first.n,
-               "ms_per_evaluation_median": ev, "ms_per_evaluation_p90": ev90,
-               "ms_per_iteration_median": it, "ms_visibility_median": vis, "ms_visibility_p90": vis90,
+               "ms_per_evaluation_median": ev, "ms_per_evaluation_p90": ev90, "ms_per_evaluation_cpu_median": ev_cpu,
+               "ms_per_iteration_median": it, "ms_per_iteration_cpu_median": it_cpu,
+               "ms_visibility_median": vis, "ms_visibility_p90": vis90, "ms_visibility_cpu_median": vis_cpu,
                "jacobian_max_rel_err": jacobian_error(views, fitter.clone, state.P, state.R, state.t,
                                                       dtype=fitter.opt.dtype)}
         out["levels"].append(row)
     finest = out["levels"][0]
     out.update({k: finest[k] for k in ("samples", "stride", "ms_per_evaluation_median", "ms_per_evaluation_p90",
-                                       "ms_per_iteration_median", "ms_visibility_median", "jacobian_max_rel_err")})
+                                       "ms_per_evaluation_cpu_median", "ms_per_iteration_median",
+                                       "ms_per_iteration_cpu_median", "ms_visibility_median",
+                                       "ms_visibility_cpu_median", "jacobian_max_rel_err")})
     out.update({"vertices": fitter.clone.n_vertices, "triangles": len(fitter.clone.faces),
                 "texture_size": list(fitter.level(0, fitter.stride_of(0)).textures.shape[:2]),
                 "load_average_1min": os.getloadavg()[0] if hasattr(os, "getloadavg") else None})

@@ -110,8 +110,8 @@ class Tracker:
         self.wins = [0, 0, 0]              # which second opinion was kept
 
     # -- pieces
-    def _pyramid(self, images):
-        return self.fitter.pyramid(images, self.fitter.n_levels)
+    def _pyramid(self, images, masks=None):
+        return self.fitter.pyramid(images, self.fitter.n_levels, masks)
 
     def _search(self, pyr, around: State, half: float, depth_factors=None) -> State:
         """Grid search of translations at the top pyramid level, then LM there from the best 3 (6 with
@@ -198,9 +198,10 @@ class Tracker:
         return res.residual > self.opt.jump * float(np.median(self.residuals[-25:]))
 
     # -- one frame
-    def step(self, images):
-        """Track one frame of V images ((H, W, 3) BGR uint8). Returns (State, FitResult | None, status)."""
-        pyr = self._pyramid(images)
+    def step(self, images, masks=None):
+        """Track one frame of V images ((H, W, 3) BGR uint8), optionally with per-view sample masks
+        (`Fitter.pyramid`). Returns (State, FitResult | None, status)."""
+        pyr = self._pyramid(images, masks)
         if self.need_init:
             res = self.initialise(pyr, self.prev)
             if self._lost(res) or (self.prev is not None and self._jumped(res)):
