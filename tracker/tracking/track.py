@@ -130,8 +130,8 @@ class Tracker:
         self.wins = [0, 0, 0]              # which second opinion was kept
 
     # -- pieces
-    def _pyramid(self, images):
-        return self.fitter.pyramid(images, self.fitter.n_levels)
+    def _pyramid(self, images, masks=None):
+        return self.fitter.pyramid(images, self.fitter.n_levels, masks)
 
     def _search(self, pyr, around: State, half: float, depth_factors=None) -> State:
         """Grid search of translations at the top pyramid level, then LM there from the best 3 (6 with
@@ -218,9 +218,10 @@ class Tracker:
         return res.residual > self.opt.jump * float(np.median(self.residuals[-25:]))
 
     # -- one frame
-    def step(self, images):
-        """Track one frame of V images ((H, W, 3) BGR uint8). Returns (State, FitResult | None, status)."""
-        pyr = self._pyramid(images)
+    def step(self, images, masks=None):
+        """Track one frame of V images ((H, W, 3) BGR uint8), optionally with per-view sample masks
+        (`Fitter.pyramid`). Returns (State, FitResult | None, status)."""
+        pyr = self._pyramid(images, masks)
         if self.need_init:
             res = self.initialise(pyr, self.prev)
             if self._lost(res) or (self.prev is not None and self._jumped(res)):
@@ -260,11 +261,11 @@ class Tracker:
         cands = [P for P in cands if P.shape == (p,) and np.all(np.isfinite(P))]
         top = len(pyr) - 1
         level = self.fitter.level(top, self.fitter.stride_of(top))
-        samples = self.fitter.samples(level, pose)
+        samples = self.fitter.samples(level, pose, pyr.masks[top])
         costs = []
         for P in cands:
             ev = self.fitter.evaluate(level, pyr[top], samples, State(P, pose.R, pose.t), scale=0.05, jacobian=False)
-            costs.append(ev["cost"] / max(ev["n"], 1))
+            costs.append(ev.cost / max(ev.n, 1))
         return State(cands[int(np.argmin(costs))].copy(), pose.R.copy(), pose.t.copy())
 
     def _suspect(self, res, factor: float | None = None) -> bool:
@@ -335,8 +336,11 @@ def track_videos(clone: Clone, cameras, video_paths, options: TrackOptions | Non
         status (F,) int8, fps (the videos' frame rate), seconds (wall time of the loop),
         tracking_fps (frames per wall-clock second of the loop, decoding included), cpu_seconds and
         tracking_fps_cpu (the same per CPU second of this process: the speed on an unshared
-        machine), clone (name), views, param_names; with landmarks also landmark_nme (F,) (NaN
-        without a face) and landmarks (F, 478, 3) of view 0 (NaN without a face).
+        machine), first_frame_seconds / first_frame_cpu_seconds (opening the videos and the first
+        frame's initialisation), steady_fps / steady_fps_cpu (the frames after the first),
+        retried_frames (frames that asked for second opinions), clone (name), views, param_names;
+        with landmarks also landmark_nme (F,) (NaN without a face), landmarks (F, 478, 3) of view 0
+        (NaN without a face) and warnings (one-line strings).
     Raises:
         TrackError / VideoError / CalibrationError on bad input (before any output is made).
     """
@@ -368,6 +372,8 @@ def track_videos(clone: Clone, cameras, video_paths, options: TrackOptions | Non
         total = mv.frame_count if mv.frame_count and mv.frame_count > 0 else None
         for images in mv:
             state, res, status = tracker.step(images)
+            if not rows["P"]:
+                t1, c1 = time.perf_counter(), time.process_time()        # the first frame is done
             rows["P"].append(state.P)
             rows["rotation"].append(state.R)
             rows["translation"].append(state.t)
@@ -377,10 +383,12 @@ def track_videos(clone: Clone, cameras, video_paths, options: TrackOptions | Non
             if on_frame is not None:
                 on_frame(len(rows["P"]), total)
         fps = mv.fps
-    spent, cpu = time.perf_counter() - t0, time.process_time() - c0
+    t2, c2 = time.perf_counter(), time.process_time()
+    spent, cpu = t2 - t0, c2 - c0
     if not rows["P"]:
         raise TrackError("the videos have no frames")
     F = len(rows["P"])
+    steady, steady_cpu = (F - 1) / max(t2 - t1, 1e-9), (F - 1) / max(c2 - c1, 1e-9)
     extra = {}
     if landmarker is not None and all(lm is None for lm in tracker.landmarks):
         raise TrackError(f"{paths[0]}: no face found in any of its {F} frames")
@@ -396,6 +404,8 @@ def track_videos(clone: Clone, cameras, video_paths, options: TrackOptions | Non
             "iterations": np.array(rows["iterations"], np.int32), "status": np.array(rows["status"], np.int8),
             "fps": float(fps), "seconds": spent, "tracking_fps": F / spent if spent > 0 else 0.0,
             "cpu_seconds": cpu, "tracking_fps_cpu": F / cpu if cpu > 0 else 0.0, "retried_frames": tracker.retried,
+            "first_frame_seconds": t1 - t0, "first_frame_cpu_seconds": c1 - c0,
+            "steady_fps": steady if F > 1 else 0.0, "steady_fps_cpu": steady_cpu if F > 1 else 0.0,
             "clone": clone.name, "views": [c.name for c in cams], "param_names": list(clone.param_names)}
 
 
