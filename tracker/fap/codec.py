@@ -233,6 +233,60 @@ def encode(stream: FapStream, quant: int = 0, intra_period: int = 25, gender: in
     return EncodeResult(w.to_bytes(), recon, frame_bits, intra)
 
 
+def encode_segments(stream: FapStream, quant, starts, gender: int = 0,
+                    ranges: str = "adaptive") -> EncodeResult:
+    """`encode` with the segmentation chosen by the caller (the model-aware encoder's hook).
+
+    Args:
+        starts: frame indices (not numbers) of the I planes, 0 first, increasing; as in `encode`,
+            a mask change or a P difference beyond the largest range also starts one.
+        quant: one fap_quant 0..31, or one per entry of `starts` (per-segment fap_quant; an I plane
+            the encoder adds keeps its segment's).
+        ranges: "adaptive" (`_choose_ranges`, what `encode` does) or "default": the standard's
+            default ranges wherever they cover the levels (is_*_new_* = 0, the plain 2002-style
+            coder), the tightest covering ones elsewhere.
+    """
+    n = stream.n_frames
+    starts = [int(v) for v in starts]
+    qs = [int(v) for v in np.broadcast_to(np.asarray(quant), (len(starts),))]
+    if n == 0:
+        raise FapStreamError("cannot encode an empty FAP stream")
+    if not starts or starts[0] != 0 or any(b <= a for a, b in zip(starts, starts[1:])) or starts[-1] >= n:
+        raise FapStreamError("I-plane frame indices must start at 0, increase and lie in the stream")
+    if any(not 0 <= q <= 31 for q in qs):
+        raise FapStreamError(f"fap_quant must be 0..31, got {qs}")
+    if ranges not in ("adaptive", "default"):
+        raise FapStreamError(f"ranges must be 'adaptive' or 'default', got {ranges!r}")
+    choose = _choose_ranges if ranges == "adaptive" else _default_ranges_where_covering
+    fr_fields = frame_rate_fields(stream.fps)
+    fps = fields_fps(*fr_fields)
+    w = BitWriter()
+    w.start_code(OBJECT_START)
+    rec_vals = np.zeros((n, N_FAPS), np.int64)
+    rec_vis = np.zeros((n, 4), np.int64)
+    rec_exp = np.zeros((n, 6), np.int64)
+    frame_bits = np.zeros(n, np.int64)
+    intra = np.zeros(n, bool)
+    changes = set(stream.mask_changes())
+    ends = starts[1:] + [n]
+    a, j = 0, 0
+    while a < n:
+        while a >= ends[j]:
+            j += 1
+        b = a + 1
+        while b < ends[j] and b not in changes:
+            b += 1
+        b = _encode_segment(w, stream, a, b, qs[j], fr_fields, fps, gender, rec_vals, rec_vis, rec_exp,
+                            frame_bits, choose)
+        intra[a] = True
+        a = b
+    w.start_code(SEQUENCE_END)
+    recon = FapStream(fps, stream.frames.copy(), stream.masks.copy(), rec_vals,
+                      np.clip(rec_vis, 0, VISEME_MAX), np.clip(rec_exp, 0, EXPRESSION_MAX),
+                      stream.name, "2.1")
+    return EncodeResult(w.to_bytes(), recon, frame_bits, intra)
+
+
 def _closed_loop(X, qstep):
     """Levels (T, K) and reconstruction (T, K) of integer data X: I first row, P after."""
     T = len(X)
@@ -265,8 +319,10 @@ def _fields_loop(V, tops, quant, q):
     return L, R
 
 
-def _encode_segment(w, s, a, b, q, fr_fields, fps, gender, rec_vals, rec_vis, rec_exp, frame_bits):
-    """Code frames a..b−1 (possibly fewer, returned) as one I plane and P planes."""
+def _encode_segment(w, s, a, b, q, fr_fields, fps, gender, rec_vals, rec_vis, rec_exp, frame_bits,
+                    choose=None):
+    """Code frames a..b−1 (possibly fewer, returned) as one I plane and P planes; `choose`: the
+    range policy (default `_choose_ranges`)."""
     mask = s.masks[a]
     cols = np.flatnonzero(mask[2:]) + 2
     qstep = _QP[cols] * q if q else None
@@ -282,7 +338,7 @@ def _encode_segment(w, s, a, b, q, fr_fields, fps, gender, rec_vals, rec_vis, re
         if len(over):
             b = a + 1 + int(over[0])
             L, R = L[:b - a], R[:b - a]
-    ranges = _choose_ranges(L, ml, _default_ranges(cols), sum(_range_markers(cols)))
+    ranges = (choose or _choose_ranges)(L, ml, _default_ranges(cols), sum(_range_markers(cols)))
     LV = RV = LE = RE = None
     if mask[0]:
         LV, RV = _fields_loop(s.viseme[a:b], VISEME_MAX, _VIS_QUANT, q)
@@ -357,6 +413,13 @@ def _choose_ranges(L, ml, defaults, markers):
                 best = (bits, codes)
         out += best[1]
     return tuple(np.asarray(c, np.int64) for c in out)
+
+
+def _default_ranges_where_covering(L, ml, defaults, markers):
+    """The range policy of a plain coder: each of the four range sets the standard's defaults if
+    they cover the levels L (T, K) of the segment, else the tightest covering codes."""
+    tight = _tight_ranges(L, ml)
+    return tuple(np.asarray(d if np.all(d >= t) else t, np.int64) for d, t in zip(defaults, tight))
 
 
 def adaptive_bits(symbols, n) -> np.ndarray:
