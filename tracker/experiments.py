@@ -22,6 +22,7 @@ from __future__ import annotations
 import csv
 import itertools
 import json
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -29,18 +30,72 @@ import numpy as np
 from render.files import atomic_write, numeric_array, positive_number, read_npz, write_json
 from render.errors import FapcloneError
 
-from tracker.fap.codec import decode, encode
+from tracker.fap.codec import adaptive_bits, decode, encode, encode_segments
 from tracker.fap.convert import fap_matrix, realised_faps, stream_from_params
 from tracker.fap.interpret import Interpreter
-from tracker.fap.psnr import fap_psnr
-from tracker.fap.tables import LIP_FAPS, PAPER_8_FAPS
+from tracker.fap.model_coding import MAX_SKIP, ModelOptions, encode_model, encode_model_rates
+from tracker.fap.psnr import fap_psnr, psnr_arrays
+from tracker.fap.smoothing import Decoder, interpret_decoded
+from tracker.fap.tables import FAPS, LIP_FAPS, PAPER_8_FAPS
 
 #: The standard's whole fap_quant range (0 is lossless).
 QUANTS = tuple(range(1, 32))
 #: PSNR level of the paper's bit-rate comparison, dB.
 TARGET_DB = 30.0
-#: Curve names in plot order, with their legend labels.
+#: The seed's five curves (Fig. 7), in plot order.
 CURVES = ("reference", "regularised", "subset26", "subset8", "subset6")
+#: The curves of issue 14 (model-aware encoder, temporal regularisation, plain-range reference).
+MODEL_CURVES = ("reference_plain", "regularised_kalman", "regularised_smoother", "subset8_smoother",
+                "model8", "model8_skip", "best8", "best8_skip", "best8_rate")
+ALL_CURVES = CURVES + MODEL_CURVES
+#: Look-ahead (frames) of the fixed-lag smoother curves (as good as the whole-stream RTS: 39.40
+#: vs 39.39 dB on the 33-FAP stream at fap_quant 16).
+SMOOTHER_LAG = 3
+#: Seed of the synthetic speech on which the encoder's choices are made (subset `best8`; the
+#: skip weight and the dynamics' defaults were fitted on it too), never the scored trajectory
+#: unless asked for (--seed 1).
+TRAIN_SEED = 1
+_EQ2 = Decoder()
+_LINEAR = Decoder("eq2", fill="linear")
+
+
+@dataclass(frozen=True)
+class CurveSpec:
+    """How a curve's bitstreams are made and read.
+
+    coder: "classic" (`codec.encode`, adaptive ranges), "plain" (default ranges, the 2002-style
+    coder, `codec.encode_segments(ranges="default")`), "model" (`model_coding.encode_model`, one
+    fap_quant) or "model_rate" (`model_coding.encode_model_rates`: per-segment fap_quant, at the
+    rates of the "model" curve of the same FAPs as targets);
+    subset: key of the coded FAPs in `subsets`; decoder: None (decoded values as they are) or a
+    `smoothing.Decoder`; max_skip: frames the model-aware encoder may skip in a row.
+    """
+    coder: str
+    subset: str
+    decoder: Decoder | None
+    max_skip: int = 0
+
+    @property
+    def bitstreams(self) -> tuple:
+        return (self.coder, self.subset, self.max_skip)
+
+
+SPECS = {
+    "reference": CurveSpec("classic", "reference", None),
+    "regularised": CurveSpec("classic", "reference", _EQ2),
+    "subset26": CurveSpec("classic", "subset26", _EQ2),
+    "subset8": CurveSpec("classic", "subset8", _EQ2),
+    "subset6": CurveSpec("classic", "subset6", _EQ2),
+    "reference_plain": CurveSpec("plain", "reference", None),
+    "regularised_kalman": CurveSpec("classic", "reference", Decoder("kalman", lag=0)),
+    "regularised_smoother": CurveSpec("classic", "reference", Decoder("kalman", lag=SMOOTHER_LAG)),
+    "subset8_smoother": CurveSpec("classic", "subset8", Decoder("kalman", lag=SMOOTHER_LAG)),
+    "model8": CurveSpec("model", "subset8", _EQ2),
+    "model8_skip": CurveSpec("model", "subset8", _LINEAR, MAX_SKIP),
+    "best8": CurveSpec("model", "best8", _EQ2),
+    "best8_skip": CurveSpec("model", "best8", _LINEAR, MAX_SKIP),
+    "best8_rate": CurveSpec("model_rate", "best8", _LINEAR, MAX_SKIP),
+}
 
 
 class ExperimentError(FapcloneError):
@@ -109,10 +164,71 @@ def best_subset(clone, candidates=PAPER_8_FAPS, k: int = 6) -> list[int]:
     return best
 
 
-def subsets(clone) -> dict[str, list[int]]:
-    """Coded FAPs of each curve: realised speech FAPs, groups 2 + 8, the paper's 8, `best_subset`."""
-    return {"reference": realised_faps(clone), "regularised": realised_faps(clone),
-            "subset26": list(LIP_FAPS), "subset8": list(PAPER_8_FAPS), "subset6": best_subset(clone)}
+def subsets(clone, best8: list[int] | None = None) -> dict[str, list[int]]:
+    """Coded FAPs of each curve: realised speech FAPs, groups 2 + 8, the paper's 8, `best_subset`
+    (and `best8`, e.g. from `rd_subset`, when given)."""
+    out = {"reference": realised_faps(clone), "regularised": realised_faps(clone),
+           "subset26": list(LIP_FAPS), "subset8": list(PAPER_8_FAPS), "subset6": best_subset(clone)}
+    if best8 is not None:
+        out["best8"] = sorted(int(f) for f in best8)
+    return out
+
+
+def rd_subset(clone, P: np.ndarray, fps: float = 25.0, intra_period: int = 50, quants=QUANTS,
+              start=PAPER_8_FAPS) -> list[int]:
+    """The len(start) realised FAPs that reach TARGET_DB at the lowest rate when coded by the
+    classic coder and interpreted by eq. 2 (trajectory P (F, p) of the clone): a swap local
+    search from `start`.
+
+    Exact per-FAP reconstructions come from one classic encoding of every realised FAP per
+    fap_quant (the closed loop is per FAP); each FAP's rate is the exact code length of its
+    levels with fresh adaptive models per segment (`codec.adaptive_bits`, tightest ranges, + 10
+    bits of range side information per segment and the I symbol), so the rate of a subset is
+    the sum over its FAPs (headers, common to all subsets of one size, left out).
+    """
+    measured = np.array(realised_faps(clone))
+    start = sorted(int(f) for f in start)
+    if not set(start) <= set(measured.tolist()):
+        raise ExperimentError(f"start subset {start} holds FAPs clone {clone.name!r} does not realise")
+    it = Interpreter(clone)
+    Am = it.A[measured - 1]
+    ref = stream_from_params(clone, P, None, fps, measured.tolist(), clone.name)
+    F = ref.values[:, measured - 1].astype(np.float64)
+    qp = np.array([FAPS[f - 1].qp for f in measured])
+    recon, bits = [], []
+    for q in quants:
+        res = encode(ref, q, intra_period)
+        R = res.recon.values[:, measured - 1]
+        seg = np.cumsum(res.intra) - 1
+        b = np.zeros(len(measured))
+        for k in range(int(seg[-1]) + 1):
+            L = R[seg == k] // (qp * q)
+            d = np.diff(L, axis=0)
+            b += 10 + np.log2(2 * np.abs(L[0]) + 2)
+            if len(d):
+                b += adaptive_bits(d - d.min(0), d.max(0) - d.min(0) + 1)
+        recon.append(R)
+        bits.append(b)
+    seconds = len(P) / fps
+
+    def rate(S):
+        idx = np.searchsorted(measured, S)
+        cols, G, c, _ = it.solver(np.isin(np.arange(1, 69), S))
+        ps = []
+        for R in recon:
+            Ph = np.clip(R[:, idx] @ G.T + c, it.lo, it.hi)
+            ps.append(float(np.nanmean(psnr_arrays(F, np.rint(Ph @ Am.T)))))
+        v, _ = kbps_at(np.array(bits)[:, idx].sum(1) / seconds / 1000.0, ps)
+        return np.inf if v is None else v
+
+    best, best_v = start, rate(start)
+    while True:
+        cands = [sorted([x for x in best if x != o] + [int(i)]) for o in best for i in measured if i not in best]
+        vals = [rate(S) for S in cands]
+        k = int(np.argmin(vals))
+        if vals[k] >= best_v - 1e-9:
+            return best
+        best, best_v = cands[k], vals[k]
 
 
 # --------------------------------------------------------- rate–distortion
@@ -138,52 +254,177 @@ def kbps_at(kbps, psnr, level: float = TARGET_DB) -> tuple[float | None, bool]:
 
 
 def rate_distortion(clone, P: np.ndarray, fps: float = 25.0, quants=QUANTS, intra_period: int = 25,
-                    on_progress=None) -> dict:
-    """Bit rate vs FAP PSNR of every curve (see the module docstring).
+                    on_progress=None, curves=CURVES, best8: list[int] | None = None) -> dict:
+    """Bit rate vs FAP PSNR of every curve (see the module docstring and `SPECS`).
 
     Args:
         P: (F, p) parameters of `clone`; quants: fap_quant values (1..31);
-        on_progress: optional callable(done, total) called after each coded bitstream.
+        on_progress: optional callable(done, total) called after each coded bitstream;
+        curves: names from ALL_CURVES (the seed's five by default);
+        best8: the FAPs of the best8 curves (default: `rd_subset` on the clone's synthetic speech
+            of seed TRAIN_SEED, or on P itself when the clone has no capture visemes).
     Returns:
         JSON-ready dict: measured_faps, subsets, frames, fps, intra_period, curves {name: {faps,
         fap_quant, kbps, psnr_db}}, regularization_gain_db (per quant), regularization_gain_db_median,
-        kbps_at_30db {name: kbps | None}, above_30db_everywhere {name: bool}.
+        kbps_at_30db {name: kbps | None}, above_30db_everywhere {name: bool}, per_curve {name:
+        {kbps_at_30db, regularization_gain_db_median (vs reference at equal rate),
+        temporal_gain_db_median (vs the same bitstreams without the temporal filter), intra_period,
+        coder, decoder, lookahead_frames, low_delay, n_coded_faps, sent_fraction}}, ratios_at_30db.
     """
     P = np.atleast_2d(np.asarray(P, np.float64))
     quants = [int(q) for q in quants]
     if not quants or any(not 1 <= q <= 31 for q in quants):
         raise ExperimentError(f"fap_quant values must be in 1..31, got {quants}")
+    curves = list(curves)
+    unknown = [c for c in curves if c not in SPECS]
+    if unknown or not curves:
+        raise ExperimentError(f"unknown curve(s) {unknown}; choose from {', '.join(ALL_CURVES)}")
+    if "regularised" in curves and "reference" not in curves:
+        curves = ["reference"] + curves
+    if "best8_rate" in curves and "best8_skip" not in curves:
+        curves = curves + ["best8_skip"]
+    curves = [c for c in ALL_CURVES if c in curves]
     measured = realised_faps(clone)
     ref = stream_from_params(clone, P, None, fps, measured, clone.name)
     interp = Interpreter(clone)
-    sets = subsets(clone)
-    curves = {n: {"faps": sets[n], "fap_quant": quants, "kbps": [], "psnr_db": []} for n in CURVES}
-    coded = [("reference", ("reference", "regularised"))] + [(n, (n,)) for n in CURVES[2:]]
-    done, total = 0, len(coded) * len(quants)
-    for name, outs in coded:
-        stream = ref if name == "reference" else stream_from_params(clone, P, None, fps, sets[name], clone.name)
-        for q in quants:
-            res = encode(stream, q, intra_period)
-            rate = res.kbps(fps)
-            dec = decode(res.data).stream
-            for out in outs:
-                test = dec if out == "reference" else interp.interpret_stream(dec)[0]
-                curves[out]["kbps"].append(round(rate, 6))
-                curves[out]["psnr_db"].append(round(fap_psnr(ref, test, measured)[0], 4))
+    needs_best8 = any(SPECS[c].subset == "best8" for c in curves)
+    best8_source = None
+    if needs_best8 and best8 is None:
+        best8, best8_source = _train_best8(clone, P, fps, intra_period)
+    elif needs_best8:
+        best8_source = "given"
+    sets = subsets(clone, best8 if needs_best8 else None)
+    out_curves = {n: {"faps": sets[SPECS[n].subset], "fap_quant": quants, "kbps": [], "psnr_db": []}
+                  for n in curves}
+    extra = {n: {"lookahead": [], "sent": []} for n in curves}
+    groups: dict[tuple, list[str]] = {}
+    for n in curves:
+        groups.setdefault(SPECS[n].bitstreams, []).append(n)
+    done, total = 0, len(groups) * len(quants)
+    for (coder, subset, max_skip), names in groups.items():
+        faps = sets[subset]
+        stream = ref if subset == "reference" else stream_from_params(clone, P, None, fps, faps, clone.name)
+        coded = _rate_controlled(clone, P, fps, faps, intra_period, max_skip, out_curves, subset) \
+            if coder == "model_rate" else None
+        for k, q in enumerate(quants):
+            if coded is None:
+                data, rate = _code(coder, clone, P, fps, stream, faps, q, intra_period, max_skip)
+            else:
+                data, rate = coded[k].data, coded[k].kbps
+            res = decode(data)
+            for n in names:
+                test, look = _interpreted(interp, res, SPECS[n].decoder, len(P))
+                out_curves[n]["kbps"].append(round(rate, 6))
+                out_curves[n]["psnr_db"].append(round(fap_psnr(ref, test, measured)[0], 4))
+                extra[n]["lookahead"].append(look)
+                extra[n]["sent"].append(res.stream.n_frames / len(P))
             done += 1
             if on_progress is not None:
                 on_progress(done, total)
-    gain = np.subtract(curves["regularised"]["psnr_db"], curves["reference"]["psnr_db"])
-    at = {n: kbps_at(c["kbps"], c["psnr_db"]) for n, c in curves.items()}
-    return {"clone": clone.name, "measured_faps": measured, "n_measured_faps": len(measured),
-            "subsets": {n: sets[n] for n in CURVES[2:]}, "frames": len(P), "fps": fps,
-            "seconds": len(P) / fps, "intra_period": intra_period, "target_db": TARGET_DB,
-            "regularization_gain_db": [round(float(g), 4) for g in gain],
-            "regularization_gain_db_median": round(float(np.median(gain)), 4),
-            "kbps_at_30db": {n: (None if v is None else round(v, 4)) for n, (v, _) in at.items()},
-            "above_30db_everywhere": {n: f for n, (_, f) in at.items()},
-            "ratio_subset8_to_reference_at_30db": _ratio(at["subset8"][0], at["reference"][0]),
-            "curves": curves}
+    at = {n: kbps_at(c["kbps"], c["psnr_db"]) for n, c in out_curves.items()}
+    out = {"clone": clone.name, "measured_faps": measured, "n_measured_faps": len(measured),
+           "subsets": {n: sets[SPECS[n].subset] for n in curves if n not in ("reference", "regularised")},
+           "frames": len(P), "fps": fps, "seconds": len(P) / fps, "intra_period": intra_period,
+           "target_db": TARGET_DB,
+           "kbps_at_30db": {n: (None if v is None else round(v, 4)) for n, (v, _) in at.items()},
+           "above_30db_everywhere": {n: f for n, (_, f) in at.items()}}
+    if "regularised" in out_curves:
+        gain = np.subtract(out_curves["regularised"]["psnr_db"], out_curves["reference"]["psnr_db"])
+        out["regularization_gain_db"] = [round(float(g), 4) for g in gain]
+        out["regularization_gain_db_median"] = round(float(np.median(gain)), 4)
+    if "subset8" in at and "reference" in at:
+        out["ratio_subset8_to_reference_at_30db"] = _ratio(at["subset8"][0], at["reference"][0])
+    if best8_source is not None:
+        out["best8_selected_on"] = best8_source
+    out["per_curve"] = {n: _curve_summary(n, out_curves, at, extra[n], intra_period) for n in curves}
+    out["ratios_at_30db"] = {f"{a}/{b}": _ratio(at[a][0], at[b][0]) for a in curves for b in ("reference", "reference_plain")
+                             if b in at and a != b and len(out_curves[a]["faps"]) <= 8}
+    out["curves"] = out_curves
+    return out
+
+
+def _train_best8(clone, P, fps, intra_period):
+    """`rd_subset` on the clone's synthetic speech of seed TRAIN_SEED (36 s), else on P."""
+    from tracker.rig.synth import SynthError
+    try:
+        train = synthetic_params(clone, 36.0, TRAIN_SEED, fps)["P"]
+        where = f"synthetic speech of {clone.name!r}, seed {TRAIN_SEED} (36 s)"
+    except SynthError:
+        train, where = P, "the scored input itself (the clone has no capture visemes)"
+    return rd_subset(clone, train, fps, intra_period), where
+
+
+def _rate_controlled(clone, P, fps, faps, intra_period, max_skip, curves, subset):
+    """Per-segment fap_quant streams at the rates of the uniform model-aware curve of the same
+    FAPs and skip setting (computed before it in curve order)."""
+    twin = next(n for n in MODEL_CURVES if SPECS[n].bitstreams == ("model", subset, max_skip))
+    if twin not in curves:
+        raise ExperimentError(f"curve {twin} is needed for its rate-controlled twin")
+    return encode_model_rates(P, clone, faps, curves[twin]["kbps"], fps,
+                              ModelOptions(intra_period=intra_period, max_skip=max_skip))
+
+
+def _code(coder, clone, P, fps, stream, faps, q, intra_period, max_skip) -> tuple[bytes, float]:
+    """(bitstream, kbit/s) of one curve point."""
+    if coder == "model":
+        r = encode_model(P, clone, faps, fps, ModelOptions(q, intra_period, max_skip))
+        return r.data, r.kbps
+    if coder == "plain":
+        starts = range(0, stream.n_frames, intra_period) if intra_period else [0]
+        r = encode_segments(stream, q, starts, ranges="default")
+    else:
+        r = encode(stream, q, intra_period)
+    return r.data, r.kbps(fps)
+
+
+def _interpreted(interp, res, decoder, n_frames):
+    """(test stream, look-ahead frames) of a decoded bitstream `res` read by `decoder`."""
+    if decoder is None:
+        return res.stream, 0
+    full = res.stream.n_frames == n_frames
+    if decoder == _EQ2 and full:
+        return interp.interpret_stream(res.stream)[0], 0          # the seed's decoder, as it was
+    test, _ = interpret_decoded(interp, res.stream, decoder, res.intra, n_frames - 1)
+    return test, decoder.lookahead(res.stream.frames)
+
+
+def _gain_at_equal_rate(c, r) -> float | None:
+    """Median over the points of curve c of PSNR_c − PSNR_r at the same rate (r linearly
+    interpolated in rate), over c's points inside r's rate range; None without overlap."""
+    k = np.asarray(r["kbps"])
+    o = np.argsort(k)
+    k, p = k[o], np.asarray(r["psnr_db"])[o]
+    kc, pc = np.asarray(c["kbps"]), np.asarray(c["psnr_db"])
+    inside = (kc >= k[0] - 1e-9) & (kc <= k[-1] + 1e-9)
+    if not inside.any():
+        return None
+    return round(float(np.median(pc[inside] - np.interp(kc[inside], k, p))), 4)
+
+
+#: The curve without the temporal filter that shares each filtered curve's bitstreams.
+_UNFILTERED = {"regularised_kalman": "regularised", "regularised_smoother": "regularised",
+               "subset8_smoother": "subset8"}
+
+
+def _curve_summary(name, curves, at, extra, intra_period) -> dict:
+    spec = SPECS[name]
+    c = curves[name]
+    look = extra["lookahead"]
+    d = {"kbps_at_30db": None if at[name][0] is None else round(at[name][0], 4),
+         "above_30db_everywhere": at[name][1],
+         "regularization_gain_db_median": (_gain_at_equal_rate(c, curves["reference"])
+                                           if "reference" in curves else None),
+         "intra_period": intra_period, "coder": spec.coder, "n_coded_faps": len(c["faps"]),
+         "decoder": "decoded values as they are" if spec.decoder is None else spec.decoder.name,
+         "lookahead_frames": None if any(v is None for v in look) else int(max(look)),
+         "low_delay": all(v == 0 for v in look),
+         "sent_fraction": [round(v, 4) for v in extra["sent"]] if spec.max_skip else 1.0}
+    if spec.coder == "model_rate":
+        d["fap_quant_meaning"] = "the uniform fap_quant of the best8_skip point whose rate is the target"
+    base = _UNFILTERED.get(name)
+    if base in curves:
+        d["temporal_gain_db_median"] = round(float(np.median(np.subtract(c["psnr_db"], curves[base]["psnr_db"]))), 4)
+    return d
 
 
 def _ratio(a, b):
@@ -206,33 +447,71 @@ def write_rd_csv(result: dict, path) -> Path:
 def curve_labels(result: dict) -> dict[str, str]:
     n = result["n_measured_faps"]
     s = result["subsets"]
-    return {"reference": f"{n} FAPs coded", "regularised": f"{n} FAPs coded + eq. 2",
-            "subset26": f"{len(s['subset26'])} FAPs (groups 2+8) + clone",
-            "subset8": "8 FAPs (" + ", ".join(map(str, s["subset8"])) + ") + clone",
-            "subset6": "6 FAPs (" + ", ".join(map(str, s["subset6"])) + ") + clone"}
+    look = {k: v.get("lookahead_frames") for k, v in result.get("per_curve", {}).items()}
+
+    def lk(name):
+        v = look.get(name)
+        return "offline" if v is None and name in look else ("low delay" if not v else f"look-ahead {v} fr.")
+    faps = lambda k: ", ".join(map(str, s[k]))  # noqa: E731
+    labels = {"reference": f"{n} FAPs coded", "regularised": f"{n} FAPs coded + eq. 2",
+              "reference_plain": f"{n} FAPs coded, default ranges (plain)",
+              "regularised_kalman": f"{n} FAPs + eq. 2 + causal Kalman ({lk('regularised_kalman')})",
+              "regularised_smoother": f"{n} FAPs + eq. 2 + smoother ({lk('regularised_smoother')})"}
+    if "subset26" in s:
+        labels["subset26"] = f"{len(s['subset26'])} FAPs (groups 2+8) + clone"
+    if "subset8" in s:
+        labels["subset8"] = f"8 FAPs ({faps('subset8')}) + clone"
+        labels["subset8_smoother"] = f"8 FAPs (paper) + clone + smoother ({lk('subset8_smoother')})"
+    if "subset6" in s:
+        labels["subset6"] = f"6 FAPs ({faps('subset6')}) + clone"
+    if "model8" in s:
+        labels["model8"] = "8 FAPs (paper), model-aware encoder + clone (low delay)"
+    if "model8_skip" in s:
+        labels["model8_skip"] = f"8 FAPs (paper), model-aware + skip_frames ({lk('model8_skip')})"
+    if "best8" in s:
+        labels["best8"] = f"8 FAPs ({faps('best8')}), model-aware (low delay)"
+    if "best8_skip" in s:
+        labels["best8_skip"] = f"8 FAPs ({faps('best8_skip')}), model-aware + skip ({lk('best8_skip')})"
+    if "best8_rate" in s:
+        labels["best8_rate"] = f"the same, fap_quant per 2-s segment ({lk('best8_rate')})"
+    return labels
+
+
+_STYLES = {"reference": "o-", "regularised": "s-", "subset26": "^-", "subset8": "D-", "subset6": "v-",
+           "reference_plain": "o--", "regularised_kalman": "s--", "regularised_smoother": "s:",
+           "subset8_smoother": "D:", "model8": "P-", "model8_skip": "P--", "best8": "X-", "best8_skip": "X--",
+           "best8_rate": "*-"}
+#: Curves drawn in the right panel when the issue-14 curves are present (≤ 8 coded FAPs).
+_SMALL = ("subset8", "subset6", "subset8_smoother", "model8", "model8_skip", "best8", "best8_skip", "best8_rate")
 
 
 def plot_rate_distortion(result: dict, path) -> Path:
-    """PNG like the paper's Fig. 7: FAP PSNR (dB) vs bit rate (kbit/s), one line per curve."""
+    """PNG like the paper's Fig. 7: FAP PSNR (dB) vs bit rate (kbit/s), one line per curve; with
+    the issue-14 curves, two panels (all realised FAPs coded | 8 or 6 coded)."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     labels = curve_labels(result)
-    fig, ax = plt.subplots(figsize=(7, 4.5), dpi=110)
-    styles = {"reference": "o-", "regularised": "s-", "subset26": "^-", "subset8": "D-", "subset6": "v-"}
-    for name, c in result["curves"].items():
-        ax.plot(c["kbps"], c["psnr_db"], styles.get(name, ".-"), ms=3, lw=1.2, label=labels[name])
-    ax.axhline(result["target_db"], color="0.4", lw=0.8, ls="--")
-    ax.axvline(1.0, color="0.6", lw=0.8, ls=":")
-    ax.set_xlabel("bit rate (kbit/s)")
-    ax.set_ylabel(f"FAP PSNR over the {result['n_measured_faps']} realised FAPs (dB)")
-    ax.set_title(f"{result['clone']}: {result['seconds']:.0f} s at {result['fps']:g} fps, "
-                 f"fap_quant {min(result['curves']['reference']['fap_quant'])}–"
-                 f"{max(result['curves']['reference']['fap_quant'])}, intra period {result['intra_period']}",
-                 fontsize=9)
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=8, loc="lower right")
+    names = list(result["curves"])
+    two = any(n in MODEL_CURVES for n in names)
+    fig, axes = plt.subplots(1, 2 if two else 1, figsize=(13 if two else 7, 4.8), dpi=110, squeeze=False)
+    panels = [[n for n in names if n not in _SMALL], [n for n in names if n in _SMALL]] if two else [names]
+    for ax, group in zip(axes[0], panels):
+        for name in group:
+            c = result["curves"][name]
+            ax.plot(c["kbps"], c["psnr_db"], _STYLES.get(name, ".-"), ms=3, lw=1.2, label=labels.get(name, name))
+        ax.axhline(result["target_db"], color="0.4", lw=0.8, ls="--")
+        ax.axvline(1.0, color="0.6", lw=0.8, ls=":")
+        if two:
+            ax.axvline(0.6, color="0.6", lw=0.8, ls="-.")
+        ax.set_xlabel("bit rate (kbit/s)")
+        ax.set_ylabel(f"FAP PSNR over the {result['n_measured_faps']} realised FAPs (dB)")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7, loc="lower right")
+    q = result["curves"][names[0]]["fap_quant"]
+    fig.suptitle(f"{result['clone']}: {result['seconds']:.0f} s at {result['fps']:g} fps, "
+                 f"fap_quant {min(q)}–{max(q)}, intra period {result['intra_period']}", fontsize=9)
     fig.tight_layout()
     out = Path(path)
     atomic_write(out, lambda f: fig.savefig(f, format="png"))
@@ -356,13 +635,13 @@ def json_ready(result: dict) -> dict:
 
 # ------------------------------------------------------------ runs with files
 def run_rate_distortion(clone, params: dict, out: Path, intra_period: int = 25, quants=None,
-                        on_progress=None) -> dict:
+                        on_progress=None, curves=ALL_CURVES, best8=None) -> dict:
     """Run the experiment and write rate_distortion.json/.png/.csv into `out`; returns the result.
 
     `params`: `load_params` / `synthetic_params`' dict; on_progress(done, total) per bitstream.
     """
     res = rate_distortion(clone, params["P"], params["fps"], list(quants or QUANTS), intra_period,
-                          on_progress=on_progress)
+                          on_progress=on_progress, curves=curves, best8=best8)
     res["source"] = params["source"]
     write_json(res, out / "rate_distortion.json")
     write_rd_csv(res, out / "rate_distortion.csv")

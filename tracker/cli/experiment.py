@@ -30,6 +30,10 @@ def register(commands, bench) -> None:
     q.add_argument("--clone", default="default", help="clone of the parameters (default, other, .npz)")
     q.add_argument("--intra-period", type=int, default=25, help="frames between I planes (0: first only)")
     q.add_argument("--quants", default="1-31", help="fap_quant values: A-B or a comma list (default 1-31)")
+    q.add_argument("--curves", default="all",
+                   help="curves: all (default), seed (the paper's five) or a comma list of names")
+    q.add_argument("--best8", type=int, nargs="*", default=None,
+                   help="FAPs of the best8 curves (default: chosen by rd_subset on the clone's synthetic speech)")
     q.set_defaults(func=cmd_rate_distortion)
 
     q = sub.add_parser("cross-clone", help="one clone's stream played by another: lip closures (Fig. 6)")
@@ -80,16 +84,40 @@ def _params(args, clone) -> dict:
     return synthetic_params(clone, args.seconds, args.seed)
 
 
+def parse_curves(spec: str) -> list[str]:
+    """'all', 'seed' or a comma list of curve names → curve names; FapcloneError on unknown names."""
+    from tracker.experiments import ALL_CURVES, CURVES
+    if spec == "all":
+        return list(ALL_CURVES)
+    if spec == "seed":
+        return list(CURVES)
+    names = [v.strip() for v in spec.split(",") if v.strip()]
+    bad = [n for n in names if n not in ALL_CURVES]
+    if bad or not names:
+        raise FapcloneError(f"--curves: unknown curve(s) {bad or spec!r}; choose all, seed or from "
+                            f"{', '.join(ALL_CURVES)}")
+    return names
+
+
 def summary_lines(res: dict) -> list[str]:
     k = res["kbps_at_30db"]
     f = res["above_30db_everywhere"]
     rows = [f"rate-distortion on {res['n_measured_faps']} realised FAPs, {res['seconds']:.1f} s "
-            f"({res['source']})",
-            f"  regularization gain (median over fap_quant): {res['regularization_gain_db_median']:.2f} dB"]
+            f"({res['source']}), intra period {res['intra_period']}"]
+    if "regularization_gain_db_median" in res:
+        rows.append(f"  regularization gain (median over fap_quant): {res['regularization_gain_db_median']:.2f} dB")
     for n in res["curves"]:
         v = "never" if k[n] is None else (f"<= {k[n]:.3f}" if f[n] else f"{k[n]:.3f}")
-        rows.append(f"  kbit/s at 30 dB, {n:<12}: {v}")
-    rows.append(f"  subset8 / reference rate at 30 dB: {res['ratio_subset8_to_reference_at_30db']}")
+        c = res.get("per_curve", {}).get(n, {})
+        g = c.get("regularization_gain_db_median")
+        t = c.get("temporal_gain_db_median")
+        look = c.get("lookahead_frames", 0)
+        extra = "" if g is None else f", gain vs reference at equal rate {g:+.2f} dB"
+        extra += "" if t is None else f", temporal filter {t:+.2f} dB"
+        extra += ", offline" if look is None else (f", look-ahead {look} frames" if look else "")
+        rows.append(f"  kbit/s at 30 dB, {n:<20}: {v}{extra}")
+    for key, v in res.get("ratios_at_30db", {"subset8/reference": res.get("ratio_subset8_to_reference_at_30db")}).items():
+        rows.append(f"  rate ratio at 30 dB, {key}: {v}")
     return rows
 
 
@@ -98,12 +126,20 @@ def cmd_rate_distortion(args) -> int:
     if args.intra_period < 0:
         raise FapcloneError("--intra-period must be >= 0")
     quants = parse_quants(args.quants)
+    curves = parse_curves(args.curves)
     clone = get_clone(args.clone)
+    best8 = None
+    if args.best8 is not None:
+        from tracker.fap.model_coding import check_faps
+        best8 = check_faps(clone, args.best8)
+        if len(best8) != 8:
+            raise FapcloneError(f"--best8 needs 8 distinct FAPs, got {best8}")
     params = _params(args, clone)
     out = _out_dir(args.out)
     from tracker.experiments import run_rate_distortion
     with progress_callback("rate-distortion", unit="bitstream") as bar:
-        res = run_rate_distortion(clone, params, out, args.intra_period, quants, on_progress=bar)
+        res = run_rate_distortion(clone, params, out, args.intra_period, quants, on_progress=bar,
+                                  curves=curves, best8=best8)
     if args.json:
         print_json(res)
     else:

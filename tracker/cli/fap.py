@@ -28,6 +28,17 @@ def register(commands, bench) -> None:
     q.add_argument("--quant", type=int, default=1, help="fap_quant 0..31 (0: lossless; default 1)")
     q.add_argument("--intra-period", type=int, default=25, help="frames between I planes (0: only when needed)")
     q.add_argument("--json", action="store_true")
+    g = q.add_argument_group("model-aware encoding (the decoder's clone known to the encoder)")
+    g.add_argument("--model", metavar="CLONE", help="clone (name or .npz) the decoder interprets with: code "
+                   "the FAPs that minimise the error of the interpreted stream (eq. 2)")
+    g.add_argument("--faps", type=int, nargs="*", default=None,
+                   help="FAPs to code with --model (default: the paper's 3 14 16 17 51 52 53 54)")
+    g.add_argument("--kbps", type=float, default=None,
+                   help="rate target (kbit/s) with --model: per-segment fap_quant chosen to meet it")
+    g.add_argument("--max-skip", type=int, default=0,
+                   help="with --model: frames that may be skipped in a row (0: every frame, low delay)")
+    g.add_argument("--fill", choices=("linear", "hold"), default="linear",
+                   help="with --model: how the decoder fills skipped frames (linear: look-ahead)")
     q.set_defaults(func=cmd_encode)
 
     q = sub.add_parser("decode", help="decode a .fba bitstream to a .fap file")
@@ -42,6 +53,12 @@ def register(commands, bench) -> None:
     q.add_argument("-o", "--output", required=True)
     q.add_argument("--params", help="also write the recovered P (N, p) to this .npz")
     q.add_argument("--json", action="store_true")
+    q.add_argument("--temporal", choices=("none", "kalman", "smoother", "rts"), default="none",
+                   help="temporal regularisation of P: kalman (causal), smoother (fixed lag, --lag "
+                        "frames of look-ahead), rts (whole stream); output at every frame")
+    q.add_argument("--lag", type=int, default=3, help="look-ahead of --temporal smoother (frames)")
+    q.add_argument("--fill", choices=("hold", "linear"), default=None,
+                   help="fill frames the stream skips (hold: causal; linear: look-ahead); output at every frame")
     q.set_defaults(func=cmd_interpret)
 
     q = sub.add_parser("psnr", help="FAP PSNR of TEST against REF")
@@ -98,12 +115,38 @@ def cmd_info(args) -> int:
 
 
 def cmd_encode(args) -> int:
+    if args.model is not None:
+        return cmd_encode_model(args)
     from tracker.fap.codec import encode
     s = read_stream(args.input)
     res = encode(s, args.quant, args.intra_period)
     atomic_write(Path(args.output), lambda f: f.write(res.data))
     _print(args, {"frames": s.n_frames, "bits": res.bits, "kbps": round(res.kbps(s.fps), 4),
                   "i_planes": int(res.intra.sum()), "quant": args.quant, "output": args.output})
+    return 0
+
+
+def cmd_encode_model(args) -> int:
+    from tracker.fap.model_coding import ModelOptions, encode_stream
+    from tracker.fap.tables import PAPER_8_FAPS
+    from tracker.cli.util import progress_callback
+    if args.kbps is None and not 1 <= args.quant <= 31:
+        raise FapcloneError(f"--quant must be 1..31 with --model, got {args.quant}")
+    s = read_stream(args.input)
+    clone = _clone(args.model)
+    faps = list(PAPER_8_FAPS) if args.faps is None else args.faps
+    opt = ModelOptions(args.quant if args.kbps is None else 20, args.intra_period, args.max_skip,
+                       fill=args.fill)
+    with progress_callback("model-aware rate search", unit="fap_quant") as bar:
+        res, missing = encode_stream(s, clone, faps, opt, args.kbps, on_progress=bar)
+    if missing:
+        print(f"fapclone: warning: {args.input}: {missing} missing frame(s) interpolated in P", file=sys.stderr)
+    atomic_write(Path(args.output), lambda f: f.write(res.data))
+    _print(args, {"frames": res.n_frames, "sent_frames": int(len(res.frames)), "bits": res.bits,
+                  "kbps": round(res.kbps, 4), "i_planes": int(res.intra.sum()),
+                  "quant": res.quants if len(set(res.quants)) > 1 else res.quants[0],
+                  "faps": res.faps, "model": clone.name, "max_skip": args.max_skip,
+                  "fill": args.fill, "output": args.output})
     return 0
 
 
@@ -123,6 +166,8 @@ def cmd_decode(args) -> int:
 def cmd_interpret(args) -> int:
     from tracker.fap.fapfile import write_fap
     from tracker.fap.interpret import Interpreter
+    if args.temporal != "none" or args.fill is not None:
+        return cmd_interpret_temporal(args)
     s = read_stream(args.input)
     it = Interpreter(_clone(args.clone))
     out, P = it.interpret_stream(s)
@@ -131,6 +176,45 @@ def cmd_interpret(args) -> int:
         atomic_write(Path(args.params), lambda f: np.savez(f, P=P, frames=out.frames, fps=out.fps))
     if args.json:
         print_json({"frames": out.n_frames, "regenerated_faps": [int(k) + 1 for k in np.flatnonzero(it.realised)],
+                    "output": args.output})
+    return 0
+
+
+def _decoder(args):
+    from tracker.fap.smoothing import Decoder
+    if args.temporal == "none":
+        return Decoder("eq2", fill=args.fill or "hold")
+    if args.lag < 0:
+        raise FapcloneError(f"--lag must be >= 0, got {args.lag}")
+    return Decoder("kalman", lag={"kalman": 0, "smoother": args.lag, "rts": None}[args.temporal])
+
+
+def cmd_interpret_temporal(args) -> int:
+    """`fap interpret` with --temporal / --fill: P at every frame (smoothing.interpret_decoded)."""
+    from tracker.fap.codec import decode
+    from tracker.fap.fapfile import write_fap
+    from tracker.fap.interpret import Interpreter
+    from tracker.fap.io import FBA_MAGIC
+    from tracker.fap.smoothing import interpret_decoded
+    dec = _decoder(args)
+    p = input_file(args.input, "FAP")
+    intra = None
+    if p.suffix.lower() == ".fba" or p.read_bytes()[:4] == FBA_MAGIC:
+        res = decode(p.read_bytes())
+        for w in res.warnings:
+            print(f"fapclone: warning: {p}: {w}", file=sys.stderr)
+        s, intra = res.stream, res.intra
+    else:
+        s = read_stream(args.input)
+    it = Interpreter(_clone(args.clone))
+    out, P = interpret_decoded(it, s, dec, intra)
+    write_fap(out, args.output)
+    if args.params:
+        atomic_write(Path(args.params), lambda f: np.savez(f, P=P, frames=out.frames, fps=out.fps))
+    if args.json:
+        look = dec.lookahead(s.frames)
+        print_json({"frames": out.n_frames, "received_frames": s.n_frames, "decoder": dec.name,
+                    "lookahead_frames": look, "regenerated_faps": [int(k) + 1 for k in np.flatnonzero(it.realised)],
                     "output": args.output})
     return 0
 

@@ -51,10 +51,14 @@ _QP = np.array([f.qp for f in FAPS], np.int64)
 MAX_CORNER_FAPS = 10
 #: Default μ / (mean quantisation distortion of a frame): what a sent plane must save to be sent
 #: (chosen on the synthetic speech of `default`, seed 1; see docs/experiments.md).
-SKIP_WEIGHT = 10.0
+SKIP_WEIGHT = 5.0
 #: Longest run of skipped frames (one skip_frames nibble holds up to 14).
 MAX_SKIP = 6
 FILLS = ("linear", "hold")
+#: fap_quant values around the uniform one tried per segment by `encode_model_rate`.
+RATE_SPAN = 4
+#: Rounds of frame selection and level refinement.
+SELECT_ROUNDS = 2
 
 
 class ModelCodingError(FapError):
@@ -95,7 +99,8 @@ class ModelOptions:
 @dataclass
 class ModelEncodeResult:
     """data: the .fba bytes; frames: (M,) frame numbers sent; quants: fap_quant per segment;
-    recon: the decoded stream (sent frames only); P: (N, p) the parameters the modelled decoder
+    recon: the decoded stream (sent frames only), intra (M,) its I planes; P: (N, p) the
+    parameters the modelled decoder
     (eq. 2 + `fill`) recovers at every frame; segment_bits / segment_distortion: per I-plane
     segment (frames [k·intra_period, (k+1)·intra_period)), exact bits and Σ D."""
     data: bytes
@@ -108,6 +113,7 @@ class ModelEncodeResult:
     P: np.ndarray
     segment_bits: np.ndarray
     segment_distortion: np.ndarray
+    intra: np.ndarray
     options: ModelOptions = field(default_factory=ModelOptions)
 
     @property
@@ -167,8 +173,9 @@ class _Model:
         self.target = self.P @ self.interp.A[self.S].T          # (N, K) A_S·P
 
     def metric(self, w: np.ndarray) -> np.ndarray:
-        """(p, p) Q = Σ_j w_j A_jᵀ A_j."""
-        return (self.Am * w[:, None]).T @ self.Am
+        """(p, p) L with L·Lᵀ = Q = Σ_j w_j A_jᵀ A_j (Cholesky; `dist` takes L)."""
+        Q = (self.Am * w[:, None]).T @ self.Am
+        return np.linalg.cholesky(Q + np.eye(len(Q)) * 1e-12 * np.trace(Q))
 
     def decoded(self, X: np.ndarray, step: np.ndarray) -> np.ndarray:
         """(…, p) P̂ of lattice levels X (…, K): clamp(G·(X·step) + c), as the Interpreter."""
@@ -176,11 +183,12 @@ class _Model:
         return np.clip(Ph, self.interp.lo, self.interp.hi) if self.interp.clamp else Ph
 
     @staticmethod
-    def dist(E: np.ndarray, Q: np.ndarray) -> np.ndarray:
-        """(…) eᵀQe of errors E (…, p)."""
-        return np.einsum("...i,ij,...j->...", E, Q, E)
+    def dist(E: np.ndarray, L: np.ndarray) -> np.ndarray:
+        """(…) eᵀQe = ‖eᵀL‖² of errors E (…, p), L from `metric`."""
+        Y = E @ L
+        return (Y * Y).sum(-1)
 
-    def levels(self, step: np.ndarray, Q: np.ndarray) -> np.ndarray:
+    def levels(self, step: np.ndarray, Lq: np.ndarray) -> np.ndarray:
         """(N, K) int lattice levels of every frame, nearest in the Q metric (step 2)."""
         K = len(self.S)
         base = np.floor(self.target / step)
@@ -190,21 +198,21 @@ class _Model:
             bestd = np.full(len(base), np.inf)
             for chunk in np.array_split(np.arange(len(corners)), max(1, len(corners) // 64)):
                 L = base[:, None, :] + corners[chunk][None]
-                d = self.dist(self.decoded(L, step) - self.P[:, None], Q)
+                d = self.dist(self.decoded(L, step) - self.P[:, None], Lq)
                 j = np.argmin(d, 1)
                 dj = d[np.arange(len(base)), j]
                 better = dj < bestd
                 best[better], bestd[better] = chunk[j[better]], dj[better]
             return (base + corners[best]).astype(np.int64)
         X = np.rint(self.target / step)
-        d = self.dist(self.decoded(X, step) - self.P, Q)
+        d = self.dist(self.decoded(X, step) - self.P, Lq)
         for _ in range(4):
             changed = False
             for k in range(K):
                 for delta in (-1.0, 1.0):
                     Y = X.copy()
                     Y[:, k] += delta
-                    dy = self.dist(self.decoded(Y, step) - self.P, Q)
+                    dy = self.dist(self.decoded(Y, step) - self.P, Lq)
                     ok = dy < d - 1e-15
                     if ok.any():
                         X[ok], d[ok] = Y[ok], dy[ok]
@@ -220,11 +228,11 @@ class _Model:
             return np.stack([np.interp(grid, sent, Ph[:, j]) for j in range(Ph.shape[1])], 1)
         return Ph[np.searchsorted(sent, grid, side="right") - 1]
 
-    def select(self, Ph: np.ndarray, Q: np.ndarray, mu: float, max_skip: int, how: str,
+    def select(self, Ph: np.ndarray, Lq: np.ndarray, mu: float, max_skip: int, how: str,
                forced: np.ndarray) -> np.ndarray:
         """(M,) sorted frame indices to send (step 3); Ph (N, p) P̂ if frame t is sent."""
         n = len(Ph)
-        own = self.dist(Ph - self.P, Q)
+        own = self.dist(Ph - self.P, Lq)
         if max_skip == 0 or n < 3:
             return np.arange(n)
         G = max_skip + 1
@@ -237,7 +245,7 @@ class _Model:
             tot = np.zeros(len(j))
             for k in range(1, g):
                 w = k / g if how == "linear" else 0.0
-                tot += self.dist((1 - w) * Ph[i] + w * Ph[j] - self.P[i + k], Q)
+                tot += self.dist((1 - w) * Ph[i] + w * Ph[j] - self.P[i + k], Lq)
             ok = pf[j] - pf[i + 1] == 0                         # no forced frame skipped
             gapcost[g, j] = np.where(ok, tot, np.inf)
         best = np.full(n, np.inf)
@@ -253,6 +261,41 @@ class _Model:
         while sent[-1] != 0:
             sent.append(int(prev[sent[-1]]))
         return np.array(sent[::-1], np.int64)
+
+    def refine(self, X: np.ndarray, sent: np.ndarray, step: np.ndarray, Lq: np.ndarray, how: str,
+               sweeps: int = 2) -> np.ndarray:
+        """Levels X (M, K) of the sent frames re-chosen for the frames the decoder fills from them:
+        each sent frame takes the corner of its lattice cell minimising its own D plus that of
+        the skipped frames it fills (neighbours fixed; even, then odd positions)."""
+        K, M = len(self.S), len(sent)
+        if M < 2 or np.all(np.diff(sent) == 1) or K > MAX_CORNER_FAPS:
+            return X
+        corners = np.array(list(itertools.product((0.0, 1.0), repeat=K)))
+        cand = np.floor(self.target[sent] / step)[:, None, :] + corners[None]   # (M, C, K)
+        Pc = self.decoded(cand, step)                                          # (M, C, p)
+        X = X.astype(np.float64).copy()
+        Ph = self.decoded(X, step)
+        sides = (-1, 1) if how == "linear" else (1,)            # a held frame depends on its left
+        for _ in range(sweeps):
+            for parity in (0, 1):
+                idx = np.arange(parity, M, 2)
+                cost = self.dist(Pc[idx] - self.P[sent[idx]][:, None], Lq)   # (m, C)
+                for side in sides:
+                    nb = idx + side
+                    row = np.flatnonzero((nb >= 0) & (nb < M))
+                    i, b = idx[row], nb[row]
+                    gap = np.abs(sent[b] - sent[i])
+                    for k in range(1, int(gap.max()) if len(gap) else 1):
+                        has = gap > k
+                        t = sent[i[has]] + side * k                 # a skipped frame they fill
+                        w = k / gap[has] if how == "linear" else np.zeros(int(has.sum()))
+                        E = ((1 - w)[:, None, None] * Pc[i[has]] + (w[:, None] * Ph[b[has]])[:, None, :]
+                             - self.P[t][:, None])
+                        cost[row[has]] += self.dist(E, Lq)
+                j = np.argmin(cost, 1)
+                X[idx] = cand[idx, j]
+                Ph[idx] = Pc[idx, j]
+        return X.astype(np.int64)
 
     def mse(self, Pall: np.ndarray) -> np.ndarray:
         """(J,) mean squared error of the regenerated integer FAPs."""
@@ -279,17 +322,23 @@ def _plan(model: _Model, opt: ModelOptions):
     forced = _forced(n, opt.intra_period)
     w = model.w0
     for _ in range(opt.reweight + 1):
-        Q = model.metric(w)
-        X = model.levels(step, Q)
+        Lq = model.metric(w)
+        X = model.levels(step, Lq)
         Ph = model.decoded(X, step)
-        mu = opt.skip_weight * float(model.dist(Ph - model.P, Q).mean())
-        sent = model.select(Ph, Q, mu, opt.max_skip, opt.fill, forced)
-        Pall = model.fill(Ph[sent], sent, opt.fill)
+        mu = opt.skip_weight * float(model.dist(Ph - model.P, Lq).mean())
+        sent = model.select(Ph, Lq, mu, opt.max_skip, opt.fill, forced)
+        Xs = model.refine(X[sent], sent, step, Lq, opt.fill)
+        for _ in range(SELECT_ROUNDS - 1):
+            X[sent], Ph[sent] = Xs, model.decoded(Xs, step)
+            sent = model.select(Ph, Lq, mu, opt.max_skip, opt.fill, forced)
+            Xs = model.refine(X[sent], sent, step, Lq, opt.fill)
+        Pall = model.fill(model.decoded(Xs, step), sent, opt.fill)
         w = 1.0 / np.maximum(model.mse(Pall), 1e-3)
-    return X[sent], sent, Pall, step
+    return Xs, sent, Pall, step
 
 
-def _write(model: _Model, parts, fps: float, name: str, opt: ModelOptions) -> ModelEncodeResult:
+def _write(model: _Model, parts, fps: float, name: str, opt: ModelOptions,
+           first_frame: int = 0) -> ModelEncodeResult:
     """Code the per-segment plans `parts` [(X (M_s, K) levels, sent (M_s,), step (K,), quant)] as
     one bitstream (step 4) and evaluate the modelled decoder on it."""
     n = len(model.P)
@@ -298,7 +347,7 @@ def _write(model: _Model, parts, fps: float, name: str, opt: ModelOptions) -> Mo
     m = len(sent)
     vals = np.zeros((m, N_FAPS), np.int64)
     vals[:, model.S] = vals_s
-    stream = FapStream(fps, sent, np.broadcast_to(model.mask, (m, N_FAPS)), vals,
+    stream = FapStream(fps, sent + first_frame, np.broadcast_to(model.mask, (m, N_FAPS)), vals,
                        np.zeros((m, 4), np.int64), np.zeros((m, 6), np.int64), name, "2.1")
     seg = _segment_ids(sent, opt.intra_period)
     starts = np.flatnonzero(np.concatenate([[True], seg[1:] != seg[:-1]]))
@@ -312,78 +361,140 @@ def _write(model: _Model, parts, fps: float, name: str, opt: ModelOptions) -> Mo
     fseg = _segment_ids(np.arange(n), opt.intra_period)
     seg_d = np.bincount(fseg, model.dist(Pall - model.P, model.metric(model.w0)), minlength=nseg)
     seg_b = np.bincount(seg, res.frame_bits, minlength=nseg).astype(np.float64)
-    return ModelEncodeResult(res.data, sent, quants, list(model.faps), n, fps, res.recon, Pall,
-                             seg_b, seg_d, opt)
+    return ModelEncodeResult(res.data, sent + first_frame, quants, list(model.faps), n, fps, res.recon,
+                             Pall, seg_b, seg_d, res.intra, opt)
 
 
 def encode_model(P: np.ndarray, clone, faps, fps: float = 25.0, options: ModelOptions = ModelOptions(),
-                 name: str = "") -> ModelEncodeResult:
-    """Model-aware encoding of the parameter trajectory P (N, p) of `clone` as a stream of `faps`
-    (see the module docstring). For a FapStream input, P = `project(stream, clone)`."""
+                 name: str = "", first_frame: int = 0) -> ModelEncodeResult:
+    """Model-aware encoding of the parameter trajectory P (N, p) of `clone` (frames first_frame ..
+    first_frame + N − 1) as a stream of `faps` (see the module docstring). A FapStream input:
+    `encode_stream`."""
     P = _check_params(P, clone)
     model = _Model(clone, faps, P)
     X, sent, _, step = _plan(model, options)
-    return _write(model, [(X, sent, step, options.quant)], fps, name or clone.name, options)
+    return _write(model, [(X, sent, step, options.quant)], fps, name or clone.name, options, first_frame)
 
 
 def encode_model_rate(P: np.ndarray, clone, faps, kbps: float, fps: float = 25.0,
                       options: ModelOptions = ModelOptions(), name: str = "",
-                      on_progress=None) -> ModelEncodeResult:
-    """The best stream of at most `kbps` kbit/s: per-segment fap_quant by Lagrangian allocation
-    over fap_quant 1..31 (options.quant is ignored). ModelCodingError if even fap_quant 31
-    everywhere exceeds the target. on_progress(done, 31) after each fap_quant."""
+                      on_progress=None, first_frame: int = 0) -> ModelEncodeResult:
+    """The best stream of at most `kbps` kbit/s, with one fap_quant per segment (options.quant
+    is ignored); ModelCodingError if fap_quant 31 everywhere exceeds the target. See
+    `encode_model_rates`."""
+    return encode_model_rates(P, clone, faps, [kbps], fps, options, name, on_progress, first_frame)[0]
+
+
+def encode_model_rates(P: np.ndarray, clone, faps, targets, fps: float = 25.0,
+                       options: ModelOptions = ModelOptions(), name: str = "",
+                       on_progress=None, first_frame: int = 0) -> list[ModelEncodeResult]:
+    """`encode_model_rate` for each rate target (kbit/s), sharing the uniform-fap_quant codings.
+
+    Recipe per target: fap_quant 31 first (reachability), then a bisection on one fap_quant for
+    the whole stream finds q₀, the finest one within the budget; the codings at q₀ − RATE_SPAN ..
+    q₀ + RATE_SPAN give each segment's exact bits and distortion (metric weighted by 1/mse of
+    the q₀ stream); equal-slope allocation (min Σ D_j + λ·bits_j, λ by bisection) picks each
+    segment's fap_quant, and the bits left are spent greedily on the best ΔD/Δbits refinements.
+    Each fap_quant is coded once over all targets; on_progress(done, None) after each.
+    """
     P = _check_params(P, clone)
-    if not (kbps > 0 and np.isfinite(kbps)):
-        raise ModelCodingError(f"rate target must be a positive number of kbit/s, got {kbps}")
+    targets = [float(k) for k in targets]
+    if not targets or not all(k > 0 and np.isfinite(k) for k in targets):
+        raise ModelCodingError(f"rate targets must be positive numbers of kbit/s, got {targets}")
     model = _Model(clone, faps, P)
-    n = len(P)
-    ip = options.intra_period
-    budget = kbps * 1000.0 * n / fps
-    plans, bits, dist = [], [], []
-    for q in range(1, 32):
-        opt = ModelOptions(q, ip, options.max_skip, options.skip_weight, options.fill, options.reweight)
-        X, sent, _, step = _plan(model, opt)
-        r = _write(model, [(X, sent, step, q)], fps, name, opt)
-        plans.append((X, sent, step))
-        bits.append(r.segment_bits)
-        dist.append(r.segment_distortion)
-        if on_progress is not None:
-            on_progress(q, 31)
-    B, D = np.array(bits), np.array(dist)                      # (31, segments)
-    overhead = 8 * 16                                          # object start + sequence end, stuffing
-    if B.min(0).sum() + overhead > budget:
-        raise ModelCodingError(f"rate target {kbps:g} kbit/s cannot be reached: the coarsest setting "
-                               f"(fap_quant 31, max_skip {options.max_skip}) needs "
-                               f"{(B.min(0).sum() + overhead) * fps / n / 1000:.3f} kbit/s")
+    runs: dict[int, tuple] = {}
+
+    def run(q):
+        if q not in runs:
+            opt = ModelOptions(q, options.intra_period, options.max_skip, options.skip_weight,
+                               options.fill, options.reweight)
+            X, sent, _, step = _plan(model, opt)
+            runs[q] = ((X, sent, step, q), _write(model, [(X, sent, step, q)], fps, name, opt))
+            if on_progress is not None:
+                on_progress(len(runs), None)
+        return runs[q]
+    return [_allocate(model, run, k * 1000.0 * len(P) / fps, fps, name or clone.name, options, first_frame)
+            for k in targets]
+
+
+def _allocate(model: _Model, run, budget: float, fps: float, name: str, options: ModelOptions,
+              first_frame: int) -> ModelEncodeResult:
+    """Per-segment fap_quant within `budget` bits (see `encode_model_rates`)."""
+    n = len(model.P)
+    kbps = budget * fps / n / 1000.0
+    coarse = run(31)[1]
+    if coarse.bits > budget:
+        raise ModelCodingError(f"rate target {kbps:.4g} kbit/s cannot be reached: the coarsest setting "
+                               f"(fap_quant 31, max_skip {options.max_skip}) needs {coarse.kbps:.3f} kbit/s")
+    lo, hi = 0, 31                                              # run(hi) fits, run(q ≤ lo) does not
+    if run(1)[1].bits <= budget:
+        hi = 1
+    while hi - lo > 1:
+        mid = (lo + hi) // 2
+        lo, hi = (lo, mid) if run(mid)[1].bits <= budget else (mid, hi)
+    qs = list(range(max(1, hi - RATE_SPAN), min(31, hi + RATE_SPAN) + 1))
+    Lq = model.metric(1.0 / np.maximum(model.mse(run(hi)[1].P), 1e-3))
+    fseg = _segment_ids(np.arange(n), options.intra_period)
+    B = np.array([run(q)[1].segment_bits for q in qs])         # (Q, segments)
+    D = np.array([np.bincount(fseg, model.dist(run(q)[1].P - model.P, Lq), minlength=B.shape[1]) for q in qs])
+    fixed = run(hi)[1].bits - run(hi)[1].segment_bits.sum()    # start codes, end code, stuffing
+    cols = np.arange(B.shape[1])
+
+    def total(choice):
+        return B[choice, cols].sum() + fixed
 
     def pick(lam):
         return np.argmin(D + lam * B, 0)
-    lo, hi = 0.0, 1.0
-    while B[pick(hi), np.arange(B.shape[1])].sum() + overhead > budget:
-        hi *= 4.0
+    lam_lo, lam_hi = 0.0, 1.0
+    while total(pick(lam_hi)) > budget:
+        lam_hi *= 4.0
     for _ in range(60):
-        mid = 0.5 * (lo + hi)
-        if B[pick(mid), np.arange(B.shape[1])].sum() + overhead > budget:
-            lo = mid
-        else:
-            hi = mid
-    choice = pick(hi)
+        mid = 0.5 * (lam_lo + lam_hi)
+        lam_lo, lam_hi = (mid, lam_hi) if total(pick(mid)) > budget else (lam_lo, mid)
+    choice = pick(lam_hi)
+    while True:                                                 # spend what is left
+        finer = np.maximum(choice - 1, 0)
+        extra = np.where(choice > 0, B[finer, cols] - B[choice, cols], np.inf)
+        gain = np.where(choice > 0, (D[choice, cols] - D[finer, cols]) / np.maximum(extra, 1e-9), -np.inf)
+        ok = (gain > 0) & (total(choice) + extra <= budget)
+        if not ok.any():
+            break
+        choice[int(np.argmax(np.where(ok, gain, -np.inf)))] -= 1
     while True:
         parts = []
         for s, qi in enumerate(choice):
-            X, sent, step = plans[qi]
-            keep = _segment_ids(sent, ip) == s
-            parts.append((X[keep], sent[keep], step, qi + 1))
-        res = _write(model, parts, fps, name or clone.name, options)
+            X, sent, step, q = run(qs[qi])[0]
+            keep = _segment_ids(sent, options.intra_period) == s
+            parts.append((X[keep], sent[keep], step, q))
+        res = _write(model, parts, fps, name, options, first_frame)
         if res.bits <= budget:
             return res
-        # stuffing made it a few bits too long: coarsen the segment with the best trade
-        cand = [(D[qi + 1, s] - D[qi, s]) / max(B[qi, s] - B[qi + 1, s], 1e-9)
-                if qi < 30 else np.inf for s, qi in enumerate(choice)]
-        s = int(np.argmin(cand))
-        if not np.isfinite(cand[s]):  # pragma: no cover - the budget check above prevents it
-            raise ModelCodingError(f"rate target {kbps:g} kbit/s cannot be reached")
-        choice[s] += 1
+        coarser = np.minimum(choice + 1, len(qs) - 1)           # a few bits too many (stuffing)
+        worse = np.where(choice < len(qs) - 1, (D[coarser, cols] - D[choice, cols])
+                         / np.maximum(B[choice, cols] - B[coarser, cols], 1e-9), np.inf)
+        j = int(np.argmin(worse))
+        if not np.isfinite(worse[j]):
+            return _write(model, [run(hi)[0]], fps, name, options, first_frame)
+        choice[j] += 1
+
+
+def encode_stream(stream: FapStream, clone, faps, options: ModelOptions = ModelOptions(),
+                  kbps: float | None = None, on_progress=None) -> tuple[ModelEncodeResult, int]:
+    """(result, frames interpolated) of the model-aware coding of a FAP stream: P by `project`,
+    missing frame numbers between the first and the last filled by linear interpolation of P,
+    then `encode_model` (or `encode_model_rate` when `kbps` is given)."""
+    if stream.n_frames == 0:
+        raise ModelCodingError("cannot encode an empty FAP stream")
+    P = project(stream, clone)
+    f0 = int(stream.frames[0])
+    grid = np.arange(f0, int(stream.frames[-1]) + 1)
+    missing = len(grid) - stream.n_frames
+    if missing:
+        P = np.stack([np.interp(grid, stream.frames, P[:, j]) for j in range(P.shape[1])], 1)
+    name = stream.name or clone.name
+    if kbps is None:
+        return encode_model(P, clone, faps, stream.fps, options, name, f0), missing
+    return encode_model_rate(P, clone, faps, kbps, stream.fps, options, name, on_progress, f0), missing
 
 
 def _check_params(P, clone) -> np.ndarray:

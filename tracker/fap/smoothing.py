@@ -12,7 +12,7 @@ moves in time and estimates P at *every* frame number from the first to the last
   s = 0.5, fitted to the synthetic speech of `default`, seed 1 (AR(2) fit: poles ≈ 0.69, a
   critically damped pair; residual ≈ 0.5 σ), never to the streams the experiments score.
 - Observation: the received FAPs the clone realises, f = A_m·P + v, v ~ N(0, diag(Δ_k²/12 +
-  1/12)): Δ_k the quantiser step of FAP k (QP·fap_quant, read back from the decoded values,
+  1/12)): Δ_k the quantiser step of FAP k (QP·fap_quant, read back causally from the decoded values,
   `quant_steps`), 1/12 the integer rounding; i.e. eq. 2 weighted by each FAP's quantisation
   noise, plus the prior. (Observing eq. 2's unweighted solution P̃ = G·f_m instead, with
   covariance G·diag(Δ²/12)·Gᵀ, gained 0.4–0.6 dB less on the classic coder's streams.)
@@ -107,13 +107,14 @@ class Decoder:
 
 
 def quant_steps(stream: FapStream, intra: np.ndarray | None = None) -> np.ndarray:
-    """(N, 68) quantiser step QP_k·fap_quant of each FAP, with fap_quant read back from the values.
+    """(N, 68) quantiser step QP_k·fap_quant of each FAP, with fap_quant read back causally from
+    the values received so far in the segment.
 
     Within a segment (an I plane and its P planes; `intra` (N,) bool, else the whole stream is one
-    segment) every value of FAP k is a multiple of QP_k·fap_quant, so fap_quant is the gcd over
-    the segment's FAPs of gcd(values of k) / QP_k (a multiple of it if every level shares a
-    factor; 1 for a segment of zeros). FAPs whose values are all 0 get the same step: their true
-    values are anywhere within half a step of 0.
+    segment) every value of FAP k is a multiple of QP_k·fap_quant; at frame t the estimate is the
+    gcd over the segment's FAPs of gcd(their values up to t) / QP_k (a multiple of fap_quant
+    while every level received shares a factor; 1 while all are 0). Every FAP of the frame gets
+    that step, those still at 0 included (their values lie anywhere within half a step of 0).
     """
     n = stream.n_frames
     intra = np.zeros(n, bool) if intra is None else np.asarray(intra, bool).copy()
@@ -123,11 +124,11 @@ def quant_steps(stream: FapStream, intra: np.ndarray | None = None) -> np.ndarra
     out = np.empty((n, N_FAPS))
     v = np.abs(np.where(stream.masks, stream.values, 0))
     for s in range(int(seg[-1]) + 1 if n else 0):
-        rows = seg == s
-        g = np.gcd.reduce(v[rows], axis=0)
+        rows = np.flatnonzero(seg == s)
+        g = np.gcd.accumulate(v[rows], axis=0)                  # (T_s, 68) running gcd per FAP
         ok = (g > 0) & (g % _QP == 0)
-        q = int(np.gcd.reduce(g[ok] // _QP[ok])) if ok.any() else 1
-        out[rows] = _QP * max(q, 1)
+        q = np.gcd.reduce(np.where(ok, g // _QP, 0), axis=1)    # (T_s,)
+        out[rows] = _QP[None, :] * np.maximum(q, 1)[:, None]
     return out
 
 
