@@ -115,7 +115,7 @@ def test_cli_rate_distortion_and_cross_clone(tmp_path, capsys, default_clone):
     np.savez(inp, P=rec.P, rotation=rec.rotation, fps=25.0, phones=np.array([p[0] for p in rec.phones]),
              phone_frames=np.array([p[1:] for p in rec.phones]))
     assert main(["experiment", "rate-distortion", "--input", str(inp), "--quants", "1,8,31",
-                 "--out", str(tmp_path / "rd"), "--json"]) == 0
+                 "--out", str(tmp_path / "rd"), "--json", "--curves", "seed"]) == 0
     js = json.loads(capsys.readouterr().out)
     assert js["curves"]["reference"]["fap_quant"] == [1, 8, 31] and js["frames"] == len(src["P"])
     for f in ("rate_distortion.json", "rate_distortion.png", "rate_distortion.csv"):
@@ -127,7 +127,90 @@ def test_cli_rate_distortion_and_cross_clone(tmp_path, capsys, default_clone):
     assert set(js["clones"]) == {"default", "other"} and js["closure_frames"] == src["closures"].tolist()
 
 
+BEST8 = [3, 7, 14, 21, 39, 41, 51, 58]
+
+
+@pytest.fixture(scope="module")
+def rd_model(default_clone):
+    """Every curve (the seed's and issue 14's) on 8 s of speech, I plane every 2 s."""
+    src = ex.synthetic_params(default_clone, 8.0, 0)
+    return ex.rate_distortion(default_clone, src["P"], src["fps"], [10, 18, 26, 31], 50,
+                              curves=ex.ALL_CURVES, best8=BEST8)
+
+
+def test_rate_distortion_model_curves(rd_model, tmp_path):
+    r = rd_model
+    assert list(r["curves"]) == list(ex.ALL_CURVES) and set(r["per_curve"]) == set(ex.ALL_CURVES)
+    for name, c in r["per_curve"].items():
+        assert {"kbps_at_30db", "regularization_gain_db_median", "intra_period", "decoder",
+                "lookahead_frames", "low_delay"} <= set(c) and c["intra_period"] == 50, name
+    pc, cv = r["per_curve"], r["curves"]
+    assert pc["regularised_kalman"]["lookahead_frames"] == 0 and pc["regularised_kalman"]["low_delay"]
+    assert pc["regularised_smoother"]["lookahead_frames"] == ex.SMOOTHER_LAG
+    assert pc["model8"]["low_delay"] and pc["best8"]["low_delay"]
+    assert 0 < pc["best8_skip"]["lookahead_frames"] <= 6 and not pc["best8_skip"]["low_delay"]
+    assert pc["best8_hold"]["low_delay"] and all(f < 1 for f in pc["best8_hold"]["sent_fraction"])
+    assert pc["regularised_kalman"]["temporal_gain_db_median"] > 0.3
+    assert pc["regularised_smoother"]["temporal_gain_db_median"] > pc["regularised_kalman"]["temporal_gain_db_median"]
+    assert pc["subset8_smoother"]["temporal_gain_db_median"] > 0.5
+    assert pc["regularised"]["regularization_gain_db_median"] == r["regularization_gain_db_median"]
+    assert pc["regularised_smoother"]["regularization_gain_db_median"] > r["regularization_gain_db_median"]
+    assert cv["best8"]["faps"] == BEST8 and r["best8_selected_on"] == "given"
+    # same FAPs, same fap_quant: the model-aware encoder's stream is read better by eq. 2
+    assert all(m > c for m, c in zip(cv["model8"]["psnr_db"], cv["subset8"]["psnr_db"]))
+    # skip_frames send fewer planes; per-segment fap_quant stays within its targets
+    assert all(f < 1 for f in pc["best8_skip"]["sent_fraction"])
+    assert all(a <= b + 1e-9 for a, b in zip(cv["best8_rate"]["kbps"], cv["best8_skip"]["kbps"]))
+    assert cv["reference_plain"]["psnr_db"] == cv["reference"]["psnr_db"]    # same levels
+    assert all(p > a for p, a in zip(cv["reference_plain"]["kbps"], cv["reference"]["kbps"]))
+    assert {"subset8/reference", "subset8/reference_plain", "best8_skip/reference"} <= set(r["ratios_at_30db"])
+    ex.write_rd_csv(r, tmp_path / "rd.csv")
+    assert len((tmp_path / "rd.csv").read_text().splitlines()) == 1 + len(ex.ALL_CURVES) * 4
+    ex.plot_rate_distortion(r, tmp_path / "rd.png")
+    img = cv2.imread(str(tmp_path / "rd.png"))
+    assert img is not None and img.shape[1] > 1.6 * img.shape[0]              # two panels
+
+
+def test_rd_subset_beats_the_papers_8(default_clone):
+    """On its (training) trajectory the chosen 8 reach 30 dB at a lower classic-coder rate."""
+    from tracker.fap.codec import decode, encode
+    from tracker.fap.convert import stream_from_params
+    from tracker.fap.interpret import Interpreter
+    from tracker.fap.psnr import fap_psnr
+    P = ex.synthetic_params(default_clone, 12.0, 1)["P"]
+    qs = list(range(6, 32, 3))
+    S = ex.rd_subset(default_clone, P, 25.0, 50, qs)
+    assert len(S) == 8 and set(S) <= set(realised_faps(default_clone)) and S != list(PAPER_8_FAPS)
+    it = Interpreter(default_clone)
+    ref = stream_from_params(default_clone, P, None, 25.0, realised_faps(default_clone))
+
+    def rate(faps):
+        st = stream_from_params(default_clone, P, None, 25.0, faps)
+        pts = [(encode(st, q, 50), q) for q in qs]
+        return ex.kbps_at([r.kbps(25.0) for r, _ in pts],
+                          [fap_psnr(ref, it.interpret_stream(decode(r.data).stream)[0])[0] for r, _ in pts])[0]
+    assert rate(S) < 0.95 * rate(list(PAPER_8_FAPS))
+    with pytest.raises(ex.ExperimentError, match="does not realise"):
+        ex.rd_subset(default_clone, P, 25.0, 50, qs, start=[3, 15, 16, 17, 51, 52, 53, 54])
+
+
+def test_cli_rate_distortion_model_curves(tmp_path, capsys):
+    assert main(["experiment", "rate-distortion", "--seconds", "4", "--quants", "16,31", "--intra-period", "50",
+                 "--curves", "best8_rate,regularised_kalman", "--best8", *map(str, BEST8),
+                 "--out", str(tmp_path / "rd"), "--json"]) == 0
+    js = json.loads(capsys.readouterr().out)
+    assert set(js["curves"]) == {"reference", "regularised_kalman", "best8_skip", "best8_rate"}
+    assert js["per_curve"]["best8_rate"]["intra_period"] == 50
+    assert main(["experiment", "rate-distortion", "--seconds", "4", "--quants", "31", "--curves", "model8",
+                 "--out", str(tmp_path / "rd2")]) == 0
+    assert "model8" in capsys.readouterr().out
+
+
 @pytest.mark.parametrize("args, msg", [
+    (["rate-distortion", "--curves", "bogus"], "--curves"),
+    (["rate-distortion", "--best8", "3", "15", "16", "17", "51", "52", "53", "54"], "does not realise"),
+    (["rate-distortion", "--best8", "3", "14"], "8 distinct"),
+    (["rate-distortion", "--best8"], "empty"),
     (["rate-distortion", "--quants", "0-3"], "1..31"),
     (["rate-distortion", "--quants", "a,b"], "--quants"),
     (["rate-distortion", "--input", "missing.npz"], "not found"),

@@ -18,7 +18,7 @@ from tracker.fap.convert import realised_faps, stream_from_params
 from tracker.fap.fapfile import read_fap, write_fap
 from tracker.fap.interpret import Interpreter
 from tracker.fap.model_coding import (ModelCodingError, ModelOptions, check_faps, encode_model,
-                                      encode_model_rate, encode_stream, project)
+                                      encode_model_rate, encode_model_rates, encode_stream, project)
 from tracker.fap.psnr import fap_psnr
 from tracker.fap.tables import FAPS, PAPER_8_FAPS
 
@@ -122,13 +122,16 @@ def test_model_aware_beats_classic_at_equal_rate(default_clone, gt8, ref8):
 
 def test_rate_target_met_with_per_segment_quant(default_clone, gt8):
     P = gt8["P"]
-    r = encode_model_rate(P, default_clone, BEST8, 0.7, 25.0, ModelOptions(max_skip=6))
-    assert r.bits <= 0.7 * 1000 * len(P) / 25.0 and r.kbps > 0.6
-    assert len(r.quants) == 4 and len(set(r.quants)) > 1                 # one fap_quant per 2-s segment
-    res = decode(r.data)
-    assert res.stream.same_as(r.recon) and not res.warnings
-    looser = encode_model_rate(P, default_clone, BEST8, 0.9, 25.0, ModelOptions(max_skip=6))
-    assert looser.kbps > r.kbps and float(looser.segment_distortion.sum()) < float(r.segment_distortion.sum())
+    r, looser = encode_model_rates(P, default_clone, BEST8, [0.65, 0.75], 25.0, ModelOptions(max_skip=6))
+    for t, x in ((0.65, r), (0.75, looser)):
+        assert x.bits <= t * 1000 * len(P) / 25.0 and x.kbps > t - 0.03
+        assert len(x.quants) == 4 and len(set(x.quants)) > 1            # one fap_quant per 2-s segment
+        res = decode(x.data)
+        assert res.stream.same_as(x.recon) and not res.warnings
+    uniform = encode_model(P, default_clone, BEST8, 25.0, ModelOptions(11, max_skip=6))
+    assert uniform.kbps <= 0.75                                        # a uniform choice within budget…
+    assert looser.segment_distortion.sum() < uniform.segment_distortion.sum()   # …that the allocation beats
+    assert looser.segment_distortion.sum() < r.segment_distortion.sum()
     with pytest.raises(ModelCodingError, match="cannot be reached"):
         encode_model_rate(P, default_clone, BEST8, 0.2, 25.0, ModelOptions())
 

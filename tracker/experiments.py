@@ -45,8 +45,8 @@ TARGET_DB = 30.0
 #: The seed's five curves (Fig. 7), in plot order.
 CURVES = ("reference", "regularised", "subset26", "subset8", "subset6")
 #: The curves of issue 14 (model-aware encoder, temporal regularisation, plain-range reference).
-MODEL_CURVES = ("reference_plain", "regularised_kalman", "regularised_smoother", "subset8_smoother",
-                "model8", "model8_skip", "best8", "best8_skip", "best8_rate")
+MODEL_CURVES = ("reference_plain", "subset8_plain", "regularised_kalman", "regularised_smoother",
+                "subset8_smoother", "model8", "model8_skip", "best8", "best8_hold", "best8_skip", "best8_rate")
 ALL_CURVES = CURVES + MODEL_CURVES
 #: Look-ahead (frames) of the fixed-lag smoother curves (as good as the whole-stream RTS: 39.40
 #: vs 39.39 dB on the 33-FAP stream at fap_quant 16).
@@ -76,8 +76,13 @@ class CurveSpec:
     max_skip: int = 0
 
     @property
+    def fill(self) -> str:
+        """How the decoder fills skipped frames (what the model-aware encoder plans for)."""
+        return self.decoder.fill if self.decoder is not None and self.decoder.kind == "eq2" else "linear"
+
+    @property
     def bitstreams(self) -> tuple:
-        return (self.coder, self.subset, self.max_skip)
+        return (self.coder, self.subset, self.max_skip, self.fill)
 
 
 SPECS = {
@@ -87,12 +92,14 @@ SPECS = {
     "subset8": CurveSpec("classic", "subset8", _EQ2),
     "subset6": CurveSpec("classic", "subset6", _EQ2),
     "reference_plain": CurveSpec("plain", "reference", None),
+    "subset8_plain": CurveSpec("plain", "subset8", _EQ2),
     "regularised_kalman": CurveSpec("classic", "reference", Decoder("kalman", lag=0)),
     "regularised_smoother": CurveSpec("classic", "reference", Decoder("kalman", lag=SMOOTHER_LAG)),
     "subset8_smoother": CurveSpec("classic", "subset8", Decoder("kalman", lag=SMOOTHER_LAG)),
     "model8": CurveSpec("model", "subset8", _EQ2),
     "model8_skip": CurveSpec("model", "subset8", _LINEAR, MAX_SKIP),
     "best8": CurveSpec("model", "best8", _EQ2),
+    "best8_hold": CurveSpec("model", "best8", _EQ2, MAX_SKIP),
     "best8_skip": CurveSpec("model", "best8", _LINEAR, MAX_SKIP),
     "best8_rate": CurveSpec("model_rate", "best8", _LINEAR, MAX_SKIP),
 }
@@ -260,7 +267,8 @@ def rate_distortion(clone, P: np.ndarray, fps: float = 25.0, quants=QUANTS, intr
     Args:
         P: (F, p) parameters of `clone`; quants: fap_quant values (1..31);
         on_progress: optional callable(done, total) called after each coded bitstream;
-        curves: names from ALL_CURVES (the seed's five by default);
+        curves: names from ALL_CURVES (the seed's five by default; "reference", the baseline of
+            the gains, and best8_skip, the rate targets of best8_rate, are added when missing);
         best8: the FAPs of the best8 curves (default: `rd_subset` on the clone's synthetic speech
             of seed TRAIN_SEED, or on P itself when the clone has no capture visemes).
     Returns:
@@ -279,7 +287,7 @@ def rate_distortion(clone, P: np.ndarray, fps: float = 25.0, quants=QUANTS, intr
     unknown = [c for c in curves if c not in SPECS]
     if unknown or not curves:
         raise ExperimentError(f"unknown curve(s) {unknown}; choose from {', '.join(ALL_CURVES)}")
-    if "regularised" in curves and "reference" not in curves:
+    if "reference" not in curves:                               # the baseline of every gain
         curves = ["reference"] + curves
     if "best8_rate" in curves and "best8_skip" not in curves:
         curves = curves + ["best8_skip"]
@@ -301,14 +309,14 @@ def rate_distortion(clone, P: np.ndarray, fps: float = 25.0, quants=QUANTS, intr
     for n in curves:
         groups.setdefault(SPECS[n].bitstreams, []).append(n)
     done, total = 0, len(groups) * len(quants)
-    for (coder, subset, max_skip), names in groups.items():
+    for (coder, subset, max_skip, fill), names in groups.items():
         faps = sets[subset]
         stream = ref if subset == "reference" else stream_from_params(clone, P, None, fps, faps, clone.name)
-        coded = _rate_controlled(clone, P, fps, faps, intra_period, max_skip, out_curves, subset) \
+        coded = _rate_controlled(clone, P, fps, faps, intra_period, max_skip, fill, out_curves, subset) \
             if coder == "model_rate" else None
         for k, q in enumerate(quants):
             if coded is None:
-                data, rate = _code(coder, clone, P, fps, stream, faps, q, intra_period, max_skip)
+                data, rate = _code(coder, clone, P, fps, stream, faps, q, intra_period, max_skip, fill)
             else:
                 data, rate = coded[k].data, coded[k].kbps
             res = decode(data)
@@ -354,20 +362,21 @@ def _train_best8(clone, P, fps, intra_period):
     return rd_subset(clone, train, fps, intra_period), where
 
 
-def _rate_controlled(clone, P, fps, faps, intra_period, max_skip, curves, subset):
+def _rate_controlled(clone, P, fps, faps, intra_period, max_skip, fill, curves, subset):
     """Per-segment fap_quant streams at the rates of the uniform model-aware curve of the same
     FAPs and skip setting (computed before it in curve order)."""
-    twin = next(n for n in MODEL_CURVES if SPECS[n].bitstreams == ("model", subset, max_skip))
+    twin = next(n for n in MODEL_CURVES if SPECS[n].bitstreams == ("model", subset, max_skip, fill))
     if twin not in curves:
         raise ExperimentError(f"curve {twin} is needed for its rate-controlled twin")
-    return encode_model_rates(P, clone, faps, curves[twin]["kbps"], fps,
-                              ModelOptions(intra_period=intra_period, max_skip=max_skip))
+    targets = [k + 1e-6 for k in curves[twin]["kbps"]]         # undo their rounding to 6 decimals
+    return encode_model_rates(P, clone, faps, targets, fps,
+                              ModelOptions(intra_period=intra_period, max_skip=max_skip, fill=fill))
 
 
-def _code(coder, clone, P, fps, stream, faps, q, intra_period, max_skip) -> tuple[bytes, float]:
+def _code(coder, clone, P, fps, stream, faps, q, intra_period, max_skip, fill) -> tuple[bytes, float]:
     """(bitstream, kbit/s) of one curve point."""
     if coder == "model":
-        r = encode_model(P, clone, faps, fps, ModelOptions(q, intra_period, max_skip))
+        r = encode_model(P, clone, faps, fps, ModelOptions(q, intra_period, max_skip, fill=fill))
         return r.data, r.kbps
     if coder == "plain":
         starts = range(0, stream.n_frames, intra_period) if intra_period else [0]
@@ -461,6 +470,7 @@ def curve_labels(result: dict) -> dict[str, str]:
         labels["subset26"] = f"{len(s['subset26'])} FAPs (groups 2+8) + clone"
     if "subset8" in s:
         labels["subset8"] = f"8 FAPs ({faps('subset8')}) + clone"
+        labels["subset8_plain"] = "8 FAPs (paper) + clone, default ranges (plain)"
         labels["subset8_smoother"] = f"8 FAPs (paper) + clone + smoother ({lk('subset8_smoother')})"
     if "subset6" in s:
         labels["subset6"] = f"6 FAPs ({faps('subset6')}) + clone"
@@ -470,6 +480,8 @@ def curve_labels(result: dict) -> dict[str, str]:
         labels["model8_skip"] = f"8 FAPs (paper), model-aware + skip_frames ({lk('model8_skip')})"
     if "best8" in s:
         labels["best8"] = f"8 FAPs ({faps('best8')}), model-aware (low delay)"
+    if "best8_hold" in s:
+        labels["best8_hold"] = f"8 FAPs ({faps('best8_hold')}), model-aware + skip, held (low delay)"
     if "best8_skip" in s:
         labels["best8_skip"] = f"8 FAPs ({faps('best8_skip')}), model-aware + skip ({lk('best8_skip')})"
     if "best8_rate" in s:
@@ -478,11 +490,12 @@ def curve_labels(result: dict) -> dict[str, str]:
 
 
 _STYLES = {"reference": "o-", "regularised": "s-", "subset26": "^-", "subset8": "D-", "subset6": "v-",
-           "reference_plain": "o--", "regularised_kalman": "s--", "regularised_smoother": "s:",
-           "subset8_smoother": "D:", "model8": "P-", "model8_skip": "P--", "best8": "X-", "best8_skip": "X--",
+           "reference_plain": "o--", "subset8_plain": "D--", "regularised_kalman": "s--", "regularised_smoother": "s:",
+           "subset8_smoother": "D:", "model8": "P-", "model8_skip": "P--", "best8": "X-", "best8_hold": "X:", "best8_skip": "X--",
            "best8_rate": "*-"}
 #: Curves drawn in the right panel when the issue-14 curves are present (≤ 8 coded FAPs).
-_SMALL = ("subset8", "subset6", "subset8_smoother", "model8", "model8_skip", "best8", "best8_skip", "best8_rate")
+_SMALL = ("subset8", "subset6", "subset8_plain", "subset8_smoother", "model8", "model8_skip", "best8", "best8_hold", "best8_skip",
+          "best8_rate")
 
 
 def plot_rate_distortion(result: dict, path) -> Path:

@@ -28,9 +28,10 @@ Recipe (`encode_model`), each a named step below:
 4. `encode_segments`: the lattice values at the sent frames, I planes at the intra period (time
    based), coded by the classic coder, which reproduces them exactly (checked).
 
-`encode_model_rate` meets a rate target: every fap_quant 1..31 is coded once, then each 2-s
-segment gets its own fap_quant (per-segment `fap_quant` in its I plane) by equal-slope Lagrangian
-allocation (min Σ D_j + λ·bits_j; λ by bisection) of the segments' exact bits and distortions.
+`encode_model_rate(s)` meets a rate target: a bisection on one fap_quant finds the finest that fits,
+then each I-plane segment gets its own fap_quant (per-segment `fap_quant` in its I plane) among
+that one's ±RATE_SPAN neighbours by equal-slope Lagrangian allocation (min Σ D_j + λ·bits_j; λ by
+bisection) of the segments' exact bits and distortions, and the bits left are spent greedily.
 """
 from __future__ import annotations
 
