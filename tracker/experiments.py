@@ -508,20 +508,24 @@ def plot_rate_distortion(result: dict, path) -> Path:
     labels = curve_labels(result)
     names = list(result["curves"])
     two = any(n in MODEL_CURVES for n in names)
-    fig, axes = plt.subplots(1, 2 if two else 1, figsize=(13 if two else 7, 4.8), dpi=110, squeeze=False)
+    fig, axes = plt.subplots(1, 2 if two else 1, figsize=(13, 7.2) if two else (7, 4.5), dpi=110,
+                             squeeze=False)
     panels = [[n for n in names if n not in _SMALL], [n for n in names if n in _SMALL]] if two else [names]
-    for ax, group in zip(axes[0], panels):
+    for k, (ax, group) in enumerate(zip(axes[0], panels)):
         for name in group:
             c = result["curves"][name]
             ax.plot(c["kbps"], c["psnr_db"], _STYLES.get(name, ".-"), ms=3, lw=1.2, label=labels.get(name, name))
         ax.axhline(result["target_db"], color="0.4", lw=0.8, ls="--")
         ax.axvline(1.0, color="0.6", lw=0.8, ls=":")
-        if two:
+        if two and k == 1:
             ax.axvline(0.6, color="0.6", lw=0.8, ls="-.")
         ax.set_xlabel("bit rate (kbit/s)")
         ax.set_ylabel(f"FAP PSNR over the {result['n_measured_faps']} realised FAPs (dB)")
         ax.grid(alpha=0.3)
-        ax.legend(fontsize=7, loc="lower right")
+        if two:
+            ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.12))
+        else:
+            ax.legend(fontsize=8, loc="lower right")
     q = result["curves"][names[0]]["fap_quant"]
     fig.suptitle(f"{result['clone']}: {result['seconds']:.0f} s at {result['fps']:g} fps, "
                  f"fap_quant {min(q)}–{max(q)}, intra period {result['intra_period']}", fontsize=9)
