@@ -652,7 +652,7 @@ def json_ready(result: dict) -> dict:
 
 # ------------------------------------------------------------ runs with files
 def run_rate_distortion(clone, params: dict, out: Path, intra_period: int = 25, quants=None,
-                        on_progress=None, curves=ALL_CURVES, best8=None) -> dict:
+                        on_progress=None, curves=CURVES, best8=None) -> dict:
     """Run the experiment and write rate_distortion.json/.png/.csv into `out`; returns the result.
 
     `params`: `load_params` / `synthetic_params`' dict; on_progress(done, total) per bitstream.

@@ -103,7 +103,7 @@ def summary_lines(res: dict) -> list[str]:
     k = res["kbps_at_30db"]
     f = res["above_30db_everywhere"]
     rows = [f"rate-distortion on {res['n_measured_faps']} realised FAPs, {res['seconds']:.1f} s "
-            f"({res['source']}), intra period {res['intra_period']}"]
+            f"({res['source']})" + (f", intra period {res['intra_period']}" if "intra_period" in res else "")]
     if "regularization_gain_db_median" in res:
         rows.append(f"  regularization gain (median over fap_quant): {res['regularization_gain_db_median']:.2f} dB")
     for n in res["curves"]:

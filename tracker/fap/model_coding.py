@@ -56,6 +56,8 @@ SKIP_WEIGHT = 5.0
 #: Longest run of skipped frames (one skip_frames nibble holds up to 14).
 MAX_SKIP = 6
 FILLS = ("linear", "hold")
+#: A target within this factor of fap_quant 31's rate is searched over every fap_quant.
+NON_MONOTONE = 0.85
 #: fap_quant values around the uniform one tried per segment by `encode_model_rate`.
 RATE_SPAN = 4
 #: Rounds of frame selection and level refinement.
@@ -423,16 +425,22 @@ def _allocate(model: _Model, run, budget: float, fps: float, name: str, options:
     """Per-segment fap_quant within `budget` bits (see `encode_model_rates`)."""
     n = len(model.P)
     kbps = budget * fps / n / 1000.0
-    coarse = run(31)[1]
-    if coarse.bits > budget:
-        raise ModelCodingError(f"rate target {kbps:.4g} kbit/s cannot be reached: the coarsest setting "
-                               f"(fap_quant 31, max_skip {options.max_skip}) needs {coarse.kbps:.3f} kbit/s")
-    lo, hi = 0, 31                                              # run(hi) fits, run(q ≤ lo) does not
-    if run(1)[1].bits <= budget:
-        hi = 1
-    while hi - lo > 1:
-        mid = (lo + hi) // 2
-        lo, hi = (lo, mid) if run(mid)[1].bits <= budget else (mid, hi)
+    fits = lambda q: run(q)[1].bits <= budget  # noqa: E731
+    if not fits(31):
+        # rates are not always monotone in fap_quant (short streams): within NON_MONOTONE of
+        # fap_quant 31's rate, look at every fap_quant before giving up
+        ok = [q for q in range(30, 0, -1) if fits(q)] if run(31)[1].bits * NON_MONOTONE <= budget else []
+        if not ok:
+            raise ModelCodingError(f"rate target {kbps:.4g} kbit/s cannot be reached: the coarsest setting "
+                                   f"(fap_quant 31, max_skip {options.max_skip}) needs {run(31)[1].kbps:.3f} kbit/s")
+        hi = ok[-1]
+    else:
+        lo, hi = 0, 31                                          # run(hi) fits, run(q ≤ lo) does not
+        if fits(1):
+            hi = 1
+        while hi - lo > 1:
+            mid = (lo + hi) // 2
+            lo, hi = (lo, mid) if fits(mid) else (mid, hi)
     qs = list(range(max(1, hi - RATE_SPAN), min(31, hi + RATE_SPAN) + 1))
     Lq = model.metric(1.0 / np.maximum(model.mse(run(hi)[1].P), 1e-3))
     fseg = _segment_ids(np.arange(n), options.intra_period)
