@@ -11,6 +11,10 @@ fap_quant of the standard's whole range 1–31, the low-delay codec codes and `d
   FAPs extrapolated by the clone (eq. 2).
 PSNR (`tracker.fap.psnr.fap_psnr`) is always measured on all realised FAPs against the original.
 Bit rate: total bits of the .fba bitstream / duration (start codes and headers included).
+Issue 14 adds `MODEL_CURVES` (`SPECS`: coder × coded FAPs × decoder): the plain-range coder, the
+temporal regularisation of `tracker.fap.smoothing`, and the model-aware encoder of
+`tracker.fap.model_coding` on the paper's 8 and on `rd_subset`'s 8, with skip_frames and
+per-segment fap_quant; every stream is decoded by the plain `decode`.
 
 Cross-clone (`cross_clone`): the stream of one clone (coded, decoded) interpreted by eq. 2 with
 each clone; at bilabial closures the inner-lip gap (FP 2.2.y − 2.3.y, mm) must stay < 1 mm on
@@ -345,7 +349,8 @@ def rate_distortion(clone, P: np.ndarray, fps: float = 25.0, quants=QUANTS, intr
     if best8_source is not None:
         out["best8_selected_on"] = best8_source
     out["per_curve"] = {n: _curve_summary(n, out_curves, at, extra[n], intra_period) for n in curves}
-    out["ratios_at_30db"] = {f"{a}/{b}": _ratio(at[a][0], at[b][0]) for a in curves for b in ("reference", "reference_plain")
+    out["ratios_at_30db"] = {f"{a}/{b}": _ratio(at[a][0], at[b][0])
+                             for a in curves for b in ("reference", "reference_plain")
                              if b in at and a != b and len(out_curves[a]["faps"]) <= 8}
     out["curves"] = out_curves
     return out
@@ -490,12 +495,12 @@ def curve_labels(result: dict) -> dict[str, str]:
 
 
 _STYLES = {"reference": "o-", "regularised": "s-", "subset26": "^-", "subset8": "D-", "subset6": "v-",
-           "reference_plain": "o--", "subset8_plain": "D--", "regularised_kalman": "s--", "regularised_smoother": "s:",
-           "subset8_smoother": "D:", "model8": "P-", "model8_skip": "P--", "best8": "X-", "best8_hold": "X:", "best8_skip": "X--",
-           "best8_rate": "*-"}
+           "reference_plain": "o--", "subset8_plain": "D--", "regularised_kalman": "s--",
+           "regularised_smoother": "s:", "subset8_smoother": "D:", "model8": "P-", "model8_skip": "P--",
+           "best8": "X-", "best8_hold": "X:", "best8_skip": "X--", "best8_rate": "*-"}
 #: Curves drawn in the right panel when the issue-14 curves are present (≤ 8 coded FAPs).
-_SMALL = ("subset8", "subset6", "subset8_plain", "subset8_smoother", "model8", "model8_skip", "best8", "best8_hold", "best8_skip",
-          "best8_rate")
+_SMALL = ("subset8", "subset6", "subset8_plain", "subset8_smoother", "model8", "model8_skip", "best8",
+          "best8_hold", "best8_skip", "best8_rate")
 
 
 def plot_rate_distortion(result: dict, path) -> Path:

@@ -116,7 +116,8 @@ def summary_lines(res: dict) -> list[str]:
         extra += "" if t is None else f", temporal filter {t:+.2f} dB"
         extra += ", offline" if look is None else (f", look-ahead {look} frames" if look else "")
         rows.append(f"  kbit/s at 30 dB, {n:<20}: {v}{extra}")
-    for key, v in res.get("ratios_at_30db", {"subset8/reference": res.get("ratio_subset8_to_reference_at_30db")}).items():
+    ratios = res.get("ratios_at_30db", {"subset8/reference": res.get("ratio_subset8_to_reference_at_30db")})
+    for key, v in ratios.items():
         rows.append(f"  rate ratio at 30 dB, {key}: {v}")
     return rows
 

@@ -19,12 +19,15 @@ Recipe (`encode_model`), each a named step below:
    values are consistent with some P.
 2. `_Model.levels`: every frame's reconstruction is a point x̂ of the quantiser lattice (step
    QP_k·fap_quant per FAP k); the encoder takes the one whose interpretation is nearest in the Q
-   metric (all 2^K corners of the lattice cell around A_S·P for K ≤ 10, else coordinate descent).
+   metric (all 2^K corners of the lattice cell around A_S·P for K ≤ 10, else the rounded point
+   improved by ±1 moves per FAP).
    Any lattice point is reachable: an I plane codes x̂/step, a P plane the difference of two.
 3. `_Model.select`: frames to send (skip_frames), by dynamic programming over the frames:
    minimise Σ D (sent frames, and skipped ones as the decoder fills them) + μ·(planes sent),
    μ = `skip_weight` × the mean quantisation distortion of a frame, gaps ≤ `max_skip`, every I
-   plane (frame number a multiple of the intra period, and the last frame) sent.
+   plane (frame number a multiple of the intra period, and the last frame) sent; then
+   `_Model.refine` re-chooses each sent frame's corner for the frames it fills, and the selection
+   runs once more on the refined levels (`SELECT_ROUNDS`).
 4. `encode_segments`: the lattice values at the sent frames, I planes at the intra period (time
    based), coded by the classic coder, which reproduces them exactly (checked).
 
@@ -41,7 +44,6 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .codec import encode_segments
-from .convert import fap_matrix
 from .errors import FapError
 from .interpret import Interpreter
 from .stream import FapStream
@@ -103,9 +105,9 @@ class ModelOptions:
 class ModelEncodeResult:
     """data: the .fba bytes; frames: (M,) frame numbers sent; quants: fap_quant per segment;
     recon: the decoded stream (sent frames only), intra (M,) its I planes; P: (N, p) the
-    parameters the modelled decoder
-    (eq. 2 + `fill`) recovers at every frame; segment_bits / segment_distortion: per I-plane
-    segment (frames [k·intra_period, (k+1)·intra_period)), exact bits and Σ D."""
+    parameters the modelled decoder (eq. 2 + `fill`) recovers at every frame; segment_bits /
+    segment_distortion: per I-plane segment (frames [k·intra_period, (k+1)·intra_period)), exact
+    bits and Σ D (weights 1/ptp²)."""
     data: bytes
     frames: np.ndarray
     quants: list[int]
@@ -130,8 +132,9 @@ class ModelEncodeResult:
 
 # ------------------------------------------------------------------ checks
 def check_faps(clone, faps) -> list[int]:
-    """Sorted unique FAP numbers, or ModelCodingError: empty, outside 3..68, not realised by the
-    clone, or too few / ill-placed to determine its parameters by eq. 2 alone."""
+    """Sorted unique FAP numbers, or ModelCodingError: empty, outside 3..68, or not realised by
+    the clone (its decoder would ignore them). Fewer than p FAPs are allowed: eq. 2 then uses
+    its Tikhonov prior, which the encoder models too."""
     faps = sorted({int(f) for f in faps}) if faps is not None else []
     if not faps:
         raise ModelCodingError("the FAP subset is empty")
