@@ -414,8 +414,9 @@ def test_signal_at_a_random_moment(work, tmp_path, command, sig, seed):
     assert "Traceback" not in err and "Exception ignored" not in err, err[-2000:]
     assert partials(tmp_path) == []
     present = set(os.listdir(folder)) if folder.exists() else set()
-    if rc == 0:                                          # finished before the signal: all published
-        assert present == files
+    if rc == 0 or (rc == -sig and present == files):     # finished before the signal: all published
+        assert present == files                          # (-sig: it came during interpreter shutdown,
+                                                         # after the CLI returned, and killed it there)
     else:
         assert rc == 128 + sig, (rc, err[-2000:])
         assert present == set(), present                 # nothing published

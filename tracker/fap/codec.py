@@ -306,6 +306,54 @@ def encode(stream: FapStream, quant: int = 0, intra_period: int = 25, gender: in
     if stream.n_frames == 0:
         raise FapStreamError("cannot encode an empty FAP stream")
     q = int(quant)
+    ends = np.array(stream.mask_changes() + [stream.n_frames], np.int64)
+
+    def segments(a):
+        b = int(ends[np.searchsorted(ends, a, side="right")])
+        return (min(b, a + intra_period) if intra_period else b), q
+
+    return _encode(stream, segments, gender, _choose_ranges, q)
+
+
+def encode_segments(stream: FapStream, quant, starts, gender: int = 0,
+                    ranges: str = "adaptive") -> EncodeResult:
+    """`encode` with the segmentation chosen by the caller (the model-aware encoder's hook).
+
+    Args:
+        starts: frame indices (not numbers) of the I planes, 0 first, increasing; as in `encode`,
+            a mask change or a P difference beyond the largest range also starts one.
+        quant: one fap_quant 0..31, or one per entry of `starts` (per-segment fap_quant; an I plane
+            the encoder adds keeps its segment's).
+        ranges: "adaptive" (`_choose_ranges`, what `encode` does) or "default": the standard's
+            default ranges wherever they cover the levels (is_*_new_* = 0, the plain 2002-style
+            coder), the tightest covering ones elsewhere.
+    """
+    n = stream.n_frames
+    if n == 0:
+        raise FapStreamError("cannot encode an empty FAP stream")
+    starts = [int(v) for v in starts]
+    qs = [int(v) for v in np.broadcast_to(np.asarray(quant), (len(starts),))]
+    if not starts or starts[0] != 0 or any(b <= a for a, b in zip(starts, starts[1:])) or starts[-1] >= n:
+        raise FapStreamError("I-plane frame indices must start at 0, increase and lie in the stream")
+    if any(not 0 <= q <= 31 for q in qs):
+        raise FapStreamError(f"fap_quant must be 0..31, got {qs}")
+    if ranges not in ("adaptive", "default"):
+        raise FapStreamError(f"ranges must be 'adaptive' or 'default', got {ranges!r}")
+    changes = np.array(stream.mask_changes() + [n], np.int64)
+    bounds = np.array(starts[1:] + [n], np.int64)
+
+    def segments(a):
+        j = int(np.searchsorted(bounds, a, side="right"))       # the caller's segment holding a
+        return min(int(bounds[j]), int(changes[np.searchsorted(changes, a, side="right")])), qs[j]
+
+    return _encode(stream, segments, gender,
+                   _choose_ranges if ranges == "adaptive" else _default_ranges_where_covering, min(qs))
+
+
+def _encode(stream: FapStream, segments, gender: int, choose, clamp_quant: int) -> EncodeResult:
+    """The coder: `segments(a)` → (end, fap_quant) of the segment starting at frame index a (the
+    encoder may end it earlier, a P level beyond the largest range); `choose` the range policy;
+    values clamped to what fap_quant `clamp_quant` can carry (`value_limits`)."""
     fr_fields = frame_rate_fields(stream.fps)
     fps = fields_fps(*fr_fields)
     n = stream.n_frames
@@ -316,8 +364,7 @@ def encode(stream: FapStream, quant: int = 0, intra_period: int = 25, gender: in
             f"frame numbers {stream.frames[0]}..{stream.frames[-1]} skip {skips.sum()} frames: "
             f"their skip_frames fields would take {skip_bits.sum()} bits, more than the encoder's "
             f"limit of {MAX_SKIP_BITS} (renumber the frames from 0)")
-    values, vis, exp, clamped = _clamp(stream, q)
-    ends = np.array(stream.mask_changes() + [n], np.int64)
+    values, vis, exp, clamped = _clamp(stream, clamp_quant)
     buf = np.empty(_capacity(stream, skip_bits), np.uint8)
     st = np.zeros(2, np.int64)
     put_start_code(buf, st, OBJECT_START)
@@ -328,11 +375,9 @@ def encode(stream: FapStream, quant: int = 0, intra_period: int = 25, gender: in
     intra = np.zeros(n, bool)
     a = 0
     while a < n:
-        b = int(ends[np.searchsorted(ends, a, side="right")])
-        if intra_period:
-            b = min(b, a + intra_period)
+        b, q = segments(a)
         b = _encode_segment(buf, st, stream, values, vis, exp, skips, a, b, q, fr_fields, fps,
-                            gender, rec_vals, rec_vis, rec_exp, frame_bits)
+                            gender, rec_vals, rec_vis, rec_exp, frame_bits, choose)
         intra[a] = True
         a = b
     put_start_code(buf, st, SEQUENCE_END)
@@ -400,13 +445,14 @@ def _levels(X, step, top):
 
 
 def _encode_segment(buf, st, s, values, vis, exp, skips, a, b, q, fr_fields, fps, gender,
-                    rec_vals, rec_vis, rec_exp, frame_bits):
-    """Code frames a..b−1 (possibly fewer, returned) as one I plane and P planes."""
+                    rec_vals, rec_vis, rec_exp, frame_bits, choose):
+    """Code frames a..b−1 (possibly fewer, returned) as one I plane and P planes; `choose`: the
+    range policy (`_choose_ranges` or `_default_ranges_where_covering`)."""
     plan = _plan(s.masks[a], q)
     L, R, cut = _levels(values[a:b][:, plan.cols], plan.step, plan.top)
     b = a + cut
     L, R = L[:cut], R[:cut]
-    ranges = np.stack(_choose_ranges(L, plan.ml, plan.defaults, int(plan.markers.sum())))
+    ranges = np.stack(choose(L, plan.ml, plan.defaults, int(plan.markers.sum())))
     parts = []
     for on, src, dst, quant in ((plan.mask[0], vis, rec_vis, _VIS_QUANT),
                                 (plan.mask[1], exp, rec_exp, _EXP_QUANT)):
@@ -454,6 +500,14 @@ def _tight(L, ml):
                 out[2 * pair, k] += ml[k, r] < hi
                 out[2 * pair + 1, k] += ml[k, r] < lo
     return out
+
+
+def _default_ranges_where_covering(L, ml, defaults, markers):
+    """The range policy of a plain coder: each of the four range sets the standard's defaults if
+    they cover the levels L (T, K) of the segment, else the tightest covering codes."""
+    tight = _tight_ranges(L, ml)
+    return tuple(np.asarray(d if np.all(d >= tt) else tt, np.int64)
+                 for d, tt in zip(np.asarray(defaults, np.int64).reshape(4, -1), tight))
 
 
 def _choose_ranges(L, ml, defaults, markers):
