@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from render.errors import FapcloneError
-from render.files import atomic_write, write_json
+from render.files import write_json
 
 
 class _Steps:
@@ -163,17 +163,15 @@ def code_step(clone, track: dict, fps: float, out: Path, quant: int, interpreter
     Returns: stream, enc (EncodeResult), dec (decoded stream), P (per interpreter name: (F, p)),
     interpreted (the first interpreter's regenerated stream), rot_dec (F, 3), faps.
     """
-    from tracker.fap.codec import decode, encode
-    from tracker.fap.convert import head_rotation, realised_faps, stream_from_params
+    from tracker.convert import write_fap_files
+    from tracker.fap.codec import decode
+    from tracker.fap.convert import head_rotation
     from tracker.fap.fapfile import write_fap
     from tracker.fap.interpret import Interpreter
 
-    faps = realised_faps(clone, head=True)
-    stream = stream_from_params(clone, track["P"], track["rotation"], fps, faps, "speech")
-    write_fap(stream, out / "speech.fap")
-    enc = encode(stream, quant, int(round(fps)))
-    atomic_write(out / "speech.fba", lambda f: f.write(enc.data))
-    dec = decode((out / "speech.fba").read_bytes()).stream
+    files = write_fap_files(clone, track["P"], track["rotation"], fps, out, "speech", quant)
+    stream, enc, faps = files.stream, files.encoded, files.faps
+    dec = decode(files.fba.read_bytes()).stream
     write_fap(dec, out / "decoded.fap")
     P, interpreted = {}, None
     for c in interpreters:

@@ -23,6 +23,7 @@ COMMAND_MODULES = (
     "tracker.cli.landmarks",
     "tracker.cli.track",
     "tracker.cli.real",
+    "tracker.cli.convert",
     "tracker.cli.calibrate",
     "tracker.cli.play",
     "tracker.cli.bench",
