@@ -267,6 +267,8 @@ def find_jobs(inputs, out, root=None) -> list[Job]:
             except ValueError:
                 raise ConvertError(f"{spec} is not inside --root {root}") from None
         rel = rel if calib is not None else rel.with_suffix("")
+        if not rel.parts or rel.parts[0] == STAGING:
+            raise ConvertError(f"{spec}: no output folder name for it in {out}")
         dest = out / rel
         if dest in outputs:
             hint = "" if base is not None else ": give --root (a folder above them) to mirror their folders"
@@ -428,7 +430,12 @@ def _publish(stage: Path, final: Path, force: bool) -> bool:
         return False
     old = Path(tempfile.mkdtemp(prefix=f"{final.name}-old-", dir=stage.parent))
     os.rename(final, old / final.name)
-    os.rename(stage, final)
+    try:
+        os.rename(stage, final)
+    except OSError:
+        if not final.exists():
+            os.rename(old / final.name, final)      # keep the previous conversion
+        raise
     shutil.rmtree(old, ignore_errors=True)
     return True
 
