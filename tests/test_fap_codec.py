@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings, strategies as st
 
-from tracker.fap import arith
+from tracker.fap import arith, planes
 from tracker.fap.bitstream import PLANE_START, BitWriter, split_segments
 from tracker.fap import codec
 from tracker.fap.codec import adaptive_bits, decode, encode, fields_fps, frame_rate_fields, quantise
@@ -63,6 +63,15 @@ def test_closed_loop_error_is_half_a_step(shared_data):
 def test_quantiser_rule():
     d = np.array([-7, -6, -5, -2, -1, 0, 1, 2, 3, 5, 6, 7])
     assert quantise(d, 4).tolist() == [-2, -2, -1, 0, 0, 0, 0, 0, 1, 1, 2, 2]
+    X = np.random.default_rng(0).integers(-500, 500, (30, 5))          # the compiled closed loop
+    step = np.array([1, 2, 4, 7, 40])
+    L, R, cut = codec._levels(X, step, np.full(5, 10 ** 9))
+    r = np.zeros(5, np.int64)
+    for t in range(30):
+        assert np.array_equal(L[t], quantise(X[t] - r, step))
+        r = r + L[t] * step
+        assert np.array_equal(R[t], r)
+    assert cut == 30 and codec._levels(X, step, np.full(5, 3))[2] == 1
 
 
 def test_frame_rate_fields():
@@ -110,7 +119,11 @@ def test_adaptive_bits_is_the_coders_code_length(n, data):
     """The encoder's cost model equals what the arithmetic coder writes (to the flush's bits)."""
     syms = data.draw(st.lists(st.integers(0, n - 1), min_size=1, max_size=300))
     k = codec._split(n)
-    models, flat = codec._flatten([(arith.new_model((n + (1 << k) - 1) >> k), k)] * len(syms), syms)
+    m = arith.new_model((n + (1 << k) - 1) >> k)           # one model for the column
+    models, flat = [], []
+    for s in syms:
+        models += [m, 1 << k] if k else [m]
+        flat += [s >> k, s & ((1 << k) - 1)] if k else [s]
     bits = len(arith.encode_block(models, flat))
     assert abs(bits - adaptive_bits(np.array(syms), n)[0]) <= 3
     cols = np.stack([np.array(syms), np.array(syms) % 7], 1)          # columns are independent
@@ -151,6 +164,141 @@ def test_damaged_stream_resumes_at_next_i_plane(shared_data):
     for f in list(range(25)) + list(range(50, s.n_frames)):
         assert np.array_equal(d.stream.values[got[f]], rec.values[f])
     assert len(got) < s.n_frames
+    assert not d.estimated[:25].any() and d.estimated[d.stream.frames >= 50].all()
+    assert d.unconfirmed[(d.stream.frames > 25) & (d.stream.frames < 50)].all()
+
+
+def signed(s: FapStream) -> FapStream:
+    """s with FAP 3 sent everywhere, carrying a value unique to each frame number."""
+    m = s.masks.copy()
+    m[:, 2] = True
+    v = s.values.copy()
+    v[:, 2] = (s.frames * 7919) % 1999 - 999
+    return FapStream(s.fps, s.frames, m, v * m, s.viseme, s.expression)
+
+
+def source_frame(s: FapStream):
+    """decoded row → the source frame number whose row it equals (None: no source row)."""
+    rows = {(s.masks[i].tobytes(), (s.values[i] * s.masks[i]).tobytes()): int(s.frames[i])
+            for i in range(s.n_frames)}
+    return lambda d, i: rows.get((d.masks[i].tobytes(), (d.values[i] * d.masks[i]).tobytes()))
+
+
+def test_issue_12_first_plane_start_code_damaged(shared_data):
+    """Issue 12 part 3: with the first plane's start code damaged the old decoder dropped frames
+    0-24 and renumbered the rest from 0, silently. Now the segment is decoded all the same."""
+    s = samples(shared_data)[1]                       # anger.fap, 108 frames
+    data = encode(s, 2, 25).data
+    assert data[4:8] == b"\x00\x00\x01\xbb"
+    for pos, byte in ((7, 0xFF), (6, 0x02), (5, 0x10), (4, 0x80)):
+        bad = bytearray(data)
+        bad[pos] = byte
+        d = decode(bytes(bad))
+        assert d.stream.same_as(decode(data).stream), pos
+        assert len(d.warnings) == 1 and "decode cleanly and are kept" in d.warnings[0], d.warnings
+        assert "0x-" not in d.warnings[0] and not d.estimated.any() and d.lost_frames == 0
+
+
+def test_lost_segments_keep_frame_numbers(shared_data):
+    """Frames after a lost segment keep their numbers (time codes); the loss is counted."""
+    s = signed(samples(shared_data)[1])               # anger.fap
+    res = encode(s, 0, 25)
+    starts = [off for code, off, _ in split_segments(res.data) if code == PLANE_START]
+    whose = source_frame(res.recon)
+    first_gone = res.data[:starts[0]] + res.data[starts[1]:]          # a segment and its start code
+    header_hit = bytearray(res.data)
+    header_hit[starts[0] + 6] ^= 0xFF                                 # the first plane's header
+    middle_gone = res.data[:starts[2]] + res.data[starts[3]:]
+    for data, missing in ((first_gone, range(25)), (bytes(header_hit), range(25)),
+                          (middle_gone, range(50, 75))):
+        d = decode(data)
+        assert d.warnings
+        kept = d.stream.frames.tolist()
+        assert kept == [f for f in range(108) if f not in missing]
+        assert all(whose(d.stream, i) == f for i, f in enumerate(kept))
+        assert d.lost_frames == len(missing)
+        assert any(str(len(missing)) in w for w in d.warnings)
+    cut = decode(res.data[:starts[3]])                                # cut at a segment boundary
+    assert cut.stream.frames[-1] == 74 and any("sequence end" in w for w in cut.warnings)
+
+
+def test_warnings_are_clean(shared_data):
+    """No internal message ('string index out of range') or negative start code in warnings."""
+    s = samples(shared_data)[4]
+    data = encode(with_high_level(s), 1, 8).data
+    msgs = []
+    for cut in range(10, len(data), 7):
+        try:
+            msgs += decode(data[:cut]).warnings
+        except FapStreamError as e:
+            msgs.append(str(e))
+    assert any("cut by the end" in m for m in msgs) and any("unexpected end" in m for m in msgs)
+    assert not any("index" in m or "0x-" in m for m in msgs)
+
+
+_DAMAGE = st.lists(st.tuples(st.sampled_from(["code", "zero", "flip", "trunc", "segment"]),
+                             st.integers(0, 10 ** 6), st.integers(1, 255)), min_size=1, max_size=3)
+
+
+def _damage(data: bytes, ops, segments_too: bool) -> bytes:
+    b = bytearray(data)
+    for op, i, x in ops:
+        starts = [off for code, off, _ in split_segments(bytes(b)) if code == PLANE_START]
+        if op == "segment" and not segments_too:
+            op = "code"
+        if op == "code" and starts:
+            j = starts[i % len(starts)] + x % 4
+            b[j] ^= x
+        elif op == "segment" and len(starts) > 1:
+            k = i % (len(starts) - 1)
+            del b[starts[k]:starts[k + 1]]
+        elif op == "zero":
+            j = i % len(b)
+            b[j:j + 3 + x % 8] = bytes(min(3 + x % 8, len(b) - j))
+        elif op == "flip":
+            b[i % len(b)] ^= 1 << (x % 8)
+        elif op == "trunc":
+            del b[max(8, i % len(b)):]
+    return bytes(b)
+
+
+@settings(max_examples=120, deadline=None)
+@given(which=st.sampled_from(["anger", "beg"]), intra=st.sampled_from([25, 10]), ops=_DAMAGE)
+def test_fuzz_damage_never_renumbers_silently(shared_data, which, intra, ops):
+    """Damage never yields a frame at a wrong number unless it is flagged (`estimated`: placed
+    from time codes that leave the number open; `unconfirmed`: decoded before detected damage in
+    its segment); lost frames always leave a warning. Whole segments lost are seen by the time
+    codes only when segments span a second or more (anger at intra period 25)."""
+    s = signed(read_fap(shared_data / "fap_samples" / "xface" / f"{which}.fap"))
+    res = encode(s, 0, intra)
+    bad = _damage(res.data, ops, segments_too=(which, intra) == ("anger", 25))
+    try:
+        d = decode(bad)
+    except FapError:
+        return
+    whose = source_frame(res.recon)
+    flagged = d.estimated | d.unconfirmed
+    for i, g in enumerate(d.stream.frames):
+        f = whose(d.stream, i)
+        assert f is None or f == g or flagged[i], (i, int(g), f)
+    if not set(s.frames.tolist()) <= set(d.stream.frames.tolist()):
+        assert d.warnings
+
+
+@settings(max_examples=60, deadline=None)
+@given(ops=st.lists(st.tuples(st.sampled_from(["code", "segment", "trunc"]),
+                              st.integers(0, 10 ** 6), st.integers(1, 255)), min_size=1, max_size=3))
+def test_fuzz_lost_segments_whole_seconds(shared_data, ops):
+    """With I planes on whole seconds (intra period = fps, no mask change) lost and damaged
+    segments never move a frame, flagged or not."""
+    s = signed(samples(shared_data)[1])
+    res = encode(s, 0, 25)
+    try:
+        d = decode(_damage(res.data, ops, True))
+    except FapError:
+        return
+    whose = source_frame(res.recon)
+    assert all(whose(d.stream, i) == g for i, g in enumerate(d.stream.frames) if not d.unconfirmed[i])
 
 
 def test_not_a_stream():
@@ -160,14 +308,47 @@ def test_not_a_stream():
         decode(b"\x00\x00\x01\xba\x00\x00\x01\xb1")
 
 
-def test_encoder_refuses_out_of_range_values(shared_data):
-    s = samples(shared_data)[1]
-    v = s.values.copy()
-    v[0, 2] = 4 * 1860 * 2
-    with pytest.raises(FapStreamError, match="FAP 3"):
-        encode(FapStream(s.fps, s.frames, s.masks, v, s.viseme, s.expression), 1)
+def test_encoder_clamps_what_the_stream_cannot_carry(shared_data):
+    """Out-of-range values are coded as the nearest value the bitstream carries, and counted."""
+    from tracker.fap.codec import value_limits
+    s = with_high_level(samples(shared_data)[1])
+    v, vis, exp = s.values.copy(), s.viseme.copy(), s.expression.copy()
+    v[0, 2] = 4 * 1860 * 2                                  # FAP 3, QP 4: beyond 31·60·QP
+    v[3, 47] = -10 ** 7                                      # FAP 48, QP 128
+    vis[1, 0], exp[2, 1], exp[4, 3] = 20, -5, 64             # viseme_select1, intensities
+    wild = FapStream(s.fps, s.frames, s.masks, v, vis, exp)
+    for q in (0, 1, 7):
+        res = encode(wild, q, 25)
+        assert res.clamped == {"FAP 3 (open_jaw)": 1, "FAP 48 (head_pitch)": 1, "viseme_select1": 1,
+                               "expression_intensity1": 1, "expression_intensity2": 1}
+        lim = value_limits(q)
+        tame = FapStream(s.fps, s.frames, s.masks, np.clip(v, -lim, lim), np.clip(vis, 0, [14, 14, 63, 1]),
+                         np.clip(exp, 0, [6, 63, 6, 63, 1, 1]))
+        same = encode(tame, q, 25)
+        assert same.clamped == {} and same.data == res.data
+        d = decode(res.data)
+        assert d.warnings == [] and d.stream.same_as(res.recon)
+        assert res.recon.viseme[1, 0] == 14 and res.recon.expression[2, 1] == 0
+        step = 4 * q or 1
+        assert abs(res.recon.values[0, 2] - 4 * 1860) <= step // 2 + step * (q > 0)
+    assert encode(s, 3, 25).clamped == {}
     with pytest.raises(FapError):
         encode(s, 32)
+
+
+def test_skip_frames_are_bounded(shared_data):
+    """A frame number 2^31 − 1 is refused at once (its skip_frames would take 573 Mbit), gaps of
+    up to millions of frames cost their nibbles only."""
+    s = samples(shared_data)[4]
+    one = FapStream(s.fps, [2 ** 31 - 1], s.masks[:1], s.values[:1], s.viseme[:1], s.expression[:1])
+    with pytest.raises(FapStreamError, match="skip"):
+        encode(one, 1)
+    far = FapStream(s.fps, [3, 1_000_000, 5_000_000], s.masks[:3], s.values[:3], s.viseme[:3],
+                    s.expression[:3])
+    res = encode(far, 1, 25)
+    assert 4 * (5_000_000 // 15) < res.bits < 4 * (5_000_000 // 15) + 4000
+    d = decode(res.data)
+    assert d.warnings == [] and d.stream.frames.tolist() == [3, 1_000_000, 5_000_000]
 
 
 @settings(max_examples=200, deadline=None)
@@ -201,3 +382,56 @@ def test_fuzz_random_bytes(raw):
             decode(blob)
         except FapError:
             pass
+
+
+def test_bitstreams_are_pinned():
+    """The .fba bytes of ~170 streams (samples, FAP 1/2, quants 0..31, intra periods 0/10/25, gaps,
+    mask changes, 29.97 fps, split alphabets, the bench stream) equal those the first coder wrote
+    (tests/fba_pinned.py; inputs are pinned too, so a changed input is told from a changed coder)."""
+    import json
+    import fba_pinned
+    want = json.loads(fba_pinned.PINNED.read_text())
+    got = fba_pinned.digests()
+    assert got.keys() == want.keys()
+    changed_inputs = [k for k in got if k.startswith("input ") and got[k] != want[k]]
+    assert not changed_inputs, changed_inputs
+    changed = [k for k in got if got[k] != want[k]]
+    assert not changed, changed
+
+
+@settings(max_examples=12, deadline=None)
+@given(n=st.integers(1, 3000), data=st.data())
+def test_compiled_coder_equals_the_reference(n, data):
+    """planes.encode_plane/decode_plane (numba: Fenwick models, split low bits, emulation
+    prevention) write the reference coder's bits and read its symbols back, over planes long
+    enough to halve the models (total 16383)."""
+    k = codec._split(n)
+    m = (n + (1 << k) - 1) >> k
+    n_planes = data.draw(st.integers(1, 40))
+    hot = data.draw(st.integers(0, n - 1))
+    rng = np.random.default_rng(data.draw(st.integers(0, 2 ** 32 - 1)))
+    reps = 17000 // n_planes if m < 60 else 1                 # small alphabets: reach the halving
+    syms = np.where(rng.random((n_planes * reps, 2)) < 0.7, hot, rng.integers(0, n, (n_planes * reps, 2)))
+    ref = [arith.new_model(m), arith.new_model(m)]
+    w = BitWriter()
+    for row in syms:
+        fm, fs = [], []
+        for j, s in enumerate(row.tolist()):
+            fm += [ref[j], 1 << k] if k else [ref[j]]
+            fs += [s >> k, s & ((1 << k) - 1)] if k else [s]
+        w.write_bits(arith.encode_block(fm, fs))
+    models = planes.Models(np.array([m, m]))
+    planes.reset(*models.arrays())
+    buf, st_ = np.zeros(w.n_bits + 64, np.uint8), np.zeros(2, np.int64)
+    sizes, low, blocks = np.array([n, n]), np.array([k, k]), np.array([2])
+    for row in syms:
+        planes.encode_plane(buf, st_, row, sizes, low, True, blocks, *models.arrays())
+    assert np.array_equal(buf[:st_[0]], w.bits())
+    from tracker.fap.bitstream import unprotect
+    bits, damaged = unprotect(buf[:st_[0]], 0)
+    planes.reset(*models.arrays())
+    out, pos = np.zeros(2, np.int64), 0
+    for row in syms:
+        status, pos = planes.decode_plane(bits, pos, out, sizes, low, True, blocks, *models.arrays())
+        assert status == planes.DECODED and out.tolist() == row.tolist()
+    assert pos == len(bits)

@@ -8,23 +8,25 @@ from pathlib import Path
 
 from render.errors import FapcloneError
 
-from tracker.cli.util import StageBars
+from tracker.cli.util import FOV_DEG, SEED, StageBars, input_path, integer, output_folder, real
 
 
 def register(commands, bench) -> None:
     p = commands.add_parser("demo", help="synthesise, track, code, decode, interpret, play back (the whole paper)")
-    p.add_argument("--out", default="demo", help="output folder (default: ./demo)")
+    p.add_argument("--out", default="demo", type=output_folder,
+                   help="output folder (default: ./demo); every file is published at the end, or none")
     p.add_argument("--quick", action="store_true", help="6 s instead of 36 s (≤ 3 min)")
-    p.add_argument("--seconds", type=float, default=None, help="recording length (overrides --quick)")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--quant", type=int, default=1, help="fap_quant of speech.fba (1..31, default 1)")
+    p.add_argument("--seconds", type=real(0, 600, lo_open=True), default=None,
+                   help="recording length, at most 600 s (overrides --quick)")
+    p.add_argument("--seed", type=SEED, default=0)
+    p.add_argument("--quant", type=integer(1, 31), default=1, help="fap_quant of speech.fba (1..31, default 1)")
     p.add_argument("--json", action="store_true", help="print summary.json instead of the text summary")
-    p.add_argument("--real", default=None, metavar="VIDEO",
+    p.add_argument("--real", default=None, metavar="VIDEO", type=input_path,
                    help="run the real-video recipe on this clip instead (clone from video, track, FAPs, "
                         "interpretation, videos, real_metrics.json)")
-    p.add_argument("--fov-deg", type=float, default=None, help="with --real: the clip's horizontal field of "
+    p.add_argument("--fov-deg", type=FOV_DEG, default=None, help="with --real: the clip's horizontal field of "
                                                                "view (default 30)")
-    p.add_argument("--transcripts", default=None, help="with --real: transcripts CSV (default: "
+    p.add_argument("--transcripts", default=None, type=input_path, help="with --real: transcripts CSV (default: "
                                                        "transcripts.csv beside the clip)")
     from tracker.cli.landmarks import add_landmarker_arg
     add_landmarker_arg(p)
@@ -72,14 +74,9 @@ def cmd_demo(args) -> int:
     if args.real is not None:
         return _cmd_real(args)
     seconds = args.seconds if args.seconds is not None else (6.0 if args.quick else 36.0)
-    if not 0 < seconds <= 600:
-        raise FapcloneError(f"--seconds must be in (0, 600], got {seconds}")
-    if not 1 <= args.quant <= 31:
-        raise FapcloneError(f"--quant must be in 1..31, got {args.quant}")
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         raise FapcloneError(f"output {out} exists and is not a folder")
-    out.mkdir(parents=True, exist_ok=True)
     from tracker.demo import run_demo
     with StageBars() as bars:
         s = run_demo(out, seconds, args.seed, args.quant, on_progress=bars,

@@ -19,9 +19,13 @@ The decoder pre-reads 16 bits and, after the block, steps back 14 (the encoder w
 its last renormalisation, the decoder had read 16).
 
 A model entry may also be a plain int T: a static uniform model of T symbols (the low bits of
-symbols split off large alphabets, see codec.py).
+symbols split off large alphabets, see codec.py). A fresh adaptive model codes its first symbol
+exactly as the static model of the same size (every frequency 1).
 
-The loops are written for CPython speed: plain ints, locals, no calls per symbol.
+Two forms of the same coder:
+- `encode_block` / `decode_block`: the readable reference (lists, CPython), used by the tests;
+- the compiled coder the codec runs: planes.encode_plane / decode_plane (numba, Fenwick-tree
+  models); tests/test_fap_codec.py checks both give the same bits and symbols.
 """
 from __future__ import annotations
 

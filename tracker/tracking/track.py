@@ -37,7 +37,7 @@ import numpy as np
 
 from render.camera import Camera, so3_log, so3_log_continuous
 from render.clone import Clone
-from render.files import atomic_write, numeric_array, positive_number, read_npz
+from render.files import SEQUENCE_BOUNDS, Outputs, numeric_array, positive_number, read_npz
 from render.errors import FapcloneError
 
 from tracker.tracking.fit import FitOptions, Fitter, State, predict, rough_state
@@ -73,11 +73,11 @@ class TrackOptions:
         reinit_translation_mm: half-width of the re-initialisation search.
         init_iterations: LM iterations per level when (re)initialising.
         landmarks: "auto" (real video: on unless the calibration was written by `fapclone synth`),
-            "on" or "off": initialise, pull and check the fit with MediaPipe face landmarks
-            (tracker.tracking.real).
+            "on" or "off": MediaPipe face landmarks initialise, pull and check the fit of a clone
+            built from video, and check the fit of any other clone (tracker.tracking.real).
         landmarker: the landmarker model file (tracker.landmarks.detect.resolve_model).
-        landmark_weight: weight of the landmark term in the photometric cost (0: initialise and
-            check only).
+        landmark_weight: weight of the landmark term in the photometric cost, for clones built from
+            video (0: initialise and check only, as always for other clones).
         landmark_sigma: landmark noise, fraction of the inter-ocular distance.
         flag_nme: feature-point error over the inter-ocular distance above which a frame is flagged.
         flag_residual: photometric residual above this × the clip's median: flagged.
@@ -357,8 +357,12 @@ def track_videos(clone: Clone, cameras, video_paths, options: TrackOptions | Non
     with open_views(paths, cal) as mv, (landmarker or contextlib.nullcontext()):
         cams = list(mv.cameras)
         if landmarker is not None:
-            from tracker.tracking.real import LandmarkTracker
-            tracker = LandmarkTracker(clone, cams, options, landmarker, fps=mv.fps)
+            from tracker.tracking.landmark_fit import landmark_vertices
+            from tracker.tracking.real import CheckedTracker, LandmarkTracker
+            if landmark_vertices(clone) is not None:
+                tracker = LandmarkTracker(clone, cams, options, landmarker, fps=mv.fps)
+            else:
+                tracker = CheckedTracker(Tracker(clone, cams, options), landmarker, fps=mv.fps)
         else:
             tracker = Tracker(clone, cams, options)
         total = mv.frame_count if mv.frame_count and mv.frame_count > 0 else None
@@ -385,6 +389,8 @@ def track_videos(clone: Clone, cameras, video_paths, options: TrackOptions | Non
         extra = {"landmark_nme": np.array(tracker.nme, np.float64),
                  "landmarks": np.stack([nan if lm is None else lm for lm in tracker.landmarks])}
         extra["warnings"] = _landmark_warnings(clone, extra["landmark_nme"], np.array(rows["status"]), options)
+        if tracker.multi_face_frames:
+            extra["warnings"].insert(0, f"several faces in {tracker.multi_face_frames} frame(s): the largest was tracked")
     return {**extra, "P": np.array(rows["P"]), "rotation": so3_log_continuous(np.array(rows["rotation"])),
             "translation": np.array(rows["translation"]), "residual": np.array(rows["residual"], np.float64),
             "iterations": np.array(rows["iterations"], np.int32), "status": np.array(rows["status"], np.int8),
@@ -418,7 +424,8 @@ _ARRAYS = ("P", "rotation", "translation", "residual", "iterations", "status")
 
 
 def save_track(path, track: dict, csv=None) -> Path:
-    """Write a track `.npz` atomically (and optionally a CSV, one row per frame).
+    """Write a track `.npz` (and optionally a CSV, one row per frame), both published together
+    (`render.files.Outputs`): after an error neither is created or changed.
 
     Args:
         path: output .npz.
@@ -438,20 +445,25 @@ def save_track(path, track: dict, csv=None) -> Path:
     arrays["fps"] = np.float64(track.get("fps", 25.0))
     arrays["meta"] = np.array(json.dumps(meta))
     path = Path(path)
-    atomic_write(path, lambda f: np.savez_compressed(f, **arrays))
-    if csv is not None:
-        buf = io.StringIO()
-        w = csv_module.writer(buf)
-        p = t["P"].shape[1]
-        names = list(track.get("param_names") or [f"P{i + 1}" for i in range(p)])
-        w.writerow(["frame", "status", "residual", "iterations", *names, "rx", "ry", "rz", "tx", "ty", "tz"])
-        for n in range(len(t["P"])):
-            w.writerow([n, STATUS_NAMES[int(t["status"][n])], f"{t['residual'][n]:.6g}", int(t["iterations"][n]),
-                        *(f"{v:.6g}" for v in t["P"][n]), *(f"{v:.8g}" for v in t["rotation"][n]),
-                        *(f"{v:.6g}" for v in t["translation"][n])])
-        data = buf.getvalue().encode()
-        atomic_write(Path(csv), lambda f: f.write(data))
+    with Outputs() as out:
+        out.write(path, lambda f: np.savez_compressed(f, **arrays))
+        if csv is not None:
+            out.write(Path(csv), lambda f: f.write(_csv_text(track, t)))
     return path
+
+
+def _csv_text(track: dict, t: dict) -> bytes:
+    """The CSV form of a checked track: frame, status, residual, iterations, P names…, rx ry rz, tx ty tz."""
+    buf = io.StringIO()
+    w = csv_module.writer(buf)
+    p = t["P"].shape[1]
+    names = list(track.get("param_names") or [f"P{i + 1}" for i in range(p)])
+    w.writerow(["frame", "status", "residual", "iterations", *names, "rx", "ry", "rz", "tx", "ty", "tz"])
+    for n in range(len(t["P"])):
+        w.writerow([n, STATUS_NAMES[int(t["status"][n])], f"{t['residual'][n]:.6g}", int(t["iterations"][n]),
+                    *(f"{v:.6g}" for v in t["P"][n]), *(f"{v:.8g}" for v in t["rotation"][n]),
+                    *(f"{v:.6g}" for v in t["translation"][n])])
+    return buf.getvalue().encode()
 
 
 def _check_track(track: dict, where: str) -> dict:
@@ -472,6 +484,8 @@ def _check_track(track: dict, where: str) -> dict:
     for k in ("P", "rotation", "translation"):
         if not np.all(np.isfinite(out[k])):
             raise TrackError(f"{where}: {k} contains NaN or infinite values")
+        if np.abs(out[k]).max() > SEQUENCE_BOUNDS[k]:
+            raise TrackError(f"{where}: {k} has values beyond ±{SEQUENCE_BOUNDS[k]:g}")
     out["iterations"] = out["iterations"].astype(np.int32)
     out["status"] = out["status"].astype(np.int8)
     if np.any((out["status"] < 0) | (out["status"] >= len(STATUS_NAMES))):
