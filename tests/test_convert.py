@@ -212,8 +212,9 @@ def test_cli_grid_from_video(client, grid, tmp_path, capsys):
 
 
 @pytest.mark.parametrize("extra, message", [
-    (["--workers", "0"], "--workers must be at least 1"),
-    (["--fap-quant", "40"], "--fap-quant must be 0..31"),
+    (["--workers", "0"], "argument --workers: must be an integer in 1..1024"),
+    (["--fap-quant", "40"], "argument --fap-quant: must be an integer in 0..31"),
+    (["--texture-size", "9"], "argument --texture-size"),
     (["--scheduler", "nonsense"], "cannot connect to the scheduler"),
     (["--scheduler", "tcp://127.0.0.1:1", "--timeout", "0.3"], "cannot connect to the scheduler"),
     (["--scheduler", "tcp://127.0.0.1:1", "--workers", "2"], "cannot be used with --scheduler"),
@@ -234,18 +235,17 @@ def test_cli_bad_inputs(recordings, broken, tmp_path, capsys):
     rec = str(recordings / "rec0")
     for args, message in [
         ([str(tmp_path / "missing.mp4"), "--clone", "default", "--out", str(out)], "video not found"),
+        ([rec, "--clone", "default", "--out", str(rec)], "also an input"),
         ([rec, "--clone", str(bad_clone), "--out", str(out)], "not a readable clone"),
         ([rec, "--clone", "nobody", "--out", str(out)], "unknown speaker"),
         ([str(broken), "--clone", "default", "--out", str(out)], "must be a recording"),
         ([rec, "--clone", "default", "--out", str(a_file)], "is not a folder"),
+        (["--clone", "default", "--out", str(out)], "the following arguments are required: VIDEO"),
     ]:
         assert main(["convert", *args]) == 2, args
         err = capsys.readouterr().err
         assert message in err and len(err.strip().splitlines()) == 1, err
         assert not out.exists() and a_file.read_text() == "keep me"
-    with pytest.raises(SystemExit) as e:                # no input at all: argparse's usage error
-        main(["convert", "--clone", "default", "--out", str(out)])
-    assert e.value.code == 2 and not out.exists()
 
 
 def test_find_jobs_layout(tmp_path):

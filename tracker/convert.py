@@ -104,14 +104,15 @@ class ConvertOptions:
     """Settings of every job of a batch.
 
     quant: fap_quant of the bitstream (0..31); fov_deg: field of view of uncalibrated videos;
-    texture_size: atlas side of clones built from video; landmarker: the MediaPipe model file
+    texture_size: atlas side of clones built from video (None: sized from the face in the video,
+    tracker.clones.from_video.atlas_size); landmarker: the MediaPipe model file
     (None: the worker resolves it, tracker.landmarks.detect.resolve_model); force: redo jobs
     converted before.
     """
 
     quant: int = 1
     fov_deg: float = DEFAULT_FOV_DEG
-    texture_size: int = 1024
+    texture_size: int | None = None
     landmarker: str | None = None
     force: bool = False
 

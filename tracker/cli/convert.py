@@ -10,40 +10,42 @@ printed, the errors are in the manifest), 2 on bad input (nothing written).
 from __future__ import annotations
 
 import contextlib
-import os
 import sys
 import time
 from pathlib import Path
 
-from render.errors import FapcloneError
+from render.errors import FapcloneError, short_path
 
-from tracker.cli.util import print_json, progress
+from tracker.cli.util import FAP_QUANT, FOV_DEG, input_path, integer, output_folder, print_json, progress, real
 
 
 def register(commands, bench) -> None:
     p = commands.add_parser("convert", help="convert videos to tracks and FAP streams (.fap, .fba), one task "
                                             "per video on dask.distributed")
-    p.add_argument("inputs", nargs="+", metavar="VIDEO",
+    p.add_argument("inputs", nargs="+", metavar="VIDEO", type=input_path,
                    help="video files (one uncalibrated view each) or recording folders (calib.json + "
                         "view0.mp4, view1.mp4, …)")
-    p.add_argument("--clone", required=True,
+    p.add_argument("--clone", required=True, type=input_path,
                    help="clone .npz or speaker name to track every input with, or 'from-video': each "
                         "input's own clone, built from its (first) video and saved as clone.npz")
-    p.add_argument("--out", required=True, help="output folder: one folder per input, manifest.csv/.json")
-    p.add_argument("--root", default=None, metavar="DIR",
+    p.add_argument("--out", required=True, type=output_folder,
+                   help="output folder: one folder per input, manifest.csv/.json")
+    p.add_argument("--root", default=None, metavar="DIR", type=input_path,
                    help="mirror the inputs' folders below DIR in --out (default: OUT/NAME per input, "
                         "NAME the video's stem)")
-    p.add_argument("--workers", type=int, default=None,
+    p.add_argument("--workers", type=integer(1, 1024), default=None,
                    help="worker processes of the local cluster (default: one per core)")
     p.add_argument("--scheduler", default=None, metavar="ADDRESS",
                    help="an existing dask scheduler (tcp://HOST:8786) instead of a local cluster; its "
                         "workers must see the inputs and --out at the same paths")
-    p.add_argument("--timeout", type=float, default=10.0, help="seconds to wait for --scheduler (default 10)")
-    p.add_argument("--fap-quant", type=int, default=1, help="fap_quant of the .fba, 0..31 (default 1)")
-    p.add_argument("--fov-deg", type=float, default=None,
+    p.add_argument("--timeout", type=real(0, 3600, lo_open=True), default=10.0,
+                   help="seconds to wait for --scheduler (default 10)")
+    p.add_argument("--fap-quant", type=FAP_QUANT, default=1, help="fap_quant of the .fba, 0..31 (default 1)")
+    p.add_argument("--fov-deg", type=FOV_DEG, default=None,
                    help="horizontal field of view of uncalibrated videos (default 30, see the README)")
-    p.add_argument("--texture-size", type=int, default=1024,
-                   help="texture atlas side of clones built from video (default 1024)")
+    p.add_argument("--texture-size", type=integer(128, 4096), default=None,
+                   help="texture atlas side of clones built from video (default: about 3 texels per video "
+                        "pixel across the face, 256-2048: 512 on GRID)")
     from tracker.cli.landmarks import add_landmarker_arg
     add_landmarker_arg(p)
     p.add_argument("--force", action="store_true", help="redo inputs converted before")
@@ -56,33 +58,10 @@ def _options(args):
     from tracker.convert import ConvertOptions
     from tracker.rig.calibration import DEFAULT_FOV_DEG
 
-    if not 0 <= args.fap_quant <= 31:
-        raise FapcloneError(f"--fap-quant must be 0..31, got {args.fap_quant}")
-    if args.workers is not None and args.workers < 1:
-        raise FapcloneError(f"--workers must be at least 1, got {args.workers}")
     if args.scheduler is not None and args.workers is not None:
         raise FapcloneError("--workers sizes the local cluster: it cannot be used with --scheduler")
-    if not args.timeout > 0:
-        raise FapcloneError(f"--timeout must be > 0, got {args.timeout}")
-    fov = DEFAULT_FOV_DEG if args.fov_deg is None else args.fov_deg
-    if not 1.0 <= fov <= 170.0:
-        raise FapcloneError(f"--fov-deg must be in [1, 170] degrees, got {fov}")
-    if not 64 <= args.texture_size <= 8192:
-        raise FapcloneError(f"--texture-size must be 64..8192, got {args.texture_size}")
-    return ConvertOptions(quant=args.fap_quant, fov_deg=fov, texture_size=args.texture_size,
-                          landmarker=args.landmarker, force=args.force)
-
-
-def _out_dir(path: str) -> Path:
-    out = Path(path)
-    if out.exists() and not out.is_dir():
-        raise FapcloneError(f"--out {path} exists and is not a folder")
-    parent = next((p for p in [out, *out.absolute().parents] if p.exists()), None)
-    if parent is None or not parent.is_dir():
-        raise FapcloneError(f"--out {path}: no folder to create it in")
-    if not os.access(parent, os.W_OK | os.X_OK):
-        raise FapcloneError(f"--out {path}: {parent} is not writable")
-    return out
+    return ConvertOptions(quant=args.fap_quant, fov_deg=DEFAULT_FOV_DEG if args.fov_deg is None else args.fov_deg,
+                          texture_size=args.texture_size, landmarker=args.landmarker, force=args.force)
 
 
 def cmd_convert(args) -> int:
@@ -92,7 +71,7 @@ def cmd_convert(args) -> int:
     from tracker.convert import FROM_VIDEO, convert_batch, find_jobs, needs_landmarker
 
     opt = _options(args)
-    out = _out_dir(args.out)
+    out = Path(args.out)
     jobs = find_jobs(args.inputs, out, args.root)
     clone = None if args.clone == FROM_VIDEO else get_clone(args.clone)
     if needs_landmarker(jobs, clone is None):
@@ -111,7 +90,7 @@ def cmd_convert(args) -> int:
         if result is not None and result.status == "failed":
             failures.append(result.file)
             bar.set_postfix(failed=len(failures))
-            bar.write(f"fapclone: warning: {result.file}: {result.error}", file=sys.stderr)
+            bar.write(f"fapclone: warning: {short_path(result.file)}: {result.error}", file=sys.stderr)
 
     t0 = time.perf_counter()
     try:
@@ -120,11 +99,7 @@ def cmd_convert(args) -> int:
             dashboard = None if client is None else client.dashboard_link
             if dashboard:
                 print(f"fapclone: dask dashboard: {dashboard}", file=sys.stderr)
-            try:
-                out.mkdir(parents=True, exist_ok=True)
-                report = convert_batch(client, jobs, out, opt, clone, on_file=on_file)
-            except OSError as e:          # the output folder or its manifest (workers record their own)
-                raise FapcloneError(f"{args.out}: {e.strerror or e}") from None
+            report = convert_batch(client, jobs, out, opt, clone, on_file=on_file)
     finally:
         if bar is not None:
             bar.close()
@@ -143,8 +118,8 @@ def cmd_convert(args) -> int:
                   f"see {report.manifest[1]}")
     sys.stdout.flush()
     if report.counts["failed"]:
-        print(f"fapclone: {report.counts['failed']} of {len(jobs)} files failed (see {report.manifest[0]})",
-              file=sys.stderr)
+        print(f"fapclone: {report.counts['failed']} of {len(jobs)} files failed (see "
+              f"{short_path(report.manifest[0])})", file=sys.stderr)
         return 1
     return 0
 
