@@ -66,6 +66,19 @@ def accuracy_step(clone, track: dict, rec: Path) -> dict:
     return evaluate(clone, track, rec / "groundtruth.npz")
 
 
+def _written(out: Path) -> list[str]:
+    """Names of the files written so far into the staging folder `out` (a file still held by the
+    open transaction, such as a video, is there under its temporary name `.NAME.XXXX.partial.SUFFIX`)."""
+    names = set()
+    for p in out.iterdir():
+        if p.is_file():
+            n = p.name
+            if n.startswith(".") and ".partial" in n:
+                n = n[1:].split(".partial")[0].rsplit(".", 1)[0]
+            names.add(n)
+    return sorted(names)
+
+
 def placed_like(src, dst, camera, translation: np.ndarray) -> np.ndarray:
     """(F, 3) translations placing clone `dst` as `src` was placed by `translation` (F, 3): dst's
     own rig framing (its face centre in front of camera 0) plus src's offset from its framing."""
@@ -250,7 +263,7 @@ def _run_demo(out: Path, final: Path, seconds: float, seed: int, quant: int, on_
             "closure_frames": len(cc["closure_frames"]), "lips_closed_on_all": cc["lips_closed_on_all"],
             "clones": cc["clones"]},
         "step_seconds": step.times, "total_seconds": round(time.perf_counter() - t_start, 2),
-        "files": sorted(p.name for p in out.iterdir() if p.is_file()) + ["recording/"],
+        "files": _written(out) + ["recording/"],
     }
     write_json(summary, out / "summary.json")
     return summary
@@ -335,6 +348,6 @@ def _run_real_demo(video, out: Path, final: Path, quant, fov_deg, landmarker, tr
                 "kbps": round(coded["enc"].kbps(fps), 4), "bits": coded["enc"].bits, "psnr": psnr},
         "step_seconds": step.times, "total_seconds": round(time.perf_counter() - t_start, 2),
     })
-    metrics["files"] = sorted(p.name for p in out.iterdir() if p.is_file()) + ["real_metrics.json"]
+    metrics["files"] = _written(out) + ["real_metrics.json"]
     write_json(metrics, out / "real_metrics.json")
     return metrics
