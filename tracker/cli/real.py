@@ -2,12 +2,10 @@
 (tracker.benchmarks.bench_real; the metrics are described in tracker.tracking.real_eval)."""
 from __future__ import annotations
 
-import json
-import sys
 
 from render.errors import FapcloneError
 
-from tracker.cli.util import FOV_DEG, WEIGHT, StageBars, input_path, print_json
+from tracker.cli.util import FOV_DEG, WEIGHT, StageBars, input_path, print_report
 
 
 def register(commands, bench) -> None:
@@ -45,9 +43,5 @@ def cmd_bench_real(args) -> int:
         opt = dataclasses.replace(opt, landmark_weight=args.landmark_weight)
     with StageBars(disable=args.json) as bars:
         res = bench_real(args.video, args.clone, args.transcripts, args.split, args.fov_deg, opt, on_progress=bars)
-    if args.json:
-        print(json.dumps(res))
-    else:
-        print_json(res)
-    sys.stdout.flush()
+    print_report(res, args.json)
     return 0

@@ -9,7 +9,6 @@
 """
 from __future__ import annotations
 
-import json
 import sys
 from pathlib import Path
 
@@ -18,7 +17,8 @@ import numpy as np
 from render.errors import FapcloneError, short_path
 
 from tracker.cli.util import (FOV_DEG, IMAGE_EDGE, OPACITY, SEED, SECONDS, StageBars, input_file, input_path, int_list,
-                              integer, output_folder, output_path, print_json, progress_callback, real)
+                              integer, output_folder, output_path, print_json, print_report, progress_callback,
+                              real)
 
 #: Bounds of the solver arguments: pyramid levels (as FitOptions), iterations per level, stride.
 MAX_LEVELS = 5
@@ -208,9 +208,5 @@ def cmd_bench_track(args) -> int:
     with (Outputs() if args.keep else nullcontext()) as outs, StageBars(disable=args.json) as bars:
         keep = outs.folder(args.keep) if args.keep else None
         report = bench_track(args.speaker, sopt, solver_options(args), args.monocular, keep, on_progress=bars)
-    if args.json:
-        print(json.dumps(report))
-    else:
-        print_json(report)
-    sys.stdout.flush()
+    print_report(report, args.json)
     return 0

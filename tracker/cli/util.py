@@ -171,18 +171,29 @@ IOD_MM = real(40, 90)                             # a speaker's pupil distance
 WEIGHT = real(0, 1000)                            # a cost term's weight
 
 
+def _json_default(o):
+    if isinstance(o, np.generic):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, Path):
+        return str(o)
+    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
+
+
 def print_json(obj) -> None:
     """Print obj as indented JSON on stdout (numpy scalars and arrays converted)."""
-    def default(o):
-        if isinstance(o, np.generic):
-            return o.item()
-        if isinstance(o, np.ndarray):
-            return o.tolist()
-        if isinstance(o, Path):
-            return str(o)
-        raise TypeError(f"not JSON serialisable: {type(o).__name__}")
-    json.dump(obj, sys.stdout, indent=2, default=default)
+    json.dump(obj, sys.stdout, indent=2, default=_json_default)
     sys.stdout.write("\n")
+
+
+def print_report(report: dict, compact: bool) -> None:
+    """A benchmark's report on stdout: one JSON line (`--json`, for scripts) or indented."""
+    if compact:
+        print(json.dumps(report, default=_json_default))
+    else:
+        print_json(report)
+    sys.stdout.flush()
 
 
 def input_file(path: str, what: str = "input") -> Path:

@@ -166,6 +166,18 @@ def face_uv(canonical: CanonicalFace) -> np.ndarray:
     return uv
 
 
+def _ring_faces(rings, cap: int) -> list[tuple[int, int, int]]:
+    """Triangles joining closed vertex rings of equal length in order (two per quad), then the
+    last ring to the `cap` vertex (orientation is fixed by `_Builder.triangles`)."""
+    n = len(rings[0])
+    faces = []
+    for r0, r1 in zip(rings[:-1], rings[1:]):
+        for j in range(n):
+            a, b, c, d = r0[j], r0[(j + 1) % n], r1[j], r1[(j + 1) % n]
+            faces += [(a, c, b), (b, c, d)]
+    return faces + [(rings[-1][j], rings[-1][(j + 1) % n], cap) for j in range(n)]
+
+
 def _loop(upper, lower) -> list[int]:
     """Closed loop from an upper contour (corner → corner) and a lower one sharing its corners."""
     return list(upper) + list(lower[-2:0:-1])
@@ -228,13 +240,7 @@ def _cavity(b: _Builder, R0, M) -> None:
         rings.append(b.add(X, MM, _rect_uv(uv01, rect), "mouth_cavity"))
     back_c = c - np.array([0.0, 0.0, CAVITY_DEPTH_MM])
     back = b.add(back_c, 0.5 * M[CHIN], _rect_uv(np.array([[0.5, 1.0]]), rect), "mouth_cavity")[0]
-    faces = []
-    for r0, r1 in zip(rings[:-1], rings[1:]):
-        for j in range(n):
-            a, bb, cc, d = r0[j], r0[(j + 1) % n], r1[j], r1[(j + 1) % n]
-            faces += [(a, cc, bb), (bb, cc, d)]
-    faces += [(rings[-1][j], rings[-1][(j + 1) % n], back) for j in range(n)]
-    b.triangles(faces, toward=c + np.array([0.0, 0.0, 60.0]))
+    b.triangles(_ring_faces(rings, back), toward=c + np.array([0.0, 0.0, 60.0]))
 
 
 def _teeth(b: _Builder, R0, M) -> dict:
@@ -290,13 +296,7 @@ def _skull(b: _Builder, R0, M) -> dict:
         rings.append(b.add(X, MM, _rect_uv(uv01, rect), "skull"))
     pole = b.add(centre + back_dir / np.sqrt(((back_dir / axes) ** 2).sum()), np.zeros((1, 3, M.shape[2])),
                  _rect_uv(np.array([[0.5, 1.0]]), rect), "skull")[0]
-    faces = []
-    for r0, r1 in zip(rings[:-1], rings[1:]):
-        for j in range(n):
-            a, bb, cc, d = r0[j], r0[(j + 1) % n], r1[j], r1[(j + 1) % n]
-            faces += [(a, cc, bb), (bb, cc, d)]
-    faces += [(rings[-1][j], rings[-1][(j + 1) % n], pole) for j in range(n)]
-    b.triangles(faces, outward_from=centre)
+    b.triangles(_ring_faces(rings, pole), outward_from=centre)
     X = np.concatenate(b.X)
     top_v = max(np.concatenate(rings[1:]), key=lambda i: X[i, 1])
     return {"centre": centre, "axes": axes, "top": int(top_v)}
