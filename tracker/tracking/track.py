@@ -356,8 +356,13 @@ def track_videos(clone: Clone, cameras, video_paths, options: TrackOptions | Non
     t0, c0 = time.perf_counter(), time.process_time()
     landmarker = None
     if uses_landmarks(options, cal):
-        from tracker.landmarks.detect import Landmarker
-        landmarker = Landmarker(options.landmarker)
+        from tracker.landmarks.detect import Landmarker, LandmarkError
+        try:
+            landmarker = Landmarker(options.landmarker)
+        except LandmarkError as e:
+            if options.landmarks != "auto":
+                raise
+            raise LandmarkError(f"{e} (or track without landmarks: --landmarks off)") from None
     with open_views(paths, cal) as mv, (landmarker or contextlib.nullcontext()):
         cams = list(mv.cameras)
         if landmarker is not None:
