@@ -701,6 +701,13 @@ def robust_weights(r: np.ndarray, valid: np.ndarray, kind: str = "huber", scale=
     return w
 
 
+def huber_cost(r: np.ndarray, k: float = HUBER) -> float:
+    """Σ ρ(r) of residuals already in units of their scale: ½r² for |r| ≤ k, k|r| − ½k² beyond
+    (the cost whose IRLS weights `robust_weights(kind="huber")` gives)."""
+    a = np.abs(np.asarray(r, np.float64))
+    return float(np.where(a <= k, 0.5 * a * a, k * a - 0.5 * k * k).sum())
+
+
 def normal_equations(r: np.ndarray, J: np.ndarray, w: np.ndarray):
     """Gauss–Newton system of ½ Σ w r²: H = Jᵀ W J (n, n), g = Jᵀ W r (n,), float64 sums.
 

@@ -198,3 +198,45 @@ def test_fuzz_calibration_document(calibration_text, tmp_path_factory, data):
     cams = survives(load_calibration, path)
     if cams is not None:
         assert all(c.K.shape == (3, 3) and np.all(np.isfinite(c.K)) for c in cams)
+
+
+# ------------------------------------------------------- real video: landmarks, model bundle
+@pytest.fixture(scope="module")
+def landmark_file(tmp_path_factory):
+    from tracker.landmarks.detect import LandmarkTrack, save_landmarks
+    rng = np.random.default_rng(0)
+    F = 4
+    tr = LandmarkTrack(points=rng.uniform(0, 300, (F, 478, 3)).astype(np.float32),
+                       blendshapes=rng.uniform(0, 1, (F, 52)).astype(np.float32),
+                       blendshape_names=tuple(f"b{i}" for i in range(52)),
+                       transforms=np.tile(np.eye(4, dtype=np.float32), (F, 1, 1)),
+                       detected=np.ones(F, bool), n_faces=np.ones(F, np.int16), fps=25.0, size=(360, 288))
+    return save_landmarks(tmp_path_factory.mktemp("lm") / "lm.npz", tr)
+
+
+@FUZZ
+@given(data=st.data())
+def test_fuzz_landmark_files(landmark_file, tmp_path, data):
+    from tracker.landmarks.detect import load_landmarks
+    p = tmp_path / "lm.npz"
+    if data.draw(st.booleans()):
+        write_npz(p, mutate_field(arrays_of(landmark_file), data))
+    else:
+        p.write_bytes(mutate_bytes(landmark_file.read_bytes(), data))
+    survives(load_landmarks, p)
+
+
+@FUZZ
+@given(data=st.data())
+def test_fuzz_model_bundle_metadata(landmarker_model, tmp_path, data):
+    """The canonical mesh reader on damaged metadata (and a damaged bundle): a CanonicalFace or one
+    FapcloneError line."""
+    from tracker.landmarks.topology import _METADATA, canonical_face
+    with zipfile.ZipFile(landmarker_model) as z:
+        meta = z.read(_METADATA)
+    p = tmp_path / "m.task"
+    with zipfile.ZipFile(p, "w", zipfile.ZIP_DEFLATED if data.draw(st.booleans()) else zipfile.ZIP_STORED) as z:
+        z.writestr(_METADATA, mutate_bytes(meta, data))
+    if data.draw(st.booleans()):
+        p.write_bytes(mutate_bytes(p.read_bytes(), data))
+    survives(canonical_face, p)

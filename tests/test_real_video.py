@@ -53,17 +53,13 @@ def pw_track(pw_clone, pw_video):
     return track_videos(pw_clone, single_view_calibration(pw_video), [str(pw_video)], TrackOptions())
 
 
-def _gap(points):
-    return np.linalg.norm(points[:, 13, :2] - points[:, 14, :2], axis=1) / topo.interocular_px(points)
-
-
 # ----------------------------------------------------------------- landmarks
 def test_landmarks_of_a_grid_clip(pw_landmarks):
     tr = pw_landmarks
     assert tr.n_frames == 75 and tr.detected.all() and tr.size == (360, 288) and tr.fps == 25.0
     assert tr.points.shape == (75, 478, 3) and tr.blendshapes.shape == (75, 52)
     assert "jawOpen" in tr.blendshape_names and np.all(np.abs(tr.transforms[:, 3, 3] - 1) < 1e-5)
-    gap = _gap(tr.points)
+    gap = topo.lip_aperture(tr.points)
     # "place white in j three please": /p/ closures at frames ~10-12 and ~42-44, open in between
     assert gap[10:13].min() < 0.015 and gap[42:45].min() < 0.015
     assert gap[2:8].min() > 0.1 and gap.max() > 0.15
@@ -178,7 +174,7 @@ def test_landmark_fit_jacobian_and_exact_recovery(default_clone):
 
 
 # ------------------------------------------------------------- clone from video
-def test_clone_from_video(pw_build, tmp_path):
+def test_clone_from_video(pw_build, pw_landmarks, tmp_path):
     clone, rep = pw_build
     assert rep["frames"] == 75 and rep["total"] > 0.9              # variance explained by the 6 parameters
     assert list(rep["variance_explained"]) == ["jaw_open", "jaw_advance", "lip_protrusion", "lip_stretch",
@@ -190,10 +186,14 @@ def test_clone_from_video(pw_build, tmp_path):
     lower, upper = PARTS.index("lower_teeth"), PARTS.index("upper_teeth")
     M3 = clone.M3
     assert np.abs(M3[clone.part == lower]).max() > 0.1 and np.abs(M3[clone.part == upper]).max() == 0
-    assert np.abs(M3[clone.part == PARTS.index("skull")][:, :, :]).sum() > 0       # only the seam ring moves
-    # the [a] frame has the jaw open wider than the others
-    kp = clone.key_postures
-    assert clone.texture_names == ("a", "afa", "upu") and kp[0, 0] == kp[:, 0].max()
+    # the skull is static but for its seam with the face oval (the oval copy and two rings)
+    moving_skull = np.abs(M3[clone.part == PARTS.index("skull")]).max((1, 2)) > 0
+    assert 0 < moving_skull.sum() <= 3 * len(topo.FACE_OVAL)
+    # the key frames: [a] opens the lips wider than [afa] and [upu] (the detector says so)
+    assert clone.texture_names == ("a", "afa", "upu")
+    kf = clone.info["key_frames"]
+    gap = topo.lip_aperture(pw_landmarks.points)
+    assert gap[kf["a"]["frame"]] > max(gap[kf["afa"]["frame"]], gap[kf["upu"]["frame"]]) and gap[kf["a"]["frame"]] > 0.1
     f = clone.fapu()
     assert 55 < f["ES"] * 1024 < 75 and 40 < f["MW"] * 1024 < 65 and 12 < f["MNS"] * 1024 < 35
     from tracker.fap.convert import realised_faps
@@ -247,8 +247,64 @@ def test_a_face_lost_for_some_frames_is_held_then_found_again(pw_clone, pw_video
     w.release()
     tr = track_videos(pw_clone, single_view_calibration(out), [str(out)], TrackOptions())
     assert (tr["status"][20:24] == STATUS_LOST).all() and np.isnan(tr["landmark_nme"][20:24]).all()
+    for k in ("P", "rotation", "translation"):                  # held from frame 19
+        assert np.allclose(tr[k][20:24], tr[k][19]), k
     assert (tr["status"][25:] == 0).all() and np.nanmax(tr["landmark_nme"][25:]) < 0.02
     assert any("no face found in 4 of 40" in w for w in tr["warnings"])
+
+
+def test_leading_lost_frames_take_the_first_tracked_state(pw_clone, pw_video, tmp_path):
+    from tracker.tracking.track import STATUS_LOST, TrackOptions, track_videos
+    cap = cv2.VideoCapture(str(pw_video))
+    out = tmp_path / "lead.mp4"
+    w = cv2.VideoWriter(str(out), cv2.VideoWriter_fourcc(*"mp4v"), 25, (360, 288))
+    for n in range(12):
+        ok, f = cap.read()
+        w.write(np.zeros_like(f) if n < 3 else f)
+    w.release()
+    tr = track_videos(pw_clone, single_view_calibration(out), [str(out)], TrackOptions())
+    assert (tr["status"][:3] == STATUS_LOST).all() and tr["status"][3] != STATUS_LOST
+    for k in ("P", "rotation", "translation"):                  # no made-up pose before the face
+        assert np.allclose(tr[k][:3], tr[k][3]), k
+    assert 500 < tr["translation"][0, 2] < 2000                  # the face in front of the camera
+
+
+def test_the_model_download_is_cached_at_once(monkeypatch, tmp_path, landmarker_model):
+    """No network in the tests: urlopen answers with the shared bundle's bytes; the cache file must
+    be usable at once, even inside an open Outputs transaction (it is not an output)."""
+    import io
+    import urllib.request
+    from render.files import Outputs
+    data = landmarker_model.read_bytes()
+    monkeypatch.setattr(urllib.request, "urlopen", lambda url, timeout=None: io.BytesIO(data))
+    monkeypatch.delenv("FAPCLONE_LANDMARKER")
+    monkeypatch.setenv("FAPCLONE_CACHE", str(tmp_path / "cache"))
+    with Outputs():
+        p = resolve_model()
+        assert p == tmp_path / "cache" / "face_landmarker.task" and p.read_bytes() == data
+        Landmarker(p).close()
+    monkeypatch.setattr(urllib.request, "urlopen", lambda url, timeout=None: io.BytesIO(b"<html>nope</html>"))
+    monkeypatch.setenv("FAPCLONE_CACHE", str(tmp_path / "cache2"))
+    with pytest.raises(LandmarkError, match="download"):
+        resolve_model()
+    assert not (tmp_path / "cache2" / "face_landmarker.task").exists()
+
+
+def test_clone_from_an_image_sequence(pw_video, tmp_path, landmarker_model):
+    from tracker.clones.from_video import FromVideoOptions, clone_from_video
+    d = tmp_path / "frames"
+    d.mkdir()
+    cap = cv2.VideoCapture(str(pw_video))
+    n = 0
+    while True:
+        ok, f = cap.read()
+        if not ok:
+            break
+        cv2.imwrite(str(d / f"f{n:03d}.png"), f)
+        n += 1
+    clone, rep = clone_from_video([str(d / "*.png")], options=FromVideoOptions(texture_size=256),
+                                  landmarker=landmarker_model)
+    assert rep["frames"] == 75 and rep["total"] > 0.9
 
 
 def test_a_clone_of_someone_else_is_reported(pw_video, default_clone):
@@ -256,6 +312,7 @@ def test_a_clone_of_someone_else_is_reported(pw_video, default_clone):
     tr = track_videos(default_clone, single_view_calibration(pw_video), [str(pw_video)], TrackOptions())
     assert np.nanmedian(tr["landmark_nme"]) > 0.015
     assert any("does not match" in w for w in tr["warnings"])
+    assert (tr["status"] == 0).sum() == 0                        # no frame of the wrong clone is `ok`
 
 
 def test_face_psnr_of_the_own_clone(pw_clone, pw_track, pw_video):
@@ -326,6 +383,8 @@ def test_cli_real_video_bad_inputs(tmp_path, pw_video):
         lines = [ln for ln in r.stderr.splitlines() if ln.startswith("fapclone:")]
         assert lines and msg in lines[-1] and "Traceback" not in r.stderr, (args, r.stderr)
     assert not any(tmp_path.glob("[ctl].npz"))
+    r = _run("demo", "--real", str(black), "--out", str(tmp_path / "nodemo" / "sub"))
+    assert r.returncode == 2 and "no face found" in r.stderr and not (tmp_path / "nodemo").exists()
     r = _run("landmarks", str(pw_video), "-o", str(tmp_path / "l.npz"),
              env_extra={"FAPCLONE_LANDMARKER": str(tmp_path / "missing.task")})
     assert r.returncode == 2 and "FAPCLONE_LANDMARKER" in r.stderr and "Traceback" not in r.stderr

@@ -320,12 +320,11 @@ def bench_real(videos, clone=None, transcripts=None, split: bool = False, fov_de
         options: TrackOptions.
     Returns: per clip metrics, the overall figures and the targets met.
     """
-    import cv2
 
     from tracker.clones.from_video import FromVideoOptions, clone_from_video
     from tracker.clones.speakers import get_clone
     from tracker.rig.calibration import DEFAULT_FOV_DEG, single_view_calibration
-    from tracker.rig.video import open_views
+    from tracker.rig.video import open_views, rgb_frames
     from tracker.tracking.real_eval import agreement, face_psnr, read_transcripts
     from tracker.tracking.track import TrackOptions, track_videos
 
@@ -357,9 +356,8 @@ def bench_real(videos, clone=None, transcripts=None, split: bool = False, fov_de
                              on_frame=lambda d, t: report(f"track {Path(video).stem}", d, t))
         lo = half
         cam = cal.cameras[0]
-        with open_views([str(video)]) as mv:
-            rgb = (cv2.cvtColor(v[0], cv2.COLOR_BGR2RGB) for n, v in enumerate(mv) if n >= lo)
-            psnr = face_psnr(c, cam, _subset(track, lo, len(track["P"])), rgb)
+        rgb = (f for n, f in rgb_frames(video) if n >= lo)
+        psnr = face_psnr(c, cam, _subset(track, lo, len(track["P"])), rgb)
         name = Path(video).name
         text = texts.get(name) or texts.get(Path(video).stem)
         m = agreement(c, cam, _subset(track, lo, len(track["P"])), track["landmarks"][lo:], text, psnr)
@@ -392,7 +390,9 @@ def bench_real(videos, clone=None, transcripts=None, split: bool = False, fov_de
     t = REAL_TARGETS
     met = {"lip_aperture_r": overall["lip_aperture_r_min"] is not None and overall["lip_aperture_r_min"] >= t["lip_aperture_r"],
            "landmark_nme_lips": overall["landmark_nme_lips_max"] is not None and overall["landmark_nme_lips_max"] <= t["landmark_nme_lips"],
-           "closures": all(c.get("all_closures_found", True) for c in clips),
+           # None: not measured (a clip without a transcript)
+           "closures": (all(c["all_closures_found"] for c in clips)
+                        if all("all_closures_found" in c for c in clips) else None),
            "face_psnr_db": overall["face_psnr_db_min"] is not None and overall["face_psnr_db_min"] >= t["face_psnr_db"],
            "tracking_fps": overall["tracking_fps_mean"] is not None and overall["tracking_fps_mean"] >= t["tracking_fps"]}
     if fixed is None:

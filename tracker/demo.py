@@ -89,16 +89,9 @@ def placed_like(src, dst, camera, translation: np.ndarray) -> np.ndarray:
 
 
 def _frames(path: Path):
-    import cv2
-    cap = cv2.VideoCapture(str(path))
-    try:
-        while True:
-            ok, f = cap.read()
-            if not ok:
-                return
-            yield cv2.cvtColor(f, cv2.COLOR_BGR2RGB)
-    finally:
-        cap.release()
+    """The RGB frames of a video, in order (tracker.rig.video.rgb_frames)."""
+    from tracker.rig.video import rgb_frames
+    return (f for _, f in rgb_frames(path))
 
 
 def videos_step(default, other, rec: Path, out: Path, track: dict, P_def, P_oth, rot_dec, fps: float,

@@ -47,7 +47,7 @@ def register(commands, bench) -> None:
                    help="horizontal field of view of the videos (default 30, see the README)")
     q.add_argument("--iod-mm", type=IOD_MM, default=None,
                    help="the speaker's pupil distance in mm (default: MediaPipe's canonical 63.6 mm)")
-    q.add_argument("--frames", default=None, metavar="START:STOP", help="use only these frames of each video")
+    q.add_argument("--frames", default=None, metavar="START:STOP", help="use only frames START..STOP-1 of each video (STOP exclusive, as a Python slice)")
     q.add_argument("--texture-size", type=integer(128, 4096), default=None,
                    help="texture atlas side (default: about 3 texels per video pixel across the face, 256-2048)")
     from tracker.cli.landmarks import add_landmarker_arg

@@ -94,8 +94,7 @@ def _cmd_real(args) -> int:
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         raise FapcloneError(f"output {out} exists and is not a folder")
-    out.mkdir(parents=True, exist_ok=True)
-    with StageBars() as bars:
+    with StageBars() as bars:            # run_real_demo stages its folder (created, or removed on failure)
         m = run_real_demo(args.real, out, args.quant, args.fov_deg, args.landmarker, args.transcripts,
                           on_progress=bars,
                           on_step=lambda name: print(f"fapclone demo: {name} …", file=sys.stderr, flush=True))

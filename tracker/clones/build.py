@@ -65,14 +65,27 @@ class Model:
                 "points": int(self.R0.shape[0])}
 
 
-def kabsch(A: np.ndarray, B: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Rotation R, translation t minimising Σ‖R·A_i + t − B_i‖² (A, B (k, 3))."""
+def _procrustes(A: np.ndarray, B: np.ndarray):
+    """Centroids, the best rotation R (A → B) and the reflection-corrected singular values."""
     ca, cb = A.mean(0), B.mean(0)
     H = (A - ca).T @ (B - cb)
-    U, _, Vt = np.linalg.svd(H)
+    U, S, Vt = np.linalg.svd(H)
     d = np.sign(np.linalg.det(Vt.T @ U.T))
     R = Vt.T @ np.diag([1.0, 1.0, d]) @ U.T
+    return ca, cb, R, S * np.array([1.0, 1.0, d])
+
+
+def kabsch(A: np.ndarray, B: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Rotation R, translation t minimising Σ‖R·A_i + t − B_i‖² (A, B (k, 3))."""
+    ca, cb, R, _ = _procrustes(A, B)
     return R, cb - R @ ca
+
+
+def similarity(A: np.ndarray, B: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
+    """Scale s, rotation R, translation t minimising Σ‖s·R·A_i + t − B_i‖² (Umeyama; A, B (k, 3))."""
+    ca, cb, R, S = _procrustes(A, B)
+    s = float(S.sum() / ((A - ca) ** 2).sum())
+    return s, R, cb - s * R @ ca
 
 
 def register(points: np.ndarray, static: np.ndarray, iterations: int = 3) -> np.ndarray:

@@ -42,12 +42,13 @@ import numpy as np
 from render.clone import PARTS, Clone
 from render.errors import FapcloneError
 
-from tracker.clones.build import PARAM_MEANINGS, PARAM_NAMES, guided_pca
+from tracker.clones.build import PARAM_MEANINGS, PARAM_NAMES, guided_pca, similarity
 from tracker.clones.face_mesh import ATLAS, build_face_mesh
 from tracker.landmarks.topology import (CHIN, FACE_OVAL, INNER_LIP_LOWER, INNER_LIP_UPPER, LEFT_IRIS,
                                         LIPS, LOWER_LIP, N_LANDMARKS, RIGHT_IRIS, STATIC, UPPER_LIP,
-                                        canonical_face, interocular_px)
+                                        canonical_face, interocular_px, lip_aperture)
 from tracker.clones.video_texture import fill_texture, mirror_texels, sample_view, texel_map
+from tracker.rig.video import rgb_frames
 
 KEYS = ("a", "afa", "upu")
 MOBILE_MM = 0.05
@@ -139,7 +140,10 @@ def clone_from_video(videos, name: str | None = None, options: FromVideoOptions 
     cap = landmark_capture(landmarks, refs, canonical.vertices, cameras)
     _check_capture(cap, opt, videos)
     if opt.iod_mm is not None:
-        cap.points *= _iod_scale(cap.points, opt.iod_mm)
+        k = _iod_scale(cap.points, opt.iod_mm)
+        cap.points *= k
+        cap.static_std_mm *= k
+        cap.jitter_mm *= k
     labels, neutral = _labels(cap)
     subsets = {"lower_teeth": np.array([CHIN]), "static": np.array(STATIC), "lips": np.array(LIPS),
                "upper_lip": np.array(UPPER_LIP), "lower_lip": np.array(LOWER_LIP)}
@@ -213,18 +217,6 @@ def usable_frames(tracks, opt: FromVideoOptions) -> list[tuple[int, int]]:
     return refs
 
 
-def umeyama(src: np.ndarray, dst: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
-    """s, R, t minimising Σ‖s·R·src_i + t − dst_i‖² (src, dst (k, 3))."""
-    ms, md = src.mean(0), dst.mean(0)
-    a, b = src - ms, dst - md
-    U, S, Vt = np.linalg.svd(b.T @ a)
-    D = np.eye(3)
-    D[2, 2] = np.sign(np.linalg.det(U @ Vt))
-    R = U @ D @ Vt
-    s = float((S * np.diag(D)).sum() / (a ** 2).sum())
-    return s, R, md - s * R @ ms
-
-
 def back_project(points: np.ndarray, camera, mm_per_px: float) -> np.ndarray:
     """(478, 3) camera-frame points (mm, OpenCV axes) of one frame's landmarks (pixels + relative
     depth): the face at distance f·mm_per_px, each landmark at that distance plus its relative depth
@@ -244,13 +236,12 @@ def landmark_capture(tracks, refs, canonical_mm: np.ndarray, cameras) -> Capture
     for v, n in refs:
         p = tracks[v].points[n].astype(np.float64)
         X = p * flip                                         # weak perspective, pixels
-        s, _, _ = umeyama(X[static], canonical_mm[static])
+        s, _, _ = similarity(X[static], canonical_mm[static])
         Xc = back_project(p, cameras[v], s) * flip
-        s2, R, t = umeyama(Xc[static], canonical_mm[static])
+        s2, R, t = similarity(Xc[static], canonical_mm[static])
         pts.append(s2 * Xc @ R.T + t)
         scales.append(s)
-        gap = np.linalg.norm(p[INNER_LIP_UPPER[5], :2] - p[INNER_LIP_LOWER[5], :2])
-        aper.append(gap / interocular_px(p))
+        aper.append(float(lip_aperture(p)))
     Q = np.array(pts)
     S = Q[:, static]
     static_std = float(np.sqrt(((S - S.mean(0)) ** 2).sum(-1).mean()))
@@ -265,8 +256,8 @@ def landmark_capture(tracks, refs, canonical_mm: np.ndarray, cameras) -> Capture
 def _check_capture(cap: Capture, opt: FromVideoOptions, videos) -> None:
     n = len(cap.refs)
     if n < opt.min_frames:
-        raise FromVideoError(f"{', '.join(videos)}: {n} usable frames with a face (at least {opt.min_frames} "
-                             f"are needed to build a clone)")
+        raise FromVideoError(f"{', '.join(videos)}: {n} usable frames (a face, upright, inside the image; at "
+                             f"least {opt.min_frames} are needed to build a clone)")
     if cap.aperture.max() < MIN_OPEN:
         raise FromVideoError(f"{', '.join(videos)}: no open-mouth frame (largest inner-lip gap "
                              f"{cap.aperture.max():.3f} of the eye-corner distance, {MIN_OPEN} needed): the "
@@ -365,28 +356,6 @@ def key_frames(P: np.ndarray, clone: Clone) -> dict[str, int]:
     return keys
 
 
-def _frames_of(video: str, wanted: set[int]) -> dict[int, np.ndarray]:
-    """RGB frames of `video` at the wanted indices, read in one sequential pass."""
-    out = {}
-    cap = cv2.VideoCapture(video)
-    try:
-        n = 0
-        last = max(wanted)
-        while n <= last:
-            ok, f = cap.read()
-            if not ok or f is None:
-                break
-            if n in wanted:
-                out[n] = cv2.cvtColor(f, cv2.COLOR_BGR2RGB)
-            n += 1
-    finally:
-        cap.release()
-    missing = wanted - set(out)
-    if missing:
-        raise FromVideoError(f"{video}: cannot read frame(s) {sorted(missing)[:5]}")
-    return out
-
-
 def key_textures(clone: Clone, videos, cameras, refs, fits, keys: dict, neutral_i: int, size: int,
                  tracks) -> tuple[np.ndarray, dict]:
     """Step 8: the three key textures (K, size, size, 3) uint8 and where their texels came from."""
@@ -398,7 +367,7 @@ def key_textures(clone: Clone, videos, cameras, refs, fits, keys: dict, neutral_
     for i in need:
         v, n = refs[i]
         wanted.setdefault(v, set()).add(n)
-    frames = {v: _frames_of(videos[v], ns) for v, ns in wanted.items()}
+    frames = {v: dict(rgb_frames(videos[v], ns)) for v, ns in wanted.items()}
     sample_parts = [PARTS.index(p) for p in ("skin", "eye", "mouth_cavity")]   # teeth: painted
     samples = {}
     for i in need:

@@ -24,6 +24,7 @@ import numpy as np
 from render.camera import Camera
 from render.clone import Clone, face_geometry
 from render.raster import rasterize
+from render.shading import bilinear
 
 DEPTH_TOL_MM = 2.0
 MIN_COS = 0.25
@@ -107,24 +108,10 @@ def sample_view(clone: Clone, tmap: TexelMap, camera: Camera, P, R, t, frame_rgb
     tex = np.zeros((Ht, Wt, 3), np.float32)
     mask = np.zeros((Ht, Wt), bool)
     if seen.any():
-        tex[ys[seen], xs[seen]] = bilinear_rgb(frame_rgb, uv[seen])
+        xy = np.clip(uv[seen], 0.0, np.array([W, H]) - 1.0 - 1e-6)         # every neighbour inside
+        tex[ys[seen], xs[seen]] = bilinear(frame_rgb.astype(np.float32), xy)[0]
         mask[ys[seen], xs[seen]] = True
     return tex, mask
-
-
-def bilinear_rgb(img: np.ndarray, xy: np.ndarray) -> np.ndarray:
-    """(N, 3) float32 bilinear samples of an (H, W, 3) image at pixel positions xy (N, 2) (pixel
-    centres at integers, clamped at the border)."""
-    H, W = img.shape[:2]
-    x = np.clip(xy[:, 0], 0, W - 1)
-    y = np.clip(xy[:, 1], 0, H - 1)
-    x0 = np.minimum(np.floor(x).astype(np.int64), W - 2)
-    y0 = np.minimum(np.floor(y).astype(np.int64), H - 2)
-    fx, fy = (x - x0)[:, None], (y - y0)[:, None]
-    im = img.astype(np.float32)
-    top = im[y0, x0] * (1 - fx) + im[y0, x0 + 1] * fx
-    bot = im[y0 + 1, x0] * (1 - fx) + im[y0 + 1, x0 + 1] * fx
-    return (top * (1 - fy) + bot * fy).astype(np.float32)
 
 
 def mirror_texels(clone: Clone, tmap: TexelMap) -> tuple[np.ndarray, np.ndarray]:

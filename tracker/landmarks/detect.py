@@ -21,9 +21,12 @@ the GUI OpenCV build it declares.
 from __future__ import annotations
 
 import contextlib
+import io
 import json
 import os
+import tempfile
 import urllib.request
+import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -74,14 +77,29 @@ def resolve_model(path=None, download: bool = True) -> Path:
         try:
             with urllib.request.urlopen(MODEL_URL, timeout=20) as r:
                 data = r.read()
-            if len(data) < 1_000_000 or data[:2] != b"PK":
+            if len(data) < 1_000_000 or not zipfile.is_zipfile(io.BytesIO(data)):
                 raise OSError("not a model bundle")
-            atomic_write(p, lambda f: f.write(data))
+            _cache_file(p, data)
             return p
         except OSError:
             pass
     raise LandmarkError(f"no face landmarker model: download {MODEL_URL} to {p}, or pass --landmarker "
                         f"PATH, or set ${MODEL_ENV}")
+
+
+def _cache_file(path: Path, data: bytes) -> None:
+    """Write a cache file now, outside any `Outputs` transaction (a cache is not a command's
+    output: the command reads it at once): a temporary file beside it, then a rename."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
 
 
 @contextlib.contextmanager

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import struct
 import zipfile
+import zlib
 from dataclasses import dataclass
 
 import numpy as np
@@ -118,6 +119,14 @@ def interocular_px(points: np.ndarray) -> np.ndarray:
     return np.linalg.norm(p[..., 263, :2] - p[..., 33, :2], axis=-1)
 
 
+def lip_aperture(points: np.ndarray) -> np.ndarray:
+    """(...,) the detector's lip aperture: the inner-lip midpoints' gap (13–14) over the
+    inter-ocular distance, image plane, of (..., 478, ≥2) landmarks (≤ 0.015 at a /p/ on GRID)."""
+    p = np.asarray(points, np.float64)
+    gap = np.linalg.norm(p[..., INNER_LIP_UPPER[5], :2] - p[..., INNER_LIP_LOWER[5], :2], axis=-1)
+    return gap / interocular_px(p)
+
+
 # ------------------------------------------------------------- canonical mesh
 @dataclass(frozen=True)
 class CanonicalFace:
@@ -148,7 +157,7 @@ def canonical_face(model_path) -> CanonicalFace:
         with zipfile.ZipFile(model_path) as z:
             buf = z.read(_METADATA)
         return _parse_metadata(buf)
-    except (OSError, KeyError, zipfile.BadZipFile, ValueError, struct.error) as e:
+    except (OSError, KeyError, zipfile.BadZipFile, ValueError, struct.error, zlib.error, EOFError) as e:
         raise FapcloneError(f"{model_path}: no readable canonical face mesh in the landmarker model "
                             f"({type(e).__name__}: {e})") from None
 
@@ -208,10 +217,17 @@ def _parse_metadata(buf: bytes) -> CanonicalFace:
     ib: list[int] = []
     for f, wt, v in _fields(mesh):
         if f == 3:
-            vb.extend(struct.unpack(f"<{len(v) // 4}f", v))
+            if wt == 5:
+                vb.append(struct.unpack("<f", v)[0])
+            elif wt == 2:
+                vb.extend(struct.unpack(f"<{len(v) // 4}f", v[:len(v) // 4 * 4]))
+            else:
+                raise ValueError(f"vertex buffer with wire type {wt}")
         elif f == 4:
             if wt == 0:
                 ib.append(v)
+            elif wt != 2:
+                raise ValueError(f"index buffer with wire type {wt}")
             else:
                 j = 0
                 while j < len(v):

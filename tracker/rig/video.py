@@ -388,6 +388,23 @@ def open_views(paths_or_globs, calibration=None, fps: float | None = None, drops
     return MultiView(paths_or_globs, calibration, fps=fps, drops=drops)
 
 
+def rgb_frames(source, wanted=None):
+    """(index, (H, W, 3) uint8 RGB frame) of one source (a video file, an image glob or folder),
+    in order; only the indices in `wanted` when given (reading stops after the last of them).
+    VideoError when a wanted frame is missing."""
+    last = None if wanted is None else max(wanted)
+    seen = set()
+    with open_views([str(source)]) as mv:
+        for n, (bgr,) in enumerate(mv):
+            if last is not None and n > last:
+                break
+            if wanted is None or n in wanted:
+                seen.add(n)
+                yield n, cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+    if wanted is not None and set(wanted) - seen:
+        raise VideoError(f"{source}: cannot read frame(s) {sorted(set(wanted) - seen)[:5]}")
+
+
 # ------------------------------------------------------------------ writer
 FOURCC = {".mp4": "mp4v", ".m4v": "mp4v", ".mov": "mp4v", ".avi": "MJPG", ".mkv": "MJPG"}
 

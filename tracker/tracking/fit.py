@@ -172,6 +172,31 @@ class State:
         return clone.vertices(self.P) @ self.R.T + self.t
 
 
+def gaussian_terms(state: State, param_std: np.ndarray, prior_std: float, prediction: State | None = None,
+                   temporal_std=(1.0, 2.0, 4.0)):
+    """Diagonal Gauss–Newton terms (h (p + 6,), g (p + 6,), cost) of the Gaussian prior on P (std
+    prior_std × param_std) and, with a prediction, of the temporal term towards it (stds: P in
+    param_std, rotation in degrees, translation in mm): ½·Σ(residual/std)². Shared by the
+    photometric fit and the landmark fit."""
+    p = len(state.P)
+    h = np.zeros(p + 6)
+    g = np.zeros(p + 6)
+    sp = np.asarray(param_std, np.float64)
+    w = 1.0 / (prior_std * sp) ** 2
+    h[:p] += w
+    g[:p] += w * state.P
+    cost = 0.5 * float(w @ (state.P * state.P))
+    if prediction is not None:
+        ts_p, ts_r, ts_t = temporal_std
+        d = np.concatenate([state.P - prediction.P, so3_log(state.R @ prediction.R.T), state.t - prediction.t])
+        wt = np.concatenate([1.0 / (ts_p * sp) ** 2, np.full(3, 1.0 / np.radians(ts_r) ** 2),
+                             np.full(3, 1.0 / ts_t ** 2)])
+        h += wt
+        g += wt * d
+        cost += 0.5 * float(wt @ (d * d))
+    return h, g, cost
+
+
 def predict(prev: State, prev2: State | None, damping: float = 1.0) -> State:
     """Constant-velocity prediction from the last two estimates (`damping` scales the velocity)."""
     if prev2 is None:
@@ -378,13 +403,8 @@ class Fitter:
         """Quadratic terms (H (n, n), g (n,), cost) of the P prior, the range barrier and the
         temporal term (Gauss–Newton form of ½·Σ(residual/std)²; all diagonal)."""
         p, opt = self.p, self.opt
-        h = np.zeros(p + 6)
-        g = np.zeros(p + 6)
         sp = self.param_std
-        w = 1.0 / (opt.prior_std * sp) ** 2                              # Gaussian prior on P
-        h[:p] += w
-        g[:p] += w * state.P
-        cost = 0.5 * float(w @ (state.P * state.P))
+        h, g, cost = gaussian_terms(state, sp, opt.prior_std, prediction, opt.temporal_std)
         lo, hi = self.ranges[:, 0], self.ranges[:, 1]                    # barrier outside the ranges
         m = opt.barrier_margin * (hi - lo)
         over = np.maximum(state.P - (hi + m), 0) + np.minimum(state.P - (lo - m), 0)
@@ -392,15 +412,6 @@ class Fitter:
         h[:p] += wb
         g[:p] += wb * over
         cost += 0.5 * float(wb @ (over * over))
-        if prediction is not None:                                       # temporal term
-            ts_p, ts_r, ts_t = opt.temporal_std
-            d = np.concatenate([state.P - prediction.P, so3_log(state.R @ prediction.R.T),
-                                state.t - prediction.t])
-            wt = np.concatenate([1.0 / (ts_p * sp) ** 2, np.full(3, 1.0 / np.radians(ts_r) ** 2),
-                                 np.full(3, 1.0 / ts_t ** 2)])
-            h += wt
-            g += wt * d
-            cost += 0.5 * float(wt @ (d * d))
         return np.diag(h), g, cost
 
     # -- the solver

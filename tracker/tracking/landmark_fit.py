@@ -22,14 +22,15 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from render.camera import Camera, project_camera_points, project_jacobian, so3_log
+from render.camera import Camera, hat, project_camera_points, project_jacobian
+from render.shading import huber_cost, normal_equations, robust_weights
 from render.clone import Clone
 from render.errors import FapcloneError
 
 from tracker.landmarks.topology import (FACE_OVAL, FEATURE_POINTS, LEFT_EYE_LOWER, LEFT_EYE_UPPER,
                                         N_LANDMARKS, N_MESH, RIGHT_EYE_LOWER, RIGHT_EYE_UPPER,
                                         fp_weights_matrix, interocular_px)
-from tracker.tracking.fit import State
+from tracker.tracking.fit import State, gaussian_terms
 
 #: Landmarks left out of the dense fit: the face oval (a silhouette contour that slides over the
 #: surface as the head turns) and the eyelid margins (blinks are not speech).
@@ -149,11 +150,7 @@ def residual_jacobian(model: LandmarkModel, camera: Camera, state: State, target
     p = model.B.shape[2]
     J = np.empty((len(Xm), 2, p + 6))
     J[:, :, :p] = JR @ (state.R @ model.B)                    # d X_w / dP = R_h B
-    # d(exp([δω]×) R_h X)/dδω = −[R_h X]×
-    hat = np.zeros((len(Am), 3, 3))
-    hat[:, 0, 1], hat[:, 0, 2], hat[:, 1, 2] = -Am[:, 2], Am[:, 1], -Am[:, 0]
-    hat[:, 1, 0], hat[:, 2, 0], hat[:, 2, 1] = Am[:, 2], -Am[:, 1], Am[:, 0]
-    J[:, :, p:p + 3] = -JR @ hat
+    J[:, :, p:p + 3] = -JR @ hat(Am)                           # d(exp([δω]×) R_h X)/dδω = −[R_h X]×
     J[:, :, p + 3:] = JR
     return (uv - target).reshape(-1), J.reshape(-1, p + 6)
 
@@ -161,7 +158,8 @@ def residual_jacobian(model: LandmarkModel, camera: Camera, state: State, target
 def landmark_terms(model: LandmarkModel, camera: Camera, target: np.ndarray, state: State, sigma_px: float,
                    huber: float = 2.0, weight: float = 1.0, jacobian: bool = True):
     """The landmarks' share of a Gauss-Newton cost at `state`: residuals in units of `sigma_px`,
-    Huber-weighted (threshold `huber` sigmas), scaled by `weight`.
+    Huber-weighted (threshold `huber` sigmas: render.shading's robust weights, normal equations
+    and Huber cost), scaled by `weight`.
 
     Args:
         target: (L, 2) detector points of `model` (`LandmarkModel.detector`).
@@ -171,14 +169,12 @@ def landmark_terms(model: LandmarkModel, camera: Camera, target: np.ndarray, sta
     """
     r, J = residual_jacobian(model, camera, state, target)
     r = r / sigma_px
-    a = np.abs(r)
-    w = np.minimum(1.0, huber / np.maximum(a, 1e-12))
-    cost = weight * float(np.where(a <= huber, 0.5 * r * r, huber * a - 0.5 * huber * huber).sum())
+    cost = weight * huber_cost(r, huber)
     if not jacobian:
         return None, None, cost
-    J = J / sigma_px
-    Jw = J * (weight * w)[:, None]
-    return Jw.T @ J, Jw.T @ r, cost
+    w = robust_weights(r, np.ones(len(r), bool), scale=1.0, k=huber)
+    H, g = normal_equations(r, J / sigma_px, weight * w)
+    return H, g, cost
 
 
 def fit_landmarks(clone: Clone, model: LandmarkModel, camera: Camera, landmarks: np.ndarray,
@@ -213,23 +209,11 @@ def fit_landmarks(clone: Clone, model: LandmarkModel, camera: Camera, landmarks:
 
     def cost_terms(st: State, jac: bool):
         H, g, cost = landmark_terms(model, camera, target, st, s, huber, jacobian=jac)
-        wp = 1.0 / (prior_std * std) ** 2                               # prior on P
-        cost += 0.5 * float((wp * st.P ** 2).sum())
+        h, gp, cp = gaussian_terms(st, std, prior_std, prediction, temporal_std)
         if jac:
-            H[np.arange(p), np.arange(p)] += wp
-            g[:p] += wp * st.P
-        if prediction is not None:
-            ts_p, ts_r, ts_t = temporal_std
-            for sl, res, sd in ((slice(0, p), st.P - prediction.P, ts_p * std),
-                                (slice(p, p + 3), so3_log(st.R @ prediction.R.T), np.radians(ts_r)),
-                                (slice(p + 3, p + 6), st.t - prediction.t, ts_t)):
-                wt = 1.0 / np.broadcast_to(np.asarray(sd, np.float64), res.shape) ** 2
-                cost += 0.5 * float((wt * res ** 2).sum())
-                if jac:
-                    idx = np.arange(p + 6)[sl]
-                    H[idx, idx] += wt
-                    g[idx] += wt * res
-        return cost, H, g
+            H[np.diag_indices_from(H)] += h
+            g += gp
+        return cost + cp, H, g
 
     lam = 1e-3
     cost, H, g = cost_terms(state, True)

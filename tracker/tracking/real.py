@@ -9,9 +9,7 @@ Two trackers, by clone:
   synthetic video, and `CheckedTracker` checks every frame against the landmarks (status and the
   mismatch warning), so `default` on a real person is reported, not silently trusted.
 
-`LandmarkTracker`, per frame (the same interface as `Tracker`):
-
-Per frame (`LandmarkTracker.step`, the same interface as `tracker.tracking.track.Tracker`):
+`LandmarkTracker.step`, per frame (the same interface as `Tracker.step`):
 
     1. landmarks     MediaPipe on every view (`tracker.landmarks.detect.Landmarker`);
     2. landmark fit  pose and P from the landmarks of view 0 (`landmark_fit.fit_landmarks`), from
@@ -24,8 +22,9 @@ Per frame (`LandmarkTracker.step`, the same interface as `tracker.tracking.track
     4. status        `ok`; `init` when the track (re)started; `flagged` when the fitted feature
                      points disagree with the detector (lips/eyes/nose/chin error over the
                      inter-ocular distance above `TrackOptions.flag_nme`) or the photometric
-                     residual is above `flag_residual` × the clip's median so far; `lost` when no view has
-                     a face (the state is held).
+                     residual is above `flag_residual` × the clip's median so far; `lost` when no
+                     view has a face, or the fit diverged (`track.diverged`): the state is held and
+                     the next frame restarts from PnP.
 """
 from __future__ import annotations
 
@@ -76,7 +75,8 @@ class LandmarkTracker:
     """
 
     def __init__(self, clone: Clone, cameras, options, landmarker, fps: float = 25.0):
-        from tracker.tracking.track import STATUS_FLAGGED, STATUS_INIT, STATUS_LOST, STATUS_OK
+        from tracker.tracking.track import STATUS_FLAGGED, STATUS_INIT, STATUS_LOST, STATUS_OK, diverged
+        self._diverged = diverged
         self.status_codes = (STATUS_OK, STATUS_INIT, STATUS_LOST, STATUS_FLAGGED)
         self.clone = clone
         self.cameras = list(cameras)
@@ -156,9 +156,11 @@ class LandmarkTracker:
         if lms[0] is not None:
             nme = region_nme(self.clone, self.cameras[0], res.state, lms[0])["all"]
         self.nme.append(nme)
-        if res.samples < self.opt.fit.min_samples or not np.isfinite(res.residual):
-            self.restart = True
-            return (self.prev or res.state).copy(), res, lost
+        if (res.samples < self.opt.fit.min_samples or not np.isfinite(res.residual)
+                or self._diverged(self.clone, res.state, pred, self.opt)):
+            self.restart = True                             # held; the next frame starts from PnP
+            held = self.prev if self.prev is not None else start
+            return held.copy(), res, lost
         if nme > self.opt.flag_nme or (self.residuals and res.residual > self.opt.flag_residual
                                        * float(np.median(self.residuals))):
             status = flagged

@@ -25,7 +25,7 @@ import numpy as np
 from render.clone import PARTS, Clone
 from render.errors import FapcloneError
 
-from tracker.landmarks.topology import INNER_LIP_LOWER, INNER_LIP_UPPER, interocular_px
+from tracker.landmarks.topology import lip_aperture
 
 #: A closure: the tracked inner-lip aperture under this fraction of the clip's 95th percentile
 #: (or 1.5 mm, whichever is larger) for at least one frame.
@@ -67,13 +67,6 @@ def read_transcripts(path) -> dict[str, str]:
     if not out:
         raise FapcloneError(f"{path}: no transcripts (columns file, utterance_id, transcript)")
     return out
-
-
-def detector_aperture(landmarks: np.ndarray) -> np.ndarray:
-    """(F,) inner-lip gap over the eye-corner distance of (F, 478, ≥2) landmarks (NaN without)."""
-    lm = np.asarray(landmarks, np.float64)
-    gap = np.linalg.norm(lm[:, INNER_LIP_UPPER[5], :2] - lm[:, INNER_LIP_LOWER[5], :2], axis=1)
-    return gap / interocular_px(lm)
 
 
 def tracked_aperture(clone: Clone, P: np.ndarray) -> np.ndarray:
@@ -159,7 +152,7 @@ def agreement(clone: Clone, camera, track: dict, landmarks: np.ndarray, transcri
     lm = np.asarray(landmarks, np.float64)
     have = np.all(np.isfinite(lm[:, :, :2]), axis=(1, 2))
     ap_t = tracked_aperture(clone, P)
-    ap_d = detector_aperture(lm)
+    ap_d = lip_aperture(lm)
     r = float(np.corrcoef(ap_t[have], ap_d[have])[0, 1]) if have.sum() > 2 else float("nan")
     regions: dict[str, list[float]] = {}
     for n in np.flatnonzero(have):

@@ -16,7 +16,9 @@ the face upright, facing camera 0, where the optical axes meet) refined by a coa
 translations at the top pyramid level, then Levenberg–Marquardt from the best candidates.
 
 Status per frame: 0 `ok` (tracked), 1 `init` (initialised or re-initialised), 2 `lost` (no face:
-the state is held from the last good frame, or the fit stayed bad after re-initialisation).
+the state is held from the last good frame — lost frames before the first tracked one take its
+state —, or the fit stayed bad after re-initialisation), 3 `flagged` (real video: the fit
+disagrees with the face landmarks or fits far worse than the clip's median; tracker.tracking.real).
 
 Track file (`save_track`): `.npz` with `P` (F, p), `rotation` (F, 3) axis-angle model → world
 (continuous in time), `translation` (F, 3) mm, `residual` (F,) robust RMS grey-level residual,
@@ -83,7 +85,8 @@ class TrackOptions:
         flag_residual: photometric residual above this × the clip's median: flagged.
         mismatch_nme: median feature-point error (over the inter-ocular distance) above which the
             clone is reported not to match the face in the video (a clone built from the speaker
-            scores about 0.005 on GRID, `default` on a real person 0.024).
+            scores about 0.005 on GRID; `default`, whose photometric fit leaves a real face,
+            1.1–1.3).
     """
 
     fit: FitOptions = field(default_factory=FitOptions)
@@ -106,6 +109,21 @@ class TrackOptions:
     flag_nme: float = 0.05
     flag_residual: float = 3.0
     mismatch_nme: float = 0.015
+
+
+def diverged(clone: Clone, s: State, pred: State | None, opt: TrackOptions) -> bool:
+    """A fit that cannot be right: non-finite, P half a range beyond the clone's ranges, or (with a
+    prediction) a pose step above `max_translation_step` / `max_rotation_step_deg`."""
+    if not (np.all(np.isfinite(s.P)) and np.all(np.isfinite(s.t)) and np.all(np.isfinite(s.R))):
+        return True
+    lo, hi = clone.param_ranges[:, 0], clone.param_ranges[:, 1]
+    span = hi - lo
+    if np.any(s.P < lo - 0.5 * span) or np.any(s.P > hi + 0.5 * span):
+        return True
+    if pred is None:
+        return False
+    dr = np.degrees(np.linalg.norm(so3_log(s.R @ pred.R.T)))
+    return bool(np.linalg.norm(s.t - pred.t) > opt.max_translation_step or dr > opt.max_rotation_step_deg)
 
 
 # ------------------------------------------------------------ initialisation
@@ -201,16 +219,7 @@ class Tracker:
                 or not np.isfinite(res.residual))
 
     def _diverged(self, res, pred: State) -> bool:
-        s = res.state
-        if not (np.all(np.isfinite(s.P)) and np.all(np.isfinite(s.t)) and np.all(np.isfinite(s.R))):
-            return True
-        lo, hi = self.clone.param_ranges[:, 0], self.clone.param_ranges[:, 1]
-        span = hi - lo
-        if np.any(s.P < lo - 0.5 * span) or np.any(s.P > hi + 0.5 * span):
-            return True
-        dr = np.degrees(np.linalg.norm(so3_log(s.R @ pred.R.T)))
-        return bool(np.linalg.norm(s.t - pred.t) > self.opt.max_translation_step
-                    or dr > self.opt.max_rotation_step_deg)
+        return diverged(self.clone, res.state, pred, self.opt)
 
     def _jumped(self, res) -> bool:
         if not self.residuals:
@@ -393,6 +402,7 @@ def track_videos(clone: Clone, cameras, video_paths, options: TrackOptions | Non
     if not rows["P"]:
         raise TrackError("the videos have no frames")
     F = len(rows["P"])
+    _hold_leading_lost(rows)
     steady, steady_cpu = (F - 1) / max(t2 - t1, 1e-9), (F - 1) / max(c2 - c1, 1e-9)
     extra = {}
     if landmarker is not None and all(lm is None for lm in tracker.landmarks):
@@ -412,6 +422,17 @@ def track_videos(clone: Clone, cameras, video_paths, options: TrackOptions | Non
             "first_frame_seconds": t1 - t0, "first_frame_cpu_seconds": c1 - c0,
             "steady_fps": steady if F > 1 else 0.0, "steady_fps_cpu": steady_cpu if F > 1 else 0.0,
             "clone": clone.name, "views": [c.name for c in cams], "param_names": list(clone.param_names)}
+
+
+def _hold_leading_lost(rows: dict) -> None:
+    """Lost frames before the first tracked one have no state to hold: give them the first
+    tracked frame's (P, pose), as a lost frame later holds the last good one."""
+    status = rows["status"]
+    first = next((n for n, s in enumerate(status) if s != STATUS_LOST), None)
+    if not first:
+        return
+    for k in ("P", "rotation", "translation"):
+        rows[k][:first] = [rows[k][first]] * first
 
 
 def _landmark_warnings(clone: Clone, nme: np.ndarray, status: np.ndarray, options: TrackOptions) -> list[str]:
