@@ -12,6 +12,8 @@ from tracker.fap.errors import FapError, FapStreamError
 from tracker.fap.fapfile import read_fap
 from tracker.fap.stream import FapStream
 
+from fba_pinned import with_high_level   # the pinned streams' variant with FAP 1/2 (tests/)
+
 
 def samples(shared_data):
     files = sorted((shared_data / "fap_samples").rglob("*.fap"))
@@ -19,15 +21,6 @@ def samples(shared_data):
     return [read_fap(f) for f in files]
 
 
-def with_high_level(s: FapStream) -> FapStream:
-    """The stream with FAP 1 and 2 added (varying fields) to exercise their coding."""
-    n = s.n_frames
-    m = s.masks.copy()
-    m[:, :2] = True
-    t = np.arange(n)
-    vis = np.stack([t % 15, (t // 3) % 15, (7 * t) % 64, t % 2], 1)
-    exp = np.stack([t % 7, (5 * t) % 64, (t // 2) % 7, 63 - (3 * t) % 64, t % 2, (t // 4) % 2], 1)
-    return FapStream(s.fps, s.frames, m, s.values, vis, exp, s.name)
 
 
 def test_quant0_is_lossless_on_every_sample(shared_data):
