@@ -403,3 +403,52 @@ def test_demo_real_end_to_end(pw_video, tmp_path):
     assert cap.get(cv2.CAP_PROP_FRAME_COUNT) == 75
     ok, frame = cap.read()
     assert ok and frame.shape[1] > 3 * 300          # original | speaker's clone | other
+
+
+def test_working_levels_keep_the_face_size():
+    from tracker.tracking.real import working_levels
+
+    def face(iod):
+        lm = np.zeros((478, 3))
+        lm[33, :2], lm[263, :2] = (100.0, 200.0), (100.0 + iod, 200.0)
+        return lm
+
+    assert working_levels([face(66)], 60) == (0,)              # GRID: full resolution
+    assert working_levels([face(166)], 60) == (1,)             # 720p: half
+    assert working_levels([face(249), face(130)], 60) == (2, 1)  # 1080p: a quarter; per view
+    assert working_levels([face(2000)], 60) == (4,)            # at most four halvings
+    assert working_levels([face(249)], 0) == (0,)              # 0: full resolution
+    assert working_levels([None], 60) == (0,)
+
+
+def test_high_definition_video_is_tracked_like_the_original(pw_clone, pw_track, pw_video, tmp_path):
+    """The clip upscaled 4× (1440×1152, lossless frames): the photometric fit runs at the clone's
+    scale (a quarter, 360×288), the track agrees with the original's and the face PSNR is the same
+    figure (its border erosion is relative to the face, not a fixed number of pixels)."""
+    from tracker.tracking.real_eval import face_psnr
+    from tracker.tracking.track import TrackOptions, track_videos
+    cap = cv2.VideoCapture(str(pw_video))
+    native, hd = [], []
+    for n in range(16):
+        ok, f = cap.read()
+        big = cv2.resize(f, (1440, 1152), interpolation=cv2.INTER_CUBIC)
+        cv2.imwrite(str(tmp_path / f"f{n:02d}.png"), big, [cv2.IMWRITE_PNG_COMPRESSION, 1])
+        native.append(cv2.cvtColor(f, cv2.COLOR_BGR2RGB))
+        hd.append(cv2.cvtColor(big, cv2.COLOR_BGR2RGB))
+    frames = str(tmp_path / "*.png")
+    cam_hd = single_view_calibration(frames).cameras[0]
+    tr = track_videos(pw_clone, single_view_calibration(frames), [frames], TrackOptions())
+    assert tr["fit_sizes"] == [[360, 288]]
+    assert (tr["status"][1:] == 0).all() and np.nanmedian(tr["landmark_nme"]) < 0.012, tr["landmark_nme"]
+    gap = lambda t: pw_clone.feature_points(t["P"])[:, pw_clone.fp_index("2.2"), 1] \
+        - pw_clone.feature_points(t["P"])[:, pw_clone.fp_index("2.3"), 1]
+    assert np.corrcoef(gap(tr), gap(pw_track)[:16])[0, 1] > 0.95
+    every2 = lambda t: {k: t[k][:16:2] for k in ("P", "rotation", "translation")}
+    psnr_native = np.nanmean(face_psnr(pw_clone, single_view_calibration(pw_video).cameras[0], every2(pw_track),
+                                       native[::2]))
+    psnr_same = np.nanmean(face_psnr(pw_clone, cam_hd, every2(pw_track), hd[::2]))   # the same states, in HD
+    psnr_hd = np.nanmean(face_psnr(pw_clone, cam_hd, every2(tr), hd[::2]))
+    assert abs(psnr_same - psnr_native) < 0.8 and psnr_hd > psnr_native - 1.0, (psnr_native, psnr_same, psnr_hd)
+    full = track_videos(pw_clone, single_view_calibration(frames), [str(tmp_path / "f0[0-2].png")],
+                        TrackOptions(fit_iod_px=0))
+    assert full["fit_sizes"] == [[1440, 1152]]

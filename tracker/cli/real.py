@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from render.errors import FapcloneError
 
-from tracker.cli.util import FOV_DEG, WEIGHT, StageBars, input_path, print_report
+from tracker.cli.util import FIT_IOD_PX, FOV_DEG, WEIGHT, StageBars, input_path, print_report
 
 
 def register(commands, bench) -> None:
@@ -22,6 +22,9 @@ def register(commands, bench) -> None:
     q.add_argument("--landmark-weight", type=WEIGHT, default=None,
                    help="weight of the landmark term in the photometric fit (default 1; 0: initialise "
                         "and check only)")
+    q.add_argument("--fit-iod-px", type=FIT_IOD_PX, default=None, metavar="PX",
+                   help="fit each clip at the largest power-of-two reduction that keeps the inter-ocular "
+                        "distance at least PX pixels (default 60; 0: full resolution)")
     from tracker.cli.landmarks import add_landmarker_arg
     add_landmarker_arg(q)
     q.add_argument("--json", action="store_true", help="print JSON only")
@@ -41,6 +44,8 @@ def cmd_bench_real(args) -> int:
     opt = TrackOptions(landmarker=args.landmarker)
     if args.landmark_weight is not None:
         opt = dataclasses.replace(opt, landmark_weight=args.landmark_weight)
+    if args.fit_iod_px is not None:
+        opt = dataclasses.replace(opt, fit_iod_px=args.fit_iod_px)
     with StageBars(disable=args.json) as bars:
         res = bench_real(args.video, args.clone, args.transcripts, args.split, args.fov_deg, opt, on_progress=bars)
     print_report(res, args.json)

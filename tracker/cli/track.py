@@ -16,7 +16,7 @@ import numpy as np
 
 from render.errors import FapcloneError, short_path
 
-from tracker.cli.util import (FOV_DEG, IMAGE_EDGE, OPACITY, SEED, SECONDS, StageBars, input_file, input_path, int_list,
+from tracker.cli.util import (FIT_IOD_PX, FOV_DEG, IMAGE_EDGE, OPACITY, SEED, SECONDS, StageBars, input_file, input_path, int_list,
                               integer, output_folder, output_path, print_json, print_report, progress_callback,
                               real)
 
@@ -39,6 +39,10 @@ def register(commands, bench) -> None:
     p.add_argument("--landmarks", choices=("auto", "on", "off"), default="auto",
                    help="MediaPipe face landmarks to initialise, pull and check the fit (auto: on for real "
                         "video, off for `fapclone synth` recordings)")
+    p.add_argument("--fit-iod-px", type=FIT_IOD_PX, default=None, metavar="PX",
+                   help="clones built from video: fit each view at the largest power-of-two reduction "
+                        "that keeps the inter-ocular distance at least PX pixels (default 60: 360x288 "
+                        "GRID at full size, 1080p at a quarter; 0: full resolution)")
     from tracker.cli.landmarks import add_landmarker_arg
     add_landmarker_arg(p)
     p.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -152,6 +156,8 @@ def cmd_track(args) -> int:
 
     opt = solver_options(args, parse_pose(args.init_pose))
     opt = dataclasses.replace(opt, landmarks=args.landmarks, landmarker=args.landmarker)
+    if args.fit_iod_px is not None:
+        opt = dataclasses.replace(opt, fit_iod_px=args.fit_iod_px)
     for v in args.video:
         if not any(ch in v for ch in "*?[") and not Path(v).exists():
             raise FapcloneError(f"video not found: {short_path(v)}")
@@ -166,7 +172,8 @@ def cmd_track(args) -> int:
     out = {"frames": int(len(status)), "fps": round(track["tracking_fps"], 2),
            "lost_frames": int((status == 2).sum()), "init_frames": int((status == 1).sum()),
            "flagged_frames": int((status == 3).sum()),
-           "residual_median": float(np.nanmedian(track["residual"])), "output": args.output}
+           "residual_median": float(np.nanmedian(track["residual"])), "fit_sizes": track["fit_sizes"],
+           "output": args.output}
     if "landmark_nme" in track and np.isfinite(track["landmark_nme"]).any():
         out["landmark_nme_median"] = round(float(np.nanmedian(track["landmark_nme"])), 5)
     print_json(out)

@@ -169,6 +169,7 @@ COUNT = integer(1, 1_000_000)                     # frames, repetitions
 FOV_DEG = real(1, 170)                            # horizontal field of view of an uncalibrated video
 IOD_MM = real(40, 90)                             # a speaker's pupil distance
 WEIGHT = real(0, 1000)                            # a cost term's weight
+FIT_IOD_PX = real(0, 10_000)                      # inter-ocular distance of the photometric fit, pixels
 
 
 def _json_default(o):

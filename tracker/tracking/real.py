@@ -14,6 +14,11 @@ Two trackers, by clone:
     1. landmarks     MediaPipe on every view (`tracker.landmarks.detect.Landmarker`);
     2. landmark fit  pose and P from the landmarks of view 0 (`landmark_fit.fit_landmarks`), from
                      the constant-velocity prediction, or from PnP when the track (re)starts;
+                     at a (re)start each view's working resolution is chosen from its face size
+                     (`working_levels`): high-definition frames are fitted at the power-of-two
+                     reduction that keeps the inter-ocular distance about `TrackOptions.fit_iod_px`,
+                     so a 1080p clip is tracked like a 360×288 one (as fast, and with the same
+                     balance of image and landmark terms; docs/real_video.md);
     3. photometric   the analysis-by-synthesis fit (`Fitter.fit`) from there, the landmarks of every
                      view kept in its cost as a soft term (`landmark_terms`, weight
                      `TrackOptions.landmark_weight`); the skull and the eyes do not count in the
@@ -33,6 +38,7 @@ import dataclasses
 import cv2
 import numpy as np
 
+from render.camera import scaled_camera
 from render.clone import Clone
 
 from tracker.landmarks.detect import upright
@@ -43,6 +49,25 @@ from tracker.tracking.landmark_fit import (LandmarkFitError, fit_landmarks, land
 
 #: Clone parts left out of the photometric residual on real video.
 REAL_EXCLUDED_PARTS = ("skull", "eye")
+
+
+def working_levels(landmarks, fit_iod_px: float, max_level: int = 4) -> tuple[int, ...]:
+    """Per view the number of halvings k of its frames for the photometric fit: the largest k
+    (≤ `max_level`) whose inter-ocular distance (`topology.interocular_px`, outer eye corners)
+    stays ≥ `fit_iod_px` pixels; 0 for a view without landmarks (None) or with `fit_iod_px` 0.
+
+    Args:
+        landmarks: per view (478, ≥2) detector points in full-resolution pixels, or None.
+    """
+    ks = []
+    for lm in landmarks:
+        iod = float(interocular_px(lm)) if lm is not None else 0.0
+        k = 0
+        if fit_iod_px > 0 and np.isfinite(iod):
+            while k < max_level and iod / 2 ** (k + 1) >= fit_iod_px:
+                k += 1
+        ks.append(k)
+    return tuple(ks)
 
 
 def region_nme(clone: Clone, camera, state: State, landmarks: np.ndarray) -> dict[str, float]:
@@ -82,7 +107,9 @@ class LandmarkTracker:
         self.cameras = list(cameras)
         self.opt = options
         parts = tuple(dict.fromkeys(options.fit.exclude_parts + REAL_EXCLUDED_PARTS))
-        self.fitter = Fitter(clone, self.cameras, dataclasses.replace(options.fit, exclude_parts=parts))
+        self.fit_options = dataclasses.replace(options.fit, exclude_parts=parts)
+        self.work_levels = (0,) * len(self.cameras)    # per view halvings of the photometric fit
+        self._fitters: dict[tuple[int, ...], Fitter] = {}
         self.model = landmark_model(clone)
         self.landmarker = landmarker
         self.fps = float(fps) if fps and fps > 0 else 25.0
@@ -106,6 +133,21 @@ class LandmarkTracker:
             out.append(faces[0][0] if faces else None)
         self.frame += 1
         return out
+
+    @property
+    def fitter(self) -> Fitter:
+        """The photometric fitter at the current working resolution (`work_levels`): its cameras
+        are the views' scaled by 2^−k (`render.camera.scaled_camera`)."""
+        ks = self.work_levels
+        if ks not in self._fitters:
+            cams = [c if k == 0 else scaled_camera(c, 0.5 ** k) for c, k in zip(self.cameras, ks)]
+            self._fitters[ks] = Fitter(self.clone, cams, self.fit_options)
+        return self._fitters[ks]
+
+    def _working_images(self, images):
+        """The frames resized (area) to the fitter's cameras."""
+        return [img if k == 0 else cv2.resize(img, cam.size, interpolation=cv2.INTER_AREA)
+                for img, k, cam in zip(images, self.work_levels, self.fitter.cameras)]
 
     def _extra(self, lms):
         """The landmark term of every view with landmarks, for `Fitter.fit(extra=…)`."""
@@ -136,8 +178,12 @@ class LandmarkTracker:
             held = self.prev.copy() if self.prev is not None else \
                 State(np.zeros(self.clone.n_params), np.eye(3), np.zeros(3))
             return held, None, lost
-        pyr = self.fitter.pyramid(images)
         restart = self.prev is None or self.restart
+        if restart:
+            detected = [lm for lm in lms if lm is not None]
+            self.work_levels = working_levels([lm if lm is not None else detected[0] for lm in lms],
+                                              self.opt.fit_iod_px)
+        pyr = self.fitter.pyramid(self._working_images(images))
         pred = None if restart else predict(self.prev, self.prev2, self.opt.velocity_damping)
         start = pred
         if lms[0] is not None:

@@ -10,8 +10,9 @@ phonetics, and the re-rendered clone against the frames.
   check is `closures_found >= closures_expected` (more events: other near-closures, e.g. /w/, /n/);
 - `face_psnr_db`: the clone re-rendered (its blended texture, unlit, through the same camera) against
   the frame, over the pixels of its face surface (skin and lips; not the skull, eyes, teeth or inner
-  mouth) eroded by `MASK_EROSION_PX` (the silhouette's mixed pixels, half background, are not face),
-  RGB, peak 255;
+  mouth) eroded by `MASK_EROSION_IOD` of the projected inter-ocular distance (the silhouette's mixed
+  pixels, half background, are not face; 2 px on GRID, 7–8 px at 1080p: relative to the face, so
+  the figure does not depend on the video's resolution), RGB, peak 255;
 - `frames_ok`: frames with status ok.
 """
 from __future__ import annotations
@@ -33,7 +34,9 @@ CLOSURE_FRACTION = 0.12
 CLOSURE_MIN_MM = 1.5
 #: An open mouth: the aperture above this fraction of its 95th percentile.
 OPEN_FRACTION = 0.3
-#: Pixels of the face mask's border left out of the PSNR.
+#: The face mask's border left out of the PSNR, fraction of the projected inter-ocular distance
+#: (outer eye corners, FPs 3.7–3.12), at least one pixel; `MASK_EROSION_PX` when the clone lacks them.
+MASK_EROSION_IOD = 0.03
 MASK_EROSION_PX = 2
 
 
@@ -95,6 +98,16 @@ def closure_events(aperture_mm: np.ndarray) -> list[tuple[int, int]]:
     return runs
 
 
+def erosion_px(clone: Clone, camera, P, R, t) -> int:
+    """Pixels of the face mask's border left out of the PSNR at one state (`MASK_EROSION_IOD`)."""
+    if not {"3.7", "3.12"} <= set(clone.fp_labels):
+        return MASK_EROSION_PX
+    X = clone.feature_points(P)[[clone.fp_index("3.7"), clone.fp_index("3.12")]] @ np.asarray(R).T + t
+    uv = camera.project(X)
+    iod = float(np.linalg.norm(uv[0] - uv[1]))
+    return max(1, round(MASK_EROSION_IOD * iod)) if np.isfinite(iod) else MASK_EROSION_PX
+
+
 def face_psnr(clone: Clone, camera, track: dict, frames, renderer=None) -> np.ndarray:
     """(F,) PSNR (dB) of the re-rendered clone against each frame over its face pixels.
 
@@ -117,11 +130,12 @@ def face_psnr(clone: Clone, camera, track: dict, frames, renderer=None) -> np.nd
                 break
             P, rot, t = track["P"][n], track["rotation"][n], track["translation"][n]
             img = r.render(camera, P, rot, t)
-            Xw = clone.vertices(P) @ so3_exp(rot).T + t
+            R = so3_exp(rot)
+            Xw = clone.vertices(P) @ R.T + t
             ras = rasterize(camera, Xw, clone.faces)
             m = ras.tri_id >= 0
             m[m] = keep_tri[ras.tri_id[m]]
-            k = 2 * MASK_EROSION_PX + 1
+            k = 2 * erosion_px(clone, camera, P, R, t) + 1
             m = cv2.erode(m.astype(np.uint8), np.ones((k, k), np.uint8)).astype(bool)
             if m.sum() < 50:
                 out.append(np.nan)

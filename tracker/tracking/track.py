@@ -81,6 +81,11 @@ class TrackOptions:
         landmark_weight: weight of the landmark term in the photometric cost, for clones built from
             video (0: initialise and check only, as always for other clones).
         landmark_sigma: landmark noise, fraction of the inter-ocular distance.
+        fit_iod_px: clones built from video: each view is fitted photometrically at the largest
+            power-of-two reduction of its frames that keeps the inter-ocular distance (outer eye
+            corners) at least this many pixels, chosen when the track (re)starts (0: full
+            resolution). 60 keeps GRID's 360×288 clips (65–77 px) at full resolution and fits a
+            1080p one at 480×270.
         flag_nme: feature-point error over the inter-ocular distance above which a frame is flagged.
         flag_residual: photometric residual above this × the clip's median: flagged.
         mismatch_nme: median feature-point error (over the inter-ocular distance) above which the
@@ -106,6 +111,7 @@ class TrackOptions:
     landmarker: str | None = None
     landmark_weight: float = 1.0
     landmark_sigma: float = 0.01
+    fit_iod_px: float = 60.0
     flag_nme: float = 0.05
     flag_residual: float = 3.0
     mismatch_nme: float = 0.015
@@ -347,7 +353,9 @@ def track_videos(clone: Clone, cameras, video_paths, options: TrackOptions | Non
         tracking_fps_cpu (the same per CPU second of this process: the speed on an unshared
         machine), first_frame_seconds / first_frame_cpu_seconds (opening the videos and the first
         frame's initialisation), steady_fps / steady_fps_cpu (the frames after the first),
-        retried_frames (frames that asked for second opinions), clone (name), views, param_names;
+        retried_frames (frames that asked for second opinions), clone (name), views, param_names,
+        fit_sizes (per view the (width, height) the photometric fit ran at, at the last (re)start:
+        the full frames, or for clones built from video their `fit_iod_px` reduction);
         with landmarks also landmark_nme (F,) (NaN without a face), landmarks (F, 478, 3) of view 0
         (NaN without a face) and warnings (one-line strings).
     Raises:
@@ -421,7 +429,8 @@ def track_videos(clone: Clone, cameras, video_paths, options: TrackOptions | Non
             "cpu_seconds": cpu, "tracking_fps_cpu": F / cpu if cpu > 0 else 0.0, "retried_frames": tracker.retried,
             "first_frame_seconds": t1 - t0, "first_frame_cpu_seconds": c1 - c0,
             "steady_fps": steady if F > 1 else 0.0, "steady_fps_cpu": steady_cpu if F > 1 else 0.0,
-            "clone": clone.name, "views": [c.name for c in cams], "param_names": list(clone.param_names)}
+            "clone": clone.name, "views": [c.name for c in cams], "param_names": list(clone.param_names),
+            "fit_sizes": [list(c.size) for c in getattr(tracker, "fitter", tracker).cameras]}
 
 
 def _hold_leading_lost(rows: dict) -> None:
