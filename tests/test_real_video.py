@@ -452,3 +452,23 @@ def test_high_definition_video_is_tracked_like_the_original(pw_clone, pw_track, 
     full = track_videos(pw_clone, single_view_calibration(frames), [str(tmp_path / "f0[0-2].png")],
                         TrackOptions(fit_iod_px=0))
     assert full["fit_sizes"] == [[1440, 1152]]
+
+
+def test_a_hidden_mouth_is_flagged(pw_clone, pw_video, tmp_path):
+    """A skin-coloured patch over the mouth for 10 frames: the detector still answers and the fit
+    looks plausible (a closed mouth), but the two disagree far more than on the rest of the clip,
+    so those frames are `flagged`, not `ok` (TrackOptions.flag_nme_ratio)."""
+    from tracker.tracking.track import STATUS_FLAGGED, STATUS_OK, TrackOptions, track_videos
+    cap = cv2.VideoCapture(str(pw_video))
+    out = tmp_path / "hand.mp4"
+    w = cv2.VideoWriter(str(out), cv2.VideoWriter_fourcc(*"mp4v"), 25, (360, 288))
+    for n in range(45):
+        ok, f = cap.read()
+        w.write(cv2.rectangle(f.copy(), (140, 170), (230, 230), (90, 120, 160), -1) if 30 <= n < 40 else f)
+    w.release()
+    tr = track_videos(pw_clone, single_view_calibration(out), [str(out)], TrackOptions())
+    assert (tr["status"][30:40] == STATUS_FLAGGED).sum() >= 6, tr["status"]
+    assert (tr["status"][1:30] == STATUS_OK).all() and (tr["status"][41:] == STATUS_OK).all(), tr["status"]
+    assert any("flagged" in w for w in tr["warnings"]), tr["warnings"]
+    loose = track_videos(pw_clone, single_view_calibration(out), [str(out)], TrackOptions(flag_nme_ratio=1e9))
+    assert (loose["status"][30:40] == STATUS_OK).all()            # what the ratio check adds

@@ -26,7 +26,8 @@ Two trackers, by clone:
                      pull the fit, and the edge mask drops the silhouette;
     4. status        `ok`; `init` when the track (re)started; `flagged` when the fitted feature
                      points disagree with the detector (lips/eyes/nose/chin error over the
-                     inter-ocular distance above `TrackOptions.flag_nme`) or the photometric
+                     inter-ocular distance above `TrackOptions.flag_nme`, or above
+                     `flag_nme_ratio` × the clip's median: e.g. an occluded mouth) or the photometric
                      residual is above `flag_residual` × the clip's median so far; `lost` when no
                      view has a face, or the fit diverged (`track.diverged`): the state is held and
                      the next frame restarts from PnP.
@@ -46,6 +47,9 @@ from tracker.landmarks.topology import NME_REGIONS, fp_weights_matrix, interocul
 from tracker.tracking.fit import Fitter, State, predict
 from tracker.tracking.landmark_fit import (LandmarkFitError, fit_landmarks, landmark_model, landmark_terms,
                                            pnp_pose)
+
+#: Accepted frames before the relative landmark-disagreement check (`TrackOptions.flag_nme_ratio`).
+FLAG_NME_AFTER = 5
 
 #: Clone parts left out of the photometric residual on real video.
 REAL_EXCLUDED_PARTS = ("skull", "eye")
@@ -117,6 +121,7 @@ class LandmarkTracker:
         self.prev2: State | None = None
         self.restart = True                     # the next frame starts from PnP on its landmarks
         self.residuals: list[float] = []
+        self.good_nme: list[float] = []         # landmark errors of the accepted frames
         self.frame = 0
         self.retried = 0
         self.nme: list[float] = []              # per frame, NaN without landmarks
@@ -133,6 +138,13 @@ class LandmarkTracker:
             out.append(faces[0][0] if faces else None)
         self.frame += 1
         return out
+
+    def _disagrees(self, nme: float) -> bool:
+        """The fit and the detector disagree: the error over `flag_nme`, or (after
+        `FLAG_NME_AFTER` accepted frames) over `flag_nme_ratio` × the clip's median so far."""
+        if nme > self.opt.flag_nme:
+            return True
+        return len(self.good_nme) >= FLAG_NME_AFTER and nme > self.opt.flag_nme_ratio * float(np.median(self.good_nme))
 
     @property
     def fitter(self) -> Fitter:
@@ -207,11 +219,13 @@ class LandmarkTracker:
             self.restart = True                             # held; the next frame starts from PnP
             held = self.prev if self.prev is not None else start
             return held.copy(), res, lost
-        if nme > self.opt.flag_nme or (self.residuals and res.residual > self.opt.flag_residual
-                                       * float(np.median(self.residuals))):
+        if self._disagrees(nme) or (self.residuals and res.residual > self.opt.flag_residual
+                                    * float(np.median(self.residuals))):
             status = flagged
         else:
             self.residuals.append(res.residual)
+            if np.isfinite(nme):
+                self.good_nme.append(nme)
         self.prev2 = None if restart else self.prev
         self.prev = res.state
         self.restart = False

@@ -87,6 +87,9 @@ class TrackOptions:
             resolution). 60 keeps GRID's 360×288 clips (65–77 px) at full resolution and fits a
             1080p one at 480×270.
         flag_nme: feature-point error over the inter-ocular distance above which a frame is flagged.
+        flag_nme_ratio: clones built from video: a frame is also flagged when its feature-point
+            error is above this × the median of the clip's accepted frames so far (GRID's clean
+            clips peak at 2.45 ×; a mouth hidden by a skin-coloured patch gives 3–4 ×).
         flag_residual: photometric residual above this × the clip's median: flagged.
         mismatch_nme: median feature-point error (over the inter-ocular distance) above which the
             clone is reported not to match the face in the video (a clone built from the speaker
@@ -113,6 +116,7 @@ class TrackOptions:
     landmark_sigma: float = 0.01
     fit_iod_px: float = 60.0
     flag_nme: float = 0.05
+    flag_nme_ratio: float = 3.0
     flag_residual: float = 3.0
     mismatch_nme: float = 0.015
 
