@@ -70,3 +70,26 @@ def test_demo_out_is_a_file(tmp_path):
     r = subprocess.run([sys.executable, "-m", "tracker", "demo", "--out", str(f), "--seconds", "1"],
                        capture_output=True, text=True)
     assert r.returncode == 2 and "not a folder" in r.stderr and f.read_text() == "x"
+
+
+def test_side_by_side_panels_are_capped(tmp_path, default_clone, other_clone):
+    """Views taller than SIDE_BY_SIDE_MAX_HEIGHT are shown scaled down in side_by_side.mp4 (three
+    1080p panels would be 5764 px wide); overlay.mp4 keeps the view's size."""
+    import numpy as np
+
+    from tracker.demo import SIDE_BY_SIDE_MAX_HEIGHT, write_videos
+    from tracker.rig.calibration import pinhole_camera
+    from tracker.tracking.fit import rough_state
+    cam = pinhole_camera((1440, 1152))
+    s = rough_state(default_clone, [cam])
+    F, p = 2, default_clone.n_params
+    track = {"P": np.zeros((F, p)), "rotation": np.tile(s.rotation, (F, 1)), "translation": np.tile(s.t, (F, 1))}
+    views = [(np.full((1152, 1440, 3), 90, np.uint8),)] * F
+    write_videos(default_clone, other_clone, [cam], views, tmp_path, track, np.zeros((F, p)),
+                 np.zeros((F, other_clone.n_params)), track["rotation"], 25.0)
+    sbs, ov = cv2.VideoCapture(str(tmp_path / "side_by_side.mp4")), cv2.VideoCapture(str(tmp_path / "overlay.mp4"))
+    assert sbs.get(cv2.CAP_PROP_FRAME_HEIGHT) == SIDE_BY_SIDE_MAX_HEIGHT == 720
+    assert sbs.get(cv2.CAP_PROP_FRAME_WIDTH) == 3 * 900 + 2 * 2
+    assert (ov.get(cv2.CAP_PROP_FRAME_WIDTH), ov.get(cv2.CAP_PROP_FRAME_HEIGHT)) == (1440, 1152)
+    ok, frame = sbs.read()
+    assert ok and frame[:, 900:1800].std() > 5                     # the clone was drawn in its panel

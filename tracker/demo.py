@@ -45,6 +45,9 @@ class _Steps:
         self.times[self.name] = round(time.perf_counter() - self.t0, 2)
 
 
+#: Largest panel height of side_by_side.mp4 (taller views are scaled down).
+SIDE_BY_SIDE_MAX_HEIGHT = 720
+
 def synth_step(clone, out: Path, seconds: float, seed: int, on_frame=None) -> dict:
     from tracker.rig.synth import SynthOptions, synthesize
     return synthesize(clone, out, SynthOptions(seconds=seconds, seed=seed), speaker="default",
@@ -124,6 +127,12 @@ def write_videos(clone, other, cams, views, out: Path, track: dict, P_self, P_ot
 
     cam = cams[0]
     trans_o = placed_like(clone, other, cam, track["translation"])
+    # the side-by-side panels at most SIDE_BY_SIDE_MAX_HEIGHT high: three 1080p panels would make a
+    # 5764-pixel-wide video that common players refuse (and rendering them would dominate the demo)
+    scale = min(1.0, SIDE_BY_SIDE_MAX_HEIGHT / cam.height)
+    if scale < 1.0:
+        from render.camera import scaled_camera
+        cam = scaled_camera(cam, scale)
     F = len(P_self)
     # one GL context at a time (pyrender's EGL platform terminates the display on delete): the
     # `other` renders come first, kept PNG-compressed in memory
@@ -141,7 +150,7 @@ def write_videos(clone, other, cams, views, out: Path, track: dict, P_self, P_ot
             for n, frame in zip(range(F), views):
                 a = rd.render(cam, P_self[n], rot_dec[n], track["translation"][n])
                 b = cv2.imdecode(other_png[n], cv2.IMREAD_UNCHANGED)
-                img = side_by_side([frame[0], a, b], labels=labels)
+                img = side_by_side([frame[0], a, b], labels=labels, height=cam.height)
                 pose = (track["P"][n], track["rotation"][n], track["translation"][n])
                 ov = side_by_side([overlay_frame(v, clone, c, *pose) for v, c in zip(frame, cams)],
                                   labels=view_labels[:len(cams)])
