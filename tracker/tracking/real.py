@@ -192,9 +192,7 @@ class LandmarkTracker:
             return held, None, lost
         restart = self.prev is None or self.restart
         if restart:
-            detected = [lm for lm in lms if lm is not None]
-            self.work_levels = working_levels([lm if lm is not None else detected[0] for lm in lms],
-                                              self.opt.fit_iod_px)
+            self.work_levels = working_levels(lms, self.opt.fit_iod_px)
         pyr = self.fitter.pyramid(self._working_images(images))
         pred = None if restart else predict(self.prev, self.prev2, self.opt.velocity_damping)
         start = pred
