@@ -92,4 +92,4 @@ def test_side_by_side_panels_are_capped(tmp_path, default_clone, other_clone):
     assert sbs.get(cv2.CAP_PROP_FRAME_WIDTH) == 3 * 900 + 2 * 2
     assert (ov.get(cv2.CAP_PROP_FRAME_WIDTH), ov.get(cv2.CAP_PROP_FRAME_HEIGHT)) == (1440, 1152)
     ok, frame = sbs.read()
-    assert ok and frame[:, 900:1800].std() > 5                     # the clone was drawn in its panel
+    assert ok and frame[40:, 902:1802].std() > 20                  # the clone was drawn in its panel

@@ -419,6 +419,7 @@ def test_working_levels_keep_the_face_size():
     assert working_levels([face(2000)], 60) == (4,)            # at most four halvings
     assert working_levels([face(249)], 0) == (0,)              # 0: full resolution
     assert working_levels([None], 60) == (0,)
+    assert working_levels([None, face(249)], 60, previous=(1, 0)) == (1, 2)   # no face: keeps its level
 
 
 def test_high_definition_video_is_tracked_like_the_original(pw_clone, pw_track, pw_video, tmp_path):

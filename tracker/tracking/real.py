@@ -48,24 +48,33 @@ from tracker.tracking.fit import Fitter, State, predict
 from tracker.tracking.landmark_fit import (LandmarkFitError, fit_landmarks, landmark_model, landmark_terms,
                                            pnp_pose)
 
-#: Accepted frames before the relative landmark-disagreement check (`TrackOptions.flag_nme_ratio`).
+#: The relative landmark-disagreement check (`TrackOptions.flag_nme_ratio`) compares a frame with
+#: the median of the previous FLAG_NME_WINDOW frames' errors (flagged ones included, so a lasting
+#: change, e.g. a head turned away, becomes the norm after half the window), once it has
+#: FLAG_NME_AFTER of them.
 FLAG_NME_AFTER = 5
+FLAG_NME_WINDOW = 75
 
 #: Clone parts left out of the photometric residual on real video.
 REAL_EXCLUDED_PARTS = ("skull", "eye")
 
 
-def working_levels(landmarks, fit_iod_px: float, max_level: int = 4) -> tuple[int, ...]:
+def working_levels(landmarks, fit_iod_px: float, previous=None, max_level: int = 4) -> tuple[int, ...]:
     """Per view the number of halvings k of its frames for the photometric fit: the largest k
     (≤ `max_level`) whose inter-ocular distance (`topology.interocular_px`, outer eye corners)
-    stays ≥ `fit_iod_px` pixels; 0 for a view without landmarks (None) or with `fit_iod_px` 0.
+    stays ≥ `fit_iod_px` pixels; 0 with `fit_iod_px` 0. A view without landmarks (None) keeps its
+    `previous` level (default 0).
 
     Args:
         landmarks: per view (478, ≥2) detector points in full-resolution pixels, or None.
+        previous: per view the current levels, or None.
     """
     ks = []
-    for lm in landmarks:
-        iod = float(interocular_px(lm)) if lm is not None else 0.0
+    for v, lm in enumerate(landmarks):
+        if lm is None:
+            ks.append(0 if previous is None else int(previous[v]))
+            continue
+        iod = float(interocular_px(lm))
         k = 0
         if fit_iod_px > 0 and np.isfinite(iod):
             while k < max_level and iod / 2 ** (k + 1) >= fit_iod_px:
@@ -120,8 +129,7 @@ class LandmarkTracker:
         self.prev: State | None = None
         self.prev2: State | None = None
         self.restart = True                     # the next frame starts from PnP on its landmarks
-        self.residuals: list[float] = []
-        self.good_nme: list[float] = []         # landmark errors of the accepted frames
+        self._residuals: dict[tuple[int, ...], list[float]] = {}   # accepted residuals, per working level
         self.frame = 0
         self.retried = 0
         self.nme: list[float] = []              # per frame, NaN without landmarks
@@ -139,12 +147,20 @@ class LandmarkTracker:
         self.frame += 1
         return out
 
+    @property
+    def residuals(self) -> list[float]:
+        """The accepted frames' photometric residuals at the current working resolution (a
+        residual depends on the resolution it was measured at)."""
+        return self._residuals.setdefault(self.work_levels, [])
+
     def _disagrees(self, nme: float) -> bool:
-        """The fit and the detector disagree: the error over `flag_nme`, or (after
-        `FLAG_NME_AFTER` accepted frames) over `flag_nme_ratio` × the clip's median so far."""
+        """The fit and the detector disagree: the error over `flag_nme`, or over `flag_nme_ratio`
+        × the median of the previous `FLAG_NME_WINDOW` frames' (when `FLAG_NME_AFTER` have one)."""
         if nme > self.opt.flag_nme:
             return True
-        return len(self.good_nme) >= FLAG_NME_AFTER and nme > self.opt.flag_nme_ratio * float(np.median(self.good_nme))
+        recent = np.asarray(self.nme[-FLAG_NME_WINDOW - 1:-1], np.float64)   # self.nme ends with this frame's
+        recent = recent[np.isfinite(recent)]
+        return len(recent) >= FLAG_NME_AFTER and nme > self.opt.flag_nme_ratio * float(np.median(recent))
 
     @property
     def fitter(self) -> Fitter:
@@ -192,7 +208,7 @@ class LandmarkTracker:
             return held, None, lost
         restart = self.prev is None or self.restart
         if restart:
-            self.work_levels = working_levels(lms, self.opt.fit_iod_px)
+            self.work_levels = working_levels(lms, self.opt.fit_iod_px, self.work_levels)
         pyr = self.fitter.pyramid(self._working_images(images))
         pred = None if restart else predict(self.prev, self.prev2, self.opt.velocity_damping)
         start = pred
@@ -222,8 +238,6 @@ class LandmarkTracker:
             status = flagged
         else:
             self.residuals.append(res.residual)
-            if np.isfinite(nme):
-                self.good_nme.append(nme)
         self.prev2 = None if restart else self.prev
         self.prev = res.state
         self.restart = False

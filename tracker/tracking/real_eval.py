@@ -105,7 +105,9 @@ def erosion_px(clone: Clone, camera, P, R, t) -> int:
     X = clone.feature_points(P)[[clone.fp_index("3.7"), clone.fp_index("3.12")]] @ np.asarray(R).T + t
     uv = camera.project(X)
     iod = float(np.linalg.norm(uv[0] - uv[1]))
-    return max(1, round(MASK_EROSION_IOD * iod)) if np.isfinite(iod) else MASK_EROSION_PX
+    if not np.isfinite(iod):
+        return MASK_EROSION_PX
+    return int(np.clip(round(MASK_EROSION_IOD * iod), 1, max(1, min(camera.size) // 4)))
 
 
 def face_psnr(clone: Clone, camera, track: dict, frames, renderer=None) -> np.ndarray:

@@ -88,8 +88,8 @@ class TrackOptions:
             1080p one at 480×270.
         flag_nme: feature-point error over the inter-ocular distance above which a frame is flagged.
         flag_nme_ratio: clones built from video: a frame is also flagged when its feature-point
-            error is above this × the median of the clip's accepted frames so far (GRID's clean
-            clips peak at 2.45 ×; a mouth hidden by a skin-coloured patch gives 3–4 ×).
+            error is above this × the median of the previous 75 frames' (`real.FLAG_NME_WINDOW`;
+            GRID's clean clips peak at 2.45 ×; a mouth hidden by a skin-coloured patch gives 3–4 ×).
         flag_residual: photometric residual above this × the clip's median: flagged.
         mismatch_nme: median feature-point error (over the inter-ocular distance) above which the
             clone is reported not to match the face in the video (a clone built from the speaker
