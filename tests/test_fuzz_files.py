@@ -240,3 +240,23 @@ def test_fuzz_model_bundle_metadata(landmarker_model, tmp_path, data):
     if data.draw(st.booleans()):
         p.write_bytes(mutate_bytes(p.read_bytes(), data))
     survives(canonical_face, p)
+
+
+@pytest.mark.parametrize("field,value", [(10, 99), (8, 1)])     # compression method 99; "encrypted" flag
+def test_model_bundle_with_an_unreadable_member(landmarker_model, tmp_path, field, value):
+    """Two zip damages the fuzzer found (zipfile raises NotImplementedError / RuntimeError for
+    them): one FapcloneError line."""
+    import struct
+
+    from tracker.landmarks.topology import _METADATA, canonical_face
+    with zipfile.ZipFile(landmarker_model) as z:
+        meta = z.read(_METADATA)
+    p = tmp_path / "m.task"
+    with zipfile.ZipFile(p, "w") as z:
+        z.writestr(_METADATA, meta)
+    b = bytearray(p.read_bytes())
+    i = b.rfind(b"PK\x01\x02")                                   # its central-directory entry
+    b[i + field:i + field + 2] = struct.pack("<H", value)
+    p.write_bytes(bytes(b))
+    with pytest.raises(FapcloneError, match="no readable canonical face mesh"):
+        canonical_face(p)

@@ -157,7 +157,8 @@ def canonical_face(model_path) -> CanonicalFace:
         with zipfile.ZipFile(model_path) as z:
             buf = z.read(_METADATA)
         return _parse_metadata(buf)
-    except (OSError, KeyError, zipfile.BadZipFile, ValueError, struct.error, zlib.error, EOFError) as e:
+    except (OSError, KeyError, zipfile.BadZipFile, ValueError, struct.error, zlib.error, EOFError,
+            NotImplementedError, RuntimeError) as e:    # zipfile: unknown compression / "encrypted" flag
         raise FapcloneError(f"{model_path}: no readable canonical face mesh in the landmarker model "
                             f"({type(e).__name__}: {e})") from None
 
