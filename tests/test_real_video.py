@@ -473,3 +473,21 @@ def test_a_hidden_mouth_is_flagged(pw_clone, pw_video, tmp_path):
     assert any("flagged" in w for w in tr["warnings"]), tr["warnings"]
     loose = track_videos(pw_clone, single_view_calibration(out), [str(out)], TrackOptions(flag_nme_ratio=1e9))
     assert (loose["status"][30:40] == STATUS_OK).all()            # what the ratio check adds
+
+
+def test_the_disagreement_ratio_adapts_to_a_lasting_change():
+    """A lasting 4× rise of the landmark error (e.g. a head turned away) is flagged at first and
+    becomes the norm after half the FLAG_NME_WINDOW (a short one stays flagged:
+    test_a_hidden_mouth_is_flagged); before FLAG_NME_AFTER earlier frames the ratio is not used."""
+    from types import SimpleNamespace
+
+    from tracker.tracking.real import FLAG_NME_WINDOW, LandmarkTracker
+    from tracker.tracking.track import TrackOptions
+    t = SimpleNamespace(nme=[0.005] * 100, opt=TrackOptions())
+    flags = []
+    for _ in range(FLAG_NME_WINDOW):
+        t.nme.append(0.02)                       # step() appends a frame's error before the check
+        flags.append(LandmarkTracker._disagrees(t, 0.02))
+    half = FLAG_NME_WINDOW // 2
+    assert all(flags[:half - 1]) and not any(flags[half + 1:]), flags
+    assert not LandmarkTracker._disagrees(SimpleNamespace(nme=[0.005] * 3 + [0.02], opt=TrackOptions()), 0.02)
