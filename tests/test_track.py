@@ -11,8 +11,8 @@ from tracker.cli import main
 from tracker.tracking.evaluate import evaluate, load_groundtruth, per_frame_errors
 from tracker.clones.speakers import get_clone
 from tracker.rig.synth import SynthOptions, synthesize
-from tracker.tracking.track import (STATUS_LOST, STATUS_NAMES, TrackError, TrackOptions, load_track,
-                           save_track, track_videos)
+from tracker.tracking.status import STATUS_NAMES, Status
+from tracker.tracking.track import TrackError, TrackOptions, load_track, save_track, track_videos
 
 SIZE = dict(width=160, height=120)
 
@@ -46,7 +46,7 @@ def test_track_two_views_accuracy(tracked, rec, clone):
     F = len(load_groundtruth(rec / "groundtruth.npz")["P"])
     assert tracked["P"].shape == (F, 6) and tracked["rotation"].shape == (F, 3)
     assert tracked["status"].dtype == np.int8 and tracked["iterations"].min() >= 1
-    assert tracked["status"][0] == 1 and (tracked["status"] == STATUS_LOST).sum() == 0
+    assert tracked["status"][0] == Status.INIT and (tracked["status"] == Status.LOST).sum() == 0
     m = evaluate(clone, tracked, rec / "groundtruth.npz")
     # 160×120: 1 px ≈ 1.8 mm at the face; the 320×240 figures are in docs/tracking.md
     assert m["point_error_mm_mean"] < 0.6, m
@@ -109,15 +109,15 @@ def test_first_frames_after_initialisation(tmp_path, clone, seed):
     rec = _record(tmp_path, "start", clone, seconds=0.4, seed=seed, width=320, height=240)
     t = track_videos(clone, rec / "calib.json", [rec / "view0.mp4", rec / "view1.mp4"])
     frame_mm = per_frame_errors(clone, t, load_groundtruth(rec / "groundtruth.npz"))["point"].mean(1)
-    assert not np.any(t["status"] == STATUS_LOST)
+    assert not np.any(t["status"] == Status.LOST)
     assert frame_mm.max() < 0.3, np.round(frame_mm, 3)
 
 
 def test_blackout_is_lost_then_recovered(tmp_path, clone):
     rec = _record(tmp_path, "black", clone, seconds=1.6, seed=5, blackout=(15, 5))
     tr = track_videos(clone, rec / "calib.json", [rec / "view0.mp4", rec / "view1.mp4"])
-    assert np.all(tr["status"][15:20] == STATUS_LOST)
-    assert tr["status"][20] == 1                            # re-initialised on the first image back
+    assert np.all(tr["status"][15:20] == Status.LOST)
+    assert tr["status"][20] == Status.INIT                 # re-initialised on the first image back
     m = evaluate(clone, tr, rec / "groundtruth.npz", recovery_mm=1.0)   # 160×120: 1 px ≈ 1.8 mm
     assert m["recovery_frames"] is not None and m["recovery_frames"] <= 5, m
 
@@ -191,3 +191,18 @@ def test_bad_inputs_exit_2_without_output(rec, tmp_path, clone, capsys):
     if not torch.cuda.is_available():
         _bad_track(["--calib", calib, *_videos(rec), "--device", "cuda"], work, capsys)
     shutil.rmtree(work)
+
+
+def test_status_codes_names_and_stored_names(tracked, tmp_path):
+    assert [int(s) for s in Status] == [0, 1, 2, 3] and STATUS_NAMES == ("ok", "init", "lost", "flagged")
+    assert Status(2) is Status.LOST and Status.FLAGGED.label == "flagged"
+    p = save_track(tmp_path / "s.npz", tracked)
+    with np.load(p) as z:
+        data = dict(z)
+    meta = json.loads(str(data["meta"]))
+    assert meta["status_names"] == list(STATUS_NAMES)
+    # a file whose codes mean something else is refused, not misread
+    meta["status_names"] = ["ok", "lost", "init", "flagged"]
+    np.savez(tmp_path / "other.npz", **{**data, "meta": np.array(json.dumps(meta))})
+    with pytest.raises(TrackError, match="status names"):
+        load_track(tmp_path / "other.npz")

@@ -24,6 +24,8 @@ import numpy as np
 from render.errors import FapcloneError
 from render.files import Outputs, write_json
 
+from tracker.tracking.status import Status
+
 
 class _Steps:
     """Times each step; tells `on_step(name)` when one starts."""
@@ -255,7 +257,7 @@ def _run_demo(out: Path, final: Path, seconds: float, seed: int, quant: int, on_
         "out": str(final), "seconds": seconds, "frames": syn["frames"], "fps": fps,
         "synth_frames_per_s": syn["frames_per_second"],
         "tracking": {"frames_per_s": round(float(track.get("tracking_fps", 0.0)), 3),
-                     "frames_ok": int(np.sum(np.asarray(track["status"]) == 0)), "accuracy": acc},
+                     "frames_ok": int(np.sum(np.asarray(track["status"]) == Status.OK)), "accuracy": acc},
         "fap": {"faps": faps, "n_faps": len(faps), "quant": quant, "kbps": round(enc.kbps(fps), 4),
                 "bits": enc.bits, "psnr": psnr},
         "rate_distortion": {k: rd[k] for k in ("n_measured_faps", "regularization_gain_db_median",

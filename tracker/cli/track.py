@@ -150,6 +150,7 @@ def parse_pose(spec):
 
 def cmd_track(args) -> int:
     from tracker.clones.speakers import get_clone
+    from tracker.tracking.status import Status
     from tracker.tracking.track import save_track, track_videos
 
     import dataclasses
@@ -170,8 +171,8 @@ def cmd_track(args) -> int:
         print(f"fapclone: warning: {w}", file=sys.stderr)
     status = track["status"]
     out = {"frames": int(len(status)), "fps": round(track["tracking_fps"], 2),
-           "lost_frames": int((status == 2).sum()), "init_frames": int((status == 1).sum()),
-           "flagged_frames": int((status == 3).sum()),
+           "lost_frames": int((status == Status.LOST).sum()), "init_frames": int((status == Status.INIT).sum()),
+           "flagged_frames": int((status == Status.FLAGGED).sum()),
            "residual_median": float(np.nanmedian(track["residual"])), "fit_sizes": track["fit_sizes"],
            "output": args.output}
     if "landmark_nme" in track and np.isfinite(track["landmark_nme"]).any():

@@ -26,7 +26,7 @@ from render.clone import Clone
 from render.files import numeric_array, read_npz
 from render.errors import FapcloneError
 
-from tracker.tracking.track import STATUS_LOST
+from tracker.tracking.status import Status
 
 
 class EvaluateError(FapcloneError):
@@ -111,7 +111,7 @@ def evaluate(clone: Clone, track, truth, recovery_mm: float = 0.3) -> dict:
            "p_rmse_per_param": np.sqrt((e["p"][keep] ** 2).mean(0)).round(4).tolist(),
            "rotation_error_deg_mean": float(e["rotation_deg"][keep].mean()),
            "translation_error_mm_mean": float(e["translation_mm"][keep].mean()),
-           "lost_frames": int((status == STATUS_LOST).sum())}
+           "lost_frames": int((status == Status.LOST).sum())}
     if black.any():
         last = int(np.flatnonzero(black)[-1])
         frame_err = e["point"].mean(1)

@@ -47,6 +47,7 @@ from tracker.landmarks.topology import NME_REGIONS, fp_weights_matrix, interocul
 from tracker.tracking.fit import Fitter, State, predict
 from tracker.tracking.landmark_fit import (LandmarkFitError, fit_landmarks, landmark_model, landmark_terms,
                                            pnp_pose)
+from tracker.tracking.status import Status
 
 #: The relative landmark-disagreement check (`TrackOptions.flag_nme_ratio`) compares a frame with
 #: the median of the previous FLAG_NME_WINDOW frames' errors (flagged ones included, so a lasting
@@ -113,9 +114,8 @@ class LandmarkTracker:
     """
 
     def __init__(self, clone: Clone, cameras, options, landmarker, fps: float = 25.0):
-        from tracker.tracking.track import STATUS_FLAGGED, STATUS_INIT, STATUS_LOST, STATUS_OK, diverged
+        from tracker.tracking.track import diverged
         self._diverged = diverged
-        self.status_codes = (STATUS_OK, STATUS_INIT, STATUS_LOST, STATUS_FLAGGED)
         self.clone = clone
         self.cameras = list(cameras)
         self.opt = options
@@ -197,7 +197,6 @@ class LandmarkTracker:
 
     def step(self, images):
         """Track one frame of V images ((H, W, 3) BGR uint8). Returns (State, FitResult | None, status)."""
-        ok, init_code, lost, flagged = self.status_codes
         lms = self._detect(images)
         self.landmarks.append(lms[0])
         if all(lm is None for lm in lms):            # no face: hold the last state, restart after
@@ -205,7 +204,7 @@ class LandmarkTracker:
             self.restart = True
             held = self.prev.copy() if self.prev is not None else \
                 State(np.zeros(self.clone.n_params), np.eye(3), np.zeros(3))
-            return held, None, lost
+            return held, None, Status.LOST
         restart = self.prev is None or self.restart
         if restart:
             self.work_levels = working_levels(lms, self.opt.fit_iod_px, self.work_levels)
@@ -223,7 +222,7 @@ class LandmarkTracker:
             v, lm = next((v, lm) for v, lm in enumerate(lms) if lm is not None)
             start = self.prev.copy() if self.prev is not None else pnp_pose(self.model, self.cameras[v], lm)
         res = self.fitter.fit(pyr, start, pred, extra=self._extra(lms))
-        status = init_code if restart else ok
+        status = Status.INIT if restart else Status.OK
         nme = np.nan
         if lms[0] is not None:
             nme = region_nme(self.clone, self.cameras[0], res.state, lms[0])["all"]
@@ -232,10 +231,10 @@ class LandmarkTracker:
                 or self._diverged(self.clone, res.state, pred, self.opt)):
             self.restart = True                             # held; the next frame starts from PnP
             held = self.prev if self.prev is not None else start
-            return held.copy(), res, lost
+            return held.copy(), res, Status.LOST
         if self._disagrees(nme) or (self.residuals and res.residual > self.opt.flag_residual
                                     * float(np.median(self.residuals))):
-            status = flagged
+            status = Status.FLAGGED
         else:
             self.residuals.append(res.residual)
         self.prev2 = None if restart else self.prev
@@ -249,7 +248,6 @@ class CheckedTracker:
     when the fitted feature points disagree with the detector by more than `flag_nme`."""
 
     def __init__(self, tracker, landmarker, fps: float = 25.0):
-        from tracker.tracking.track import STATUS_FLAGGED, STATUS_LOST
         self.inner = tracker
         self.clone, self.cameras, self.opt = tracker.clone, tracker.cameras, tracker.opt
         self.landmarker = landmarker
@@ -258,14 +256,12 @@ class CheckedTracker:
         self.nme: list[float] = []
         self.landmarks: list[np.ndarray | None] = []
         self.multi_face_frames = 0
-        self.codes = (STATUS_LOST, STATUS_FLAGGED)
 
     @property
     def retried(self) -> int:
         return self.inner.retried
 
     def step(self, images):
-        lost, flagged = self.codes
         faces = self.landmarker.detect(cv2.cvtColor(images[0], cv2.COLOR_BGR2RGB),
                                        int(round(1000.0 * self.frame / self.fps)))
         self.frame += 1
@@ -276,6 +272,6 @@ class CheckedTracker:
         state, res, status = self.inner.step(images)
         nme = np.nan if lm is None else region_nme(self.clone, self.cameras[0], state, lm)["all"]
         self.nme.append(nme)
-        if status != lost and (lm is None or nme > self.opt.flag_nme):
-            status = flagged
+        if status != Status.LOST and (lm is None or nme > self.opt.flag_nme):
+            status = Status.FLAGGED
         return state, res, status

@@ -162,7 +162,7 @@ def agreement(clone: Clone, camera, track: dict, landmarks: np.ndarray, transcri
     from tracker.tracking.real import region_nme
     from tracker.tracking.fit import State
     from render.camera import so3_exp
-    from tracker.tracking.track import STATUS_NAMES
+    from tracker.tracking.status import Status
 
     P = np.asarray(track["P"], np.float64)
     lm = np.asarray(landmarks, np.float64)
@@ -177,8 +177,8 @@ def agreement(clone: Clone, camera, track: dict, landmarks: np.ndarray, transcri
             regions.setdefault(k, []).append(v)
     runs = closure_events(ap_t)
     status = np.asarray(track["status"])
-    out = {"frames": int(len(P)), "frames_ok": int((status == 0).sum()),
-           "status_counts": {name: int((status == i).sum()) for i, name in enumerate(STATUS_NAMES)},
+    out = {"frames": int(len(P)), "frames_ok": int((status == Status.OK).sum()),
+           "status_counts": {s.label: int((status == s).sum()) for s in Status},
            "lip_aperture_r": round(r, 4),
            "landmark_nme": {k: round(float(np.mean(v)), 5) for k, v in regions.items()},
            "closure_events": [list(map(int, e)) for e in runs],

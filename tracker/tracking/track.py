@@ -15,10 +15,11 @@ The first frame starts from `--init-pose` when given, else from a rough pose (`f
 the face upright, facing camera 0, where the optical axes meet) refined by a coarse grid search over
 translations at the top pyramid level, then Levenberg–Marquardt from the best candidates.
 
-Status per frame: 0 `ok` (tracked), 1 `init` (initialised or re-initialised), 2 `lost` (no face:
-the state is held from the last good frame — lost frames before the first tracked one take its
-state —, or the fit stayed bad after re-initialisation), 3 `flagged` (real video: the fit
-disagrees with the face landmarks or fits far worse than the clip's median; tracker.tracking.real).
+Status per frame (`tracker.tracking.status.Status`): OK (tracked), INIT (initialised or
+re-initialised), LOST (no face: the state is held from the last good frame — lost frames before
+the first tracked one take its state —, or the fit stayed bad after re-initialisation), FLAGGED
+(real video: the fit disagrees with the face landmarks or fits far worse than the clip's median;
+tracker.tracking.real).
 
 Track file (`save_track`): `.npz` with `P` (F, p), `rotation` (F, 3) axis-angle model → world
 (continuous in time), `translation` (F, 3) mm, `residual` (F,) robust RMS grey-level residual,
@@ -43,9 +44,10 @@ from render.files import SEQUENCE_BOUNDS, Outputs, numeric_array, positive_numbe
 from render.errors import FapcloneError
 
 from tracker.tracking.fit import FitOptions, Fitter, State, predict, rough_state
+from tracker.tracking.status import STATUS_NAMES, Status
 
-STATUS_OK, STATUS_INIT, STATUS_LOST, STATUS_FLAGGED = 0, 1, 2, 3
-STATUS_NAMES = ("ok", "init", "lost", "flagged")
+#: Aliases of `Status` kept while other branches still import them (to be removed after the merge).
+STATUS_OK, STATUS_INIT, STATUS_LOST, STATUS_FLAGGED = Status.OK, Status.INIT, Status.LOST, Status.FLAGGED
 TRACK_FORMAT = "fapclone-track"
 TRACK_VERSION = 1
 
@@ -245,7 +247,7 @@ class Tracker:
             res = self.initialise(pyr, self.prev)
             if self._lost(res) or (self.prev is not None and self._jumped(res)):
                 return self._hold(res)
-            return self._accept(res, STATUS_INIT, reset_velocity=True)
+            return self._accept(res, Status.INIT, reset_velocity=True)
         pred = predict(self.prev, self.prev2, self.opt.velocity_damping)
         res = self.fitter.fit(pyr, pred, pred, levels=list(range(self.fitter.n_levels - 1, -1, -1)))
         if self._lost(res):
@@ -256,7 +258,7 @@ class Tracker:
                 res = alt
             if self._lost(res) or self._jumped(res) or self._diverged(res, pred):
                 return self._hold(res)
-            return self._accept(res, STATUS_INIT, reset_velocity=True)
+            return self._accept(res, Status.INIT, reset_velocity=True)
         if self._suspect(res):
             self.retried += 1
             # second opinions: from zero velocity, with more iterations, from the best capture viseme
@@ -270,7 +272,7 @@ class Tracker:
                     self.wins[k] += 1
                 if not self._suspect(res, self.opt.retry_hard if k < 2 else self.opt.retry):
                     break
-        return self._accept(res, STATUS_OK)
+        return self._accept(res, Status.OK)
 
     def _viseme_start(self, pyr, pose: State) -> State:
         """`pose` with P replaced by the clone's capture viseme (or neutral) of lowest cost at the
@@ -302,7 +304,7 @@ class Tracker:
         self.need_init = True
         self.prev2 = None
         held = self.prev if self.prev is not None else res.state
-        return held.copy(), res, STATUS_LOST
+        return held.copy(), res, Status.LOST
 
 
 # ------------------------------------------------------------------ sequence
@@ -441,7 +443,7 @@ def _hold_leading_lost(rows: dict) -> None:
     """Lost frames before the first tracked one have no state to hold: give them the first
     tracked frame's (P, pose), as a lost frame later holds the last good one."""
     status = rows["status"]
-    first = next((n for n, s in enumerate(status) if s != STATUS_LOST), None)
+    first = next((n for n, s in enumerate(status) if s != Status.LOST), None)
     if not first:
         return
     for k in ("P", "rotation", "translation"):
@@ -455,7 +457,7 @@ def _landmark_warnings(clone: Clone, nme: np.ndarray, status: np.ndarray, option
     missing = int(np.isnan(nme).sum())
     if missing:
         out.append(f"no face found in {missing} of {len(nme)} frames")
-    flagged = int((status == STATUS_FLAGGED).sum())
+    flagged = int((status == Status.FLAGGED).sum())
     if flagged:
         out.append(f"{flagged} of {len(nme)} frames flagged (fit disagrees with the landmarks or fits far "
                    f"worse than the clip's median)")
@@ -558,6 +560,9 @@ def load_track(path) -> dict:
                              f"{meta.get('format') if isinstance(meta, dict) else None!r})")
         if meta.get("version") != TRACK_VERSION:
             raise TrackError(f"{path}: unsupported track version {meta.get('version')!r}")
+        names = meta.get("status_names", list(STATUS_NAMES))
+        if names != list(STATUS_NAMES):
+            raise TrackError(f"{path}: status names {names!r} are not {list(STATUS_NAMES)!r}")
     out = _check_track(data, str(path))
     out["fps"] = positive_number(data.get("fps", 25.0), f"{path}: fps", TrackError)
     views = meta.get("views", [])
