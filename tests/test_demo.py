@@ -83,10 +83,11 @@ def test_side_by_side_panels_are_capped(tmp_path, default_clone, other_clone):
     cam = pinhole_camera((1440, 1152))
     s = rough_state(default_clone, [cam])
     F, p = 2, default_clone.n_params
-    track = {"P": np.zeros((F, p)), "rotation": np.tile(s.rotation, (F, 1)), "translation": np.tile(s.t, (F, 1))}
+    from tracker.tracking.sequence import Track
+    track = Track(P=np.zeros((F, p)), rotation=np.tile(s.rotation, (F, 1)), translation=np.tile(s.t, (F, 1)))
     views = [(np.full((1152, 1440, 3), 90, np.uint8),)] * F
     write_videos(default_clone, other_clone, [cam], views, tmp_path, track, np.zeros((F, p)),
-                 np.zeros((F, other_clone.n_params)), track["rotation"], 25.0)
+                 np.zeros((F, other_clone.n_params)), track.rotation, 25.0)
     sbs, ov = cv2.VideoCapture(str(tmp_path / "side_by_side.mp4")), cv2.VideoCapture(str(tmp_path / "overlay.mp4"))
     assert sbs.get(cv2.CAP_PROP_FRAME_HEIGHT) == SIDE_BY_SIDE_MAX_HEIGHT == 720
     assert sbs.get(cv2.CAP_PROP_FRAME_WIDTH) == 3 * 900 + 2 * 2

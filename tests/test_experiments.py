@@ -23,7 +23,7 @@ def gt36(default_clone):
 
 @pytest.fixture(scope="module")
 def rd36(default_clone, gt36):
-    return ex.rate_distortion(default_clone, gt36["P"], gt36["fps"])
+    return ex.rate_distortion(default_clone, gt36.P, gt36.fps)
 
 
 def test_kbps_at_interpolates_flags_and_misses():
@@ -85,7 +85,8 @@ def test_rd_files(tmp_path, rd36):
 
 
 def test_cross_clone_closures_and_placement(default_clone, other_clone, gt36):
-    P, cl = gt36["P"][:250], gt36["closures"][gt36["closures"] < 250]
+    closures = ex.closures_of(gt36)
+    P, cl = gt36.P[:250], closures[closures < 250]
     r = ex.cross_clone(default_clone, [default_clone, other_clone], P, cl)
     d, o = r["clones"]["default"], r["clones"]["other"]
     assert r["lips_closed_on_all"] and d["closure_gap_max_mm"] < 1.0 and o["closure_gap_max_mm"] < 1.0
@@ -117,14 +118,14 @@ def test_cli_rate_distortion_and_cross_clone(tmp_path, capsys, default_clone):
     assert main(["experiment", "rate-distortion", "--input", str(inp), "--quants", "1,8,31",
                  "--out", str(tmp_path / "rd"), "--json", "--curves", "seed"]) == 0
     js = json.loads(capsys.readouterr().out)
-    assert js["curves"]["reference"]["fap_quant"] == [1, 8, 31] and js["frames"] == len(src["P"])
+    assert js["curves"]["reference"]["fap_quant"] == [1, 8, 31] and js["frames"] == len(src.P)
     for f in ("rate_distortion.json", "rate_distortion.png", "rate_distortion.csv"):
         assert (tmp_path / "rd" / f).stat().st_size > 0
     assert main(["experiment", "cross-clone", "--input", str(inp), "--out", str(tmp_path / "cc")]) == 0
     out = capsys.readouterr().out
     assert "closure gap" in out and (tmp_path / "cc" / "cross_clone.png").stat().st_size > 10000
     js = json.loads((tmp_path / "cc" / "cross_clone.json").read_text())
-    assert set(js["clones"]) == {"default", "other"} and js["closure_frames"] == src["closures"].tolist()
+    assert set(js["clones"]) == {"default", "other"} and js["closure_frames"] == ex.closures_of(src).tolist()
 
 
 BEST8 = [3, 7, 14, 21, 39, 41, 51, 58]
@@ -134,7 +135,7 @@ BEST8 = [3, 7, 14, 21, 39, 41, 51, 58]
 def rd_model(default_clone):
     """Every curve (the seed's and issue 14's) on 8 s of speech, I plane every 2 s."""
     src = ex.synthetic_params(default_clone, 8.0, 0)
-    return ex.rate_distortion(default_clone, src["P"], src["fps"], [10, 18, 26, 31], 50,
+    return ex.rate_distortion(default_clone, src.P, src.fps, [10, 18, 26, 31], 50,
                               curves=ex.ALL_CURVES, best8=BEST8)
 
 
@@ -177,7 +178,7 @@ def test_rd_subset_beats_the_papers_8(default_clone):
     from tracker.fap.convert import stream_from_params
     from tracker.fap.interpret import Interpreter
     from tracker.fap.psnr import fap_psnr
-    P = ex.synthetic_params(default_clone, 12.0, 1)["P"]
+    P = ex.synthetic_params(default_clone, 12.0, 1).P
     qs = list(range(6, 32, 3))
     S = ex.rd_subset(default_clone, P, 25.0, 50, qs)
     assert len(S) == 8 and set(S) <= set(realised_faps(default_clone)) and S != list(PAPER_8_FAPS)
@@ -222,3 +223,21 @@ def test_cli_bad_input_exit_2(tmp_path, args, msg):
     assert r.returncode == 2 and msg in r.stderr and "Traceback" not in r.stderr
     assert len(r.stderr.strip().splitlines()) == 1
     assert not (tmp_path / "o" / "rate_distortion.json").exists()
+
+
+def test_load_params_reads_a_ground_truth_as_a_track(tmp_path, default_clone):
+    """load_params and synthetic_params give the same Track: P, pose, fps and the phones (closures)."""
+    from tracker.rig.synth import SynthOptions, plan
+    from tracker.tracking.sequence import Track
+    src = ex.synthetic_params(default_clone, 4.0, 2)
+    rec = plan(default_clone, SynthOptions(seconds=4.0, seed=2))
+    np.savez(tmp_path / "gt.npz", P=rec.P, rotation=rec.rotation, fps=25.0,
+             phones=np.array([p[0] for p in rec.phones]), phone_frames=np.array([p[1:] for p in rec.phones]))
+    t = ex.load_params(tmp_path / "gt.npz", default_clone)
+    assert isinstance(t, Track) and isinstance(src, Track)
+    assert np.array_equal(t.P, src.P) and np.array_equal(t.rotation, src.rotation) and t.translation is None
+    assert t.phones == src.phones and len(ex.closures_of(t)) > 0
+    assert np.array_equal(ex.closures_of(t), ex.closures_of(src)) and t.source == str(tmp_path / "gt.npz")
+    np.savez(tmp_path / "nop.npz", rotation=rec.rotation)
+    with pytest.raises(ex.ExperimentError, match="no 'P' array"):
+        ex.load_params(tmp_path / "nop.npz", default_clone)

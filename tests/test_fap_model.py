@@ -43,7 +43,7 @@ def gt8(default_clone):
 
 @pytest.fixture(scope="module")
 def ref8(default_clone, gt8):
-    return stream_from_params(default_clone, gt8["P"], None, 25.0, realised_faps(default_clone))
+    return stream_from_params(default_clone, gt8.P, None, 25.0, realised_faps(default_clone))
 
 
 # ------------------------------------------------------------- the classic coder is unchanged
@@ -77,7 +77,7 @@ def test_encode_segments_matches_encode_and_default_ranges(ref8):
 
 # ---------------------------------------------------------------- model-aware encoder
 def test_model_stream_decodes_with_the_plain_decoder(default_clone, gt8, ref8):
-    P = gt8["P"]
+    P = gt8.P
     it = Interpreter(default_clone)
     for opt in (ModelOptions(16, 50), ModelOptions(16, 50, max_skip=6)):
         r = encode_model(P, default_clone, PAPER_8_FAPS, 25.0, opt)
@@ -104,7 +104,7 @@ def test_model_stream_decodes_with_the_plain_decoder(default_clone, gt8, ref8):
 def test_model_aware_beats_classic_at_equal_rate(default_clone, gt8, ref8):
     """At each fap_quant the model-aware levels give a higher interpreted PSNR than the classic
     coder's, and over the sweep the rate at 30 dB is lower (8 s of speech, the paper's 8)."""
-    P = gt8["P"]
+    P = gt8.P
     it = Interpreter(default_clone)
     s8 = stream_from_params(default_clone, P, None, 25.0, list(PAPER_8_FAPS))
     qs = (12, 16, 20, 24, 28)
@@ -121,7 +121,7 @@ def test_model_aware_beats_classic_at_equal_rate(default_clone, gt8, ref8):
 
 
 def test_rate_target_met_with_per_segment_quant(default_clone, gt8):
-    P = gt8["P"]
+    P = gt8.P
     r, looser = encode_model_rates(P, default_clone, BEST8, [0.65, 0.75], 25.0, ModelOptions(max_skip=6))
     for t, x in ((0.65, r), (0.75, looser)):
         assert x.bits <= t * 1000 * len(P) / 25.0 and x.kbps > t - 0.03
@@ -153,7 +153,7 @@ def test_bad_requests(default_clone, gt8):
 
 def test_projection_and_stream_input(default_clone, gt8, ref8):
     """A .fap input is projected onto the model (eq. 2 over its FAPs); frame gaps are filled in P."""
-    assert np.abs(project(ref8, default_clone) - gt8["P"]).max() < 0.06     # integer FAPs: ≤ 0.048 (docs/fap.md)
+    assert np.abs(project(ref8, default_clone) - gt8.P).max() < 0.06     # integer FAPs: ≤ 0.048 (docs/fap.md)
     keep = np.ones(ref8.n_frames, bool)
     keep[[5, 6, 77]] = False
     holed = type(ref8)(25.0, ref8.frames[keep] + 10, ref8.masks[keep], ref8.values[keep],
@@ -203,7 +203,7 @@ def test_temporal_regularisation_gain_on_classic_streams(default_clone, gt8, ref
     """Same classic bitstreams: eq. 2 < eq. 2 + causal Kalman < eq. 2 + fixed-lag smoother."""
     it = Interpreter(default_clone)
     for faps in (realised_faps(default_clone), list(PAPER_8_FAPS)):
-        st = stream_from_params(default_clone, gt8["P"], None, 25.0, faps)
+        st = stream_from_params(default_clone, gt8.P, None, 25.0, faps)
         res = decode(encode(st, 24, 50).data)
         base = fap_psnr(ref8, it.interpret_stream(res.stream)[0])[0]
         causal = fap_psnr(ref8, sm.interpret_decoded(it, res.stream, sm.Decoder("kalman", lag=0), res.intra)[0])[0]

@@ -242,7 +242,7 @@ def bench_track(speaker="default", synth=None, options=None, monocular: bool = F
     from tracker.rig.calibration import Calibration, read_calibration
     from tracker.rig.synth import SynthOptions, synthesize
     from tracker.tracking.evaluate import evaluate, load_groundtruth
-    from tracker.tracking.track import TrackOptions, save_track, track_videos
+    from tracker.tracking.track import TrackOptions, track_videos
 
     sopt = synth or SynthOptions(seconds=10.0, noise=2 / 255)
     options = options or TrackOptions()
@@ -261,21 +261,22 @@ def bench_track(speaker="default", synth=None, options=None, monocular: bool = F
         if monocular:
             cams = Calibration([cal.cameras[0]], [0], cal.info)
             videos = videos[:1]
-        track = track_videos(clone, cams, videos, options, on_frame=stage("track"))
+        run = track_videos(clone, cams, videos, options, on_frame=stage("track"))
+        track, st = run.track, run.stats
         if keep:
-            save_track(out / "track.npz", track)
+            track.save(out / "track.npz")
         result = evaluate(clone, track, load_groundtruth(out / "groundtruth.npz"))
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else None
-    return {"fps": round(track["tracking_fps"], 2), "fps_cpu": round(track["tracking_fps_cpu"], 2),
-            "fps_steady": round(track["steady_fps"], 2), "fps_steady_cpu": round(track["steady_fps_cpu"], 2),
-            "first_frame_seconds": round(track["first_frame_seconds"], 3),
-            "first_frame_cpu_seconds": round(track["first_frame_cpu_seconds"], 3), **result,
+    return {"fps": round(st.tracking_fps, 2), "fps_cpu": round(st.tracking_fps_cpu, 2),
+            "fps_steady": round(st.steady_fps, 2), "fps_steady_cpu": round(st.steady_fps_cpu, 2),
+            "first_frame_seconds": round(st.first_frame_seconds, 3),
+            "first_frame_cpu_seconds": round(st.first_frame_cpu_seconds, 3), **result,
             "speaker": str(speaker), "width": sopt.width, "height": sopt.height,
             "views": 1 if monocular else 2, "seconds": sopt.seconds, "noise": sopt.noise,
             "blackout": None if sopt.blackout is None else f"{sopt.blackout[0]}:{sopt.blackout[1]}",
             "light_drift": sopt.light_drift,
-            "iterations_mean": float(np.mean(track["iterations"])), "retried_frames": track["retried_frames"],
-            "synth_seconds": round(synth_s, 2), "track_seconds": round(track["seconds"], 2),
+            "iterations_mean": float(np.mean(track.iterations)), "retried_frames": st.retried_frames,
+            "synth_seconds": round(synth_s, 2), "track_seconds": round(st.seconds, 2),
             "device": options.fit.device, "load_average_1min": load}
 
 
@@ -302,11 +303,6 @@ def bench_calibrate(data, repeat: int = 3) -> dict:
 #: Targets of `bench real` (issue 11).
 REAL_TARGETS = {"lip_aperture_r": 0.9, "landmark_nme_lips": 0.03, "face_psnr_db": 28.0,
                 "tracking_fps": 15.0, "clone_seconds": 60.0}
-
-
-def _subset(track: dict, lo: int, hi: int) -> dict:
-    return {k: (v[lo:hi] if isinstance(v, np.ndarray) and v.ndim >= 1 and len(v) == len(track["P"]) else v)
-            for k, v in track.items()}
 
 
 def bench_real(videos, clone=None, transcripts=None, split: bool = False, fov_deg: float | None = None,
@@ -352,23 +348,24 @@ def bench_real(videos, clone=None, transcripts=None, split: bool = False, fov_de
             build_s = time.perf_counter() - t0
         else:
             c = fixed
-        track = track_videos(c, cal, [str(video)], options,
-                             on_frame=lambda d, t: report(f"track {Path(video).stem}", d, t))
+        run = track_videos(c, cal, [str(video)], options,
+                           on_frame=lambda d, t: report(f"track {Path(video).stem}", d, t))
+        track = run.track
         lo = half
         cam = cal.cameras[0]
         rgb = (f for n, f in rgb_frames(video) if n >= lo)
-        psnr = face_psnr(c, cam, _subset(track, lo, len(track["P"])), rgb)
+        psnr = face_psnr(c, cam, track.frames(lo, track.n_frames), rgb)
         name = Path(video).name
         text = texts.get(name) or texts.get(Path(video).stem)
-        m = agreement(c, cam, _subset(track, lo, len(track["P"])), track["landmarks"][lo:], text, psnr)
+        m = agreement(c, cam, track.frames(lo, track.n_frames), track.landmarks[lo:], text, psnr)
         if split:   # bilabials have no timings: closures are counted over the whole clip
-            whole = agreement(c, cam, track, track["landmarks"], text)
+            whole = agreement(c, cam, track, track.landmarks, text)
             m.update({k: whole[k] for k in ("closure_events", "closures_found", "closures_expected",
                                             "all_closures_found") if k in whole})
-        m.update(video=str(video), clone=c.name, tracking_fps=round(track["tracking_fps"], 2),
-                 tracking_fps_cpu=round(track["tracking_fps_cpu"], 2),
+        m.update(video=str(video), clone=c.name, tracking_fps=round(run.stats.tracking_fps, 2),
+                 tracking_fps_cpu=round(run.stats.tracking_fps_cpu, 2),
                  clone_seconds=None if build_s is None else round(build_s, 2),
-                 measured_frames=[lo, len(track["P"])])
+                 measured_frames=[lo, track.n_frames])
         clips.append(m)
         report("clips", i + 1, len(videos))
 

@@ -17,13 +17,16 @@ translation); `other` is placed by its own rig framing plus the tracked translat
 from __future__ import annotations
 
 import time
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from render.errors import FapcloneError
 from render.files import Outputs, write_json
 
+from tracker.tracking.sequence import Track, TrackRun
 from tracker.tracking.status import Status
 
 
@@ -56,8 +59,8 @@ def synth_step(clone, out: Path, seconds: float, seed: int, on_frame=None) -> di
                       on_frame=on_frame)
 
 
-def track_step(clone, rec: Path, out: Path, on_frame=None) -> dict:
-    """Track the recording's two views; write track.npz/.csv; returns the track dict."""
+def track_step(clone, rec: Path, out: Path, on_frame=None) -> TrackRun:
+    """Track the recording's two views; write track.npz/.csv; returns the TrackRun."""
     from tracker.tracking.track import save_track, track_videos
     track = track_videos(clone, rec / "calib.json", [str(rec / "view0.mp4"), str(rec / "view1.mp4")],
                          on_frame=on_frame)
@@ -65,7 +68,7 @@ def track_step(clone, rec: Path, out: Path, on_frame=None) -> dict:
     return track
 
 
-def accuracy_step(clone, track: dict, rec: Path) -> dict:
+def accuracy_step(clone, track: Track, rec: Path) -> dict:
     """Tracking accuracy against the recording's ground truth (tracker.tracking.evaluate)."""
     from tracker.tracking.evaluate import evaluate
     return evaluate(clone, track, rec / "groundtruth.npz")
@@ -99,7 +102,7 @@ def _frames(path: Path):
     return (f for _, f in rgb_frames(path))
 
 
-def videos_step(default, other, rec: Path, out: Path, track: dict, P_def, P_oth, rot_dec, fps: float,
+def videos_step(default, other, rec: Path, out: Path, track: Track, P_def, P_oth, rot_dec, fps: float,
                 on_progress=None) -> None:
     """side_by_side.mp4 (view 0 | default reconstructed | other) and overlay.mp4 (model on both views)."""
     from tracker.rig.calibration import load_calibration
@@ -108,7 +111,7 @@ def videos_step(default, other, rec: Path, out: Path, track: dict, P_def, P_oth,
     write_videos(default, other, cams, views, out, track, P_def, P_oth, rot_dec, fps, on_progress=on_progress)
 
 
-def write_videos(clone, other, cams, views, out: Path, track: dict, P_self, P_oth, rot_dec, fps: float,
+def write_videos(clone, other, cams, views, out: Path, track: Track, P_self, P_oth, rot_dec, fps: float,
                  lighting=None, on_progress=None) -> None:
     """side_by_side.mp4 (view 0 | `clone` playing the decoded stream | `other` playing it) and
     overlay.mp4 (the tracked model drawn on every view, the paper's Fig. 4).
@@ -128,7 +131,7 @@ def write_videos(clone, other, cams, views, out: Path, track: dict, P_self, P_ot
     from tracker.rig.video import VideoWriter
 
     cam = cams[0]
-    trans_o = placed_like(clone, other, cam, track["translation"])
+    trans_o = placed_like(clone, other, cam, track.translation)
     # the side-by-side panels at most SIDE_BY_SIDE_MAX_HEIGHT high: three 1080p panels would make a
     # 5764-pixel-wide video that common players refuse (and rendering them would dominate the demo)
     scale = min(1.0, SIDE_BY_SIDE_MAX_HEIGHT / cam.height)
@@ -150,10 +153,10 @@ def write_videos(clone, other, cams, views, out: Path, track: dict, P_self, P_ot
     try:
         with Renderer(clone, lighting=lighting) as rd:
             for n, frame in zip(range(F), views):
-                a = rd.render(cam, P_self[n], rot_dec[n], track["translation"][n])
+                a = rd.render(cam, P_self[n], rot_dec[n], track.translation[n])
                 b = cv2.imdecode(other_png[n], cv2.IMREAD_UNCHANGED)
                 img = side_by_side([frame[0], a, b], labels=labels, height=cam.height)
-                pose = (track["P"][n], track["rotation"][n], track["translation"][n])
+                pose = (track.P[n], track.rotation[n], track.translation[n])
                 ov = side_by_side([overlay_frame(v, clone, c, *pose) for v, c in zip(frame, cams)],
                                   labels=view_labels[:len(cams)])
                 if sbs is None:
@@ -173,20 +176,37 @@ def write_videos(clone, other, cams, views, out: Path, track: dict, P_self, P_ot
     overlay.close()
 
 
-def code_step(clone, track: dict, fps: float, out: Path, quant: int, interpreters) -> dict:
-    """speech.fap (the realised speech FAPs + head rotation 48–50), speech.fba (fap_quant `quant`,
-    an I plane a second), decoded and interpreted (eq. 2) by each clone of `interpreters`.
+@dataclass(frozen=True)
+class Coded:
+    """`code_step`'s result.
 
-    Returns: stream, enc (EncodeResult), dec (decoded stream), P (per interpreter name: (F, p)),
-    interpreted (the first interpreter's regenerated stream), rot_dec (F, 3), faps.
+    Attributes:
+        stream: the FAP stream of the track (`tracker.fap.stream.FapStream`); enc: its
+            `EncodeResult`; dec: the decoded stream.
+        P: per interpreter name the interpreted P (F, p).
+        interpreted: the first interpreter's regenerated stream; rot_dec: (F, 3) the decoded head
+            rotation (FAPs 48–50); faps: the coded FAP numbers.
     """
+
+    stream: Any
+    enc: Any
+    dec: Any
+    P: dict
+    interpreted: Any
+    rot_dec: np.ndarray
+    faps: list
+
+
+def code_step(clone, track: Track, fps: float, out: Path, quant: int, interpreters) -> Coded:
+    """speech.fap (the realised speech FAPs + head rotation 48–50), speech.fba (fap_quant `quant`,
+    an I plane a second), decoded and interpreted (eq. 2) by each clone of `interpreters` (`Coded`)."""
     from tracker.convert import write_fap_files
     from tracker.fap.codec import decode
     from tracker.fap.convert import head_rotation
     from tracker.fap.fapfile import write_fap
     from tracker.fap.interpret import Interpreter
 
-    files = write_fap_files(clone, track["P"], track["rotation"], fps, out, "speech", quant)
+    files = write_fap_files(clone, track.P, track.rotation, fps, out, "speech", quant)
     stream, enc, faps = files.stream, files.encoded, files.faps
     dec = decode(files.fba.read_bytes()).stream
     write_fap(dec, out / "decoded.fap")
@@ -195,8 +215,7 @@ def code_step(clone, track: dict, fps: float, out: Path, quant: int, interpreter
         regen, P[c.name] = Interpreter(c).interpret_stream(dec)
         interpreted = regen if interpreted is None else interpreted
     rot_dec = head_rotation(np.where(dec.masks[:, 47:50], dec.values[:, 47:50], 0))
-    return {"stream": stream, "enc": enc, "dec": dec, "P": P, "interpreted": interpreted, "rot_dec": rot_dec,
-            "faps": faps}
+    return Coded(stream, enc, dec, P, interpreted, rot_dec, list(faps))
 
 
 def run_demo(out: Path, seconds: float, seed: int = 0, quant: int = 1, on_step=None,
@@ -219,7 +238,7 @@ def run_demo(out: Path, seconds: float, seed: int = 0, quant: int = 1, on_step=N
 def _run_demo(out: Path, final: Path, seconds: float, seed: int, quant: int, on_step, on_progress) -> dict:
     """run_demo's steps, writing into the staging folder `out` (`final`: the folder's name to report)."""
     from tracker.clones.speakers import get_clone
-    from tracker.experiments import load_params, run_cross_clone, run_rate_distortion
+    from tracker.experiments import closures_of, load_params, run_cross_clone, run_rate_distortion
     from tracker.fap.convert import realised_faps
     from tracker.fap.psnr import fap_psnr
 
@@ -232,32 +251,33 @@ def _run_demo(out: Path, final: Path, seconds: float, seed: int, quant: int, on_
     with step("synthesise"):
         syn = synth_step(default, rec, seconds, seed, on_frame=stage("synth"))
     with step("track"):
-        track = track_step(default, rec, out, on_frame=stage("track"))
+        run = track_step(default, rec, out, on_frame=stage("track"))
+        track = run.track
     with step("accuracy"):
         acc = accuracy_step(default, track, rec)
     fps = float(syn["fps"])
     with step("FAP code / decode / interpret"):
         coded = code_step(default, track, fps, out, quant, [default, other])
-        stream, enc, dec = coded["stream"], coded["enc"], coded["dec"]
-        P_def, P_oth, rot_dec, faps = coded["P"][default.name], coded["P"][other.name], coded["rot_dec"], coded["faps"]
+        stream, enc, dec = coded.stream, coded.enc, coded.dec
+        P_def, P_oth, rot_dec, faps = coded.P[default.name], coded.P[other.name], coded.rot_dec, coded.faps
         speech = realised_faps(default)
         psnr = {"decoded_db": round(fap_psnr(stream, dec, speech)[0], 3),
-                "interpreted_db": round(fap_psnr(stream, coded["interpreted"], speech)[0], 3),
+                "interpreted_db": round(fap_psnr(stream, coded.interpreted, speech)[0], 3),
                 "decoded_head_db": round(fap_psnr(stream, dec, [48, 49, 50])[0], 3)}
     with step("videos"):
         videos_step(default, other, rec, out, track, P_def, P_oth, rot_dec, fps, on_progress=report)
     params = load_params(rec / "groundtruth.npz", default)
-    tracked = {"P": np.asarray(track["P"], np.float64), "fps": fps, "closures": params["closures"],
-               "source": str(final / "track.npz")}
+    # the tracked P with the ground truth's phones (closures)
+    tracked = Track(P=track.P, fps=fps, phones=params.phones, source=str(final / "track.npz"))
     with step("rate-distortion"):
         rd = run_rate_distortion(default, tracked, out, on_progress=stage("rate-distortion"))
     with step("cross-clone"):
-        cc = run_cross_clone(default, other, tracked, out, quant) if len(params["closures"]) else None
+        cc = run_cross_clone(default, other, tracked, out, quant) if len(closures_of(params)) else None
     summary = {
         "out": str(final), "seconds": seconds, "frames": syn["frames"], "fps": fps,
         "synth_frames_per_s": syn["frames_per_second"],
-        "tracking": {"frames_per_s": round(float(track.get("tracking_fps", 0.0)), 3),
-                     "frames_ok": int(np.sum(np.asarray(track["status"]) == Status.OK)), "accuracy": acc},
+        "tracking": {"frames_per_s": round(run.stats.tracking_fps, 3),
+                     "frames_ok": track.count(Status.OK), "accuracy": acc},
         "fap": {"faps": faps, "n_faps": len(faps), "quant": quant, "kbps": round(enc.kbps(fps), 4),
                 "bits": enc.bits, "psnr": psnr},
         "rate_distortion": {k: rd[k] for k in ("n_measured_faps", "regularization_gain_db_median",
@@ -307,7 +327,7 @@ def _run_real_demo(video, out: Path, final: Path, quant, fov_deg, landmarker, tr
     from tracker.fap.psnr import fap_psnr
     from tracker.rig.calibration import DEFAULT_FOV_DEG, single_view_calibration
     from tracker.tracking.real_eval import agreement, face_psnr, read_transcripts
-    from tracker.tracking.track import TrackOptions, save_track, track_videos
+    from tracker.tracking.track import TrackOptions, track_videos
 
     video = Path(video)
     fov = DEFAULT_FOV_DEG if fov_deg is None else fov_deg
@@ -322,19 +342,20 @@ def _run_real_demo(video, out: Path, final: Path, quant, fov_deg, landmarker, tr
         save(clone, out / "speaker.npz")
     cal = single_view_calibration(video, fov)
     with step("track"):
-        track = track_videos(clone, cal, [str(video)], TrackOptions(landmarker=landmarker),
-                             on_frame=stage("track"))
-        save_track(out / "track.npz", track, csv=out / "track.csv")
-    fps = float(track["fps"])
+        run = track_videos(clone, cal, [str(video)], TrackOptions(landmarker=landmarker),
+                           on_frame=stage("track"))
+        track = run.track
+        track.save(out / "track.npz", csv=out / "track.csv")
+    fps = track.fps
     with step("FAP code / decode / interpret"):
         coded = code_step(clone, track, fps, out, quant, [clone, other])
         speech = realised_faps(clone)
-        psnr = {"decoded_db": round(fap_psnr(coded["stream"], coded["dec"], speech)[0], 3),
-                "interpreted_db": round(fap_psnr(coded["stream"], coded["interpreted"], speech)[0], 3)}
+        psnr = {"decoded_db": round(fap_psnr(coded.stream, coded.dec, speech)[0], 3),
+                "interpreted_db": round(fap_psnr(coded.stream, coded.interpreted, speech)[0], 3)}
     unlit = Lighting(ambient=1.0, diffuse=0.0)
     with step("videos"):
         write_videos(clone, other, cal.cameras, ((f,) for f in _frames(video)), out, track,
-                     coded["P"][clone.name], coded["P"][other.name], coded["rot_dec"], fps, lighting=unlit,
+                     coded.P[clone.name], coded.P[other.name], coded.rot_dec, fps, lighting=unlit,
                      on_progress=report)
     with step("metrics"):
         if transcripts is None and (video.parent / "transcripts.csv").is_file():
@@ -342,14 +363,14 @@ def _run_real_demo(video, out: Path, final: Path, quant, fov_deg, landmarker, tr
         texts = read_transcripts(transcripts) if transcripts else {}
         text = texts.get(video.name) or texts.get(video.stem)
         face = face_psnr(clone, cal.cameras[0], track, _frames(video))
-        metrics = agreement(clone, cal.cameras[0], track, track["landmarks"], text, face)
+        metrics = agreement(clone, cal.cameras[0], track, track.landmarks, text, face)
     metrics.update({
-        "video": str(video), "out": str(final), "frames": int(len(track["P"])), "fps": fps,
+        "video": str(video), "out": str(final), "frames": track.n_frames, "fps": fps,
         "clone": {k: build[k] for k in ("variance_explained", "total", "noise_floor_mm", "key_frames",
                                         "seconds", "fapu_mm")},
-        "tracking_fps": round(float(track["tracking_fps"]), 3), "warnings": track.get("warnings", []),
-        "fap": {"faps": coded["faps"], "n_faps": len(coded["faps"]), "quant": quant,
-                "kbps": round(coded["enc"].kbps(fps), 4), "bits": coded["enc"].bits, "psnr": psnr},
+        "tracking_fps": round(run.stats.tracking_fps, 3), "warnings": list(run.warnings),
+        "fap": {"faps": coded.faps, "n_faps": len(coded.faps), "quant": quant,
+                "kbps": round(coded.enc.kbps(fps), 4), "bits": coded.enc.bits, "psnr": psnr},
         "step_seconds": step.times, "total_seconds": round(time.perf_counter() - t_start, 2),
     })
     metrics["files"] = _written(out) + ["real_metrics.json"]

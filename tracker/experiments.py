@@ -31,7 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
-from render.files import SEQUENCE_BOUNDS, atomic_write, numeric_array, positive_number, read_npz, real_array, write_json
+from render.files import atomic_write, write_json
 from render.errors import FapcloneError
 
 from tracker.fap.codec import adaptive_bits, decode, encode, encode_segments
@@ -41,6 +41,7 @@ from tracker.fap.model_coding import MAX_SKIP, ModelOptions, encode_model, encod
 from tracker.fap.psnr import fap_psnr, psnr_arrays
 from tracker.fap.smoothing import Decoder, interpret_decoded
 from tracker.fap.tables import FAPS, LIP_FAPS, PAPER_8_FAPS
+from tracker.tracking.sequence import Track, TrackError
 
 #: The standard's whole fap_quant range (0 is lossless).
 QUANTS = tuple(range(1, 32))
@@ -114,19 +115,19 @@ class ExperimentError(FapcloneError):
 
 
 # ------------------------------------------------------------------ inputs
-def synthetic_params(clone, seconds: float = 36.0, seed: int = 0, fps: float = 25.0) -> dict:
+def synthetic_params(clone, seconds: float = 36.0, seed: int = 0, fps: float = 25.0) -> Track:
     """The ground-truth trajectory a synthetic recording of `clone` would have (no rendering).
 
     Returns:
-        dict P (F, p), rotation (F, 3), fps, closures (K,) int frame indices of bilabial closures,
-        source (str).
+        Track: P (F, p), rotation (F, 3), translation (F, 3), fps, the phones (`closures_of`: the
+        bilabial closures), source (a description).
     """
     from tracker.rig.synth import SynthOptions, plan
     opt = SynthOptions(seconds=seconds, seed=seed, fps=fps)
     rec = plan(clone, opt)
-    return {"P": rec.P, "rotation": rec.rotation, "fps": float(fps),
-            "closures": closure_frames([p[0] for p in rec.phones], [p[1:] for p in rec.phones]),
-            "source": f"synthetic trajectory of {clone.name!r} ({seconds:g} s, seed {seed})"}
+    return Track(P=rec.P, rotation=rec.rotation, translation=rec.translation, fps=float(fps), clone=clone.name,
+                 phones=tuple((str(p[0]), int(p[1]), int(p[2])) for p in rec.phones),
+                 source=f"synthetic trajectory of {clone.name!r} ({seconds:g} s, seed {seed})")
 
 
 def closure_frames(labels, spans) -> np.ndarray:
@@ -136,32 +137,25 @@ def closure_frames(labels, spans) -> np.ndarray:
     return np.unique(np.concatenate(out)) if out else np.zeros(0, np.int64)
 
 
-def load_params(path, clone) -> dict:
-    """P and what goes with it from a groundtruth.npz (tracker.rig.synth) or a track .npz (the tracker).
+def closures_of(track: Track) -> np.ndarray:
+    """(K,) the frames of a sequence's bilabial closures (`closure_frames` of its phones; empty
+    without phones)."""
+    return closure_frames([p[0] for p in track.phones], [p[1:] for p in track.phones])
 
-    Returns:
-        dict P (F, p), rotation (F, 3) or None, fps, closures (K,) (empty without phones), source.
-    """
-    p = Path(path)
-    d = read_npz(p, "input", ExperimentError)
-    if "P" not in d:
-        raise ExperimentError(f"{path}: no 'P' array (a groundtruth.npz or track .npz holds one)")
-    P = numeric_array(d["P"], f"{path}: P", ExperimentError)
-    if P.ndim != 2 or P.shape[1] != clone.n_params or len(P) < 2 or not np.all(np.isfinite(P)):
+
+def load_params(path, clone) -> Track:
+    """P and what goes with it from a groundtruth.npz (tracker.rig.synth) or a track .npz (the tracker)
+    (`Track.load`: P required, rotation None when absent), checked for the clone: at least 2 frames of
+    its p parameters. ExperimentError naming the file."""
+    try:
+        t = Track.load(path, require=("P",), what="input")
+    except TrackError as e:
+        raise ExperimentError(str(e).replace("input lacks P", "no 'P' array (a groundtruth.npz or track .npz "
+                                                                "holds one)")) from None
+    if t.n_params != clone.n_params or t.n_frames < 2:
         raise ExperimentError(f"{path}: P must be finite (F >= 2, {clone.n_params}) for clone "
-                              f"{clone.name!r}, got {P.shape}")
-    if np.abs(P).max() > SEQUENCE_BOUNDS["P"]:
-        raise ExperimentError(f"{path}: P has values beyond ±{SEQUENCE_BOUNDS['P']:g}")
-    rot = d.get("rotation")
-    rot = np.asarray(rot, np.float64) if rot is not None and np.shape(rot) == (len(P), 3) else None
-    if rot is not None:
-        rot = real_array(rot, f"{path}: rotation", error=ExperimentError,
-                         bounds=(-SEQUENCE_BOUNDS["rotation"], SEQUENCE_BOUNDS["rotation"]))
-    fps = positive_number(d.get("fps", 25.0), f"{path}: fps", ExperimentError, maximum=1000.0)
-    closures = np.zeros(0, np.int64)
-    if "phones" in d and "phone_frames" in d:
-        closures = closure_frames(d["phones"], d["phone_frames"])
-    return {"P": P, "rotation": rot, "fps": fps, "closures": closures, "source": str(p)}
+                              f"{clone.name!r}, got {t.P.shape}")
+    return t
 
 
 # ----------------------------------------------------------- FAP subsets
@@ -365,7 +359,7 @@ def _train_best8(clone, P, fps, intra_period):
     """`rd_subset` on the clone's synthetic speech of seed TRAIN_SEED (36 s), else on P."""
     from tracker.rig.synth import SynthError
     try:
-        train = synthetic_params(clone, 36.0, TRAIN_SEED, fps)["P"]
+        train = synthetic_params(clone, 36.0, TRAIN_SEED, fps).P
         where = f"synthetic speech of {clone.name!r}, seed {TRAIN_SEED} (36 s)"
     except SynthError:
         train, where = P, "the scored input itself (the clone has no capture visemes)"
@@ -665,23 +659,25 @@ def run_rate_distortion(clone, params: dict, out: Path, intra_period: int = 25, 
                         on_progress=None, curves=CURVES, best8=None) -> dict:
     """Run the experiment and write rate_distortion.json/.png/.csv into `out`; returns the result.
 
-    `params`: `load_params` / `synthetic_params`' dict; on_progress(done, total) per bitstream.
+    `params`: `load_params` / `synthetic_params`' Track; on_progress(done, total) per bitstream.
     """
-    res = rate_distortion(clone, params["P"], params["fps"], list(quants or QUANTS), intra_period,
+    res = rate_distortion(clone, params.P, params.fps, list(quants or QUANTS), intra_period,
                           on_progress=on_progress, curves=curves, best8=best8)
-    res["source"] = params["source"]
+    res["source"] = params.source
     write_json(res, out / "rate_distortion.json")
     write_rd_csv(res, out / "rate_distortion.csv")
     plot_rate_distortion(res, out / "rate_distortion.png")
     return res
 
 
-def run_cross_clone(source, target, params: dict, out: Path, quant: int = 1) -> dict:
-    """Run the cross-clone experiment, write cross_clone.json/.png into `out`; returns the JSON result."""
-    res = cross_clone(source, [source, target], params["P"], params["closures"], params["fps"], quant)
-    frames = figure_frames(params["P"], params["closures"])
-    plot_cross_clone(res, [source, target], frames, out / "cross_clone.png", params["fps"])
+def run_cross_clone(source, target, params: Track, out: Path, quant: int = 1) -> dict:
+    """Run the cross-clone experiment on `params` (a Track with phones), write cross_clone.json/.png
+    into `out`; returns the JSON result."""
+    closures = closures_of(params)
+    res = cross_clone(source, [source, target], params.P, closures, params.fps, quant)
+    frames = figure_frames(params.P, closures)
+    plot_cross_clone(res, [source, target], frames, out / "cross_clone.png", params.fps)
     js = json_ready(res)
-    js.update(source_params=params["source"], figure_frames=frames)
+    js.update(source_params=params.source, figure_frames=frames)
     write_json(js, out / "cross_clone.json")
     return js

@@ -12,55 +12,45 @@ from pathlib import Path
 import numpy as np
 
 from render.errors import FapcloneError
-from render.files import SEQUENCE_BOUNDS, positive_number, read_npz, real_array
-
-#: Frame rates accepted from a parameter file.
-MAX_FPS = 1000.0
 
 from tracker.fap.convert import head_rotation
 from tracker.fap.fapfile import read_fap
 from tracker.fap.interpret import Interpreter
+from tracker.tracking.sequence import MAX_FPS, Track
+
+__all__ = ["load_fap_sequence", "load_sequence", "play_video", "overlay_video", "MAX_FPS"]
 
 
-def load_fap_sequence(path, clone) -> dict:
-    """A .fap file interpreted by the clone (eq. 2, `tracker.fap.interpret.Interpreter`): P (F, p),
-    head rotation from FAPs 48-50 when transmitted (else None), the file's fps."""
+def load_fap_sequence(path, clone) -> Track:
+    """A .fap file interpreted by the clone (eq. 2, `tracker.fap.interpret.Interpreter`) → Track:
+    P (F, p), head rotation from FAPs 48-50 when transmitted (else None), no translation, the
+    file's fps."""
     stream = read_fap(path)
     if stream.n_frames == 0:
         raise FapcloneError(f"{path}: the stream has no frames")
     P = Interpreter(clone).params(stream.values, stream.masks)
     head = stream.masks[:, 47:50]
     rotation = head_rotation(np.where(head, stream.values[:, 47:50], 0)) if head.any() else None
-    return {"P": P, "rotation": rotation, "translation": None, "fps": float(stream.fps)}
+    return Track(P=P, rotation=rotation, fps=float(stream.fps), clone=clone.name, source=str(path))
 
 
-def load_sequence(path, clone) -> dict:
-    """P (F, p), rotation (F, 3) | None, translation (F, 3) | None, fps | None from an .npz file
-    (keys P, rotation, translation, fps) or a .fap file (`load_fap_sequence`)."""
+def load_sequence(path, clone) -> Track:
+    """A P sequence of the clone → Track (rotation / translation None when absent; fps 25 when
+    absent): an .npz file with a `P` array (a track, a ground truth, any P file: `Track.load`) or a
+    .fap file (`load_fap_sequence`)."""
     p = Path(path)
     if not p.is_file():
         raise FapcloneError(f"params file not found: {path}")
     if p.suffix.lower() == ".fap":
         return load_fap_sequence(p, clone)
-    data = read_npz(p, "params", keys=("P", "rotation", "translation", "fps"))
-    if "P" not in data:
-        raise FapcloneError(f"{path}: no 'P' array")
-    P = real_array(data["P"], f"{path}: P", (None, clone.n_params), bounds=_bounds("P"))
-    out = {"P": P, "rotation": None, "translation": None, "fps": None}
-    for k in ("rotation", "translation"):
-        if k in data:
-            out[k] = real_array(data[k], f"{path}: {k}", (len(P), 3), bounds=_bounds(k))
-    if "fps" in data:
-        out["fps"] = positive_number(data["fps"], f"{path}: fps", maximum=MAX_FPS)
-    return out
+    seq = Track.load(p, require=("P",), what="params")
+    if seq.n_params != clone.n_params:
+        raise FapcloneError(f"{path}: P must be (F, {clone.n_params}) for clone {clone.name!r}, got {seq.P.shape}")
+    return seq
 
 
-def _bounds(key: str) -> tuple[float, float]:
-    return -SEQUENCE_BOUNDS[key], SEQUENCE_BOUNDS[key]
-
-
-def play_video(clone, seq: dict, camera, output, fps: float, base_pose, on_frame=None) -> int:
-    """Render `seq` (P, rotation | None, translation | None) through `camera` into `output` (.mp4).
+def play_video(clone, seq: Track, camera, output, fps: float, base_pose, on_frame=None) -> int:
+    """Render `seq` (a Track: P, rotation | None, translation | None) through `camera` into `output` (.mp4).
 
     `base_pose` (rotation (3,), translation (3,)) stands in for a missing rotation/translation.
     Returns the number of frames written.
@@ -70,21 +60,21 @@ def play_video(clone, seq: dict, camera, output, fps: float, base_pose, on_frame
     from render.gl import Renderer
     from tracker.rig.video import VideoWriter
 
-    F = len(seq["P"])
-    rot = seq["rotation"] if seq["rotation"] is not None else np.repeat(np.asarray(base_pose[0])[None], F, 0)
-    trans = seq["translation"] if seq["translation"] is not None else np.repeat(np.asarray(base_pose[1])[None], F, 0)
+    F = seq.n_frames
+    rot = seq.rotation if seq.rotation is not None else np.repeat(np.asarray(base_pose[0])[None], F, 0)
+    trans = seq.translation if seq.translation is not None else np.repeat(np.asarray(base_pose[1])[None], F, 0)
     with Renderer(clone) as renderer, VideoWriter(Path(output), fps, camera.size) as writer:
         for n in range(F):
-            img = renderer.render(camera, seq["P"][n], rot[n], trans[n])
+            img = renderer.render(camera, seq.P[n], rot[n], trans[n])
             writer.write(cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
             if on_frame is not None:
                 on_frame(n + 1, F)
     return F
 
 
-def overlay_video(clone, calibration, videos, track: dict, output, alpha: float = 0.35,
+def overlay_video(clone, calibration, videos, track: Track, output, alpha: float = 0.35,
                   wireframe: bool = True, on_frame=None, landmarks=None) -> int:
-    """Draw `track` (load_track's dict) over its videos, the views side by side, into `output` (.mp4).
+    """Draw `track` (a Track with a pose: `load_track`) over its videos, the views side by side, into `output` (.mp4).
 
     `landmarks`: optional (F, 478, ≥2) detector landmarks drawn on view 0 (small yellow dots).
 
@@ -96,10 +86,12 @@ def overlay_video(clone, calibration, videos, track: dict, output, alpha: float 
     from render.overlay import draw_model, draw_points, draw_wireframe, side_by_side
     from tracker.rig.video import VideoWriter, open_views
 
-    if track["P"].shape[1] != clone.n_params or (track["clone"] and track["clone"] != clone.name):
-        raise FapcloneError(f"the track was made with clone {track['clone'] or '?'!r} "
-                            f"({track['P'].shape[1]} parameters), not {clone.name!r}")
-    F = len(track["P"])
+    if track.n_params != clone.n_params or (track.clone and track.clone != clone.name):
+        raise FapcloneError(f"the track was made with clone {track.clone or '?'!r} "
+                            f"({track.n_params} parameters), not {clone.name!r}")
+    if not track.has_pose:
+        raise FapcloneError(f"{track.source or 'the track'}: no head pose to draw")
+    F = track.n_frames
     with open_views(videos, calibration) as mv:
         if mv.frame_count and mv.frame_count != F:
             raise FapcloneError(f"track has {F} frames, the videos {mv.frame_count}")
@@ -110,7 +102,7 @@ def overlay_video(clone, calibration, videos, track: dict, output, alpha: float 
                 if n >= F:
                     break
                 panels = []
-                pose = (track["P"][n], track["rotation"][n], track["translation"][n])
+                pose = (track.P[n], track.rotation[n], track.translation[n])
                 for v, (cam, bgr) in enumerate(zip(mv.cameras, views)):
                     rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
                     if wireframe:   # a translucent mesh, so the video shows through

@@ -100,7 +100,7 @@ def cmd_play(args) -> int:
         if not 0 <= args.view < len(cams):
             raise FapcloneError(f"--view {args.view}: the default rig has {len(cams)} views")
         cam = cams[args.view]
-    fps = args.fps if args.fps is not None else (seq["fps"] or 25.0)
+    fps = args.fps if args.fps is not None else seq.fps
     with progress_callback("play") as bar:
         F = play_video(clone, seq, cam, args.output, fps, (rot0, trans0), on_frame=bar)
     print_json({"frames": F, "fps": fps, "size": list(cam.size), "output": str(args.output)})

@@ -151,7 +151,7 @@ def parse_pose(spec):
 def cmd_track(args) -> int:
     from tracker.clones.speakers import get_clone
     from tracker.tracking.status import Status
-    from tracker.tracking.track import save_track, track_videos
+    from tracker.tracking.track import track_videos
 
     import dataclasses
 
@@ -165,18 +165,19 @@ def cmd_track(args) -> int:
     cal = view_calibration(args)
     clone = get_clone(args.clone)
     with progress_callback("track", disable=args.quiet) as bar:
-        track = track_videos(clone, cal, args.video, opt, on_frame=bar)
-    save_track(args.output, track, csv=args.csv)
-    for w in track.get("warnings", []):
+        run = track_videos(clone, cal, args.video, opt, on_frame=bar)
+    track = run.track
+    track.save(args.output, csv=args.csv)
+    for w in run.warnings:
         print(f"fapclone: warning: {w}", file=sys.stderr)
-    status = track["status"]
-    out = {"frames": int(len(status)), "fps": round(track["tracking_fps"], 2),
-           "lost_frames": int((status == Status.LOST).sum()), "init_frames": int((status == Status.INIT).sum()),
-           "flagged_frames": int((status == Status.FLAGGED).sum()),
-           "residual_median": float(np.nanmedian(track["residual"])), "fit_sizes": track["fit_sizes"],
+    out = {"frames": track.n_frames, "fps": round(run.stats.tracking_fps, 2),
+           "lost_frames": track.count(Status.LOST), "init_frames": track.count(Status.INIT),
+           "flagged_frames": track.count(Status.FLAGGED),
+           "residual_median": float(np.nanmedian(track.residual)), "fit_sizes": [list(s) for s in run.stats.fit_sizes],
            "output": args.output}
-    if "landmark_nme" in track and np.isfinite(track["landmark_nme"]).any():
-        out["landmark_nme_median"] = round(float(np.nanmedian(track["landmark_nme"])), 5)
+    nme = track.landmark_nme
+    if nme is not None and np.isfinite(nme).any():
+        out["landmark_nme_median"] = round(float(np.nanmedian(nme)), 5)
     print_json(out)
     return 0
 

@@ -23,48 +23,50 @@ import numpy as np
 
 from render.camera import so3_exp, so3_log
 from render.clone import Clone
-from render.files import numeric_array, read_npz
 from render.errors import FapcloneError
 
+from tracker.tracking.sequence import POSE_ARRAYS, Track, TrackError
 from tracker.tracking.status import Status
+
+__all__ = ["EvaluateError", "load_groundtruth", "per_frame_errors", "evaluate"]
 
 
 class EvaluateError(FapcloneError):
     """Track and ground truth that cannot be compared."""
 
 
-def load_groundtruth(path) -> dict:
-    """groundtruth.npz → dict of P, rotation, translation (+ blackout, gain, fps when present)."""
-    raw = read_npz(path, "ground truth", EvaluateError,
-                   keys=("P", "rotation", "translation", "blackout", "gain", "fps"))
-    for k in ("P", "rotation", "translation"):
-        if k not in raw:
-            raise EvaluateError(f"{path}: ground truth lacks {k}")
-    out = {k: numeric_array(v, f"{path}: {k}", EvaluateError) for k, v in raw.items()}
-    P = out["P"]
-    if P.ndim != 2 or len(P) == 0:
-        raise EvaluateError(f"{path}: ground truth P must be (F, p) with F > 0, got {P.shape}")
-    F = len(P)
-    for k, shape in (("P", P.shape), ("rotation", (F, 3)), ("translation", (F, 3)), ("blackout", (F,))):
-        if k in out and out[k].shape != shape:
-            raise EvaluateError(f"{path}: ground truth {k} must be {shape}, got {out[k].shape}")
-        if k in out and not np.all(np.isfinite(out[k])):
-            raise EvaluateError(f"{path}: ground truth {k} contains NaN or infinite values")
-    if "blackout" in out:
-        out["blackout"] = out["blackout"] != 0
-    return out
+def load_groundtruth(path) -> Track:
+    """groundtruth.npz (`tracker.rig.synth.write_groundtruth`) → Track: P, rotation, translation,
+    fps, the `blackout` (F,) bool and `gain` (F,) extras and the phones when present
+    (`Track.load`, EvaluateError naming the file)."""
+    try:
+        return Track.load(path, require=POSE_ARRAYS, what="ground truth")
+    except TrackError as e:
+        raise EvaluateError(str(e)) from None
 
 
-def per_frame_errors(clone: Clone, track: dict, truth: dict) -> dict:
+def _posed(track, what: str) -> Track:
+    """A Track with a pose from a Track, a path or a mapping; EvaluateError otherwise."""
+    try:
+        t = Track.of(track, what, require=POSE_ARRAYS)
+    except TrackError as e:
+        raise EvaluateError(str(e)) from None
+    if not t.has_pose:
+        raise EvaluateError(f"{t.source or what}: {what} lacks rotation or translation")
+    return t
+
+
+def per_frame_errors(clone: Clone, track: Track, truth: Track) -> dict:
     """Per-frame errors: point (F, Vm) mm, p (F, p) in param_std, rotation_deg (F,), translation_mm (F,)."""
-    P, Pg = np.asarray(track["P"], np.float64), np.asarray(truth["P"], np.float64)
+    track, truth = _posed(track, "track"), _posed(truth, "ground truth")
+    P, Pg = track.P, truth.P
     if P.shape != Pg.shape:
         raise EvaluateError(f"track P {P.shape} and ground truth P {Pg.shape} differ "
                             f"(same recording and clone?)")
     if P.shape[1] != clone.n_params:
         raise EvaluateError(f"P has {P.shape[1]} parameters, clone {clone.name!r} has {clone.n_params}")
-    R, Rg = so3_exp(np.asarray(track["rotation"])), so3_exp(np.asarray(truth["rotation"]))
-    t, tg = np.asarray(track["translation"], np.float64), np.asarray(truth["translation"], np.float64)
+    R, Rg = so3_exp(track.rotation), so3_exp(truth.rotation)
+    t, tg = track.translation, truth.translation
     idx = np.flatnonzero(clone.mobile)
     X = clone.vertices(P)[:, idx]
     Xg = clone.vertices(Pg)[:, idx]
@@ -81,29 +83,22 @@ def evaluate(clone: Clone, track, truth, recovery_mm: float = 0.3) -> dict:
 
     Args:
         clone: the clone tracked.
-        track: `track_videos`' / `load_track`'s dict, or a track .npz path.
-        truth: ground-truth dict (P, rotation, translation[, blackout]) or a groundtruth.npz path.
+        track: a Track (`track_videos`' `.track`, `load_track`), or a track .npz path.
+        truth: the ground truth (a Track with a pose[, blackout]) or a groundtruth.npz path.
         recovery_mm: point-error threshold of `recovery_frames`.
     Returns:
         dict: frames, point_error_mm_mean, point_error_mm_p99, p_rmse, p_rmse_per_param (list),
         rotation_error_deg_mean, translation_error_mm_mean, lost_frames, (recovery_frames).
     """
-    from tracker.tracking.track import load_track
-
-    if isinstance(track, (str, Path)):
-        track = load_track(track)
-    if isinstance(truth, (str, Path)):
-        truth = load_groundtruth(truth)
+    track = Track.load(track) if isinstance(track, (str, Path)) else _posed(track, "track")
+    truth = load_groundtruth(truth) if isinstance(truth, (str, Path)) else _posed(truth, "ground truth")
     e = per_frame_errors(clone, track, truth)
     F = len(e["point"])
-    black = np.asarray(truth.get("blackout", np.zeros(F, bool)), bool).reshape(-1)
-    if black.shape != (F,):
-        black = np.zeros(F, bool)
+    black = truth.blackout
     keep = ~black
     if not keep.any():
         raise EvaluateError("every frame of the ground truth is black")
     pts = e["point"][keep]
-    status = np.asarray(track.get("status", np.zeros(F)), np.int64)
     out = {"frames": int(F),
            "point_error_mm_mean": float(pts.mean()),
            "point_error_mm_p99": float(np.percentile(pts, 99)),
@@ -111,7 +106,7 @@ def evaluate(clone: Clone, track, truth, recovery_mm: float = 0.3) -> dict:
            "p_rmse_per_param": np.sqrt((e["p"][keep] ** 2).mean(0)).round(4).tolist(),
            "rotation_error_deg_mean": float(e["rotation_deg"][keep].mean()),
            "translation_error_mm_mean": float(e["translation_mm"][keep].mean()),
-           "lost_frames": int((status == Status.LOST).sum())}
+           "lost_frames": track.count(Status.LOST)}
     if black.any():
         last = int(np.flatnonzero(black)[-1])
         frame_err = e["point"].mean(1)

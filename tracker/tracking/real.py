@@ -47,6 +47,7 @@ from tracker.landmarks.topology import NME_REGIONS, fp_weights_matrix, interocul
 from tracker.tracking.fit import Fitter, State, predict
 from tracker.tracking.landmark_fit import (LandmarkFitError, fit_landmarks, landmark_model, landmark_terms,
                                            pnp_pose)
+from tracker.tracking.sequence import FrameResult
 from tracker.tracking.status import Status
 
 #: The relative landmark-disagreement check (`TrackOptions.flag_nme_ratio`) compares a frame with
@@ -113,6 +114,8 @@ class LandmarkTracker:
         landmarker: an open `tracker.landmarks.detect.Landmarker` (owned by the caller).
     """
 
+    uses_landmarks = True
+
     def __init__(self, clone: Clone, cameras, options, landmarker, fps: float = 25.0):
         from tracker.tracking.track import diverged
         self._diverged = diverged
@@ -134,7 +137,6 @@ class LandmarkTracker:
         self.retried = 0
         self.nme: list[float] = []              # per frame, NaN without landmarks
         self.multi_face_frames = 0              # frames where view 0 showed several faces (largest kept)
-        self.landmarks: list[np.ndarray | None] = []
 
     def _detect(self, images):
         out = []
@@ -161,6 +163,11 @@ class LandmarkTracker:
         recent = np.asarray(self.nme[-FLAG_NME_WINDOW - 1:-1], np.float64)   # self.nme ends with this frame's
         recent = recent[np.isfinite(recent)]
         return len(recent) >= FLAG_NME_AFTER and nme > self.opt.flag_nme_ratio * float(np.median(recent))
+
+    @property
+    def fit_cameras(self) -> list:
+        """The cameras of the photometric fit at the current working resolution."""
+        return self.fitter.cameras
 
     @property
     def fitter(self) -> Fitter:
@@ -196,15 +203,14 @@ class LandmarkTracker:
         return extra if views and w > 0 else None
 
     def step(self, images):
-        """Track one frame of V images ((H, W, 3) BGR uint8). Returns (State, FitResult | None, status)."""
+        """Track one frame of V images ((H, W, 3) BGR uint8) → FrameResult (landmarks: view 0's)."""
         lms = self._detect(images)
-        self.landmarks.append(lms[0])
         if all(lm is None for lm in lms):            # no face: hold the last state, restart after
             self.nme.append(np.nan)
             self.restart = True
             held = self.prev.copy() if self.prev is not None else \
                 State(np.zeros(self.clone.n_params), np.eye(3), np.zeros(3))
-            return held, None, Status.LOST
+            return FrameResult(held, None, Status.LOST, lms[0])
         restart = self.prev is None or self.restart
         if restart:
             self.work_levels = working_levels(lms, self.opt.fit_iod_px, self.work_levels)
@@ -231,7 +237,7 @@ class LandmarkTracker:
                 or self._diverged(self.clone, res.state, pred, self.opt)):
             self.restart = True                             # held; the next frame starts from PnP
             held = self.prev if self.prev is not None else start
-            return held.copy(), res, Status.LOST
+            return FrameResult(held.copy(), res, Status.LOST, lms[0], nme)
         if self._disagrees(nme) or (self.residuals and res.residual > self.opt.flag_residual
                                     * float(np.median(self.residuals))):
             status = Status.FLAGGED
@@ -240,12 +246,14 @@ class LandmarkTracker:
         self.prev2 = None if restart else self.prev
         self.prev = res.state
         self.restart = False
-        return res.state, res, status
+        return FrameResult(res.state, res, status, lms[0], nme)
 
 
 class CheckedTracker:
     """A photometric `Tracker` whose frames are checked against the landmarks of view 0: flagged
     when the fitted feature points disagree with the detector by more than `flag_nme`."""
+
+    uses_landmarks = True
 
     def __init__(self, tracker, landmarker, fps: float = 25.0):
         self.inner = tracker
@@ -253,25 +261,27 @@ class CheckedTracker:
         self.landmarker = landmarker
         self.fps = float(fps) if fps and fps > 0 else 25.0
         self.frame = 0
-        self.nme: list[float] = []
-        self.landmarks: list[np.ndarray | None] = []
         self.multi_face_frames = 0
 
     @property
     def retried(self) -> int:
         return self.inner.retried
 
-    def step(self, images):
+    @property
+    def fit_cameras(self) -> list:
+        return self.inner.fit_cameras
+
+    def step(self, images) -> FrameResult:
+        """Track one frame (`Tracker.step`) and check it against view 0's landmarks."""
         faces = self.landmarker.detect(cv2.cvtColor(images[0], cv2.COLOR_BGR2RGB),
                                        int(round(1000.0 * self.frame / self.fps)))
         self.frame += 1
         faces = [f for f in faces if upright(f[0])]
         self.multi_face_frames += len(faces) > 1
         lm = faces[0][0] if faces else None
-        self.landmarks.append(lm)
-        state, res, status = self.inner.step(images)
-        nme = np.nan if lm is None else region_nme(self.clone, self.cameras[0], state, lm)["all"]
-        self.nme.append(nme)
+        r = self.inner.step(images)
+        nme = np.nan if lm is None else region_nme(self.clone, self.cameras[0], r.state, lm)["all"]
+        status = r.status
         if status != Status.LOST and (lm is None or nme > self.opt.flag_nme):
             status = Status.FLAGGED
-        return state, res, status
+        return FrameResult(r.state, r.fit, status, lm, nme)

@@ -27,6 +27,7 @@ from render.clone import PARTS, Clone
 from render.errors import FapcloneError
 
 from tracker.landmarks.topology import lip_aperture
+from tracker.tracking.sequence import Track
 
 #: A closure: the tracked inner-lip aperture under this fraction of the clip's 95th percentile
 #: (or 1.5 mm, whichever is larger) for at least one frame.
@@ -110,8 +111,8 @@ def erosion_px(clone: Clone, camera, P, R, t) -> int:
     return int(np.clip(round(MASK_EROSION_IOD * iod), 1, max(1, min(camera.size) // 4)))
 
 
-def face_psnr(clone: Clone, camera, track: dict, frames, renderer=None) -> np.ndarray:
-    """(F,) PSNR (dB) of the re-rendered clone against each frame over its face pixels.
+def face_psnr(clone: Clone, camera, track: Track, frames, renderer=None) -> np.ndarray:
+    """(F,) PSNR (dB) of the re-rendered clone (the Track's P and pose) against each frame over its face pixels.
 
     frames: iterable of (H, W, 3) uint8 RGB frames of `camera`, in track order.
     """
@@ -121,6 +122,7 @@ def face_psnr(clone: Clone, camera, track: dict, frames, renderer=None) -> np.nd
     from render.gl import Lighting, Renderer
     from render.raster import rasterize
 
+    track = Track.of(track)
     face = np.isin(clone.part, [PARTS.index("skin")])
     keep_tri = face[clone.faces].all(1)
     out = []
@@ -128,9 +130,9 @@ def face_psnr(clone: Clone, camera, track: dict, frames, renderer=None) -> np.nd
     r = Renderer(clone, lighting=Lighting(ambient=1.0, diffuse=0.0)) if own else renderer
     try:
         for n, rgb in enumerate(frames):
-            if n >= len(track["P"]):
+            if n >= track.n_frames:
                 break
-            P, rot, t = track["P"][n], track["rotation"][n], track["translation"][n]
+            P, rot, t = track.P[n], track.rotation[n], track.translation[n]
             img = r.render(camera, P, rot, t)
             R = so3_exp(rot)
             Xw = clone.vertices(P) @ R.T + t
@@ -151,12 +153,12 @@ def face_psnr(clone: Clone, camera, track: dict, frames, renderer=None) -> np.nd
     return np.array(out)
 
 
-def agreement(clone: Clone, camera, track: dict, landmarks: np.ndarray, transcript: str | None = None,
+def agreement(clone: Clone, camera, track: Track, landmarks: np.ndarray, transcript: str | None = None,
               psnr: np.ndarray | None = None) -> dict:
     """The metrics of the module docstring for one clip.
 
     Args:
-        track: `track_videos`' dict; landmarks: (F, 478, 3) detector landmarks of view 0.
+        track: a Track (`track_videos`' `.track`); landmarks: (F, 478, 3) detector landmarks of view 0.
         transcript: the sentence (for the closures), psnr: `face_psnr`'s output.
     """
     from tracker.tracking.real import region_nme
@@ -164,7 +166,8 @@ def agreement(clone: Clone, camera, track: dict, landmarks: np.ndarray, transcri
     from render.camera import so3_exp
     from tracker.tracking.status import Status
 
-    P = np.asarray(track["P"], np.float64)
+    track = Track.of(track)
+    P = track.P
     lm = np.asarray(landmarks, np.float64)
     have = np.all(np.isfinite(lm[:, :, :2]), axis=(1, 2))
     ap_t = tracked_aperture(clone, P)
@@ -172,13 +175,12 @@ def agreement(clone: Clone, camera, track: dict, landmarks: np.ndarray, transcri
     r = float(np.corrcoef(ap_t[have], ap_d[have])[0, 1]) if have.sum() > 2 else float("nan")
     regions: dict[str, list[float]] = {}
     for n in np.flatnonzero(have):
-        st = State(P[n], so3_exp(track["rotation"][n]), np.asarray(track["translation"][n], np.float64))
+        st = State(P[n], so3_exp(track.rotation[n]), track.translation[n])
         for k, v in region_nme(clone, camera, st, lm[n]).items():
             regions.setdefault(k, []).append(v)
     runs = closure_events(ap_t)
-    status = np.asarray(track["status"])
-    out = {"frames": int(len(P)), "frames_ok": int((status == Status.OK).sum()),
-           "status_counts": {s.label: int((status == s).sum()) for s in Status},
+    out = {"frames": track.n_frames, "frames_ok": track.count(Status.OK),
+           "status_counts": {s.label: track.count(s) for s in Status},
            "lip_aperture_r": round(r, 4),
            "landmark_nme": {k: round(float(np.mean(v)), 5) for k, v in regions.items()},
            "closure_events": [list(map(int, e)) for e in runs],

@@ -21,17 +21,13 @@ the first tracked one take its state —, or the fit stayed bad after re-initial
 (real video: the fit disagrees with the face landmarks or fits far worse than the clip's median;
 tracker.tracking.real).
 
-Track file (`save_track`): `.npz` with `P` (F, p), `rotation` (F, 3) axis-angle model → world
-(continuous in time), `translation` (F, 3) mm, `residual` (F,) robust RMS grey-level residual,
-`iterations` (F,), `status` (F,) int8, `fps` (), and `meta` (JSON: clone name, views, status names,
-options); optional CSV with one row per frame.
+Result: `track_videos` returns a `TrackRun` (tracker.tracking.sequence): the `Track` (P, pose,
+status, residual, … and per-frame extras), its `TrackStats` (timings) and warnings. Track file:
+`Track.save` / `Track.load` (`save_track` / `load_track`), format in tracker.tracking.sequence.
 """
 from __future__ import annotations
 
 import contextlib
-import csv as csv_module
-import io
-import json
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -40,20 +36,18 @@ import numpy as np
 
 from render.camera import Camera, so3_log, so3_log_continuous
 from render.clone import Clone
-from render.files import SEQUENCE_BOUNDS, Outputs, numeric_array, positive_number, read_npz
-from render.errors import FapcloneError
 
 from tracker.tracking.fit import FitOptions, Fitter, State, predict, rough_state
+from tracker.tracking.sequence import (TRACK_FORMAT, TRACK_VERSION, FrameResult, SequenceTracker, Track, TrackError,
+                                       TrackRun, TrackStats)
 from tracker.tracking.status import STATUS_NAMES, Status
+
+__all__ = ["Tracker", "TrackOptions", "track_videos", "make_tracker", "save_track", "load_track", "diverged",
+           "check_clone_matches", "uses_landmarks", "Track", "TrackRun", "TrackStats", "TrackError", "FrameResult",
+           "SequenceTracker", "Status", "STATUS_NAMES", "TRACK_FORMAT", "TRACK_VERSION"]
 
 #: Aliases of `Status` kept while other branches still import them (to be removed after the merge).
 STATUS_OK, STATUS_INIT, STATUS_LOST, STATUS_FLAGGED = Status.OK, Status.INIT, Status.LOST, Status.FLAGGED
-TRACK_FORMAT = "fapclone-track"
-TRACK_VERSION = 1
-
-
-class TrackError(FapcloneError):
-    """Invalid tracking input or track file."""
 
 
 @dataclass(frozen=True)
@@ -147,6 +141,9 @@ class Tracker:
         options: TrackOptions.
     """
 
+    uses_landmarks = False
+    multi_face_frames = 0
+
     def __init__(self, clone: Clone, cameras, options: TrackOptions | None = None):
         self.clone = clone
         self.cameras = list(cameras)
@@ -158,6 +155,11 @@ class Tracker:
         self.need_init = True
         self.retried = 0                   # frames that asked for second opinions
         self.wins = [0, 0, 0]              # which second opinion was kept
+
+    @property
+    def fit_cameras(self) -> list:
+        """The cameras of the photometric fit (the views, full size)."""
+        return self.fitter.cameras
 
     # -- pieces
     def _pyramid(self, images, masks=None):
@@ -241,7 +243,7 @@ class Tracker:
     # -- one frame
     def step(self, images, masks=None):
         """Track one frame of V images ((H, W, 3) BGR uint8), optionally with per-view sample masks
-        (`Fitter.pyramid`). Returns (State, FitResult | None, status)."""
+        (`Fitter.pyramid`) → FrameResult."""
         pyr = self._pyramid(images, masks)
         if self.need_init:
             res = self.initialise(pyr, self.prev)
@@ -298,13 +300,13 @@ class Tracker:
         self.prev = res.state
         self.residuals.append(res.residual)
         self.need_init = False
-        return res.state, res, status
+        return FrameResult(res.state, res, status)
 
     def _hold(self, res):
         self.need_init = True
         self.prev2 = None
         held = self.prev if self.prev is not None else res.state
-        return held.copy(), res, Status.LOST
+        return FrameResult(held.copy(), res, Status.LOST)
 
 
 # ------------------------------------------------------------------ sequence
@@ -342,7 +344,7 @@ def uses_landmarks(options: TrackOptions, calibration) -> bool:
 
 
 def track_videos(clone: Clone, cameras, video_paths, options: TrackOptions | None = None,
-                 on_frame=None) -> dict:
+                 on_frame=None) -> TrackRun:
     """Track a clone in synchronised videos.
 
     Args:
@@ -353,17 +355,11 @@ def track_videos(clone: Clone, cameras, video_paths, options: TrackOptions | Non
         options: TrackOptions.
         on_frame: optional callable(done, total) after each frame (total None when unknown).
     Returns:
-        dict: P (F, p), rotation (F, 3), translation (F, 3), residual (F,), iterations (F,) int32,
-        status (F,) int8, fps (the videos' frame rate), seconds (wall time of the loop),
-        tracking_fps (frames per wall-clock second of the loop, decoding included), cpu_seconds and
-        tracking_fps_cpu (the same per CPU second of this process: the speed on an unshared
-        machine), first_frame_seconds / first_frame_cpu_seconds (opening the videos and the first
-        frame's initialisation), steady_fps / steady_fps_cpu (the frames after the first),
-        retried_frames (frames that asked for second opinions), clone (name), views, param_names,
-        fit_sizes (per view the (width, height) the photometric fit ran at, at the last (re)start:
-        the full frames, or for clones built from video their `fit_iod_px` reduction);
-        with landmarks also landmark_nme (F,) (NaN without a face), landmarks (F, 478, 3) of view 0
-        (NaN without a face) and warnings (one-line strings).
+        TrackRun: `track` (`Track`: P (F, p), rotation (F, 3), translation (F, 3), residual (F,),
+        iterations (F,) int32, status (F,) int8, fps (the videos' frame rate), clone, views,
+        param_names; with landmarks the extras landmark_nme (F,) (NaN without a face) and
+        landmarks (F, 478, 3) of view 0 (NaN without a face)), `stats` (`TrackStats`: the timings,
+        retried frames, fit sizes) and `warnings` (one-line strings, with landmarks).
     Raises:
         TrackError / VideoError / CalibrationError on bad input (before any output is made).
     """
@@ -375,7 +371,7 @@ def track_videos(clone: Clone, cameras, video_paths, options: TrackOptions | Non
     cal = _cameras_of(cameras)
     check_clone_matches(clone, cal)
     paths = [str(p) for p in ([video_paths] if isinstance(video_paths, (str, Path)) else video_paths)]
-    rows = {k: [] for k in ("P", "rotation", "translation", "residual", "iterations", "status")}
+    rows: list[FrameResult] = []
     t0, c0 = time.perf_counter(), time.process_time()
     landmarker = None
     if uses_landmarks(options, cal):
@@ -388,66 +384,69 @@ def track_videos(clone: Clone, cameras, video_paths, options: TrackOptions | Non
             raise LandmarkError(f"{e} (or track without landmarks: --landmarks off)") from None
     with open_views(paths, cal) as mv, (landmarker or contextlib.nullcontext()):
         cams = list(mv.cameras)
-        if landmarker is not None:
-            from tracker.tracking.landmark_fit import landmark_vertices
-            from tracker.tracking.real import CheckedTracker, LandmarkTracker
-            if landmark_vertices(clone) is not None:
-                tracker = LandmarkTracker(clone, cams, options, landmarker, fps=mv.fps)
-            else:
-                tracker = CheckedTracker(Tracker(clone, cams, options), landmarker, fps=mv.fps)
-        else:
-            tracker = Tracker(clone, cams, options)
+        tracker = make_tracker(clone, cams, options, landmarker, mv.fps)
         total = mv.frame_count if mv.frame_count and mv.frame_count > 0 else None
         for images in mv:
-            state, res, status = tracker.step(images)
-            if not rows["P"]:
+            rows.append(tracker.step(images))
+            if len(rows) == 1:
                 t1, c1 = time.perf_counter(), time.process_time()        # the first frame is done
-            rows["P"].append(state.P)
-            rows["rotation"].append(state.R)
-            rows["translation"].append(state.t)
-            rows["residual"].append(np.nan if res is None else res.residual)
-            rows["iterations"].append(0 if res is None else res.iterations)
-            rows["status"].append(status)
             if on_frame is not None:
-                on_frame(len(rows["P"]), total)
+                on_frame(len(rows), total)
         fps = mv.fps
     t2, c2 = time.perf_counter(), time.process_time()
     spent, cpu = t2 - t0, c2 - c0
-    if not rows["P"]:
+    if not rows:
         raise TrackError("the videos have no frames")
-    F = len(rows["P"])
-    _hold_leading_lost(rows)
-    steady, steady_cpu = (F - 1) / max(t2 - t1, 1e-9), (F - 1) / max(c2 - c1, 1e-9)
-    extra = {}
-    if landmarker is not None and all(lm is None for lm in tracker.landmarks):
-        raise TrackError(f"{paths[0]}: no face found in any of its {F} frames")
-    if landmarker is not None:
+    F = len(rows)
+    states = _hold_leading_lost(rows)
+    extras, warnings = {}, []
+    status = np.array([r.status for r in rows], np.int8)
+    if tracker.uses_landmarks:
+        if all(r.landmarks is None for r in rows):
+            raise TrackError(f"{paths[0]}: no face found in any of its {F} frames")
         nan = np.full((478, 3), np.nan, np.float32)
-        extra = {"landmark_nme": np.array(tracker.nme, np.float64),
-                 "landmarks": np.stack([nan if lm is None else lm for lm in tracker.landmarks])}
-        extra["warnings"] = _landmark_warnings(clone, extra["landmark_nme"], np.array(rows["status"]), options)
+        extras = {"landmark_nme": np.array([r.landmark_nme for r in rows], np.float64),
+                  "landmarks": np.stack([nan if r.landmarks is None else r.landmarks for r in rows])}
+        warnings = _landmark_warnings(clone, extras["landmark_nme"], status, options)
         if tracker.multi_face_frames:
-            extra["warnings"].insert(0, f"several faces in {tracker.multi_face_frames} frame(s): the largest was tracked")
-    return {**extra, "P": np.array(rows["P"]), "rotation": so3_log_continuous(np.array(rows["rotation"])),
-            "translation": np.array(rows["translation"]), "residual": np.array(rows["residual"], np.float64),
-            "iterations": np.array(rows["iterations"], np.int32), "status": np.array(rows["status"], np.int8),
-            "fps": float(fps), "seconds": spent, "tracking_fps": F / spent if spent > 0 else 0.0,
-            "cpu_seconds": cpu, "tracking_fps_cpu": F / cpu if cpu > 0 else 0.0, "retried_frames": tracker.retried,
-            "first_frame_seconds": t1 - t0, "first_frame_cpu_seconds": c1 - c0,
-            "steady_fps": steady if F > 1 else 0.0, "steady_fps_cpu": steady_cpu if F > 1 else 0.0,
-            "clone": clone.name, "views": [c.name for c in cams], "param_names": list(clone.param_names),
-            "fit_sizes": [list(c.size) for c in getattr(tracker, "fitter", tracker).cameras]}
+            warnings.insert(0, f"several faces in {tracker.multi_face_frames} frame(s): the largest was tracked")
+    track = Track(P=np.array([s.P for s in states]), rotation=so3_log_continuous(np.array([s.R for s in states])),
+                  translation=np.array([s.t for s in states]), status=status,
+                  residual=np.array([r.residual for r in rows], np.float64),
+                  iterations=np.array([r.iterations for r in rows], np.int32), fps=float(fps),
+                  clone=clone.name, views=[c.name for c in cams], param_names=list(clone.param_names),
+                  extras=extras)
+    steady, steady_cpu = (F - 1) / max(t2 - t1, 1e-9), (F - 1) / max(c2 - c1, 1e-9)
+    stats = TrackStats(seconds=spent, cpu_seconds=cpu, first_frame_seconds=t1 - t0, first_frame_cpu_seconds=c1 - c0,
+                       tracking_fps=F / spent if spent > 0 else 0.0, tracking_fps_cpu=F / cpu if cpu > 0 else 0.0,
+                       steady_fps=steady if F > 1 else 0.0, steady_fps_cpu=steady_cpu if F > 1 else 0.0,
+                       retried_frames=int(tracker.retried),
+                       fit_sizes=tuple(tuple(int(x) for x in c.size) for c in tracker.fit_cameras),
+                       multi_face_frames=int(tracker.multi_face_frames))
+    return TrackRun(track, stats, tuple(warnings))
 
 
-def _hold_leading_lost(rows: dict) -> None:
-    """Lost frames before the first tracked one have no state to hold: give them the first
-    tracked frame's (P, pose), as a lost frame later holds the last good one."""
-    status = rows["status"]
-    first = next((n for n, s in enumerate(status) if s != Status.LOST), None)
-    if not first:
-        return
-    for k in ("P", "rotation", "translation"):
-        rows[k][:first] = [rows[k][first]] * first
+def make_tracker(clone: Clone, cameras, options: TrackOptions, landmarker=None, fps: float = 25.0) -> SequenceTracker:
+    """The sequence tracker for a clone: without a landmarker the photometric `Tracker`; with one,
+    `real.LandmarkTracker` for a clone built from video (one vertex per landmark), else the
+    photometric `Tracker` checked against the landmarks (`real.CheckedTracker`)."""
+    if landmarker is None:
+        return Tracker(clone, cameras, options)
+    from tracker.tracking.landmark_fit import landmark_vertices
+    from tracker.tracking.real import CheckedTracker, LandmarkTracker
+    if landmark_vertices(clone) is not None:
+        return LandmarkTracker(clone, cameras, options, landmarker, fps=fps)
+    return CheckedTracker(Tracker(clone, cameras, options), landmarker, fps=fps)
+
+
+def _hold_leading_lost(rows: list[FrameResult]) -> list[State]:
+    """The frames' states, where lost frames before the first tracked one, which have no state to
+    hold, get the first tracked frame's (P, pose), as a lost frame later holds the last good one."""
+    states = [r.state for r in rows]
+    first = next((n for n, r in enumerate(rows) if r.status != Status.LOST), None)
+    if first:
+        states[:first] = [states[first]] * first
+    return states
 
 
 def _landmark_warnings(clone: Clone, nme: np.ndarray, status: np.ndarray, options: TrackOptions) -> list[str]:
@@ -471,107 +470,16 @@ def _landmark_warnings(clone: Clone, nme: np.ndarray, status: np.ndarray, option
 
 
 # ---------------------------------------------------------------- track files
-_ARRAYS = ("P", "rotation", "translation", "residual", "iterations", "status")
+def save_track(path, track, csv=None) -> Path:
+    """Write a track `.npz` (and optionally a CSV, one row per frame), both published together:
+    `Track.of(track).save(path, csv)` (`track`: a Track, a TrackRun or a mapping of its arrays)."""
+    try:
+        t = Track.of(track)
+    except TrackError as e:
+        raise TrackError(f"{path}: {e}") from None
+    return t.save(path, csv=csv)
 
 
-def save_track(path, track: dict, csv=None) -> Path:
-    """Write a track `.npz` (and optionally a CSV, one row per frame), both published together
-    (`render.files.Outputs`): after an error neither is created or changed.
-
-    Args:
-        path: output .npz.
-        track: `track_videos`' dict (P, rotation, translation, residual, iterations, status, fps, ...).
-        csv: optional CSV path: frame, status, residual, iterations, P names…, rx ry rz, tx ty tz.
-    """
-    t = _check_track(track, str(path))
-    meta = {"format": TRACK_FORMAT, "version": TRACK_VERSION, "clone": track.get("clone", ""),
-            "views": list(track.get("views", [])), "status_names": list(STATUS_NAMES),
-            "param_names": list(track.get("param_names", []))}
-    arrays = {k: t[k] for k in _ARRAYS}
-    if "landmark_nme" in track:
-        nme = np.asarray(track["landmark_nme"], np.float64)
-        if nme.shape != t["status"].shape:
-            raise TrackError(f"{path}: landmark_nme must be ({len(t['status'])},), got {nme.shape}")
-        arrays["landmark_nme"] = nme
-    arrays["fps"] = np.float64(track.get("fps", 25.0))
-    arrays["meta"] = np.array(json.dumps(meta))
-    path = Path(path)
-    with Outputs() as out:
-        out.write(path, lambda f: np.savez_compressed(f, **arrays))
-        if csv is not None:
-            out.write(Path(csv), lambda f: f.write(_csv_text(track, t)))
-    return path
-
-
-def _csv_text(track: dict, t: dict) -> bytes:
-    """The CSV form of a checked track: frame, status, residual, iterations, P names…, rx ry rz, tx ty tz."""
-    buf = io.StringIO()
-    w = csv_module.writer(buf)
-    p = t["P"].shape[1]
-    names = list(track.get("param_names") or [f"P{i + 1}" for i in range(p)])
-    w.writerow(["frame", "status", "residual", "iterations", *names, "rx", "ry", "rz", "tx", "ty", "tz"])
-    for n in range(len(t["P"])):
-        w.writerow([n, STATUS_NAMES[int(t["status"][n])], f"{t['residual'][n]:.6g}", int(t["iterations"][n]),
-                    *(f"{v:.6g}" for v in t["P"][n]), *(f"{v:.8g}" for v in t["rotation"][n]),
-                    *(f"{v:.6g}" for v in t["translation"][n])])
-    return buf.getvalue().encode()
-
-
-def _check_track(track: dict, where: str) -> dict:
-    missing = [k for k in _ARRAYS if k not in track]
-    if missing:
-        raise TrackError(f"{where}: track lacks {', '.join(missing)}")
-    P = numeric_array(track["P"], f"{where}: P", TrackError)
-    if P.ndim != 2 or len(P) == 0:
-        raise TrackError(f"{where}: P must be (F, p) with F > 0, got {P.shape}")
-    F = len(P)
-    out = {"P": P}
-    for k, shape in (("rotation", (F, 3)), ("translation", (F, 3)), ("residual", (F,)),
-                     ("iterations", (F,)), ("status", (F,))):
-        a = numeric_array(track[k], f"{where}: {k}", TrackError)
-        if a.shape != shape:
-            raise TrackError(f"{where}: {k} must be {shape}, got {a.shape}")
-        out[k] = a
-    for k in ("P", "rotation", "translation"):
-        if not np.all(np.isfinite(out[k])):
-            raise TrackError(f"{where}: {k} contains NaN or infinite values")
-        if np.abs(out[k]).max() > SEQUENCE_BOUNDS[k]:
-            raise TrackError(f"{where}: {k} has values beyond ±{SEQUENCE_BOUNDS[k]:g}")
-    out["iterations"] = out["iterations"].astype(np.int32)
-    out["status"] = out["status"].astype(np.int8)
-    if np.any((out["status"] < 0) | (out["status"] >= len(STATUS_NAMES))):
-        raise TrackError(f"{where}: status values must be 0..{len(STATUS_NAMES) - 1}")
-    out["residual"] = out["residual"].astype(np.float64)
-    return out
-
-
-def load_track(path) -> dict:
-    """Read and validate a track `.npz` → dict (the arrays, fps, clone, views, status_names)."""
-    p = Path(path)
-    data = read_npz(p, "track", TrackError)
-    meta = {}
-    if "meta" in data:
-        try:
-            meta = json.loads(str(data["meta"]))
-        except (ValueError, TypeError):
-            raise TrackError(f"{path}: corrupted track metadata") from None
-        if not isinstance(meta, dict) or meta.get("format") != TRACK_FORMAT:
-            raise TrackError(f"{path}: not a fapclone track (format "
-                             f"{meta.get('format') if isinstance(meta, dict) else None!r})")
-        if meta.get("version") != TRACK_VERSION:
-            raise TrackError(f"{path}: unsupported track version {meta.get('version')!r}")
-        names = meta.get("status_names", list(STATUS_NAMES))
-        if names != list(STATUS_NAMES):
-            raise TrackError(f"{path}: status names {names!r} are not {list(STATUS_NAMES)!r}")
-    out = _check_track(data, str(path))
-    out["fps"] = positive_number(data.get("fps", 25.0), f"{path}: fps", TrackError)
-    views = meta.get("views", [])
-    out["clone"] = str(meta.get("clone", ""))
-    out["views"] = [str(v) for v in views] if isinstance(views, list) else []
-    out["status_names"] = list(STATUS_NAMES)
-    if "landmark_nme" in data:
-        nme = numeric_array(data["landmark_nme"], f"{path}: landmark_nme", TrackError).astype(np.float64)
-        if nme.shape != out["status"].shape:
-            raise TrackError(f"{path}: landmark_nme must be ({len(out['status'])},), got {nme.shape}")
-        out["landmark_nme"] = nme
-    return out
+def load_track(path) -> Track:
+    """Read and validate a track `.npz` (`Track.load`)."""
+    return Track.load(path)
