@@ -15,7 +15,7 @@ import os
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import NamedTuple
+from typing import Mapping, NamedTuple
 
 import numba
 import numpy as np
@@ -58,6 +58,12 @@ class Clone:
         fp_vertices: (F, 3) int64 vertex indices of the triangle holding each feature point.
         fp_weights: (F, 3) float64 barycentric weights (rows sum to 1; a vertex FP is (1, 0, 0)).
         info: free JSON metadata (variance explained, build report, speaker morphology…).
+        param_std: (p,) float64 > 0, each parameter's standard deviation over the capture, the unit
+            of the fit's priors and of P errors (default ones: P is in capture std units). Given as
+            None, it is taken from an older `info["param_std"]` when there (then removed from info).
+        visemes: label → (p,) float64 posture of each capture viseme ("sil": neutral), driving the
+            synthetic speech and the re-initialisation of tracking (default none). Given as None,
+            taken from an older `info["visemes"]` when there (then removed from info).
     """
 
     name: str
@@ -78,8 +84,25 @@ class Clone:
     fp_vertices: np.ndarray
     fp_weights: np.ndarray
     info: dict = field(default_factory=dict)
+    param_std: np.ndarray | None = None
+    visemes: Mapping[str, np.ndarray] | None = None
 
     def __post_init__(self):
+        info = dict(self.info)
+        std, vis = info.pop("param_std", None), info.pop("visemes", None)   # older clones kept them in info
+        std = self.param_std if self.param_std is not None else std
+        vis = self.visemes if self.visemes is not None else vis
+        p = self.M.shape[1] if self.M.ndim == 2 else 0
+        try:
+            std = np.ones(p) if std is None else np.asarray(std, np.float64).reshape(-1)
+            if not isinstance(vis or {}, Mapping):
+                raise TypeError("visemes must map labels to postures")
+            vis = {str(k): np.asarray(v, np.float64).reshape(-1) for k, v in (vis or {}).items()}
+        except (TypeError, ValueError) as e:
+            _fail(f"clone param_std / visemes must be numbers ({e})")
+        object.__setattr__(self, "info", info)
+        object.__setattr__(self, "param_std", std)
+        object.__setattr__(self, "visemes", vis)
         validate(self)
 
     # ----------------------------------------------------------------- sizes
@@ -319,6 +342,11 @@ def validate(c: Clone) -> None:
         _fail("clone feature-point weights must sum to 1")
     if len(set(c.fp_labels)) != F:
         _fail("clone feature-point labels must be unique")
+    if c.param_std.shape != (p,) or not np.all(np.isfinite(c.param_std)) or np.any(c.param_std <= 0):
+        _fail(f"clone param_std must be ({p},) positive numbers, got shape {c.param_std.shape}")
+    for label, v in c.visemes.items():
+        if v.shape != (p,) or not np.all(np.isfinite(v)):
+            _fail(f"clone viseme {label!r} must be ({p},) finite numbers, got shape {v.shape}")
 
 
 class FaceGeometry(NamedTuple):
@@ -402,10 +430,19 @@ def save(clone: Clone, path: str | os.PathLike) -> Path:
         "texture_names": list(clone.texture_names),
         "blend_law": {"kind": "normalised_decreasing_exponential", "sigma": clone.blend_sigma},
         "fp_labels": list(clone.fp_labels), "info": clone.info,
+        "viseme_names": list(clone.visemes),
     }
     arrays = {k: getattr(clone, k) for k in _ARRAYS}
+    arrays["param_std"] = clone.param_std
+    arrays["viseme_postures"] = np.array(list(clone.visemes.values()), np.float64).reshape(-1, clone.n_params)
     atomic_write(path, lambda f: np.savez_compressed(f, meta=np.array(json.dumps(meta)), **arrays))
     return path
+
+
+def _numeric(a, name: str) -> np.ndarray:
+    if a.dtype.kind not in "biuf":
+        _fail(f"clone array {name} has non-numeric dtype {a.dtype}")
+    return a.astype(np.float64)
 
 
 def load(path: str | os.PathLike) -> Clone:
@@ -436,6 +473,16 @@ def load(path: str | os.PathLike) -> Clone:
             if dtype.kind in "biu" and not np.all((a == np.round(a)) & (np.abs(a) < 2 ** 31)):
                 _fail(f"{path}: clone array {k} must hold integers")
             arrays[k] = a.astype(dtype)
+        # param_std and the visemes: arrays since they are fields; older files keep them in info
+        extra = {}
+        if "param_std" in data:
+            extra["param_std"] = _numeric(data["param_std"], "param_std")
+        if "viseme_postures" in data:
+            names = [str(s) for s in meta.get("viseme_names", [])]
+            postures = _numeric(data["viseme_postures"], "viseme_postures")
+            if postures.ndim != 2 or len(postures) != len(names):
+                _fail(f"clone viseme_postures must be ({len(names)}, p), got {postures.shape}")
+            extra["visemes"] = dict(zip(names, postures))
         return Clone(
             name=str(meta["name"]),
             texture_names=tuple(str(s) for s in meta["texture_names"]),
@@ -444,7 +491,7 @@ def load(path: str | os.PathLike) -> Clone:
             param_meanings=tuple(str(s) for s in meta["param_meanings"]),
             fp_labels=tuple(str(s) for s in meta["fp_labels"]),
             info=dict(meta.get("info", {})),
-            **arrays,
+            **arrays, **extra,
         )
     except CloneFileError as e:
         _fail(f"{path}: {e}")

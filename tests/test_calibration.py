@@ -159,3 +159,18 @@ def test_fuzz_view_fields(tmp_path_factory, key, value):
         assert "\n" not in str(e)
     else:
         assert cam.K.shape == (3, 3) and np.all(np.isfinite(cam.K))
+
+
+def test_synthetic_clone_is_a_typed_fact(tmp_path):
+    """Calibration.synthetic_clone: the clone named by a synthetic recording's calibration
+    (info["clone"], as `fapclone synth` writes it), None for a real rig; a bad name is refused."""
+    from tracker.rig.calibration import (Calibration, CalibrationError, pinhole_camera, read_calibration,
+                                         save_calibration)
+    cam = pinhole_camera((320, 240))
+    save_calibration(tmp_path / "s.json", [cam], {"synthetic": True, "clone": "default"})
+    save_calibration(tmp_path / "r.json", [cam], {"rms": 0.3})
+    assert read_calibration(tmp_path / "s.json").synthetic_clone == "default"
+    assert read_calibration(tmp_path / "r.json").synthetic_clone is None
+    assert Calibration([cam], [0], {"clone": "other"}).synthetic_clone == "other"
+    with pytest.raises(CalibrationError, match="clone"):
+        Calibration([cam], [0], {"clone": 3})

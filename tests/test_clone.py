@@ -37,7 +37,7 @@ def test_M_rows_are_xyz_interleaved_and_static_rows_zero(default_clone):
 
 def test_feature_points_follow_the_model(default_clone):
     c = default_clone
-    P = np.array(c.info["visemes"]["a"])
+    P = np.array(c.visemes["a"])
     F0, MF = c.fp_basis()
     fp = c.feature_points(P)
     direct = np.einsum("fk,fkc->fc", c.fp_weights, c.vertices(P)[c.fp_vertices])
@@ -58,7 +58,7 @@ def test_blend_weights_normalised_decreasing_and_differentiable(default_clone):
     w = c.blend_weights(c.key_postures)
     np.testing.assert_allclose(w.sum(-1), 1.0)
     assert np.all(np.argmax(w, axis=1) == np.arange(3))        # each key dominates at its posture
-    P = torch.tensor(np.array(c.info["visemes"]["ifi"]), dtype=torch.float64, requires_grad=True)
+    P = torch.tensor(np.array(c.visemes["ifi"]), dtype=torch.float64, requires_grad=True)
     wt = c.blend_weights(P)
     np.testing.assert_allclose(wt.detach().numpy(), c.blend_weights(P.detach().numpy()), atol=1e-12)
     (g,) = torch.autograd.grad(wt[1], P)
@@ -90,6 +90,34 @@ def test_save_load_round_trip(default_clone, tmp_path):
         assert z["R0"].shape == (default_clone.n_vertices, 3)
         assert z["M"].shape == (3 * default_clone.n_vertices, 6)
     assert not list(tmp_path.glob(".*tmp"))
+    np.testing.assert_array_equal(c2.param_std, default_clone.param_std)
+    assert list(c2.visemes) == list(default_clone.visemes) and len(c2.visemes) > 5
+    for k, v in default_clone.visemes.items():
+        np.testing.assert_array_equal(c2.visemes[k], v)
+
+
+def test_param_std_and_visemes_are_typed_fields(default_clone, tmp_path):
+    """Clone.param_std and Clone.visemes: validated fields, stored as arrays; an older file that
+    kept them in info loads with the same values (and without them in info)."""
+    c = default_clone
+    assert c.param_std.shape == (c.n_params,) and np.all(c.param_std > 0)
+    assert "param_std" not in c.info and "visemes" not in c.info
+    old = _rewrite(clone_file.save(c, tmp_path / "new.npz"), tmp_path / "old.npz",
+                   meta={"info": {**c.info, "param_std": [float(v) for v in 2 * c.param_std],
+                                  "visemes": {k: [float(x) for x in v] for k, v in c.visemes.items()}},
+                         "viseme_names": []})
+    with np.load(old) as z:
+        data = {k: z[k] for k in z.files if k not in ("param_std", "viseme_postures")}
+    np.savez(old, **data)
+    back = clone_file.load(old)
+    np.testing.assert_array_equal(back.param_std, 2 * c.param_std)
+    assert list(back.visemes) == list(c.visemes) and "visemes" not in back.info
+    bare = type(c)(**{**c.__dict__, "param_std": None, "visemes": None, "info": {}})
+    assert np.all(bare.param_std == 1.0) and bare.visemes == {}
+    for bad in ({"param_std": np.zeros(c.n_params)}, {"param_std": np.ones(c.n_params + 1)},
+                {"visemes": {"a": np.ones(c.n_params - 1)}}, {"visemes": {"a": np.full(c.n_params, np.nan)}}):
+        with pytest.raises(clone_file.CloneFileError, match="param_std|viseme"):
+            type(c)(**{**c.__dict__, **bad})
 
 
 def _rewrite(src, dst, **changes):
@@ -158,7 +186,7 @@ def test_export_mesh_formats(default_clone, tmp_path):
                         "--viseme", "a"], capture_output=True, text=True)
     assert r.returncode == 0, r.stderr
     for ext in ("glb", "obj"):
-        default_clone.to_trimesh(np.array(default_clone.info["visemes"]["a"])).export(tmp_path / f"a.{ext}")
+        default_clone.to_trimesh(np.array(default_clone.visemes["a"])).export(tmp_path / f"a.{ext}")
     for ext in ("ply", "glb", "obj"):
         m = trimesh.load(tmp_path / f"a.{ext}", force="mesh", process=False)
         assert len(m.vertices) >= default_clone.n_vertices - 10

@@ -150,7 +150,7 @@ def test_compiled_and_numpy_rasterizers_agree(default_clone):
     from tracker.benchmarks import bench_rig
     c = default_clone
     cams, Rh, th = bench_rig(c, 320, 240)
-    Xw = c.vertices(np.array(c.info["visemes"]["a"])) @ Rh.T + th
+    Xw = c.vertices(np.array(c.visemes["a"])) @ Rh.T + th
     for cam in cams + [sample_grid(cams[1], 2)]:
         a, b = rasterize(cam, Xw, c.faces), rasterize_numpy(cam, Xw, c.faces)
         cov = (a.tri_id >= 0) | (b.tri_id >= 0)

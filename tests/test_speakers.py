@@ -71,10 +71,10 @@ def test_bilabial_visemes_close_the_lips():
     for lab in ("apa", "ipi", "upu"):
         captured = Y[labels.index(lab)]
         assert abs(captured[up, 1] - captured[lo, 1]) < 0.6, lab       # real closures in the capture
-        fp = c.feature_points(np.array(c.info["visemes"][lab]))
+        fp = c.feature_points(np.array(c.visemes[lab]))
         gap = fp[c.fp_index("2.2"), 1] - fp[c.fp_index("2.3"), 1]
         assert abs(gap) < 1.5, (lab, gap)                              # and nearly so in the model
-    fp = c.feature_points(np.array(c.info["visemes"]["a"]))
+    fp = c.feature_points(np.array(c.visemes["a"]))
     assert fp[c.fp_index("2.2"), 1] - fp[c.fp_index("2.3"), 1] > 8.0
 
 

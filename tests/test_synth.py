@@ -96,7 +96,7 @@ def test_options_and_clone_checks(default_clone):
         synth.SynthOptions(blackout=(3, 0))
     with pytest.raises(synth.SynthError, match="blackout starts"):
         synth.plan(default_clone, synth.SynthOptions(seconds=1.0, blackout=(100, 2)))
-    bare = type(default_clone)(**{**default_clone.__dict__, "info": {}})
+    bare = type(default_clone)(**{**default_clone.__dict__, "visemes": {}})
     with pytest.raises(synth.SynthError, match="visemes"):
         synth.plan(bare, synth.SynthOptions(seconds=1.0))
 

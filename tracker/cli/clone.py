@@ -111,7 +111,7 @@ def cmd_export(a) -> int:
                                 f"({', '.join(c.param_names)}), got {len(a.params)}")
         P = np.asarray(a.params, dtype=np.float64)
     if a.viseme:
-        vis = c.info.get("visemes", {})
+        vis = c.visemes
         if a.viseme not in vis:
             raise FapcloneError(f"clone {c.name!r} has no viseme {a.viseme!r} (known: {', '.join(vis)})")
         P = np.asarray(vis[a.viseme])

@@ -105,18 +105,14 @@ def clone_from_model(name: str, model: Model, head: HeadMesh, textures: np.ndarr
     lo, hi = model.scores.min(0), model.scores.max(0)
     pad = 0.15 * (hi - lo)
     info = dict(info)
-    info.update({
-        "visemes": {lab: [float(v) for v in s] for lab, s in zip(labels, model.scores)},
-        "param_std": [float(v) for v in model.scores.std(0)],
-        "variance_explained": model.report(),
-    })
+    info.update({"variance_explained": model.report()})
     return Clone(
         name=name, R0=model.R0, M=M, faces=head.faces.astype(np.int32), uv=head.uv,
         part=head.part, mobile=moving, textures=textures, key_postures=key_post,
         texture_names=KEYS, blend_sigma=sigma, param_names=PARAM_NAMES,
         param_meanings=PARAM_MEANINGS, param_ranges=np.stack([lo - pad, hi + pad], 1),
         fp_labels=head.fp_labels, fp_vertices=head.fp_vertices, fp_weights=head.fp_weights,
-        info=info,
+        info=info, param_std=model.scores.std(0), visemes=dict(zip(labels, model.scores)),
     )
 
 
@@ -203,7 +199,6 @@ def generic_clone(name: str, model: Model, faces: np.ndarray | None) -> Clone:
         param_names=PARAM_NAMES, param_meanings=PARAM_MEANINGS,
         param_ranges=np.stack([lo_p - pad, hi_p + pad], 1), fp_labels=(),
         fp_vertices=np.zeros((0, 3), np.int64), fp_weights=np.zeros((0, 3)),
-        info={"visemes": {lab: [float(v) for v in s] for lab, s in zip(labels, model.scores)},
-              "param_std": [float(v) for v in model.scores.std(0)],
-              "variance_explained": model.report()},
+        info={"variance_explained": model.report()},
+        param_std=model.scores.std(0), visemes=dict(zip(labels, model.scores)),
     )

@@ -208,9 +208,7 @@ def decode_params(interp: Interpreter, stream: FapStream, decoder: Decoder = Dec
     if decoder.kind == "eq2":
         P = interp.params(stream.values, stream.masks)
         return grid, _fill(P, stream.frames, grid, decoder.fill)
-    std = np.asarray(interp.clone.info.get("param_std", np.ones(interp.A.shape[1])), np.float64)
-    if std.shape != (interp.A.shape[1],) or not np.all(std > 0):
-        std = np.ones(interp.A.shape[1])
+    std = interp.clone.param_std
     P = kalman_params(interp, stream, quant_steps(stream, intra), grid, decoder.lag, decoder.dynamics, std)
     if interp.clamp:
         np.clip(P, interp.lo, interp.hi, out=P)

@@ -12,7 +12,9 @@ Each view is a `render.camera.Camera` (K, dist, size describe the view's own ima
 and the left-right flip of a mirror view). `source` is the index of the video (or image sequence) that
 holds the view: a mirror rig has two views cut out of one camera's frame, with the same source and an
 ROI each. Extrinsics map world → camera, X_c = R·X_w + t, t in mm; camera 0 is the world by convention
-(`calibrate` writes it so). `info` is free JSON (RMS, board, images used...).
+(`calibrate` writes it so). `info` is free JSON (RMS, board, images used...); one fact in it is
+typed: `info["clone"]`, the clone a synthetic recording (`fapclone synth`) was rendered from,
+read as `Calibration.synthetic_clone`.
 
 OpenCV FileStorage (.yml/.yaml/.xml, optionally .gz): `M1 D1 M2 D2 R T` as OpenCV's stereo_calib
 sample writes them (R, T map camera-1 coordinates to camera-2 coordinates), plus `R1 R2 P1 P2 Q` of
@@ -49,11 +51,21 @@ class Calibration:
         cameras: the V calibrated views.
         sources: (V,) index of the video holding each view (mirror views share one).
         info: free metadata (JSON-serialisable).
+        synthetic_clone: the name of the clone a synthetic recording was rendered from
+            (`info["clone"]`, written by `fapclone synth`), None for a real rig. It decides whether
+            tracking uses face landmarks by default and which clone may track the recording.
     """
 
     cameras: list[Camera]
     sources: list[int]
     info: dict = field(default_factory=dict)
+    synthetic_clone: str | None = None
+
+    def __post_init__(self):
+        name = self.synthetic_clone if self.synthetic_clone is not None else self.info.get("clone")
+        if name is not None and (not isinstance(name, str) or not name):
+            raise CalibrationError(f"calibration info \"clone\" must be a clone name, got {name!r}")
+        self.synthetic_clone = name or None
 
     @property
     def n_sources(self) -> int:

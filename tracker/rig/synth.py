@@ -2,7 +2,7 @@
 two calibrated views (front + profile) and rendered by the lit OpenGL path (`render.gl`), never by
 the tracker's own shading code, so tracking tests do not reward an inverse crime.
 
-Trajectory: random phone sequences drawn from the clone's capture visemes (`clone.info["visemes"]`,
+Trajectory: random phone sequences drawn from the clone's capture visemes (`Clone.visemes`,
 label → P) at 10–15 phones/s. Each phone is a knot of a monotone cubic (PCHIP) per parameter, at
 its centre; coarticulation pulls each non-bilabial target towards its neighbours (undershoot).
 Bilabials (labels containing p, b or m) are real closures: P is exactly the captured posture for
@@ -131,16 +131,9 @@ def is_bilabial(label: str) -> bool:
 
 def capture_visemes(clone: Clone) -> dict[str, np.ndarray]:
     """label → (p,) posture of the clone's capture visemes; SynthError when the clone has none."""
-    vis = clone.info.get("visemes")
-    if not isinstance(vis, dict) or not vis:
-        raise SynthError(f"clone {clone.name!r} has no capture visemes (info['visemes'])")
-    out = {}
-    for k, v in vis.items():
-        v = np.asarray(v, dtype=np.float64)
-        if v.shape != (clone.n_params,) or not np.all(np.isfinite(v)):
-            raise SynthError(f"clone {clone.name!r}: viseme {k!r} is not {clone.n_params} finite numbers")
-        out[str(k)] = v
-    return out
+    if not clone.visemes:
+        raise SynthError(f"clone {clone.name!r} has no capture visemes (Clone.visemes)")
+    return {k: v.copy() for k, v in clone.visemes.items()}          # validated (p,) by Clone
 
 
 def speech_trajectory(clone: Clone, n_frames: int, fps: float, rng: np.random.Generator,

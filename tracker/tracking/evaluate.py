@@ -6,8 +6,8 @@ they count as lost only if the tracker flagged them):
 - point_error_mm_mean / _p99: distances between the clone's mobile vertices reconstructed with
   R0 + M·P and the tracked pose, and the same with the ground truth (mean and 99th percentile over
   all points of all frames);
-- p_rmse: RMS of (P − P_gt) / param_std over frames and parameters (param_std: the clone's
-  `info["param_std"]`, 1 for the shipped speakers);
+- p_rmse: RMS of (P − P_gt) / param_std over frames and parameters (the clone's
+  `Clone.param_std`);
 - rotation_error_deg_mean: mean angle of R·R_gtᵀ; translation_error_mm_mean: mean ‖t − t_gt‖;
 - lost_frames: frames with status `lost`;
 - recovery_frames (recordings with a blackout): 1 + the number of frames after the last black
@@ -72,7 +72,7 @@ def per_frame_errors(clone: Clone, track: Track, truth: Track) -> dict:
     Xg = clone.vertices(Pg)[:, idx]
     W = np.einsum("fij,fvj->fvi", R, X) + t[:, None]
     Wg = np.einsum("fij,fvj->fvi", Rg, Xg) + tg[:, None]
-    std = np.asarray(clone.info.get("param_std", np.ones(clone.n_params)), np.float64)
+    std = clone.param_std
     return {"point": np.linalg.norm(W - Wg, axis=-1), "p": (P - Pg) / std,
             "rotation_deg": np.degrees(np.linalg.norm(so3_log(R @ np.swapaxes(Rg, 1, 2)), axis=-1)),
             "translation_mm": np.linalg.norm(t - tg, axis=-1)}

@@ -290,8 +290,7 @@ class Fitter:
             raise FitError("fitting needs at least one camera")
         self.opt = options or FitOptions()
         self.p = clone.n_params
-        std = np.asarray(clone.info.get("param_std", np.ones(self.p)), np.float64).reshape(-1)
-        self.param_std = std if std.shape == (self.p,) and np.all(std > 0) else np.ones(self.p)
+        self.param_std = clone.param_std
         self.ranges = np.asarray(clone.param_ranges, np.float64)
         self.reference = reference or rough_state(clone, self.cameras)
         self._faces64 = clone.faces.astype(np.int64)

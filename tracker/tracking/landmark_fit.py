@@ -202,8 +202,7 @@ def fit_landmarks(clone: Clone, model: LandmarkModel, camera: Camera, landmarks:
         raise LandmarkFitError("degenerate landmarks (no inter-ocular distance)")
     s = sigma * iod
     p = clone.n_params
-    std = np.asarray(clone.info.get("param_std", np.ones(p)), np.float64).reshape(-1)
-    std = std if std.shape == (p,) and np.all(std > 0) else np.ones(p)
+    std = clone.param_std
     state = init.copy() if init is not None else pnp_pose(model, camera, lm)
     free = np.arange(p + 6) if fit_params else np.arange(p, p + 6)
 

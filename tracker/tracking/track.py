@@ -37,6 +37,7 @@ import numpy as np
 from render.camera import Camera, so3_log, so3_log_continuous
 from render.clone import Clone
 
+from tracker.rig.calibration import Calibration, read_calibration
 from tracker.tracking.fit import FitOptions, Fitter, State, predict, rough_state
 from tracker.tracking.sequence import (TRACK_FORMAT, TRACK_VERSION, FrameResult, SequenceTracker, Track, TrackError,
                                        TrackRun, TrackStats)
@@ -280,8 +281,7 @@ class Tracker:
         """`pose` with P replaced by the clone's capture viseme (or neutral) of lowest cost at the
         top pyramid level (samples of one visibility pass at `pose`, shared by the candidates)."""
         p = self.clone.n_params
-        cands = [np.zeros(p)] + [np.asarray(v, np.float64) for v in (self.clone.info.get("visemes") or {}).values()]
-        cands = [P for P in cands if P.shape == (p,) and np.all(np.isfinite(P))]
+        cands = [np.zeros(p)] + list(self.clone.visemes.values())      # validated (p,) by Clone
         top = len(pyr) - 1
         level = self.fitter.level(top, self.fitter.stride_of(top))
         samples = self.fitter.samples(level, pose, pyr.masks[top])
@@ -312,8 +312,6 @@ class Tracker:
 # ------------------------------------------------------------------ sequence
 def _cameras_of(cameras):
     """A list of Cameras from a calibration path, a Calibration or a list of Cameras."""
-    from tracker.rig.calibration import Calibration, read_calibration
-
     if isinstance(cameras, (str, Path)):
         cameras = read_calibration(cameras)
     if isinstance(cameras, Calibration):
@@ -325,9 +323,9 @@ def _cameras_of(cameras):
 
 
 def check_clone_matches(clone: Clone, calibration) -> None:
-    """TrackError when a calibration made for a synthetic recording names another clone."""
-    info = getattr(calibration, "info", None) or {}
-    want = info.get("clone")
+    """TrackError when a calibration made for a synthetic recording names another clone
+    (`Calibration.synthetic_clone`; a list of cameras names none)."""
+    want = calibration.synthetic_clone if isinstance(calibration, Calibration) else None
     if want and want != clone.name:
         raise TrackError(f"clone {clone.name!r} does not match the recording (its calibration was made "
                          f"for clone {want!r})")
@@ -339,8 +337,8 @@ def uses_landmarks(options: TrackOptions, calibration) -> bool:
         raise TrackError(f"landmarks must be auto, on or off, got {options.landmarks!r}")
     if options.landmarks != "auto":
         return options.landmarks == "on"
-    info = getattr(calibration, "info", None) or {}
-    return not info.get("clone")                 # synthetic recordings name their clone
+    synthetic = calibration.synthetic_clone if isinstance(calibration, Calibration) else None
+    return synthetic is None
 
 
 def track_videos(clone: Clone, cameras, video_paths, options: TrackOptions | None = None,
