@@ -276,6 +276,18 @@ def _rename_companions(main: bytes, files: dict, stem: str, keep=(), refer_in=()
 
 
 # ---------------------------------------------------------------------- checks
+def face_box(clone: Clone) -> tuple[np.ndarray, np.ndarray]:
+    """(3,) centre and (3,) size of the neutral feature points' box (whole vertex set if none),
+    mm in the model frame: where a rig frames the face and a tracker starts looking for it."""
+    F0, _ = clone.fp_basis()
+    pts = F0 if len(F0) >= 4 else clone.R0
+    if len(F0) >= 4:   # the top of the skull (11.4) is not face
+        keep = [i for i, s in enumerate(clone.fp_labels) if s != "11.4"]
+        pts = F0[keep]
+    lo, hi = pts.min(0), pts.max(0)
+    return (lo + hi) / 2, hi - lo
+
+
 def check_params(clone: Clone, P) -> np.ndarray:
     """P as float64 (p,) or (N, p); FapcloneError on wrong length or non-finite values."""
     P = np.asarray(P, dtype=np.float64)

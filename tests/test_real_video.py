@@ -18,7 +18,8 @@ from tracker.cli import main
 from tracker.landmarks import topology as topo
 from tracker.landmarks.detect import (LandmarkError, Landmarker, detect_landmarks, load_landmarks,
                                       resolve_model, save_landmarks, upright)
-from tracker.rig.calibration import pinhole_camera, single_view_calibration
+from tracker.rig.calibration import pinhole_camera
+from tracker.rig.video import video_calibration
 from tracker.tracking.landmark_fit import (fit_landmarks, landmark_model, pnp_pose, project_state,
                                            residual_jacobian)
 from tracker.tracking.fit import State
@@ -50,7 +51,7 @@ def pw_clone(pw_build):
 @pytest.fixture(scope="module")
 def pw_track(pw_clone, pw_video):
     from tracker.tracking.track import TrackOptions, track_videos
-    return track_videos(pw_clone, single_view_calibration(pw_video), [str(pw_video)], TrackOptions())
+    return track_videos(pw_clone, video_calibration(pw_video), [str(pw_video)], TrackOptions())
 
 
 # ----------------------------------------------------------------- landmarks
@@ -226,7 +227,7 @@ def test_tracking_real_video_agrees_with_the_detector(pw_clone, pw_track, pw_vid
     assert len(tr["P"]) == 75 and (tr["status"] == 0).sum() >= 70, tr["status"]
     assert not any("does not match" in w for w in tr["warnings"]), tr["warnings"]
     texts = read_transcripts(pw_video.parent / "transcripts.csv")
-    m = agreement(pw_clone, single_view_calibration(pw_video).cameras[0], tr, tr["landmarks"], texts["pwij3p"])
+    m = agreement(pw_clone, video_calibration(pw_video).cameras[0], tr, tr["landmarks"], texts["pwij3p"])
     assert m["lip_aperture_r"] > 0.9, m
     assert m["landmark_nme"]["lips"] < 0.03, m
     assert m["closures_expected"] == 2 and m["all_closures_found"], m
@@ -245,7 +246,7 @@ def test_a_face_lost_for_some_frames_is_held_then_found_again(pw_clone, pw_video
         w.write(np.zeros_like(f) if 20 <= n < 24 else f)
         n += 1
     w.release()
-    tr = track_videos(pw_clone, single_view_calibration(out), [str(out)], TrackOptions())
+    tr = track_videos(pw_clone, video_calibration(out), [str(out)], TrackOptions())
     assert (tr["status"][20:24] == STATUS_LOST).all() and np.isnan(tr["landmark_nme"][20:24]).all()
     for k in ("P", "rotation", "translation"):                  # held from frame 19
         assert np.allclose(tr[k][20:24], tr[k][19]), k
@@ -262,7 +263,7 @@ def test_leading_lost_frames_take_the_first_tracked_state(pw_clone, pw_video, tm
         ok, f = cap.read()
         w.write(np.zeros_like(f) if n < 3 else f)
     w.release()
-    tr = track_videos(pw_clone, single_view_calibration(out), [str(out)], TrackOptions())
+    tr = track_videos(pw_clone, video_calibration(out), [str(out)], TrackOptions())
     assert (tr["status"][:3] == STATUS_LOST).all() and tr["status"][3] != STATUS_LOST
     for k in ("P", "rotation", "translation"):                  # no made-up pose before the face
         assert np.allclose(tr[k][:3], tr[k][3]), k
@@ -309,7 +310,7 @@ def test_clone_from_an_image_sequence(pw_video, tmp_path, landmarker_model):
 
 def test_a_clone_of_someone_else_is_reported(pw_video, default_clone):
     from tracker.tracking.track import TrackOptions, track_videos
-    tr = track_videos(default_clone, single_view_calibration(pw_video), [str(pw_video)], TrackOptions())
+    tr = track_videos(default_clone, video_calibration(pw_video), [str(pw_video)], TrackOptions())
     assert np.nanmedian(tr["landmark_nme"]) > 0.015
     assert any("does not match" in w for w in tr["warnings"])
     assert (tr["status"] == 0).sum() == 0                        # no frame of the wrong clone is `ok`
@@ -320,7 +321,7 @@ def test_face_psnr_of_the_own_clone(pw_clone, pw_track, pw_video):
     from tracker.tracking.real_eval import face_psnr
     with open_views([str(pw_video)]) as mv:
         frames = [cv2.cvtColor(v[0], cv2.COLOR_BGR2RGB) for v in mv][:20]
-    psnr = face_psnr(pw_clone, single_view_calibration(pw_video).cameras[0], pw_track, frames)
+    psnr = face_psnr(pw_clone, video_calibration(pw_video).cameras[0], pw_track, frames)
     assert len(psnr) == 20 and np.nanmean(psnr) > 28, psnr
 
 
@@ -437,20 +438,20 @@ def test_high_definition_video_is_tracked_like_the_original(pw_clone, pw_track, 
         native.append(cv2.cvtColor(f, cv2.COLOR_BGR2RGB))
         hd.append(cv2.cvtColor(big, cv2.COLOR_BGR2RGB))
     frames = str(tmp_path / "*.png")
-    cam_hd = single_view_calibration(frames).cameras[0]
-    tr = track_videos(pw_clone, single_view_calibration(frames), [frames], TrackOptions())
+    cam_hd = video_calibration(frames).cameras[0]
+    tr = track_videos(pw_clone, video_calibration(frames), [frames], TrackOptions())
     assert tr["fit_sizes"] == [[360, 288]]
     assert (tr["status"][1:] == 0).all() and np.nanmedian(tr["landmark_nme"]) < 0.012, tr["landmark_nme"]
     gap = lambda t: pw_clone.feature_points(t["P"])[:, pw_clone.fp_index("2.2"), 1] \
         - pw_clone.feature_points(t["P"])[:, pw_clone.fp_index("2.3"), 1]
     assert np.corrcoef(gap(tr), gap(pw_track)[:16])[0, 1] > 0.95
     every2 = lambda t: {k: t[k][:16:2] for k in ("P", "rotation", "translation")}
-    psnr_native = np.nanmean(face_psnr(pw_clone, single_view_calibration(pw_video).cameras[0], every2(pw_track),
+    psnr_native = np.nanmean(face_psnr(pw_clone, video_calibration(pw_video).cameras[0], every2(pw_track),
                                        native[::2]))
     psnr_same = np.nanmean(face_psnr(pw_clone, cam_hd, every2(pw_track), hd[::2]))   # the same states, in HD
     psnr_hd = np.nanmean(face_psnr(pw_clone, cam_hd, every2(tr), hd[::2]))
     assert abs(psnr_same - psnr_native) < 0.8 and psnr_hd > psnr_native - 1.0, (psnr_native, psnr_same, psnr_hd)
-    full = track_videos(pw_clone, single_view_calibration(frames), [str(tmp_path / "f0[0-2].png")],
+    full = track_videos(pw_clone, video_calibration(frames), [str(tmp_path / "f0[0-2].png")],
                         TrackOptions(fit_iod_px=0))
     assert full["fit_sizes"] == [[1440, 1152]]
 
@@ -467,11 +468,11 @@ def test_a_hidden_mouth_is_flagged(pw_clone, pw_video, tmp_path):
         ok, f = cap.read()
         w.write(cv2.rectangle(f.copy(), (140, 170), (230, 230), (90, 120, 160), -1) if 30 <= n < 40 else f)
     w.release()
-    tr = track_videos(pw_clone, single_view_calibration(out), [str(out)], TrackOptions())
+    tr = track_videos(pw_clone, video_calibration(out), [str(out)], TrackOptions())
     assert (tr["status"][30:40] == STATUS_FLAGGED).sum() >= 6, tr["status"]
     assert (tr["status"][1:30] == STATUS_OK).all() and (tr["status"][41:] == STATUS_OK).all(), tr["status"]
     assert any("flagged" in w for w in tr["warnings"]), tr["warnings"]
-    loose = track_videos(pw_clone, single_view_calibration(out), [str(out)], TrackOptions(flag_nme_ratio=1e9))
+    loose = track_videos(pw_clone, video_calibration(out), [str(out)], TrackOptions(flag_nme_ratio=1e9))
     assert (loose["status"][30:40] == STATUS_OK).all()            # what the ratio check adds
 
 

@@ -1,2 +1,5 @@
 """fapclone.tracker: model building, calibration, video I/O, synthetic recordings, the two-view
 analysis-by-synthesis tracker, the MPEG-4 FAP toolkit, experiments and the CLI."""
+
+#: The public modules of the package.
+__all__ = ["benchmarks", "cli", "clones", "convert", "demo", "experiments", "fap", "landmarks", "playback", "rig", "tracking"]

@@ -319,8 +319,8 @@ def bench_real(videos, clone=None, transcripts=None, split: bool = False, fov_de
 
     from tracker.clones.from_video import FromVideoOptions, clone_from_video
     from tracker.clones.speakers import get_clone
-    from tracker.rig.calibration import DEFAULT_FOV_DEG, single_view_calibration
-    from tracker.rig.video import open_views, rgb_frames
+    from tracker.rig.calibration import DEFAULT_FOV_DEG
+    from tracker.rig.video import open_views, rgb_frames, video_calibration
     from tracker.tracking.real_eval import agreement, face_psnr, read_transcripts
     from tracker.tracking.track import TrackOptions, track_videos
 
@@ -334,7 +334,7 @@ def bench_real(videos, clone=None, transcripts=None, split: bool = False, fov_de
     fixed = get_clone(clone) if clone is not None else None
     clips = []
     for i, video in enumerate(videos):
-        cal = single_view_calibration(video, fov)
+        cal = video_calibration(video, fov)
         with open_views([str(video)]) as mv:
             n_frames = mv.frame_count
         half = n_frames // 2 if split else 0

@@ -393,9 +393,10 @@ def _convert_into(job: Job, opt: ConvertOptions, clone, stage: Path, on_progress
 
 
 def _calibration(job: Job, opt: ConvertOptions):
-    from tracker.rig.calibration import read_calibration, single_view_calibration
+    from tracker.rig.calibration import read_calibration
+    from tracker.rig.video import video_calibration
     if job.calibration is None:
-        return single_view_calibration(job.videos[0], opt.fov_deg)
+        return video_calibration(job.videos[0], opt.fov_deg)
     cal = read_calibration(job.calibration)
     if cal.n_sources != len(job.videos):
         raise ConvertError(f"{job.file}: its calibration has {cal.n_sources} video source(s), the folder "

@@ -325,7 +325,8 @@ def _run_real_demo(video, out: Path, final: Path, quant, fov_deg, landmarker, tr
     from tracker.clones.speakers import get_clone
     from tracker.fap.convert import realised_faps
     from tracker.fap.psnr import fap_psnr
-    from tracker.rig.calibration import DEFAULT_FOV_DEG, single_view_calibration
+    from tracker.rig.calibration import DEFAULT_FOV_DEG
+    from tracker.rig.video import video_calibration
     from tracker.tracking.real_eval import agreement, face_psnr, read_transcripts
     from tracker.tracking.track import TrackOptions, track_videos
 
@@ -340,7 +341,7 @@ def _run_real_demo(video, out: Path, final: Path, quant, fov_deg, landmarker, tr
         clone, build = clone_from_video([video], options=FromVideoOptions(fov_deg=fov), landmarker=landmarker,
                                         on_progress=report)
         save(clone, out / "speaker.npz")
-    cal = single_view_calibration(video, fov)
+    cal = video_calibration(video, fov)
     with step("track"):
         run = track_videos(clone, cal, [str(video)], TrackOptions(landmarker=landmarker),
                            on_frame=stage("track"))

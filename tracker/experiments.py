@@ -24,6 +24,7 @@ width 8.3.x − 8.4.x of its own morphology).
 from __future__ import annotations
 
 import csv
+import io
 import itertools
 import json
 from dataclasses import dataclass
@@ -32,6 +33,7 @@ from pathlib import Path
 import numpy as np
 
 from render.files import atomic_write, write_json
+from render.overlay import side_by_side
 from render.errors import FapcloneError
 
 from tracker.fap.codec import adaptive_bits, decode, encode, encode_segments
@@ -41,6 +43,7 @@ from tracker.fap.model_coding import MAX_SKIP, ModelOptions, encode_model, encod
 from tracker.fap.psnr import fap_psnr, psnr_arrays
 from tracker.fap.smoothing import Decoder, interpret_decoded
 from tracker.fap.tables import FAPS, LIP_FAPS, PAPER_8_FAPS
+from tracker.rig.synth import SynthError, SynthOptions, is_bilabial, plan, rig
 from tracker.tracking.sequence import Track, TrackError
 
 #: The standard's whole fap_quant range (0 is lossless).
@@ -122,7 +125,6 @@ def synthetic_params(clone, seconds: float = 36.0, seed: int = 0, fps: float = 2
         Track: P (F, p), rotation (F, 3), translation (F, 3), fps, the phones (`closures_of`: the
         bilabial closures), source (a description).
     """
-    from tracker.rig.synth import SynthOptions, plan
     opt = SynthOptions(seconds=seconds, seed=seed, fps=fps)
     rec = plan(clone, opt)
     return Track(P=rec.P, rotation=rec.rotation, translation=rec.translation, fps=float(fps), clone=clone.name,
@@ -132,7 +134,6 @@ def synthetic_params(clone, seconds: float = 36.0, seed: int = 0, fps: float = 2
 
 def closure_frames(labels, spans) -> np.ndarray:
     """(K,) sorted frame indices held by bilabial phones; labels (N,), spans (N, 2) first/last."""
-    from tracker.rig.synth import is_bilabial
     out = [np.arange(int(a), int(b) + 1) for lab, (a, b) in zip(labels, spans) if is_bilabial(str(lab))]
     return np.unique(np.concatenate(out)) if out else np.zeros(0, np.int64)
 
@@ -357,7 +358,6 @@ def rate_distortion(clone, P: np.ndarray, fps: float = 25.0, quants=QUANTS, intr
 
 def _train_best8(clone, P, fps, intra_period):
     """`rd_subset` on the clone's synthetic speech of seed TRAIN_SEED (36 s), else on P."""
-    from tracker.rig.synth import SynthError
     try:
         train = synthetic_params(clone, 36.0, TRAIN_SEED, fps).P
         where = f"synthetic speech of {clone.name!r}, seed {TRAIN_SEED} (36 s)"
@@ -446,7 +446,6 @@ def _ratio(a, b):
 
 def write_rd_csv(result: dict, path) -> Path:
     """CSV: curve, n_coded_faps, fap_quant, kbps, psnr_db (one row per curve and fap_quant)."""
-    import io
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
     w.writerow(["curve", "n_coded_faps", "fap_quant", "kbps", "psnr_db"])
@@ -606,10 +605,8 @@ def figure_frames(P: np.ndarray, closures, n: int = 4) -> list[int]:
 
 def render_row(clone, P_frames: np.ndarray, width: int = 240, height: int = 180) -> list[np.ndarray]:
     """Lit front | profile renders (H, 2W + 2, 3) uint8 of the clone at each posture (K, p)."""
-    from render.gl import Renderer
-    from render.overlay import side_by_side
+    from render.gl import Renderer        # OpenGL: loaded only to render
 
-    from tracker.rig.synth import rig
     cams, rot, trans = rig(clone, width, height)
     with Renderer(clone) as r:
         return [side_by_side([r.render(cam, p, rot, trans) for cam in cams]) for p in P_frames]

@@ -9,13 +9,16 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 from render.errors import FapcloneError
+from render.overlay import draw_model, draw_points, draw_wireframe, side_by_side
 
 from tracker.fap.convert import head_rotation
 from tracker.fap.fapfile import read_fap
 from tracker.fap.interpret import Interpreter
+from tracker.rig.video import VideoWriter, open_views
 from tracker.tracking.sequence import MAX_FPS, Track
 
 __all__ = ["load_fap_sequence", "load_sequence", "play_video", "overlay_video", "MAX_FPS"]
@@ -55,10 +58,7 @@ def play_video(clone, seq: Track, camera, output, fps: float, base_pose, on_fram
     `base_pose` (rotation (3,), translation (3,)) stands in for a missing rotation/translation.
     Returns the number of frames written.
     """
-    import cv2
-
-    from render.gl import Renderer
-    from tracker.rig.video import VideoWriter
+    from render.gl import Renderer        # OpenGL: loaded only to render
 
     F = seq.n_frames
     rot = seq.rotation if seq.rotation is not None else np.repeat(np.asarray(base_pose[0])[None], F, 0)
@@ -81,11 +81,6 @@ def overlay_video(clone, calibration, videos, track: Track, output, alpha: float
     Returns the number of frames written. FapcloneError when the track does not fit the clone or the
     videos (before anything is written).
     """
-    import cv2
-
-    from render.overlay import draw_model, draw_points, draw_wireframe, side_by_side
-    from tracker.rig.video import VideoWriter, open_views
-
     if track.n_params != clone.n_params or (track.clone and track.clone != clone.name):
         raise FapcloneError(f"the track was made with clone {track.clone or '?'!r} "
                             f"({track.n_params} parameters), not {clone.name!r}")

@@ -105,6 +105,9 @@ class Interrupted(KeyboardInterrupt):
         self.signum = signum
 
 
+__all__ = ["main", "COMMAND_MODULES"]
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run one command; returns its exit status (0 success, 2 bad input, 128+N signal N)."""
     real_stdout = sys.stdout

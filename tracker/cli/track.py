@@ -87,7 +87,8 @@ def _view_args(p) -> None:
 
 def view_calibration(args):
     """The calibration of --calib, or of one uncalibrated --video (pinhole camera from --fov-deg)."""
-    from tracker.rig.calibration import DEFAULT_FOV_DEG, read_calibration, single_view_calibration
+    from tracker.rig.calibration import DEFAULT_FOV_DEG, read_calibration
+    from tracker.rig.video import video_calibration
     if args.calib is not None:
         if args.fov_deg is not None:
             raise FapcloneError("--fov-deg is for a video without --calib")
@@ -97,7 +98,7 @@ def view_calibration(args):
     v = args.video[0]
     if not any(ch in v for ch in "*?[") and not Path(v).exists():
         raise FapcloneError(f"video not found: {short_path(v)}")
-    return single_view_calibration(v, DEFAULT_FOV_DEG if args.fov_deg is None else args.fov_deg)
+    return video_calibration(v, DEFAULT_FOV_DEG if args.fov_deg is None else args.fov_deg)
 
 
 #: FitOptions' defaults as the help states them (importing the fitter here would load torch for

@@ -8,8 +8,8 @@ choice: '1's, so stuffing can never be read as a P frame, whose first bit is 0).
 Reader: `segments` finds the byte-aligned start codes and returns each payload with its
 emulation-prevention bits removed (the codec's compiled readers parse the payloads).
 
-Bits live in uint8 arrays of 0/1 (one bit a byte). The compiled writer (planes.put_bit, put_bits,
-put_start_code) works on a buffer `buf` and a state `st` = [bits written, trailing zeros]; the
+Bits live in uint8 arrays of 0/1 (one bit a byte). The compiled writer (`put_bit`, `put_bits`,
+`put_start_code`, below) works on a buffer `buf` and a state `st` = [bits written, trailing zeros]; the
 codec's compiled loops call it directly, `BitWriter` wraps it for Python callers.
 """
 from __future__ import annotations
@@ -23,6 +23,55 @@ OBJECT_START = 0x1BA
 PLANE_START = 0x1BB
 SEQUENCE_END = 0x1B1
 ZERO_RUN = 22
+
+
+# ------------------------------------------------------- compiled bit writer
+@numba.njit(cache=True, nogil=True)
+def put_bit(buf, st, b):
+    """Append bit b (0/1) to buf at st[0], inserting a '1' after 22 zeros (st[1] counts them)."""
+    n = st[0]
+    buf[n] = b
+    n += 1
+    if b:
+        st[1] = 0
+    else:
+        z = st[1] + 1
+        if z == ZERO_RUN:
+            buf[n] = 1
+            n += 1
+            z = 0
+        st[1] = z
+    st[0] = n
+
+
+@numba.njit(cache=True, nogil=True)
+def put_bits(buf, st, value, n):
+    """Append `value` as an n-bit unsigned field (protected)."""
+    for i in range(n - 1, -1, -1):
+        put_bit(buf, st, (value >> i) & 1)
+
+
+@numba.njit(cache=True, nogil=True)
+def put_start_code(buf, st, code):
+    """Stuff '1's to the byte boundary, then the 32-bit start code 0x000001XX (not protected)."""
+    while st[0] % 8:
+        put_bit(buf, st, 1)
+    n = st[0]
+    for i in range(31, -1, -1):
+        buf[n] = (code >> i) & 1
+        n += 1
+    st[0] = n
+    z = 0
+    while z < 32 and not (code >> z) & 1:
+        z += 1
+    st[1] = z
+
+
+@numba.njit(cache=True, nogil=True)
+def put_array(buf, st, bits):
+    for b in bits:
+        put_bit(buf, st, b)
+
 
 
 class BitError(FapError):
@@ -55,18 +104,15 @@ class BitWriter:
 
     def write_bits(self, bits: str) -> None:
         """Append a '0'/'1' string, inserting emulation-prevention '1's."""
-        from .planes import put_array
         self._room(len(bits))
         put_array(self._buf, self._st, np.frombuffer(bits.encode(), np.uint8) - 48)
 
     def write(self, value: int, n: int) -> None:
         """Append `value` as an n-bit unsigned field."""
-        from .planes import put_bits
         self._room(n)
         put_bits(self._buf, self._st, value, n)
 
     def start_code(self, code: int) -> None:
-        from .planes import put_start_code
         self._room(40)
         put_start_code(self._buf, self._st, code)
 

@@ -1,7 +1,7 @@
 """The compiled inner loops of the .fba codec (numba, cache=True).
 
-- bit writing with start-code emulation prevention (`put_bit`, `put_bits`, `put_start_code`: a
-  0/1 uint8 buffer `buf` and a state `st` = [bits written, trailing zeros]);
+- (the bit writer with start-code emulation prevention, `put_bit`, `put_bits`, `put_start_code`,
+  lives in bitstream.py; its kernels are compiled into these loops);
 - the arithmetic coder of one plane (`encode_plane`, `decode_plane`): the coder of arith.py
   (the readable reference), item j coded with adaptive model j of a `Models` set (arrays; each
   model's cumulative counts in a Fenwick tree: prefix sums and the decoder's symbol search in
@@ -19,55 +19,7 @@ import numba
 import numpy as np
 
 from .arith import HALF, MAX_TOTAL, OVERREAD, PREREAD, Q1, Q3, TOP
-from .bitstream import PLANE_START, ZERO_RUN
-
-# ----------------------------------------------------------------- bit writer
-@numba.njit(cache=True, nogil=True)
-def put_bit(buf, st, b):
-    """Append bit b (0/1) to buf at st[0], inserting a '1' after 22 zeros (st[1] counts them)."""
-    n = st[0]
-    buf[n] = b
-    n += 1
-    if b:
-        st[1] = 0
-    else:
-        z = st[1] + 1
-        if z == ZERO_RUN:
-            buf[n] = 1
-            n += 1
-            z = 0
-        st[1] = z
-    st[0] = n
-
-
-@numba.njit(cache=True, nogil=True)
-def put_bits(buf, st, value, n):
-    """Append `value` as an n-bit unsigned field (protected)."""
-    for i in range(n - 1, -1, -1):
-        put_bit(buf, st, (value >> i) & 1)
-
-
-@numba.njit(cache=True, nogil=True)
-def put_start_code(buf, st, code):
-    """Stuff '1's to the byte boundary, then the 32-bit start code 0x000001XX (not protected)."""
-    while st[0] % 8:
-        put_bit(buf, st, 1)
-    n = st[0]
-    for i in range(31, -1, -1):
-        buf[n] = (code >> i) & 1
-        n += 1
-    st[0] = n
-    z = 0
-    while z < 32 and not (code >> z) & 1:
-        z += 1
-    st[1] = z
-
-
-@numba.njit(cache=True, nogil=True)
-def put_array(buf, st, bits):
-    for b in bits:
-        put_bit(buf, st, b)
-
+from .bitstream import PLANE_START, ZERO_RUN, put_array, put_bit, put_bits, put_start_code  # noqa: F401 - used by codec
 
 # ----------------------------------------------------------------- reader
 # ----------------------------------------------------------------- arithmetic coder

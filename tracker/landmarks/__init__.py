@@ -12,3 +12,6 @@ Conventions:
 Modules: `topology` (indices, loops, the rigid set, feature points, the canonical mesh read from the
 model bundle), `detect` (the landmarker, model-file resolution, landmark track files).
 """
+
+#: The public modules of the package.
+__all__ = ["detect", "topology"]

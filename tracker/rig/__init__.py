@@ -1,1 +1,4 @@
 """Recording rigs: calibration, multi-view video I/O, synthetic recordings."""
+
+#: The public modules of the package.
+__all__ = ["calibrate", "calibration", "synth", "video"]

@@ -28,6 +28,7 @@ import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 from render.camera import Camera
@@ -293,7 +294,6 @@ def export_opencv(path, cameras: list[Camera], sources: list[int] | None = None)
     `size_i roi_i flip_i name_i source_i` (fapclone's extras; OpenCV ignores them).
     One view: `camera_matrix distortion_coefficients image_width image_height`.
     """
-    import cv2
     path = Path(path)
     cameras = list(cameras)
     if len(cameras) not in (1, 2):
@@ -344,7 +344,6 @@ def import_opencv(*paths, size: tuple[int, int] | None = None) -> Calibration:
     Returns:
         A 1-view (camera_matrix) or 2-view (M1 D1 M2 D2 R T) Calibration, camera 0 = world.
     """
-    import cv2
     nodes: dict = {}
     where = ", ".join(str(p) for p in paths)
     for p in paths:
@@ -444,11 +443,12 @@ def pinhole_camera(size: tuple[int, int], fov_deg: float = DEFAULT_FOV_DEG, name
     return Camera(K, np.zeros(0), np.eye(3), np.zeros(3), (w, h), name=name)
 
 
-def single_view_calibration(video, fov_deg: float = DEFAULT_FOV_DEG) -> Calibration:
-    """The Calibration of one uncalibrated video: `pinhole_camera` at the video's frame size."""
-    from tracker.rig.video import open_views
-    with open_views([str(video)]) as mv:
-        size = mv.sizes[0]
+def single_view_calibration(size: tuple[int, int], fov_deg: float = DEFAULT_FOV_DEG) -> Calibration:
+    """The Calibration of one uncalibrated video of frames `size` (width, height) pixels:
+    `pinhole_camera` at that size (`tracker.rig.video.video_calibration` reads the size from a video)."""
+    if isinstance(size, (str, Path)) or len(size) != 2:
+        raise CalibrationError("single_view_calibration takes the frame size (width, height); "
+                               "tracker.rig.video.video_calibration reads it from a video")
     cam = pinhole_camera(size, fov_deg)
     return Calibration([cam], [0], {"fov_deg": float(fov_deg), "assumed": True,
                                     "note": "pinhole camera from --fov-deg, no calibration file"})

@@ -34,7 +34,7 @@ import cv2
 import numpy as np
 
 from render.camera import Camera, look_at, so3_exp, so3_log_continuous
-from render.clone import Clone
+from render.clone import Clone, face_box  # noqa: F401 - face_box: re-exported for older callers
 from render.files import Outputs, atomic_write
 from render.errors import FapcloneError
 
@@ -186,7 +186,7 @@ def speech_trajectory(clone: Clone, n_frames: int, fps: float, rng: np.random.Ge
     co[inner] = (1 - coarticulation) * vals[inner] + coarticulation * 0.5 * (vals[inner - 1] + vals[inner + 1])
     if len(times) < 2 or n_frames == 1:
         return np.repeat(neutral[None], n_frames, 0), phones
-    from scipy.interpolate import PchipInterpolator   # here: the tracker imports this module (face_box)
+    from scipy.interpolate import PchipInterpolator   # scipy only when speech is synthesised
 
     P = PchipInterpolator(times, co, axis=0)(np.arange(n_frames) / fps)
     for label, n0, n1 in phones:   # exact at held closures (PCHIP is flat there, snap the rounding)
@@ -213,17 +213,6 @@ def smooth_motion(n_frames: int, fps: float, rng: np.random.Generator, bound: fl
 
 
 # --------------------------------------------------------------------- rig
-def face_box(clone: Clone) -> tuple[np.ndarray, np.ndarray]:
-    """(3,) centre and (3,) size of the neutral feature points' box (whole vertex set if none)."""
-    F0, _ = clone.fp_basis()
-    pts = F0 if len(F0) >= 4 else clone.R0
-    if len(F0) >= 4:   # the top of the skull (11.4) is not face
-        keep = [i for i, s in enumerate(clone.fp_labels) if s != "11.4"]
-        pts = F0[keep]
-    lo, hi = pts.min(0), pts.max(0)
-    return (lo + hi) / 2, hi - lo
-
-
 def rig(clone: Clone, width: int = 320, height: int = 240, distance: float = 600.0,
         profile_deg: float = 75.0, margin_mm: float = 20.0, lens: bool = True):
     """Two cameras (front = world, profile) framing the clone, and the base head pose.

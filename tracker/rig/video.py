@@ -28,7 +28,8 @@ from render.camera import Camera
 from render.errors import FapcloneError, NativeMessages, short_path
 from render.files import Outputs, current, output_error, uninterrupted
 
-from tracker.rig.calibration import Calibration, CalibrationError, default_sources, read_calibration
+from tracker.rig.calibration import (DEFAULT_FOV_DEG, Calibration, CalibrationError, default_sources,
+                                     read_calibration, single_view_calibration)
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".ppm", ".pgm", ".webp")
 DEFAULT_FPS = 25.0
@@ -549,3 +550,11 @@ class VideoWriter:
         else:
             self.abort()
         return False
+
+
+def video_calibration(video, fov_deg: float = DEFAULT_FOV_DEG) -> Calibration:
+    """The Calibration of one uncalibrated video (a file or an image glob): `single_view_calibration`
+    at its frame size (a pinhole camera of horizontal field of view `fov_deg`)."""
+    with open_views([str(video)]) as mv:
+        size = mv.sizes[0]
+    return single_view_calibration(size, fov_deg)

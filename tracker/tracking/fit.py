@@ -40,7 +40,7 @@ import cv2
 import numpy as np
 
 from render.camera import Camera, sample_grid, scaled_camera, so3_exp, so3_log
-from render.clone import PARTS, Clone, face_geometry, vertex_normals
+from render.clone import PARTS, Clone, face_box, face_geometry, vertex_normals
 from render.errors import FapcloneError
 from render.raster import edge_mask, grazing_mask, rasterize, visible_samples
 from render.shading import (HUBER, Evaluation, Samples, View, evaluate, key_textures, shading_basis,  # noqa: F401
@@ -524,13 +524,28 @@ class _Best:
     ev: Evaluation
 
 
+def diverged(clone: Clone, s: State, pred: State | None, opt) -> bool:
+    """A fit that cannot be right: non-finite, P half a range beyond the clone's ranges, or (with a
+    prediction) a pose step above `opt.max_translation_step` (mm) / `opt.max_rotation_step_deg`
+    (`tracker.tracking.track.TrackOptions`; here, beside the fit, so that every sequence tracker
+    shares it)."""
+    if not (np.all(np.isfinite(s.P)) and np.all(np.isfinite(s.t)) and np.all(np.isfinite(s.R))):
+        return True
+    lo, hi = clone.param_ranges[:, 0], clone.param_ranges[:, 1]
+    span = hi - lo
+    if np.any(s.P < lo - 0.5 * span) or np.any(s.P > hi + 0.5 * span):
+        return True
+    if pred is None:
+        return False
+    dr = np.degrees(np.linalg.norm(so3_log(s.R @ pred.R.T)))
+    return bool(np.linalg.norm(s.t - pred.t) > opt.max_translation_step or dr > opt.max_rotation_step_deg)
+
+
 # ------------------------------------------------------------ rough pose
 def rough_state(clone: Clone, cameras) -> State:
     """A rough first-frame estimate: neutral P, the face upright and facing camera 0, its centre
     where the optical axes of the views pass closest to each other (one view: at the depth where
     the face box fills 80 % of the image height)."""
-    from tracker.rig.synth import face_box
-
     centre, size = face_box(clone)
     cam0 = cameras[0]
     R = cam0.R.T @ np.diag([1.0, -1.0, -1.0])

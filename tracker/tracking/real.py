@@ -44,7 +44,7 @@ from render.clone import Clone
 
 from tracker.landmarks.detect import upright
 from tracker.landmarks.topology import NME_REGIONS, fp_weights_matrix, interocular_px
-from tracker.tracking.fit import Fitter, State, predict
+from tracker.tracking.fit import Fitter, State, diverged, predict
 from tracker.tracking.landmark_fit import (LandmarkFitError, fit_landmarks, landmark_model, landmark_terms,
                                            pnp_pose)
 from tracker.tracking.sequence import FrameResult
@@ -117,7 +117,6 @@ class LandmarkTracker:
     uses_landmarks = True
 
     def __init__(self, clone: Clone, cameras, options, landmarker, fps: float = 25.0):
-        from tracker.tracking.track import diverged
         self._diverged = diverged
         self.clone = clone
         self.cameras = list(cameras)

@@ -27,7 +27,7 @@ from render.clone import PARTS, Clone
 from render.errors import FapcloneError
 
 from tracker.landmarks.topology import lip_aperture
-from tracker.tracking.sequence import Track
+from tracker.tracking.sequence import POSE_ARRAYS, Track
 
 #: A closure: the tracked inner-lip aperture under this fraction of the clip's 95th percentile
 #: (or 1.5 mm, whichever is larger) for at least one frame.
@@ -122,7 +122,7 @@ def face_psnr(clone: Clone, camera, track: Track, frames, renderer=None) -> np.n
     from render.gl import Lighting, Renderer
     from render.raster import rasterize
 
-    track = Track.of(track)
+    track = Track.of(track, require=POSE_ARRAYS)
     face = np.isin(clone.part, [PARTS.index("skin")])
     keep_tri = face[clone.faces].all(1)
     out = []
@@ -166,7 +166,7 @@ def agreement(clone: Clone, camera, track: Track, landmarks: np.ndarray, transcr
     from render.camera import so3_exp
     from tracker.tracking.status import Status
 
-    track = Track.of(track)
+    track = Track.of(track, require=POSE_ARRAYS)
     P = track.P
     lm = np.asarray(landmarks, np.float64)
     have = np.all(np.isfinite(lm[:, :, :2]), axis=(1, 2))

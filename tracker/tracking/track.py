@@ -34,13 +34,17 @@ from pathlib import Path
 
 import numpy as np
 
-from render.camera import Camera, so3_log, so3_log_continuous
+from render.camera import Camera, so3_log_continuous
 from render.clone import Clone
 
+from tracker.landmarks.detect import LandmarkError, Landmarker
 from tracker.rig.calibration import Calibration, read_calibration
-from tracker.tracking.fit import FitOptions, Fitter, State, predict, rough_state
+from tracker.rig.video import open_views
+from tracker.tracking.fit import FitOptions, Fitter, State, diverged, predict, rough_state
 from tracker.tracking.sequence import (TRACK_FORMAT, TRACK_VERSION, FrameResult, SequenceTracker, Track, TrackError,
                                        TrackRun, TrackStats)
+from tracker.tracking.landmark_fit import landmark_vertices
+from tracker.tracking.real import CheckedTracker, LandmarkTracker
 from tracker.tracking.status import STATUS_NAMES, Status
 
 __all__ = ["Tracker", "TrackOptions", "track_videos", "make_tracker", "save_track", "load_track", "diverged",
@@ -116,21 +120,6 @@ class TrackOptions:
     flag_nme_ratio: float = 3.0
     flag_residual: float = 3.0
     mismatch_nme: float = 0.015
-
-
-def diverged(clone: Clone, s: State, pred: State | None, opt: TrackOptions) -> bool:
-    """A fit that cannot be right: non-finite, P half a range beyond the clone's ranges, or (with a
-    prediction) a pose step above `max_translation_step` / `max_rotation_step_deg`."""
-    if not (np.all(np.isfinite(s.P)) and np.all(np.isfinite(s.t)) and np.all(np.isfinite(s.R))):
-        return True
-    lo, hi = clone.param_ranges[:, 0], clone.param_ranges[:, 1]
-    span = hi - lo
-    if np.any(s.P < lo - 0.5 * span) or np.any(s.P > hi + 0.5 * span):
-        return True
-    if pred is None:
-        return False
-    dr = np.degrees(np.linalg.norm(so3_log(s.R @ pred.R.T)))
-    return bool(np.linalg.norm(s.t - pred.t) > opt.max_translation_step or dr > opt.max_rotation_step_deg)
 
 
 # ------------------------------------------------------------ initialisation
@@ -361,8 +350,6 @@ def track_videos(clone: Clone, cameras, video_paths, options: TrackOptions | Non
     Raises:
         TrackError / VideoError / CalibrationError on bad input (before any output is made).
     """
-    from tracker.rig.video import open_views
-
     if not isinstance(clone, Clone):
         raise TrackError("track_videos needs a Clone")
     options = options or TrackOptions()
@@ -373,7 +360,6 @@ def track_videos(clone: Clone, cameras, video_paths, options: TrackOptions | Non
     t0, c0 = time.perf_counter(), time.process_time()
     landmarker = None
     if uses_landmarks(options, cal):
-        from tracker.landmarks.detect import Landmarker, LandmarkError
         try:
             landmarker = Landmarker(options.landmarker)
         except LandmarkError as e:
@@ -430,8 +416,6 @@ def make_tracker(clone: Clone, cameras, options: TrackOptions, landmarker=None, 
     photometric `Tracker` checked against the landmarks (`real.CheckedTracker`)."""
     if landmarker is None:
         return Tracker(clone, cameras, options)
-    from tracker.tracking.landmark_fit import landmark_vertices
-    from tracker.tracking.real import CheckedTracker, LandmarkTracker
     if landmark_vertices(clone) is not None:
         return LandmarkTracker(clone, cameras, options, landmarker, fps=fps)
     return CheckedTracker(Tracker(clone, cameras, options), landmarker, fps=fps)
