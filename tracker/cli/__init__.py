@@ -50,6 +50,8 @@ COMMAND_MODULES = (
     "tracker.cli.convert",
     "tracker.cli.calibrate",
     "tracker.cli.play",
+    "tracker.cli.export",
+    "tracker.cli.view",
     "tracker.cli.bench",
     "tracker.cli.fap",
     "tracker.cli.experiment",
