@@ -1,0 +1,2 @@
+"""The browser side of fapclone: self-contained HTML pages showing a clone animated by its glb
+(`render.gltf`) with three.js, and the `fapclone view` page of a result folder (`page`)."""
