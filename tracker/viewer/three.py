@@ -82,10 +82,10 @@ def clone_view_source() -> str:
     return (_HERE / "clone_view.js").read_text(encoding="utf-8")
 
 
-def head_html() -> str:
-    """`<script type="importmap">` with three.js, GLTFLoader and `fapclone/clone_view.js`, and the
-    three.js licence as a comment."""
+def head_html(extra: dict[str, str] | None = None) -> str:
+    """`<script type="importmap">` with three.js, GLTFLoader, `fapclone/clone_view.js` and the
+    `extra` modules ({bare name: source}), and the three.js licence as a comment."""
     lic = (node_modules() / "three" / "LICENSE").read_text(encoding="utf-8").replace("--", "- -")
-    imports = import_map({"fapclone/clone_view.js": clone_view_source()})
+    imports = import_map({"fapclone/clone_view.js": clone_view_source(), **(extra or {})})
     return (f"<!-- three.js {three_version()} (npm), inlined below under its licence:\n{lic}-->\n"
             f'<script type="importmap">{json.dumps({"imports": imports})}</script>\n')
