@@ -34,6 +34,9 @@ const FLAGS = ['--headless', '--no-sandbox', '--disable-gpu', '--disable-quic', 
     page.on('pageerror', (e) => errors.push(`page error: ${e.message}`));
     page.on('console', (m) => { if (m.type() === 'error') errors.push(`console error: ${m.text()}`); });
     page.on('requestfailed', (r) => errors.push(`request failed: ${r.url().slice(0, 80)}`));
+    // self-contained pages: nothing but the page itself, data: and blob: URLs
+    page.on('request', (r) => { const u = r.url(); if (!/^(data|blob|about):/.test(u) && u !== 'file://' + path.resolve(page_path))
+      errors.push(`network request: ${u.slice(0, 80)}`); });
     await page.goto('file://' + path.resolve(page_path), { waitUntil: 'load', timeout: 120000 });
     await page.waitForFunction('window.fapcloneReady !== undefined', { timeout: 120000 });
     await page.evaluate('window.fapcloneReady');
