@@ -13,3 +13,12 @@ PY=${PYTHON:-python3}
 # really needs at run time (certifi, matplotlib, numpy) comes with the package above. Keep this its
 # own --no-deps step, after everything else: a later resolve of mediapipe would pull the GUI OpenCV.
 .venv/bin/python -m pip install -q --no-deps "mediapipe==1.2.2"
+# Node packages of the glTF export tests and the viewer (package.json / package-lock.json: three,
+# gltf-validator, puppeteer-core), with the system's node and npm. Chromium is Debian's package
+# (.ci/run installs it with nodejs and npm as root); no browser is downloaded.
+if command -v npm >/dev/null 2>&1; then
+  npm ci --no-audit --no-fund --loglevel=error
+else
+  echo "setup.sh: npm not found: install nodejs, npm and chromium (apt-get install -y nodejs npm chromium)," \
+       "then run setup.sh again; fapclone view and tests/test_gltf.py, tests/test_viewer.py need them" >&2
+fi
