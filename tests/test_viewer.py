@@ -184,6 +184,23 @@ def test_view_of_a_demo_folder_uses_its_recording_and_calibration(tmp_path, defa
     np.testing.assert_allclose(got, gt["P"][3], atol=1e-5)
 
 
+def test_view_of_a_convert_batch_folder_shows_its_job_at_the_batch_fov(convert_folder, tmp_path):
+    from tracker.convert import ConvertOptions, ConvertResult, write_manifest
+    d, _ = convert_folder
+    batch = tmp_path / "batch"
+    job = batch / d.name
+    job.mkdir(parents=True)
+    for f in ("track.npz", "result.json"):
+        (job / f).write_bytes((d / f).read_bytes())
+    write_manifest(batch, [ConvertResult(file="missing.mpg", status="failed"),
+                           ConvertResult(file=str(d.name) + ".mpg", status="ok", output=str(job))],
+                   ConvertOptions(fov_deg=40.0))
+    s = json.loads(run_cli("view", batch, "-o", tmp_path / "p.html").stdout)
+    assert s["folder"] == str(job) and s["kind"] == "convert" and s["fov_deg"] == pytest.approx(40.0)
+    r = run_cli("view", batch, "--item", "nope", "-o", tmp_path / "q.html", check=False)
+    assert r.returncode == 2 and "nope" in r.stderr
+
+
 def test_view_bad_input_is_one_line(tmp_path, convert_folder):
     d, _ = convert_folder
     (tmp_path / "empty").mkdir()

@@ -4,7 +4,7 @@
 |---|---|---|---|---|
 | `demo --real` | track.npz | speaker.npz | real_metrics.json "video" | pinhole, the clone's fov_deg (clone.info camera) |
 | `demo` | track.npz | the track's clone (`default`) | recording/view0.* | recording/calib.json view 0 |
-| `convert` job (OUT/NAME) | track.npz | clone.npz, else the track's clone | result.json "file" (a video, or a recording folder's view0) | pinhole at the clone's (or 30°) fov / the recording's calibration |
+| `convert` job (OUT/NAME) | track.npz | clone.npz, else the track's clone | result.json "file" (a video, or a recording folder's view0) | pinhole at the batch's fov (OUT/manifest.json), else the clone's, else 30° / the recording's calibration |
 | `convert` batch (OUT) | the first converted job of manifest.json (or `item`) | | | |
 
 A relative video path is looked up from the working directory, then from the folder. `video`
@@ -68,6 +68,21 @@ def _recording_camera(rec: Path) -> Camera | None:
     return None
 
 
+def _tracked_fov(folder: Path, clone, default: float) -> float:
+    """The field of view the folder's track was made with: the convert batch's (manifest.json
+    options.fov_deg in the parent folder), else the clone's (built from video), else `default`."""
+    manifest = folder.parent / "manifest.json"
+    if manifest.is_file():
+        try:
+            fov = json.loads(manifest.read_text()).get("options", {}).get("fov_deg")
+            if isinstance(fov, (int, float)) and 1 <= fov <= 170:
+                return float(fov)
+        except (OSError, ValueError, AttributeError):
+            pass
+    fov = (clone.info.get("camera") or {}).get("fov_deg") if isinstance(clone.info.get("camera"), dict) else None
+    return float(fov) if isinstance(fov, (int, float)) and 1 <= fov <= 170 else default
+
+
 def load_result(folder, video=None, fov_deg: float | None = None, item: str | None = None) -> ResultFolder:
     """Read a result folder (module doc); FapcloneError naming what is missing."""
     from render.clone import load as load_clone
@@ -120,8 +135,7 @@ def load_result(folder, video=None, fov_deg: float | None = None, item: str | No
             raise FapcloneError(f"{folder}: no calibration and no video to take camera 0's image size from")
         with open_views([str(vpath)]) as mv:
             size = mv.sizes[0]
-        fov = fov_deg if fov_deg is not None else float(
-            (clone.info.get("camera") or {}).get("fov_deg", DEFAULT_FOV_DEG))
+        fov = fov_deg if fov_deg is not None else _tracked_fov(folder, clone, DEFAULT_FOV_DEG)
         camera = pinhole_camera(size, fov)
     if camera.dist.size and np.any(camera.dist):
         warnings.warn("camera 0 has lens distortion: the page draws through its pinhole part "
