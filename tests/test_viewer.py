@@ -128,6 +128,21 @@ def test_the_page_draws_the_frame_it_seeks_to(page, convert_folder, default_clon
     assert np.linalg.norm(np.asarray(shots[0]["fp"]) - fp_ref, axis=1).max() > 1.0
 
 
+def test_the_page_plays_the_video_with_its_sound_and_the_clone_follows(page, convert_folder):
+    from tracker.viewer.node import run_page
+    out, _ = page
+    _, track = convert_folder
+    expr = ("(async () => { const v = fapcloneViewer; v.play(); await new Promise((r) => setTimeout(r, 700)); v.pause(); "
+            "return {frame: v.frame(), t: v.clone.time, video_t: v.video.currentTime, w: v.clone.weights(), "
+            "audio: v.video.webkitAudioDecodedByteCount}; })()")
+    r = run_page(out, expr)
+    assert r["audio"] > 0                                   # Chromium decoded the sound
+    assert 0 < r["frame"] == min(int(np.floor(r["t"] * 25.0)), F - 1)
+    assert r["t"] <= r["video_t"] + 1e-6
+    want = [np.interp(r["t"], np.arange(F) / 25.0, track["P"][:, k]) for k in range(6)]
+    np.testing.assert_allclose(r["w"], want, atol=1e-4)    # the glb's weights at the video's clock
+
+
 def _audio(path, seconds: float) -> tuple[np.ndarray, int]:
     import av
     with av.open(str(path)) as c:

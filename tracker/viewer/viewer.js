@@ -2,7 +2,8 @@
 // drawn by three.js through camera 0), the fitted mesh over the video (a toggle), the 6 P curves, the
 // status and residual timeline, scrubbing and frame stepping. Frame n is shown at video time
 // (n + 0.5) / fps when stepping (the middle of its display interval) and the clone at n / fps.
-// window.fapcloneViewer: {seek(n) → Promise, frame(), data, clone, overlay} (the tests use it).
+// window.fapcloneViewer: {seek(n) → Promise, play(), pause(), frame(), data, clone, overlay, video}
+// (the tests use it).
 import { CloneView, base64ToBytes } from 'fapclone/clone_view.js';
 
 const SVG = 'http://www.w3.org/2000/svg';
@@ -121,6 +122,14 @@ export async function startViewer() {
     if (hasVideo) video.pause();
   }
 
+  // the video's own play and pause (media keys, picture-in-picture) drive the page too
+  video.addEventListener('play', () => {
+    if (playing) return;
+    playing = true;
+    document.getElementById('play').textContent = '❚❚ pause';
+    requestAnimationFrame(tick);
+  });
+  video.addEventListener('pause', () => { if (playing) pause(); });
   document.getElementById('play').onclick = () => (playing ? pause() : play());
   document.getElementById('prev').onclick = () => seek(frame - 1);
   document.getElementById('next').onclick = () => seek(frame + 1);
@@ -137,7 +146,7 @@ export async function startViewer() {
     else if (e.key === ' ') { e.preventDefault(); playing ? pause() : play(); }
   });
   await seek(0);
-  return { seek, frame: () => frame, data, clone, overlay, video };
+  return { seek, play, pause, frame: () => frame, playing: () => playing, data, clone, overlay, video };
 }
 
 window.fapcloneReady = startViewer().then((v) => { window.fapcloneViewer = v; return true; });
