@@ -23,8 +23,9 @@ from render.gltf import (CV_TO_GL, Animation, CameraInfo, GltfError, clone_gltf,
 ROOT = Path(__file__).resolve().parents[1]
 FPS = 25.0
 F = 8
-#: frames compared between three.js and render.gl (their times t = n / FPS)
-FRAMES = (0, 3, 7)
+#: frames compared between three.js and render.gl (their times t = n / FPS; 5.5: between two keys,
+#: where glTF's LINEAR interpolation means P and t halfway, the rotation slerped halfway)
+FRAMES = (0, 3, 5.5)
 
 
 def run_cli(*args, check=True):
@@ -218,6 +219,21 @@ def test_validator_is_a_real_check(tmp_path, default_clone):
 
 
 # ------------------------------------------------------------------ three.js in headless Chromium
+def posture_at(scene, n: float):
+    """P, rotation, translation at frame n (fractional: glTF's LINEAR interpolation of the keys)."""
+    a, b = int(np.floor(n)), int(np.ceil(n))
+    u = n - a
+    P = (1 - u) * scene["P"][a] + u * scene["P"][b]
+    trans = (1 - u) * scene["translation"][a] + u * scene["translation"][b]
+    if a == b:
+        return P, scene["rotation"][a], trans
+    from render.camera import so3_log
+    qa, qb = pose_to_gltf(scene["rotation"][[a, b]], np.zeros((2, 3)))[0]
+    omega = np.arccos(np.clip(np.dot(qa, qb), -1, 1))
+    q = (np.sin((1 - u) * omega) * qa + np.sin(u * omega) * qb) / np.sin(omega)
+    return P, so3_log(CV_TO_GL.T @ quat_matrix(q / np.linalg.norm(q))), trans
+
+
 def gl_render(clone, camera, P, rot, trans):
     """fapclone's own OpenGL silhouette (H, W) bool and feature points (F, 2) px of one posture."""
     with Renderer(clone, background=(0, 0, 0)) as r:
@@ -241,7 +257,7 @@ def test_threejs_in_chromium_draws_the_postures_render_gl_draws(exported, scene,
     shots = run_page(page, expr, screenshot=tmp_path / "three.png", viewport=(W, H))
     assert len(shots) == len(FRAMES)
     for n, shot in zip(FRAMES, shots):
-        P, rot, trans = scene["P"][n], scene["rotation"][n], scene["translation"][n]
+        P, rot, trans = posture_at(scene, n)
         mask = np.frombuffer(base64.b64decode(shot["mask"]), np.uint8).reshape(H, W).astype(bool)
         ref, fp_ref = gl_render(default_clone, cam, P, rot, trans)
         iou = (mask & ref).sum() / (mask | ref).sum()
