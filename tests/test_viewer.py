@@ -244,3 +244,19 @@ def test_view_serve_answers_on_loopback_only(convert_folder):
         out, err = p.communicate(timeout=60)
     assert p.returncode == 0, err
     assert json.loads(out)["output"] is None and not (d / "view.html").exists()
+
+
+def test_three_is_inlined_from_npm_with_its_licence():
+    """The import map holds three.js, GLTFLoader and their imports, none left relative (a data: URL
+    has no folder), and the page carries three.js's licence."""
+    from tracker.viewer.three import head_html, import_map, node_modules
+    m = import_map()
+    assert {"three", "three/build/three.core.js", "three/addons/loaders/GLTFLoader.js",
+            "three/addons/utils/BufferGeometryUtils.js"} <= set(m)
+    core = (node_modules() / "three" / "build" / "three.core.js").read_text()
+    assert base64.b64decode(m["three/build/three.core.js"].split(",", 1)[1]).decode() == core
+    for name, url in m.items():
+        src = base64.b64decode(url.split(",", 1)[1]).decode()
+        assert not re.search(r"""(from|import)\s*['"]\.\.?/""", src), name
+    head = head_html()
+    assert "The MIT License" in head and "three.js authors" in head

@@ -2,7 +2,8 @@
 
 - `clone_page`: the animated clone alone, drawn by `clone_view.js` through camera 0's pinhole K; its
   `window.fapclone` exposes `view` (a CloneView: setTime, render, silhouette, featurePoints), the
-  page the tests use to compare three.js with `render.gl`.
+  page the tests use to compare three.js with `render.gl`;
+- `viewer_page`: the `fapclone view` page (`viewer.js`).
 """
 from __future__ import annotations
 
@@ -64,12 +65,13 @@ header small { color: #999; margin-left: 10px; }
 def viewer_page(data: dict, glb: bytes, webm: bytes | None, title: str) -> str:
     """The `fapclone view` page: `data` = {fps, size, K, P, status, status_names, residual,
     param_names, video: name or None, …} (JSON), the glb, the WebM video (or None)."""
-    from tracker.viewer.three import _HERE
-    W, H = data["size"]
     import html as _html
+
+    from tracker.viewer.three import module_source
+    W, H = data["size"]
     t = _html.escape(title)
     video_b64 = base64.b64encode(webm).decode() if webm is not None else ""
-    viewer_js = (_HERE / "viewer.js").read_text(encoding="utf-8")
+    viewer_js = module_source("viewer.js")
     return f"""<!doctype html>
 <html><head><meta charset="utf-8"><title>fapclone view: {t}</title>
 {head_html(extra={"fapclone/viewer.js": viewer_js})}<style>{_STYLE}</style></head>

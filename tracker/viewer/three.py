@@ -77,15 +77,16 @@ def _data_url(source: str) -> str:
     return "data:text/javascript;base64," + base64.b64encode(source.encode()).decode()
 
 
-def clone_view_source() -> str:
-    """The JavaScript of `tracker/viewer/clone_view.js` (the CloneView class)."""
-    return (_HERE / "clone_view.js").read_text(encoding="utf-8")
+def module_source(name: str) -> str:
+    """The JavaScript of one of the viewer's modules (`clone_view.js`: the CloneView class,
+    `viewer.js`: the `fapclone view` page)."""
+    return (_HERE / name).read_text(encoding="utf-8")
 
 
 def head_html(extra: dict[str, str] | None = None) -> str:
     """`<script type="importmap">` with three.js, GLTFLoader, `fapclone/clone_view.js` and the
     `extra` modules ({bare name: source}), and the three.js licence as a comment."""
     lic = (node_modules() / "three" / "LICENSE").read_text(encoding="utf-8").replace("--", "- -")
-    imports = import_map({"fapclone/clone_view.js": clone_view_source(), **(extra or {})})
+    imports = import_map({"fapclone/clone_view.js": module_source("clone_view.js"), **(extra or {})})
     return (f"<!-- three.js {three_version()} (npm), inlined below under its licence:\n{lic}-->\n"
             f'<script type="importmap">{json.dumps({"imports": imports})}</script>\n')
