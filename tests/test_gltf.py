@@ -11,12 +11,13 @@ import subprocess
 import sys
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 
 from render.camera import so3_exp
 from render.errors import FapcloneError
-from render.gl import FACING_ROTATION, Renderer
+from render.gl import FACING_ROTATION, Lighting, Renderer
 from render.gltf import (CV_TO_GL, Animation, CameraInfo, GltfError, clone_gltf, glb_bytes, pose_to_gltf,
                          read_glb, rotation_to_quaternion)
 
@@ -253,7 +254,8 @@ def test_threejs_in_chromium_draws_the_postures_render_gl_draws(exported, scene,
     page.write_text(clone_page((d / "talk.glb").read_bytes(), cam.K, cam.size))
     times = [n / FPS for n in FRAMES]
     expr = ("(() => { const v = fapclone.view; return %s.map((t) => { v.setTime(t); v.render(); "
-            "return {mask: v.silhouette(), fp: v.featurePoints(), w: v.weights()}; }); })()" % json.dumps(times))
+            "return {mask: v.silhouette(), fp: v.featurePoints(), w: v.weights(), px: v.pixels()}; }); })()"
+            % json.dumps(times))
     shots = run_page(page, expr, screenshot=tmp_path / "three.png", viewport=(W, H))
     assert len(shots) == len(FRAMES)
     for n, shot in zip(FRAMES, shots):
@@ -266,6 +268,12 @@ def test_threejs_in_chromium_draws_the_postures_render_gl_draws(exported, scene,
         assert iou >= 0.97, (n, iou)
         assert err.max() <= 1.0, (n, err.max())
         np.testing.assert_allclose(shot["w"], P, atol=1e-6)
+        # the colours: the key textures blended at P by the clone's law, as render.gl draws them unlit
+        px = np.frombuffer(base64.b64decode(shot["px"]), np.uint8).reshape(H, W, 3).astype(float)
+        with Renderer(default_clone, lighting=Lighting(ambient=1.0, diffuse=0.0), background=(0, 0, 0)) as r:
+            img = r.render(cam, P, rot, trans).astype(float)
+        inner = cv2.erode((mask & ref).astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool)
+        assert np.abs(px - img)[inner].mean() < 4.0      # 8-bit levels (JPEG textures, two samplers)
     # the check can fail: a frame drawn against another frame's posture does not match
     ref, fp_ref = gl_render(default_clone, cam, scene["P"][3], scene["rotation"][3], scene["translation"][3])
     mask0 = np.frombuffer(base64.b64decode(shots[0]["mask"]), np.uint8).reshape(H, W).astype(bool)

@@ -57,8 +57,8 @@ export class CloneView {
     this.mesh.frustumCulled = false;
     this.extras = gltf.parser.json.meshes[0].extras;
     this.textureMaterial = this.mesh.material;
-    if (!lit) {   // the texture as it is (the clone's texture was sampled from the video)
-      this.mesh.material = new THREE.MeshBasicMaterial({ map: this.textureMaterial.map });
+    if (!lit) {   // unlit: the clone's texture as it is (sampled from the video), blended at P
+      this.mesh.material = await this._blendedMaterial(gltf);
     } else {
       this.scene.add(new THREE.AmbientLight(0xffffff, 1.2));
       const d = new THREE.DirectionalLight(0xffffff, 1.5);
@@ -79,17 +79,68 @@ export class CloneView {
     return this;
   }
 
+  // The clone's blend law (render/clone.py Clone.blend_weights): w_k = softmax(−‖P − P_k‖ / σ) over
+  // the key textures (the KHR_materials_variants materials 1…K), mixed in the textures' own 8-bit
+  // sRGB values as Clone.blended_texture does, then decoded to linear for three.js.
+  async _blendedMaterial(gltf) {
+    const fc = this.extras.fapclone;
+    const K = fc.texture_names.length;
+    const mat = new THREE.MeshBasicMaterial({ map: this.textureMaterial.map });
+    if (K < 1 || K > 4) return mat;
+    const keys = [];
+    for (let k = 0; k < K; k++) {
+      const t = (await gltf.parser.getDependency('texture', k + 1)).clone();
+      t.colorSpace = THREE.NoColorSpace;
+      t.needsUpdate = true;
+      keys.push(t);
+    }
+    this.blend = { keys: fc.key_postures, sigma: fc.blend_sigma, weights: new THREE.Vector4() };
+    mat.onBeforeCompile = (shader) => {
+      const samplers = keys.map((t, k) => { shader.uniforms[`keyTex${k}`] = { value: t }; return `uniform sampler2D keyTex${k};`; });
+      shader.uniforms.keyWeights = { value: this.blend.weights };
+      const sum = keys.map((t, k) => `keyWeights[${k}] * texture2D( keyTex${k}, vMapUv )`).join(' + ');
+      shader.fragmentShader = `${samplers.join('\n')}\nuniform vec4 keyWeights;\n` + shader.fragmentShader.replace(
+        'vec4 sampledDiffuseColor = texture2D( map, vMapUv );',
+        `vec4 sampledDiffuseColor = sRGBTransferEOTF( ${sum} );`);
+    };
+    mat.customProgramCacheKey = () => `fapclone-blend-${K}`;
+    return mat;
+  }
+
+  blendWeights(P) {
+    const z = this.blend.keys.map((Pk) => -Math.sqrt(Pk.reduce((a, v, i) => a + (P[i] - v) ** 2, 0) + 1e-12) / this.blend.sigma);
+    const zmax = Math.max(...z);
+    const e = z.map((v) => Math.exp(v - zmax));
+    const s = e.reduce((a, v) => a + v, 0);
+    return e.map((v) => v / s);
+  }
+
   setWireframe(on) { this.mesh.material = on ? this.wireMaterial : this.solidMaterial; }
 
   setTime(t) {
     if (this.clip) this.mixer.setTime(Math.min(Math.max(t, 0), this.clip.duration));
     this.scene.updateMatrixWorld(true);
     this.time = t;
+    if (this.blend) {
+      const w = this.blendWeights(this.weights());
+      this.blend.weights.set(w[0] || 0, w[1] || 0, w[2] || 0, w[3] || 0);
+    }
   }
 
   weights() { return Array.from(this.mesh.morphTargetInfluences); }
 
   render() { this.renderer.render(this.scene, this.camera); }
+
+  // (H, W, 3) RGB of the last render, rows from the top: base64 bytes
+  pixels() {
+    const gl = this.renderer.getContext();
+    const W = this.width, H = this.height;
+    const px = new Uint8Array(W * H * 4);
+    gl.readPixels(0, 0, W, H, gl.RGBA, gl.UNSIGNED_BYTE, px);
+    const out = new Uint8Array(W * H * 3);
+    for (let y = 0; y < H; y++) for (let x = 0; x < W; x++) for (let c = 0; c < 3; c++) out[((H - 1 - y) * W + x) * 3 + c] = px[(y * W + x) * 4 + c];
+    return bytesToBase64(out);
+  }
 
   // (H, W) coverage of the last render, rows from the top, 1 where the clone is drawn: base64 bytes
   silhouette() {
