@@ -65,7 +65,10 @@ export class CloneView {
       d.position.set(-0.35, 0.45, 1.0);
       this.scene.add(d);
     }
-    this.wireMaterial = new THREE.MeshBasicMaterial({ color: 0x33ff66, wireframe: true, transparent: true, opacity: 0.45 });
+    // a dense mesh (thousands of triangles on a few hundred pixels) gets a fainter wireframe
+    const triangles = (this.mesh.geometry.index ? this.mesh.geometry.index.count : 0) / 3;
+    const opacity = Math.min(0.45, Math.max(0.12, 1500 / Math.max(triangles, 1)));
+    this.wireMaterial = new THREE.MeshBasicMaterial({ color: 0x33ff66, wireframe: true, transparent: true, opacity });
     this.solidMaterial = this.mesh.material;
     this.mixer = new THREE.AnimationMixer(gltf.scene);
     this.clip = gltf.animations[0] || null;
