@@ -132,7 +132,9 @@ def test_the_page_plays_the_video_with_its_sound_and_the_clone_follows(page, con
     from tracker.viewer.node import run_page
     out, _ = page
     _, track = convert_folder
-    expr = ("(async () => { const v = fapcloneViewer; v.play(); await new Promise((r) => setTimeout(r, 700)); v.pause(); "
+    expr = ("(async () => { const v = fapcloneViewer; v.play(); const t0 = performance.now(); "
+            "while (v.video.currentTime < 0.2 && performance.now() - t0 < 20000) await new Promise((r) => setTimeout(r, 50)); "
+            "await new Promise((r) => requestAnimationFrame(r)); v.pause(); "
             "return {frame: v.frame(), t: v.clone.time, video_t: v.video.currentTime, w: v.clone.weights(), "
             "audio: v.video.webkitAudioDecodedByteCount}; })()")
     r = run_page(out, expr)
