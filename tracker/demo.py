@@ -101,13 +101,15 @@ def videos_step(default, other, rec: Path, out: Path, track: dict, P_def, P_oth,
                 on_progress=None) -> None:
     """side_by_side.mp4 (view 0 | default reconstructed | other) and overlay.mp4 (model on both views)."""
     from tracker.rig.calibration import load_calibration
+    from tracker.rig.video import source_audio
     cams = load_calibration(rec / "calib.json")
     views = zip(_frames(rec / "view0.mp4"), _frames(rec / "view1.mp4"))
-    write_videos(default, other, cams, views, out, track, P_def, P_oth, rot_dec, fps, on_progress=on_progress)
+    write_videos(default, other, cams, views, out, track, P_def, P_oth, rot_dec, fps, on_progress=on_progress,
+                 audio=source_audio(rec / "view0.mp4", fps=fps))
 
 
 def write_videos(clone, other, cams, views, out: Path, track: dict, P_self, P_oth, rot_dec, fps: float,
-                 lighting=None, on_progress=None) -> None:
+                 lighting=None, on_progress=None, audio=None) -> None:
     """side_by_side.mp4 (view 0 | `clone` playing the decoded stream | `other` playing it) and
     overlay.mp4 (the tracked model drawn on every view, the paper's Fig. 4).
 
@@ -117,6 +119,8 @@ def write_videos(clone, other, cams, views, out: Path, track: dict, P_self, P_ot
             rotation (FAPs 48–50), played with the tracked translation (FAPs carry none).
         lighting: `render.gl.Lighting` of `clone` (a clone built from video has its lighting in its
             textures: ambient 1, no diffuse); `other` keeps the renderer's default.
+        audio: the source's sound (`tracker.rig.video.Audio`, from the first frame on) carried by
+            both videos, or None (a synthetic recording has none).
     """
     import cv2
 
@@ -155,8 +159,8 @@ def write_videos(clone, other, cams, views, out: Path, track: dict, P_self, P_ot
                 ov = side_by_side([overlay_frame(v, clone, c, *pose) for v, c in zip(frame, cams)],
                                   labels=view_labels[:len(cams)])
                 if sbs is None:
-                    sbs = VideoWriter(out / "side_by_side.mp4", fps, (img.shape[1], img.shape[0]))
-                    overlay = VideoWriter(out / "overlay.mp4", fps, (ov.shape[1], ov.shape[0]))
+                    sbs = VideoWriter(out / "side_by_side.mp4", fps, (img.shape[1], img.shape[0]), audio=audio)
+                    overlay = VideoWriter(out / "overlay.mp4", fps, (ov.shape[1], ov.shape[0]), audio=audio)
                 sbs.write(cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
                 overlay.write(cv2.cvtColor(ov, cv2.COLOR_RGB2BGR))
                 report("videos", n + 1, F)
@@ -331,9 +335,10 @@ def _run_real_demo(video, out: Path, final: Path, quant, fov_deg, landmarker, tr
                 "interpreted_db": round(fap_psnr(coded["stream"], coded["interpreted"], speech)[0], 3)}
     unlit = Lighting(ambient=1.0, diffuse=0.0)
     with step("videos"):
+        from tracker.rig.video import source_audio
         write_videos(clone, other, cal.cameras, ((f,) for f in _frames(video)), out, track,
                      coded["P"][clone.name], coded["P"][other.name], coded["rot_dec"], fps, lighting=unlit,
-                     on_progress=report)
+                     on_progress=report, audio=source_audio(video, fps=fps))
     with step("metrics"):
         if transcripts is None and (video.parent / "transcripts.csv").is_file():
             transcripts = video.parent / "transcripts.csv"

@@ -59,10 +59,12 @@ def _bounds(key: str) -> tuple[float, float]:
     return -SEQUENCE_BOUNDS[key], SEQUENCE_BOUNDS[key]
 
 
-def play_video(clone, seq: dict, camera, output, fps: float, base_pose, on_frame=None) -> int:
+def play_video(clone, seq: dict, camera, output, fps: float, base_pose, on_frame=None, audio=None) -> int:
     """Render `seq` (P, rotation | None, translation | None) through `camera` into `output` (.mp4).
 
     `base_pose` (rotation (3,), translation (3,)) stands in for a missing rotation/translation.
+    `audio`: a `tracker.rig.video.Audio` heard from the first frame on (`source_audio(FILE,
+    offset=S)` for `fapclone play --audio FILE --audio-offset S`), or None: silent.
     Returns the number of frames written.
     """
     import cv2
@@ -73,7 +75,7 @@ def play_video(clone, seq: dict, camera, output, fps: float, base_pose, on_frame
     F = len(seq["P"])
     rot = seq["rotation"] if seq["rotation"] is not None else np.repeat(np.asarray(base_pose[0])[None], F, 0)
     trans = seq["translation"] if seq["translation"] is not None else np.repeat(np.asarray(base_pose[1])[None], F, 0)
-    with Renderer(clone) as renderer, VideoWriter(Path(output), fps, camera.size) as writer:
+    with Renderer(clone) as renderer, VideoWriter(Path(output), fps, camera.size, audio=audio) as writer:
         for n in range(F):
             img = renderer.render(camera, seq["P"][n], rot[n], trans[n])
             writer.write(cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
@@ -83,10 +85,11 @@ def play_video(clone, seq: dict, camera, output, fps: float, base_pose, on_frame
 
 
 def overlay_video(clone, calibration, videos, track: dict, output, alpha: float = 0.35,
-                  wireframe: bool = True, on_frame=None, landmarks=None) -> int:
+                  wireframe: bool = True, on_frame=None, landmarks=None, audio: bool = True) -> int:
     """Draw `track` (load_track's dict) over its videos, the views side by side, into `output` (.mp4).
 
     `landmarks`: optional (F, 478, ≥2) detector landmarks drawn on view 0 (small yellow dots).
+    `audio`: carry the sound of the first video that has one, in sync with the frames (False: silent).
 
     Returns the number of frames written. FapcloneError when the track does not fit the clone or the
     videos (before anything is written).
@@ -94,13 +97,18 @@ def overlay_video(clone, calibration, videos, track: dict, output, alpha: float 
     import cv2
 
     from render.overlay import draw_model, draw_points, draw_wireframe, side_by_side
-    from tracker.rig.video import VideoWriter, open_views
+    from tracker.rig.video import VideoWriter, open_views, source_audio
 
     if track["P"].shape[1] != clone.n_params or (track["clone"] and track["clone"] != clone.name):
         raise FapcloneError(f"the track was made with clone {track['clone'] or '?'!r} "
                             f"({track['P'].shape[1]} parameters), not {clone.name!r}")
     F = len(track["P"])
+    sound = None
     with open_views(videos, calibration) as mv:
+        for v in (videos if audio else []):
+            sound = source_audio(v, fps=mv.fps)
+            if sound is not None:
+                break
         if mv.frame_count and mv.frame_count != F:
             raise FapcloneError(f"track has {F} frames, the videos {mv.frame_count}")
         writer = None
@@ -122,7 +130,7 @@ def overlay_video(clone, calibration, videos, track: dict, output, alpha: float 
                     panels.append(rgb)
                 frame = side_by_side(panels, labels=[f"{c.name} {n}" for c in mv.cameras])
                 if writer is None:
-                    writer = VideoWriter(output, mv.fps, (frame.shape[1], frame.shape[0]))
+                    writer = VideoWriter(output, mv.fps, (frame.shape[1], frame.shape[0]), audio=sound)
                 writer.write(cv2.cvtColor(frame, cv2.COLOR_RGB2BGR))
                 if on_frame is not None:
                     on_frame(n + 1, F)

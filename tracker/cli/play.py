@@ -3,7 +3,8 @@
     fapclone synth --speaker default|other|CLONE.npz --seconds S --seed N --out DIR
                    [--width 320 --height 240] [--fps 25] [--noise SIGMA] [--blur PX]
                    [--blackout START:COUNT] [--light-drift G] [--profile-deg 75]
-    fapclone play --clone C --params P.npz|F.fap [--calib calib.json] [--view N] -o out.mp4
+    fapclone play --clone C --params P.npz|F.fap [--calib calib.json] [--view N]
+                  [--audio FILE|VIDEO [--audio-offset S]] -o out.mp4
 """
 from __future__ import annotations
 
@@ -48,6 +49,10 @@ def register(commands, bench) -> None:
     p.add_argument("--width", type=IMAGE_EDGE, default=320, help="image width without --calib (16..4096)")
     p.add_argument("--height", type=IMAGE_EDGE, default=240, help="image height without --calib (16..4096)")
     p.add_argument("--fps", type=FPS, default=None, help="frame rate in (0, 1000] (default: the file's, else 25)")
+    p.add_argument("--audio", default=None, type=input_path, metavar="FILE|VIDEO",
+                   help="carry this sound (a sound file, or the audio of a video such as the tracked clip)")
+    p.add_argument("--audio-offset", type=real(-3600, 3600), default=0.0, metavar="S",
+                   help="delay the sound by S seconds (negative: earlier; default 0)")
     p.add_argument("-o", "--output", required=True, type=output_path, help="output video (.mp4)")
     p.set_defaults(func=cmd_play)
 
@@ -89,6 +94,12 @@ def cmd_play(args) -> int:
 
     clone = get_clone(args.clone)
     seq = load_sequence(input_file(args.params, "params"), clone)
+    audio = None
+    if args.audio is not None:
+        from tracker.rig.video import source_audio
+        audio = source_audio(input_file(args.audio, "audio"), offset=args.audio_offset)
+        if audio is None:
+            raise FapcloneError(f"--audio {args.audio}: no audio stream")
     if args.calib is not None:
         cams = load_calibration(input_file(args.calib, "calibration"))
         if not 0 <= args.view < len(cams):
@@ -102,6 +113,7 @@ def cmd_play(args) -> int:
         cam = cams[args.view]
     fps = args.fps if args.fps is not None else (seq["fps"] or 25.0)
     with progress_callback("play") as bar:
-        F = play_video(clone, seq, cam, args.output, fps, (rot0, trans0), on_frame=bar)
-    print_json({"frames": F, "fps": fps, "size": list(cam.size), "output": str(args.output)})
+        F = play_video(clone, seq, cam, args.output, fps, (rot0, trans0), on_frame=bar, audio=audio)
+    print_json({"frames": F, "fps": fps, "size": list(cam.size), "output": str(args.output),
+                "audio": None if audio is None else {"source": str(audio.path), "start_s": round(audio.start, 6)}})
     return 0

@@ -11,9 +11,14 @@ timestamps of a video (a gap of more than 1.5 frame periods) or from the numbers
 of an image sequence (img_0007.png followed by img_0009.png): each drop is warned about, recorded in
 `MultiView.dropped`, and by default filled by repeating the source's previous frame so that the
 views stay aligned in time (`drops="error"` raises instead, `drops="keep"` only warns).
+
+Sound: `VideoWriter(..., audio=Audio(...))` carries a source's audio into the video it writes, in
+sync with the frames (`source_audio` says which stretch of a source goes with which frames; the
+muxing is PyAV's, `mux_audio`).
 """
 from __future__ import annotations
 
+import errno
 import glob
 import os
 import re
@@ -405,6 +410,193 @@ def rgb_frames(source, wanted=None):
         raise VideoError(f"{source}: cannot read frame(s) {sorted(set(wanted) - seen)[:5]}")
 
 
+# ------------------------------------------------------------------ audio
+#: AAC bit rate of the sound carried into written videos (bits/s).
+AUDIO_BITRATE = 128_000
+#: Suffixes whose videos can carry sound (AAC).
+AUDIO_SUFFIXES = (".mp4", ".m4v", ".mov", ".mkv")
+
+
+@dataclass(frozen=True)
+class Audio:
+    """The sound carried into a written video (`VideoWriter(..., audio=)`).
+
+    Attributes:
+        path: a file with an audio stream (a video or a sound file FFmpeg reads).
+        start: seconds on the source's clock (its presentation time stamps) heard with the written
+            video's first frame. The sound covers exactly the frames written (count / fps seconds):
+            what the source lacks before its first or after its last sample is silence.
+    """
+
+    path: str
+    start: float = 0.0
+
+
+def _av():
+    import av
+    return av
+
+
+def _av_reason(e: BaseException) -> str:
+    return (str(e).splitlines() or [type(e).__name__])[0][:200]
+
+
+def _open_media(path):
+    """A PyAV input container; VideoError when FFmpeg cannot read the file."""
+    av = _av()
+    if not Path(path).is_file():
+        raise VideoError(f"audio source not found: {short_path(path)}")
+    try:
+        return av.open(str(path))
+    except (av.FFmpegError, OSError, ValueError) as e:
+        raise VideoError(f"cannot read {short_path(path)} ({_av_reason(e)})") from None
+
+
+def _stream_start(stream) -> float:
+    """A stream's first presentation time, seconds (0 when the file does not say)."""
+    if stream.start_time is None or stream.time_base is None:
+        return 0.0
+    return float(stream.start_time * stream.time_base)
+
+
+def source_audio(path, first_frame: int = 0, offset: float = 0.0, fps: float | None = None) -> Audio | None:
+    """The Audio that goes with a video made from the frames of `path` from `first_frame` on, or
+    None when `path` has no audio stream (a synthetic recording, an image sequence).
+
+    Clock: frame n of a video is shown at its video stream's start time + n / fps (`fps`: the frame
+    rate the frames were read at, default the stream's); a sound file (no video stream) starts at
+    its audio stream's start. `offset` (seconds) delays the sound: positive heard later, negative
+    earlier (`fapclone play --audio-offset`).
+
+    Raises VideoError when FFmpeg cannot read `path` (a folder or glob of images: None).
+    """
+    if expand_source_quiet(path) is not None:
+        return None
+    with _open_media(path) as c:
+        if not c.streams.audio:
+            return None
+        if c.streams.video:
+            v = c.streams.video[0]
+            rate = fps or float(v.average_rate or v.guessed_rate or DEFAULT_FPS)
+            t0 = _stream_start(v) + first_frame / rate
+        else:
+            t0 = _stream_start(c.streams.audio[0])
+    return Audio(str(path), t0 - float(offset))
+
+
+def expand_source_quiet(spec) -> list[str] | None:
+    """`expand_source` that answers None for anything but an image folder or glob with images."""
+    try:
+        return expand_source(str(spec))
+    except VideoError:
+        return None
+
+
+def _planar(frame) -> np.ndarray:
+    """(C, n) float32 samples in [-1, 1] of a decoded PyAV AudioFrame, whatever its sample format."""
+    a = frame.to_ndarray()
+    C = len(frame.layout.channels)
+    if not frame.format.is_planar:
+        a = a.reshape(-1, C).T
+    if a.dtype == np.uint8:
+        return (a.astype(np.float32) - 128.0) / 128.0
+    if np.issubdtype(a.dtype, np.integer):
+        return (a.astype(np.float64) / float(-np.iinfo(a.dtype).min)).astype(np.float32)
+    return a.astype(np.float32)
+
+
+def decode_audio(path, start: float = 0.0, seconds: float | None = None) -> tuple[np.ndarray, int]:
+    """The first audio stream of `path`, from `start` seconds on its clock.
+
+    Each decoded frame is placed by its time stamp (gaps are silence). More than two channels keep
+    the first two.
+
+    Args:
+        start: seconds on the source's clock of the first sample returned (before the source's
+            first sample: silence).
+        seconds: length returned (exactly round(seconds · rate) samples, silence past the end);
+            None: to the source's last sample.
+    Returns:
+        samples (C, N) float32 in [-1, 1] (C = 1 or 2) and the sample rate (Hz).
+    Raises:
+        VideoError: unreadable file or no audio stream.
+    """
+    av = _av()
+    with _open_media(path) as c:
+        if not c.streams.audio:
+            raise VideoError(f"{short_path(path)} has no audio stream")
+        st = c.streams.audio[0]
+        rate = int(st.codec_context.sample_rate or st.rate or 0)
+        if rate <= 0:
+            raise VideoError(f"{short_path(path)}: the audio stream has no sample rate")
+        C = min(2, max(1, st.codec_context.channels or 1))
+        pieces, end = [], 0
+        try:
+            for fr in c.decode(st):
+                a = _planar(fr)
+                if a.shape[0] < C:
+                    a = np.repeat(a[:1], C, 0)
+                a = a[:C]
+                t = fr.time if fr.time is not None else end / rate + start
+                at = int(round((t - start) * rate))
+                pieces.append((at, a))
+                end = at + a.shape[1]
+        except (av.FFmpegError, OSError, ValueError) as e:
+            if not pieces:
+                raise VideoError(f"cannot decode the audio of {short_path(path)} ({_av_reason(e)})") from None
+            warnings.warn(f"{short_path(path)}: audio decoding stopped early ({_av_reason(e)})", stacklevel=2)
+    N = int(round(seconds * rate)) if seconds is not None else max([at + a.shape[1] for at, a in pieces] + [0])
+    out = np.zeros((C, max(N, 0)), np.float32)
+    for at, a in pieces:
+        lo, hi = max(at, 0), min(at + a.shape[1], N)
+        if hi > lo:
+            out[:, lo:hi] = a[:, lo - at:hi - at]
+    return out, rate
+
+
+def mux_audio(video, audio: Audio, output, frames: int, fps: float) -> None:
+    """Write `output`: the video stream of `video` (copied, not re-encoded) and the sound of `audio`
+    re-encoded to AAC (AUDIO_BITRATE), covering the `frames` frames at `fps` (frames / fps
+    seconds), interleaved by time. `output`'s format follows its suffix.
+
+    Raises VideoError (unreadable audio source) or the OSError / av.FFmpegError of the writing.
+    """
+    from fractions import Fraction
+
+    av = _av()
+    samples, rate = decode_audio(audio.path, audio.start, frames / fps)
+    layout = "mono" if samples.shape[0] == 1 else "stereo"
+    with av.open(str(video)) as src, av.open(str(output), "w") as dst:
+        vin = src.streams.video[0]
+        vout = dst.add_stream_from_template(vin)
+        aout = dst.add_stream("aac", rate=rate, layout=layout)
+        aout.bit_rate = AUDIO_BITRATE
+        step = 1024
+        done = 0
+
+        def audio_until(t: float | None):
+            nonlocal done
+            last = samples.shape[1] if t is None else min(samples.shape[1], int(t * rate))
+            while done < last:
+                chunk = np.ascontiguousarray(samples[:, done:done + step])
+                fr = av.AudioFrame.from_ndarray(chunk, format="fltp", layout=layout)
+                fr.sample_rate, fr.pts, fr.time_base = rate, done, Fraction(1, rate)
+                for p in aout.encode(fr):
+                    dst.mux(p)
+                done += chunk.shape[1]
+            if t is None:
+                for p in aout.encode(None):
+                    dst.mux(p)
+
+        for pkt in src.demux(vin):
+            if pkt.dts is None:          # the demuxer's flush packet
+                continue
+            audio_until(float(pkt.dts * pkt.time_base) + 0.5)
+            pkt.stream = vout
+            dst.mux(pkt)
+        audio_until(None)
+
+
 # ------------------------------------------------------------------ writer
 FOURCC = {".mp4": "mp4v", ".m4v": "mp4v", ".mov": "mp4v", ".avi": "MJPG", ".mkv": "MJPG"}
 
@@ -426,17 +618,28 @@ class VideoWriter:
     by reopening the file: a video that does not hold every frame written is refused
     (VideoError), never published.
 
+    With `audio`, close() then muxes that sound, trimmed to the frames written, into the file
+    (`mux_audio`: the video stream copied, the sound re-encoded to AAC) before the check and the
+    publication; a failure there (a full disk included) publishes nothing.
+
     Args:
         path: output video (.mp4/.mov: 'mp4v'; .avi/.mkv: 'MJPG').
         fps: frame rate, in (0, MAX_FPS].
         size: (width, height) of every frame, each in 1..MAX_FRAME_EDGE.
+        audio: the sound heard with the first frame on (`Audio`, `source_audio`), or None (silent);
+            .mp4/.m4v/.mov/.mkv only.
     """
 
-    def __init__(self, path, fps: float, size: tuple[int, int], fourcc: str | None = None):
+    def __init__(self, path, fps: float, size: tuple[int, int], fourcc: str | None = None,
+                 audio: Audio | None = None):
         self.path = Path(path)
         suffix = self.path.suffix.lower()
         if fourcc is None and suffix not in FOURCC:
             raise VideoError(f"{short_path(path)}: unknown video suffix (use {', '.join(FOURCC)})")
+        if audio is not None and suffix not in AUDIO_SUFFIXES:
+            raise VideoError(f"{short_path(path)}: a {suffix or 'suffixless'} video cannot carry sound "
+                             f"(use {', '.join(AUDIO_SUFFIXES)})")
+        self.audio = audio
         try:
             fps = float(fps)
         except (TypeError, ValueError):
@@ -495,6 +698,9 @@ class VideoWriter:
             self._noise = self._noise or self._quiet.first_line
             self._w = None
             self._check()
+            if self.audio is not None:
+                self._add_audio()
+                self._check()
         except BaseException:
             self.abort()
             raise
@@ -504,6 +710,28 @@ class VideoWriter:
         self._tmp = None                    # closed: abort() no longer discards it
         self._quiet.close()
         return self.path
+
+    def _add_audio(self) -> None:
+        """Mux `self.audio` into the temporary file (through a second temporary file beside it)."""
+        import tempfile
+
+        av = _av()
+        fd, name = tempfile.mkstemp(prefix=f".{self.path.name[:64]}.", suffix=".partial.audio" + self._tmp.suffix,
+                                    dir=self._tmp.parent)
+        os.close(fd)
+        try:
+            try:
+                mux_audio(self._tmp, self.audio, name, self.count, self.fps)
+            except (av.FFmpegError, OSError) as e:
+                if getattr(e, "errno", None) == errno.ENOSPC or _disk_full(name):
+                    raise VideoError(f"cannot write {short_path(self.path)}: no space left on the device "
+                                     f"(adding the sound)") from None
+                raise VideoError(f"cannot add the sound of {short_path(self.audio.path)} to "
+                                 f"{short_path(self.path)} ({_av_reason(e)})") from None
+            os.replace(name, self._tmp)
+        finally:
+            if os.path.exists(name):
+                os.unlink(name)
 
     def _check(self) -> None:
         """VideoError unless the temporary file reopens with `count` frames."""
