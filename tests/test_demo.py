@@ -54,6 +54,29 @@ def test_demo_summary(demo):
     assert s["tracking"]["frames_per_s"] > 0
     assert s["fap"]["kbps"] > 0 and s["fap"]["psnr"]["decoded_db"] > 40      # fap_quant 1: near lossless
     assert s["rate_distortion"]["kbps_at_30db"]["subset8"] is not None
+    # the model-aware curve beside the seed's five (issue 21)
+    rd = s["rate_distortion"]
+    assert {"reference", "regularised", "subset26", "subset8", "subset6", "best8_skip", "best8_rate"} <= \
+        set(rd["kbps_at_30db"])
+    assert len(rd["subsets"]["best8_rate"]) == 8 and "best8_rate/reference" in rd["ratios_at_30db"]
+    png = json.loads((out / "rate_distortion.json").read_text())
+    assert "best8_rate" in png["curves"]
+
+
+def test_demo_printed_summary_is_rounded(demo):
+    """The printed figures are rounded (issue 21: not `point_error_mm_mean 0.09562894769848852`),
+    and the model-aware curve is in it."""
+    import re
+    _, r = demo
+    assert "best8_rate" in r.stdout and "model-aware encoder" in r.stdout
+    long_numbers = re.findall(r"\d+\.\d{5,}", r.stdout)
+    assert not long_numbers, long_numbers
+
+
+def test_num_rounds_for_people():
+    from tracker.cli.demo import num
+    assert [num(v) for v in (0.09562894769848852, 49.71, 1234.5, 3, None, True, float("nan"))] == \
+        ["0.0956", "49.7", "1234", "3", "None", "True", "nan"]
 
 
 @pytest.mark.parametrize("args, msg", [(["--quant", "0"], "--quant"), (["--seconds", "-1"], "--seconds")])

@@ -7,7 +7,8 @@
       → decode → interpret (eq. 2) with `default` and with `other`          decoded.fap
       → original view | reconstructed (default) | `other` clone             side_by_side.mp4
       → fitted model drawn on both views                                    overlay.mp4
-      → rate–distortion of the tracked stream (Fig. 7)                      rate_distortion.png/.csv/.json
+      → rate–distortion of the tracked stream (Fig. 7: the seed's five      rate_distortion.png/.csv/.json
+        curves and the model-aware encoder's, MODEL_AWARE_CURVES)
       → cross-clone closures (Fig. 6)                                       cross_clone.png/.json
       → tracking accuracy, fps, bit rates, PSNRs                            summary.json (+ printed)
 
@@ -44,6 +45,11 @@ class _Steps:
     def __exit__(self, *exc):
         self.times[self.name] = round(time.perf_counter() - self.t0, 2)
 
+
+#: The rate–distortion curves the demo adds to the seed's five (`tracker.experiments.CURVES`,
+#: Fig. 7): the model-aware encoder (`tracker.fap.model_coding`: 8 FAPs chosen by `rd_subset`,
+#: skipped frames, fap_quant per 2-s segment; its uniform-fap_quant twin `best8_skip` comes with it).
+MODEL_AWARE_CURVES = ("best8_rate",)
 
 #: Largest panel height of side_by_side.mp4 (taller views are scaled down).
 SIDE_BY_SIDE_MAX_HEIGHT = 720
@@ -221,7 +227,7 @@ def run_demo(out: Path, seconds: float, seed: int = 0, quant: int = 1, on_step=N
 def _run_demo(out: Path, final: Path, seconds: float, seed: int, quant: int, on_step, on_progress) -> dict:
     """run_demo's steps, writing into the staging folder `out` (`final`: the folder's name to report)."""
     from tracker.clones.speakers import get_clone
-    from tracker.experiments import load_params, run_cross_clone, run_rate_distortion
+    from tracker.experiments import CURVES, load_params, run_cross_clone, run_rate_distortion
     from tracker.fap.convert import realised_faps
     from tracker.fap.psnr import fap_psnr
 
@@ -252,7 +258,8 @@ def _run_demo(out: Path, final: Path, seconds: float, seed: int, quant: int, on_
     tracked = {"P": np.asarray(track["P"], np.float64), "fps": fps, "closures": params["closures"],
                "source": str(final / "track.npz")}
     with step("rate-distortion"):
-        rd = run_rate_distortion(default, tracked, out, on_progress=stage("rate-distortion"))
+        rd = run_rate_distortion(default, tracked, out, on_progress=stage("rate-distortion"),
+                                 curves=CURVES + MODEL_AWARE_CURVES)
     with step("cross-clone"):
         cc = run_cross_clone(default, other, tracked, out, quant) if len(params["closures"]) else None
     summary = {
@@ -264,7 +271,8 @@ def _run_demo(out: Path, final: Path, seconds: float, seed: int, quant: int, on_
                 "bits": enc.bits, "psnr": psnr},
         "rate_distortion": {k: rd[k] for k in ("n_measured_faps", "regularization_gain_db_median",
                                                "kbps_at_30db", "above_30db_everywhere",
-                                               "ratio_subset8_to_reference_at_30db", "subsets")},
+                                               "ratio_subset8_to_reference_at_30db", "ratios_at_30db",
+                                               "subsets", "best8_selected_on") if k in rd},
         "cross_clone": None if cc is None else {
             "closure_frames": len(cc["closure_frames"]), "lips_closed_on_all": cc["lips_closed_on_all"],
             "clones": cc["clones"]},
@@ -336,9 +344,10 @@ def _run_real_demo(video, out: Path, final: Path, quant, fov_deg, landmarker, tr
     unlit = Lighting(ambient=1.0, diffuse=0.0)
     with step("videos"):
         from tracker.rig.video import source_audio
+        sound = source_audio(video, fps=fps)
         write_videos(clone, other, cal.cameras, ((f,) for f in _frames(video)), out, track,
                      coded["P"][clone.name], coded["P"][other.name], coded["rot_dec"], fps, lighting=unlit,
-                     on_progress=report, audio=source_audio(video, fps=fps))
+                     on_progress=report, audio=sound)
     with step("metrics"):
         if transcripts is None and (video.parent / "transcripts.csv").is_file():
             transcripts = video.parent / "transcripts.csv"
@@ -351,6 +360,7 @@ def _run_real_demo(video, out: Path, final: Path, quant, fov_deg, landmarker, tr
         "clone": {k: build[k] for k in ("variance_explained", "total", "noise_floor_mm", "key_frames",
                                         "seconds", "fapu_mm")},
         "tracking_fps": round(float(track["tracking_fps"]), 3), "warnings": track.get("warnings", []),
+        "videos_sound": None if sound is None else str(video),
         "fap": {"faps": coded["faps"], "n_faps": len(coded["faps"]), "quant": quant,
                 "kbps": round(coded["enc"].kbps(fps), 4), "bits": coded["enc"].bits, "psnr": psnr},
         "step_seconds": step.times, "total_seconds": round(time.perf_counter() - t_start, 2),

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import sys
 from pathlib import Path
 
@@ -33,18 +34,35 @@ def register(commands, bench) -> None:
     p.set_defaults(func=cmd_demo)
 
 
+def num(v) -> str:
+    """A figure for people: integers (and None, booleans) as they are, other numbers to 3
+    significant digits (no decimals from 100 on): 0.09562894769848852 → 0.0956, 49.71 → 49.7."""
+    if v is None or isinstance(v, (bool, int)):
+        return str(v)
+    v = float(v)
+    if not math.isfinite(v):
+        return str(v)
+    return f"{v:.0f}" if abs(v) >= 100 else f"{v:.3g}"
+
+
 def summary_text(s: dict) -> str:
     from tracker.cli.experiment import summary_lines
     rd = s["rate_distortion"]
     acc = s["tracking"]["accuracy"]
-    lines = [f"fapclone demo: {s['seconds']:g} s, {s['frames']} frames at {s['fps']:g} fps → {s['out']}",
-             f"  synthesis {s['synth_frames_per_s']} frames/s; tracking {s['tracking']['frames_per_s']} frames/s",
-             "  tracking accuracy: " + ", ".join(f"{k} {v}" for k, v in acc.items()
+    fap = s["fap"]
+    lines = [f"fapclone demo: {num(s['seconds'])} s, {s['frames']} frames at {num(s['fps'])} fps → {s['out']}",
+             f"  synthesis {num(s['synth_frames_per_s'])} frames/s; tracking "
+             f"{num(s['tracking']['frames_per_s'])} frames/s",
+             "  tracking accuracy: " + ", ".join(f"{k} {num(v)}" for k, v in acc.items()
                                                  if isinstance(v, (int, float)))[:300],
-             f"  speech.fba: {s['fap']['n_faps']} FAPs, fap_quant {s['fap']['quant']}, {s['fap']['kbps']} kbit/s;"
-             f" PSNR decoded {s['fap']['psnr']['decoded_db']} dB, interpreted {s['fap']['psnr']['interpreted_db']} dB"]
+             f"  speech.fba: {fap['n_faps']} FAPs, fap_quant {fap['quant']}, {num(fap['kbps'])} kbit/s;"
+             f" PSNR decoded {num(fap['psnr']['decoded_db'])} dB, interpreted {num(fap['psnr']['interpreted_db'])} dB"]
     lines += summary_lines({**rd, "curves": rd["kbps_at_30db"], "seconds": s["seconds"],
                             "source": "tracked stream"})[1:]
+    best8 = rd.get("subsets", {}).get("best8_rate")
+    if best8:
+        lines.append(f"  model-aware encoder (best8_rate, best8_skip): FAPs {' '.join(map(str, best8))}, chosen on "
+                     f"{rd.get('best8_selected_on', '?')}")
     if s["cross_clone"]:
         cc = s["cross_clone"]
         lines.append(f"  cross-clone: {cc['closure_frames']} closure frames, lips closed on both: "
@@ -59,12 +77,14 @@ def real_summary_text(m: dict) -> str:
     lines = [f"fapclone demo --real: {m['video']}, {m['frames']} frames at {m['fps']:g} fps → {m['out']}",
              f"  clone: {100 * c['total']:.2f} % of the variance in 6 parameters (landmark noise floor "
              f"{c['noise_floor_mm']['jitter']:.2f} mm), built in {c['seconds']['total']:.1f} s",
-             f"  tracking {m['tracking_fps']} frames/s, {m['frames_ok']} frames ok; lip aperture r "
-             f"{m['lip_aperture_r']}, lip landmark error {m['landmark_nme'].get('lips')} of the inter-ocular distance",
+             f"  tracking {num(m['tracking_fps'])} frames/s, {m['frames_ok']} frames ok; lip aperture r "
+             f"{num(m['lip_aperture_r'])}, lip landmark error {num(m['landmark_nme'].get('lips'))} of the "
+             f"inter-ocular distance",
              f"  closures {m['closures_found']} / {m.get('closures_expected', '?')} bilabials; face PSNR "
-             f"{m.get('face_psnr_db')} dB",
-             f"  speech.fba: {m['fap']['n_faps']} FAPs, fap_quant {m['fap']['quant']}, {m['fap']['kbps']} kbit/s; "
-             f"PSNR decoded {m['fap']['psnr']['decoded_db']} dB, interpreted {m['fap']['psnr']['interpreted_db']} dB"]
+             f"{num(m.get('face_psnr_db'))} dB",
+             f"  speech.fba: {m['fap']['n_faps']} FAPs, fap_quant {m['fap']['quant']}, {num(m['fap']['kbps'])} kbit/s; "
+             f"PSNR decoded {num(m['fap']['psnr']['decoded_db'])} dB, interpreted "
+             f"{num(m['fap']['psnr']['interpreted_db'])} dB"]
     lines += [f"  warning: {w}" for w in m["warnings"]]
     lines.append(f"  total {m['total_seconds']:.0f} s; files: {', '.join(m['files'])}")
     return "\n".join(lines)
