@@ -130,6 +130,16 @@ def test_source_audio_of_grid_and_of_silent_sources(grid, tmp_path):
     assert source_audio(silent) is None
 
 
+def test_source_audio_unreadable_raises_or_warns(tmp_path):
+    from tracker.rig.video import VideoError, source_audio
+    bad = tmp_path / "bad.mp4"
+    bad.write_bytes(b"not a video at all")
+    with pytest.raises(VideoError, match="cannot read"):
+        source_audio(bad)
+    with pytest.warns(UserWarning, match="without its sound"):
+        assert source_audio(bad, warn=True) is None
+
+
 def test_decode_audio_places_and_pads(grid):
     from tracker.rig.video import decode_audio
     full, rate = decode_audio(grid / CLIP)

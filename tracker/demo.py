@@ -111,7 +111,7 @@ def videos_step(default, other, rec: Path, out: Path, track: dict, P_def, P_oth,
     cams = load_calibration(rec / "calib.json")
     views = zip(_frames(rec / "view0.mp4"), _frames(rec / "view1.mp4"))
     write_videos(default, other, cams, views, out, track, P_def, P_oth, rot_dec, fps, on_progress=on_progress,
-                 audio=source_audio(rec / "view0.mp4", fps=fps))
+                 audio=source_audio(rec / "view0.mp4", fps=fps, warn=True))
 
 
 def write_videos(clone, other, cams, views, out: Path, track: dict, P_self, P_oth, rot_dec, fps: float,
@@ -344,7 +344,7 @@ def _run_real_demo(video, out: Path, final: Path, quant, fov_deg, landmarker, tr
     unlit = Lighting(ambient=1.0, diffuse=0.0)
     with step("videos"):
         from tracker.rig.video import source_audio
-        sound = source_audio(video, fps=fps)
+        sound = source_audio(video, fps=fps, warn=True)
         write_videos(clone, other, cal.cameras, ((f,) for f in _frames(video)), out, track,
                      coded["P"][clone.name], coded["P"][other.name], coded["rot_dec"], fps, lighting=unlit,
                      on_progress=report, audio=sound)

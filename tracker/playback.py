@@ -106,7 +106,7 @@ def overlay_video(clone, calibration, videos, track: dict, output, alpha: float 
     sound = None
     with open_views(videos, calibration) as mv:
         for v in (videos if audio else []):
-            sound = source_audio(v, fps=mv.fps)
+            sound = source_audio(v, fps=mv.fps, warn=True)
             if sound is not None:
                 break
         if mv.frame_count and mv.frame_count != F:

@@ -459,7 +459,8 @@ def _stream_start(stream) -> float:
     return float(stream.start_time * stream.time_base)
 
 
-def source_audio(path, first_frame: int = 0, offset: float = 0.0, fps: float | None = None) -> Audio | None:
+def source_audio(path, first_frame: int = 0, offset: float = 0.0, fps: float | None = None,
+                 warn: bool = False) -> Audio | None:
     """The Audio that goes with a video made from the frames of `path` from `first_frame` on, or
     None when `path` has no audio stream (a synthetic recording, an image sequence).
 
@@ -468,11 +469,19 @@ def source_audio(path, first_frame: int = 0, offset: float = 0.0, fps: float | N
     its audio stream's start. `offset` (seconds) delays the sound: positive heard later, negative
     earlier (`fapclone play --audio-offset`).
 
-    Raises VideoError when FFmpeg cannot read `path` (a folder or glob of images: None).
+    Raises VideoError when FFmpeg cannot read `path` (a folder or glob of images: None); with
+    `warn`, warns instead and returns None (the video is then written silent, and says so).
     """
     if expand_source_quiet(path) is not None:
         return None
-    with _open_media(path) as c:
+    try:
+        media = _open_media(path)
+    except VideoError as e:
+        if not warn:
+            raise
+        warnings.warn(f"{e}: the video is written without its sound", stacklevel=2)
+        return None
+    with media as c:
         if not c.streams.audio:
             return None
         if c.streams.video:
