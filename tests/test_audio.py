@@ -308,3 +308,30 @@ def test_overlay_of_a_silent_recording_is_silent(tmp_path):
     assert r.returncode == 0, r.stderr
     info = ref_decode(out)
     assert info["samples"] is None and info["video_frames"] == 10
+
+
+def test_full_disk_while_adding_the_sound(grid, tmp_path, params_75):
+    """A disk with room for the silent video but not for the copy with sound: one line, exit 2,
+    and nothing left on the disk (tmpfs in a private mount namespace, as tests/test_cli_robustness)."""
+    import shutil
+    if shutil.which("unshare") is None or subprocess.run(
+            ["unshare", "-m", "sh", "-c", "mount -t tmpfs -o size=64k tmpfs /mnt"], capture_output=True).returncode:
+        pytest.skip("no private mount namespace with a tmpfs here")
+    args = ["play", "--params", params_75, "--width", 64, "--height", 48, "--audio", grid / CLIP]
+    assert run(*args[:-2], "-o", tmp_path / "silent.mp4").returncode == 0
+    assert run(*args, "-o", tmp_path / "sound.mp4").returncode == 0
+    V, A = (tmp_path / "silent.mp4").stat().st_size, (tmp_path / "sound.mp4").stat().st_size
+    size_k = -(-(V + A // 2) // 4096) * 4                    # the video fits, the copy with sound does not
+    mnt = tmp_path / "full"
+    mnt.mkdir()
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    script = (f'mount -t tmpfs -o size={size_k}k tmpfs "{mnt}" && "$@"; rc=$?; ls -A "{mnt}" > "{tmp_path}/left"; '
+              f'exit $rc')
+    r = subprocess.run(["unshare", "-m", "sh", "-c", script, "sh", sys.executable, "-m", "tracker",
+                        *map(str, args), "-o", str(mnt / "p.mp4")], cwd=ROOT, env=env, capture_output=True,
+                       text=True, timeout=300)
+    lines = [ln for ln in r.stderr.splitlines() if ln.strip() and not ln.startswith("\r")]
+    assert r.returncode == 2, r.stderr[-2000:]
+    assert len(lines) == 1 and lines[0].startswith("fapclone: error:") and "no space left" in lines[0] \
+        and "adding the sound" in lines[0], r.stderr
+    assert (tmp_path / "left").read_text() == ""
