@@ -335,3 +335,27 @@ def test_full_disk_while_adding_the_sound(grid, tmp_path, params_75):
     assert len(lines) == 1 and lines[0].startswith("fapclone: error:") and "no space left" in lines[0] \
         and "adding the sound" in lines[0], r.stderr
     assert (tmp_path / "left").read_text() == ""
+
+
+def test_play_audio_from_a_sound_file(tmp_path, params_75):
+    """A plain sound file (16-bit mono WAV written with the standard library): a 440 Hz burst at
+    1.0–1.5 s is heard at 1.0–1.5 s of the video."""
+    import wave
+    rate = 22050
+    t = np.arange(int(2.0 * rate)) / rate
+    x = np.where((t >= 1.0) & (t < 1.5), 0.5 * np.sin(2 * np.pi * 440 * t), 0.0)
+    wav = tmp_path / "burst.wav"
+    with wave.open(str(wav), "wb") as w:
+        w.setnchannels(1)
+        w.setsampwidth(2)
+        w.setframerate(rate)
+        w.writeframes((x * 32767).astype("<i2").tobytes())
+    out = tmp_path / "play.mp4"
+    r = run("play", "--params", params_75, "--width", 64, "--height", 48, "--audio", wav, "-o", out)
+    assert r.returncode == 0, r.stderr
+    o = ref_decode(out)
+    assert o["rate"] == rate and abs(len(o["samples"]) / rate - 3.0) <= 1 / FPS    # padded to the video
+    env = envelope(o["samples"], rate)
+    on = np.flatnonzero(env > 0.1) * 0.01
+    assert abs(on[0] - 1.0) <= 0.5 / FPS and abs(on[-1] + 0.01 - 1.5) <= 0.5 / FPS, (on[0], on[-1])
+    assert lag_seconds(o["samples"][: len(x)], x, rate) == pytest.approx(0.0, abs=0.5 / FPS)
