@@ -92,7 +92,8 @@ def check_sync(out_path, src_path, start_s: float, frames: int, fps: float = FPS
     assert abs(decoded_s - video_s) <= 1 / fps, (decoded_s, video_s)
     assert abs(out["audio_duration_s"] - video_s) <= 1 / fps, (out["audio_duration_s"], video_s)
     # the whole stretch of the source the video covers (where the source has sound)
-    o, s = aligned(out, src, start_s, min(video_s, len(src["samples"]) / rate - start_s) - 0.05)
+    left = len(src["samples"]) / rate - (src["video_t0"] + start_s - src["t0"])   # source sound after start
+    o, s = aligned(out, src, start_s, min(video_s, left) - 0.05)
     lag = lag_seconds(o, s, rate)
     assert abs(lag) <= 0.5 / fps, f"audio off by {lag * 1000:.1f} ms"
     r = np.corrcoef(envelope(o, rate), envelope(s, rate))[0, 1]
@@ -359,3 +360,34 @@ def test_play_audio_from_a_sound_file(tmp_path, params_75):
     on = np.flatnonzero(env > 0.1) * 0.01
     assert abs(on[0] - 1.0) <= 0.5 / FPS and abs(on[-1] + 0.01 - 1.5) <= 0.5 / FPS, (on[0], on[-1])
     assert lag_seconds(o["samples"][: len(x)], x, rate) == pytest.approx(0.0, abs=0.5 / FPS)
+
+
+def test_source_whose_video_starts_late(grid, tmp_path):
+    """A source whose video stream starts 0.5 s after its audio (the clip remuxed with PyAV, video
+    time stamps shifted): the video's first frame goes with the sound of 0.5 s on the source's clock."""
+    import av
+
+    from tracker.rig.video import source_audio
+    shifted = tmp_path / "late.mkv"
+    with av.open(str(grid / CLIP)) as src, av.open(str(shifted), "w") as dst:
+        vin, ain = src.streams.video[0], src.streams.audio[0]
+        vout, aout = dst.add_stream_from_template(vin), dst.add_stream_from_template(ain)
+        late = int(round(0.5 / vin.time_base))
+        for pkt in src.demux(vin, ain):
+            if pkt.dts is None:
+                continue
+            if pkt.stream is vin:
+                pkt.pts, pkt.dts = pkt.pts + late, pkt.dts + late
+                pkt.stream = vout
+            else:
+                pkt.stream = aout
+            dst.mux(pkt)
+    a = source_audio(shifted)
+    assert a.start == pytest.approx(0.5, abs=1e-3)
+    out = tmp_path / "copy.mp4"
+    n = copy_frames(shifted, out, audio=a)
+    check_sync(out, shifted, 0.0, n)
+    # and it is not the sound of time 0: the first 0.5 s of the source are not at the video's start
+    o, s = ref_decode(out), ref_decode(shifted)
+    wrong = s["samples"][: len(o["samples"])]
+    assert abs(lag_seconds(o["samples"][: len(wrong)], wrong, o["rate"]) + 0.5) <= 0.5 / FPS
