@@ -280,7 +280,6 @@ def test_overlay_carries_the_clips_sound(grid, tmp_path, default_clone):
     """`fapclone overlay --video CLIP`: the overlay has the clip's sound, in sync."""
     from tracker.rig.calibration import single_view_calibration
     from tracker.rig.synth import rig
-    from tracker.tracking.track import save_track
 
     cam = single_view_calibration(grid / CLIP, 30.0).cameras[0]
     _, rot0, trans0 = rig(default_clone, cam.width, cam.height)
