@@ -260,6 +260,7 @@ def test_play_without_audio_has_no_audio_stream(tmp_path, params_75):
     (["--audio", "{notmedia}"], "cannot read"),
     (["--audio", "{clip}", "--audio-offset", "nan"], "--audio-offset"),
     (["--audio", "{clip}", "-o", "{avi}"], "cannot carry sound"),
+    (["--audio-offset", "0.5"], "needs --audio"),
 ])
 def test_play_audio_bad_input(grid, tmp_path, params_75, extra, msg):
     silent = tmp_path / "silent.mp4"

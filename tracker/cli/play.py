@@ -95,6 +95,8 @@ def cmd_play(args) -> int:
     clone = get_clone(args.clone)
     seq = load_sequence(input_file(args.params, "params"), clone)
     audio = None
+    if args.audio is None and args.audio_offset != 0:
+        raise FapcloneError("--audio-offset needs --audio FILE|VIDEO")
     if args.audio is not None:
         from tracker.rig.video import source_audio
         audio = source_audio(input_file(args.audio, "audio"), offset=args.audio_offset)
