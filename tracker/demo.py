@@ -7,7 +7,8 @@
       → decode → interpret (eq. 2) with `default` and with `other`          decoded.fap
       → original view | reconstructed (default) | `other` clone             side_by_side.mp4
       → fitted model drawn on both views                                    overlay.mp4
-      → rate–distortion of the tracked stream (Fig. 7)                      rate_distortion.png/.csv/.json
+      → rate–distortion of the tracked stream (Fig. 7: the seed's five      rate_distortion.png/.csv/.json
+        curves and the model-aware encoder's, MODEL_AWARE_CURVES)
       → cross-clone closures (Fig. 6)                                       cross_clone.png/.json
       → tracking accuracy, fps, bit rates, PSNRs                            summary.json (+ printed)
 
@@ -49,6 +50,11 @@ class _Steps:
     def __exit__(self, *exc):
         self.times[self.name] = round(time.perf_counter() - self.t0, 2)
 
+
+#: The rate–distortion curves the demo adds to the seed's five (`tracker.experiments.CURVES`,
+#: Fig. 7): the model-aware encoder (`tracker.fap.model_coding`: 8 FAPs chosen by `rd_subset`,
+#: skipped frames, fap_quant per 2-s segment; its uniform-fap_quant twin `best8_skip` comes with it).
+MODEL_AWARE_CURVES = ("best8_rate",)
 
 #: Largest panel height of side_by_side.mp4 (taller views are scaled down).
 SIDE_BY_SIDE_MAX_HEIGHT = 720
@@ -106,13 +112,15 @@ def videos_step(default, other, rec: Path, out: Path, track: Track, P_def, P_oth
                 on_progress=None) -> None:
     """side_by_side.mp4 (view 0 | default reconstructed | other) and overlay.mp4 (model on both views)."""
     from tracker.rig.calibration import load_calibration
+    from tracker.rig.video import source_audio
     cams = load_calibration(rec / "calib.json")
     views = zip(_frames(rec / "view0.mp4"), _frames(rec / "view1.mp4"))
-    write_videos(default, other, cams, views, out, track, P_def, P_oth, rot_dec, fps, on_progress=on_progress)
+    write_videos(default, other, cams, views, out, track, P_def, P_oth, rot_dec, fps, on_progress=on_progress,
+                 audio=source_audio(rec / "view0.mp4", fps=fps, warn=True))
 
 
 def write_videos(clone, other, cams, views, out: Path, track: Track, P_self, P_oth, rot_dec, fps: float,
-                 lighting=None, on_progress=None) -> None:
+                 lighting=None, on_progress=None, audio=None) -> None:
     """side_by_side.mp4 (view 0 | `clone` playing the decoded stream | `other` playing it) and
     overlay.mp4 (the tracked model drawn on every view, the paper's Fig. 4).
 
@@ -122,6 +130,8 @@ def write_videos(clone, other, cams, views, out: Path, track: Track, P_self, P_o
             rotation (FAPs 48–50), played with the tracked translation (FAPs carry none).
         lighting: `render.gl.Lighting` of `clone` (a clone built from video has its lighting in its
             textures: ambient 1, no diffuse); `other` keeps the renderer's default.
+        audio: the source's sound (`tracker.rig.video.Audio`, from the first frame on) carried by
+            both videos, or None (a synthetic recording has none).
     """
     import cv2
 
@@ -160,8 +170,8 @@ def write_videos(clone, other, cams, views, out: Path, track: Track, P_self, P_o
                 ov = side_by_side([overlay_frame(v, clone, c, *pose) for v, c in zip(frame, cams)],
                                   labels=view_labels[:len(cams)])
                 if sbs is None:
-                    sbs = VideoWriter(out / "side_by_side.mp4", fps, (img.shape[1], img.shape[0]))
-                    overlay = VideoWriter(out / "overlay.mp4", fps, (ov.shape[1], ov.shape[0]))
+                    sbs = VideoWriter(out / "side_by_side.mp4", fps, (img.shape[1], img.shape[0]), audio=audio)
+                    overlay = VideoWriter(out / "overlay.mp4", fps, (ov.shape[1], ov.shape[0]), audio=audio)
                 sbs.write(cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
                 overlay.write(cv2.cvtColor(ov, cv2.COLOR_RGB2BGR))
                 report("videos", n + 1, F)
@@ -238,7 +248,7 @@ def run_demo(out: Path, seconds: float, seed: int = 0, quant: int = 1, on_step=N
 def _run_demo(out: Path, final: Path, seconds: float, seed: int, quant: int, on_step, on_progress) -> dict:
     """run_demo's steps, writing into the staging folder `out` (`final`: the folder's name to report)."""
     from tracker.clones.speakers import get_clone
-    from tracker.experiments import closures_of, load_params, run_cross_clone, run_rate_distortion
+    from tracker.experiments import CURVES, closures_of, load_params, run_cross_clone, run_rate_distortion
     from tracker.fap.convert import realised_faps
     from tracker.fap.psnr import fap_psnr
 
@@ -270,7 +280,8 @@ def _run_demo(out: Path, final: Path, seconds: float, seed: int, quant: int, on_
     # the tracked P with the ground truth's phones (closures)
     tracked = Track(P=track.P, fps=fps, phones=params.phones, source=str(final / "track.npz"))
     with step("rate-distortion"):
-        rd = run_rate_distortion(default, tracked, out, on_progress=stage("rate-distortion"))
+        rd = run_rate_distortion(default, tracked, out, on_progress=stage("rate-distortion"),
+                                 curves=CURVES + MODEL_AWARE_CURVES)
     with step("cross-clone"):
         cc = run_cross_clone(default, other, tracked, out, quant) if len(closures_of(params)) else None
     summary = {
@@ -282,7 +293,8 @@ def _run_demo(out: Path, final: Path, seconds: float, seed: int, quant: int, on_
                 "bits": enc.bits, "psnr": psnr},
         "rate_distortion": {k: rd[k] for k in ("n_measured_faps", "regularization_gain_db_median",
                                                "kbps_at_30db", "above_30db_everywhere",
-                                               "ratio_subset8_to_reference_at_30db", "subsets")},
+                                               "ratio_subset8_to_reference_at_30db", "ratios_at_30db",
+                                               "subsets", "best8_selected_on") if k in rd},
         "cross_clone": None if cc is None else {
             "closure_frames": len(cc["closure_frames"]), "lips_closed_on_all": cc["lips_closed_on_all"],
             "clones": cc["clones"]},
@@ -355,9 +367,11 @@ def _run_real_demo(video, out: Path, final: Path, quant, fov_deg, landmarker, tr
                 "interpreted_db": round(fap_psnr(coded.stream, coded.interpreted, speech)[0], 3)}
     unlit = Lighting(ambient=1.0, diffuse=0.0)
     with step("videos"):
+        from tracker.rig.video import source_audio
+        sound = source_audio(video, fps=fps, warn=True)
         write_videos(clone, other, cal.cameras, ((f,) for f in _frames(video)), out, track,
                      coded.P[clone.name], coded.P[other.name], coded.rot_dec, fps, lighting=unlit,
-                     on_progress=report)
+                     on_progress=report, audio=sound)
     with step("metrics"):
         if transcripts is None and (video.parent / "transcripts.csv").is_file():
             transcripts = video.parent / "transcripts.csv"
@@ -370,6 +384,7 @@ def _run_real_demo(video, out: Path, final: Path, quant, fov_deg, landmarker, tr
         "clone": {k: build[k] for k in ("variance_explained", "total", "noise_floor_mm", "key_frames",
                                         "seconds", "fapu_mm")},
         "tracking_fps": round(run.stats.tracking_fps, 3), "warnings": list(run.warnings),
+        "videos_sound": None if sound is None else str(video),
         "fap": {"faps": coded.faps, "n_faps": len(coded.faps), "quant": quant,
                 "kbps": round(coded.enc.kbps(fps), 4), "bits": coded.enc.bits, "psnr": psnr},
         "step_seconds": step.times, "total_seconds": round(time.perf_counter() - t_start, 2),

@@ -18,7 +18,7 @@ from render.overlay import draw_model, draw_points, draw_wireframe, side_by_side
 from tracker.fap.convert import head_rotation
 from tracker.fap.fapfile import read_fap
 from tracker.fap.interpret import Interpreter
-from tracker.rig.video import VideoWriter, open_views
+from tracker.rig.video import VideoWriter, open_views, source_audio
 from tracker.tracking.sequence import MAX_FPS, Track
 
 __all__ = ["load_fap_sequence", "load_sequence", "play_video", "overlay_video", "MAX_FPS"]
@@ -52,10 +52,12 @@ def load_sequence(path, clone) -> Track:
     return seq
 
 
-def play_video(clone, seq: Track, camera, output, fps: float, base_pose, on_frame=None) -> int:
+def play_video(clone, seq: Track, camera, output, fps: float, base_pose, on_frame=None, audio=None) -> int:
     """Render `seq` (a Track: P, rotation | None, translation | None) through `camera` into `output` (.mp4).
 
     `base_pose` (rotation (3,), translation (3,)) stands in for a missing rotation/translation.
+    `audio`: a `tracker.rig.video.Audio` heard from the first frame on (`source_audio(FILE,
+    offset=S)` for `fapclone play --audio FILE --audio-offset S`), or None: silent.
     Returns the number of frames written.
     """
     from render.gl import Renderer        # OpenGL: loaded only to render
@@ -63,7 +65,7 @@ def play_video(clone, seq: Track, camera, output, fps: float, base_pose, on_fram
     F = seq.n_frames
     rot = seq.rotation if seq.rotation is not None else np.repeat(np.asarray(base_pose[0])[None], F, 0)
     trans = seq.translation if seq.translation is not None else np.repeat(np.asarray(base_pose[1])[None], F, 0)
-    with Renderer(clone) as renderer, VideoWriter(Path(output), fps, camera.size) as writer:
+    with Renderer(clone) as renderer, VideoWriter(Path(output), fps, camera.size, audio=audio) as writer:
         for n in range(F):
             img = renderer.render(camera, seq.P[n], rot[n], trans[n])
             writer.write(cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
@@ -73,10 +75,11 @@ def play_video(clone, seq: Track, camera, output, fps: float, base_pose, on_fram
 
 
 def overlay_video(clone, calibration, videos, track: Track, output, alpha: float = 0.35,
-                  wireframe: bool = True, on_frame=None, landmarks=None) -> int:
+                  wireframe: bool = True, on_frame=None, landmarks=None, audio: bool = True) -> int:
     """Draw `track` (a Track with a pose: `load_track`) over its videos, the views side by side, into `output` (.mp4).
 
     `landmarks`: optional (F, 478, ≥2) detector landmarks drawn on view 0 (small yellow dots).
+    `audio`: carry the sound of the first video that has one, in sync with the frames (False: silent).
 
     Returns the number of frames written. FapcloneError when the track does not fit the clone or the
     videos (before anything is written).
@@ -87,7 +90,12 @@ def overlay_video(clone, calibration, videos, track: Track, output, alpha: float
     if not track.has_pose:
         raise FapcloneError(f"{track.source or 'the track'}: no head pose to draw")
     F = track.n_frames
+    sound = None
     with open_views(videos, calibration) as mv:
+        for v in (videos if audio else []):
+            sound = source_audio(v, fps=mv.fps, warn=True)
+            if sound is not None:
+                break
         if mv.frame_count and mv.frame_count != F:
             raise FapcloneError(f"track has {F} frames, the videos {mv.frame_count}")
         writer = None
@@ -109,7 +117,7 @@ def overlay_video(clone, calibration, videos, track: Track, output, alpha: float
                     panels.append(rgb)
                 frame = side_by_side(panels, labels=[f"{c.name} {n}" for c in mv.cameras])
                 if writer is None:
-                    writer = VideoWriter(output, mv.fps, (frame.shape[1], frame.shape[0]))
+                    writer = VideoWriter(output, mv.fps, (frame.shape[1], frame.shape[0]), audio=sound)
                 writer.write(cv2.cvtColor(frame, cv2.COLOR_RGB2BGR))
                 if on_frame is not None:
                     on_frame(n + 1, F)
