@@ -20,6 +20,7 @@ from tracker.landmarks.detect import (LandmarkError, Landmarker, detect_landmark
                                       resolve_model, save_landmarks, upright)
 from tracker.rig.calibration import pinhole_camera
 from tracker.rig.video import video_calibration
+from tracker.tracking.status import Status
 from tracker.tracking.landmark_fit import (fit_landmarks, landmark_model, pnp_pose, project_state,
                                            residual_jacobian)
 from tracker.tracking.fit import State
@@ -224,7 +225,7 @@ def test_clone_from_video_refuses_unusable_clips(pw_video, pw_landmarks, landmar
 def test_tracking_real_video_agrees_with_the_detector(pw_clone, pw_track, pw_video):
     from tracker.tracking.real_eval import agreement, read_transcripts
     tr = pw_track
-    assert len(tr["P"]) == 75 and (tr["status"] == 0).sum() >= 70, tr["status"]
+    assert len(tr["P"]) == 75 and (tr["status"] == Status.OK).sum() >= 70, tr["status"]
     assert not any("does not match" in w for w in tr["warnings"]), tr["warnings"]
     texts = read_transcripts(pw_video.parent / "transcripts.csv")
     m = agreement(pw_clone, video_calibration(pw_video).cameras[0], tr, tr["landmarks"], texts["pwij3p"])
@@ -250,7 +251,7 @@ def test_a_face_lost_for_some_frames_is_held_then_found_again(pw_clone, pw_video
     assert (tr["status"][20:24] == STATUS_LOST).all() and np.isnan(tr["landmark_nme"][20:24]).all()
     for k in ("P", "rotation", "translation"):                  # held from frame 19
         assert np.allclose(tr[k][20:24], tr[k][19]), k
-    assert (tr["status"][25:] == 0).all() and np.nanmax(tr["landmark_nme"][25:]) < 0.02
+    assert (tr["status"][25:] == Status.OK).all() and np.nanmax(tr["landmark_nme"][25:]) < 0.02
     assert any("no face found in 4 of 40" in w for w in tr["warnings"])
 
 
@@ -313,7 +314,7 @@ def test_a_clone_of_someone_else_is_reported(pw_video, default_clone):
     tr = track_videos(default_clone, video_calibration(pw_video), [str(pw_video)], TrackOptions())
     assert np.nanmedian(tr["landmark_nme"]) > 0.015
     assert any("does not match" in w for w in tr["warnings"])
-    assert (tr["status"] == 0).sum() == 0                        # no frame of the wrong clone is `ok`
+    assert (tr["status"] == Status.OK).sum() == 0                        # no frame of the wrong clone is `ok`
 
 
 def test_face_psnr_of_the_own_clone(pw_clone, pw_track, pw_video):
@@ -441,7 +442,7 @@ def test_high_definition_video_is_tracked_like_the_original(pw_clone, pw_track, 
     cam_hd = video_calibration(frames).cameras[0]
     tr = track_videos(pw_clone, video_calibration(frames), [frames], TrackOptions())
     assert tr["fit_sizes"] == [[360, 288]]
-    assert (tr["status"][1:] == 0).all() and np.nanmedian(tr["landmark_nme"]) < 0.012, tr["landmark_nme"]
+    assert (tr["status"][1:] == Status.OK).all() and np.nanmedian(tr["landmark_nme"]) < 0.012, tr["landmark_nme"]
     gap = lambda t: pw_clone.feature_points(t["P"])[:, pw_clone.fp_index("2.2"), 1] \
         - pw_clone.feature_points(t["P"])[:, pw_clone.fp_index("2.3"), 1]
     assert np.corrcoef(gap(tr), gap(pw_track)[:16])[0, 1] > 0.95
