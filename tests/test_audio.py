@@ -203,12 +203,12 @@ def test_demo_videos_carry_a_real_clips_sound(grid, tmp_path, default_clone, oth
     """`demo --real`'s videos step (tracker.demo.write_videos) with the clip's sound, as
     run_real_demo calls it: side_by_side.mp4 and overlay.mp4 both in sync with the clip."""
     from tracker.demo import _frames, write_videos
-    from tracker.rig.calibration import single_view_calibration
+    from tracker.rig.video import video_calibration
     from tracker.rig.synth import rig
     from tracker.rig.video import source_audio
 
     F = 40
-    cal = single_view_calibration(grid / CLIP, 30.0)
+    cal = video_calibration(grid / CLIP, 30.0)
     cam = cal.cameras[0]
     _, rot0, trans0 = rig(default_clone, cam.width, cam.height)
     track = {"P": np.zeros((F, 6)), "rotation": np.repeat(np.asarray(rot0)[None], F, 0),
@@ -279,10 +279,10 @@ def test_play_audio_bad_input(grid, tmp_path, params_75, extra, msg):
 
 def test_overlay_carries_the_clips_sound(grid, tmp_path, default_clone):
     """`fapclone overlay --video CLIP`: the overlay has the clip's sound, in sync."""
-    from tracker.rig.calibration import single_view_calibration
+    from tracker.rig.video import video_calibration
     from tracker.rig.synth import rig
 
-    cam = single_view_calibration(grid / CLIP, 30.0).cameras[0]
+    cam = video_calibration(grid / CLIP, 30.0).cameras[0]
     _, rot0, trans0 = rig(default_clone, cam.width, cam.height)
     F = 75
     track = {"P": np.zeros((F, 6)), "rotation": np.repeat(np.asarray(rot0)[None], F, 0),

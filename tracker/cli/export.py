@@ -52,9 +52,10 @@ def cmd_export_anim(args) -> int:
         c0 = load_calibration(input_file(args.calib, "calibration"))[0]
         camera = CameraInfo(c0.K, c0.size)
     elif args.video is not None:
-        from tracker.rig.calibration import DEFAULT_FOV_DEG, single_view_calibration
+        from tracker.rig.calibration import DEFAULT_FOV_DEG
+        from tracker.rig.video import video_calibration
         fov = DEFAULT_FOV_DEG if args.fov_deg is None else args.fov_deg
-        c0 = single_view_calibration(input_file(args.video, "video"), fov).cameras[0]
+        c0 = video_calibration(input_file(args.video, "video"), fov).cameras[0]
         camera = CameraInfo(c0.K, c0.size)
     summary = export_animation(clone, source, args.output, kind=kind, camera=camera, fps=args.fps)
     print_json(asdict(summary))
