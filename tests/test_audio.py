@@ -205,16 +205,17 @@ def test_demo_videos_carry_a_real_clips_sound(grid, tmp_path, default_clone, oth
     from tracker.demo import _frames, write_videos
     from tracker.rig.video import video_calibration
     from tracker.rig.synth import rig
+    from tracker.tracking.sequence import Track
     from tracker.rig.video import source_audio
 
     F = 40
     cal = video_calibration(grid / CLIP, 30.0)
     cam = cal.cameras[0]
     _, rot0, trans0 = rig(default_clone, cam.width, cam.height)
-    track = {"P": np.zeros((F, 6)), "rotation": np.repeat(np.asarray(rot0)[None], F, 0),
-             "translation": np.repeat(np.asarray(trans0)[None], F, 0)}
+    track = Track(P=np.zeros((F, 6)), rotation=np.repeat(np.asarray(rot0)[None], F, 0),
+                  translation=np.repeat(np.asarray(trans0)[None], F, 0), fps=FPS)
     write_videos(default_clone, other_clone, cal.cameras, ((f,) for f in _frames(grid / CLIP)), tmp_path, track,
-                 track["P"], track["P"], track["rotation"], FPS, audio=source_audio(grid / CLIP, fps=FPS))
+                 track.P, track.P, track.rotation, FPS, audio=source_audio(grid / CLIP, fps=FPS))
     for name in ("side_by_side.mp4", "overlay.mp4"):
         check_sync(tmp_path / name, grid / CLIP, 0.0, F)
 
