@@ -192,6 +192,8 @@ def cmd_from_video(a) -> int:
         clone, rep = clone_from_video(a.videos, a.name, opt, landmarker=a.landmarker, on_progress=bars)
     save(clone, a.output)
     rep["output"] = a.output
+    for w in rep["warnings"]:
+        print(f"fapclone: warning: {w}", file=sys.stderr)
     if rep["multi_face_frames"]:
         print(f"fapclone: warning: several faces in {rep['multi_face_frames']} frame(s): the largest was used",
               file=sys.stderr)

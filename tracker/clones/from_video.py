@@ -3,6 +3,8 @@
 The recipe (DESIGN.md, "Real video"), each step a function below:
 
     1. landmarks      MediaPipe Face Landmarker on every frame (tracker.landmarks.detect);
+                      several videos must show one person (`check_identity`: the rigid landmarks'
+                      scale-normalised shape, IDENTITY_MM);
     2. frames         the usable ones: a face found, upright, not at the edge of the image;
     3. capture        per frame the 478 landmarks back-projected through the view's camera: the
                       face's distance from its size (a first similarity onto MediaPipe's canonical
@@ -14,6 +16,10 @@ The recipe (DESIGN.md, "Real video"), each step a function below:
                       jitter of the rigid points, reported);
     4. model          the guided PCA of tracker.clones.build on that capture (the chin stands in for
                       the lower-teeth point: no camera sees the teeth) → R0 + M·P, 6 parameters;
+                      then the neutral is brought to lip contact (`lip_contact`): the lip modes
+                      moved, least from the closest-lipped frames, until the inner lips touch (gap
+                      ≤ CONTACT_MM, none crossing); a clip whose lips never close gets its closed
+                      posture this way, extrapolated from the model, with a warning;
     5. mesh           tracker.clones.face_mesh: the face topology opened at the mouth and eyes, inner
                       mouth, teeth on the jaw, static skull and ears, feature points;
     6. frame fits     the clone fitted to every frame's landmarks through the view's camera (pose by
@@ -56,6 +62,24 @@ MOBILE_MM = 0.05
 #: a clip must open to at least MIN_OPEN somewhere to show the inner mouth.
 CLOSED = 0.02
 MIN_OPEN = 0.06
+#: The closed posture's inner-lip gap (mm, the midline FP 2.2–2.3) is at most CONTACT_MM, and no
+#: inner-lip pair crosses (upper below lower) by more than CROSS_MM.
+CONTACT_MM = 0.3
+CROSS_MM = 0.0
+#: The parameters that may move to bring the lips to contact: all but jaw_advance (index in
+#: PARAM_NAMES).
+CONTACT_PARAMS = (0, 2, 3, 4, 5)
+#: How hard `lip_contact` presses the whole inner-lip line together (mm per unit of parameter
+#: change): gently when the neutral frame shows closed lips (only the detector's residual gap goes:
+#: the lips move 0.18 mm RMS on pwij3p, still 0.47 mm from its rest frames), firmly when the clip
+#: never closes (the extrapolated lips of pwij3p's frames 20–41 lie 0.89 mm RMS from the clip's real
+#: rest posture, 1.35 mm when pressed gently, 3.3 mm at the closest-lipped frame).
+PRESS_CLOSED_MM = 1.0
+PRESS_OPEN_MM = 0.1
+#: Two videos show different people when the RMS distance of their median rigid-landmark shapes
+#: (head frame, scaled to the canonical face, so size does not count) exceeds IDENTITY_MM. On the six
+#: GRID speakers: 0.23–0.56 mm between halves of one clip, 1.07–2.58 mm between speakers.
+IDENTITY_MM = 0.8
 #: Landmarks nearer than this (pixels) to the image border make a frame unusable.
 BORDER_PX = 2.0
 #: Texels of the key textures per video pixel across the face (sharp after mipmapping at the video's scale).
@@ -138,7 +162,13 @@ def clone_from_video(videos, name: str | None = None, options: FromVideoOptions 
     refs = usable_frames(landmarks, opt)
     t1 = time.perf_counter()
     cap = landmark_capture(landmarks, refs, canonical.vertices, cameras)
+    warnings: list[str] = []
     _check_capture(cap, opt, videos)
+    identity = check_identity(cap, videos)
+    if cap.aperture.min() > CLOSED:                      # the closed posture comes from the model
+        warnings.append(f"{', '.join(videos)}: the lips never close (smallest inner-lip gap "
+                        f"{cap.aperture.min():.3f} of the eye-corner distance, {CLOSED} counts as closed): "
+                        f"the closed posture is extrapolated from the lip modes to contact")
     if opt.iod_mm is not None:
         k = _iod_scale(cap.points, opt.iod_mm)
         cap.points *= k
@@ -148,6 +178,9 @@ def clone_from_video(videos, name: str | None = None, options: FromVideoOptions 
     subsets = {"lower_teeth": np.array([CHIN]), "static": np.array(STATIC), "lips": np.array(LIPS),
                "upper_lip": np.array(UPPER_LIP), "lower_lip": np.array(LOWER_LIP)}
     model = guided_pca(cap.points, labels, subsets, neutral=neutral)
+    never_closed = bool(cap.aperture.min() > CLOSED)
+    model, contact = lip_contact(model, press_mm=PRESS_OPEN_MM if never_closed else PRESS_CLOSED_MM)
+    contact["extrapolated"] = never_closed
     mesh = build_face_mesh(model.R0, model.M.reshape(N_LANDMARKS, 3, -1), canonical)
     size = opt.texture_size or atlas_size(landmarks, refs)
     times["model"] = time.perf_counter() - t1
@@ -176,7 +209,9 @@ def clone_from_video(videos, name: str | None = None, options: FromVideoOptions 
            "multi_face_frames": int(sum(tr.multi_face_frames for tr in landmarks)),
            "noise_floor_mm": {"static_std": round(cap.static_std_mm, 4), "jitter": round(cap.jitter_mm, 4)},
            "residual_rms_mm": round(_residual_rms(model), 4),
-           "aperture_max": round(float(cap.aperture.max()), 4), "neutral_frame": _ref_dict(refs[neutral_i]),
+           "aperture_max": round(float(cap.aperture.max()), 4),
+           "aperture_min": round(float(cap.aperture.min()), 4), "neutral_frame": _ref_dict(refs[neutral_i]),
+           "lip_contact": contact, "identity": identity, "warnings": warnings,
            "key_frames": info["key_frames"], "texture_sources": sources,
            "landmark_fit_nme_median": round(float(np.median([s.nme for s in states])), 5),
            "vertices": clone.n_vertices, "triangles": int(len(clone.faces)),
@@ -262,9 +297,93 @@ def _check_capture(cap: Capture, opt: FromVideoOptions, videos) -> None:
         raise FromVideoError(f"{', '.join(videos)}: no open-mouth frame (largest inner-lip gap "
                              f"{cap.aperture.max():.3f} of the eye-corner distance, {MIN_OPEN} needed): the "
                              f"speaker must speak")
-    if cap.aperture.min() > 0.5 * MIN_OPEN:
-        raise FromVideoError(f"{', '.join(videos)}: the lips never close (smallest inner-lip gap "
-                             f"{cap.aperture.min():.3f}): no neutral posture")
+
+
+def check_identity(cap: Capture, videos) -> dict:
+    """Refuse videos of different people: per video the median shape of the rigid landmarks
+    (`topology.STATIC`, head frame: already scaled onto the canonical face, so the face's size and
+    distance do not count), compared pairwise by RMS point distance (mm); above IDENTITY_MM the
+    build stops and says which videos differ. Returns the largest distance and its pair."""
+    vids = np.array([v for v, _ in cap.refs])
+    present = sorted(set(vids.tolist()))
+    if len(present) < 2:
+        return {"videos": len(present), "max_shape_distance_mm": 0.0}
+    static = list(STATIC)
+    med = {v: np.median(cap.points[vids == v][:, static], 0) for v in present}
+    worst, pair = 0.0, (present[0], present[0])
+    for i, a in enumerate(present):
+        for b in present[i + 1:]:
+            d = float(np.sqrt(((med[a] - med[b]) ** 2).sum(-1).mean()))
+            if d > worst:
+                worst, pair = d, (a, b)
+    if worst > IDENTITY_MM:
+        a, b = pair
+        raise FromVideoError(f"{videos[a]} and {videos[b]} show different people: their rigid face "
+                             f"landmarks (eyes, nose bridge, forehead, scale-normalised) differ by "
+                             f"{worst:.2f} mm RMS (one person: under {IDENTITY_MM} mm); build one clone per person")
+    return {"videos": len(present), "max_shape_distance_mm": round(worst, 3),
+            "pair": [videos[pair[0]], videos[pair[1]]]}
+
+
+def inner_lip_gaps(R: np.ndarray) -> tuple[np.ndarray, float]:
+    """The inner-lip gaps of a (478, 3) head-frame shape (mm, y up): per pair of the inner-lip loop
+    (upper point i over lower point i, corners left out) the upper's height above the lower's (< 0:
+    the lips cross), and the midline gap |FP 2.2 − FP 2.3| (landmarks 13–14, 3-D)."""
+    up, lo = list(INNER_LIP_UPPER[1:-1]), list(INNER_LIP_LOWER[1:-1])
+    mid = float(np.linalg.norm(R[INNER_LIP_UPPER[5]] - R[INNER_LIP_LOWER[5]]))
+    return R[up, 1] - R[lo, 1], mid
+
+
+def lip_contact(model, params=CONTACT_PARAMS, contact_mm: float = CONTACT_MM, press_mm: float = PRESS_OPEN_MM):
+    """Bring the model's neutral (P = 0) to inner-lip contact.
+
+    Minimises |δ|² + Σ_i (g_i(δ)/press_mm)² over the shift δ of the `params` (in units of their std,
+    the guided PCA's scores having std 1), where g(δ) are the inner-lip pair gaps of
+    R0 + M·δ (`inner_lip_gaps`, linear in δ), subject to g_i ≥ −CROSS_MM (no interpenetration) and
+    the midline gap ≤ `contact_mm`: the lips are pressed together along their whole line with the
+    least change from the chosen neutral frame. When the neutral frame was closed this is a small
+    correction (0.1–0.5 mm of the detector's residual gap); a clip that never closes gets its closed
+    posture by extrapolating the lip modes. The model is returned re-centred (R0 += M·δ, scores −= δ).
+
+    Returns:
+        (model, report): report has the gaps before and after (mm) and δ.
+    """
+    from scipy.optimize import minimize
+
+    n = model.R0.shape[0]
+    M3 = model.M.reshape(n, 3, -1)
+    idx = list(params)
+    up, lo = list(INNER_LIP_UPPER[1:-1]), list(INNER_LIP_LOWER[1:-1])
+    g0, mid0 = inner_lip_gaps(model.R0)
+    G = (M3[up, 1] - M3[lo, 1])[:, idx]                       # (pairs, k) d gap / d δ, mm per std
+    m_up, m_lo = INNER_LIP_UPPER[5], INNER_LIP_LOWER[5]
+
+    def shape(d):
+        return model.R0 + M3[:, :, idx] @ d
+
+    def mid_gap(d):
+        R = shape(d)
+        return float(np.linalg.norm(R[m_up] - R[m_lo]))
+
+    scale = press_mm
+    fun = lambda d: float(d @ d + (((g0 + G @ d) / scale) ** 2).sum())
+    jac = lambda d: 2 * d + 2 * G.T @ ((g0 + G @ d) / scale ** 2)
+    cons = [{"type": "ineq", "fun": lambda d: g0 + G @ d + CROSS_MM, "jac": lambda d: G},
+            {"type": "ineq", "fun": lambda d: contact_mm - mid_gap(d)}]
+    res = minimize(fun, np.zeros(len(idx)), jac=jac, constraints=cons, method="SLSQP",
+                   options={"maxiter": 200, "ftol": 1e-10})
+    d = res.x if np.all(np.isfinite(res.x)) else np.zeros(len(idx))
+    delta = np.zeros(model.M.shape[1])
+    delta[idx] = d
+    R0 = model.R0 + (model.M @ delta).reshape(n, 3)
+    g1, mid1 = inner_lip_gaps(R0)
+    if mid1 > contact_mm + 1e-3 or g1.min() < -CROSS_MM - 1e-3:
+        raise FromVideoError(f"the lip modes cannot bring the inner lips to contact (midline gap "
+                             f"{mid1:.2f} mm, crossing {max(-g1.min(), 0.0):.2f} mm)")
+    out = dataclasses.replace(model, R0=R0, scores=model.scores - delta)
+    return out, {"gap_mm_before": round(mid0, 3), "gap_mm": round(mid1, 3),
+                 "min_pair_gap_mm": round(float(g1.min()), 3), "max_pair_gap_mm": round(float(g1.max()), 3),
+                 "shift_std": [round(float(v), 3) for v in delta]}
 
 
 def _iod_scale(points: np.ndarray, iod_mm: float) -> float:
