@@ -491,3 +491,88 @@ def test_the_disagreement_ratio_adapts_to_a_lasting_change():
     half = FLAG_NME_WINDOW // 2
     assert all(flags[:half - 1]) and not any(flags[half + 1:]), flags
     assert not LandmarkTracker._disagrees(SimpleNamespace(nme=[0.005] * 3 + [0.02], opt=TrackOptions()), 0.02)
+
+
+# ------------------------------------------------- issue 18: a clone from any clip, lip contact
+def _write_clip(src, path, frames):
+    """Frames `frames` (a range) of video `src` written losslessly enough (mp4v) to `path`."""
+    cap = cv2.VideoCapture(str(src))
+    out = None
+    for n in range(max(frames) + 1):
+        ok, f = cap.read()
+        assert ok
+        if n in frames:
+            if out is None:
+                out = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), 25.0, (f.shape[1], f.shape[0]))
+            out.write(f)
+    out.release()
+    return path
+
+
+def _inner_gaps(clone, P=None):
+    """Inner-lip pair gaps (mm, upper above lower) and the midline gap |FP2.2 − FP2.3| of a clone
+    built from video, at P (neutral by default)."""
+    from tracker.clones.from_video import inner_lip_gaps
+    from tracker.tracking.landmark_fit import landmark_vertices
+    P = np.zeros(clone.n_params) if P is None else P
+    R = clone.R0 + (clone.M @ P).reshape(-1, 3)
+    g, _ = inner_lip_gaps(R[landmark_vertices(clone)])
+    F = clone.feature_points(P)
+    return g, float(np.linalg.norm(F[clone.fp_index("2.2")] - F[clone.fp_index("2.3")]))
+
+
+def test_the_closed_posture_has_the_inner_lips_touching(pw_build):
+    clone, rep = pw_build
+    g, mid = _inner_gaps(clone)
+    assert mid <= 0.3 + 1e-6 and g.min() >= -1e-3                     # touching, not crossing
+    c = rep["lip_contact"]
+    assert c["gap_mm_before"] > c["gap_mm"] and not c["extrapolated"] and rep["warnings"] == []
+    assert abs(c["gap_mm"] - mid) < 1e-3
+
+
+def test_a_clip_without_a_closure_gets_a_clone_with_a_warning(pw_build, pw_video, pw_landmarks, landmarker_model):
+    """pwij3p's frames 20–41 avoid every closure (the detector's smallest gap is 0.049 of the
+    eye-corner distance): the closed posture is extrapolated from the lip modes to contact, and it
+    lies near the closed posture the whole clip shows (its rest frames 56–74)."""
+    from tracker.clones.from_video import CLOSED, FromVideoOptions, clone_from_video
+    from tracker.clones.build import kabsch
+    assert topo.lip_aperture(pw_landmarks.points[20:42]).min() > 2 * CLOSED
+    clone, rep = clone_from_video([pw_video], options=FromVideoOptions(texture_size=256, frames=(20, 42)),
+                                  landmarker=landmarker_model, landmarks=[pw_landmarks])
+    assert len(rep["warnings"]) == 1 and "never close" in rep["warnings"][0]
+    assert rep["lip_contact"]["extrapolated"] and rep["lip_contact"]["gap_mm_before"] > 3.0
+    g, mid = _inner_gaps(clone)
+    assert mid <= 0.3 + 1e-6 and g.min() >= -1e-3
+    # against the whole clip's rest posture (its own neutral is a closed frame), rigidly aligned
+    full = pw_build[0]
+    from tracker.tracking.landmark_fit import landmark_vertices
+    A, B = clone.R0[landmark_vertices(clone)], full.R0[landmark_vertices(full)]
+    R, t = kabsch(A[list(topo.STATIC)], B[list(topo.STATIC)])
+    A = A @ R.T + t
+    lips = list(topo.LIPS)
+    assert np.sqrt(((A[lips] - B[lips]) ** 2).sum(-1).mean()) < 1.5
+    assert rep["total"] > 0.9
+
+
+def test_cli_clone_from_clips_without_closure_two_clips_and_two_people(pw_video, grid, tmp_path):
+    env_run = dict(capture_output=True, text=True, timeout=300)
+    a = _write_clip(pw_video, tmp_path / "a.mp4", range(0, 38))
+    b = _write_clip(pw_video, tmp_path / "b.mp4", range(38, 75))
+    r = subprocess.run([sys.executable, "-m", "tracker", "clone", "from-video", str(pw_video), "--frames", "20:42",
+                        "-o", str(tmp_path / "open.npz"), "--texture-size", "256"], **env_run)
+    assert r.returncode == 0, r.stderr
+    warn = [ln for ln in r.stderr.splitlines() if ln.startswith("fapclone: warning:")]
+    assert len(warn) == 1 and "never close" in warn[0] and "Traceback" not in r.stderr
+    # two clips of one speaker combine their postures
+    r = subprocess.run([sys.executable, "-m", "tracker", "clone", "from-video", str(a), str(b), "-o",
+                        str(tmp_path / "ab.npz"), "--texture-size", "256", "--json"], **env_run)
+    assert r.returncode == 0, r.stderr
+    rep = json.loads(r.stdout)
+    assert rep["frames"] == 75 and rep["identity"]["videos"] == 2 and rep["identity"]["max_shape_distance_mm"] < 0.8
+    assert rep["lip_contact"]["gap_mm"] <= 0.3 and rep["warnings"] == []
+    # two people: refused with the reason, nothing written
+    r = subprocess.run([sys.executable, "-m", "tracker", "clone", "from-video", str(a), str(grid / "lbax4n.mpg"),
+                        "-o", str(tmp_path / "two.npz"), "--texture-size", "256"], **env_run)
+    assert r.returncode == 2 and "Traceback" not in r.stderr
+    assert "show different people" in r.stderr and r.stderr.startswith("fapclone: error:")
+    assert not (tmp_path / "two.npz").exists()
