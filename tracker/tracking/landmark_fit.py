@@ -27,15 +27,20 @@ from render.shading import huber_cost, normal_equations, robust_weights
 from render.clone import Clone
 from render.errors import FapcloneError
 
-from tracker.landmarks.topology import (FACE_OVAL, FEATURE_POINTS, LEFT_EYE_LOWER, LEFT_EYE_UPPER,
-                                        N_LANDMARKS, N_MESH, RIGHT_EYE_LOWER, RIGHT_EYE_UPPER,
-                                        fp_weights_matrix, interocular_px)
+from tracker.landmarks.topology import (FACE_OVAL, FEATURE_POINTS, INNER_LIP_LOWER, INNER_LIP_UPPER,
+                                        LEFT_EYE_LOWER, LEFT_EYE_UPPER, N_LANDMARKS, N_MESH,
+                                        RIGHT_EYE_LOWER, RIGHT_EYE_UPPER, fp_weights_matrix,
+                                        interocular_px, lip_aperture)
 from tracker.tracking.fit import State, gaussian_terms
 
 #: Landmarks left out of the dense fit: the face oval (a silhouette contour that slides over the
 #: surface as the head turns) and the eyelid margins (blinks are not speech).
 EXCLUDED = frozenset(FACE_OVAL + RIGHT_EYE_UPPER[1:-1] + RIGHT_EYE_LOWER[1:-1] + LEFT_EYE_UPPER[1:-1]
                      + LEFT_EYE_LOWER[1:-1])
+#: The detector calls the lips closed at an inner-lip gap (landmarks 13–14) of at most
+#: CONTACT_APERTURE of the inter-ocular distance (as `clones.from_video.CLOSED`: GRID's /p/ reads
+#: ≤ 0.015); it then still leaves 0.1–0.5 px between its inner-lip points, 0.3–0.7 mm on the face.
+CONTACT_APERTURE = 0.02
 #: Key of the dense landmark → vertex map in a clone's info.
 INFO_KEY = "landmarks"
 
@@ -96,6 +101,67 @@ def landmark_model(clone: Clone) -> LandmarkModel:
     F0, MF = clone.fp_basis()
     rows = [clone.fp_index(lab) for lab in labels]
     return LandmarkModel(F0[rows], MF[rows], fp_weights_matrix(labels), tuple(labels), False)
+
+
+def contact_landmarks(landmarks: np.ndarray, aperture: float = CONTACT_APERTURE) -> tuple[np.ndarray, bool]:
+    """The landmarks with the inner lips brought to contact when the detector calls them closed.
+
+    At a lip aperture (`topology.lip_aperture`) ≤ `aperture`, each pair of the inner-lip loop
+    (upper point i, lower point i, corners excluded) is replaced by its midpoint in the image
+    plane (x, y; the relative depth z is kept): the detector's own verdict, closed, made exact.
+    Returns a copy (or the input, untouched) and whether it was applied.
+
+    Args:
+        landmarks: (478, ≥2) detector points, pixels.
+    """
+    lm = np.asarray(landmarks, np.float64)
+    if not np.all(np.isfinite(lm[:, :2])) or not float(lip_aperture(lm)) <= aperture:
+        return lm, False
+    up, lo = list(INNER_LIP_UPPER[1:-1]), list(INNER_LIP_LOWER[1:-1])
+    out = lm.copy()
+    mid = 0.5 * (lm[up, :2] + lm[lo, :2])
+    out[up, :2] = mid
+    out[lo, :2] = mid
+    return out, True
+
+
+@dataclass(frozen=True)
+class LipContact:
+    """The clone's inner-lip gaps as a linear function of P, for the contact term.
+
+    A: (pairs,) neutral gaps (mm, model frame y, upper point i above lower point i of the inner-lip
+    loop, corners excluded: `clones.from_video.inner_lip_gaps`, ≥ 0 and ≤ 0.3 mm at the contact
+    neutral); B: (pairs, p) their change per unit of P.
+    """
+
+    A: np.ndarray
+    B: np.ndarray
+
+    def gaps(self, P: np.ndarray) -> np.ndarray:
+        return self.A + self.B @ np.asarray(P, np.float64)
+
+
+def lip_contact_model(clone: Clone) -> LipContact | None:
+    """The inner-lip gap model of a clone built from video (None for other clones)."""
+    verts = landmark_vertices(clone)
+    if verts is None:
+        return None
+    up, lo = verts[list(INNER_LIP_UPPER[1:-1])], verts[list(INNER_LIP_LOWER[1:-1])]
+    M3 = clone.M3
+    return LipContact(clone.R0[up, 1] - clone.R0[lo, 1], M3[up, 1] - M3[lo, 1])
+
+
+def contact_terms(contact: LipContact, state: State, sigma_mm: float, weight: float = 1.0):
+    """The inner-lip contact term of a Gauss-Newton cost: residuals (gaps(P) − gaps(0)) / sigma_mm
+    (the lips held as they touch at the contact neutral), quadratic, scaled by `weight`.
+
+    Returns H (p + 6, p + 6), g (p + 6,) and the cost ½·weight·Σ r²."""
+    p = contact.B.shape[1]
+    r = (contact.gaps(state.P) - contact.A) / sigma_mm
+    J = np.zeros((len(r), p + 6))
+    J[:, :p] = contact.B / sigma_mm
+    H, g = normal_equations(r, J, np.full(len(r), weight))
+    return H, g, 0.5 * weight * float(r @ r)
 
 
 # --------------------------------------------------------------------- pose

@@ -45,8 +45,8 @@ from render.clone import Clone
 from tracker.landmarks.detect import upright
 from tracker.landmarks.topology import NME_REGIONS, fp_weights_matrix, interocular_px
 from tracker.tracking.fit import Fitter, State, predict
-from tracker.tracking.landmark_fit import (LandmarkFitError, fit_landmarks, landmark_model, landmark_terms,
-                                           pnp_pose)
+from tracker.tracking.landmark_fit import (LandmarkFitError, contact_landmarks, contact_terms, fit_landmarks,
+                                           landmark_model, landmark_terms, lip_contact_model, pnp_pose)
 
 #: The relative landmark-disagreement check (`TrackOptions.flag_nme_ratio`) compares a frame with
 #: the median of the previous FLAG_NME_WINDOW frames' errors (flagged ones included, so a lasting
@@ -55,6 +55,9 @@ from tracker.tracking.landmark_fit import (LandmarkFitError, fit_landmarks, land
 FLAG_NME_AFTER = 5
 FLAG_NME_WINDOW = 75
 
+#: The inner-lip contact term holds the gaps at the contact neutral's within this (mm) on frames
+#: whose lips are closed.
+CONTACT_SIGMA_MM = 0.1
 #: Clone parts left out of the photometric residual on real video.
 REAL_EXCLUDED_PARTS = ("skull", "eye")
 
@@ -124,6 +127,7 @@ class LandmarkTracker:
         self.work_levels = (0,) * len(self.cameras)    # per view halvings of the photometric fit
         self._fitters: dict[tuple[int, ...], Fitter] = {}
         self.model = landmark_model(clone)
+        self.contact = lip_contact_model(clone)
         self.landmarker = landmarker
         self.fps = float(fps) if fps and fps > 0 else 25.0
         self.prev: State | None = None
@@ -133,6 +137,7 @@ class LandmarkTracker:
         self.frame = 0
         self.retried = 0
         self.nme: list[float] = []              # per frame, NaN without landmarks
+        self.lip_contact: list[bool] = []       # per frame: the detector called the lips closed, fitted to contact
         self.multi_face_frames = 0              # frames where view 0 showed several faces (largest kept)
         self.landmarks: list[np.ndarray | None] = []
 
@@ -177,11 +182,14 @@ class LandmarkTracker:
         return [img if k == 0 else cv2.resize(img, cam.size, interpolation=cv2.INTER_AREA)
                 for img, k, cam in zip(images, self.work_levels, self.fitter.cameras)]
 
-    def _extra(self, lms):
-        """The landmark term of every view with landmarks, for `Fitter.fit(extra=…)`."""
+    def _extra(self, lms, closed: bool = False):
+        """The landmark term of every view with landmarks, for `Fitter.fit(extra=…)`; with `closed`
+        (the lips are closed) also the inner-lip contact term (`landmark_fit.contact_terms`, σ
+        CONTACT_SIGMA_MM)."""
         views = [(cam, self.model.detector(lm), self.opt.landmark_sigma * float(interocular_px(lm)))
                  for cam, lm in zip(self.cameras, lms) if lm is not None]
         w = self.opt.landmark_weight
+        contact = self.contact if closed and w > 0 else None
 
         def extra(state):
             H = g = None
@@ -191,6 +199,9 @@ class LandmarkTracker:
                 H = Hv if H is None else H + Hv
                 g = gv if g is None else g + gv
                 cost += cv
+            if contact is not None:
+                Hv, gv, cv = contact_terms(contact, state, CONTACT_SIGMA_MM, weight=w)
+                H, g, cost = H + Hv, g + gv, cost + cv
             return H, g, cost
 
         return extra if views and w > 0 else None
@@ -198,8 +209,13 @@ class LandmarkTracker:
     def step(self, images):
         """Track one frame of V images ((H, W, 3) BGR uint8). Returns (State, FitResult | None, status)."""
         ok, init_code, lost, flagged = self.status_codes
-        lms = self._detect(images)
-        self.landmarks.append(lms[0])
+        raw = self._detect(images)
+        self.landmarks.append(raw[0])
+        # the fit's targets: the detector's, its inner lips at contact where it calls them closed;
+        # the raw landmarks stay the check (`region_nme`, status)
+        fitted = [None if lm is None else contact_landmarks(lm) for lm in raw]
+        lms = [None if f is None else f[0] for f in fitted]
+        self.lip_contact.append(fitted[0] is not None and fitted[0][1])
         if all(lm is None for lm in lms):            # no face: hold the last state, restart after
             self.nme.append(np.nan)
             self.restart = True
@@ -222,11 +238,11 @@ class LandmarkTracker:
         if start is None:                                   # view 0 lost the face, another view has it
             v, lm = next((v, lm) for v, lm in enumerate(lms) if lm is not None)
             start = self.prev.copy() if self.prev is not None else pnp_pose(self.model, self.cameras[v], lm)
-        res = self.fitter.fit(pyr, start, pred, extra=self._extra(lms))
+        res = self.fitter.fit(pyr, start, pred, extra=self._extra(lms, closed=self.lip_contact[-1]))
         status = init_code if restart else ok
         nme = np.nan
-        if lms[0] is not None:
-            nme = region_nme(self.clone, self.cameras[0], res.state, lms[0])["all"]
+        if raw[0] is not None:
+            nme = region_nme(self.clone, self.cameras[0], res.state, raw[0])["all"]
         self.nme.append(nme)
         if (res.samples < self.opt.fit.min_samples or not np.isfinite(res.residual)
                 or self._diverged(self.clone, res.state, pred, self.opt)):
