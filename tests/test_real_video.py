@@ -576,3 +576,53 @@ def test_cli_clone_from_clips_without_closure_two_clips_and_two_people(pw_video,
     assert r.returncode == 2 and "Traceback" not in r.stderr
     assert "show different people" in r.stderr and r.stderr.startswith("fapclone: error:")
     assert not (tmp_path / "two.npz").exists()
+
+
+class _MoustacheDetector:
+    """The real MediaPipe landmarker whose inner-lip points are read `open_iod` of the
+    inter-ocular distance apart on `frames` (as under a moustache: the detector sees a gap of
+    0.04–0.05 where the lips are closed): the detector is wrong there, the pixels are not."""
+
+    def __init__(self, landmarker, frames, open_iod=0.045):
+        self.inner, self.frames, self.open_iod, self.n = landmarker, set(frames), open_iod, 0
+
+    def detect(self, rgb, t_ms):
+        faces = self.inner.detect(rgb, t_ms)
+        if self.n in self.frames and faces:
+            lm = faces[0][0].copy()
+            d = 0.5 * self.open_iod * float(topo.interocular_px(lm))
+            lm[list(topo.INNER_LIP_UPPER[1:-1]), 1] -= d
+            lm[list(topo.INNER_LIP_LOWER[1:-1]), 1] += d
+            faces = [(lm,) + tuple(faces[0][1:])] + list(faces[1:])
+        self.n += 1
+        return faces
+
+
+def test_the_pixels_overrule_a_detector_that_reads_closed_lips_open(pw_clone, pw_video, landmarker_model):
+    """pwij3p's rest frames 56–74 (lips closed: the detector's gap ≤ 0.007) read 0.045 open by a
+    detector misled as by a moustache: the photometric fit keeps the lips closed and each such frame
+    says `landmark_overruled`; where the detector is right (the open frames) it is never overruled."""
+    from tracker.tracking.real import LandmarkTracker
+    from tracker.tracking.track import TrackOptions
+    cal = single_view_calibration(pw_video)
+    cap = cv2.VideoCapture(str(pw_video))
+    frames = []
+    while True:
+        ok, f = cap.read()
+        if not ok:
+            break
+        frames.append(f)
+    wrong = range(56, 75)
+    with Landmarker(landmarker_model) as lm:
+        tk = LandmarkTracker(pw_clone, cal.cameras, TrackOptions(), _MoustacheDetector(lm, wrong), fps=25.0)
+        gaps = []
+        for f in frames:
+            st, _, _ = tk.step([f])
+            F = pw_clone.feature_points(st.P)
+            gaps.append(float(np.linalg.norm(F[pw_clone.fp_index("2.2")] - F[pw_clone.fp_index("2.3")])))
+    gaps, over = np.array(gaps), np.array(tk.landmark_overruled)
+    assert len(over) == len(frames) == 75
+    assert over[list(wrong)].mean() >= 0.8                                # the pixels win on the misread frames
+    assert np.median(gaps[list(wrong)]) <= 1.0
+    aperture = topo.lip_aperture(np.stack([lm for lm in tk.landmarks]))
+    assert not over[aperture > 0.07].any()                                # never where the detector sees a clear opening

@@ -43,9 +43,9 @@ from render.camera import scaled_camera
 from render.clone import Clone
 
 from tracker.landmarks.detect import upright
-from tracker.landmarks.topology import NME_REGIONS, fp_weights_matrix, interocular_px
+from tracker.landmarks.topology import NME_REGIONS, fp_weights_matrix, interocular_px, lip_aperture
 from tracker.tracking.fit import Fitter, State, predict
-from tracker.tracking.landmark_fit import (LandmarkFitError, contact_landmarks, contact_terms, fit_landmarks,
+from tracker.tracking.landmark_fit import (CONTACT_APERTURE, LandmarkFitError, contact_landmarks, contact_terms, fit_landmarks,
                                            landmark_model, landmark_terms, lip_contact_model, pnp_pose)
 
 #: The relative landmark-disagreement check (`TrackOptions.flag_nme_ratio`) compares a frame with
@@ -58,6 +58,10 @@ FLAG_NME_WINDOW = 75
 #: The inner-lip contact term holds the gaps at the contact neutral's within this (mm) on frames
 #: whose lips are closed.
 CONTACT_SIGMA_MM = 0.1
+#: A frame is `landmark_overruled` when one of the fit and the detector calls the lips closed
+#: (aperture ≤ `landmark_fit.CONTACT_APERTURE` of the inter-ocular distance) and the other open
+#: beyond OVERRULE_APERTURE (the band between is the detectors' own uncertainty at a closure).
+OVERRULE_APERTURE = 0.035
 #: Clone parts left out of the photometric residual on real video.
 REAL_EXCLUDED_PARTS = ("skull", "eye")
 
@@ -128,6 +132,7 @@ class LandmarkTracker:
         self._fitters: dict[tuple[int, ...], Fitter] = {}
         self.model = landmark_model(clone)
         self.contact = lip_contact_model(clone)
+        self.fp_lips = (clone.fp_index("2.2"), clone.fp_index("2.3")) if {"2.2", "2.3"} <= set(clone.fp_labels) else None
         self.landmarker = landmarker
         self.fps = float(fps) if fps and fps > 0 else 25.0
         self.prev: State | None = None
@@ -138,6 +143,7 @@ class LandmarkTracker:
         self.retried = 0
         self.nme: list[float] = []              # per frame, NaN without landmarks
         self.lip_contact: list[bool] = []       # per frame: the detector called the lips closed, fitted to contact
+        self.landmark_overruled: list[bool] = []  # per frame: the fitted lip aperture left the detector's
         self.multi_face_frames = 0              # frames where view 0 showed several faces (largest kept)
         self.landmarks: list[np.ndarray | None] = []
 
@@ -206,6 +212,21 @@ class LandmarkTracker:
 
         return extra if views and w > 0 else None
 
+    def _overruled(self, state: State, raw0) -> bool:
+        """The pixels over the detector, reported: the fit and the detector disagree on whether the
+        lips are closed. The fitted inner-lip aperture (FP 2.2–2.3 projected through view 0, over
+        the detector's inter-ocular distance) is closed (≤ CONTACT_APERTURE) where the detector's
+        (`topology.lip_aperture`) is open (> OVERRULE_APERTURE), or the reverse: the photometric
+        fit followed the image where the landmarks said otherwise (a moustache read as an open
+        mouth, lips in low contrast). The landmarks still started the fit and guard it (status)."""
+        if raw0 is None or self.fp_lips is None:
+            return False
+        X = self.clone.feature_points(state.P)[list(self.fp_lips)] @ state.R.T + state.t
+        uv = self.cameras[0].project(X)
+        fitted = float(np.linalg.norm(uv[0] - uv[1])) / float(interocular_px(raw0))
+        det = float(lip_aperture(raw0))
+        return (fitted <= CONTACT_APERTURE < OVERRULE_APERTURE < det) or (det <= CONTACT_APERTURE < OVERRULE_APERTURE < fitted)
+
     def step(self, images):
         """Track one frame of V images ((H, W, 3) BGR uint8). Returns (State, FitResult | None, status)."""
         ok, init_code, lost, flagged = self.status_codes
@@ -218,6 +239,7 @@ class LandmarkTracker:
         self.lip_contact.append(fitted[0] is not None and fitted[0][1])
         if all(lm is None for lm in lms):            # no face: hold the last state, restart after
             self.nme.append(np.nan)
+            self.landmark_overruled.append(False)
             self.restart = True
             held = self.prev.copy() if self.prev is not None else \
                 State(np.zeros(self.clone.n_params), np.eye(3), np.zeros(3))
@@ -239,6 +261,7 @@ class LandmarkTracker:
             v, lm = next((v, lm) for v, lm in enumerate(lms) if lm is not None)
             start = self.prev.copy() if self.prev is not None else pnp_pose(self.model, self.cameras[v], lm)
         res = self.fitter.fit(pyr, start, pred, extra=self._extra(lms, closed=self.lip_contact[-1]))
+        self.landmark_overruled.append(self._overruled(res.state, raw[0]))
         status = init_code if restart else ok
         nme = np.nan
         if raw[0] is not None:

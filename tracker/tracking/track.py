@@ -423,6 +423,9 @@ def track_videos(clone: Clone, cameras, video_paths, options: TrackOptions | Non
         nan = np.full((478, 3), np.nan, np.float32)
         extra = {"landmark_nme": np.array(tracker.nme, np.float64),
                  "landmarks": np.stack([nan if lm is None else lm for lm in tracker.landmarks])}
+        for key in ("lip_contact", "landmark_overruled"):   # per frame, real.LandmarkTracker
+            if hasattr(tracker, key):
+                extra[key] = np.array(getattr(tracker, key), bool)
         extra["warnings"] = _landmark_warnings(clone, extra["landmark_nme"], np.array(rows["status"]), options)
         if tracker.multi_face_frames:
             extra["warnings"].insert(0, f"several faces in {tracker.multi_face_frames} frame(s): the largest was tracked")
