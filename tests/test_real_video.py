@@ -190,7 +190,8 @@ def test_clone_from_video(pw_build, pw_landmarks, tmp_path):
     moving_skull = np.abs(M3[clone.part == PARTS.index("skull")]).max((1, 2)) > 0
     assert 0 < moving_skull.sum() <= 3 * len(topo.FACE_OVAL)
     # the key frames: [a] opens the lips wider than [afa] and [upu] (the detector says so)
-    assert clone.texture_names == ("a", "afa", "upu")
+    assert clone.texture_names == ("a", "afa", "upu", "m")             # m: the closed lips, at P = 0
+    assert np.array_equal(clone.key_postures[3], np.zeros(clone.n_params))
     kf = clone.info["key_frames"]
     gap = topo.lip_aperture(pw_landmarks.points)
     assert gap[kf["a"]["frame"]] > max(gap[kf["afa"]["frame"]], gap[kf["upu"]["frame"]]) and gap[kf["a"]["frame"]] > 0.1
