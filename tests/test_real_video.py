@@ -190,8 +190,7 @@ def test_clone_from_video(pw_build, pw_landmarks, tmp_path):
     moving_skull = np.abs(M3[clone.part == PARTS.index("skull")]).max((1, 2)) > 0
     assert 0 < moving_skull.sum() <= 3 * len(topo.FACE_OVAL)
     # the key frames: [a] opens the lips wider than [afa] and [upu] (the detector says so)
-    assert clone.texture_names == ("a", "afa", "upu", "m")             # m: the closed lips, at P = 0
-    assert np.array_equal(clone.key_postures[3], np.zeros(clone.n_params))
+    assert clone.texture_names == ("a", "afa", "upu")
     kf = clone.info["key_frames"]
     gap = topo.lip_aperture(pw_landmarks.points)
     assert gap[kf["a"]["frame"]] > max(gap[kf["afa"]["frame"]], gap[kf["upu"]["frame"]]) and gap[kf["a"]["frame"]] > 0.1
@@ -627,3 +626,25 @@ def test_the_pixels_overrule_a_detector_that_reads_closed_lips_open(pw_clone, pw
     assert np.median(gaps[list(wrong)]) <= 1.0
     aperture = topo.lip_aperture(np.stack([lm for lm in tk.landmarks]))
     assert not over[aperture > 0.07].any()                                # never where the detector sees a clear opening
+
+
+def test_the_track_reports_lip_contact_and_overruled_frames(pw_track, pw_clone, pw_landmarks, tmp_path):
+    """Per frame: lip_contact where the detector calls the lips closed (fitted to contact), and
+    landmark_overruled; both saved and loaded with the track. On the clean clip the fit keeps the
+    closed frames closed (|FP2.2 − FP2.3| median ≤ 1 mm, was 1.17 mm before the contact term)."""
+    from tracker.tracking.track import TrackError, load_track, save_track
+    tr = pw_track
+    closed = topo.lip_aperture(pw_landmarks.points) <= 0.02
+    over = tr["landmark_overruled"]
+    assert over.dtype == bool and tr["lip_contact"].dtype == bool
+    assert np.array_equal(tr["lip_contact"] & ~over, closed & ~over)    # overruled frames may be held closed
+    assert tr["landmark_overruled"].sum() <= 3                       # the clean clip: the detector is right
+    F = np.array([pw_clone.feature_points(p) for p in tr["P"]])
+    gap = np.linalg.norm(F[:, pw_clone.fp_index("2.2")] - F[:, pw_clone.fp_index("2.3")], axis=1)
+    assert np.median(gap[closed]) <= 1.0 and np.median(gap[~closed]) > 3.0
+    back = load_track(save_track(tmp_path / "t.npz", tr))
+    assert np.array_equal(back["lip_contact"], tr["lip_contact"])
+    assert np.array_equal(back["landmark_overruled"], tr["landmark_overruled"])
+    with pytest.raises(TrackError, match="lip_contact"):
+        save_track(tmp_path / "bad.npz", {**tr, "lip_contact": tr["lip_contact"][:-1]})
+    assert not (tmp_path / "bad.npz").exists()

@@ -57,10 +57,6 @@ from tracker.clones.video_texture import fill_texture, mirror_texels, sample_vie
 from tracker.rig.video import rgb_frames
 
 KEYS = ("a", "afa", "upu")
-#: The closed-lip texture (the neutral frame's, at P = 0), added when the clip shows a closure: the
-#: lip line where the lips meet is in the texture, so the photometric fit need not open the lips
-#: onto the dark cavity to draw it (without it the tracked gap on closed frames was 0.5–1.2 mm).
-CLOSED_KEY = "m"
 MOBILE_MM = 0.05
 #: Inner-lip gap over the eye-corner distance: below CLOSED the lips touch (GRID: ≤ 0.015 on /p/),
 #: a clip must open to at least MIN_OPEN somewhere to show the inner mouth.
@@ -197,22 +193,17 @@ def clone_from_video(videos, name: str | None = None, options: FromVideoOptions 
     t3 = time.perf_counter()
     neutral_i = labels.index(neutral)
     textures, sources = key_textures(clone, videos, cameras, refs, states, keys, neutral_i, size,
-                                     landmarks, closed=not never_closed)
+                                     landmarks)
     times["textures"] = time.perf_counter() - t3
     key_post = P_fit[[keys[k] for k in KEYS]]
     d = np.linalg.norm(key_post[:, None] - key_post[None], axis=-1)
     sigma = max(0.5 * float(np.median(d[np.triu_indices(len(KEYS), 1)])), 0.1)
-    names = KEYS
-    if not never_closed:                                  # the closed-lip texture at the contact neutral
-        key_post = np.vstack([key_post, np.zeros((1, clone.n_params))])
-        names = KEYS + (CLOSED_KEY,)
     info = dict(clone.info)
     info["key_frames"] = {k: {"video": refs[keys[k]][0], "frame": int(refs[keys[k]][1]),
                               "P": [round(float(v), 4) for v in P_fit[keys[k]]]} for k in KEYS}
     info["visemes"] = {"sil": [0.0] * clone.n_params, **{k: [float(v) for v in P_fit[keys[k]]] for k in KEYS}}
     info["texture_sources"] = sources
-    clone = dataclasses.replace(clone, textures=textures, key_postures=key_post, texture_names=names,
-                                blend_sigma=sigma, info=info)
+    clone = dataclasses.replace(clone, textures=textures, key_postures=key_post, blend_sigma=sigma, info=info)
     times["total"] = time.perf_counter() - t0
     rep = {"name": name, "videos": videos, "frames": len(refs), **model.report(),
            "multi_face_frames": int(sum(tr.multi_face_frames for tr in landmarks)),
@@ -487,9 +478,8 @@ def key_frames(P: np.ndarray, clone: Clone) -> dict[str, int]:
 
 
 def key_textures(clone: Clone, videos, cameras, refs, fits, keys: dict, neutral_i: int, size: int,
-                 tracks, closed: bool = False) -> tuple[np.ndarray, dict]:
-    """Step 8: the three key textures (K, size, size, 3) uint8 and where their texels came from;
-    with `closed` a fourth, CLOSED_KEY, from the neutral (closed-lip) frame."""
+                 tracks) -> tuple[np.ndarray, dict]:
+    """Step 8: the three key textures (K, size, size, 3) uint8 and where their texels came from."""
     tmap = texel_map(clone, (size, size))
     mirror = mirror_texels(clone, tmap)
     order = [keys[k] for k in KEYS]
@@ -514,11 +504,6 @@ def key_textures(clone: Clone, videos, cameras, refs, fits, keys: dict, neutral_
         img, rep = fill_texture(tmap, chain, mirror)
         textures.append(img)
         sources[k] = rep
-    if closed:
-        chain = [samples[neutral_i]] + [samples[keys[o]] for o in KEYS] + [paint]
-        img, rep = fill_texture(tmap, chain, mirror)
-        textures.append(img)
-        sources[CLOSED_KEY] = rep
     sources["colours"] = colours
     return np.stack(textures), sources
 

@@ -212,20 +212,22 @@ class LandmarkTracker:
 
         return extra if views and w > 0 else None
 
-    def _overruled(self, state: State, raw0) -> bool:
+    def _overruled(self, state: State, raw0) -> tuple[bool, bool]:
         """The pixels over the detector, reported: the fit and the detector disagree on whether the
         lips are closed. The fitted inner-lip aperture (FP 2.2–2.3 projected through view 0, over
         the detector's inter-ocular distance) is closed (≤ CONTACT_APERTURE) where the detector's
         (`topology.lip_aperture`) is open (> OVERRULE_APERTURE), or the reverse: the photometric
         fit followed the image where the landmarks said otherwise (a moustache read as an open
-        mouth, lips in low contrast). The landmarks still started the fit and guard it (status)."""
+        mouth, lips in low contrast). The landmarks still started the fit and guard it (status).
+        Returns (overruled, the fit calls the lips closed)."""
         if raw0 is None or self.fp_lips is None:
-            return False
+            return False, False
         X = self.clone.feature_points(state.P)[list(self.fp_lips)] @ state.R.T + state.t
         uv = self.cameras[0].project(X)
         fitted = float(np.linalg.norm(uv[0] - uv[1])) / float(interocular_px(raw0))
         det = float(lip_aperture(raw0))
-        return (fitted <= CONTACT_APERTURE < OVERRULE_APERTURE < det) or (det <= CONTACT_APERTURE < OVERRULE_APERTURE < fitted)
+        closed = fitted <= CONTACT_APERTURE
+        return (closed and det > OVERRULE_APERTURE) or (det <= CONTACT_APERTURE and fitted > OVERRULE_APERTURE), closed
 
     def step(self, images):
         """Track one frame of V images ((H, W, 3) BGR uint8). Returns (State, FitResult | None, status)."""
@@ -261,7 +263,14 @@ class LandmarkTracker:
             v, lm = next((v, lm) for v, lm in enumerate(lms) if lm is not None)
             start = self.prev.copy() if self.prev is not None else pnp_pose(self.model, self.cameras[v], lm)
         res = self.fitter.fit(pyr, start, pred, extra=self._extra(lms, closed=self.lip_contact[-1]))
-        self.landmark_overruled.append(self._overruled(res.state, raw[0]))
+        over, fit_closed = self._overruled(res.state, raw[0])
+        if over and fit_closed and self.contact is not None:
+            # the pixels call the lips closed where the detector reads them open: hold the closure
+            # the image shows (contact term on, the detector's inner lips merged), from this fit
+            closed_lm, _ = contact_landmarks(raw[0], aperture=np.inf)
+            res = self.fitter.fit(pyr, res.state, pred, extra=self._extra([closed_lm] + list(lms[1:]), closed=True))
+            self.lip_contact[-1] = True
+        self.landmark_overruled.append(over)
         status = init_code if restart else ok
         nme = np.nan
         if raw[0] is not None:

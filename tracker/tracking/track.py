@@ -423,7 +423,7 @@ def track_videos(clone: Clone, cameras, video_paths, options: TrackOptions | Non
         nan = np.full((478, 3), np.nan, np.float32)
         extra = {"landmark_nme": np.array(tracker.nme, np.float64),
                  "landmarks": np.stack([nan if lm is None else lm for lm in tracker.landmarks])}
-        for key in ("lip_contact", "landmark_overruled"):   # per frame, real.LandmarkTracker
+        for key in FRAME_FLAGS:                   # per frame, real.LandmarkTracker
             if hasattr(tracker, key):
                 extra[key] = np.array(getattr(tracker, key), bool)
         extra["warnings"] = _landmark_warnings(clone, extra["landmark_nme"], np.array(rows["status"]), options)
@@ -494,6 +494,9 @@ def save_track(path, track: dict, csv=None) -> Path:
         if nme.shape != t["status"].shape:
             raise TrackError(f"{path}: landmark_nme must be ({len(t['status'])},), got {nme.shape}")
         arrays["landmark_nme"] = nme
+    for key in FRAME_FLAGS:
+        if key in track:
+            arrays[key] = _frame_flags(track[key], t["status"], f"{path}: {key}")
     arrays["fps"] = np.float64(track.get("fps", 25.0))
     arrays["meta"] = np.array(json.dumps(meta))
     path = Path(path)
@@ -572,4 +575,20 @@ def load_track(path) -> dict:
         if nme.shape != out["status"].shape:
             raise TrackError(f"{path}: landmark_nme must be ({len(out['status'])},), got {nme.shape}")
         out["landmark_nme"] = nme
+    for key in FRAME_FLAGS:
+        if key in data:
+            out[key] = _frame_flags(data[key], out["status"], f"{path}: {key}")
     return out
+
+
+#: Per-frame booleans of real-video tracks (`real.LandmarkTracker`): lip_contact (the detector
+#: called the lips closed: fitted to contact), landmark_overruled (the fit and the detector
+#: disagree on closed lips: the pixels won).
+FRAME_FLAGS = ("lip_contact", "landmark_overruled")
+
+
+def _frame_flags(values, status, what: str) -> np.ndarray:
+    v = np.asarray(values)
+    if v.shape != np.shape(status) or v.dtype.kind not in "biu":
+        raise TrackError(f"{what} must be ({len(status)},) booleans, got {v.shape} {v.dtype}")
+    return v.astype(bool)
