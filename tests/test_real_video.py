@@ -350,6 +350,10 @@ def test_cli_landmarks_track_without_calibration_and_fap(pw_video, tmp_path, pw_
     assert r.returncode == 0, r.stderr
     out = json.loads(r.stdout)
     assert out["frames"] == 75 and out["landmark_nme_median"] < 0.01
+    from tracker.tracking.track import load_track
+    saved = load_track(tp)                                    # the per-frame lip flags are in the file
+    assert saved["lip_contact"].shape == (75,) and saved["lip_contact"].sum() >= 20
+    assert saved["landmark_overruled"].shape == (75,)
     fap = tmp_path / "speech.fap"
     assert main(["fap", "from-params", str(tp), "--clone", str(cp), "-o", str(fap)]) == 0
     from tracker.fap.fapfile import read_fap
