@@ -652,3 +652,46 @@ def test_the_track_reports_lip_contact_and_overruled_frames(pw_track, pw_clone, 
     with pytest.raises(TrackError, match="lip_contact"):
         save_track(tmp_path / "bad.npz", {**tr, "lip_contact": tr["lip_contact"][:-1]})
     assert not (tmp_path / "bad.npz").exists()
+
+
+def test_contact_landmarks_and_the_contact_term(pw_clone, pw_landmarks):
+    from tracker.tracking.landmark_fit import contact_landmarks, contact_terms, lip_contact_model
+    up, lo = list(topo.INNER_LIP_UPPER[1:-1]), list(topo.INNER_LIP_LOWER[1:-1])
+    closed, opened = pw_landmarks.points[60], pw_landmarks.points[22]        # rest / [a]-like opening
+    c, applied = contact_landmarks(closed)
+    assert applied and np.allclose(c[up, :2], c[lo, :2]) and np.array_equal(c[:, 2], closed[:, 2])
+    assert np.abs(c[up, :2] - closed[up, :2]).max() < 1.0                    # the detector was nearly closed
+    o, applied = contact_landmarks(opened)
+    assert not applied and np.array_equal(o, opened)
+    # the contact term: zero at the contact neutral, its gradient the cost's (finite differences)
+    con = lip_contact_model(pw_clone)
+    assert con.A.min() >= -1e-3 and con.A.max() <= 0.5
+    st = State(np.zeros(pw_clone.n_params), np.eye(3), np.zeros(3))
+    H, g, cost = contact_terms(con, st, 0.1)
+    assert cost == 0 and np.allclose(g, 0)
+    st = State(np.array([0.8, 0.1, -0.3, 0.2, 0.4, -0.5]), np.eye(3), np.zeros(3))
+    H, g, cost = contact_terms(con, st, 0.1, weight=2.0)
+    eps = 1e-6
+    for k in range(pw_clone.n_params):
+        d = np.zeros(pw_clone.n_params + 6)
+        d[k] = eps
+        num = (contact_terms(con, st.step(d), 0.1, weight=2.0)[2] - contact_terms(con, st.step(-d), 0.1, weight=2.0)[2]) / (2 * eps)
+        assert abs(num - g[k]) <= 1e-4 * max(1.0, abs(g[k])), k
+    assert np.allclose(g[pw_clone.n_params:], 0) and np.all(np.linalg.eigvalsh(H) >= -1e-9)
+
+
+def test_identity_of_two_clips(pw_landmarks, landmarker_model, grid):
+    """One person's two halves are one person; two GRID speakers are two (check_identity)."""
+    from tracker.clones.from_video import (FromVideoError, FromVideoOptions, IDENTITY_MM, _camera, check_identity,
+                                           landmark_capture)
+    from tracker.landmarks.topology import canonical_face
+    can = canonical_face(landmarker_model).vertices
+    lb = detect_landmarks(grid / "lbax4n.mpg", landmarker_model)
+    tracks = [pw_landmarks, pw_landmarks, lb]
+    cams = [_camera(t, 30.0) for t in tracks]
+    one = landmark_capture(tracks, [(0, n) for n in range(37)] + [(1, n) for n in range(37, 75)], can, cams)
+    rep = check_identity(one, ["a", "b", "c"])
+    assert rep["videos"] == 2 and 0 < rep["max_shape_distance_mm"] < 0.6 * IDENTITY_MM
+    two = landmark_capture(tracks, [(0, n) for n in range(37)] + [(2, n) for n in range(75)], can, cams)
+    with pytest.raises(FromVideoError, match="a and c show different people"):
+        check_identity(two, ["a", "b", "c"])
