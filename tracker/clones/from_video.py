@@ -181,6 +181,10 @@ def clone_from_video(videos, name: str | None = None, options: FromVideoOptions 
     never_closed = bool(cap.aperture.min() > CLOSED)
     model, contact = lip_contact(model, press_mm=PRESS_OPEN_MM if never_closed else PRESS_CLOSED_MM)
     contact["extrapolated"] = never_closed
+    if not contact["reached"]:
+        warnings.append(f"{', '.join(videos)}: the lip modes bring the inner lips only to a "
+                        f"{contact['gap_mm']:.2f} mm gap (lowest pair {contact['min_pair_gap_mm']:.2f} mm), "
+                        f"not to contact")
     mesh = build_face_mesh(model.R0, model.M.reshape(N_LANDMARKS, 3, -1), canonical)
     size = opt.texture_size or atlas_size(landmarks, refs)
     times["model"] = time.perf_counter() - t1
@@ -346,7 +350,8 @@ def lip_contact(model, params=CONTACT_PARAMS, contact_mm: float = CONTACT_MM, pr
     posture by extrapolating the lip modes. The model is returned re-centred (R0 += M·δ, scores −= δ).
 
     Returns:
-        (model, report): report has the gaps before and after (mm) and δ.
+        (model, report): report has the gaps before and after (mm), δ and `reached` (False: the
+        constraints could not be met; the best shift is kept when it improves on the frame).
     """
     from scipy.optimize import minimize
 
@@ -377,11 +382,12 @@ def lip_contact(model, params=CONTACT_PARAMS, contact_mm: float = CONTACT_MM, pr
     delta[idx] = d
     R0 = model.R0 + (model.M @ delta).reshape(n, 3)
     g1, mid1 = inner_lip_gaps(R0)
-    if mid1 > contact_mm + 1e-3 or g1.min() < -CROSS_MM - 1e-3:
-        raise FromVideoError(f"the lip modes cannot bring the inner lips to contact (midline gap "
-                             f"{mid1:.2f} mm, crossing {max(-g1.min(), 0.0):.2f} mm)")
+    reached = bool(mid1 <= contact_mm + 1e-3 and g1.min() >= -CROSS_MM - 1e-3)
+    if not reached and not (mid1 < mid0 and g1.min() >= min(g0.min(), 0.0) - 1e-3):
+        delta[:] = 0.0                                        # no better than the frame: keep it
+        R0, g1, mid1 = model.R0, g0, mid0
     out = dataclasses.replace(model, R0=R0, scores=model.scores - delta)
-    return out, {"gap_mm_before": round(mid0, 3), "gap_mm": round(mid1, 3),
+    return out, {"reached": reached, "gap_mm_before": round(mid0, 3), "gap_mm": round(mid1, 3),
                  "min_pair_gap_mm": round(float(g1.min()), 3), "max_pair_gap_mm": round(float(g1.max()), 3),
                  "shift_std": [round(float(v), 3) for v in delta]}
 

@@ -24,6 +24,12 @@ Two trackers, by clone:
                      `TrackOptions.landmark_weight`); the skull and the eyes do not count in the
                      residual (`FitOptions.exclude_parts`), so hair, background and blinks do not
                      pull the fit, and the edge mask drops the silhouette;
+    3b. lip contact  where the detector calls the lips closed (aperture ≤ CONTACT_APERTURE), its
+                     inner-lip points are merged to contact (`landmark_fit.contact_landmarks`) and
+                     the contact term (`landmark_fit.contact_terms`) joins the cost; where the fit
+                     calls them closed and the detector open (beyond OVERRULE_APERTURE: a moustache,
+                     low contrast), the pixels win: the frame is `landmark_overruled` and refitted
+                     at contact (per-frame `lip_contact`, `landmark_overruled` in the track);
     4. status        `ok`; `init` when the track (re)started; `flagged` when the fitted feature
                      points disagree with the detector (lips/eyes/nose/chin error over the
                      inter-ocular distance above `TrackOptions.flag_nme`, or above
@@ -45,8 +51,9 @@ from render.clone import Clone
 from tracker.landmarks.detect import upright
 from tracker.landmarks.topology import NME_REGIONS, fp_weights_matrix, interocular_px, lip_aperture
 from tracker.tracking.fit import Fitter, State, predict
-from tracker.tracking.landmark_fit import (CONTACT_APERTURE, LandmarkFitError, contact_landmarks, contact_terms, fit_landmarks,
-                                           landmark_model, landmark_terms, lip_contact_model, pnp_pose)
+from tracker.tracking.landmark_fit import (CONTACT_APERTURE, LandmarkFitError, contact_landmarks, contact_terms,
+                                           fit_landmarks, landmark_model, landmark_terms, lip_contact_model,
+                                           pnp_pose)
 
 #: The relative landmark-disagreement check (`TrackOptions.flag_nme_ratio`) compares a frame with
 #: the median of the previous FLAG_NME_WINDOW frames' errors (flagged ones included, so a lasting
@@ -132,7 +139,8 @@ class LandmarkTracker:
         self._fitters: dict[tuple[int, ...], Fitter] = {}
         self.model = landmark_model(clone)
         self.contact = lip_contact_model(clone)
-        self.fp_lips = (clone.fp_index("2.2"), clone.fp_index("2.3")) if {"2.2", "2.3"} <= set(clone.fp_labels) else None
+        self.fp_lips = ((clone.fp_index("2.2"), clone.fp_index("2.3"))
+                        if {"2.2", "2.3"} <= set(clone.fp_labels) else None)
         self.landmarker = landmarker
         self.fps = float(fps) if fps and fps > 0 else 25.0
         self.prev: State | None = None
@@ -142,8 +150,8 @@ class LandmarkTracker:
         self.frame = 0
         self.retried = 0
         self.nme: list[float] = []              # per frame, NaN without landmarks
-        self.lip_contact: list[bool] = []       # per frame: the detector called the lips closed, fitted to contact
-        self.landmark_overruled: list[bool] = []  # per frame: the fitted lip aperture left the detector's
+        self.lip_contact: list[bool] = []       # per frame: lips fitted to contact (detector or pixels closed)
+        self.landmark_overruled: list[bool] = []  # per frame: fit and detector disagree on closed lips
         self.multi_face_frames = 0              # frames where view 0 showed several faces (largest kept)
         self.landmarks: list[np.ndarray | None] = []
 
@@ -227,7 +235,8 @@ class LandmarkTracker:
         fitted = float(np.linalg.norm(uv[0] - uv[1])) / float(interocular_px(raw0))
         det = float(lip_aperture(raw0))
         closed = fitted <= CONTACT_APERTURE
-        return (closed and det > OVERRULE_APERTURE) or (det <= CONTACT_APERTURE and fitted > OVERRULE_APERTURE), closed
+        over = (closed and det > OVERRULE_APERTURE) or (det <= CONTACT_APERTURE and fitted > OVERRULE_APERTURE)
+        return over, closed
 
     def step(self, images):
         """Track one frame of V images ((H, W, 3) BGR uint8). Returns (State, FitResult | None, status)."""
@@ -268,7 +277,8 @@ class LandmarkTracker:
             # the pixels call the lips closed where the detector reads them open: hold the closure
             # the image shows (contact term on, the detector's inner lips merged), from this fit
             closed_lm, _ = contact_landmarks(raw[0], aperture=np.inf)
-            res = self.fitter.fit(pyr, res.state, pred, extra=self._extra([closed_lm] + list(lms[1:]), closed=True))
+            res = self.fitter.fit(pyr, res.state, pred,
+                                  extra=self._extra([closed_lm] + list(lms[1:]), closed=True))
             self.lip_contact[-1] = True
         self.landmark_overruled.append(over)
         status = init_code if restart else ok
