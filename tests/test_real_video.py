@@ -352,6 +352,10 @@ def test_cli_landmarks_track_without_calibration_and_fap(pw_video, tmp_path, pw_
     assert r.returncode == 0, r.stderr
     out = json.loads(r.stdout)
     assert out["frames"] == 75 and out["landmark_nme_median"] < 0.01
+    from tracker.tracking.track import load_track
+    saved = load_track(tp)                                    # the per-frame lip flags are in the file
+    assert saved["lip_contact"].shape == (75,) and saved["lip_contact"].sum() >= 20
+    assert saved["landmark_overruled"].shape == (75,)
     fap = tmp_path / "speech.fap"
     assert main(["fap", "from-params", str(tp), "--clone", str(cp), "-o", str(fap)]) == 0
     from tracker.fap.fapfile import read_fap
@@ -493,3 +497,205 @@ def test_the_disagreement_ratio_adapts_to_a_lasting_change():
     half = FLAG_NME_WINDOW // 2
     assert all(flags[:half - 1]) and not any(flags[half + 1:]), flags
     assert not LandmarkTracker._disagrees(SimpleNamespace(nme=[0.005] * 3 + [0.02], opt=TrackOptions()), 0.02)
+
+
+# ------------------------------------------------- issue 18: a clone from any clip, lip contact
+def _write_clip(src, path, frames):
+    """Frames `frames` (a range) of video `src` written losslessly enough (mp4v) to `path`."""
+    cap = cv2.VideoCapture(str(src))
+    out = None
+    for n in range(max(frames) + 1):
+        ok, f = cap.read()
+        assert ok
+        if n in frames:
+            if out is None:
+                out = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), 25.0, (f.shape[1], f.shape[0]))
+            out.write(f)
+    out.release()
+    return path
+
+
+def _inner_gaps(clone, P=None):
+    """Inner-lip pair gaps (mm, upper above lower) and the midline gap |FP2.2 − FP2.3| of a clone
+    built from video, at P (neutral by default)."""
+    from tracker.clones.from_video import inner_lip_gaps
+    from tracker.tracking.landmark_fit import landmark_vertices
+    P = np.zeros(clone.n_params) if P is None else P
+    R = clone.R0 + (clone.M @ P).reshape(-1, 3)
+    g, _ = inner_lip_gaps(R[landmark_vertices(clone)])
+    F = clone.feature_points(P)
+    return g, float(np.linalg.norm(F[clone.fp_index("2.2")] - F[clone.fp_index("2.3")]))
+
+
+def test_the_closed_posture_has_the_inner_lips_touching(pw_build):
+    clone, rep = pw_build
+    g, mid = _inner_gaps(clone)
+    assert mid <= 0.3 + 1e-6 and g.min() >= -1e-3                     # touching, not crossing
+    c = rep["lip_contact"]
+    assert c["gap_mm_before"] > c["gap_mm"] and not c["extrapolated"] and rep["warnings"] == []
+    assert abs(c["gap_mm"] - mid) < 1e-3
+
+
+def test_a_clip_without_a_closure_gets_a_clone_with_a_warning(pw_build, pw_video, pw_landmarks, landmarker_model):
+    """pwij3p's frames 20–41 avoid every closure (the detector's smallest gap is 0.049 of the
+    eye-corner distance): the closed posture is extrapolated from the lip modes to contact, and it
+    lies near the closed posture the whole clip shows (its rest frames 56–74)."""
+    from tracker.clones.from_video import CLOSED, FromVideoOptions, clone_from_video
+    from tracker.clones.build import kabsch
+    assert topo.lip_aperture(pw_landmarks.points[20:42]).min() > 2 * CLOSED
+    clone, rep = clone_from_video([pw_video], options=FromVideoOptions(texture_size=256, frames=(20, 42)),
+                                  landmarker=landmarker_model, landmarks=[pw_landmarks])
+    assert len(rep["warnings"]) == 1 and "never close" in rep["warnings"][0]
+    assert rep["lip_contact"]["extrapolated"] and rep["lip_contact"]["gap_mm_before"] > 3.0
+    g, mid = _inner_gaps(clone)
+    assert mid <= 0.3 + 1e-6 and g.min() >= -1e-3
+    # against the whole clip's rest posture (its own neutral is a closed frame), rigidly aligned
+    full = pw_build[0]
+    from tracker.tracking.landmark_fit import landmark_vertices
+    A, B = clone.R0[landmark_vertices(clone)], full.R0[landmark_vertices(full)]
+    R, t = kabsch(A[list(topo.STATIC)], B[list(topo.STATIC)])
+    A = A @ R.T + t
+    lips = list(topo.LIPS)
+    assert np.sqrt(((A[lips] - B[lips]) ** 2).sum(-1).mean()) < 1.5
+    assert rep["total"] > 0.9
+
+
+def test_cli_clone_from_clips_without_closure_two_clips_and_two_people(pw_video, grid, tmp_path):
+    env_run = dict(capture_output=True, text=True, timeout=300)
+    a = _write_clip(pw_video, tmp_path / "a.mp4", range(0, 38))
+    b = _write_clip(pw_video, tmp_path / "b.mp4", range(38, 75))
+    r = subprocess.run([sys.executable, "-m", "tracker", "clone", "from-video", str(pw_video), "--frames", "20:42",
+                        "-o", str(tmp_path / "open.npz"), "--texture-size", "256"], **env_run)
+    assert r.returncode == 0, r.stderr
+    warn = [ln for ln in r.stderr.splitlines() if ln.startswith("fapclone: warning:")]
+    assert len(warn) == 1 and "never close" in warn[0] and "Traceback" not in r.stderr
+    # two clips of one speaker combine their postures
+    r = subprocess.run([sys.executable, "-m", "tracker", "clone", "from-video", str(a), str(b), "-o",
+                        str(tmp_path / "ab.npz"), "--texture-size", "256", "--json"], **env_run)
+    assert r.returncode == 0, r.stderr
+    rep = json.loads(r.stdout)
+    assert rep["frames"] == 75 and rep["identity"]["videos"] == 2 and rep["identity"]["max_shape_distance_mm"] < 0.8
+    assert rep["lip_contact"]["gap_mm"] <= 0.3 and rep["warnings"] == []
+    # two people: refused with the reason, nothing written
+    r = subprocess.run([sys.executable, "-m", "tracker", "clone", "from-video", str(a), str(grid / "lbax4n.mpg"),
+                        "-o", str(tmp_path / "two.npz"), "--texture-size", "256"], **env_run)
+    assert r.returncode == 2 and "Traceback" not in r.stderr
+    assert "show different people" in r.stderr and r.stderr.startswith("fapclone: error:")
+    assert not (tmp_path / "two.npz").exists()
+
+
+class _MoustacheDetector:
+    """The real MediaPipe landmarker whose inner-lip points are read `open_iod` of the
+    inter-ocular distance apart on `frames` (as under a moustache: the detector sees a gap of
+    0.04–0.05 where the lips are closed): the detector is wrong there, the pixels are not."""
+
+    def __init__(self, landmarker, frames, open_iod=0.045):
+        self.inner, self.frames, self.open_iod, self.n = landmarker, set(frames), open_iod, 0
+
+    def detect(self, rgb, t_ms):
+        faces = self.inner.detect(rgb, t_ms)
+        if self.n in self.frames and faces:
+            lm = faces[0][0].copy()
+            d = 0.5 * self.open_iod * float(topo.interocular_px(lm))
+            lm[list(topo.INNER_LIP_UPPER[1:-1]), 1] -= d
+            lm[list(topo.INNER_LIP_LOWER[1:-1]), 1] += d
+            faces = [(lm,) + tuple(faces[0][1:])] + list(faces[1:])
+        self.n += 1
+        return faces
+
+
+def test_the_pixels_overrule_a_detector_that_reads_closed_lips_open(pw_clone, pw_video, landmarker_model):
+    """pwij3p's rest frames 56–74 (lips closed: the detector's gap ≤ 0.007) read 0.045 open by a
+    detector misled as by a moustache: the photometric fit keeps the lips closed and each such frame
+    says `landmark_overruled`; where the detector is right (the open frames) it is never overruled."""
+    from tracker.tracking.real import LandmarkTracker
+    from tracker.tracking.track import TrackOptions
+    cal = video_calibration(pw_video)
+    cap = cv2.VideoCapture(str(pw_video))
+    frames = []
+    while True:
+        ok, f = cap.read()
+        if not ok:
+            break
+        frames.append(f)
+    wrong = range(56, 75)
+    with Landmarker(landmarker_model) as lm:
+        tk = LandmarkTracker(pw_clone, cal.cameras, TrackOptions(), _MoustacheDetector(lm, wrong), fps=25.0)
+        gaps, seen = [], []
+        for f in frames:
+            r = tk.step([f])
+            st = r.state
+            seen.append(r.landmarks)
+            F = pw_clone.feature_points(st.P)
+            gaps.append(float(np.linalg.norm(F[pw_clone.fp_index("2.2")] - F[pw_clone.fp_index("2.3")])))
+    gaps, over = np.array(gaps), np.array(tk.landmark_overruled)
+    assert len(over) == len(frames) == 75
+    assert over[list(wrong)].mean() >= 0.8                                # the pixels win on the misread frames
+    assert np.median(gaps[list(wrong)]) <= 1.0
+    aperture = topo.lip_aperture(np.stack(seen))
+    assert not over[aperture > 0.07].any()                                # never where the detector sees a clear opening
+
+
+def test_the_track_reports_lip_contact_and_overruled_frames(pw_track, pw_clone, pw_landmarks, tmp_path):
+    """Per frame: lip_contact where the detector calls the lips closed (fitted to contact), and
+    landmark_overruled; both saved and loaded with the track. On the clean clip the fit keeps the
+    closed frames closed (|FP2.2 − FP2.3| median ≤ 1 mm, was 1.17 mm before the contact term)."""
+    from tracker.tracking.track import TrackError, load_track, save_track
+    tr = pw_track
+    closed = topo.lip_aperture(pw_landmarks.points) <= 0.02
+    over = tr["landmark_overruled"]
+    assert over.dtype == bool and tr["lip_contact"].dtype == bool
+    assert np.array_equal(tr["lip_contact"] & ~over, closed & ~over)    # overruled frames may be held closed
+    assert tr["landmark_overruled"].sum() <= 3                       # the clean clip: the detector is right
+    F = np.array([pw_clone.feature_points(p) for p in tr["P"]])
+    gap = np.linalg.norm(F[:, pw_clone.fp_index("2.2")] - F[:, pw_clone.fp_index("2.3")], axis=1)
+    assert np.median(gap[closed]) <= 1.0 and np.median(gap[~closed]) > 3.0
+    back = load_track(save_track(tmp_path / "t.npz", tr))
+    assert np.array_equal(back["lip_contact"], tr["lip_contact"])
+    assert np.array_equal(back["landmark_overruled"], tr["landmark_overruled"])
+    with pytest.raises(TrackError, match="lip_contact"):
+        save_track(tmp_path / "bad.npz", tr.track.with_extras(lip_contact=tr["lip_contact"][:-1]))
+    assert not (tmp_path / "bad.npz").exists()
+
+
+def test_contact_landmarks_and_the_contact_term(pw_clone, pw_landmarks):
+    from tracker.tracking.landmark_fit import contact_landmarks, contact_terms, lip_contact_model
+    up, lo = list(topo.INNER_LIP_UPPER[1:-1]), list(topo.INNER_LIP_LOWER[1:-1])
+    closed, opened = pw_landmarks.points[60], pw_landmarks.points[22]        # rest / [a]-like opening
+    c, applied = contact_landmarks(closed)
+    assert applied and np.allclose(c[up, :2], c[lo, :2]) and np.array_equal(c[:, 2], closed[:, 2])
+    assert np.abs(c[up, :2] - closed[up, :2]).max() < 1.0                    # the detector was nearly closed
+    o, applied = contact_landmarks(opened)
+    assert not applied and np.array_equal(o, opened)
+    # the contact term: zero at the contact neutral, its gradient the cost's (finite differences)
+    con = lip_contact_model(pw_clone)
+    assert con.A.min() >= -1e-3 and con.A.max() <= 0.5
+    st = State(np.zeros(pw_clone.n_params), np.eye(3), np.zeros(3))
+    H, g, cost = contact_terms(con, st, 0.1)
+    assert cost == 0 and np.allclose(g, 0)
+    st = State(np.array([0.8, 0.1, -0.3, 0.2, 0.4, -0.5]), np.eye(3), np.zeros(3))
+    H, g, cost = contact_terms(con, st, 0.1, weight=2.0)
+    eps = 1e-6
+    for k in range(pw_clone.n_params):
+        d = np.zeros(pw_clone.n_params + 6)
+        d[k] = eps
+        num = (contact_terms(con, st.step(d), 0.1, weight=2.0)[2] - contact_terms(con, st.step(-d), 0.1, weight=2.0)[2]) / (2 * eps)
+        assert abs(num - g[k]) <= 1e-4 * max(1.0, abs(g[k])), k
+    assert np.allclose(g[pw_clone.n_params:], 0) and np.all(np.linalg.eigvalsh(H) >= -1e-9)
+
+
+def test_identity_of_two_clips(pw_landmarks, landmarker_model, grid):
+    """One person's two halves are one person; two GRID speakers are two (check_identity)."""
+    from tracker.clones.from_video import (FromVideoError, FromVideoOptions, IDENTITY_MM, _camera, check_identity,
+                                           landmark_capture)
+    from tracker.landmarks.topology import canonical_face
+    can = canonical_face(landmarker_model).vertices
+    lb = detect_landmarks(grid / "lbax4n.mpg", landmarker_model)
+    tracks = [pw_landmarks, pw_landmarks, lb]
+    cams = [_camera(t, 30.0) for t in tracks]
+    one = landmark_capture(tracks, [(0, n) for n in range(37)] + [(1, n) for n in range(37, 75)], can, cams)
+    rep = check_identity(one, ["a", "b", "c"])
+    assert rep["videos"] == 2 and 0 < rep["max_shape_distance_mm"] < 0.6 * IDENTITY_MM
+    two = landmark_capture(tracks, [(0, n) for n in range(37)] + [(2, n) for n in range(75)], can, cams)
+    with pytest.raises(FromVideoError, match="a and c show different people"):
+        check_identity(two, ["a", "b", "c"])

@@ -24,6 +24,12 @@ Two trackers, by clone:
                      `TrackOptions.landmark_weight`); the skull and the eyes do not count in the
                      residual (`FitOptions.exclude_parts`), so hair, background and blinks do not
                      pull the fit, and the edge mask drops the silhouette;
+    3b. lip contact  where the detector calls the lips closed (aperture ≤ CONTACT_APERTURE), its
+                     inner-lip points are merged to contact (`landmark_fit.contact_landmarks`) and
+                     the contact term (`landmark_fit.contact_terms`) joins the cost; where the fit
+                     calls them closed and the detector open (beyond OVERRULE_APERTURE: a moustache,
+                     low contrast), the pixels win: the frame is `landmark_overruled` and refitted
+                     at contact (per-frame `lip_contact`, `landmark_overruled` in the track);
     4. status        `ok`; `init` when the track (re)started; `flagged` when the fitted feature
                      points disagree with the detector (lips/eyes/nose/chin error over the
                      inter-ocular distance above `TrackOptions.flag_nme`, or above
@@ -43,9 +49,10 @@ from render.camera import scaled_camera
 from render.clone import Clone
 
 from tracker.landmarks.detect import upright
-from tracker.landmarks.topology import NME_REGIONS, fp_weights_matrix, interocular_px
+from tracker.landmarks.topology import NME_REGIONS, fp_weights_matrix, interocular_px, lip_aperture
 from tracker.tracking.fit import Fitter, State, diverged, predict
-from tracker.tracking.landmark_fit import (LandmarkFitError, fit_landmarks, landmark_model, landmark_terms,
+from tracker.tracking.landmark_fit import (CONTACT_APERTURE, LandmarkFitError, contact_landmarks, contact_terms,
+                                           fit_landmarks, landmark_model, landmark_terms, lip_contact_model,
                                            pnp_pose)
 from tracker.tracking.sequence import FrameResult
 from tracker.tracking.status import Status
@@ -57,6 +64,13 @@ from tracker.tracking.status import Status
 FLAG_NME_AFTER = 5
 FLAG_NME_WINDOW = 75
 
+#: The inner-lip contact term holds the gaps at the contact neutral's within this (mm) on frames
+#: whose lips are closed.
+CONTACT_SIGMA_MM = 0.1
+#: A frame is `landmark_overruled` when one of the fit and the detector calls the lips closed
+#: (aperture ≤ `landmark_fit.CONTACT_APERTURE` of the inter-ocular distance) and the other open
+#: beyond OVERRULE_APERTURE (the band between is the detectors' own uncertainty at a closure).
+OVERRULE_APERTURE = 0.035
 #: Clone parts left out of the photometric residual on real video.
 REAL_EXCLUDED_PARTS = ("skull", "eye")
 
@@ -126,6 +140,9 @@ class LandmarkTracker:
         self.work_levels = (0,) * len(self.cameras)    # per view halvings of the photometric fit
         self._fitters: dict[tuple[int, ...], Fitter] = {}
         self.model = landmark_model(clone)
+        self.contact = lip_contact_model(clone)
+        self.fp_lips = ((clone.fp_index("2.2"), clone.fp_index("2.3"))
+                        if {"2.2", "2.3"} <= set(clone.fp_labels) else None)
         self.landmarker = landmarker
         self.fps = float(fps) if fps and fps > 0 else 25.0
         self.prev: State | None = None
@@ -135,6 +152,8 @@ class LandmarkTracker:
         self.frame = 0
         self.retried = 0
         self.nme: list[float] = []              # per frame, NaN without landmarks
+        self.lip_contact: list[bool] = []       # per frame: lips fitted to contact (detector or pixels closed)
+        self.landmark_overruled: list[bool] = []  # per frame: fit and detector disagree on closed lips
         self.multi_face_frames = 0              # frames where view 0 showed several faces (largest kept)
 
     def _detect(self, images):
@@ -183,11 +202,14 @@ class LandmarkTracker:
         return [img if k == 0 else cv2.resize(img, cam.size, interpolation=cv2.INTER_AREA)
                 for img, k, cam in zip(images, self.work_levels, self.fitter.cameras)]
 
-    def _extra(self, lms):
-        """The landmark term of every view with landmarks, for `Fitter.fit(extra=…)`."""
+    def _extra(self, lms, closed: bool = False):
+        """The landmark term of every view with landmarks, for `Fitter.fit(extra=…)`; with `closed`
+        (the lips are closed) also the inner-lip contact term (`landmark_fit.contact_terms`, σ
+        CONTACT_SIGMA_MM)."""
         views = [(cam, self.model.detector(lm), self.opt.landmark_sigma * float(interocular_px(lm)))
                  for cam, lm in zip(self.cameras, lms) if lm is not None]
         w = self.opt.landmark_weight
+        contact = self.contact if closed and w > 0 else None
 
         def extra(state):
             H = g = None
@@ -197,19 +219,51 @@ class LandmarkTracker:
                 H = Hv if H is None else H + Hv
                 g = gv if g is None else g + gv
                 cost += cv
+            if contact is not None:
+                Hv, gv, cv = contact_terms(contact, state, CONTACT_SIGMA_MM, weight=w)
+                H, g, cost = H + Hv, g + gv, cost + cv
             return H, g, cost
 
         return extra if views and w > 0 else None
 
+    def _overruled(self, state: State, raw0) -> tuple[bool, bool]:
+        """The pixels over the detector, reported: the fit and the detector disagree on whether the
+        lips are closed. The fitted inner-lip aperture (FP 2.2–2.3 projected through view 0, over
+        the detector's inter-ocular distance) is closed (≤ CONTACT_APERTURE) where the detector's
+        (`topology.lip_aperture`) is open (> OVERRULE_APERTURE), or the reverse: the photometric
+        fit followed the image where the landmarks said otherwise (a moustache read as an open
+        mouth, lips in low contrast). The landmarks still started the fit and guard it (status).
+        Returns (overruled, the fit calls the lips closed)."""
+        if raw0 is None or self.fp_lips is None:
+            return False, False
+        X = self.clone.feature_points(state.P)[list(self.fp_lips)] @ state.R.T + state.t
+        uv = self.cameras[0].project(X)
+        fitted = float(np.linalg.norm(uv[0] - uv[1])) / float(interocular_px(raw0))
+        det = float(lip_aperture(raw0))
+        closed = fitted <= CONTACT_APERTURE
+        over = (closed and det > OVERRULE_APERTURE) or (det <= CONTACT_APERTURE and fitted > OVERRULE_APERTURE)
+        return over, closed
+
+    def _flags(self) -> dict[str, bool]:
+        """This frame's FRAME_FLAGS."""
+        return {"lip_contact": bool(self.lip_contact[-1]), "landmark_overruled": bool(self.landmark_overruled[-1])}
+
     def step(self, images):
-        """Track one frame of V images ((H, W, 3) BGR uint8) → FrameResult (landmarks: view 0's)."""
-        lms = self._detect(images)
+        """Track one frame of V images ((H, W, 3) BGR uint8) → FrameResult (landmarks: view 0's
+        detector landmarks; flags: lip_contact, landmark_overruled)."""
+        raw = self._detect(images)
+        # the fit's targets: the detector's, its inner lips at contact where it calls them closed;
+        # the raw landmarks stay the check (`region_nme`, status)
+        fitted = [None if lm is None else contact_landmarks(lm) for lm in raw]
+        lms = [None if f is None else f[0] for f in fitted]
+        self.lip_contact.append(fitted[0] is not None and fitted[0][1])
         if all(lm is None for lm in lms):            # no face: hold the last state, restart after
             self.nme.append(np.nan)
+            self.landmark_overruled.append(False)
             self.restart = True
             held = self.prev.copy() if self.prev is not None else \
                 State(np.zeros(self.clone.n_params), np.eye(3), np.zeros(3))
-            return FrameResult(held, None, Status.LOST, lms[0])
+            return FrameResult(held, None, Status.LOST, raw[0], flags=self._flags())
         restart = self.prev is None or self.restart
         if restart:
             self.work_levels = working_levels(lms, self.opt.fit_iod_px, self.work_levels)
@@ -226,17 +280,26 @@ class LandmarkTracker:
         if start is None:                                   # view 0 lost the face, another view has it
             v, lm = next((v, lm) for v, lm in enumerate(lms) if lm is not None)
             start = self.prev.copy() if self.prev is not None else pnp_pose(self.model, self.cameras[v], lm)
-        res = self.fitter.fit(pyr, start, pred, extra=self._extra(lms))
+        res = self.fitter.fit(pyr, start, pred, extra=self._extra(lms, closed=self.lip_contact[-1]))
+        over, fit_closed = self._overruled(res.state, raw[0])
+        if over and fit_closed and self.contact is not None:
+            # the pixels call the lips closed where the detector reads them open: hold the closure
+            # the image shows (contact term on, the detector's inner lips merged), from this fit
+            closed_lm, _ = contact_landmarks(raw[0], aperture=np.inf)
+            res = self.fitter.fit(pyr, res.state, pred,
+                                  extra=self._extra([closed_lm] + list(lms[1:]), closed=True))
+            self.lip_contact[-1] = True
+        self.landmark_overruled.append(over)
         status = Status.INIT if restart else Status.OK
         nme = np.nan
-        if lms[0] is not None:
-            nme = region_nme(self.clone, self.cameras[0], res.state, lms[0])["all"]
+        if raw[0] is not None:
+            nme = region_nme(self.clone, self.cameras[0], res.state, raw[0])["all"]
         self.nme.append(nme)
         if (res.samples < self.opt.fit.min_samples or not np.isfinite(res.residual)
                 or self._diverged(self.clone, res.state, pred, self.opt)):
             self.restart = True                             # held; the next frame starts from PnP
             held = self.prev if self.prev is not None else start
-            return FrameResult(held.copy(), res, Status.LOST, lms[0], nme)
+            return FrameResult(held.copy(), res, Status.LOST, raw[0], nme, flags=self._flags())
         if self._disagrees(nme) or (self.residuals and res.residual > self.opt.flag_residual
                                     * float(np.median(self.residuals))):
             status = Status.FLAGGED
@@ -245,7 +308,7 @@ class LandmarkTracker:
         self.prev2 = None if restart else self.prev
         self.prev = res.state
         self.restart = False
-        return FrameResult(res.state, res, status, lms[0], nme)
+        return FrameResult(res.state, res, status, raw[0], nme, flags=self._flags())
 
 
 class CheckedTracker:

@@ -38,7 +38,7 @@ from render.files import SEQUENCE_BOUNDS, Outputs, numeric_array, positive_numbe
 from tracker.tracking.status import STATUS_NAMES, Status
 
 __all__ = ["Track", "TrackStats", "TrackRun", "FrameResult", "SequenceTracker", "TrackError",
-           "TRACK_FORMAT", "TRACK_VERSION", "TRACK_ARRAYS", "POSE_ARRAYS", "MAX_FPS"]
+           "TRACK_FORMAT", "TRACK_VERSION", "FRAME_FLAGS", "TRACK_ARRAYS", "POSE_ARRAYS", "MAX_FPS"]
 
 TRACK_FORMAT = "fapclone-track"
 TRACK_VERSION = 1
@@ -48,9 +48,14 @@ POSE_ARRAYS = ("P", "rotation", "translation")
 #: Frame rates accepted from a file.
 MAX_FPS = 1000.0
 #: Per-frame extras read from and written to files (name → dtype).
-_FILE_EXTRAS = {"landmark_nme": np.float64, "blackout": bool, "gain": np.float64}
+_FILE_EXTRAS = {"landmark_nme": np.float64, "blackout": bool, "gain": np.float64,
+                "lip_contact": bool, "landmark_overruled": bool}
+#: Per-frame booleans of real-video tracks (`real.LandmarkTracker`, `FrameResult.flags`): lip_contact
+#: (the lips were fitted to contact: the detector or the pixels called them closed), landmark_overruled
+#: (the fit and the detector disagree on closed lips: the pixels won).
+FRAME_FLAGS = ("lip_contact", "landmark_overruled")
 #: Extras written to track files (a ground truth's blackout/gain stay in the ground truth).
-_SAVED_EXTRAS = ("landmark_nme",)
+_SAVED_EXTRAS = ("landmark_nme", *FRAME_FLAGS)
 
 
 class TrackError(FapcloneError):
@@ -395,6 +400,7 @@ class FrameResult:
         status: its `Status`.
         landmarks: view 0's (478, 3) detector landmarks, or None (no face, or no landmarks used).
         landmark_nme: the fitted feature points' error over the inter-ocular distance (NaN: none).
+        flags: the frame's FRAME_FLAGS (name → bool), for the trackers that report them.
     """
 
     state: Any
@@ -402,6 +408,7 @@ class FrameResult:
     status: Status
     landmarks: np.ndarray | None = None
     landmark_nme: float = float("nan")
+    flags: Mapping[str, bool] = field(default_factory=dict)
 
     @property
     def residual(self) -> float:

@@ -41,7 +41,7 @@ from tracker.landmarks.detect import LandmarkError, Landmarker
 from tracker.rig.calibration import Calibration, read_calibration
 from tracker.rig.video import open_views
 from tracker.tracking.fit import FitOptions, Fitter, State, diverged, predict, rough_state
-from tracker.tracking.sequence import (TRACK_FORMAT, TRACK_VERSION, FrameResult, SequenceTracker, Track, TrackError,
+from tracker.tracking.sequence import (FRAME_FLAGS, TRACK_FORMAT, TRACK_VERSION, FrameResult, SequenceTracker, Track, TrackError,
                                        TrackRun, TrackStats)
 from tracker.tracking.landmark_fit import landmark_vertices
 from tracker.tracking.real import CheckedTracker, LandmarkTracker
@@ -391,6 +391,9 @@ def track_videos(clone: Clone, cameras, video_paths, options: TrackOptions | Non
         nan = np.full((478, 3), np.nan, np.float32)
         extras = {"landmark_nme": np.array([r.landmark_nme for r in rows], np.float64),
                   "landmarks": np.stack([nan if r.landmarks is None else r.landmarks for r in rows])}
+        for key in FRAME_FLAGS:                   # per frame, from the trackers that report them
+            if any(key in r.flags for r in rows):
+                extras[key] = np.array([bool(r.flags.get(key, False)) for r in rows])
         warnings = _landmark_warnings(clone, extras["landmark_nme"], status, options)
         if tracker.multi_face_frames:
             warnings.insert(0, f"several faces in {tracker.multi_face_frames} frame(s): the largest was tracked")
