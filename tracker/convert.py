@@ -54,8 +54,10 @@ from pathlib import Path
 import numpy as np
 
 from render.errors import FapcloneError
-from render.files import atomic_write, write_json
+from render.files import Outputs, _umask, atomic_write, uninterrupted, write_json
 
+from tracker.limits import FAP_QUANT, FOV_DEG, SCHEDULER_TIMEOUT_S, TEXTURE_SIZE, WORKER_MEMORY_MIB, WORKERS, \
+    WORKERS_PER_CORE, ParameterError
 from tracker.rig.calibration import DEFAULT_FOV_DEG
 
 FROM_VIDEO = "from-video"
@@ -115,6 +117,12 @@ class ConvertOptions:
     texture_size: int | None = None
     landmarker: str | None = None
     force: bool = False
+
+    def __post_init__(self):
+        FAP_QUANT.check("quant", self.quant)
+        FOV_DEG.check("fov_deg", self.fov_deg)
+        if self.texture_size is not None:
+            TEXTURE_SIZE.check("texture_size", self.texture_size)
 
 
 @dataclass
@@ -242,7 +250,7 @@ def find_jobs(inputs, out, root=None) -> list[Job]:
     out = Path(os.path.abspath(out))
     base = None if root is None else Path(os.path.abspath(root))
     if base is not None and not base.is_dir():
-        raise ConvertError(f"--root {root} is not a folder")
+        raise ParameterError("root", f"{root} is not a folder")
     jobs, seen, outputs = [], set(), {}
     for spec in inputs:
         p = Path(spec)
@@ -266,19 +274,48 @@ def find_jobs(inputs, out, root=None) -> list[Job]:
             try:
                 rel = a.relative_to(base)
             except ValueError:
-                raise ConvertError(f"{spec} is not inside --root {root}") from None
+                raise ParameterError("root", f"{root} does not hold the input {spec}") from None
         rel = rel if calib is not None else rel.with_suffix("")
         if not rel.parts or rel.parts[0] == STAGING:
             raise ConvertError(f"{spec}: no output folder name for it in {out}")
         dest = out / rel
         if dest in outputs:
-            hint = "" if base is not None else ": give --root (a folder above them) to mirror their folders"
+            hint = "" if base is not None else ": give a root (a folder above them) to mirror their folders"
             raise ConvertError(f"{outputs[dest]} and {spec} would both write {dest}{hint}")
         outputs[dest] = spec
         jobs.append(Job(file=spec, videos=tuple(os.path.abspath(v) for v in videos),
                         calibration=None if calib is None else os.path.abspath(calib), output=str(dest),
                         name=rel.name, staging=str(out / STAGING)))
+    _refuse_overlaps(jobs, out)
     return jobs
+
+
+def _inside(path: Path, folder: Path) -> bool:
+    """Whether `path` is `folder` or below it (both absolute)."""
+    return path == folder or folder in path.parents
+
+
+def _refuse_overlaps(jobs: list[Job], out: Path) -> None:
+    """No conversion may delete, rename or overwrite an input (issue 19 R3): refuse, before any
+    work, an output folder OUT/NAME that is an input or holds one (it is replaced when published,
+    `force` or a stale result), an input inside the staging folder OUT/.partial (removed at the end
+    of a batch), and an input that is one of the manifest files."""
+    def forms(p) -> set[Path]:
+        return {Path(os.path.abspath(p)), Path(os.path.realpath(p))}
+
+    inputs = [(j.file, forms(j.file)) for j in jobs]
+    out_forms = forms(out)
+    guarded = [(Path(j.output), "its output folder") for j in jobs]
+    guarded += [(o / STAGING, "the staging folder") for o in out_forms]
+    for spec, paths in inputs:
+        for target, what in guarded:
+            for t in forms(target):
+                if any(_inside(p, t) for p in paths):
+                    raise ConvertError(f"{spec} is inside {what} {t}, which convert replaces or removes: "
+                                       f"choose another output folder")
+        for o in out_forms:
+            if any(p in (o / MANIFEST_CSV, o / MANIFEST_JSON) for p in paths):
+                raise ConvertError(f"{spec} would be overwritten by the manifest: choose another output folder")
 
 
 def _view_videos(folder: Path) -> tuple[Path, ...]:
@@ -341,6 +378,7 @@ def convert_one(job: Job, options: ConvertOptions | None = None, clone=None, on_
     try:
         Path(job.staging).mkdir(parents=True, exist_ok=True)
         stage = Path(tempfile.mkdtemp(prefix=f"{job.name}-{os.getpid()}-", dir=job.staging))
+        os.chmod(stage, 0o777 & ~_umask())      # mkdtemp makes 0700: the published folder honours the umask
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
             res = _convert_into(job, opt, clone, stage, on_progress)
@@ -353,7 +391,7 @@ def convert_one(job: Job, options: ConvertOptions | None = None, clone=None, on_
         stage = None
         return res
     except Exception as e:  # noqa: BLE001 - a failing input is recorded, never raised
-        return ConvertResult(file=job.file, status="failed", output=job.output, worker=worker,
+        return ConvertResult(file=job.file, status="failed", worker=worker,
                              seconds=time.perf_counter() - t0, cpu_seconds=time.process_time() - c0,
                              error=error_line(e))
     finally:
@@ -462,28 +500,103 @@ def worker_environment(landmarker=None) -> dict[str, str]:
     return env
 
 
+def max_local_workers() -> tuple[int, str]:
+    """The most local workers this machine takes, and why: WORKERS_PER_CORE per core this process
+    may run on, and one per WORKER_MEMORY_MIB of available memory (at least 1)."""
+    cores = default_workers()
+    try:
+        import psutil
+        avail = psutil.virtual_memory().available
+    except (ImportError, OSError):  # pragma: no cover - psutil comes with distributed
+        avail = None
+    n = WORKERS_PER_CORE * cores
+    why = f"{cores} core{'s' if cores > 1 else ''}"
+    if avail is not None:
+        n = min(n, max(1, int(avail // (WORKER_MEMORY_MIB << 20))))
+        why += f", {avail / 2 ** 30:.1f} GiB available, about {WORKER_MEMORY_MIB} MiB per worker"
+    return max(1, n), why
+
+
+def check_scheduler_address(address: str) -> str:
+    """`address` when it is a well-formed scheduler address (tcp:// or tls://HOST:PORT, PORT in
+    1..65535; no scheme means tcp), else ParameterError."""
+    m = re.fullmatch(r"(?:(tcp|tls)://)?(\[[0-9a-fA-F:]+\]|[A-Za-z0-9_.-]+):(\d{1,5})", address.strip())
+    if m is None or not 1 <= int(m[3]) <= 65535:
+        raise ParameterError("scheduler", f"{address!r} is not a scheduler address (tcp://HOST:PORT, PORT in "
+                                          f"1..65535)")
+    return address.strip()
+
+
+def _die_with_driver(driver_pid: int) -> None:
+    """In a local worker process: die when the driver dies (Linux PR_SET_PDEATHSIG: a driver killed
+    by SIGKILL or the out-of-memory killer leaves no worker behind), and ignore SIGINT (Ctrl-C goes
+    to the whole process group: the driver stops its workers itself, without their tracebacks)."""
+    import signal
+    try:
+        import ctypes
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(1, signal.SIGKILL, 0, 0, 0)          # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):  # pragma: no cover - not Linux
+        pass
+    if os.getppid() != driver_pid:                      # the driver died before prctl
+        os._exit(1)
+    with contextlib.suppress(ValueError, OSError):      # not the main thread
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
+def dask_setup(worker) -> None:
+    """Worker preload of the local cluster (`open_client`): `_die_with_driver`."""
+    pid = os.environ.get("FAPCLONE_DRIVER_PID")
+    if pid and pid.isdigit():
+        _die_with_driver(int(pid))
+
+
+def _quiet_distributed() -> None:
+    """Silence distributed's loggers for good (an interrupted batch's shutdown: its nanny errors
+    and CancelledError tracebacks say nothing to the user)."""
+    for name in ("distributed", "tornado", "asyncio"):
+        logging.getLogger(name).setLevel(logging.CRITICAL + 1)
+
+
+def _close_cluster(cluster) -> None:
+    # a worker that tracked takes seconds to exit on a loaded machine (interpreter teardown):
+    # the nanny then kills it after 4 s, with a warning that says nothing to the user
+    nanny = logging.getLogger("distributed.nanny")
+    level = nanny.level
+    nanny.setLevel(logging.ERROR)
+    try:
+        cluster.close()
+    finally:
+        nanny.setLevel(level)
+
+
 @contextlib.contextmanager
 def open_client(workers: int | None = None, scheduler: str | None = None, timeout: float = 10.0,
-                landmarker=None, dashboard_address: str = ":8787"):
+                landmarker=None, dashboard_address: str = ":8787", tasks: int | None = None):
     """A dask.distributed Client, closed on exit (and its LocalCluster with it).
 
     Args:
-        workers: size of the LocalCluster (default `default_workers()`): single-threaded worker
-            processes with `worker_environment`.
+        workers: size of the LocalCluster (default `default_workers()`), capped at `tasks`:
+            single-threaded worker processes with `worker_environment`, each dying with this
+            process (`dask_setup`). More than `max_local_workers()` is refused.
         scheduler: address of an existing scheduler (tcp://HOST:8786) instead of a LocalCluster;
             its workers need fapclone installed and the inputs and `out` at the same paths.
-        timeout: seconds to wait for the scheduler.
+        timeout: seconds to wait for the scheduler (SCHEDULER_TIMEOUT_S).
         dashboard_address: of the LocalCluster's dashboard (":0" picks a free port).
+        tasks: the number of jobs to run (None: unknown).
     Raises:
-        ConvertError: workers < 1, workers with a scheduler, an unreachable or malformed address.
+        ParameterError: workers outside WORKERS or above the machine's bound, workers with a
+        scheduler, a malformed address; ConvertError: an unreachable scheduler.
     """
     from dask.distributed import Client, LocalCluster
 
     if scheduler is not None:
         if workers is not None:
-            raise ConvertError("--workers sizes the local cluster: it cannot be used with --scheduler")
+            raise ParameterError("workers", "sizes the local cluster: it cannot be used with a scheduler")
+        address = check_scheduler_address(scheduler)
+        SCHEDULER_TIMEOUT_S.check("timeout", timeout)
         try:
-            client = Client(scheduler, timeout=timeout)
+            client = Client(address, timeout=timeout)
         except (OSError, ValueError, TypeError, asyncio.TimeoutError) as e:
             raise ConvertError(f"cannot connect to the scheduler {scheduler!r}: {error_line(e)}") from None
         try:
@@ -491,11 +604,15 @@ def open_client(workers: int | None = None, scheduler: str | None = None, timeou
         finally:
             client.close()
         return
-    n = default_workers() if workers is None else workers
-    if not isinstance(n, int) or n < 1:
-        raise ConvertError(f"--workers must be at least 1, got {workers}")
+    n = default_workers() if workers is None else WORKERS.check("workers", workers)
+    most, why = max_local_workers()
+    if n > most:
+        raise ParameterError("workers", f"{n} is more than this machine takes: at most {most} ({why})")
+    if tasks is not None:
+        n = max(1, min(n, int(tasks)))
+    env = {**worker_environment(landmarker), "FAPCLONE_DRIVER_PID": str(os.getpid())}
     cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=dashboard_address,
-                           env=worker_environment(landmarker))
+                           env=env, preload=[__name__])
     try:
         client = Client(cluster)
         try:
@@ -503,21 +620,18 @@ def open_client(workers: int | None = None, scheduler: str | None = None, timeou
         finally:
             client.close()
     finally:
-        # a worker that tracked takes seconds to exit on a loaded machine (interpreter teardown):
-        # the nanny then kills it after 4 s, with a warning that says nothing to the user
-        nanny = logging.getLogger("distributed.nanny")
-        level = nanny.level
-        nanny.setLevel(logging.ERROR)
-        try:
-            cluster.close()
-        finally:
-            nanny.setLevel(level)
+        _close_cluster(cluster)
 
 
 # ------------------------------------------------------------------ batch
 def convert_batch(client, jobs: list[Job], out, options: ConvertOptions | None = None, clone=None,
                   on_file=None) -> BatchReport:
     """Convert `jobs` on `client`'s workers; write the manifest into `out`.
+
+    Interrupted (a signal, an error of the driver), the batch first cancels its tasks and closes
+    the client and its local cluster (so no worker publishes afterwards), then writes the manifest
+    from what is on disk (a job whose folder was published is `ok`, the others `pending`), removes
+    the staging folder and re-raises.
 
     Args:
         client: a dask.distributed Client (`open_client`); None only when every job was converted
@@ -546,7 +660,7 @@ def convert_batch(client, jobs: list[Job], out, options: ConvertOptions | None =
     tell(len(results), total, None)
     workers = len(client.nthreads()) if todo else 0
     t0 = time.perf_counter()
-    finished = False
+    futures: dict = {}
     try:
         if todo:
             shared = client.scatter(clone, broadcast=True, hash=False) if clone is not None else None
@@ -556,20 +670,30 @@ def convert_batch(client, jobs: list[Job], out, options: ConvertOptions | None =
                 try:
                     r = fut.result()
                 except (Exception, asyncio.CancelledError) as e:  # noqa: BLE001 - worker lost, task cancelled
-                    r = ConvertResult(file=jobs[i].file, status="failed", output=jobs[i].output,
-                                      error=f"task lost: {error_line(e)}")
+                    r = ConvertResult(file=jobs[i].file, status="failed", error=f"task lost: {error_line(e)}")
                 if r.status == "skipped":   # published by an earlier attempt of this batch (worker lost)
                     r = dataclasses.replace(r, status="ok")
                 results[i] = r
                 tell(len(results), total, r)
-        finished = True
-    finally:
-        seconds = time.perf_counter() - t0
-        rows = [results.get(i) or ConvertResult(file=j.file, status="pending", output=j.output)
-                for i, j in enumerate(jobs)]
-        manifest = write_manifest(out, rows, opt, clone)
-        if finished:
-            remove_staging(jobs)
+    except BaseException:
+        with uninterrupted():
+            _stop(client, list(futures))
+            seconds = time.perf_counter() - t0
+            for i, job in enumerate(jobs):        # what the stopped workers published
+                if i not in results and not opt.force:
+                    done = read_result(job.output)
+                    if done is not None:
+                        results[i] = dataclasses.replace(done, file=job.file, status="ok")
+            rows = _rows(jobs, results)
+            try:
+                write_manifest(out, rows, opt, clone)
+            finally:
+                remove_staging(jobs)
+        raise
+    seconds = time.perf_counter() - t0
+    rows = _rows(jobs, results)
+    manifest = write_manifest(out, rows, opt, clone)
+    remove_staging(jobs)
     counts = {s: sum(r.status == s for r in rows) for s in STATUSES}
     converted = [r for r in rows if r.status == "ok"]
     return BatchReport(rows, counts, seconds, 60.0 * len(converted) / seconds if converted and seconds > 0 else 0.0,
@@ -577,9 +701,39 @@ def convert_batch(client, jobs: list[Job], out, options: ConvertOptions | None =
                        os.getloadavg(), tuple(str(p) for p in manifest))
 
 
+def _rows(jobs: list[Job], results: dict[int, ConvertResult]) -> list[ConvertResult]:
+    """The manifest rows in input order: `output` names the folder only when it exists (ok or
+    skipped), pending for the jobs without a result."""
+    rows = []
+    for i, j in enumerate(jobs):
+        r = results.get(i) or ConvertResult(file=j.file, status="pending")
+        out = j.output if r.status in ("ok", "skipped") else ""
+        rows.append(r if r.output == out else dataclasses.replace(r, output=out))
+    return rows
+
+
+def _stop(client, futures) -> None:
+    """Cancel the batch's tasks and close the client and its local cluster (silently: this is an
+    interruption). A remote scheduler's workers cannot be stopped in a running task: the attempt
+    finishes, and a rerun skips its input."""
+    if client is None:
+        return
+    _quiet_distributed()
+    with contextlib.suppress(Exception):
+        if futures:
+            client.cancel(futures, force=True)
+    cluster = getattr(client, "cluster", None)
+    with contextlib.suppress(Exception):
+        client.close()
+    if cluster is not None:
+        with contextlib.suppress(Exception):
+            cluster.close()
+
+
 def write_manifest(out, rows: list[ConvertResult], options: ConvertOptions, clone=None) -> tuple[Path, Path]:
     """manifest.csv (MANIFEST_COLUMNS, one row per input) and manifest.json (the rows with their
-    warnings, the options, the counts) in `out`, atomically."""
+    warnings, the options, the counts) in `out`, published together (one `Outputs` transaction:
+    both or neither)."""
     out = Path(out)
     buf = io.StringIO()
     w = csv.writer(buf)
@@ -589,12 +743,13 @@ def write_manifest(out, rows: list[ConvertResult], options: ConvertOptions, clon
         w.writerow(["" if d[k] is None else (f"{d[k]:.6g}" if isinstance(d[k], float) else d[k])
                     for k in MANIFEST_COLUMNS])
     data = buf.getvalue().encode()
-    atomic_write(out / MANIFEST_CSV, lambda f: f.write(data))
     doc = {"format": MANIFEST_FORMAT, "version": MANIFEST_VERSION,
            "clone": FROM_VIDEO if clone is None else clone.name, "options": dataclasses.asdict(options),
            "counts": {s: sum(r.status == s for r in rows) for s in STATUSES},
            "files": [r.to_dict() for r in rows]}
-    write_json(doc, out / MANIFEST_JSON)
+    with Outputs():
+        atomic_write(out / MANIFEST_CSV, lambda f: f.write(data))
+        write_json(doc, out / MANIFEST_JSON)
     return out / MANIFEST_CSV, out / MANIFEST_JSON
 
 

@@ -18,6 +18,11 @@ returns an exit status (0 or None for success). Declare file arguments with the 
 - SIGINT, SIGTERM and SIGHUP raise KeyboardInterrupt in the main thread (never inside an import:
   delivered again once it is over), so every open transaction removes its temporary files and
   publishes nothing; exit status 128 + the signal number, one line `fapclone: interrupted`.
+  Once the command has returned (its files published), a signal is ignored: the report is
+  delivered and the status is the command's (a process entry keeps them ignored to the end).
+- library errors name parameters (`tracker.limits.ParameterError`: `fov_deg must be …`): the
+  line names the command's flag instead (`--fov-deg must be …`). An OpenCV `cv2.error` that
+  escapes a solver is one line too.
 - stdout is the command's report, delivered when the command has succeeded (so it never
   announces a file that was not published); a reader that went away (a closed pipe: `| head -1`)
   ends the command quietly with status 141 (128 + SIGPIPE), whatever PYTHONUNBUFFERED says.
@@ -111,18 +116,36 @@ def main(argv: list[str] | None = None) -> int:
     report = io.StringIO()
     sys.stdout = report
     ok = False
+    signals = _Signals()
     try:
-        with _Signals():
-            status, ok = _run(argv)
+        with signals:
+            try:
+                status, ok = _run(argv, signals)
+            finally:
+                sys.stdout = real_stdout
+            if ok:                     # signals ignored now (signals.finished): the result is out
+                status = _deliver(report.getvalue(), real_stdout, status)
+                ok = False
     except KeyboardInterrupt as e:     # a signal outside the command (while parsing)
         status = 128 + getattr(e, "signum", signal.SIGINT)
         _say(_stopped(status - 128))
     finally:
         sys.stdout = real_stdout
-    return _deliver(report.getvalue() if ok else "", real_stdout, status)
+        if argv is None and signals.finished:      # the process ends now: no late 143
+            _ignore(STOP_SIGNALS)
+    return status
 
 
-def _run(argv) -> tuple[int, bool]:
+def _ignore(signals) -> None:
+    if threading.current_thread() is threading.main_thread():
+        for s in signals:
+            try:
+                signal.signal(s, signal.SIG_IGN)
+            except (OSError, ValueError):
+                pass
+
+
+def _run(argv, signals=None) -> tuple[int, bool]:
     """(status, whether the report on stdout is to be delivered)."""
     parser = build_parser()
     try:
@@ -130,12 +153,16 @@ def _run(argv) -> tuple[int, bool]:
     except SystemExit as e:            # --help (0) or a usage error (2, its line printed)
         return (e.code if isinstance(e.code, int) else EXIT_ERROR), True
     if not getattr(args, "func", None):
+        if signals is not None:
+            signals.finished = True
         return _usage(parser), True
     from tracker.cli.util import check_paths
     with _NativeStderr(enabled=not args.debug), _Warnings() as warned:
         try:
             check_paths(args)
             status = int(args.func(args) or 0)
+            if signals is not None:
+                signals.finished = True
             warned.report()
             return status, True
         except KeyboardInterrupt as e:
@@ -148,8 +175,26 @@ def _run(argv) -> tuple[int, bool]:
         except (FapcloneError, OSError, MemoryError, RecursionError) as e:
             if args.debug:
                 raise
-            _say(f"fapclone: error: {_message(e)}")
+            _say(f"fapclone: error: {_message(e, parser, args)}")
             return EXIT_ERROR, False
+        except Exception as e:
+            if args.debug or not _is_cv2_error(e):
+                raise
+            _say(f"fapclone: error: {_cv2_message(e)}")
+            return EXIT_ERROR, False
+
+
+def _is_cv2_error(e: BaseException) -> bool:
+    return type(e).__name__ == "error" and (type(e).__module__ or "").startswith("cv2")
+
+
+def _cv2_message(e: BaseException) -> str:
+    """One line for an OpenCV error (`cv2.error: … (-215:Assertion failed) npoints >= 0 in function
+    'solvePnP'`): the failed function and its reason."""
+    text = " ".join(str(e).split())
+    func = getattr(e, "func", "") or ""
+    err = getattr(e, "err", "") or text[-160:]
+    return f"OpenCV could not solve this input ({func.strip() or 'cv2'}: {str(err).strip()[:160]})"
 
 
 def _stopped(signum: int) -> str:
@@ -157,8 +202,14 @@ def _stopped(signum: int) -> str:
             f"fapclone: {signal.Signals(signum).name} received, stopped")
 
 
-def _message(e: BaseException) -> str:
-    """One line for an error."""
+def _message(e: BaseException, parser=None, args=None) -> str:
+    """One line for an error (a ParameterError names the command's flag, when it has one)."""
+    from tracker.limits import ParameterError
+    if isinstance(e, ParameterError) and parser is not None:
+        from tracker.cli.util import flag_for
+        flag = flag_for(parser, args, e.parameter)
+        if flag is not None:
+            return f"{flag} {e.detail}".splitlines()[0]
     if isinstance(e, FapcloneError):
         text = str(e).splitlines()[0] if str(e).strip() else type(e).__name__
         return text
@@ -228,8 +279,11 @@ class _Signals:
 
     def __init__(self):
         self.old = {}
+        self.finished = False      # the command returned: a signal now changes nothing
 
     def _handler(self, signum, frame):
+        if self.finished:
+            return
         if _importing(frame):
             t = threading.Timer(self.RETRY_S, os.kill, (os.getpid(), signum))
             t.daemon = True

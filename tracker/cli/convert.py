@@ -16,7 +16,9 @@ from pathlib import Path
 
 from render.errors import FapcloneError, short_path
 
-from tracker.cli.util import FAP_QUANT, FOV_DEG, input_path, integer, output_folder, print_json, progress, real
+from tracker import limits
+from tracker.cli.util import FAP_QUANT, FOV_DEG, input_path, integer_type, output_folder, print_json, progress, \
+    real_type
 
 
 def register(commands, bench) -> None:
@@ -33,17 +35,18 @@ def register(commands, bench) -> None:
     p.add_argument("--root", default=None, metavar="DIR", type=input_path,
                    help="mirror the inputs' folders below DIR in --out (default: OUT/NAME per input, "
                         "NAME the video's stem)")
-    p.add_argument("--workers", type=integer(1, 1024), default=None,
-                   help="worker processes of the local cluster (default: one per core)")
+    p.add_argument("--workers", type=integer_type(limits.WORKERS), default=None,
+                   help="worker processes of the local cluster (default: one per core; never more than the "
+                        "inputs; at most 4 per core and one per 512 MiB of available memory)")
     p.add_argument("--scheduler", default=None, metavar="ADDRESS",
                    help="an existing dask scheduler (tcp://HOST:8786) instead of a local cluster; its "
                         "workers must see the inputs and --out at the same paths")
-    p.add_argument("--timeout", type=real(0, 3600, lo_open=True), default=10.0,
+    p.add_argument("--timeout", type=real_type(limits.SCHEDULER_TIMEOUT_S), default=10.0,
                    help="seconds to wait for --scheduler (default 10)")
     p.add_argument("--fap-quant", type=FAP_QUANT, default=1, help="fap_quant of the .fba, 0..31 (default 1)")
     p.add_argument("--fov-deg", type=FOV_DEG, default=None,
                    help="horizontal field of view of uncalibrated videos (default 30, see the README)")
-    p.add_argument("--texture-size", type=integer(128, 4096), default=None,
+    p.add_argument("--texture-size", type=integer_type(limits.TEXTURE_SIZE), default=None,
                    help="texture atlas side of clones built from video (default: about 3 texels per video "
                         "pixel across the face, 256-2048: 512 on GRID)")
     from tracker.cli.landmarks import add_landmarker_arg
@@ -58,8 +61,6 @@ def _options(args):
     from tracker.convert import ConvertOptions
     from tracker.rig.calibration import DEFAULT_FOV_DEG
 
-    if args.scheduler is not None and args.workers is not None:
-        raise FapcloneError("--workers sizes the local cluster: it cannot be used with --scheduler")
     return ConvertOptions(quant=args.fap_quant, fov_deg=DEFAULT_FOV_DEG if args.fov_deg is None else args.fov_deg,
                           texture_size=args.texture_size, landmarker=args.landmarker, force=args.force)
 
@@ -74,9 +75,10 @@ def cmd_convert(args) -> int:
     out = Path(args.out)
     jobs = find_jobs(args.inputs, out, args.root)
     clone = None if args.clone == FROM_VIDEO else get_clone(args.clone)
-    if needs_landmarker(jobs, clone is None):
-        from tracker.landmarks.detect import resolve_model
-        opt = dataclasses.replace(opt, landmarker=str(resolve_model(opt.landmarker).absolute()))
+    if needs_landmarker(jobs, clone is None):       # checked here, not once per input on a worker
+        from tracker.landmarks.detect import Landmarker
+        with Landmarker(opt.landmarker) as lm:
+            opt = dataclasses.replace(opt, landmarker=str(lm.model.absolute()))
     failures: list[str] = []
     bar = None
 
@@ -126,11 +128,8 @@ def cmd_convert(args) -> int:
 
 def _client(args, jobs, opt):
     """open_client, or no cluster at all (None) when every job was converted before (a rerun)."""
-    from tracker.convert import default_workers, open_client, read_result
+    from tracker.convert import open_client, read_result
 
     if not opt.force and all(read_result(j.output) is not None for j in jobs):
         return contextlib.nullcontext(None)
-    workers = args.workers
-    if args.scheduler is None and workers is None:
-        workers = min(default_workers(), len(jobs))
-    return open_client(workers, args.scheduler, args.timeout, landmarker=opt.landmarker)
+    return open_client(args.workers, args.scheduler, args.timeout, landmarker=opt.landmarker, tasks=len(jobs))

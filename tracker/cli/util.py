@@ -8,8 +8,12 @@ Argument types (argparse `type=`), one place for every command:
   expected, a path under a file, a too-long name), outputs that are one of the inputs, and two
   outputs naming the same file — so a long computation never ends on "cannot write".
 - numbers: `integer(lo, hi)`, `real(lo, hi)` (finite; `lo_open`/`hi_open` for strict bounds),
-  and the named ones below (`SEED`, `FPS`, `OPACITY`, …). A bad value is the one-line usage error
+  `integer_type(bound)` / `real_type(bound)` from a library limit (`tracker.limits`: the library
+  owns its bounds, the CLI parses with them), and the named ones below (`SEED`, `FPS`, `OPACITY`,
+  …). A bad value is the one-line usage error
   `fapclone CMD: error: argument --fps: must be a number in (0, 1000], got 'nan'`.
+- flags: the library names parameters (`tracker.limits.ParameterError`); `flag_for` finds the flag
+  that sets one in the command being run, and the boundary shows that flag.
 """
 from __future__ import annotations
 
@@ -24,6 +28,8 @@ from pathlib import Path
 import numpy as np
 
 from render.errors import FapcloneError, short_path
+
+from tracker import limits
 
 
 # ------------------------------------------------------------ file arguments
@@ -137,6 +143,38 @@ def int_list(lo: int, hi: int, max_items: int = 256):
     return parse
 
 
+def integer_type(bound: "limits.Bound"):
+    """argparse type of an integer parameter bounded by a library limit (`tracker.limits`)."""
+    return integer(None if bound.lo is None else int(bound.lo), None if bound.hi is None else int(bound.hi))
+
+
+def real_type(bound: "limits.Bound"):
+    """argparse type of a real parameter bounded by a library limit (`tracker.limits`)."""
+    return real(bound.lo, bound.hi, lo_open=bound.lo_open, hi_open=bound.hi_open)
+
+
+#: Library parameter → the argparse `dest`s that may set it (when not the parameter's own name).
+FLAG_ALIASES = {"repeat": ("iterations",), "quant": ("fap_quant", "quant"), "width": ("width",),
+                "timeout": ("timeout",)}
+
+
+def flag_for(parser: argparse.ArgumentParser, args, parameter: str) -> str | None:
+    """The flag (`--fov-deg`) of the command being run (`args`) that sets library parameter
+    `parameter`, or None when it has none."""
+    dests = (parameter, *FLAG_ALIASES.get(parameter, ()))
+    actions, p = [], parser
+    while p is not None:
+        actions += p._actions
+        sub = next((a for a in p._actions if isinstance(a, argparse._SubParsersAction)), None)
+        name = None if sub is None else getattr(args, sub.dest, None)
+        p = None if name is None else sub.choices.get(name)
+    for dest in dests:
+        for a in actions:
+            if a.dest == dest and a.option_strings:
+                return max(a.option_strings, key=len)
+    return None
+
+
 def _shown(text: str) -> str:
     return repr(text if len(text) <= 40 else text[:37] + "...")
 
@@ -163,11 +201,11 @@ FPS = real(0, 1000, lo_open=True)                 # frames per second
 OPACITY = real(0, 1)                              # overlay alpha
 IMAGE_EDGE = integer(16, 4096)                    # pixels
 SECONDS = real(0, 3600, lo_open=True)             # a recording's length
-FAP_QUANT = integer(0, 31)
+FAP_QUANT = integer_type(limits.FAP_QUANT)
 INTRA_PERIOD = integer(0, 100_000)
 COUNT = integer(1, 1_000_000)                     # frames, repetitions
-FOV_DEG = real(1, 170)                            # horizontal field of view of an uncalibrated video
-IOD_MM = real(40, 90)                             # a speaker's pupil distance
+FOV_DEG = real_type(limits.FOV_DEG)               # horizontal field of view of an uncalibrated video
+IOD_MM = real_type(limits.IOD_MM)                 # a speaker's pupil distance
 WEIGHT = real(0, 1000)                            # a cost term's weight
 FIT_IOD_PX = real(0, 10_000)                      # inter-ocular distance of the photometric fit, pixels
 

@@ -1,0 +1,122 @@
+"""The library's limits on its parameters, in one place (issue 20 item 3), like kornia's
+`core/check.py`: each bound is a constant here, the library checks its arguments with it and raises
+`ParameterError` naming the *parameter* (`fov_deg must be a number in [5, 170], got 1`), and the
+command line builds its argparse types from the same constants (`tracker.cli.util.integer_type`,
+`real_type`). Only `tracker/cli/` speaks of flags: the boundary (`tracker.cli.main`) rewrites a
+ParameterError's parameter into the flag that sets it (`tracker.cli.util.FLAGS`).
+
+A bound is inclusive unless `lo_open` / `hi_open`; numbers must be finite.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from render.errors import FapcloneError
+
+__all__ = ["Bound", "ParameterError", "FOV_DEG", "IOD_MM", "FAP_QUANT", "WORKERS", "TEXTURE_SIZE",
+           "SCHEDULER_TIMEOUT_S", "BENCH_IMAGE_EDGE", "BENCH_REPEAT", "BENCH_FRAMES", "WORKER_MEMORY_MIB",
+           "WORKERS_PER_CORE", "MAX_SKIP", "check_choice"]
+
+
+class ParameterError(FapcloneError):
+    """A parameter outside its bound, or parameters that do not go together.
+
+    `parameter` is the library's name (`fov_deg`); `detail` the rest of the sentence (`must be a
+    number in [5, 170], got 1`); str(e) is `parameter detail` (a library message). The CLI shows the
+    flag instead of the parameter (`--fov-deg must be …`)."""
+
+    def __init__(self, parameter: str, detail: str):
+        self.parameter, self.detail = parameter, detail
+        super().__init__(f"{parameter} {detail}")
+
+
+@dataclass(frozen=True)
+class Bound:
+    """[lo, hi] (open on a side with lo_open / hi_open; None: unbounded), integers only when
+    `integer`; `unit` is said in messages (`degrees`)."""
+
+    lo: float | None = None
+    hi: float | None = None
+    lo_open: bool = False
+    hi_open: bool = False
+    integer: bool = False
+    unit: str = ""
+
+    def contains(self, v) -> bool:
+        if self.integer:
+            if isinstance(v, bool) or not hasattr(v, "__index__"):
+                return False
+            v = v.__index__()
+        else:
+            try:
+                v = float(v)
+            except (TypeError, ValueError):
+                return False
+            if not math.isfinite(v):
+                return False
+        if self.lo is not None and (v <= self.lo if self.lo_open else v < self.lo):
+            return False
+        if self.hi is not None and (v >= self.hi if self.hi_open else v > self.hi):
+            return False
+        return True
+
+    def describe(self) -> str:
+        """`an integer in 1..1024`, `a number in [5, 170]`, `a number > 0` …"""
+        if self.integer:
+            if self.lo is not None and self.hi is not None:
+                return f"an integer in {self.lo:g}..{self.hi:g}"
+            if self.lo is not None:
+                return f"an integer >= {self.lo:g}"
+            return f"an integer <= {self.hi:g}" if self.hi is not None else "an integer"
+        lo, hi = self.lo, self.hi
+        if lo is None and hi is None:
+            return "a number (finite)"
+        if hi is None:
+            return f"a number {'>' if self.lo_open else '>='} {lo:g}"
+        if lo is None:
+            return f"a number {'<' if self.hi_open else '<='} {hi:g}"
+        return f"a number in {'(' if self.lo_open else '['}{lo:g}, {hi:g}{')' if self.hi_open else ']'}"
+
+    def check(self, parameter: str, value):
+        """`value` when inside the bound, else ParameterError(parameter, …)."""
+        if not self.contains(value):
+            unit = f" {self.unit}" if self.unit else ""
+            raise ParameterError(parameter, f"must be {self.describe()}{unit}, got {value!r}")
+        return int(value) if self.integer else float(value)
+
+
+def check_choice(parameter: str, value, choices):
+    """`value` when one of `choices`, else ParameterError."""
+    if value not in choices:
+        raise ParameterError(parameter, f"must be one of {', '.join(map(str, choices))}, got {value!r}")
+    return value
+
+
+#: Horizontal field of view of an uncalibrated video. Below 5° the PnP solver of the first pose
+#: fails on real faces (cv2.error on GRID at 1° and 1.5°; a face seen through a 5° lens at GRID's
+#: size is already ~10 m away), above 170° a pinhole model is meaningless.
+FOV_DEG = Bound(5, 170, unit="degrees")
+#: A speaker's pupil distance (adults: 50–75 mm).
+IOD_MM = Bound(40, 90, unit="mm")
+#: fap_quant of the FAP bitstream (ISO/IEC 14496-2: 5 bits).
+FAP_QUANT = Bound(0, 31, integer=True)
+#: Worker processes of a local convert cluster (a syntax bound; `tracker.convert.max_local_workers`
+#: is the machine's bound).
+WORKERS = Bound(1, 1024, integer=True)
+#: Memory a convert worker needs (a tracking worker with MediaPipe and OpenGL peaks near 500 MiB).
+WORKER_MEMORY_MIB = 512
+#: Workers per core beyond which a local cluster is refused (they would only share the cores).
+WORKERS_PER_CORE = 4
+#: Texture atlas side of a clone built from video, texels.
+TEXTURE_SIZE = Bound(128, 4096, integer=True)
+#: Seconds to wait for a dask scheduler.
+SCHEDULER_TIMEOUT_S = Bound(0, 3600, lo_open=True, unit="s")
+#: Image edges of the tracking benchmark's recording, pixels.
+BENCH_IMAGE_EDGE = Bound(16, 4096, integer=True, unit="px")
+#: Repetitions of a timed benchmark.
+BENCH_REPEAT = Bound(1, 1_000_000, integer=True)
+#: Frames of a benchmark.
+BENCH_FRAMES = Bound(1, 1_000_000, integer=True)
+#: Frames a FAP model-based encoder may skip in a row (its skip counter).
+MAX_SKIP = Bound(0, 14, integer=True)
