@@ -119,6 +119,11 @@ def test_batch_failures_reruns_and_force(client, recordings, broken, default_clo
     assert [(r["file"], r["status"]) for r in rows] == [(inputs[0], "ok"), (inputs[1], "ok"), (inputs[2], "failed"),
                                                         (inputs[3], "failed")]
     assert rows[3]["error"] == by[inputs[3]].error and rows[0]["frames"] == "10"
+    assert [r["output"] for r in rows] == [jobs[0].output, jobs[1].output, "", ""]   # failed: no folder
+    mask = os.umask(0)
+    os.umask(mask)
+    for job in jobs[:2]:                      # the published folders honour the umask (not mkdtemp's 0700)
+        assert Path(job.output).stat().st_mode & 0o777 == 0o777 & ~mask
     assert [r.status for r in read_manifest(out)] == ["ok", "ok", "failed", "failed"]
 
     # rerun: the converted inputs are skipped (not resubmitted), the failures are tried again
@@ -215,9 +220,12 @@ def test_cli_grid_from_video(client, grid, tmp_path, capsys):
     (["--workers", "0"], "argument --workers: must be an integer in 1..1024"),
     (["--fap-quant", "40"], "argument --fap-quant: must be an integer in 0..31"),
     (["--texture-size", "9"], "argument --texture-size"),
-    (["--scheduler", "nonsense"], "cannot connect to the scheduler"),
+    (["--scheduler", "nonsense"], "--scheduler 'nonsense' is not a scheduler address"),
+    (["--scheduler", "tcp://127.0.0.1:99999"], "is not a scheduler address (tcp://HOST:PORT, PORT in 1..65535)"),
+    (["--workers", "1000"], "--workers 1000 is more than this machine takes: at most"),
     (["--scheduler", "tcp://127.0.0.1:1", "--timeout", "0.3"], "cannot connect to the scheduler"),
-    (["--scheduler", "tcp://127.0.0.1:1", "--workers", "2"], "cannot be used with --scheduler"),
+    (["--scheduler", "tcp://127.0.0.1:1", "--workers", "2"], "--workers sizes the local cluster: it cannot be used "
+                                                             "with a scheduler"),
 ])
 def test_cli_bad_options(recordings, tmp_path, capsys, extra, message):
     out = tmp_path / "never"
@@ -259,12 +267,183 @@ def test_find_jobs_layout(tmp_path):
     a, b, c = tmp_path / "s1" / "bbaf2n.mpg", tmp_path / "s2" / "bbaf2n.mpg", tmp_path / "s1" / "lbax4n.avi"
     out = tmp_path / "out"
     assert [j.output for j in find_jobs([a, c, a], out)] == [str(out / "bbaf2n"), str(out / "lbax4n")]
-    with pytest.raises(ConvertError, match="would both write.*--root"):
+    with pytest.raises(ConvertError, match="root is needed: .* would both write"):
         find_jobs([a, b], out)
     jobs = find_jobs([a, b], out, root=tmp_path)
     assert [Path(j.output).relative_to(out).as_posix() for j in jobs] == ["s1/bbaf2n", "s2/bbaf2n"]
     assert find_jobs([a], out, root=tmp_path)[0].output == jobs[0].output     # whatever comes with it
-    with pytest.raises(ConvertError, match="not inside --root"):
+    with pytest.raises(ConvertError, match="root .* does not hold the input"):
         find_jobs([a], out, root=tmp_path / "s2")
     with pytest.raises(ConvertError, match="no videos"):
         find_jobs([], out)
+
+
+# ------------------------------------------------------------------ issue 19: never an input lost
+def _tree(folder: Path) -> dict:
+    out = {}
+    for p in sorted(folder.rglob("*")):
+        st = p.lstat()
+        out[str(p.relative_to(folder))] = (st.st_size, st.st_mtime_ns, p.is_dir())
+    return out
+
+
+def test_cli_refuses_an_output_folder_that_is_or_holds_an_input(recordings, grid, tmp_path, capsys):
+    """R3: OUT/NAME equal to an input (a recording, a video without suffix), an input inside OUT/NAME,
+    an input inside OUT/.partial (removed at the end) or named like a manifest: exit 2 before any
+    work, nothing touched, with or without --force."""
+    import shutil
+    d = tmp_path / "d"
+    shutil.copytree(recordings / "rec0", d / "rec")
+    shutil.copy(grid / "bbaf2n.mpg", d / "vid")                        # OUT/vid is the input itself
+    (d / "clip").mkdir()
+    shutil.copy(grid / "bbaf2n.mpg", d / "clip" / "inner.mpg")
+    shutil.copy(grid / "bbaf2n.mpg", d / "clip.mpg")                  # OUT/clip holds clip/inner.mpg
+    (d / ".partial").mkdir()
+    shutil.copy(grid / "bbaf2n.mpg", d / ".partial" / "x.mpg")
+    shutil.copy(grid / "bbaf2n.mpg", d / "manifest.json")
+    before = _tree(d)
+    for args in ([str(d / "rec")], [str(d / "vid")], [str(d / "clip.mpg"), str(d / "clip" / "inner.mpg")],
+                 [str(d / ".partial" / "x.mpg")], [str(d / "manifest.json")]):
+        for force in ([], ["--force"]):
+            rc = main(["convert", *args, "--clone", "default", "--out", str(d), "--workers", "1", *force])
+            err = capsys.readouterr().err
+            assert rc == 2, (args, err)
+            lines = err.strip().splitlines()
+            assert len(lines) == 1 and "choose another output folder" in lines[0], err
+            assert _tree(d) == before, args
+
+
+def test_cli_workers_capped_at_the_inputs(recordings, tmp_path, capsys):
+    """R4: --workers 4 with one input starts one worker."""
+    out = tmp_path / "o"
+    assert main(["convert", str(recordings / "rec1"), "--clone", "default", "--out", str(out), "--workers", "4",
+                 "--json", "--quiet"]) == 0
+    s = json.loads(capsys.readouterr().out)
+    assert (s["workers"], s["ok"]) == (1, 1)
+
+
+def test_cli_broken_landmarker_is_refused_up_front(broken, tmp_path, capsys):
+    """R8: a landmarker model that does not load is exit 2 before any cluster starts, not one
+    failure per input."""
+    model = tmp_path / "broken.task"
+    model.write_bytes(b"PK\x03\x04" + os.urandom(3000))
+    out = tmp_path / "o"
+    t0 = time.perf_counter()
+    rc = main(["convert", str(broken / "noise.avi"), "--clone", "default", "--out", str(out),
+               "--landmarker", str(model), "--workers", "1"])
+    err = capsys.readouterr().err
+    assert rc == 2 and len(err.strip().splitlines()) == 1 and "not a usable face landmarker model" in err, err
+    assert not out.exists() and "dashboard" not in err and time.perf_counter() - t0 < 30
+
+
+# ------------------------------------------------------------------ interruptions (subprocesses)
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _env() -> dict:
+    e = dict(os.environ)
+    e["PYTHONPATH"] = str(ROOT) + os.pathsep + e.get("PYTHONPATH", "")
+    return e
+
+
+def _start(args, **kw):
+    import subprocess
+    import sys
+    return subprocess.Popen([sys.executable, "-m", "tracker", *map(str, args)], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, env=_env(), **kw)
+
+
+def _descendants(pid: int) -> list:
+    import psutil
+    try:
+        return psutil.Process(pid).children(recursive=True)
+    except psutil.NoSuchProcess:
+        return []
+
+
+def _wait_for(cond, timeout: float) -> bool:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if cond():
+            return True
+        time.sleep(0.05)
+    return False
+
+
+def _check_manifest_against_disk(out: Path, inputs: list[str]) -> list[str]:
+    """manifest.csv and manifest.json both there and equal; a row is ok exactly when its folder is
+    published whole (its result.json readable), pending otherwise; no staging folder, no other
+    folder. Returns the statuses."""
+    rows = _manifest_csv(out)
+    doc = json.loads((out / "manifest.json").read_text())
+    assert [r["file"] for r in rows] == inputs == [f["file"] for f in doc["files"]]
+    assert [r["status"] for r in rows] == [f["status"] for f in doc["files"]]
+    published = set()
+    for r in rows:
+        folder = out / Path(r["file"]).name
+        if r["status"] == "ok":
+            assert r["output"] == str(folder)
+            _check_outputs(folder, folder.name, 10)
+            published.add(folder.name)
+        else:
+            assert r["status"] == "pending" and r["output"] == "" and not folder.exists(), r
+    assert {p.name for p in out.iterdir()} == {"manifest.csv", "manifest.json", *published}
+    return [r["status"] for r in rows]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("how", ["SIGTERM-driver", "SIGINT-group"])
+def test_interrupted_cli_stops_its_workers_then_writes_the_manifest(recordings, tmp_path, how):
+    """R5: a signal during a batch: the workers are stopped first (nothing published after the
+    manifest: checked 3 s later), the manifest matches the disk, no staging folder, one line on
+    stderr (no distributed/nanny noise, no traceback), status 128 + signal; no process left."""
+    import shutil
+    src = tmp_path / "in"
+    inputs = []
+    for k in range(4):
+        shutil.copytree(recordings / f"rec{k % 3}", src / f"r{k}")
+        inputs.append(str(src / f"r{k}"))
+    out = tmp_path / "o"
+    proc = _start(["convert", *inputs, "--clone", "default", "--out", out, "--workers", "1", "--quiet"],
+                  start_new_session=True)
+    # interrupt once the first input is published (a batch half done)
+    assert _wait_for(lambda: any((out / f"r{k}" / RESULT_FILE).exists() for k in range(4)) or proc.poll() is not None,
+                     240), "nothing converted"
+    kids = _descendants(proc.pid)
+    sig = signal.SIGTERM if how == "SIGTERM-driver" else signal.SIGINT
+    if how == "SIGTERM-driver":
+        proc.send_signal(sig)
+    else:
+        os.killpg(proc.pid, sig)
+    _, err = proc.communicate(timeout=120)
+    err = err.decode()
+    assert proc.returncode == 128 + sig, err
+    assert err.strip().splitlines() == [("fapclone: interrupted" if sig == signal.SIGINT
+                                         else "fapclone: SIGTERM received, stopped")], err
+    assert _wait_for(lambda: not any(k.is_running() and k.status() != "zombie" for k in kids), 20), "workers left"
+    first = _check_manifest_against_disk(out, inputs)
+    time.sleep(3)                                 # nothing published after the manifest
+    assert _check_manifest_against_disk(out, inputs) == first
+    assert "ok" in first and "pending" in first, first
+
+
+@pytest.mark.slow
+def test_no_worker_outlives_a_killed_driver(recordings, tmp_path):
+    """R4: SIGKILL of the driver (what the out-of-memory killer does): its workers die too."""
+    import psutil
+    out = tmp_path / "o"
+    proc = _start(["convert", str(recordings / "rec0"), str(recordings / "rec1"), "--clone", "default", "--out", out,
+                   "--workers", "2", "--quiet"], start_new_session=True)
+    try:
+        assert _wait_for(lambda: (out / STAGING).is_dir() or proc.poll() is not None, 240)
+        kids = _descendants(proc.pid)
+        assert proc.poll() is None and len(kids) >= 2, kids        # the worker processes
+        proc.kill()
+        proc.wait(30)
+
+        def gone():
+            return all(not k.is_running() or k.status() == psutil.STATUS_ZOMBIE for k in kids)
+        assert _wait_for(gone, 20), [k for k in kids if k.is_running()]
+    finally:
+        for k in _descendants(proc.pid):
+            k.kill()

@@ -82,6 +82,10 @@ class ConvertError(FapcloneError):
     """Bad input of a conversion batch (inputs, output folder, cluster, options)."""
 
 
+class ConvertParameterError(ConvertError, ParameterError):
+    """A ConvertError about one parameter (`root`, `workers`, `scheduler`, …: the CLI names its flag)."""
+
+
 # ------------------------------------------------------------------ types
 @dataclass(frozen=True)
 class Job:
@@ -250,7 +254,7 @@ def find_jobs(inputs, out, root=None) -> list[Job]:
     out = Path(os.path.abspath(out))
     base = None if root is None else Path(os.path.abspath(root))
     if base is not None and not base.is_dir():
-        raise ParameterError("root", f"{root} is not a folder")
+        raise ConvertParameterError("root", f"{root} is not a folder")
     jobs, seen, outputs = [], set(), {}
     for spec in inputs:
         p = Path(spec)
@@ -274,14 +278,16 @@ def find_jobs(inputs, out, root=None) -> list[Job]:
             try:
                 rel = a.relative_to(base)
             except ValueError:
-                raise ParameterError("root", f"{root} does not hold the input {spec}") from None
+                raise ConvertParameterError("root", f"{root} does not hold the input {spec}") from None
         rel = rel if calib is not None else rel.with_suffix("")
         if not rel.parts or rel.parts[0] == STAGING:
             raise ConvertError(f"{spec}: no output folder name for it in {out}")
         dest = out / rel
         if dest in outputs:
-            hint = "" if base is not None else ": give a root (a folder above them) to mirror their folders"
-            raise ConvertError(f"{outputs[dest]} and {spec} would both write {dest}{hint}")
+            if base is None:
+                raise ConvertParameterError("root", f"is needed: {outputs[dest]} and {spec} would both write {dest} "
+                                             f"(give a folder above them to mirror their folders)")
+            raise ConvertError(f"{outputs[dest]} and {spec} would both write {dest}")
         outputs[dest] = spec
         jobs.append(Job(file=spec, videos=tuple(os.path.abspath(v) for v in videos),
                         calibration=None if calib is None else os.path.abspath(calib), output=str(dest),
@@ -522,7 +528,7 @@ def check_scheduler_address(address: str) -> str:
     1..65535; no scheme means tcp), else ParameterError."""
     m = re.fullmatch(r"(?:(tcp|tls)://)?(\[[0-9a-fA-F:]+\]|[A-Za-z0-9_.-]+):(\d{1,5})", address.strip())
     if m is None or not 1 <= int(m[3]) <= 65535:
-        raise ParameterError("scheduler", f"{address!r} is not a scheduler address (tcp://HOST:PORT, PORT in "
+        raise ConvertParameterError("scheduler", f"{address!r} is not a scheduler address (tcp://HOST:PORT, PORT in "
                                           f"1..65535)")
     return address.strip()
 
@@ -592,7 +598,7 @@ def open_client(workers: int | None = None, scheduler: str | None = None, timeou
 
     if scheduler is not None:
         if workers is not None:
-            raise ParameterError("workers", "sizes the local cluster: it cannot be used with a scheduler")
+            raise ConvertParameterError("workers", "sizes the local cluster: it cannot be used with a scheduler")
         address = check_scheduler_address(scheduler)
         SCHEDULER_TIMEOUT_S.check("timeout", timeout)
         try:
@@ -607,7 +613,7 @@ def open_client(workers: int | None = None, scheduler: str | None = None, timeou
     n = default_workers() if workers is None else WORKERS.check("workers", workers)
     most, why = max_local_workers()
     if n > most:
-        raise ParameterError("workers", f"{n} is more than this machine takes: at most {most} ({why})")
+        raise ConvertParameterError("workers", f"{n} is more than this machine takes: at most {most} ({why})")
     if tasks is not None:
         n = max(1, min(n, int(tasks)))
     env = {**worker_environment(landmarker), "FAPCLONE_DRIVER_PID": str(os.getpid())}
