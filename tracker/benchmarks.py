@@ -115,10 +115,10 @@ def bench_iteration(speaker="default", width: int = 320, height: int = 240, repe
     """
     from render.shading import View, jacobian_error
 
-    if width < 16 or height < 16:
-        raise FapcloneError(f"--width/--height must be >= 16, got {width}x{height}")
-    if repeat < 1:
-        raise FapcloneError(f"--iterations must be >= 1, got {repeat}")
+    from tracker.limits import BENCH_IMAGE_EDGE, BENCH_REPEAT
+    BENCH_IMAGE_EDGE.check("width", width)
+    BENCH_IMAGE_EDGE.check("height", height)
+    BENCH_REPEAT.check("repeat", repeat)
     fitter, pyr, state = iteration_setup(speaker, width, height, options)
     out = {"views": len(fitter.cameras), "width": width, "height": height,
            "shading_order": fitter.opt.shading_order, "levels": []}
@@ -189,8 +189,8 @@ def bench_fap(frames: int = 2000, quant: int = 20, speaker="default", repeat: in
     from tracker.clones.speakers import get_clone
     from tracker.fap.codec import decode, encode
     from tracker.fap.interpret import Interpreter
-    if frames < 1:
-        raise FapcloneError(f"--frames must be >= 1, got {frames}")
+    from tracker.limits import BENCH_FRAMES
+    BENCH_FRAMES.check("frames", frames)
     c = get_clone(speaker)
     s = bench_stream(c, frames)
     w0 = time.perf_counter()

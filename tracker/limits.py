@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 from render.errors import FapcloneError
 
-__all__ = ["Bound", "ParameterError", "FOV_DEG", "IOD_MM", "FAP_QUANT", "WORKERS", "TEXTURE_SIZE",
+__all__ = ["Bound", "ParameterError", "parameter_error", "FOV_DEG", "IOD_MM", "FAP_QUANT", "WORKERS", "TEXTURE_SIZE",
            "SCHEDULER_TIMEOUT_S", "BENCH_IMAGE_EDGE", "BENCH_REPEAT", "BENCH_FRAMES", "WORKER_MEMORY_MIB",
            "WORKERS_PER_CORE", "MAX_SKIP", "check_choice"]
 
@@ -29,6 +29,21 @@ class ParameterError(FapcloneError):
     def __init__(self, parameter: str, detail: str):
         self.parameter, self.detail = parameter, detail
         super().__init__(f"{parameter} {detail}")
+
+
+_KINDS: dict[type, type] = {}
+
+
+def parameter_error(parameter: str, detail: str, kind: type = FapcloneError) -> ParameterError:
+    """A ParameterError that is also a `kind` (a module's own error class: `FitError`,
+    `CalibrationError`, …), so that callers catching `kind` still catch it."""
+    if kind is FapcloneError or issubclass(kind, ParameterError):
+        cls = ParameterError if kind is FapcloneError else kind
+    else:
+        cls = _KINDS.get(kind)
+        if cls is None:
+            cls = _KINDS[kind] = type(kind.__name__, (kind, ParameterError), {"__module__": kind.__module__})
+    return cls(parameter, detail)
 
 
 @dataclass(frozen=True)
@@ -78,24 +93,25 @@ class Bound:
             return f"a number {'<' if self.hi_open else '<='} {hi:g}"
         return f"a number in {'(' if self.lo_open else '['}{lo:g}, {hi:g}{')' if self.hi_open else ']'}"
 
-    def check(self, parameter: str, value):
-        """`value` when inside the bound, else ParameterError(parameter, …)."""
+    def check(self, parameter: str, value, kind: type = FapcloneError):
+        """`value` when inside the bound, else `parameter_error(parameter, …, kind)`."""
         if not self.contains(value):
             unit = f" {self.unit}" if self.unit else ""
-            raise ParameterError(parameter, f"must be {self.describe()}{unit}, got {value!r}")
+            raise parameter_error(parameter, f"must be {self.describe()}{unit}, got {value!r}", kind)
         return int(value) if self.integer else float(value)
 
 
-def check_choice(parameter: str, value, choices):
-    """`value` when one of `choices`, else ParameterError."""
+def check_choice(parameter: str, value, choices, kind: type = FapcloneError, why: str = ""):
+    """`value` when one of `choices`, else `parameter_error` (`why` appended)."""
     if value not in choices:
-        raise ParameterError(parameter, f"must be one of {', '.join(map(str, choices))}, got {value!r}")
+        raise parameter_error(parameter, f"must be one of {', '.join(map(str, choices))}, got {value!r}{why}", kind)
     return value
 
 
-#: Horizontal field of view of an uncalibrated video. Below 5° the PnP solver of the first pose
-#: fails on real faces (cv2.error on GRID at 1° and 1.5°; a face seen through a 5° lens at GRID's
-#: size is already ~10 m away), above 170° a pinhole model is meaningless.
+#: Horizontal field of view of an uncalibrated video. The PnP solver of the first pose fails on
+#: real faces below 2° (cv2.error on every frame of GRID's bbaf2n at 1.5° and 1.2°, none at 2°,
+#: where the face is 13.6 m away); 5° keeps a margin (5.5 m). Above 170° a pinhole model is
+#: meaningless.
 FOV_DEG = Bound(5, 170, unit="degrees")
 #: A speaker's pupil distance (adults: 50–75 mm).
 IOD_MM = Bound(40, 90, unit="mm")
@@ -112,6 +128,8 @@ WORKERS_PER_CORE = 4
 TEXTURE_SIZE = Bound(128, 4096, integer=True)
 #: Seconds to wait for a dask scheduler.
 SCHEDULER_TIMEOUT_S = Bound(0, 3600, lo_open=True, unit="s")
+#: Devices of the fitting loop (numpy + compiled numba code).
+DEVICES = ("cpu",)
 #: Image edges of the tracking benchmark's recording, pixels.
 BENCH_IMAGE_EDGE = Bound(16, 4096, integer=True, unit="px")
 #: Repetitions of a timed benchmark.

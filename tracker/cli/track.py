@@ -122,9 +122,7 @@ def solver_options(args, init_pose=None):
     from tracker.tracking.fit import FitOptions
     from tracker.tracking.track import TrackOptions
 
-    dev = str(args.device)
-    if dev != "cpu":
-        raise FapcloneError(f"--device {dev}: the fitting loop runs on the CPU only (compiled numba loops)")
+    dev = str(args.device)          # checked by FitOptions (tracker.limits.DEVICES)
     base = FitOptions()
     levels = base.levels if args.levels is None else args.levels
     its, st = args.iterations, args.stride

@@ -268,8 +268,8 @@ def _check_capture(cap: Capture, opt: FromVideoOptions, videos) -> None:
 
 
 def _iod_scale(points: np.ndarray, iod_mm: float) -> float:
-    if not (np.isfinite(iod_mm) and 40.0 <= iod_mm <= 90.0):
-        raise FromVideoError(f"--iod-mm must be in [40, 90], got {iod_mm}")
+    from tracker.limits import IOD_MM
+    IOD_MM.check("iod_mm", iod_mm, FromVideoError)
     d = np.linalg.norm(points[:, LEFT_IRIS] - points[:, RIGHT_IRIS], axis=-1)
     return iod_mm / float(np.median(d))
 

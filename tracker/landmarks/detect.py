@@ -83,8 +83,9 @@ def resolve_model(path=None, download: bool = True) -> Path:
             return p
         except OSError:
             pass
-    raise LandmarkError(f"no face landmarker model: download {MODEL_URL} to {p}, or pass --landmarker "
-                        f"PATH, or set ${MODEL_ENV}")
+    from tracker.limits import parameter_error
+    raise parameter_error("landmarker", f"is needed: no face landmarker model found (download {MODEL_URL} to "
+                                        f"{p}, or give its path, or set ${MODEL_ENV})", LandmarkError)
 
 
 def _cache_file(path: Path, data: bytes) -> None:

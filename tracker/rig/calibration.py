@@ -32,6 +32,8 @@ from render.camera import Camera
 from render.files import Outputs, atomic_write
 from render.errors import FapcloneError
 
+from tracker.limits import FOV_DEG
+
 FORMAT = "fapclone-calibration"
 VERSION = 1
 OPENCV_SUFFIXES = (".yml", ".yaml", ".xml", ".yml.gz", ".yaml.gz", ".xml.gz")
@@ -423,8 +425,7 @@ def pinhole_camera(size: tuple[int, int], fov_deg: float = DEFAULT_FOV_DEG, name
     """A pinhole camera at the image centre: horizontal field of view `fov_deg`, square pixels, no
     distortion, at the world origin (it is camera 0)."""
     w, h = int(size[0]), int(size[1])
-    if not (np.isfinite(fov_deg) and 1.0 <= fov_deg <= 170.0):
-        raise CalibrationError(f"--fov-deg must be in [1, 170] degrees, got {fov_deg}")
+    FOV_DEG.check("fov_deg", fov_deg, CalibrationError)
     if w < 16 or h < 16:
         raise CalibrationError(f"image too small for a camera: {w}x{h}")
     f = 0.5 * w / np.tan(np.radians(fov_deg) / 2)

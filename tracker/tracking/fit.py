@@ -42,6 +42,8 @@ import numpy as np
 from render.camera import Camera, sample_grid, scaled_camera, so3_exp, so3_log
 from render.clone import PARTS, Clone, face_geometry, vertex_normals
 from render.errors import FapcloneError
+
+from tracker.limits import DEVICES, check_choice
 from render.raster import edge_mask, grazing_mask, rasterize, visible_samples
 from render.shading import (HUBER, Evaluation, Samples, View, evaluate, key_textures, shading_basis,  # noqa: F401
                             surface_samples, texel_footprint)
@@ -125,9 +127,9 @@ class FitOptions:
         if bad:
             raise FitError(f"unknown clone parts {bad} (known: {', '.join(PARTS)})")
         object.__setattr__(self, "exclude_parts", tuple(self.exclude_parts))
-        if str(self.device) != "cpu":
-            raise FitError(f"device {self.device!r}: the fitting loop runs on the CPU only (compiled numba "
-                           f"loops; at ~10k samples a frame a GPU would wait on kernel launches)")
+        check_choice("device", str(self.device), DEVICES, FitError,
+                     ": the fitting loop runs on the CPU only (compiled numba loops; at ~10k samples a frame a "
+                     "GPU would wait on kernel launches)")
         try:
             dt = np.dtype(str(self.dtype).removeprefix("torch.") if not isinstance(self.dtype, type) else self.dtype)
         except TypeError:

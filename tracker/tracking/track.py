@@ -383,7 +383,9 @@ def track_videos(clone: Clone, cameras, video_paths, options: TrackOptions | Non
         except LandmarkError as e:
             if options.landmarks != "auto":
                 raise
-            raise LandmarkError(f"{e} (or track without landmarks: --landmarks off)") from None
+            from tracker.limits import parameter_error
+            raise parameter_error("landmarks", f"is auto, which needs the face landmarker ({e}): set it to off to "
+                                               f"track without landmarks", LandmarkError) from None
     with open_views(paths, cal) as mv, (landmarker or contextlib.nullcontext()):
         cams = list(mv.cameras)
         if landmarker is not None:
