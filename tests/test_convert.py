@@ -418,8 +418,8 @@ def test_interrupted_cli_stops_its_workers_then_writes_the_manifest(recordings, 
     _, err = proc.communicate(timeout=120)
     err = err.decode()
     assert proc.returncode == 128 + sig, err
-    assert err.strip().splitlines() == [("fapclone: interrupted" if sig == signal.SIGINT
-                                         else "fapclone: SIGTERM received, stopped")], err
+    lines = [ln for ln in err.strip().splitlines() if "dask dashboard" not in ln]
+    assert lines == [("fapclone: interrupted" if sig == signal.SIGINT else "fapclone: SIGTERM received, stopped")], err
     assert _wait_for(lambda: not any(k.is_running() and k.status() != "zombie" for k in kids), 20), "workers left"
     first = _check_manifest_against_disk(out, inputs)
     time.sleep(3)                                 # nothing published after the manifest

@@ -86,7 +86,13 @@ def cmd_demo(args) -> int:
 
 
 def _cmd_real(args) -> int:
+    from tracker.cli.util import input_file
     from tracker.demo import run_real_demo
+    given = [f for f, v in (("--quick", args.quick), ("--seconds", args.seconds)) if v not in (None, False)]
+    if given:       # the synthetic demo's options: --real runs the whole clip
+        raise FapcloneError(f"{' and '.join(given)} cannot be used with --real (the real demo runs the whole clip)")
+    if args.transcripts is not None:        # checked before the work, not after it
+        input_file(args.transcripts, "transcripts")
     if not 1 <= args.quant <= 31:
         raise FapcloneError(f"--quant must be in 1..31, got {args.quant}")
     if not Path(args.real).is_file():

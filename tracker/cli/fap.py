@@ -9,8 +9,9 @@ import numpy as np
 from render.files import SEQUENCE_BOUNDS, Outputs, atomic_write, positive_number, read_npz, real_array
 from render.errors import FapcloneError
 
-from tracker.cli.util import (COUNT, FAP_QUANT, FPS, INTRA_PERIOD, input_file, input_path, integer,
-                              output_path, print_json, real)
+from tracker import limits
+from tracker.cli.util import (COUNT, FAP_QUANT, FPS, INTRA_PERIOD, dependent_options, input_file, input_path,
+                              integer, integer_type, output_path, print_json, real)
 
 #: The largest frame rate of a FAP stream taken from a file.
 MAX_STREAM_FPS = 1000.0
@@ -40,10 +41,11 @@ def register(commands, bench) -> None:
                    help="FAPs to code with --model (default: the paper's 3 14 16 17 51 52 53 54)")
     g.add_argument("--kbps", type=real(0, 1000, lo_open=True), default=None,
                    help="rate target (kbit/s) with --model: per-segment fap_quant chosen to meet it")
-    g.add_argument("--max-skip", type=integer(0, 250), default=0,
-                   help="with --model: frames that may be skipped in a row (0: every frame, low delay)")
-    g.add_argument("--fill", choices=("linear", "hold"), default="linear",
-                   help="with --model: how the decoder fills skipped frames (linear: look-ahead)")
+    g.add_argument("--max-skip", type=integer_type(limits.MAX_SKIP), default=None,
+                   help="with --model: frames that may be skipped in a row, 0..14 (default 0: every frame, "
+                        "low delay)")
+    g.add_argument("--fill", choices=("linear", "hold"), default=None,
+                   help="with --model: how the decoder fills skipped frames (default linear: look-ahead)")
     q.set_defaults(func=cmd_encode)
 
     q = sub.add_parser("decode", help="decode a .fba bitstream to a .fap file")
@@ -62,7 +64,8 @@ def register(commands, bench) -> None:
     q.add_argument("--temporal", choices=("none", "kalman", "smoother", "rts"), default="none",
                    help="temporal regularisation of P: kalman (causal), smoother (fixed lag, --lag "
                         "frames of look-ahead), rts (whole stream); output at every frame")
-    q.add_argument("--lag", type=integer(0, 250), default=3, help="look-ahead of --temporal smoother (frames)")
+    q.add_argument("--lag", type=integer(0, 250), default=None,
+                   help="look-ahead of --temporal smoother (frames, default 3)")
     q.add_argument("--fill", choices=("hold", "linear"), default=None,
                    help="fill frames the stream skips (hold: causal; linear: look-ahead); output at every frame")
     q.set_defaults(func=cmd_interpret)
@@ -126,6 +129,8 @@ def cmd_info(args) -> int:
 
 
 def cmd_encode(args) -> int:
+    dependent_options(args, "--model", args.model is not None,
+                      {"faps": "--faps", "kbps": "--kbps", "max_skip": "--max-skip", "fill": "--fill"})
     if args.model is not None:
         return cmd_encode_model(args)
     from tracker.fap.codec import encode
@@ -146,6 +151,8 @@ def cmd_encode_model(args) -> int:
     from tracker.fap.model_coding import ModelOptions, encode_stream
     from tracker.fap.tables import PAPER_8_FAPS
     from tracker.cli.util import progress_callback
+    args.max_skip = 0 if args.max_skip is None else args.max_skip
+    args.fill = "linear" if args.fill is None else args.fill
     if args.kbps is None and not 1 <= args.quant <= 31:
         raise FapcloneError(f"--quant must be 1..31 with --model, got {args.quant}")
     s = read_stream(args.input)
@@ -184,6 +191,7 @@ def cmd_decode(args) -> int:
 def cmd_interpret(args) -> int:
     from tracker.fap.fapfile import write_fap
     from tracker.fap.interpret import Interpreter
+    dependent_options(args, "--temporal smoother", args.temporal == "smoother", {"lag": "--lag"})
     if args.temporal != "none" or args.fill is not None:
         return cmd_interpret_temporal(args)
     s = read_stream(args.input, need_frames=True)
@@ -203,7 +211,8 @@ def _decoder(args):
     from tracker.fap.smoothing import Decoder
     if args.temporal == "none":
         return Decoder("eq2", fill=args.fill or "hold")
-    return Decoder("kalman", lag={"kalman": 0, "smoother": args.lag, "rts": None}[args.temporal])
+    lag = 3 if args.lag is None else args.lag
+    return Decoder("kalman", lag={"kalman": 0, "smoother": lag, "rts": None}[args.temporal])
 
 
 def cmd_interpret_temporal(args) -> int:

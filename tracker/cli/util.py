@@ -235,6 +235,22 @@ def print_report(report: dict, compact: bool) -> None:
     sys.stdout.flush()
 
 
+def dependent_options(args, needed: str, present: bool, flags: dict[str, str]) -> None:
+    """Refuse options that only work with another (`--kbps needs --model`) when it is absent.
+
+    Args:
+        needed: the flag (or `--temporal smoother`) they need; present: whether it was given.
+        flags: argparse dest → flag of the dependent options; one counts as given when its value
+            is neither None nor False (declare their default None, so that an explicit default
+            value is seen too).
+    """
+    if present:
+        return
+    given = [flag for dest, flag in flags.items() if getattr(args, dest, None) not in (None, False)]
+    if given:
+        raise FapcloneError(f"{', '.join(given)} need{'s' if len(given) == 1 else ''} {needed}")
+
+
 def input_file(path: str, what: str = "input") -> Path:
     """Path of an existing file, or FapcloneError naming it."""
     p = Path(path)

@@ -91,8 +91,8 @@ class ModelOptions:
             raise ModelCodingError(f"fap_quant must be 1..31 for the model-aware encoder, got {self.quant}")
         if self.intra_period < 0:
             raise ModelCodingError("intra period must be >= 0")
-        if not 0 <= self.max_skip <= 14:
-            raise ModelCodingError(f"max_skip must be 0..14, got {self.max_skip}")
+        from tracker.limits import MAX_SKIP
+        MAX_SKIP.check("max_skip", self.max_skip, ModelCodingError)
         if not self.skip_weight >= 0:
             raise ModelCodingError(f"skip weight must be >= 0, got {self.skip_weight}")
         if self.fill not in FILLS:
