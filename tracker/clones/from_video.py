@@ -136,6 +136,7 @@ def clone_from_video(videos, name: str | None = None, options: FromVideoOptions 
     canonical = canonical_face(model_path)
     cameras = [_camera(tr, opt.fov_deg) for tr in landmarks]
     refs = usable_frames(landmarks, opt)
+    _check_frame_range(landmarks, refs, opt, videos)
     t1 = time.perf_counter()
     cap = landmark_capture(landmarks, refs, canonical.vertices, cameras)
     _check_capture(cap, opt, videos)
@@ -215,6 +216,19 @@ def usable_frames(tracks, opt: FromVideoOptions) -> list[tuple[int, int]]:
                 continue
             refs.append((v, n))
     return refs
+
+
+def _check_frame_range(tracks, refs, opt: FromVideoOptions, videos) -> None:
+    """A frame range past every video's end is a parameter error (not an empty capture); too few
+    usable frames is said before the capture is built."""
+    if opt.frames is not None and all(opt.frames[0] >= tr.n_frames for tr in tracks):
+        from tracker.limits import parameter_error
+        n = max(tr.n_frames for tr in tracks)
+        raise parameter_error("frames", f"{opt.frames[0]}:{opt.frames[1]} starts after the last frame "
+                                        f"({n} frames in {', '.join(videos)})", FromVideoError)
+    if len(refs) < opt.min_frames:
+        raise FromVideoError(f"{', '.join(videos)}: {len(refs)} usable frames (a face, upright, inside the image; "
+                             f"at least {opt.min_frames} are needed to build a clone)")
 
 
 def back_project(points: np.ndarray, camera, mm_per_px: float) -> np.ndarray:
