@@ -42,6 +42,7 @@ from render.clone import Clone
 from render.files import SEQUENCE_BOUNDS, Outputs, numeric_array, positive_number, read_npz
 from render.errors import FapcloneError
 
+from tracker.tracking.evidence import face_lost
 from tracker.tracking.fit import FitOptions, Fitter, State, predict, rough_state
 
 STATUS_OK, STATUS_INIT, STATUS_LOST, STATUS_FLAGGED = 0, 1, 2, 3
@@ -398,8 +399,12 @@ def track_videos(clone: Clone, cameras, video_paths, options: TrackOptions | Non
         else:
             tracker = Tracker(clone, cams, options)
         total = mv.frame_count if mv.frame_count and mv.frame_count > 0 else None
+        faceless = 0
         for images in mv:
             state, res, status = tracker.step(images)
+            found = landmarker is not None and tracker.landmarks[-1] is not None
+            if status != STATUS_LOST and face_lost(res, found, tracker.nme[-1] if found else None):
+                status, faceless = STATUS_LOST, faceless + 1       # no face evidence (tracking.evidence)
             if not rows["P"]:
                 t1, c1 = time.perf_counter(), time.process_time()        # the first frame is done
             rows["P"].append(state.P)
@@ -421,6 +426,7 @@ def track_videos(clone: Clone, cameras, video_paths, options: TrackOptions | Non
     extra = {}
     if landmarker is not None and all(lm is None for lm in tracker.landmarks):
         raise TrackError(f"{paths[0]}: no face found in any of its {F} frames")
+    outcome = _outcome(np.array(rows["status"]), faceless, paths)
     if landmarker is not None:
         nan = np.full((478, 3), np.nan, np.float32)
         extra = {"landmark_nme": np.array(tracker.nme, np.float64),
@@ -428,6 +434,8 @@ def track_videos(clone: Clone, cameras, video_paths, options: TrackOptions | Non
         extra["warnings"] = _landmark_warnings(clone, extra["landmark_nme"], np.array(rows["status"]), options)
         if tracker.multi_face_frames:
             extra["warnings"].insert(0, f"several faces in {tracker.multi_face_frames} frame(s): the largest was tracked")
+    if outcome:
+        extra["warnings"] = [outcome, *extra.get("warnings", [])]
     return {**extra, "P": np.array(rows["P"]), "rotation": so3_log_continuous(np.array(rows["rotation"])),
             "translation": np.array(rows["translation"]), "residual": np.array(rows["residual"], np.float64),
             "iterations": np.array(rows["iterations"], np.int32), "status": np.array(rows["status"], np.int8),
@@ -437,6 +445,23 @@ def track_videos(clone: Clone, cameras, video_paths, options: TrackOptions | Non
             "steady_fps": steady if F > 1 else 0.0, "steady_fps_cpu": steady_cpu if F > 1 else 0.0,
             "clone": clone.name, "views": [c.name for c in cams], "param_names": list(clone.param_names),
             "fit_sizes": [list(c.size) for c in getattr(tracker, "fitter", tracker).cameras]}
+
+
+#: Share of lost frames above which a track gets its one warning line.
+MOSTLY_LOST = 0.5
+
+
+def _outcome(status: np.ndarray, faceless: int, paths) -> str | None:
+    """The end-of-track check: TrackError when no frame could be tracked (every frame lost), one
+    warning line with the counts when most are lost, else None."""
+    F, lost = len(status), int((status == STATUS_LOST).sum())
+    why = f", {faceless} without face evidence" if faceless else ""
+    if lost == F:
+        raise TrackError(f"no frame could be tracked: all {F} frames of {paths[0]} lost{why} (is there a face, "
+                         f"large enough, in the video?)")
+    if lost > MOSTLY_LOST * F:
+        return f"{lost} of {F} frames lost{why}: the track holds the last tracked state there"
+    return None
 
 
 def _hold_leading_lost(rows: dict) -> None:
