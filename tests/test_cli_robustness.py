@@ -741,3 +741,209 @@ def test_mesh_export_with_companions_is_complete_and_creates_its_folder(tmp_path
     import trimesh
     m = trimesh.load(tmp_path / "new" / f"face{suffix}", process=False, force="mesh")
     assert len(m.vertices) > 1000 and partials(tmp_path) == []
+
+
+# ===================================================== issue 19: the new commands
+G = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "grid"
+
+
+def _noise_video(path: Path, frames: int = 12, size=(160, 120)) -> Path:
+    import cv2
+    w = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 25, size)
+    rng = np.random.default_rng(0)
+    for _ in range(frames):
+        w.write(rng.integers(0, 255, (size[1], size[0], 3), np.uint8))
+    w.release()
+    return path
+
+
+# ---- R1, R2: tracebacks
+@pytest.mark.parametrize("argv", [
+    lambda w, o: ["clone", "from-video", G / "bbaf2n.mpg", "-o", o / "x.npz", "--fov-deg", "1"],
+    lambda w, o: ["clone", "from-video", G / "bbaf2n.mpg", "-o", o / "x.npz", "--fov-deg", "1.5"],
+    lambda w, o: ["track", "--clone", "default", "--video", G / "bbaf2n.mpg", "-o", o / "t.npz", "--fov-deg", "1"],
+    lambda w, o: ["bench", "real", "--clips", G / "bbaf2n.mpg", "--fov-deg", "1.5"],
+    lambda w, o: ["demo", "--real", G / "bbaf2n.mpg", "--out", o / "d", "--fov-deg", "1"],
+    lambda w, o: ["convert", G / "bbaf2n.mpg", "--clone", "default", "--out", o / "c", "--fov-deg", "1"],
+], ids=["from-video-1", "from-video-1.5", "track", "bench-real", "demo-real", "convert"])
+def test_fov_below_what_the_solver_takes_is_a_usage_error(work, out, capfd, argv):
+    """R1: the lower bound of --fov-deg is what the PnP solver takes (tracker.limits.FOV_DEG)."""
+    from tracker.limits import FOV_DEG
+    err = refused(capfd, out, *argv(work, out), contains="argument --fov-deg")
+    assert f"[{FOV_DEG.lo:g}, {FOV_DEG.hi:g}]" in err
+
+
+def test_cv2_error_at_the_boundary_is_one_line(monkeypatch, capfd):
+    """R1: an OpenCV error escaping a solver is one line (not a traceback)."""
+    import cv2
+    import tracker.cli.fap as fap_cli
+
+    def boom(args):
+        cv2.solvePnP(np.zeros((0, 3)), np.zeros((0, 2)), np.eye(3), None)
+    monkeypatch.setattr(fap_cli, "cmd_info", boom)
+    rc, out, err = cli(capfd, "fap", "info", "x.fap")
+    assert_refused(rc, out, err, contains="OpenCV could not solve this input")
+
+
+@pytest.mark.slow
+def test_frames_past_the_end_is_one_line(out, capfd):
+    """R2: --frames 80:90 on a 75-frame clip (was an IndexError)."""
+    refused(capfd, out, "clone", "from-video", G / "bbaf2n.mpg", "-o", out / "x.npz", "--frames", "80:90",
+            contains="--frames 80:90 starts after the last frame (75 frames")
+
+
+# ---- R6: useless tracks
+def test_face_evidence_values():
+    """The correlation of the observed samples with the fitted prediction, from the fit's own
+    residual and contrast; lost without landmarks under MIN_FACE_EVIDENCE, with landmarks when
+    the fit cannot be compared with them."""
+    from types import SimpleNamespace as NS
+    from tracker.tracking.evidence import MIN_FACE_EVIDENCE, face_evidence, face_lost
+    assert face_evidence(0.0, 0.1) == 1.0 and face_evidence(0.1, 0.1) == 0.0 and face_evidence(0.2, 0.1) == 0.0
+    assert face_evidence(0.06, 0.1) == pytest.approx(0.8)
+    assert face_evidence(float("inf"), 0.1) == 0.0 and face_evidence(0.01, 0.0) == 0.0
+    real, noise = NS(residual=0.016, contrast=0.153), NS(residual=0.067, contrast=0.068)
+    assert not face_lost(real, False) and face_lost(noise, False) and face_lost(None, False)
+    assert not face_lost(noise, True, 0.02) and face_lost(real, True, float("nan"))
+    assert face_evidence(0.067, 0.068) < MIN_FACE_EVIDENCE < face_evidence(0.016, 0.153)
+
+
+def test_noise_video_without_landmarks_is_never_ok(tmp_path, capfd):
+    """R6: --landmarks off on pure noise: no frame is `ok`, so exit 2 with one line."""
+    v = _noise_video(tmp_path / "noise.avi")
+    refused(capfd, tmp_path, "track", "--clone", "default", "--video", v, "-o", tmp_path / "t.npz",
+            "--landmarks", "off", contains="no frame could be tracked: all 12 frames")
+
+
+def test_mostly_lost_track_is_one_counted_warning(work, tmp_path, capfd):
+    """R6: a recording whose last 7 of 10 frames are noise: exit 0, the tracked frames ok, the
+    noise frames lost, one warning line with the counts."""
+    import cv2
+    from tracker.rig.video import open_views
+    from tracker.tracking.track import STATUS_LOST, load_track
+    rec = tmp_path / "rec"
+    assert main(["synth", "--seconds", "0.4", "--width", "160", "--height", "120", "--out", str(rec)]) == 0
+    rng = np.random.default_rng(1)
+    for v in ("view0", "view1"):
+        with open_views([str(rec / f"{v}.mp4")]) as mv:
+            frames = [im for (im,) in mv]
+        w = cv2.VideoWriter(str(rec / f"{v}.avi"), cv2.VideoWriter_fourcc(*"MJPG"), 25, frames[0].shape[1::-1])
+        for k, im in enumerate(frames):
+            w.write(im if k < 3 else rng.integers(0, 255, im.shape, np.uint8))
+        w.release()
+    capfd.readouterr()
+    rc, out, err = cli(capfd, "track", "--calib", rec / "calib.json", "--video", rec / "view0.avi", "--video",
+                       rec / "view1.avi", "-o", tmp_path / "t.npz")
+    assert rc == 0, err
+    warn = [ln for ln in visible_lines(err) if "frames lost" in ln]
+    assert len(warn) == 1 and warn[0].startswith("fapclone: warning: ") and " of 10 frames lost" in warn[0], err
+    st = load_track(tmp_path / "t.npz")["status"]
+    assert (st[:3] != STATUS_LOST).all() and (st[3:] == STATUS_LOST).sum() >= 6, st
+
+
+def test_json_never_holds_nan_or_infinity(capsys):
+    from tracker.cli.util import json_ready, print_json, print_report
+    doc = {"a": float("inf"), "b": [np.float64("nan"), 1.5], "c": np.array([np.inf, 2.0]), "d": {"e": -np.inf}}
+    assert json_ready(doc) == {"a": None, "b": [None, 1.5], "c": [None, 2.0], "d": {"e": None}}
+    print_json(doc)
+    print_report(doc, compact=True)
+    text = capsys.readouterr().out
+    assert "Infinity" not in text and "NaN" not in text
+    first, second = text.split("\n}\n")
+    assert json.loads(first + "}") == json.loads(second) == json_ready(doc)
+
+
+# ---- R7: dependent options
+@pytest.mark.parametrize("extra,message", [
+    (["--kbps", "2"], "--kbps needs --model"),
+    (["--max-skip", "0"], "--max-skip needs --model"),
+    (["--faps", "3", "4"], "--faps needs --model"),
+    (["--fill", "linear"], "--fill needs --model"),
+    (["--kbps", "2", "--fill", "hold"], "--kbps, --fill need --model"),
+    (["--model", "default", "--max-skip", "15"], "argument --max-skip: must be an integer in 0..14"),
+])
+def test_fap_encode_dependent_options(work, out, capfd, extra, message):
+    refused(capfd, out, "fap", "encode", work / "s.fap", "-o", out / "x.fba", *extra, contains=message)
+
+
+def test_fap_encode_max_skip_bound_works(work, out, capfd):
+    """The advertised upper bound of --max-skip is one that works."""
+    rc, o, err = cli(capfd, "fap", "encode", work / "s.fap", "-o", out / "x.fba", "--model", "default",
+                     "--max-skip", "14", "--json")
+    assert rc == 0, err
+    assert json.loads(o)["max_skip"] == 14
+
+
+def test_interpret_lag_needs_smoother(work, out, capfd):
+    refused(capfd, out, "fap", "interpret", work / "s.fap", "--clone", "default", "-o", out / "i.fap", "--lag", "5",
+            contains="--lag needs --temporal smoother")
+    refused(capfd, out, "fap", "interpret", work / "s.fap", "--clone", "default", "-o", out / "i.fap", "--lag", "5",
+            "--temporal", "kalman", contains="--lag needs --temporal smoother")
+
+
+@pytest.mark.parametrize("extra", [["--quick"], ["--seconds", "3"]])
+def test_demo_real_refuses_synthetic_options(out, capfd, extra):
+    refused(capfd, out, "demo", "--real", G / "bbaf2n.mpg", "--out", out / "d", *extra,
+            contains="cannot be used with --real")
+
+
+# ---- R8: inputs checked before the work
+def test_demo_real_missing_transcripts_is_refused_first(out, capfd):
+    t0 = time.perf_counter()
+    refused(capfd, out, "demo", "--real", G / "bbaf2n.mpg", "--out", out / "d", "--transcripts", out / "missing.csv",
+            contains="transcripts file not found")
+    assert time.perf_counter() - t0 < 20          # not after the pipeline
+
+
+# ---- R9: a signal once the result is out
+def test_signal_after_the_command_returned_is_success(work, monkeypatch, capfd):
+    """R9: SIGTERM after the command published and returned (here: while the boundary reports
+    the warnings) changes nothing: status 0 and the report delivered."""
+    import tracker.cli as boundary
+    real_report = boundary._Warnings.report
+
+    def report_then_signal(self):
+        real_report(self)
+        os.kill(os.getpid(), signal.SIGTERM)
+        time.sleep(0.05)
+    monkeypatch.setattr(boundary._Warnings, "report", report_then_signal)
+    rc, out, err = cli(capfd, "fap", "info", work / "s.fap", "--json")
+    assert rc == 0, err
+    assert json.loads(out)["frames"] == 5 and "SIGTERM" not in err
+
+
+# ---- issue 20 item 3: limits owned by the library, flags only in the CLI
+def test_library_errors_name_parameters_and_the_cli_names_flags(capfd):
+    """The library raises with parameter names; the CLI shows the flag of the command run."""
+    from tracker.limits import FOV_DEG, ParameterError
+    from tracker.rig.calibration import CalibrationError, pinhole_camera
+    with pytest.raises(CalibrationError) as e:
+        pinhole_camera((64, 48), 1.0)
+    assert isinstance(e.value, ParameterError) and e.value.parameter == "fov_deg"
+    assert str(e.value).startswith("fov_deg must be a number in [5, 170]") and "--" not in str(e.value)
+    from tracker.tracking.fit import FitError, FitOptions
+    with pytest.raises(FitError, match="^device must be one of cpu"):
+        FitOptions(device="cuda")
+    from tracker.benchmarks import bench_iteration
+    with pytest.raises(ParameterError, match="^repeat must be an integer in 1..1000000, got 0"):
+        bench_iteration("default", 64, 48, repeat=0)
+    # the CLI: the flag of the command being run
+    rc, out, err = cli(capfd, "track", "--device", "cuda", "--calib", "x.json", "--video", "x.mp4", "-o", "t.npz")
+    assert rc == 2 and visible_lines(err) == ["fapclone: error: --device must be one of cpu, got 'cuda': the fitting "
+                                              "loop runs on the CPU only (compiled numba loops; at ~10k samples a "
+                                              "frame a GPU would wait on kernel launches)"], err
+    assert FOV_DEG.contains(5) and not FOV_DEG.contains(4.99) and not FOV_DEG.contains(float("nan"))
+
+
+def test_no_library_message_names_a_flag():
+    """Only tracker/cli/ speaks of flags: no `--flag` in a raise/warn outside it."""
+    import re
+    bad = []
+    for base in ("tracker", "render"):
+        for f in (ROOT / base).rglob("*.py"):
+            if "cli" in f.relative_to(ROOT).parts:
+                continue
+            text = f.read_text()
+            for m in re.finditer(r"(raise \w+|warnings\.warn|Error)\((f?\"[^\n]*?--[a-z][a-z-]+)", text):
+                bad.append(f"{f.relative_to(ROOT)}: {m.group(2)[:80]}")
+    assert bad == []

@@ -80,10 +80,10 @@ class Bound:
         """`an integer in 1..1024`, `a number in [5, 170]`, `a number > 0` …"""
         if self.integer:
             if self.lo is not None and self.hi is not None:
-                return f"an integer in {self.lo:g}..{self.hi:g}"
+                return f"an integer in {int(self.lo)}..{int(self.hi)}"
             if self.lo is not None:
-                return f"an integer >= {self.lo:g}"
-            return f"an integer <= {self.hi:g}" if self.hi is not None else "an integer"
+                return f"an integer >= {int(self.lo)}"
+            return f"an integer <= {int(self.hi)}" if self.hi is not None else "an integer"
         lo, hi = self.lo, self.hi
         if lo is None and hi is None:
             return "a number (finite)"

@@ -2,13 +2,12 @@
 (`tracker.demo.run_demo`; its steps are listed there)."""
 from __future__ import annotations
 
-import json
 import sys
 from pathlib import Path
 
 from render.errors import FapcloneError
 
-from tracker.cli.util import FOV_DEG, SEED, StageBars, input_path, integer, output_folder, real
+from tracker.cli.util import FOV_DEG, SEED, StageBars, input_path, integer, output_folder, print_json, real
 
 
 def register(commands, bench) -> None:
@@ -81,14 +80,14 @@ def cmd_demo(args) -> int:
     with StageBars() as bars:
         s = run_demo(out, seconds, args.seed, args.quant, on_progress=bars,
                      on_step=lambda name: print(f"fapclone demo: {name} …", file=sys.stderr, flush=True))
-    print(json.dumps(s, indent=2) if args.json else summary_text(s))
+    print_json(s) if args.json else print(summary_text(s))
     return 0
 
 
 def _cmd_real(args) -> int:
     from tracker.cli.util import input_file
     from tracker.demo import run_real_demo
-    given = [f for f, v in (("--quick", args.quick), ("--seconds", args.seconds)) if v not in (None, False)]
+    given = [f for f, v in (("--quick", args.quick), ("--seconds", args.seconds)) if v is not None and v is not False]
     if given:       # the synthetic demo's options: --real runs the whole clip
         raise FapcloneError(f"{' and '.join(given)} cannot be used with --real (the real demo runs the whole clip)")
     if args.transcripts is not None:        # checked before the work, not after it
@@ -104,5 +103,5 @@ def _cmd_real(args) -> int:
         m = run_real_demo(args.real, out, args.quant, args.fov_deg, args.landmarker, args.transcripts,
                           on_progress=bars,
                           on_step=lambda name: print(f"fapclone demo: {name} …", file=sys.stderr, flush=True))
-    print(json.dumps(m, indent=2) if args.json else real_summary_text(m))
+    print_json(m) if args.json else print(real_summary_text(m))
     return 0

@@ -220,16 +220,30 @@ def _json_default(o):
     raise TypeError(f"not JSON serialisable: {type(o).__name__}")
 
 
+def json_ready(obj):
+    """obj with numpy scalars and arrays, paths converted, and every NaN or infinite number as
+    None: what JSON can hold (`Infinity` and `NaN` are not JSON)."""
+    if isinstance(obj, dict):
+        return {k: json_ready(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [json_ready(v) for v in obj]
+    if isinstance(obj, (np.generic, np.ndarray, Path)):
+        return json_ready(_json_default(obj))
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    return obj
+
+
 def print_json(obj) -> None:
-    """Print obj as indented JSON on stdout (numpy scalars and arrays converted)."""
-    json.dump(obj, sys.stdout, indent=2, default=_json_default)
+    """Print obj as indented JSON on stdout (`json_ready`: NaN and infinities as null)."""
+    json.dump(json_ready(obj), sys.stdout, indent=2, default=_json_default, allow_nan=False)
     sys.stdout.write("\n")
 
 
 def print_report(report: dict, compact: bool) -> None:
     """A benchmark's report on stdout: one JSON line (`--json`, for scripts) or indented."""
     if compact:
-        print(json.dumps(report, default=_json_default))
+        print(json.dumps(json_ready(report), default=_json_default, allow_nan=False))
     else:
         print_json(report)
     sys.stdout.flush()
@@ -246,7 +260,8 @@ def dependent_options(args, needed: str, present: bool, flags: dict[str, str]) -
     """
     if present:
         return
-    given = [flag for dest, flag in flags.items() if getattr(args, dest, None) not in (None, False)]
+    given = [flag for dest, flag in flags.items()
+             if getattr(args, dest, None) is not None and getattr(args, dest) is not False]
     if given:
         raise FapcloneError(f"{', '.join(given)} need{'s' if len(given) == 1 else ''} {needed}")
 
