@@ -945,5 +945,6 @@ def test_no_library_message_names_a_flag():
                 continue
             text = f.read_text()
             for m in re.finditer(r"(raise \w+|warnings\.warn|Error)\((f?\"[^\n]*?--[a-z][a-z-]+)", text):
-                bad.append(f"{f.relative_to(ROOT)}: {m.group(2)[:80]}")
+                if "pip install" not in m.group(2):        # another program's flags
+                    bad.append(f"{f.relative_to(ROOT)}: {m.group(2)[:80]}")
     assert bad == []
