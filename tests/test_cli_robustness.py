@@ -762,7 +762,7 @@ def _noise_video(path: Path, frames: int = 12, size=(160, 120)) -> Path:
     lambda w, o: ["clone", "from-video", G / "bbaf2n.mpg", "-o", o / "x.npz", "--fov-deg", "1"],
     lambda w, o: ["clone", "from-video", G / "bbaf2n.mpg", "-o", o / "x.npz", "--fov-deg", "1.5"],
     lambda w, o: ["track", "--clone", "default", "--video", G / "bbaf2n.mpg", "-o", o / "t.npz", "--fov-deg", "1"],
-    lambda w, o: ["bench", "real", "--clips", G / "bbaf2n.mpg", "--fov-deg", "1.5"],
+    lambda w, o: ["bench", "real", "--video", G / "bbaf2n.mpg", "--fov-deg", "1.5"],
     lambda w, o: ["demo", "--real", G / "bbaf2n.mpg", "--out", o / "d", "--fov-deg", "1"],
     lambda w, o: ["convert", G / "bbaf2n.mpg", "--clone", "default", "--out", o / "c", "--fov-deg", "1"],
 ], ids=["from-video-1", "from-video-1.5", "track", "bench-real", "demo-real", "convert"])
@@ -948,3 +948,129 @@ def test_no_library_message_names_a_flag():
                 if "pip install" not in m.group(2):        # another program's flags
                     bad.append(f"{f.relative_to(ROOT)}: {m.group(2)[:80]}")
     assert bad == []
+
+
+
+# ---- every numeric option at and beyond its advertised bounds (hypothesis)
+def _numeric_options(path: list[str]) -> dict:
+    """flag → (lo, hi, lo_open, hi_open, integer, is_list) of the numeric options of a command."""
+    import argparse
+    p = build_parser()
+    for name in path:
+        p = next(a for a in p._actions if isinstance(a, argparse._SubParsersAction)).choices[name]
+    return {a.option_strings[-1]: (*a.type.bounds, getattr(a.type, "is_list", False)) for a in p._actions
+            if a.option_strings and hasattr(a.type, "bounds")}
+
+
+def _values(bounds):
+    """Values at, inside and beyond the bounds, and garbage."""
+    from hypothesis import strategies as st
+    lo, hi, lo_open, hi_open, integer, is_list = bounds
+    step = 1 if integer else 1e-6 * max(1.0, abs(lo or 0), abs(hi or 0))
+    edge = []
+    for v, is_open, sign in ((lo, lo_open, -1), (hi, hi_open, 1)):
+        if v is not None:
+            edge += [v, v + sign * step, v + sign * 1e6 * step]
+            if is_open:
+                edge.append(v - sign * step)
+    inside = (st.integers(int(lo if lo is not None else -100), int(hi if hi is not None else 100)) if integer else
+              st.floats(lo if lo is not None else -1e3, hi if hi is not None else 1e3, exclude_min=lo_open,
+                        exclude_max=hi_open, allow_nan=False))
+    one = st.one_of(st.sampled_from(edge), inside, st.sampled_from([float("nan"), float("inf"), "-inf", "1e400",
+                                                                     "", "x", "0x10", "1_0"]))
+    text = one.map(lambda v: str(int(v)) if integer and isinstance(v, float) and v == v and abs(v) < 1e18
+                   and v == int(v) else str(v))
+    if is_list:
+        return st.lists(text, min_size=1, max_size=4).map(",".join)
+    return text
+
+
+def _inside(bounds, text: str) -> bool:
+    lo, hi, lo_open, hi_open, integer, is_list = bounds
+    try:
+        vals = [int(t, 10) if integer else float(t) for t in text.split(",")] if is_list else \
+            [int(text, 10) if integer else float(text)]
+    except ValueError:
+        return False
+    import math
+    return all(math.isfinite(v) and (lo is None or (v > lo if lo_open else v >= lo))
+               and (hi is None or (v < hi if hi_open else v <= hi)) for v in vals)
+
+
+def _run_numeric_case(capfd, tmp, base, flag, bounds, value, check):
+    import shutil
+    o = tmp / "o"
+    if o.exists():
+        shutil.rmtree(o)
+    o.mkdir()
+    argv = [str(a).replace("{o}", str(o)) for a in base] + [f"{flag}={value}"]
+    rc, out, err = cli(capfd, *argv)
+    assert "Traceback" not in err, err
+    if rc == 0:
+        assert _inside(bounds, value), (flag, value, "accepted beyond its bounds")
+        check(o, out)
+    else:
+        assert_refused(rc, out, err)
+        if not _inside(bounds, value):
+            assert f"argument {flag}" in visible_lines(err)[0], err
+
+
+def _check_track(o, out):
+    from tracker.tracking.track import load_track
+    assert len(load_track(o / "t.npz")["P"]) == 5
+
+
+def _check_fba(o, out):
+    from tracker.fap.codec import decode
+    assert decode((o / "x.fba").read_bytes()).stream.n_frames == 5
+
+
+def _check_clone(o, out):
+    from render.clone import load
+    assert load(o / "x.npz").n_params > 0
+
+
+def _check_convert(o, out):
+    assert [r["status"] for r in json.loads((o / "c" / "manifest.json").read_text())["files"]] == ["ok"]
+
+
+def _check_json(o, out):
+    doc = json.loads(out)
+    assert isinstance(doc, dict)
+
+
+NUMERIC_COMMANDS = {
+    "track": (["track"], lambda w: ["track", "--calib", w / "rec" / "calib.json", "--video", w / "rec" / "view0.mp4",
+                                    "--video", w / "rec" / "view1.mp4", "-o", "{o}/t.npz"], _check_track, 12, False),
+    "fap encode": (["fap", "encode"], lambda w: ["fap", "encode", w / "s.fap", "-o", "{o}/x.fba"], _check_fba, 25, False),
+    "fap encode --model": (["fap", "encode"], lambda w: ["fap", "encode", w / "s.fap", "-o", "{o}/x.fba", "--model",
+                                                          "default"], _check_fba, 12, False),
+    "clone from-video": (["clone", "from-video"], lambda w: ["clone", "from-video", G / "bbaf2n.mpg", "-o", "{o}/x.npz",
+                                                             "--frames", "0:30"], _check_clone, 5, True),
+    "convert": (["convert"], lambda w: ["convert", w / "rec", "--clone", "default", "--out", "{o}/c", "--quiet"],
+                _check_convert, 5, True),
+    "bench real": (["bench", "real"], lambda w: ["bench", "real", "--video", G / "bbaf2n.mpg", "--json"], _check_json,
+                   2, True),
+}
+
+
+@pytest.mark.parametrize("command", [pytest.param(c, marks=[pytest.mark.slow] if NUMERIC_COMMANDS[c][4] else [])
+                                     for c in NUMERIC_COMMANDS])
+def test_numeric_options_at_and_beyond_their_bounds(work, tmp_path, capfd, command):
+    """Every numeric option of track, clone from-video, convert, fap encode and bench real, drawn
+    at, inside and beyond its advertised bounds (and garbage): exit 0 with a right result, or
+    exit 2 with one line; never a traceback; a value beyond the bounds never accepted."""
+    from hypothesis import HealthCheck, given, settings
+    from hypothesis import strategies as st
+    path, base, check, examples, _ = NUMERIC_COMMANDS[command]
+    options = _numeric_options(path)
+    assert options, command
+
+    @settings(max_examples=examples, deadline=None, derandomize=True, database=None,
+              suppress_health_check=list(HealthCheck))
+    @given(st.data())
+    def case(data):
+        flag = data.draw(st.sampled_from(sorted(options)), label="option")
+        value = data.draw(_values(options[flag]), label="value")
+        _run_numeric_case(capfd, tmp_path, base(work), flag, options[flag], value, check)
+    case()

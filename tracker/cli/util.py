@@ -109,6 +109,7 @@ def integer(lo: int | None = None, hi: int | None = None):
             raise argparse.ArgumentTypeError(f"must be an integer {_range(lo, hi)}, got {_shown(text)}")
         return v
     parse.__name__ = "integer"
+    parse.bounds = (lo, hi, False, False, True)      # read by the bounds tests
     return parse
 
 
@@ -126,6 +127,7 @@ def real(lo: float | None = None, hi: float | None = None, lo_open: bool = False
                                              f"got {_shown(text)}")
         return v
     parse.__name__ = "number"
+    parse.bounds = (lo, hi, lo_open, hi_open, False)
     return parse
 
 
@@ -140,6 +142,8 @@ def int_list(lo: int, hi: int, max_items: int = 256):
                                              f"got {_shown(text)}")
         return tuple(one(t.strip()) for t in items)
     parse.__name__ = "integer list"
+    parse.bounds = (lo, hi, False, False, True)
+    parse.is_list = True
     return parse
 
 
