@@ -281,8 +281,9 @@ class Outputs:
         target = Path(target)
         check_output(target, folder=True)
         self._prepare_folder(target)
+        remove_stale_staging(target)
         try:
-            staging = Path(tempfile.mkdtemp(prefix=".fapclone-staging.", suffix=PARTIAL, dir=target))
+            staging = Path(tempfile.mkdtemp(prefix=f"{STAGING_PREFIX}{os.getpid()}.", suffix=PARTIAL, dir=target))
         except OSError as e:
             raise output_error(target, e) from None
         self._folders.append((staging, target))
@@ -435,6 +436,38 @@ class Outputs:
                     self._prepare_folder(t.path.parent)
                 out.append(_Entry(t, src))
         return out
+
+
+#: Name of a staging folder: STAGING_PREFIX + the pid of the process that made it + "." + random + PARTIAL.
+STAGING_PREFIX = ".fapclone-staging."
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except OSError:          # another user's process: alive
+        return True
+    return True
+
+
+def remove_stale_staging(folder) -> int:
+    """Remove the staging folders in `folder` left by processes that no longer run (a killed
+    command: SIGKILL, a crash); returns how many. A staging folder of a running process is kept."""
+    n = 0
+    try:
+        entries = list(os.scandir(folder))
+    except OSError:
+        return 0
+    for e in entries:
+        if not (e.name.startswith(STAGING_PREFIX) and e.name.endswith(PARTIAL)):
+            continue
+        pid = e.name[len(STAGING_PREFIX):].split(".", 1)[0]
+        if pid.isdigit() and not _alive(int(pid)) and e.is_dir(follow_symlinks=False):
+            shutil.rmtree(e.path, ignore_errors=True)
+            n += 1
+    return n
 
 
 def _unlink(p: Path) -> None:

@@ -1074,3 +1074,37 @@ def test_numeric_options_at_and_beyond_their_bounds(work, tmp_path, capfd, comma
         value = data.draw(_values(options[flag]), label="value")
         _run_numeric_case(capfd, tmp_path, base(work), flag, options[flag], value, check)
     case()
+
+
+# ---- issue 19, "also seen"
+def test_stale_staging_of_a_killed_command_is_removed_by_a_rerun(tmp_path):
+    """A staging folder left by a killed process (here: a pid that does not run) is removed when
+    a new transaction stages in the same folder; one of a running process is kept."""
+    from render.files import STAGING_PREFIX, Outputs
+    target = tmp_path / "demo"
+    target.mkdir()
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
+    stale = target / f"{STAGING_PREFIX}{int(dead.stdout)}.abcd1234.partial"
+    (stale / "recording").mkdir(parents=True)
+    (stale / "recording" / "view0.mp4").write_bytes(b"x" * 100)
+    live = target / f"{STAGING_PREFIX}{os.getppid()}.efgh5678.partial"
+    live.mkdir()
+    with Outputs() as out:
+        stage = out.folder(target)
+        (stage / "a.txt").write_text("a")
+        assert stage.name.startswith(f"{STAGING_PREFIX}{os.getpid()}.")
+    assert not stale.exists() and live.is_dir() and (target / "a.txt").read_text() == "a"
+
+
+def test_clone_export_reports_on_stdout(tmp_path, capfd):
+    rc, out, err = cli(capfd, "clone", "export", "default", "-o", tmp_path / "x.obj")
+    assert rc == 0 and out.strip() == f"wrote {tmp_path / 'x.obj'}" and visible_lines(err) == [], (out, err)
+
+
+def test_calibration_rejections_are_one_counted_line():
+    from tracker.rig.calibrate import _counted
+    items = [f"left{k:02d}.jpg, right{k:02d}.jpg (3.{k} px stereo RMS)" for k in range(13)]
+    line = _counted("outlier pair left-right", items)
+    assert "\n" not in line and line.startswith("rejecting 13 outlier pair left-right(s): left00.jpg")
+    assert line.endswith("… (10 more)")
+    assert _counted("outlier image set", items[:1]) == f"rejecting 1 outlier image set: {items[0]}"

@@ -122,7 +122,7 @@ def cmd_export(a) -> int:
     else:
         raise FapcloneError(f"unsupported export format {out.suffix.lower()!r} (use .npz, "
                             f"{', '.join(MESH_SUFFIXES)})")
-    print(f"wrote {out}", file=sys.stderr)
+    print(f"wrote {out}")                 # the report, on stdout like every command's
     return 0
 
 

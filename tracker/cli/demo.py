@@ -103,5 +103,7 @@ def _cmd_real(args) -> int:
         m = run_real_demo(args.real, out, args.quant, args.fov_deg, args.landmarker, args.transcripts,
                           on_progress=bars,
                           on_step=lambda name: print(f"fapclone demo: {name} …", file=sys.stderr, flush=True))
+    for w in m.get("warnings", []):      # also on stderr (several faces, lost frames), not only in the summary
+        print(f"fapclone: warning: {w}", file=sys.stderr)
     print_json(m) if args.json else print(real_summary_text(m))
     return 0

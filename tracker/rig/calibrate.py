@@ -347,6 +347,12 @@ class RigCalibration:
         }
 
 
+def _counted(what: str, items: list[str], shown: int = 3) -> str:
+    """One warning line for several rejected items: `rejecting 13 outlier pairs: a (…), b (…), c (…), …`."""
+    more = f", … ({len(items) - shown} more)" if len(items) > shown else ""
+    return f"rejecting {len(items)} {what}{'(s)' if len(items) > 1 else ''}: {', '.join(items[:shown])}{more}"
+
+
 def _warn(msg: str) -> None:
     warnings.warn(msg, stacklevel=3)
 
@@ -519,7 +525,9 @@ def calibrate_rig(board: Board | str, sources: list[list[str]], views: list[View
 
     for i, why in sorted(outlier.items()):
         rejected.append({"files": kept_frames[i], "reason": f"outlier ({', '.join(why)})"})
-        warn(f"rejecting outlier image(s) {', '.join(kept_frames[i])}: RMS {', '.join(why)}")
+    if outlier:                          # one counted line (the details are in `rejected`)
+        warn(_counted("outlier image set", [f"{', '.join(kept_frames[i])} (RMS {', '.join(why)})"
+                                            for i, why in sorted(outlier.items())]))
 
     # extrinsics of each view against view 0
     stereo_rms = []
@@ -532,7 +540,9 @@ def calibrate_rig(board: Board | str, sources: list[list[str]], views: list[View
             used_in_stereo.discard(idx[j])
             rejected.append({"files": kept_frames[idx[j]],
                              "reason": f"stereo outlier {names[0]}-{names[vi]} ({e:.2f} px)"})
-            warn(f"rejecting outlier pair {', '.join(kept_frames[idx[j]])}: {e:.2f} px stereo RMS")
+        if rej:
+            warn(_counted(f"outlier pair {names[0]}-{names[vi]}",
+                          [f"{', '.join(kept_frames[idx[j]])} ({e:.2f} px stereo RMS)" for j, e in rej.items()]))
         stereo_rms.append(r)
         c = cameras[vi]
         cameras[vi] = Camera(K=c.K, dist=c.dist, R=R, t=T, size=c.size, roi=c.roi, flip=c.flip, name=c.name)
