@@ -1108,3 +1108,32 @@ def test_calibration_rejections_are_one_counted_line():
     assert "\n" not in line and line.startswith("rejecting 13 outlier pair left-right(s): left00.jpg")
     assert line.endswith("… (10 more)")
     assert _counted("outlier image set", items[:1]) == f"rejecting 1 outlier image set: {items[0]}"
+
+
+def _landmark_file(path: Path, frames: int, size=(W, H), scale: float = 1.0) -> Path:
+    from tracker.landmarks.detect import LandmarkTrack, save_landmarks
+    rng = np.random.default_rng(0)
+    pts = (rng.uniform(0, 1, (frames, 478, 3)) * [size[0], size[1], 1] * scale).astype(np.float32)
+    save_landmarks(path, LandmarkTrack(points=pts, blendshapes=np.zeros((frames, 1), np.float32),
+                                       blendshape_names=("x",), transforms=np.tile(np.eye(4, dtype=np.float32),
+                                                                                  (frames, 1, 1)),
+                                       detected=np.ones(frames, bool), n_faces=np.ones(frames, np.int16), fps=25.0,
+                                       size=size, source="test", model="test"))
+    return path
+
+
+@pytest.mark.parametrize("case,message", [
+    ("frames", "3 frames of landmarks for a 5-frame track"),
+    ("size", "landmarks of 128x96 images for a 64x48 video"),
+    ("1e30", "far outside the 64x48 image"),
+])
+def test_overlay_landmarks_cross_checked_first(work, tmp_path, capfd, case, message):
+    """R8: a landmark file of another frame count, image size, or with absurd coordinates."""
+    lm = {"frames": lambda: _landmark_file(tmp_path / "lm.npz", 3),
+          "size": lambda: _landmark_file(tmp_path / "lm.npz", 5, (128, 96)),
+          "1e30": lambda: _landmark_file(tmp_path / "lm.npz", 5, scale=1e30)}[case]()
+    out = tmp_path / "o"
+    out.mkdir()
+    refused(capfd, out, "overlay", "--calib", work / "rec" / "calib.json", "--video", work / "rec" / "view0.mp4",
+            "--video", work / "rec" / "view1.mp4", "--track", work / "track.npz", "--landmarks", lm,
+            "-o", out / "o.mp4", contains=message)

@@ -190,12 +190,32 @@ def cmd_overlay(args) -> int:
     lms = None
     if args.landmarks is not None:
         from tracker.landmarks.detect import load_landmarks
-        lms = load_landmarks(input_file(args.landmarks, "landmarks")).points
+        lt = load_landmarks(input_file(args.landmarks, "landmarks"))
+        _check_landmarks_match(lt, args.landmarks, len(tr["P"]), tuple(cal.cameras[0].size))
+        lms = lt.points
     with progress_callback("overlay") as bar:
         n = overlay_video(clone, cal, args.video, tr, args.output, args.alpha, not args.no_wireframe,
                           on_frame=bar, landmarks=lms)
     print_json({"frames": n, "output": args.output})
     return 0
+
+
+#: Landmarks farther than this many image sizes outside the image are refused (not drawable).
+LANDMARK_MARGIN = 4
+
+
+def _check_landmarks_match(lt, path, frames: int, size: tuple[int, int]) -> None:
+    """The landmark file belongs to this video and track: same frame count and image size,
+    coordinates near the image (checked before the work, issue 19 R8)."""
+    where = short_path(path)
+    if lt.n_frames != frames:
+        raise FapcloneError(f"{where}: {lt.n_frames} frames of landmarks for a {frames}-frame track")
+    if tuple(lt.size) != size:
+        raise FapcloneError(f"{where}: landmarks of {lt.size[0]}x{lt.size[1]} images for a {size[0]}x{size[1]} video")
+    pts = lt.points[lt.detected][..., :2]
+    if pts.size and float(np.abs(pts).max()) > LANDMARK_MARGIN * max(size):
+        raise FapcloneError(f"{where}: landmark coordinates up to {float(np.abs(pts).max()):.3g} px, far outside "
+                            f"the {size[0]}x{size[1]} image")
 
 
 def cmd_bench_track(args) -> int:
