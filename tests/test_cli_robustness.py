@@ -1137,3 +1137,17 @@ def test_overlay_landmarks_cross_checked_first(work, tmp_path, capfd, case, mess
     refused(capfd, out, "overlay", "--calib", work / "rec" / "calib.json", "--video", work / "rec" / "view0.mp4",
             "--video", work / "rec" / "view1.mp4", "--track", work / "track.npz", "--landmarks", lm,
             "-o", out / "o.mp4", contains=message)
+
+
+@pytest.mark.slow
+def test_full_disk_convert_publishes_both_manifests_or_neither(work, tmp_path):
+    """R5: convert into a full file system: the input fails (recorded), the manifest cannot be
+    written: one line, exit 2, and neither manifest file (never manifest.csv alone), no staging
+    folder, no output folder."""
+    r, listing = full_disk(tmp_path, ["convert", work / "rec", "--clone", "default", "--out", "{full}",
+                                      "--workers", "1", "--quiet"], size="256k")
+    assert "Traceback" not in r.stderr, r.stderr[-2000:]
+    lines = [ln for ln in visible_lines(r.stderr) if "dask dashboard" not in ln and "warning" not in ln]
+    assert r.returncode == 2 and len(lines) == 1 and "cannot write" in lines[0], r.stderr[-2000:]
+    assert set(listing) <= {".fapclone-probe"} and not any(".partial" in n or n.startswith("manifest") or n == "rec"
+                                                          for n in listing), listing

@@ -698,8 +698,10 @@ def convert_batch(client, jobs: list[Job], out, options: ConvertOptions | None =
         raise
     seconds = time.perf_counter() - t0
     rows = _rows(jobs, results)
-    manifest = write_manifest(out, rows, opt, clone)
-    remove_staging(jobs)
+    try:
+        manifest = write_manifest(out, rows, opt, clone)
+    finally:
+        remove_staging(jobs)
     counts = {s: sum(r.status == s for r in rows) for s in STATUSES}
     converted = [r for r in rows if r.status == "ok"]
     return BatchReport(rows, counts, seconds, 60.0 * len(converted) / seconds if converted and seconds > 0 else 0.0,
