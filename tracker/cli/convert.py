@@ -14,7 +14,7 @@ import sys
 import time
 from pathlib import Path
 
-from render.errors import FapcloneError, short_path
+from render.errors import short_path
 
 from tracker import limits
 from tracker.cli.util import FAP_QUANT, FOV_DEG, input_path, integer_type, output_folder, print_json, progress, \

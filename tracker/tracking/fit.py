@@ -42,11 +42,11 @@ import numpy as np
 from render.camera import Camera, sample_grid, scaled_camera, so3_exp, so3_log
 from render.clone import PARTS, Clone, face_geometry, vertex_normals
 from render.errors import FapcloneError
-
-from tracker.limits import DEVICES, check_choice
 from render.raster import edge_mask, grazing_mask, rasterize, visible_samples
 from render.shading import (HUBER, Evaluation, Samples, View, evaluate, key_textures, shading_basis,  # noqa: F401
                             surface_samples, texel_footprint)
+
+from tracker.limits import DEVICES, check_choice
 
 
 #: Smallest image side (pixels) of the top pyramid level.
