@@ -1151,3 +1151,20 @@ def test_full_disk_convert_publishes_both_manifests_or_neither(work, tmp_path):
     assert r.returncode == 2 and len(lines) == 1 and "cannot write" in lines[0], r.stderr[-2000:]
     assert set(listing) <= {".fapclone-probe"} and not any(".partial" in n or n.startswith("manifest") or n == "rec"
                                                           for n in listing), listing
+
+
+@pytest.fixture(scope="module")
+def bb_clone(tmp_path_factory):
+    """bbaf2n's own clone (clone from-video, the real MediaPipe model)."""
+    p = tmp_path_factory.mktemp("bb") / "bb.npz"
+    assert main(["clone", "from-video", str(G / "bbaf2n.mpg"), "-o", str(p)]) == 0
+    return p
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("extra", [["--fit-iod-px", "10"], ["--fov-deg", "170"]], ids=["fit-iod-px-10", "fov-170"])
+def test_useless_real_tracks_are_refused(bb_clone, tmp_path, capfd, extra):
+    """R6: every frame lost at a 10-px face (was exit 0, silent), and --fov-deg 170 where the fit
+    cannot be compared with the landmarks (was 'no face found in 10 of 10 frames' and 9 ok)."""
+    refused(capfd, tmp_path, "track", "--clone", bb_clone, "--video", G / "bbaf2n.mpg", "-o", tmp_path / "t.npz",
+            *extra, contains="no frame could be tracked: all 75 frames")
