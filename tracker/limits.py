@@ -15,7 +15,7 @@ from dataclasses import dataclass
 from render.errors import FapcloneError
 
 __all__ = ["Bound", "ParameterError", "parameter_error", "FOV_DEG", "IOD_MM", "FAP_QUANT", "WORKERS", "TEXTURE_SIZE",
-           "SCHEDULER_TIMEOUT_S", "BENCH_IMAGE_EDGE", "BENCH_REPEAT", "BENCH_FRAMES", "WORKER_MEMORY_MIB",
+           "SCHEDULER_TIMEOUT_S", "IMAGE_EDGE", "COUNT", "DEVICES", "BENCH_IMAGE_EDGE", "BENCH_REPEAT", "BENCH_FRAMES", "WORKER_MEMORY_MIB",
            "WORKERS_PER_CORE", "MAX_SKIP", "check_choice"]
 
 
@@ -130,11 +130,11 @@ TEXTURE_SIZE = Bound(128, 4096, integer=True)
 SCHEDULER_TIMEOUT_S = Bound(0, 3600, lo_open=True, unit="s")
 #: Devices of the fitting loop (numpy + compiled numba code).
 DEVICES = ("cpu",)
-#: Image edges of the tracking benchmark's recording, pixels.
-BENCH_IMAGE_EDGE = Bound(16, 4096, integer=True, unit="px")
-#: Repetitions of a timed benchmark.
-BENCH_REPEAT = Bound(1, 1_000_000, integer=True)
-#: Frames of a benchmark.
-BENCH_FRAMES = Bound(1, 1_000_000, integer=True)
+#: An image edge (a recording's width or height), pixels.
+IMAGE_EDGE = Bound(16, 4096, integer=True, unit="px")
+#: A count of frames or repetitions.
+COUNT = Bound(1, 1_000_000, integer=True)
+#: Image edges of the tracking benchmark's recording; its repetitions; a benchmark's frames.
+BENCH_IMAGE_EDGE, BENCH_REPEAT, BENCH_FRAMES = IMAGE_EDGE, COUNT, COUNT
 #: Frames a FAP model-based encoder may skip in a row (its skip counter).
 MAX_SKIP = Bound(0, 14, integer=True)

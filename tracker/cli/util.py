@@ -203,11 +203,11 @@ def _interval(lo, hi, lo_open, hi_open) -> str:
 SEED = integer(0, 2 ** 32 - 1)
 FPS = real(0, 1000, lo_open=True)                 # frames per second
 OPACITY = real(0, 1)                              # overlay alpha
-IMAGE_EDGE = integer(16, 4096)                    # pixels
+IMAGE_EDGE = integer_type(limits.IMAGE_EDGE)      # pixels
 SECONDS = real(0, 3600, lo_open=True)             # a recording's length
 FAP_QUANT = integer_type(limits.FAP_QUANT)
 INTRA_PERIOD = integer(0, 100_000)
-COUNT = integer(1, 1_000_000)                     # frames, repetitions
+COUNT = integer_type(limits.COUNT)                # frames, repetitions
 FOV_DEG = real_type(limits.FOV_DEG)               # horizontal field of view of an uncalibrated video
 IOD_MM = real_type(limits.IOD_MM)                 # a speaker's pupil distance
 WEIGHT = real(0, 1000)                            # a cost term's weight
