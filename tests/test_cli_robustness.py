@@ -1168,3 +1168,4 @@ def test_useless_real_tracks_are_refused(bb_clone, tmp_path, capfd, extra):
     cannot be compared with the landmarks (was 'no face found in 10 of 10 frames' and 9 ok)."""
     refused(capfd, tmp_path, "track", "--clone", bb_clone, "--video", G / "bbaf2n.mpg", "-o", tmp_path / "t.npz",
             *extra, contains="no frame could be tracked: all 75 frames")
+
