@@ -741,3 +741,431 @@ def test_mesh_export_with_companions_is_complete_and_creates_its_folder(tmp_path
     import trimesh
     m = trimesh.load(tmp_path / "new" / f"face{suffix}", process=False, force="mesh")
     assert len(m.vertices) > 1000 and partials(tmp_path) == []
+
+
+# ===================================================== issue 19: the new commands
+G = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "grid"
+
+
+def _noise_video(path: Path, frames: int = 12, size=(160, 120)) -> Path:
+    import cv2
+    w = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 25, size)
+    rng = np.random.default_rng(0)
+    for _ in range(frames):
+        w.write(rng.integers(0, 255, (size[1], size[0], 3), np.uint8))
+    w.release()
+    return path
+
+
+# ---- R1, R2: tracebacks
+@pytest.mark.parametrize("argv", [
+    lambda w, o: ["clone", "from-video", G / "bbaf2n.mpg", "-o", o / "x.npz", "--fov-deg", "1"],
+    lambda w, o: ["clone", "from-video", G / "bbaf2n.mpg", "-o", o / "x.npz", "--fov-deg", "1.5"],
+    lambda w, o: ["track", "--clone", "default", "--video", G / "bbaf2n.mpg", "-o", o / "t.npz", "--fov-deg", "1"],
+    lambda w, o: ["bench", "real", "--video", G / "bbaf2n.mpg", "--fov-deg", "1.5"],
+    lambda w, o: ["demo", "--real", G / "bbaf2n.mpg", "--out", o / "d", "--fov-deg", "1"],
+    lambda w, o: ["convert", G / "bbaf2n.mpg", "--clone", "default", "--out", o / "c", "--fov-deg", "1"],
+], ids=["from-video-1", "from-video-1.5", "track", "bench-real", "demo-real", "convert"])
+def test_fov_below_what_the_solver_takes_is_a_usage_error(work, out, capfd, argv):
+    """R1: the lower bound of --fov-deg is what the PnP solver takes (tracker.limits.FOV_DEG)."""
+    from tracker.limits import FOV_DEG
+    err = refused(capfd, out, *argv(work, out), contains="argument --fov-deg")
+    assert f"[{FOV_DEG.lo:g}, {FOV_DEG.hi:g}]" in err
+
+
+def test_cv2_error_at_the_boundary_is_one_line(monkeypatch, capfd):
+    """R1: an OpenCV error escaping a solver is one line (not a traceback)."""
+    import cv2
+    import tracker.cli.fap as fap_cli
+
+    def boom(args):
+        cv2.solvePnP(np.zeros((0, 3)), np.zeros((0, 2)), np.eye(3), None)
+    monkeypatch.setattr(fap_cli, "cmd_info", boom)
+    rc, out, err = cli(capfd, "fap", "info", "x.fap")
+    assert_refused(rc, out, err, contains="OpenCV could not solve this input")
+
+
+@pytest.mark.slow
+def test_frames_past_the_end_is_one_line(out, capfd):
+    """R2: --frames 80:90 on a 75-frame clip (was an IndexError)."""
+    refused(capfd, out, "clone", "from-video", G / "bbaf2n.mpg", "-o", out / "x.npz", "--frames", "80:90",
+            contains="--frames 80:90 starts after the last frame (75 frames")
+
+
+# ---- R6: useless tracks
+def test_face_evidence_values():
+    """The correlation of the observed samples with the fitted prediction, from the fit's own
+    residual and contrast; lost without landmarks under MIN_FACE_EVIDENCE, with landmarks when
+    the fit cannot be compared with them."""
+    from types import SimpleNamespace as NS
+    from tracker.tracking.evidence import MIN_FACE_EVIDENCE, face_evidence, face_lost
+    assert face_evidence(0.0, 0.1) == 1.0 and face_evidence(0.1, 0.1) == 0.0 and face_evidence(0.2, 0.1) == 0.0
+    assert face_evidence(0.06, 0.1) == pytest.approx(0.8)
+    assert face_evidence(float("inf"), 0.1) == 0.0 and face_evidence(0.01, 0.0) == 0.0
+    real, noise = NS(residual=0.016, contrast=0.153), NS(residual=0.067, contrast=0.068)
+    assert not face_lost(real, False) and face_lost(noise, False) and face_lost(None, False)
+    assert not face_lost(noise, True, 0.02) and face_lost(real, True, float("nan"))
+    assert face_evidence(0.067, 0.068) < MIN_FACE_EVIDENCE < face_evidence(0.016, 0.153)
+
+
+def test_noise_video_without_landmarks_is_never_ok(tmp_path, capfd):
+    """R6: --landmarks off on pure noise: no frame is `ok`, so exit 2 with one line."""
+    v = _noise_video(tmp_path / "noise.avi")
+    refused(capfd, tmp_path, "track", "--clone", "default", "--video", v, "-o", tmp_path / "t.npz",
+            "--landmarks", "off", contains="no frame could be tracked: all 12 frames")
+
+
+def test_mostly_lost_track_is_one_counted_warning(work, tmp_path, capfd):
+    """R6: a recording whose last 7 of 10 frames are noise: exit 0, the tracked frames ok, the
+    noise frames lost, one warning line with the counts."""
+    import cv2
+    from tracker.rig.video import open_views
+    from tracker.tracking.track import STATUS_LOST, load_track
+    rec = tmp_path / "rec"
+    assert main(["synth", "--seconds", "0.4", "--width", "160", "--height", "120", "--out", str(rec)]) == 0
+    rng = np.random.default_rng(1)
+    for v in ("view0", "view1"):
+        with open_views([str(rec / f"{v}.mp4")]) as mv:
+            frames = [im for (im,) in mv]
+        w = cv2.VideoWriter(str(rec / f"{v}.avi"), cv2.VideoWriter_fourcc(*"MJPG"), 25, frames[0].shape[1::-1])
+        for k, im in enumerate(frames):
+            w.write(im if k < 3 else rng.integers(0, 255, im.shape, np.uint8))
+        w.release()
+    capfd.readouterr()
+    rc, out, err = cli(capfd, "track", "--calib", rec / "calib.json", "--video", rec / "view0.avi", "--video",
+                       rec / "view1.avi", "-o", tmp_path / "t.npz")
+    assert rc == 0, err
+    warn = [ln for ln in visible_lines(err) if "frames lost" in ln]
+    assert len(warn) == 1 and warn[0].startswith("fapclone: warning: ") and " of 10 frames lost" in warn[0], err
+    st = load_track(tmp_path / "t.npz")["status"]
+    assert (st[:3] != STATUS_LOST).all() and (st[3:] == STATUS_LOST).sum() >= 6, st
+
+
+def test_json_never_holds_nan_or_infinity(capsys):
+    from tracker.cli.util import json_ready, print_json, print_report
+    doc = {"a": float("inf"), "b": [np.float64("nan"), 1.5], "c": np.array([np.inf, 2.0]), "d": {"e": -np.inf}}
+    assert json_ready(doc) == {"a": None, "b": [None, 1.5], "c": [None, 2.0], "d": {"e": None}}
+    print_json(doc)
+    print_report(doc, compact=True)
+    text = capsys.readouterr().out
+    assert "Infinity" not in text and "NaN" not in text
+    first, second = text.split("\n}\n")
+    assert json.loads(first + "}") == json.loads(second) == json_ready(doc)
+
+
+# ---- R7: dependent options
+@pytest.mark.parametrize("extra,message", [
+    (["--kbps", "2"], "--kbps needs --model"),
+    (["--max-skip", "0"], "--max-skip needs --model"),
+    (["--faps", "3", "4"], "--faps needs --model"),
+    (["--fill", "linear"], "--fill needs --model"),
+    (["--kbps", "2", "--fill", "hold"], "--kbps, --fill need --model"),
+    (["--model", "default", "--max-skip", "15"], "argument --max-skip: must be an integer in 0..14"),
+])
+def test_fap_encode_dependent_options(work, out, capfd, extra, message):
+    refused(capfd, out, "fap", "encode", work / "s.fap", "-o", out / "x.fba", *extra, contains=message)
+
+
+def test_fap_encode_max_skip_bound_works(work, out, capfd):
+    """The advertised upper bound of --max-skip is one that works."""
+    rc, o, err = cli(capfd, "fap", "encode", work / "s.fap", "-o", out / "x.fba", "--model", "default",
+                     "--max-skip", "14", "--json")
+    assert rc == 0, err
+    assert json.loads(o)["max_skip"] == 14
+
+
+def test_interpret_lag_needs_smoother(work, out, capfd):
+    refused(capfd, out, "fap", "interpret", work / "s.fap", "--clone", "default", "-o", out / "i.fap", "--lag", "5",
+            contains="--lag needs --temporal smoother")
+    refused(capfd, out, "fap", "interpret", work / "s.fap", "--clone", "default", "-o", out / "i.fap", "--lag", "5",
+            "--temporal", "kalman", contains="--lag needs --temporal smoother")
+
+
+@pytest.mark.parametrize("extra", [["--quick"], ["--seconds", "3"]])
+def test_demo_real_refuses_synthetic_options(out, capfd, extra):
+    refused(capfd, out, "demo", "--real", G / "bbaf2n.mpg", "--out", out / "d", *extra,
+            contains="cannot be used with --real")
+
+
+# ---- R8: inputs checked before the work
+def test_demo_real_missing_transcripts_is_refused_first(out, capfd):
+    t0 = time.perf_counter()
+    refused(capfd, out, "demo", "--real", G / "bbaf2n.mpg", "--out", out / "d", "--transcripts", out / "missing.csv",
+            contains="transcripts file not found")
+    assert time.perf_counter() - t0 < 20          # not after the pipeline
+
+
+# ---- R9: a signal once the result is out
+def test_signal_after_the_command_returned_is_success(work, monkeypatch, capfd):
+    """R9: SIGTERM after the command published and returned (here: while the boundary reports
+    the warnings) changes nothing: status 0 and the report delivered."""
+    import tracker.cli as boundary
+    real_report = boundary._Warnings.report
+
+    def report_then_signal(self):
+        real_report(self)
+        os.kill(os.getpid(), signal.SIGTERM)
+        time.sleep(0.05)
+    monkeypatch.setattr(boundary._Warnings, "report", report_then_signal)
+    rc, out, err = cli(capfd, "fap", "info", work / "s.fap", "--json")
+    assert rc == 0, err
+    assert json.loads(out)["frames"] == 5 and "SIGTERM" not in err
+
+
+# ---- issue 20 item 3: limits owned by the library, flags only in the CLI
+def test_library_errors_name_parameters_and_the_cli_names_flags(capfd):
+    """The library raises with parameter names; the CLI shows the flag of the command run."""
+    from tracker.limits import FOV_DEG, ParameterError
+    from tracker.rig.calibration import CalibrationError, pinhole_camera
+    with pytest.raises(CalibrationError) as e:
+        pinhole_camera((64, 48), 1.0)
+    assert isinstance(e.value, ParameterError) and e.value.parameter == "fov_deg"
+    assert str(e.value).startswith("fov_deg must be a number in [5, 170]") and "--" not in str(e.value)
+    from tracker.tracking.fit import FitError, FitOptions
+    with pytest.raises(FitError, match="^device must be one of cpu"):
+        FitOptions(device="cuda")
+    from tracker.benchmarks import bench_iteration
+    with pytest.raises(ParameterError, match="^repeat must be an integer in 1..1000000, got 0"):
+        bench_iteration("default", 64, 48, repeat=0)
+    # the CLI: the flag of the command being run
+    rc, out, err = cli(capfd, "track", "--device", "cuda", "--calib", "x.json", "--video", "x.mp4", "-o", "t.npz")
+    assert rc == 2 and visible_lines(err) == ["fapclone: error: --device must be one of cpu, got 'cuda': the fitting "
+                                              "loop runs on the CPU only (compiled numba loops; at ~10k samples a "
+                                              "frame a GPU would wait on kernel launches)"], err
+    assert FOV_DEG.contains(5) and not FOV_DEG.contains(4.99) and not FOV_DEG.contains(float("nan"))
+
+
+def test_no_library_message_names_a_flag():
+    """Only tracker/cli/ speaks of flags: no `--flag` in a raise/warn outside it."""
+    import re
+    bad = []
+    for base in ("tracker", "render"):
+        for f in (ROOT / base).rglob("*.py"):
+            if "cli" in f.relative_to(ROOT).parts:
+                continue
+            text = f.read_text()
+            for m in re.finditer(r"(raise \w+|warnings\.warn|Error)\((f?\"[^\n]*?--[a-z][a-z-]+)", text):
+                if "pip install" not in m.group(2):        # another program's flags
+                    bad.append(f"{f.relative_to(ROOT)}: {m.group(2)[:80]}")
+    assert bad == []
+
+
+
+# ---- every numeric option at and beyond its advertised bounds (hypothesis)
+def _numeric_options(path: list[str]) -> dict:
+    """flag → (lo, hi, lo_open, hi_open, integer, is_list) of the numeric options of a command."""
+    import argparse
+    p = build_parser()
+    for name in path:
+        p = next(a for a in p._actions if isinstance(a, argparse._SubParsersAction)).choices[name]
+    return {a.option_strings[-1]: (*a.type.bounds, getattr(a.type, "is_list", False)) for a in p._actions
+            if a.option_strings and hasattr(a.type, "bounds")}
+
+
+def _values(bounds):
+    """Values at, inside and beyond the bounds, and garbage."""
+    from hypothesis import strategies as st
+    lo, hi, lo_open, hi_open, integer, is_list = bounds
+    step = 1 if integer else 1e-6 * max(1.0, abs(lo or 0), abs(hi or 0))
+    edge = []
+    for v, is_open, sign in ((lo, lo_open, -1), (hi, hi_open, 1)):
+        if v is not None:
+            edge += [v, v + sign * step, v + sign * 1e6 * step]
+            if is_open:
+                edge.append(v - sign * step)
+    inside = (st.integers(int(lo if lo is not None else -100), int(hi if hi is not None else 100)) if integer else
+              st.floats(lo if lo is not None else -1e3, hi if hi is not None else 1e3, exclude_min=lo_open,
+                        exclude_max=hi_open, allow_nan=False))
+    one = st.one_of(st.sampled_from(edge), inside, st.sampled_from([float("nan"), float("inf"), "-inf", "1e400",
+                                                                     "", "x", "0x10", "1_0"]))
+    text = one.map(lambda v: str(int(v)) if integer and isinstance(v, float) and v == v and abs(v) < 1e18
+                   and v == int(v) else str(v))
+    if is_list:
+        return st.lists(text, min_size=1, max_size=4).map(",".join)
+    return text
+
+
+def _inside(bounds, text: str) -> bool:
+    lo, hi, lo_open, hi_open, integer, is_list = bounds
+    try:
+        vals = [int(t, 10) if integer else float(t) for t in text.split(",")] if is_list else \
+            [int(text, 10) if integer else float(text)]
+    except ValueError:
+        return False
+    import math
+    return all(math.isfinite(v) and (lo is None or (v > lo if lo_open else v >= lo))
+               and (hi is None or (v < hi if hi_open else v <= hi)) for v in vals)
+
+
+def _run_numeric_case(capfd, tmp, base, flag, bounds, value, check):
+    import shutil
+    o = tmp / "o"
+    if o.exists():
+        shutil.rmtree(o)
+    o.mkdir()
+    argv = [str(a).replace("{o}", str(o)) for a in base] + [f"{flag}={value}"]
+    rc, out, err = cli(capfd, *argv)
+    assert "Traceback" not in err, err
+    if rc == 0:
+        assert _inside(bounds, value), (flag, value, "accepted beyond its bounds")
+        check(o, out)
+    else:
+        assert_refused(rc, out, err)
+        if not _inside(bounds, value):
+            assert f"argument {flag}" in visible_lines(err)[0], err
+
+
+def _check_track(o, out):
+    from tracker.tracking.track import load_track
+    assert len(load_track(o / "t.npz")["P"]) == 5
+
+
+def _check_fba(o, out):
+    from tracker.fap.codec import decode
+    assert decode((o / "x.fba").read_bytes()).stream.n_frames == 5
+
+
+def _check_clone(o, out):
+    from render.clone import load
+    assert load(o / "x.npz").n_params > 0
+
+
+def _check_convert(o, out):
+    assert [r["status"] for r in json.loads((o / "c" / "manifest.json").read_text())["files"]] == ["ok"]
+
+
+def _check_json(o, out):
+    doc = json.loads(out)
+    assert isinstance(doc, dict)
+
+
+NUMERIC_COMMANDS = {
+    "track": (["track"], lambda w: ["track", "--calib", w / "rec" / "calib.json", "--video", w / "rec" / "view0.mp4",
+                                    "--video", w / "rec" / "view1.mp4", "-o", "{o}/t.npz"], _check_track, 12, False),
+    "fap encode": (["fap", "encode"], lambda w: ["fap", "encode", w / "s.fap", "-o", "{o}/x.fba"], _check_fba, 25, False),
+    "fap encode --model": (["fap", "encode"], lambda w: ["fap", "encode", w / "s.fap", "-o", "{o}/x.fba", "--model",
+                                                          "default"], _check_fba, 12, False),
+    "clone from-video": (["clone", "from-video"], lambda w: ["clone", "from-video", G / "bbaf2n.mpg", "-o", "{o}/x.npz",
+                                                             "--frames", "0:30"], _check_clone, 5, True),
+    "convert": (["convert"], lambda w: ["convert", w / "rec", "--clone", "default", "--out", "{o}/c", "--quiet"],
+                _check_convert, 5, True),
+    "bench real": (["bench", "real"], lambda w: ["bench", "real", "--video", G / "bbaf2n.mpg", "--json"], _check_json,
+                   2, True),
+}
+
+
+@pytest.mark.parametrize("command", [pytest.param(c, marks=[pytest.mark.slow] if NUMERIC_COMMANDS[c][4] else [])
+                                     for c in NUMERIC_COMMANDS])
+def test_numeric_options_at_and_beyond_their_bounds(work, tmp_path, capfd, command):
+    """Every numeric option of track, clone from-video, convert, fap encode and bench real, drawn
+    at, inside and beyond its advertised bounds (and garbage): exit 0 with a right result, or
+    exit 2 with one line; never a traceback; a value beyond the bounds never accepted."""
+    from hypothesis import HealthCheck, given, settings
+    from hypothesis import strategies as st
+    path, base, check, examples, _ = NUMERIC_COMMANDS[command]
+    options = _numeric_options(path)
+    assert options, command
+
+    @settings(max_examples=examples, deadline=None, derandomize=True, database=None,
+              suppress_health_check=list(HealthCheck))
+    @given(st.data())
+    def case(data):
+        flag = data.draw(st.sampled_from(sorted(options)), label="option")
+        value = data.draw(_values(options[flag]), label="value")
+        _run_numeric_case(capfd, tmp_path, base(work), flag, options[flag], value, check)
+    case()
+
+
+# ---- issue 19, "also seen"
+def test_stale_staging_of_a_killed_command_is_removed_by_a_rerun(tmp_path):
+    """A staging folder left by a killed process (here: a pid that does not run) is removed when
+    a new transaction stages in the same folder; one of a running process is kept."""
+    from render.files import STAGING_PREFIX, Outputs
+    target = tmp_path / "demo"
+    target.mkdir()
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
+    stale = target / f"{STAGING_PREFIX}{int(dead.stdout)}.abcd1234.partial"
+    (stale / "recording").mkdir(parents=True)
+    (stale / "recording" / "view0.mp4").write_bytes(b"x" * 100)
+    live = target / f"{STAGING_PREFIX}{os.getppid()}.efgh5678.partial"
+    live.mkdir()
+    with Outputs() as out:
+        stage = out.folder(target)
+        (stage / "a.txt").write_text("a")
+        assert stage.name.startswith(f"{STAGING_PREFIX}{os.getpid()}.")
+    assert not stale.exists() and live.is_dir() and (target / "a.txt").read_text() == "a"
+
+
+def test_clone_export_reports_on_stdout(tmp_path, capfd):
+    rc, out, err = cli(capfd, "clone", "export", "default", "-o", tmp_path / "x.obj")
+    assert rc == 0 and out.strip() == f"wrote {tmp_path / 'x.obj'}" and visible_lines(err) == [], (out, err)
+
+
+def test_calibration_rejections_are_one_counted_line():
+    from tracker.rig.calibrate import _counted
+    items = [f"left{k:02d}.jpg, right{k:02d}.jpg (3.{k} px stereo RMS)" for k in range(13)]
+    line = _counted("outlier pair left-right", items)
+    assert "\n" not in line and line.startswith("rejecting 13 outlier pair left-right(s): left00.jpg")
+    assert line.endswith("… (10 more)")
+    assert _counted("outlier image set", items[:1]) == f"rejecting 1 outlier image set: {items[0]}"
+
+
+def _landmark_file(path: Path, frames: int, size=(W, H), scale: float = 1.0) -> Path:
+    from tracker.landmarks.detect import LandmarkTrack, save_landmarks
+    rng = np.random.default_rng(0)
+    pts = (rng.uniform(0, 1, (frames, 478, 3)) * [size[0], size[1], 1] * scale).astype(np.float32)
+    save_landmarks(path, LandmarkTrack(points=pts, blendshapes=np.zeros((frames, 1), np.float32),
+                                       blendshape_names=("x",), transforms=np.tile(np.eye(4, dtype=np.float32),
+                                                                                  (frames, 1, 1)),
+                                       detected=np.ones(frames, bool), n_faces=np.ones(frames, np.int16), fps=25.0,
+                                       size=size, source="test", model="test"))
+    return path
+
+
+@pytest.mark.parametrize("case,message", [
+    ("frames", "3 frames of landmarks for a 5-frame track"),
+    ("size", "landmarks of 128x96 images for a 64x48 video"),
+    ("1e30", "far outside the 64x48 image"),
+])
+def test_overlay_landmarks_cross_checked_first(work, tmp_path, capfd, case, message):
+    """R8: a landmark file of another frame count, image size, or with absurd coordinates."""
+    lm = {"frames": lambda: _landmark_file(tmp_path / "lm.npz", 3),
+          "size": lambda: _landmark_file(tmp_path / "lm.npz", 5, (128, 96)),
+          "1e30": lambda: _landmark_file(tmp_path / "lm.npz", 5, scale=1e30)}[case]()
+    out = tmp_path / "o"
+    out.mkdir()
+    refused(capfd, out, "overlay", "--calib", work / "rec" / "calib.json", "--video", work / "rec" / "view0.mp4",
+            "--video", work / "rec" / "view1.mp4", "--track", work / "track.npz", "--landmarks", lm,
+            "-o", out / "o.mp4", contains=message)
+
+
+@pytest.mark.slow
+def test_full_disk_convert_publishes_both_manifests_or_neither(work, tmp_path):
+    """R5: convert into a full file system: the input fails (recorded), the manifest cannot be
+    written: one line, exit 2, and neither manifest file (never manifest.csv alone), no staging
+    folder, no output folder."""
+    r, listing = full_disk(tmp_path, ["convert", work / "rec", "--clone", "default", "--out", "{full}",
+                                      "--workers", "1", "--quiet"], size="256k")
+    assert "Traceback" not in r.stderr, r.stderr[-2000:]
+    lines = [ln for ln in visible_lines(r.stderr) if "dask dashboard" not in ln and "warning" not in ln]
+    assert r.returncode == 2 and len(lines) == 1 and "cannot write" in lines[0], r.stderr[-2000:]
+    assert set(listing) <= {".fapclone-probe"} and not any(".partial" in n or n.startswith("manifest") or n == "rec"
+                                                          for n in listing), listing
+
+
+@pytest.fixture(scope="module")
+def bb_clone(tmp_path_factory):
+    """bbaf2n's own clone (clone from-video, the real MediaPipe model)."""
+    p = tmp_path_factory.mktemp("bb") / "bb.npz"
+    assert main(["clone", "from-video", str(G / "bbaf2n.mpg"), "-o", str(p)]) == 0
+    return p
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("extra", [["--fit-iod-px", "10"], ["--fov-deg", "170"]], ids=["fit-iod-px-10", "fov-170"])
+def test_useless_real_tracks_are_refused(bb_clone, tmp_path, capfd, extra):
+    """R6: every frame lost at a 10-px face (was exit 0, silent), and --fov-deg 170 where the fit
+    cannot be compared with the landmarks (was 'no face found in 10 of 10 frames' and 9 ok)."""
+    refused(capfd, tmp_path, "track", "--clone", bb_clone, "--video", G / "bbaf2n.mpg", "-o", tmp_path / "t.npz",
+            *extra, contains="no frame could be tracked: all 75 frames")
+

@@ -9,7 +9,7 @@ from pathlib import Path
 
 from render.errors import FapcloneError
 
-from tracker.cli.util import FOV_DEG, SEED, StageBars, input_path, integer, output_folder, real
+from tracker.cli.util import FOV_DEG, SEED, StageBars, input_path, integer, output_folder, print_json, real
 
 
 def register(commands, bench) -> None:
@@ -101,12 +101,18 @@ def cmd_demo(args) -> int:
     with StageBars() as bars:
         s = run_demo(out, seconds, args.seed, args.quant, on_progress=bars,
                      on_step=lambda name: print(f"fapclone demo: {name} …", file=sys.stderr, flush=True))
-    print(json.dumps(s, indent=2) if args.json else summary_text(s))
+    print_json(s) if args.json else print(summary_text(s))
     return 0
 
 
 def _cmd_real(args) -> int:
+    from tracker.cli.util import input_file
     from tracker.demo import run_real_demo
+    given = [f for f, v in (("--quick", args.quick), ("--seconds", args.seconds)) if v is not None and v is not False]
+    if given:       # the synthetic demo's options: --real runs the whole clip
+        raise FapcloneError(f"{' and '.join(given)} cannot be used with --real (the real demo runs the whole clip)")
+    if args.transcripts is not None:        # checked before the work, not after it
+        input_file(args.transcripts, "transcripts")
     if not 1 <= args.quant <= 31:
         raise FapcloneError(f"--quant must be in 1..31, got {args.quant}")
     if not Path(args.real).is_file():
@@ -118,5 +124,7 @@ def _cmd_real(args) -> int:
         m = run_real_demo(args.real, out, args.quant, args.fov_deg, args.landmarker, args.transcripts,
                           on_progress=bars,
                           on_step=lambda name: print(f"fapclone demo: {name} …", file=sys.stderr, flush=True))
-    print(json.dumps(m, indent=2) if args.json else real_summary_text(m))
+    for w in m.get("warnings", []):      # also on stderr (several faces, lost frames), not only in the summary
+        print(f"fapclone: warning: {w}", file=sys.stderr)
+    print_json(m) if args.json else print(real_summary_text(m))
     return 0

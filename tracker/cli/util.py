@@ -8,8 +8,12 @@ Argument types (argparse `type=`), one place for every command:
   expected, a path under a file, a too-long name), outputs that are one of the inputs, and two
   outputs naming the same file — so a long computation never ends on "cannot write".
 - numbers: `integer(lo, hi)`, `real(lo, hi)` (finite; `lo_open`/`hi_open` for strict bounds),
-  and the named ones below (`SEED`, `FPS`, `OPACITY`, …). A bad value is the one-line usage error
+  `integer_type(bound)` / `real_type(bound)` from a library limit (`tracker.limits`: the library
+  owns its bounds, the CLI parses with them), and the named ones below (`SEED`, `FPS`, `OPACITY`,
+  …). A bad value is the one-line usage error
   `fapclone CMD: error: argument --fps: must be a number in (0, 1000], got 'nan'`.
+- flags: the library names parameters (`tracker.limits.ParameterError`); `flag_for` finds the flag
+  that sets one in the command being run, and the boundary shows that flag.
 """
 from __future__ import annotations
 
@@ -24,6 +28,8 @@ from pathlib import Path
 import numpy as np
 
 from render.errors import FapcloneError, short_path
+
+from tracker import limits
 
 
 # ------------------------------------------------------------ file arguments
@@ -103,6 +109,7 @@ def integer(lo: int | None = None, hi: int | None = None):
             raise argparse.ArgumentTypeError(f"must be an integer {_range(lo, hi)}, got {_shown(text)}")
         return v
     parse.__name__ = "integer"
+    parse.bounds = (lo, hi, False, False, True)      # read by the bounds tests
     return parse
 
 
@@ -120,6 +127,7 @@ def real(lo: float | None = None, hi: float | None = None, lo_open: bool = False
                                              f"got {_shown(text)}")
         return v
     parse.__name__ = "number"
+    parse.bounds = (lo, hi, lo_open, hi_open, False)
     return parse
 
 
@@ -134,7 +142,41 @@ def int_list(lo: int, hi: int, max_items: int = 256):
                                              f"got {_shown(text)}")
         return tuple(one(t.strip()) for t in items)
     parse.__name__ = "integer list"
+    parse.bounds = (lo, hi, False, False, True)
+    parse.is_list = True
     return parse
+
+
+def integer_type(bound: "limits.Bound"):
+    """argparse type of an integer parameter bounded by a library limit (`tracker.limits`)."""
+    return integer(None if bound.lo is None else int(bound.lo), None if bound.hi is None else int(bound.hi))
+
+
+def real_type(bound: "limits.Bound"):
+    """argparse type of a real parameter bounded by a library limit (`tracker.limits`)."""
+    return real(bound.lo, bound.hi, lo_open=bound.lo_open, hi_open=bound.hi_open)
+
+
+#: Library parameter → the argparse `dest`s that may set it (when not the parameter's own name).
+FLAG_ALIASES = {"repeat": ("iterations",), "quant": ("fap_quant", "quant"), "width": ("width",),
+                "timeout": ("timeout",)}
+
+
+def flag_for(parser: argparse.ArgumentParser, args, parameter: str) -> str | None:
+    """The flag (`--fov-deg`) of the command being run (`args`) that sets library parameter
+    `parameter`, or None when it has none."""
+    dests = (parameter, *FLAG_ALIASES.get(parameter, ()))
+    actions, p = [], parser
+    while p is not None:
+        actions += p._actions
+        sub = next((a for a in p._actions if isinstance(a, argparse._SubParsersAction)), None)
+        name = None if sub is None else getattr(args, sub.dest, None)
+        p = None if name is None else sub.choices.get(name)
+    for dest in dests:
+        for a in actions:
+            if a.dest == dest and a.option_strings:
+                return max(a.option_strings, key=len)
+    return None
 
 
 def _shown(text: str) -> str:
@@ -161,13 +203,13 @@ def _interval(lo, hi, lo_open, hi_open) -> str:
 SEED = integer(0, 2 ** 32 - 1)
 FPS = real(0, 1000, lo_open=True)                 # frames per second
 OPACITY = real(0, 1)                              # overlay alpha
-IMAGE_EDGE = integer(16, 4096)                    # pixels
+IMAGE_EDGE = integer_type(limits.IMAGE_EDGE)      # pixels
 SECONDS = real(0, 3600, lo_open=True)             # a recording's length
-FAP_QUANT = integer(0, 31)
+FAP_QUANT = integer_type(limits.FAP_QUANT)
 INTRA_PERIOD = integer(0, 100_000)
-COUNT = integer(1, 1_000_000)                     # frames, repetitions
-FOV_DEG = real(1, 170)                            # horizontal field of view of an uncalibrated video
-IOD_MM = real(40, 90)                             # a speaker's pupil distance
+COUNT = integer_type(limits.COUNT)                # frames, repetitions
+FOV_DEG = real_type(limits.FOV_DEG)               # horizontal field of view of an uncalibrated video
+IOD_MM = real_type(limits.IOD_MM)                 # a speaker's pupil distance
 WEIGHT = real(0, 1000)                            # a cost term's weight
 FIT_IOD_PX = real(0, 10_000)                      # inter-ocular distance of the photometric fit, pixels
 
@@ -182,19 +224,50 @@ def _json_default(o):
     raise TypeError(f"not JSON serialisable: {type(o).__name__}")
 
 
+def json_ready(obj):
+    """obj with numpy scalars and arrays, paths converted, and every NaN or infinite number as
+    None: what JSON can hold (`Infinity` and `NaN` are not JSON)."""
+    if isinstance(obj, dict):
+        return {k: json_ready(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [json_ready(v) for v in obj]
+    if isinstance(obj, (np.generic, np.ndarray, Path)):
+        return json_ready(_json_default(obj))
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    return obj
+
+
 def print_json(obj) -> None:
-    """Print obj as indented JSON on stdout (numpy scalars and arrays converted)."""
-    json.dump(obj, sys.stdout, indent=2, default=_json_default)
+    """Print obj as indented JSON on stdout (`json_ready`: NaN and infinities as null)."""
+    json.dump(json_ready(obj), sys.stdout, indent=2, default=_json_default, allow_nan=False)
     sys.stdout.write("\n")
 
 
 def print_report(report: dict, compact: bool) -> None:
     """A benchmark's report on stdout: one JSON line (`--json`, for scripts) or indented."""
     if compact:
-        print(json.dumps(report, default=_json_default))
+        print(json.dumps(json_ready(report), default=_json_default, allow_nan=False))
     else:
         print_json(report)
     sys.stdout.flush()
+
+
+def dependent_options(args, needed: str, present: bool, flags: dict[str, str]) -> None:
+    """Refuse options that only work with another (`--kbps needs --model`) when it is absent.
+
+    Args:
+        needed: the flag (or `--temporal smoother`) they need; present: whether it was given.
+        flags: argparse dest → flag of the dependent options; one counts as given when its value
+            is neither None nor False (declare their default None, so that an explicit default
+            value is seen too).
+    """
+    if present:
+        return
+    given = [flag for dest, flag in flags.items()
+             if getattr(args, dest, None) is not None and getattr(args, dest) is not False]
+    if given:
+        raise FapcloneError(f"{', '.join(given)} need{'s' if len(given) == 1 else ''} {needed}")
 
 
 def input_file(path: str, what: str = "input") -> Path:

@@ -46,6 +46,8 @@ from render.raster import edge_mask, grazing_mask, rasterize, visible_samples
 from render.shading import (HUBER, Evaluation, Samples, View, evaluate, key_textures, shading_basis,  # noqa: F401
                             surface_samples, texel_footprint)
 
+from tracker.limits import DEVICES, check_choice
+
 
 #: Smallest image side (pixels) of the top pyramid level.
 MIN_TOP_PX = 50
@@ -125,9 +127,9 @@ class FitOptions:
         if bad:
             raise FitError(f"unknown clone parts {bad} (known: {', '.join(PARTS)})")
         object.__setattr__(self, "exclude_parts", tuple(self.exclude_parts))
-        if str(self.device) != "cpu":
-            raise FitError(f"device {self.device!r}: the fitting loop runs on the CPU only (compiled numba "
-                           f"loops; at ~10k samples a frame a GPU would wait on kernel launches)")
+        check_choice("device", str(self.device), DEVICES, FitError,
+                     ": the fitting loop runs on the CPU only (compiled numba loops; at ~10k samples a frame a "
+                     "GPU would wait on kernel launches)")
         try:
             dt = np.dtype(str(self.dtype).removeprefix("torch.") if not isinstance(self.dtype, type) else self.dtype)
         except TypeError:

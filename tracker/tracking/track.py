@@ -29,7 +29,7 @@ from __future__ import annotations
 
 import contextlib
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -38,11 +38,13 @@ from render.camera import Camera, so3_log_continuous
 from render.clone import Clone
 
 from tracker.landmarks.detect import LandmarkError, Landmarker
+from tracker.limits import parameter_error
 from tracker.rig.calibration import Calibration, read_calibration
 from tracker.rig.video import open_views
+from tracker.tracking.evidence import face_lost
 from tracker.tracking.fit import FitOptions, Fitter, State, diverged, predict, rough_state
-from tracker.tracking.sequence import (FRAME_FLAGS, TRACK_FORMAT, TRACK_VERSION, FrameResult, SequenceTracker, Track, TrackError,
-                                       TrackRun, TrackStats)
+from tracker.tracking.sequence import (FRAME_FLAGS, TRACK_FORMAT, TRACK_VERSION, FrameResult, SequenceTracker, Track,
+                                       TrackError, TrackRun, TrackStats)
 from tracker.tracking.landmark_fit import landmark_vertices
 from tracker.tracking.real import CheckedTracker, LandmarkTracker
 from tracker.tracking.status import STATUS_NAMES, Status
@@ -365,13 +367,19 @@ def track_videos(clone: Clone, cameras, video_paths, options: TrackOptions | Non
         except LandmarkError as e:
             if options.landmarks != "auto":
                 raise
-            raise LandmarkError(f"{e} (or track without landmarks: --landmarks off)") from None
+            raise parameter_error("landmarks", f"is auto, which needs the face landmarker ({e}): set it to off to "
+                                               f"track without landmarks", LandmarkError) from None
     with open_views(paths, cal) as mv, (landmarker or contextlib.nullcontext()):
         cams = list(mv.cameras)
         tracker = make_tracker(clone, cams, options, landmarker, mv.fps)
         total = mv.frame_count if mv.frame_count and mv.frame_count > 0 else None
+        faceless = 0
         for images in mv:
-            rows.append(tracker.step(images))
+            r = tracker.step(images)
+            found = tracker.uses_landmarks and r.landmarks is not None
+            if r.status != Status.LOST and face_lost(r.fit, found, r.landmark_nme if found else None):
+                r, faceless = replace(r, status=Status.LOST), faceless + 1   # no face evidence (tracking.evidence)
+            rows.append(r)
             if len(rows) == 1:
                 t1, c1 = time.perf_counter(), time.process_time()        # the first frame is done
             if on_frame is not None:
@@ -385,9 +393,10 @@ def track_videos(clone: Clone, cameras, video_paths, options: TrackOptions | Non
     states = _hold_leading_lost(rows)
     extras, warnings = {}, []
     status = np.array([r.status for r in rows], np.int8)
+    if tracker.uses_landmarks and all(r.landmarks is None for r in rows):
+        raise TrackError(f"{paths[0]}: no face found in any of its {F} frames")
+    outcome = _outcome(status, faceless, paths)
     if tracker.uses_landmarks:
-        if all(r.landmarks is None for r in rows):
-            raise TrackError(f"{paths[0]}: no face found in any of its {F} frames")
         nan = np.full((478, 3), np.nan, np.float32)
         extras = {"landmark_nme": np.array([r.landmark_nme for r in rows], np.float64),
                   "landmarks": np.stack([nan if r.landmarks is None else r.landmarks for r in rows])}
@@ -397,6 +406,8 @@ def track_videos(clone: Clone, cameras, video_paths, options: TrackOptions | Non
         warnings = _landmark_warnings(clone, extras["landmark_nme"], status, options)
         if tracker.multi_face_frames:
             warnings.insert(0, f"several faces in {tracker.multi_face_frames} frame(s): the largest was tracked")
+    if outcome:
+        warnings.insert(0, outcome)
     track = Track(P=np.array([s.P for s in states]), rotation=so3_log_continuous(np.array([s.R for s in states])),
                   translation=np.array([s.t for s in states]), status=status,
                   residual=np.array([r.residual for r in rows], np.float64),
@@ -422,6 +433,23 @@ def make_tracker(clone: Clone, cameras, options: TrackOptions, landmarker=None, 
     if landmark_vertices(clone) is not None:
         return LandmarkTracker(clone, cameras, options, landmarker, fps=fps)
     return CheckedTracker(Tracker(clone, cameras, options), landmarker, fps=fps)
+
+
+#: Share of lost frames above which a track gets its one warning line.
+MOSTLY_LOST = 0.5
+
+
+def _outcome(status: np.ndarray, faceless: int, paths) -> str | None:
+    """The end-of-track check: TrackError when no frame could be tracked (every frame lost), one
+    warning line with the counts when most are lost, else None."""
+    F, lost = len(status), int((status == Status.LOST).sum())
+    why = f", {faceless} without face evidence" if faceless else ""
+    if lost == F:
+        raise TrackError(f"no frame could be tracked: all {F} frames of {paths[0]} lost{why} (is there a face, "
+                         f"large enough, in the video?)")
+    if lost > MOSTLY_LOST * F:
+        return f"{lost} of {F} frames lost{why}: the track holds the last tracked state there"
+    return None
 
 
 def _hold_leading_lost(rows: list[FrameResult]) -> list[State]:
