@@ -1,13 +1,13 @@
 #!/usr/bin/env bash
 # Set up fapclone in ./.venv: the CPU build of torch first (so nothing pulls a CUDA build), then the
-# package with its test extras. Safe to run again.
+# package with its test and eval extras (eval: dlib, the independent reference of bench real). Safe to run again.
 set -euo pipefail
 cd "$(dirname "$0")"
 PY=${PYTHON:-python3}
 [ -x .venv/bin/python ] || "$PY" -m venv .venv
 .venv/bin/python -m pip install -q --upgrade pip >/dev/null 2>&1 || true
 .venv/bin/python -m pip install -q torch==2.13.0
-.venv/bin/python -m pip install -q -e ".[test]"
+.venv/bin/python -m pip install -q -e ".[test,eval]"
 # MediaPipe (face landmarks of real video) without its declared dependencies: mediapipe 1.2.x asks for
 # the GUI build opencv-contrib-python, which would install a second cv2 over the headless one. What it
 # really needs at run time (certifi, matplotlib, numpy) comes with the package above. Keep this its

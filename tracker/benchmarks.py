@@ -310,7 +310,7 @@ def _subset(track: dict, lo: int, hi: int) -> dict:
 
 
 def bench_real(videos, clone=None, transcripts=None, split: bool = False, fov_deg: float | None = None,
-               options=None, on_progress=None) -> dict:
+               options=None, on_progress=None, reference: str | None = None) -> dict:
     """Build (or take) a clone, track each real clip with it and measure agreement (real_eval).
 
     Args:
@@ -318,6 +318,9 @@ def bench_real(videos, clone=None, transcripts=None, split: bool = False, fov_de
             built from the clip (`split`: from its first half, measured on its second half).
         transcripts: `read_transcripts` CSV (default: transcripts.csv beside the first video, if any).
         options: TrackOptions.
+        reference: an independent detector (`tracker.landmarks.reference.REFERENCES`, "dlib"): each
+            clip's measured frames are also compared with it (`real_eval.reference_agreement`:
+            tracker vs reference and MediaPipe vs reference).
     Returns: per clip metrics, the overall figures and the targets met.
     """
 
@@ -361,6 +364,17 @@ def bench_real(videos, clone=None, transcripts=None, split: bool = False, fov_de
         name = Path(video).name
         text = texts.get(name) or texts.get(Path(video).stem)
         m = agreement(c, cam, _subset(track, lo, len(track["P"])), track["landmarks"][lo:], text, psnr)
+        if reference is not None:
+            from tracker.landmarks.reference import reference_landmarks
+            from tracker.landmarks.topology import lip_aperture
+            from tracker.tracking.real_eval import reference_agreement, tracked_aperture
+            ref = reference_landmarks(reference, (f for n, f in rgb_frames(video) if n >= lo),
+                                      on_frame=lambda d, t: report(f"{reference} {Path(video).stem}", d,
+                                                                   len(track["P"]) - lo))
+            n_ref = len(ref.detected)
+            m["reference"] = {"name": reference, **reference_agreement(
+                tracked_aperture(c, track["P"][lo:lo + n_ref]), lip_aperture(track["landmarks"][lo:lo + n_ref]),
+                ref.aperture())}
         if split:   # bilabials have no timings: closures are counted over the whole clip
             whole = agreement(c, cam, track, track["landmarks"], text)
             m.update({k: whole[k] for k in ("closure_events", "closures_found", "closures_expected",
@@ -387,6 +401,22 @@ def bench_real(videos, clone=None, transcripts=None, split: bool = False, fov_de
                "closures_expected": int(sum(c.get("closures_expected", 0) for c in clips)),
                "frames_ok": int(sum(c["frames_ok"] for c in clips)),
                "frames": int(sum(c["frames"] for c in clips))}
+    if reference is not None:
+        def ref_agg(who, key, fn):
+            vals = [c["reference"][who][key] for c in clips if c["reference"][who][key] is not None]
+            return round(float(fn(vals)), 4) if vals else None
+        gaps = [c["reference"]["closed_gap_mm_median"] for c in clips
+                if c["reference"]["closed_gap_mm_median"] is not None]
+        overall["reference"] = {
+            "name": reference,
+            **{f"{who}_{key}_{fn.__name__}": ref_agg(who, key, fn) for who in ("tracker", "mediapipe")
+               for key in ("lip_aperture_r", "closure_recall", "closure_precision") for fn in (np.min, np.mean)},
+            "closed_gap_mm_median_max": round(float(np.max(gaps)), 3) if gaps else None,
+            "tracker_beats_mediapipe_r": all(
+                c["reference"]["tracker"]["lip_aperture_r"] is not None
+                and c["reference"]["mediapipe"]["lip_aperture_r"] is not None
+                and c["reference"]["tracker"]["lip_aperture_r"] >= c["reference"]["mediapipe"]["lip_aperture_r"]
+                for c in clips)}
     t = REAL_TARGETS
     met = {"lip_aperture_r": overall["lip_aperture_r_min"] is not None and overall["lip_aperture_r_min"] >= t["lip_aperture_r"],
            "landmark_nme_lips": overall["landmark_nme_lips_max"] is not None and overall["landmark_nme_lips_max"] <= t["landmark_nme_lips"],

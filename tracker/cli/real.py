@@ -1,4 +1,4 @@
-"""`fapclone bench real --video V… [--clone C] [--split] --json`: tracking quality on real clips
+"""`fapclone bench real --video V… [--clone C] [--split] [--reference dlib] --json`: tracking quality on real clips
 (tracker.benchmarks.bench_real; the metrics are described in tracker.tracking.real_eval)."""
 from __future__ import annotations
 
@@ -25,6 +25,10 @@ def register(commands, bench) -> None:
     q.add_argument("--fit-iod-px", type=FIT_IOD_PX, default=None, metavar="PX",
                    help="fit each clip at the largest power-of-two reduction that keeps the inter-ocular "
                         "distance at least PX pixels (default 60; 0: full resolution)")
+    q.add_argument("--reference", choices=("dlib",), default=None,
+                   help="also compare with an independent 68-point detector (dlib; the [eval] extra): "
+                        "tracker and MediaPipe vs it, lip-aperture r, closure recall/precision, the "
+                        "tracked gap on closed frames")
     from tracker.cli.landmarks import add_landmarker_arg
     add_landmarker_arg(q)
     q.add_argument("--json", action="store_true", help="print JSON only")
@@ -46,7 +50,11 @@ def cmd_bench_real(args) -> int:
         opt = dataclasses.replace(opt, landmark_weight=args.landmark_weight)
     if args.fit_iod_px is not None:
         opt = dataclasses.replace(opt, fit_iod_px=args.fit_iod_px)
+    if args.reference is not None:
+        from tracker.landmarks.reference import predictor_path
+        predictor_path()                      # a missing extra fails before any work
     with StageBars(disable=args.json) as bars:
-        res = bench_real(args.video, args.clone, args.transcripts, args.split, args.fov_deg, opt, on_progress=bars)
+        res = bench_real(args.video, args.clone, args.transcripts, args.split, args.fov_deg, opt, on_progress=bars,
+                         reference=args.reference)
     print_report(res, args.json)
     return 0

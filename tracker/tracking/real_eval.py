@@ -192,3 +192,66 @@ def agreement(clone: Clone, camera, track: dict, landmarks: np.ndarray, transcri
         out["face_psnr_db"] = round(float(np.mean(psnr[ok])), 3) if ok.any() else None
         out["face_psnr_db_min"] = round(float(np.min(psnr[ok])), 3) if ok.any() else None
     return out
+
+
+# ------------------------------------------------------------- independent reference
+#: Closed lips for `reference_agreement`: a gap below this fraction of the signal's own 90th percentile
+#: (issue 18's definition, applied to each signal: tracker, MediaPipe, the reference).
+CLOSED_FRACTION_P90 = 0.25
+
+
+def closed_frames(gap: np.ndarray) -> np.ndarray:
+    """(F,) bool: frames whose gap is below `CLOSED_FRACTION_P90` of its 90th percentile (NaN: False)."""
+    g = np.asarray(gap, np.float64)
+    ok = np.isfinite(g)
+    if not ok.any():
+        return np.zeros(len(g), bool)
+    thr = CLOSED_FRACTION_P90 * float(np.percentile(g[ok], 90))
+    return ok & (g < thr)
+
+
+def _pearson(a: np.ndarray, b: np.ndarray) -> float | None:
+    ok = np.isfinite(a) & np.isfinite(b)
+    if ok.sum() < 3 or np.std(a[ok]) == 0 or np.std(b[ok]) == 0:
+        return None
+    return round(float(np.corrcoef(a[ok], b[ok])[0, 1]), 4)
+
+
+def _recall_precision(closed: np.ndarray, truth: np.ndarray) -> tuple[float | None, float | None]:
+    both = int((closed & truth).sum())
+    rec = round(both / int(truth.sum()), 4) if truth.any() else None
+    prec = round(both / int(closed.sum()), 4) if closed.any() else None
+    return rec, prec
+
+
+def reference_agreement(tracked_mm: np.ndarray, mediapipe_gap: np.ndarray, reference_gap: np.ndarray) -> dict:
+    """Tracker and MediaPipe against an independent detector (`tracker.landmarks.reference`).
+
+    Args:
+        tracked_mm: (F,) tracked inner-lip aperture (`tracked_aperture`, mm);
+        mediapipe_gap, reference_gap: (F,) the detectors' apertures over their inter-ocular distance
+            (NaN where a detector has no face; those frames are left out of every figure).
+    Returns: for "tracker" and "mediapipe" vs the reference: `lip_aperture_r`, `closure_recall`
+    (reference-closed frames the signal also calls closed) and `closure_precision`; closed =
+    `closed_frames` of each signal; `closed_gap_mm_median`: the tracked gap's median on the frames
+    both detectors call closed (None when there is none); the frame counts. MediaPipe vs the
+    reference is the ceiling the tracker should reach.
+    """
+    t = np.asarray(tracked_mm, np.float64)
+    m = np.asarray(mediapipe_gap, np.float64)
+    d = np.asarray(reference_gap, np.float64)
+    if not (len(t) == len(m) == len(d)):
+        raise FapcloneError(f"reference_agreement: lengths differ ({len(t)}, {len(m)}, {len(d)})")
+    use = np.isfinite(t) & np.isfinite(m) & np.isfinite(d)
+    t, m, d = t[use], m[use], d[use]
+    ref_closed, mp_closed, tr_closed = closed_frames(d), closed_frames(m), closed_frames(t)
+    out = {"frames_compared": int(use.sum()), "frames_without_reference": int((~np.isfinite(reference_gap)).sum()),
+           "reference_closed_frames": int(ref_closed.sum())}
+    for name, sig, closed in (("tracker", t, tr_closed), ("mediapipe", m, mp_closed)):
+        rec, prec = _recall_precision(closed, ref_closed)
+        out[name] = {"lip_aperture_r": _pearson(sig, d), "closure_recall": rec, "closure_precision": prec,
+                     "closed_frames": int(closed.sum())}
+    both = ref_closed & mp_closed
+    out["both_closed_frames"] = int(both.sum())
+    out["closed_gap_mm_median"] = round(float(np.median(t[both])), 3) if both.any() else None
+    return out
