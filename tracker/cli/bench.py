@@ -8,10 +8,14 @@ iteration (+ priors, damped solve) and one visibility pass (`Fitter.samples`), a
 the middle pyramid level, and the Jacobian of that evaluation against central differences. The
 scene: the default clone, front + profile (75°) views framing the face, OpenCV lens distortion;
 observed images are the clone's own texture rendered at a nearby posture and blurred.
+
+`fapclone bench wild --clip CLIP [--conditions yaw,occluder,…] [--frames N] [--json]`: semi-synthetic
+stress tests with ground truth (`tracker.wild.bench_wild`): a clone built from the clip, played with its
+own tracked speech over a real background under each condition, tracked, scored per bin.
 """
 from __future__ import annotations
 
-from tracker.cli.util import IMAGE_EDGE, input_path, integer, print_json
+from tracker.cli.util import IMAGE_EDGE, SEED, StageBars, input_path, integer, output_folder, print_json, print_report
 
 
 def register(commands, bench) -> None:
@@ -25,8 +29,53 @@ def register(commands, bench) -> None:
     q.add_argument("--json", action="store_true", help="print JSON only")
     q.set_defaults(func=cmd_bench_iteration)
 
+    from tracker.wild import CONDITIONS, QUICK
+    w = bench.add_parser("wild", help="semi-synthetic stress with ground truth: a real clone played under head "
+                                      "turns, occluders, low light, blur, sizes, two views (JSON / table)")
+    w.add_argument("--clip", required=True, type=input_path, help="the real clip the clone and its speech come from")
+    w.add_argument("--conditions", default=",".join(QUICK),
+                   help=f"comma-separated conditions, or 'all' (default {','.join(QUICK)}; known: "
+                        f"{', '.join(CONDITIONS)})")
+    w.add_argument("--frames", type=integer(6, 100_000), default=75, help="frames per condition (default 75)")
+    w.add_argument("--background", default=None, type=input_path,
+                   help="background image (default: a photograph of ../shared/data/calib beside the clip)")
+    w.add_argument("--seed", type=SEED, default=0)
+    w.add_argument("--keep", default=None, type=output_folder, help="keep the played videos in this folder")
+    from tracker.cli.landmarks import add_landmarker_arg
+    add_landmarker_arg(w)
+    w.add_argument("--json", action="store_true", help="print JSON only (default: the table)")
+    w.set_defaults(func=cmd_bench_wild)
+
 
 def cmd_bench_iteration(args) -> int:
     from tracker.benchmarks import bench_iteration
     print_json(bench_iteration(args.speaker, args.width, args.height, args.iterations))
+    return 0
+
+
+def cmd_bench_wild(args) -> int:
+    from pathlib import Path
+
+    from render.errors import FapcloneError
+    from tracker.tracking.track import TrackOptions
+    from tracker.wild import CONDITIONS, WildOptions, bench_wild, table
+
+    names = list(CONDITIONS) if args.conditions == "all" else [c.strip() for c in args.conditions.split(",") if c.strip()]
+    unknown = [c for c in names if c not in CONDITIONS]
+    if not names or unknown:
+        raise FapcloneError(f"--conditions: unknown {', '.join(unknown) or '(none given)'} "
+                            f"(known: {', '.join(CONDITIONS)}, or all)")
+    if not Path(args.clip).is_file():
+        raise FapcloneError(f"video not found: {args.clip}")
+    opt = WildOptions(str(args.clip), tuple(names), args.frames, None if args.background is None else str(args.background),
+                      args.seed, keep=None if args.keep is None else str(args.keep),
+                      track=TrackOptions(landmarker=args.landmarker))
+    with StageBars(disable=args.json) as bars:
+        res = bench_wild(opt, on_progress=bars)
+    if args.json:
+        print_report(res, True)
+    else:
+        print(table(res))
+        print(f"ok frames with an aperture error above {res['wrong_gap_mm']} mm: {res['ok_wrong']}; "
+              f"{res['seconds']} s at load {res['load_average_1min']}")
     return 0
