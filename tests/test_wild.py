@@ -86,3 +86,97 @@ def test_cli_bench_real_with_the_dlib_reference(grid):
 def test_cli_bench_real_refuses_an_unknown_reference(grid):
     r = _run("bench", "real", "--video", str(grid / "pwij3p.mpg"), "--reference", "nope")
     assert r.returncode == 2 and r.stderr.startswith("fapclone: error:") and "Traceback" not in r.stderr
+
+
+# ------------------------------------------------------------- bench wild (part 5)
+def test_sweeps_and_the_played_speech():
+    from tracker.wild import WildOptions, condition_frames, speech_indices, sweep
+    s = sweep(9, 60.0)
+    assert s[0] == 0 and s[2] == 60 and s[6] == -60 and s[-1] == 0
+    assert np.abs(np.diff(s)).max() == pytest.approx(30.0)
+    assert speech_indices(8, 4).tolist() == [0, 1, 2, 3, 2, 1, 0, 1]      # forward, back, forward
+    opt = WildOptions("x.mpg", deg_per_frame=3.0)
+    assert condition_frames("yaw", opt) == 101 and condition_frames("blur", opt) == opt.frames
+
+
+def test_occluders_cover_the_mouth_and_only_the_mouth():
+    from tracker.wild import degrade
+    rng = np.random.default_rng(0)
+    img = np.full((288, 360, 3), 180, np.uint8)
+    img[160:180, 150:210] = (200, 150, 120)                                # skin above the mouth
+    mouth = ((180.0, 200.0), 40.0)
+    for name in ("occluder", "hand"):
+        out = degrade(img, name, mouth, rng, occluded=True)
+        changed = np.any(out != img, axis=2)
+        assert changed[195:206, 170:191].all(), name                      # the mouth is hidden
+        assert not changed[:120].any(), name                               # the eyes are not
+        assert np.array_equal(degrade(img, name, mouth, rng, occluded=False), img)
+    dark = degrade(img, "low_light", mouth, rng, False)
+    assert 45 < dark.mean() < 65 and dark.std() > 3                        # ×0.3 and noise
+    blur = degrade(np.where(np.arange(360)[None, :, None] < 180, 0, 255).repeat(288, 0).astype(np.uint8),
+                   "blur", mouth, rng, False)
+    assert 0 < blur[100, 178] < 255                                        # the edge is smeared
+
+
+def test_score_bins_errors_and_catches_ok_frames_with_a_wrong_gap(default_clone):
+    from tracker.tracking.real_eval import tracked_aperture
+    from tracker.wild import score
+    n = 8
+    P = np.zeros((n, default_clone.n_params))
+    P[:, 0] = np.linspace(0, 2, n)                                          # the jaw opens
+    est = P.copy()
+    est[5, 0] += 3.0                                                        # one frame far off
+    status = np.array([1, 0, 0, 0, 0, 0, 3, 2])
+    truth = {"P": P, "quantity": np.array([0, 5, 10, 20, 40, 50, 60, 70.0]), "occluded": np.zeros(n, bool)}
+    bins = score(default_clone, truth, {"P": est, "status": status}, (0, 30, 75.01))
+    lo, hi = bins
+    assert lo["frames"] == 4 and hi["frames"] == 4
+    assert lo["status_counts"] == {"ok": 3, "init": 1, "lost": 0, "flagged": 0}
+    assert lo["aperture_error_mm_median_ok"] == 0 and lo["ok_wrong"] == 0
+    gap = abs(tracked_aperture(default_clone, est[5:6]) - tracked_aperture(default_clone, P[5:6]))[0]
+    assert gap > 2.0 and hi["ok_wrong"] == 1
+    assert hi["status_counts"] == {"ok": 2, "init": 0, "lost": 1, "flagged": 1}
+    json.dumps(bins, allow_nan=False)
+
+
+def test_cli_bench_wild_small(grid):
+    r = _run("bench", "wild", "--clip", str(grid / "pwij3p.mpg"), "--conditions", "yaw,occluder",
+             "--frames", "30", "--deg-per-frame", "5", "--json")
+    assert r.returncode == 0, r.stderr
+    res = json.loads(r.stdout)
+    yaw = {b["bin"]: b for b in res["conditions"]["yaw"]["bins"]}
+    assert sum(b["frames"] for b in yaw.values()) == 61
+    front = yaw["0-15°"]
+    assert front["status_counts"]["ok"] >= front["frames"] // 2
+    assert front["aperture_error_mm_median_ok"] < 1.5
+    far = yaw["60-75°"]
+    assert far["ok_wrong"] == 0                          # beyond reach: flagged or lost, not wrong
+    occ = {b["bin"]: b for b in res["conditions"]["occluder"]["bins"]}
+    assert occ["occluded"]["frames"] == 10 and occ["occluded"]["status_counts"]["ok"] == 0
+    assert res["occluded_frames_ok"] == 0
+
+
+def test_cli_bench_wild_refuses_bad_input(grid, tmp_path):
+    for args in (("--clip", str(tmp_path / "none.mpg")),
+                 ("--clip", str(grid / "pwij3p.mpg"), "--conditions", "yaw,sideways"),
+                 ("--clip", str(grid / "pwij3p.mpg"), "--deg-per-frame", "0")):
+        r = _run("bench", "wild", *args)
+        assert r.returncode == 2 and r.stderr.startswith("fapclone: error:") and "Traceback" not in r.stderr, args
+
+
+# ------------------------------------------------------------- two views (part 6)
+def _face(nose_x: float, iod: float = 60.0):
+    p = np.zeros((478, 3))
+    p[33, :2], p[263, :2] = (100 - iod / 2, 100), (100 + iod / 2, 100)
+    p[1, :2] = (nose_x, 130)
+    return p
+
+
+def test_frontality_and_the_best_view():
+    from tracker.tracking.real import best_view, frontality
+    assert frontality(_face(100)) == pytest.approx(1.0)
+    assert 0 < frontality(_face(125)) < frontality(_face(110)) < 1
+    assert frontality(None) == 0.0 and frontality(np.full((478, 3), np.nan)) == 0.0
+    assert best_view([_face(125), _face(102)]) == 1
+    assert best_view([_face(100), _face(100)]) == 0
+    assert best_view([None, _face(125)]) == 1 and best_view([None, None]) is None

@@ -57,11 +57,13 @@ QUICK = ("yaw", "occluder", "size_360x288")
 class WildOptions:
     """clip: the real clip the clone and the speech come from; conditions: names of `CONDITIONS`;
     frames: frames per condition's video (the speech repeats, mirrored, when longer than the clip);
+    deg_per_frame: the head's angular speed in the sweeps (their length follows: 4 × amplitude / speed);
     background: a background image (default: the first `left*.jpg` of ../shared/data/calib beside the
     clip's folder, else a grey); seed: noise."""
     clip: str
     conditions: tuple[str, ...] = QUICK
     frames: int = 75
+    deg_per_frame: float = 3.0
     background: str | None = None
     seed: int = 0
     profile_deg: float = PROFILE_DEG
@@ -167,6 +169,17 @@ def rig(name: str, size, head_t: np.ndarray, profile_deg: float):
     return Calibration(cams, list(range(len(cams))), {"note": "bench wild rig", "assumed": False})
 
 
+#: The sweeps' amplitudes, degrees.
+SWEEPS = {"yaw": 75.0, "pitch": 30.0, "two_views_yaw": 90.0}
+
+
+def condition_frames(name: str, opt: WildOptions) -> int:
+    """Frames of a condition's video: `opt.frames`, or for a sweep 4 × amplitude / `deg_per_frame` + 1."""
+    if name in SWEEPS:
+        return int(np.ceil(4 * SWEEPS[name] / opt.deg_per_frame)) + 1
+    return opt.frames
+
+
 def _angles(name: str, n: int):
     """(yaw, pitch) degrees per frame and the binned quantity of the condition."""
     z = np.zeros(n)
@@ -191,7 +204,7 @@ def play_condition(clone, name: str, speech: dict, opt: WildOptions, folder: Pat
     from render.gl import Renderer
     from tracker.rig.video import VideoWriter
 
-    n = opt.frames
+    n = condition_frames(name, opt)
     size = condition_size(name)
     idx = speech_indices(n, len(speech["P"]))
     P = speech["P"][idx]
@@ -282,6 +295,8 @@ def bench_wild(opt: WildOptions, on_progress=None) -> dict:
         raise FapcloneError(f"video not found: {opt.clip}")
     if opt.frames < 6:
         raise FapcloneError(f"--frames must be >= 6, got {opt.frames}")
+    if not (np.isfinite(opt.deg_per_frame) and 0.1 <= opt.deg_per_frame <= 20):
+        raise FapcloneError(f"--deg-per-frame must be in [0.1, 20], got {opt.deg_per_frame}")
     topt = opt.track or TrackOptions()
     report = on_progress or (lambda stage, done, total: None)
     t0 = time.perf_counter()
@@ -314,6 +329,7 @@ def bench_wild(opt: WildOptions, on_progress=None) -> dict:
     ok_wrong = sum(b["ok_wrong"] for r in results.values() for b in r["bins"])
     occl = [b for n in ("occluder", "hand") if n in results for b in results[n]["bins"] if b["bin"] == "occluded"]
     return {"clip": str(opt.clip), "clone": clone.name, "frames_per_condition": opt.frames,
+            "deg_per_frame": opt.deg_per_frame,
             "wrong_gap_mm": WRONG_GAP_MM, "conditions": results, "ok_wrong": ok_wrong,
             "occluded_frames_ok": sum(b["status_counts"]["ok"] for b in occl) if occl else None,
             "profile_deg": opt.profile_deg, "prepare_seconds": round(prep_s, 2),

@@ -15,7 +15,7 @@ own tracked speech over a real background under each condition, tracked, scored 
 """
 from __future__ import annotations
 
-from tracker.cli.util import IMAGE_EDGE, SEED, StageBars, input_path, integer, output_folder, print_json, print_report
+from tracker.cli.util import IMAGE_EDGE, SEED, StageBars, input_path, integer, output_folder, real, print_json, print_report
 
 
 def register(commands, bench) -> None:
@@ -37,6 +37,8 @@ def register(commands, bench) -> None:
                    help=f"comma-separated conditions, or 'all' (default {','.join(QUICK)}; known: "
                         f"{', '.join(CONDITIONS)})")
     w.add_argument("--frames", type=integer(6, 100_000), default=75, help="frames per condition (default 75)")
+    w.add_argument("--deg-per-frame", type=real(0.1, 20), default=3.0,
+                   help="head turn speed of the yaw/pitch sweeps, degrees a frame (default 3)")
     w.add_argument("--background", default=None, type=input_path,
                    help="background image (default: a photograph of ../shared/data/calib beside the clip)")
     w.add_argument("--seed", type=SEED, default=0)
@@ -67,7 +69,7 @@ def cmd_bench_wild(args) -> int:
                             f"(known: {', '.join(CONDITIONS)}, or all)")
     if not Path(args.clip).is_file():
         raise FapcloneError(f"video not found: {args.clip}")
-    opt = WildOptions(str(args.clip), tuple(names), args.frames, None if args.background is None else str(args.background),
+    opt = WildOptions(str(args.clip), tuple(names), args.frames, args.deg_per_frame, None if args.background is None else str(args.background),
                       args.seed, keep=None if args.keep is None else str(args.keep),
                       track=TrackOptions(landmarker=args.landmarker))
     with StageBars(disable=args.json) as bars:

@@ -12,7 +12,8 @@ Two trackers, by clone:
 `LandmarkTracker.step`, per frame (the same interface as `Tracker.step`):
 
     1. landmarks     MediaPipe on every view (`tracker.landmarks.detect.Landmarker`);
-    2. landmark fit  pose and P from the landmarks of view 0 (`landmark_fit.fit_landmarks`), from
+    2. landmark fit  pose and P from the landmarks of the view that sees the face best (`best_view`:
+                     view 0 with one view; `landmark_fit.fit_landmarks`), from
                      the constant-velocity prediction, or from PnP when the track (re)starts;
                      at a (re)start each view's working resolution is chosen from its face size
                      (`working_levels`): high-definition frames are fitted at the power-of-two
@@ -25,8 +26,8 @@ Two trackers, by clone:
                      residual (`FitOptions.exclude_parts`), so hair, background and blinks do not
                      pull the fit, and the edge mask drops the silhouette;
     4. status        `ok`; `init` when the track (re)started; `flagged` when the fitted feature
-                     points disagree with the detector (lips/eyes/nose/chin error over the
-                     inter-ocular distance above `TrackOptions.flag_nme`, or above
+                     points disagree with the detector in the best view (lips/eyes/nose/chin error
+                     over the inter-ocular distance above `TrackOptions.flag_nme`, or above
                      `flag_nme_ratio` × the clip's median: e.g. an occluded mouth) or the photometric
                      residual is above `flag_residual` × the clip's median so far; `lost` when no
                      view has a face, or the fit diverged (`track.diverged`): the state is held and
@@ -81,6 +82,28 @@ def working_levels(landmarks, fit_iod_px: float, previous=None, max_level: int =
                 k += 1
         ks.append(k)
     return tuple(ks)
+
+
+def frontality(landmarks) -> float:
+    """How squarely a view sees the face, from its (478, ≥2) detector landmarks: the smaller over the
+    larger image distance from the nose tip (1) to the outer eye corners (33, 263), 1 facing the
+    camera, towards 0 in profile; 0 without landmarks (None or non-finite)."""
+    if landmarks is None:
+        return 0.0
+    p = np.asarray(landmarks, np.float64)[:, :2]
+    a, b = np.linalg.norm(p[1] - p[33]), np.linalg.norm(p[1] - p[263])
+    if not (np.isfinite(a) and np.isfinite(b)) or max(a, b) <= 0:
+        return 0.0
+    return float(min(a, b) / max(a, b))
+
+
+def best_view(landmarks) -> int | None:
+    """The view that sees the face best (highest `frontality`; the lowest index on ties), None when no
+    view has landmarks. Real-video tracking (re)initialises and checks the fit in that view."""
+    scores = [frontality(lm) if lm is not None else -1.0 for lm in landmarks]
+    if max(scores) < 0:
+        return None
+    return int(np.argmax(scores))
 
 
 def region_nme(clone: Clone, camera, state: State, landmarks: np.ndarray) -> dict[str, float]:
@@ -212,21 +235,19 @@ class LandmarkTracker:
         pyr = self.fitter.pyramid(self._working_images(images))
         pred = None if restart else predict(self.prev, self.prev2, self.opt.velocity_damping)
         start = pred
-        if lms[0] is not None:
-            try:
-                init = pred if pred is not None else pnp_pose(self.model, self.cameras[0], lms[0])
-                start = fit_landmarks(self.clone, self.model, self.cameras[0], lms[0], init, prediction=pred,
-                                      sigma=self.opt.landmark_sigma, iterations=8).state
-            except LandmarkFitError:
-                pass
-        if start is None:                                   # view 0 lost the face, another view has it
-            v, lm = next((v, lm) for v, lm in enumerate(lms) if lm is not None)
-            start = self.prev.copy() if self.prev is not None else pnp_pose(self.model, self.cameras[v], lm)
+        vb = best_view(lms)                                 # the view that sees the face best
+        try:
+            init = pred if pred is not None else pnp_pose(self.model, self.cameras[vb], lms[vb])
+            start = fit_landmarks(self.clone, self.model, self.cameras[vb], lms[vb], init, prediction=pred,
+                                  sigma=self.opt.landmark_sigma, iterations=8).state
+        except LandmarkFitError:
+            if start is None:
+                start = self.prev.copy() if self.prev is not None else None
+        if start is None:
+            start = pnp_pose(self.model, self.cameras[vb], lms[vb])
         res = self.fitter.fit(pyr, start, pred, extra=self._extra(lms))
         status = init_code if restart else ok
-        nme = np.nan
-        if lms[0] is not None:
-            nme = region_nme(self.clone, self.cameras[0], res.state, lms[0])["all"]
+        nme = region_nme(self.clone, self.cameras[vb], res.state, lms[vb])["all"]
         self.nme.append(nme)
         if (res.samples < self.opt.fit.min_samples or not np.isfinite(res.residual)
                 or self._diverged(self.clone, res.state, pred, self.opt)):
