@@ -430,3 +430,64 @@ def bench_real(videos, clone=None, transcripts=None, split: bool = False, fov_de
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else None
     return {"clips": clips, "overall": overall, "targets": t, "targets_met": met, "split": split,
             "fov_deg": fov, "load_average_1min": load}
+
+
+# ------------------------------------------------------------------ pipeline
+def bench_pipeline(video, clone=None, repeat: int = 5, fov_deg: float | None = None, options=None,
+                   on_progress=None) -> dict:
+    """Wall time of tracking a real clip against the landmark pass alone (issue 18: track ≤ 1.15 ×).
+
+    Per round, in turn: `detect_landmarks(video)` (what `fapclone landmarks` runs), `track_videos`
+    with detection running ahead of the fit in a thread (`TrackOptions.pipeline`, the default) and
+    without it (detect, then fit, frame by frame). Each opens its own landmarker (as each command
+    does). The clone (default: built from the clip, `clone_from_video`) is made once, not timed.
+    Medians over `repeat` rounds; the ratios (track / landmarks) are less sensitive to a shared
+    machine's load than the seconds, which is why the three runs alternate.
+
+    Returns: seconds (median, all runs) of each, the ratios, frames, tracking fps, whether the
+    pipelined and sequential tracks are identical (they must be), the load average before and after.
+    """
+    import dataclasses
+
+    from tracker.clones.from_video import FromVideoOptions, clone_from_video
+    from tracker.clones.speakers import get_clone
+    from tracker.landmarks.detect import detect_landmarks
+    from tracker.rig.calibration import DEFAULT_FOV_DEG, single_view_calibration
+    from tracker.tracking.track import TrackOptions, track_videos
+
+    if repeat < 1:
+        raise FapcloneError(f"--repeat must be >= 1, got {repeat}")
+    fov = DEFAULT_FOV_DEG if fov_deg is None else fov_deg
+    options = options or TrackOptions()
+    report = on_progress or (lambda stage, done, total: None)
+    load0 = os.getloadavg()[0] if hasattr(os, "getloadavg") else None
+    if clone is None:
+        c, _ = clone_from_video([video], options=FromVideoOptions(fov_deg=fov), landmarker=options.landmarker)
+    else:
+        c = get_clone(clone)
+    cal = single_view_calibration(video, fov)
+    times = {"landmarks": [], "track_pipelined": [], "track_sequential": []}
+    tracks = {}
+    for k in range(repeat):
+        t = time.perf_counter()
+        lm = detect_landmarks(video, options.landmarker)
+        times["landmarks"].append(time.perf_counter() - t)
+        for name, pipe in (("track_pipelined", True), ("track_sequential", False)):
+            t = time.perf_counter()
+            tracks[name] = track_videos(c, cal, [str(video)], dataclasses.replace(options, pipeline=pipe))
+            times[name].append(time.perf_counter() - t)
+        report("rounds", k + 1, repeat)
+    med = {k: float(np.median(v)) for k, v in times.items()}
+    a, b = tracks["track_pipelined"], tracks["track_sequential"]
+    same = bool(np.array_equal(a["P"], b["P"]) and np.array_equal(a["status"], b["status"]))
+    return {"video": str(video), "frames": int(len(a["P"])), "landmark_frames": int(len(lm.detected)),
+            "repeat": repeat, **{f"{k}_seconds_median": round(v, 3) for k, v in med.items()},
+            "seconds": {k: [round(x, 3) for x in v] for k, v in times.items()},
+            "ratio_pipelined": round(med["track_pipelined"] / med["landmarks"], 3),
+            "ratio_sequential": round(med["track_sequential"] / med["landmarks"], 3),
+            "ratio_target": 1.15,
+            "tracking_fps_pipelined": round(len(a["P"]) / med["track_pipelined"], 2),
+            "identical_tracks": same, "clone": c.name,
+            "load_average_1min_before": load0,
+            "load_average_1min_after": os.getloadavg()[0] if hasattr(os, "getloadavg") else None,
+            "cpu_count": os.cpu_count()}

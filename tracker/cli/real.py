@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from render.errors import FapcloneError
 
-from tracker.cli.util import FIT_IOD_PX, FOV_DEG, WEIGHT, StageBars, input_path, print_report
+from tracker.cli.util import FIT_IOD_PX, FOV_DEG, WEIGHT, StageBars, input_path, integer, print_report
 
 
 def register(commands, bench) -> None:
@@ -34,6 +34,16 @@ def register(commands, bench) -> None:
     q.add_argument("--json", action="store_true", help="print JSON only")
     q.set_defaults(func=cmd_bench_real)
 
+    b = bench.add_parser("pipeline", help="a real clip: `track` wall time against the landmark pass alone, with "
+                                          "and without detection running ahead of the fit (JSON)")
+    b.add_argument("--video", required=True, type=input_path, help="a real clip")
+    b.add_argument("--clone", default=None, type=input_path, help="clone (default: built from the clip)")
+    b.add_argument("--repeat", type=integer(1, 1000), default=5, help="rounds; medians are reported (default 5)")
+    b.add_argument("--fov-deg", type=FOV_DEG, default=None, help="horizontal field of view, degrees (default 30)")
+    add_landmarker_arg(b)
+    b.add_argument("--json", action="store_true", help="print JSON only")
+    b.set_defaults(func=cmd_bench_pipeline)
+
 
 def cmd_bench_real(args) -> int:
     import dataclasses
@@ -56,5 +66,20 @@ def cmd_bench_real(args) -> int:
     with StageBars(disable=args.json) as bars:
         res = bench_real(args.video, args.clone, args.transcripts, args.split, args.fov_deg, opt, on_progress=bars,
                          reference=args.reference)
+    print_report(res, args.json)
+    return 0
+
+
+def cmd_bench_pipeline(args) -> int:
+    from pathlib import Path
+
+    from tracker.benchmarks import bench_pipeline
+    from tracker.tracking.track import TrackOptions
+
+    if not Path(args.video).is_file():
+        raise FapcloneError(f"video not found: {args.video}")
+    with StageBars(disable=args.json) as bars:
+        res = bench_pipeline(args.video, args.clone, args.repeat, args.fov_deg,
+                             TrackOptions(landmarker=args.landmarker), on_progress=bars)
     print_report(res, args.json)
     return 0

@@ -357,3 +357,95 @@ def load_landmarks(path) -> LandmarkTrack:
                          fps=positive_number(data.get("fps", 25.0), f"{path}: fps", LandmarkError),
                          size=(size[0], size[1]), source=str(meta.get("source", "")),
                          model=str(meta.get("model", "")))
+
+
+# ------------------------------------------------------------------ pipeline
+class DetectAhead:
+    """Detection running ahead of the fit: a thread reads the frames and runs the landmarker on them
+    while the caller fits the previous ones (MediaPipe's native code and the numba fitting loops
+    release the GIL, so the two share the cores). A bounded queue (`depth` frames) keeps memory flat.
+
+    Iterate it instead of the frame source: it yields the same frame tuples, in order. Pass it to the
+    tracker as its landmarker: its `detect(rgb, timestamp_ms)` returns the faces the thread found for
+    that frame and view (calls must come in the order frames, then `views`, as the trackers make them;
+    the thread used the same timestamps, `round(1000 · frame / fps)`). An error in the thread (an
+    unreadable frame) is raised in the caller at that frame. `close()` (or leaving the `with` block)
+    stops the thread; the landmarker is the caller's and stays open.
+
+    Args:
+        frames: an iterable of per-view BGR uint8 frame tuples (`tracker.rig.video.open_views`).
+        landmarker: an open `Landmarker`; views: the views detected per frame; fps: the frame rate.
+    """
+
+    _END = object()
+
+    def __init__(self, frames, landmarker, views, fps: float = 25.0, depth: int = 4):
+        import queue
+        import threading
+
+        self._frames = frames
+        self._lm = landmarker
+        self._views = tuple(views)
+        self._fps = float(fps) if fps and fps > 0 else 25.0
+        self._queue = queue.Queue(maxsize=max(1, int(depth)))
+        self._stop = threading.Event()
+        self._pending: list = []
+        self._thread = threading.Thread(target=self._run, name="fapclone-detect", daemon=True)
+        self._thread.start()
+
+    def _put(self, item) -> bool:
+        import queue
+        while not self._stop.is_set():
+            try:
+                self._queue.put(item, timeout=0.1)
+                return True
+            except queue.Full:
+                continue
+        return False
+
+    def _run(self) -> None:
+        import cv2
+        try:
+            for n, images in enumerate(self._frames):
+                if self._stop.is_set():
+                    return
+                t = int(round(1000.0 * n / self._fps))
+                faces = [self._lm.detect(cv2.cvtColor(images[v], cv2.COLOR_BGR2RGB), t) for v in self._views]
+                if not self._put((images, faces)):
+                    return
+            self._put(self._END)
+        except BaseException as e:            # raised in the caller, at this frame
+            self._put(e)
+
+    def __iter__(self):
+        while True:
+            item = self._queue.get()
+            if item is self._END:
+                return
+            if isinstance(item, BaseException):
+                raise item
+            images, faces = item
+            self._pending = list(faces)
+            yield images
+
+    def detect(self, rgb, timestamp_ms=None):
+        """The faces the thread found for the current frame's next view (see the class docstring)."""
+        if not self._pending:
+            raise LandmarkError("DetectAhead: more detections asked for than views detected")
+        return self._pending.pop(0)
+
+    def close(self) -> None:
+        import queue
+        self._stop.set()
+        while self._thread.is_alive():
+            try:
+                self._queue.get(timeout=0.05)
+            except queue.Empty:
+                pass
+        self._thread.join()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()

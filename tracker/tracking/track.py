@@ -91,6 +91,8 @@ class TrackOptions:
             error is above this × the median of the previous 75 frames' (`real.FLAG_NME_WINDOW`;
             GRID's clean clips peak at 2.45 ×; a mouth hidden by a skin-coloured patch gives 3–4 ×).
         flag_residual: photometric residual above this × the clip's median: flagged.
+        pipeline: with landmarks, detection runs ahead of the fit in a thread
+            (`tracker.landmarks.detect.DetectAhead`); False: detect, then fit, frame by frame.
         mismatch_nme: median feature-point error (over the inter-ocular distance) above which the
             clone is reported not to match the face in the video (a clone built from the speaker
             scores about 0.005 on GRID; `default`, whose photometric fit leaves a real face,
@@ -119,6 +121,7 @@ class TrackOptions:
     flag_nme_ratio: float = 3.0
     flag_residual: float = 3.0
     mismatch_nme: float = 0.015
+    pipeline: bool = True
 
 
 def diverged(clone: Clone, s: State, pred: State | None, opt: TrackOptions) -> bool:
@@ -384,19 +387,28 @@ def track_videos(clone: Clone, cameras, video_paths, options: TrackOptions | Non
             if options.landmarks != "auto":
                 raise
             raise LandmarkError(f"{e} (or track without landmarks: --landmarks off)") from None
-    with open_views(paths, cal) as mv, (landmarker or contextlib.nullcontext()):
-        cams = list(mv.cameras)
+    with contextlib.ExitStack() as stack:
+        mv = stack.enter_context(open_views(paths, cal))
         if landmarker is not None:
+            stack.enter_context(landmarker)
+        cams = list(mv.cameras)
+        source = mv
+        if landmarker is not None:
+            from tracker.landmarks.detect import DetectAhead
             from tracker.tracking.landmark_fit import landmark_vertices
             from tracker.tracking.real import CheckedTracker, LandmarkTracker
-            if landmark_vertices(clone) is not None:
+            own = landmark_vertices(clone) is not None
+            if options.pipeline:       # detection runs ahead of the fit in a thread (docs/real_video.md)
+                source = landmarker = stack.enter_context(
+                    DetectAhead(mv, landmarker, range(len(cams)) if own else (0,), fps=mv.fps))
+            if own:
                 tracker = LandmarkTracker(clone, cams, options, landmarker, fps=mv.fps)
             else:
                 tracker = CheckedTracker(Tracker(clone, cams, options), landmarker, fps=mv.fps)
         else:
             tracker = Tracker(clone, cams, options)
         total = mv.frame_count if mv.frame_count and mv.frame_count > 0 else None
-        for images in mv:
+        for images in source:
             state, res, status = tracker.step(images)
             if not rows["P"]:
                 t1, c1 = time.perf_counter(), time.process_time()        # the first frame is done
