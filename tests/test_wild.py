@@ -146,10 +146,10 @@ def test_cli_bench_wild_small(grid):
     res = json.loads(r.stdout)
     yaw = {b["bin"]: b for b in res["conditions"]["yaw"]["bins"]}
     assert sum(b["frames"] for b in yaw.values()) == 61
-    front = yaw["0-15°"]
+    front = yaw["0…15°"]
     assert front["status_counts"]["ok"] >= front["frames"] // 2
     assert front["aperture_error_mm_median_ok"] < 1.5
-    far = yaw["60-75°"]
+    far = yaw["60…75°"]
     assert far["ok_wrong"] == 0                          # beyond reach: flagged or lost, not wrong
     occ = {b["bin"]: b for b in res["conditions"]["occluder"]["bins"]}
     assert occ["occluded"]["frames"] == 10 and occ["occluded"]["status_counts"]["ok"] == 0
@@ -180,3 +180,71 @@ def test_frontality_and_the_best_view():
     assert best_view([_face(125), _face(102)]) == 1
     assert best_view([_face(100), _face(100)]) == 0
     assert best_view([None, _face(125)]) == 1 and best_view([None, None]) is None
+
+
+# ------------------------------------------------------------- the pipeline (part 7)
+class _CountingLandmarker:
+    """A stand-in that only records calls: DetectAhead's ordering and errors, not MediaPipe."""
+
+    def __init__(self, fail_at=None):
+        self.calls, self.fail_at = [], fail_at
+
+    def detect(self, rgb, t):
+        if self.fail_at is not None and len(self.calls) == self.fail_at:
+            raise ValueError("bad frame")
+        self.calls.append((int(rgb[0, 0, 0]), t))          # the frame's red byte as its id
+        return [("faces of", int(rgb[0, 0, 0]))]
+
+
+def _frames(n, views=2):
+    return [tuple(np.full((4, 4, 3), (0, 0, 10 * k + v), np.uint8) for v in range(views)) for k in range(n)]
+
+
+def test_detect_ahead_yields_every_frame_in_order_with_its_detections():
+    from tracker.landmarks.detect import DetectAhead
+    lm = _CountingLandmarker()
+    frames = _frames(12)
+    got = []
+    with DetectAhead(iter(frames), lm, views=(0, 1), fps=25.0, depth=2) as ahead:
+        for images in ahead:
+            got.append((images[0][0, 0, 2], [ahead.detect(None), ahead.detect(None)]))
+    assert [g[0] for g in got] == [10 * k for k in range(12)]                  # the red byte = the id
+    assert [g[1] for g in got] == [[[("faces of", 10 * k)], [("faces of", 10 * k + 1)]] for k in range(12)]
+    assert [t for _, t in lm.calls[::2]] == [40 * k for k in range(12)]        # the trackers' timestamps
+
+
+def test_detect_ahead_raises_the_threads_error_at_its_frame_and_stops_early():
+    from tracker.landmarks.detect import DetectAhead
+    ahead = DetectAhead(iter(_frames(10)), _CountingLandmarker(fail_at=6), views=(0, 1))
+    seen = 0
+    with pytest.raises(ValueError, match="bad frame"):
+        for _ in ahead:
+            seen += 1
+    ahead.close()
+    assert seen == 3                                                          # frames 0–2 (6 calls)
+    lm = _CountingLandmarker()
+    with DetectAhead(iter(_frames(1000, 1)), lm, views=(0,), depth=2) as ahead:
+        next(iter(ahead))
+    assert len(lm.calls) < 10                                                 # bounded: it stopped
+
+
+def test_pipelined_tracking_equals_sequential_tracking(grid):
+    from tracker.clones.from_video import clone_from_video
+    from tracker.rig.calibration import single_view_calibration
+    from tracker.tracking.track import TrackOptions, track_videos
+    video = str(grid / "pwij3p.mpg")
+    clone, _ = clone_from_video([video], options=None)
+    cal = single_view_calibration(video)
+    a = track_videos(clone, cal, [video], TrackOptions(pipeline=True))
+    b = track_videos(clone, cal, [video], TrackOptions(pipeline=False))
+    assert np.array_equal(a["P"], b["P"]) and np.array_equal(a["status"], b["status"])
+    assert np.array_equal(a["landmarks"], b["landmarks"], equal_nan=True)
+
+
+def test_cli_bench_pipeline(grid):
+    r = _run("bench", "pipeline", "--video", str(grid / "pwij3p.mpg"), "--repeat", "1", "--json")
+    assert r.returncode == 0, r.stderr
+    res = json.loads(r.stdout)
+    assert res["identical_tracks"] and res["frames"] == res["landmark_frames"] == 75
+    assert res["landmarks_seconds_median"] > 0 and res["ratio_pipelined"] > 0
+    assert res["ratio_pipelined"] == round(res["track_pipelined_seconds_median"] / res["landmarks_seconds_median"], 3)

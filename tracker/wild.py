@@ -21,7 +21,8 @@ Conditions: `yaw` (a sweep −75…75°, binned by |yaw|), `pitch` (±30°), `oc
 the mouth on the middle third of the frames; its bin holds the occluded frames), `hand` (a skin-coloured
 hand-shaped patch), `low_light` (×0.3 light, Gaussian noise σ 6 grey levels), `blur` (a 9-px motion
 blur), `size_WxH` (176×144 … 1920×1080; the reference is `size_360x288`), and `two_views_yaw`
-(front + a profile camera at `PROFILE_DEG` round the head, a yaw sweep −90…90°: the seed's rig).
+(front + a profile camera at `PROFILE_DEG` round the head, a yaw sweep −90…90°, binned by signed
+yaw: + turns towards the profile camera; beyond −60° no view sees the face: the seed's rig).
 """
 from __future__ import annotations
 
@@ -48,7 +49,8 @@ CONDITIONS = {
     "pitch": (0, 10, 20, 30.01),
     "occluder": None, "hand": None, "low_light": None, "blur": None,
     **{f"size_{w}x{h}": None for w, h in SIZES},
-    "two_views_yaw": (0, 30, 45, 60, 75, 90.01),
+    # signed: the head turns towards the profile camera (+) or away from it (−)
+    "two_views_yaw": (-90.01, -60, -30, 0, 30, 45, 60, 75, 90.01),
 }
 QUICK = ("yaw", "occluder", "size_360x288")
 
@@ -188,7 +190,7 @@ def _angles(name: str, n: int):
         return y, z, np.abs(y)
     if name == "two_views_yaw":
         y = sweep(n, 90.0)
-        return y, z, np.abs(y)
+        return y, z, y
     if name == "pitch":
         p = sweep(n, 30.0)
         return z, p, np.abs(p)
@@ -261,7 +263,7 @@ def score(clone, truth: dict, track: dict, edges) -> list[dict]:
     else:
         q = truth["quantity"]
         for lo, hi in zip(edges[:-1], edges[1:]):
-            bins.append((f"{lo:g}-{round(hi):g}°", (q >= lo) & (q < hi)))
+            bins.append((f"{round(lo):g}…{round(hi):g}°", (q >= lo) & (q < hi)))
 
     def stat(v, fn):
         return None if len(v) == 0 else round(float(fn(v)), 3)
