@@ -248,3 +248,24 @@ def test_cli_bench_pipeline(grid):
     assert res["identical_tracks"] and res["frames"] == res["landmark_frames"] == 75
     assert res["landmarks_seconds_median"] > 0 and res["ratio_pipelined"] > 0
     assert res["ratio_pipelined"] == round(res["track_pipelined_seconds_median"] / res["landmarks_seconds_median"], 3)
+
+
+def test_detector_aperture_error_reads_the_detectors_gap_at_the_mouths_depth(default_clone):
+    from render.camera import so3_exp
+    from render.gl import FACING_ROTATION
+    from tracker.rig.calibration import pinhole_camera
+    from tracker.wild import detector_aperture_error
+    cam = pinhole_camera((360, 288))
+    P = np.zeros((2, default_clone.n_params))
+    P[:, 0] = 1.5                                                           # an open jaw
+    truth = {"P": P, "rotation": np.repeat(FACING_ROTATION[None], 2, 0),
+             "translation": np.repeat(np.array([[0.0, 0.0, 600.0]]), 2, 0)}
+    F = default_clone.feature_points(P[0]) @ so3_exp(FACING_ROTATION).T + truth["translation"][0]
+    uv = cam.project(F[[default_clone.fp_index("2.2"), default_clone.fp_index("2.3")]])
+    lm = np.full((2, 478, 3), np.nan)
+    lm[:, 13, :2], lm[:, 14, :2] = uv[0], uv[1]
+    lm[1, 14, 1] += 10.0                                                    # the detector reads 10 px more
+    err = detector_aperture_error(default_clone, cam, truth, lm)
+    z = F[[default_clone.fp_index("2.2"), default_clone.fp_index("2.3")], 2].mean()
+    assert err[0] < 0.05
+    assert err[1] == pytest.approx(10.0 * z / cam.K[0, 0], rel=0.05)

@@ -444,7 +444,9 @@ def bench_pipeline(video, clone=None, repeat: int = 5, fov_deg: float | None = N
     Medians over `repeat` rounds; the ratios (track / landmarks) are less sensitive to a shared
     machine's load than the seconds, which is why the three runs alternate.
 
-    Returns: seconds (median, all runs) of each, the ratios, frames, tracking fps, whether the
+    Returns: seconds (median, all runs) of each, the ratios (of the medians, and paired per round:
+    `ratio_pipelined_per_round_median`, `speedup_per_round_median` = sequential / pipelined),
+    frames, tracking fps, whether the
     pipelined and sequential tracks are identical (they must be), the load average before and after.
     """
     import dataclasses
@@ -485,6 +487,11 @@ def bench_pipeline(video, clone=None, repeat: int = 5, fov_deg: float | None = N
             "seconds": {k: [round(x, 3) for x in v] for k, v in times.items()},
             "ratio_pipelined": round(med["track_pipelined"] / med["landmarks"], 3),
             "ratio_sequential": round(med["track_sequential"] / med["landmarks"], 3),
+            # paired within each round (the three runs of a round see about the same load)
+            "ratio_pipelined_per_round_median": round(float(np.median(
+                np.array(times["track_pipelined"]) / np.array(times["landmarks"]))), 3),
+            "speedup_per_round_median": round(float(np.median(
+                np.array(times["track_sequential"]) / np.array(times["track_pipelined"]))), 3),
             "ratio_target": 1.15,
             "tracking_fps_pipelined": round(len(a["P"]) / med["track_pipelined"], 2),
             "identical_tracks": same, "clone": c.name,

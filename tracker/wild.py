@@ -15,7 +15,8 @@ The recipe (`bench_wild`), as named steps:
    inner-lip aperture error |gap − true gap| (FPs 2.2–2.3, mm); per bin (`CONDITIONS`) their
    medians and 90th percentiles over the frames `ok`, the status counts, and `ok_wrong`: frames `ok`
    whose aperture error exceeds `WRONG_GAP_MM` (a frame beyond reach must be `flagged` or `lost`,
-   never `ok` with a wrong gap).
+   never `ok` with a wrong gap); and MediaPipe's own aperture error on the same frames
+   (`detector_aperture_error`), the detector the tracker should do better than.
 
 Conditions: `yaw` (a sweep −75…75°, binned by |yaw|), `pitch` (±30°), `occluder` (a microphone over
 the mouth on the middle third of the frames; its bin holds the occluded frames), `hand` (a skin-coloured
@@ -244,11 +245,37 @@ def play_condition(clone, name: str, speech: dict, opt: WildOptions, folder: Pat
             "calibration": cal, "videos": [str(p) for p in videos], "yaw": yaw, "pitch": pitch}
 
 
-def score(clone, truth: dict, track: dict, edges) -> list[dict]:
+def detector_aperture_error(clone, camera, truth: dict, landmarks) -> np.ndarray:
+    """(F,) mm: MediaPipe's own inner-lip gap (landmarks 13–14 of view 0) against the true one (FPs
+    2.2–2.3 projected), in the image plane, in mm at the mouth's true depth (pixels × z / f); NaN
+    without a face. The detector's accuracy on the same frames, for comparison with the tracker's
+    (which is 3D: the lips' depth difference is invisible to a 2D gap)."""
+    from render.camera import so3_exp
+    from tracker.landmarks.topology import INNER_LIP_LOWER, INNER_LIP_UPPER
+
+    lm = np.asarray(landmarks, np.float64)
+    i22, i23 = clone.fp_index("2.2"), clone.fp_index("2.3")
+    out = np.full(len(lm), np.nan)
+    for n in range(len(lm)):
+        F = clone.feature_points(truth["P"][n])[[i22, i23]] @ so3_exp(truth["rotation"][n]).T + truth["translation"][n]
+        z = float(camera.to_camera(F.mean(0, keepdims=True))[0, 2])
+        uv = camera.project(F)
+        gap_px = np.linalg.norm(lm[n, INNER_LIP_UPPER[5], :2] - lm[n, INNER_LIP_LOWER[5], :2])
+        out[n] = abs(gap_px - float(np.linalg.norm(uv[0] - uv[1]))) * z / float(camera.K[0, 0])
+    return out
+
+
+def score(clone, truth: dict, track: dict, edges, camera=None) -> list[dict]:
     """Per bin: frames, status counts, P error and aperture error (median, p90 over `ok` frames;
-    mean over all frames), `ok_wrong` (`WRONG_GAP_MM`)."""
+    mean over all frames), `ok_wrong` (`WRONG_GAP_MM`); with `camera` (view 0) and the track's
+    landmarks also the detector's own aperture error (`detector_aperture_error`, median over the
+    bin's frames with a face)."""
     from tracker.tracking.real_eval import tracked_aperture
     from tracker.tracking.track import STATUS_NAMES
+
+    det = None
+    if camera is not None and track.get("landmarks") is not None:
+        det = detector_aperture_error(clone, camera, truth, track["landmarks"])
 
     status = np.asarray(track["status"])
     ap_err = np.abs(tracked_aperture(clone, track["P"]) - tracked_aperture(clone, truth["P"]))
@@ -278,7 +305,9 @@ def score(clone, truth: dict, track: dict, edges) -> list[dict]:
                     "aperture_error_mm_p90_ok": stat(ap_err[ok], lambda v: np.percentile(v, 90)),
                     "aperture_error_mm_mean_all": stat(ap_err[m], np.mean),
                     "p_error_median_ok": stat(p_err[ok], np.median),
-                    "ok_wrong": int((ok & (ap_err > WRONG_GAP_MM)).sum())})
+                    "ok_wrong": int((ok & (ap_err > WRONG_GAP_MM)).sum()),
+                    "detector_aperture_error_mm_median": None if det is None else
+                    stat(det[m & np.isfinite(det)], np.median)})
     return out
 
 
@@ -325,7 +354,7 @@ def bench_wild(opt: WildOptions, on_progress=None) -> dict:
             tr = track_videos(clone, truth["calibration"], truth["videos"], topt,
                               on_frame=lambda d, t: report(f"track {name}", d, t))
             results[name] = {"views": len(truth["calibration"].cameras), "size": list(condition_size(name)),
-                             "bins": score(clone, truth, tr, CONDITIONS[name]),
+                             "bins": score(clone, truth, tr, CONDITIONS[name], truth["calibration"].cameras[0]),
                              "tracking_fps": round(tr["tracking_fps"], 2), "warnings": tr.get("warnings", [])}
             report("conditions", i + 1, len(opt.conditions))
     ok_wrong = sum(b["ok_wrong"] for r in results.values() for b in r["bins"])
@@ -342,12 +371,14 @@ def bench_wild(opt: WildOptions, on_progress=None) -> dict:
 def table(res: dict) -> str:
     """The printed table of `bench_wild`'s result (one row per condition and bin)."""
     rows = ["| condition | bin | frames | ok / init / lost / flagged | aperture error ok, median (p90) mm | "
-            "P error ok, median | ok with a wrong gap |", "|---|---|---|---|---|---|---|"]
+            "P error ok, median | ok with a wrong gap | MediaPipe's aperture error, median mm |",
+            "|---|---|---|---|---|---|---|---|"]
     for name, r in res["conditions"].items():
         for b in r["bins"]:
             s = b["status_counts"]
             fmt = lambda v: "—" if v is None else f"{v:.2f}"  # noqa: E731
             rows.append(f"| {name} | {b['bin']} | {b['frames']} | {s['ok']} / {s['init']} / {s['lost']} / "
                         f"{s['flagged']} | {fmt(b['aperture_error_mm_median_ok'])} "
-                        f"({fmt(b['aperture_error_mm_p90_ok'])}) | {fmt(b['p_error_median_ok'])} | {b['ok_wrong']} |")
+                        f"({fmt(b['aperture_error_mm_p90_ok'])}) | {fmt(b['p_error_median_ok'])} | {b['ok_wrong']} | "
+                        f"{fmt(b.get('detector_aperture_error_mm_median'))} |")
     return "\n".join(rows)
