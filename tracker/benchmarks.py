@@ -7,6 +7,10 @@
 - `bench_fap`: codec (encode, decode) and interpretation throughput.
 - `bench_track`: synthesise a recording, track it, compare with the ground truth.
 - `bench_calibrate`: board detection and stereo calibration on real image pairs.
+- `bench_real`: real clips, each its own clone, agreement with the detector (and with an independent
+  one, `reference="dlib"`), closures, face PSNR.
+- `bench_pipeline`: `track` against the landmark pass alone, with and without detection running ahead.
+- `bench wild` (semi-synthetic stress with ground truth) is `tracker.wild.bench_wild`.
 
 The scene of `bench_iteration`: the default clone, front + profile (75°) views framing the face, OpenCV
 lens distortion; observed images are the clone's own texture rendered at a nearby posture and blurred.
