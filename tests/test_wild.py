@@ -248,6 +248,8 @@ def test_cli_bench_pipeline(grid):
     assert res["identical_tracks"] and res["frames"] == res["landmark_frames"] == 75
     assert res["landmarks_seconds_median"] > 0 and res["ratio_pipelined"] > 0
     assert res["ratio_pipelined"] == round(res["track_pipelined_seconds_median"] / res["landmarks_seconds_median"], 3)
+    assert res["ratio_two_free_cores_estimate"] >= 1.0                  # max(fit, detection) / detection
+    assert res["cpu_seconds_median"]["track_sequential"] > res["cpu_seconds_median"]["landmarks"] > 0
 
 
 def test_detector_aperture_error_reads_the_detectors_gap_at_the_mouths_depth(default_clone):

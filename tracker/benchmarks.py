@@ -450,6 +450,9 @@ def bench_pipeline(video, clone=None, repeat: int = 5, fov_deg: float | None = N
 
     Returns: seconds (median, all runs) of each, the ratios (of the medians, and paired per round:
     `ratio_pipelined_per_round_median`, `speedup_per_round_median` = sequential / pipelined),
+    CPU seconds (this process, all threads: less load-sensitive) and from them
+    `ratio_two_free_cores_estimate` = max(fit, detection) / detection, the ratio a machine with two
+    free cores would give if the overlap were perfect (fit = sequential track CPU − landmarks CPU),
     frames, tracking fps, whether the
     pipelined and sequential tracks are identical (they must be), the load average before and after.
     """
@@ -473,17 +476,23 @@ def bench_pipeline(video, clone=None, repeat: int = 5, fov_deg: float | None = N
         c = get_clone(clone)
     cal = single_view_calibration(video, fov)
     times = {"landmarks": [], "track_pipelined": [], "track_sequential": []}
+    cpu = {k: [] for k in times}
     tracks = {}
     for k in range(repeat):
-        t = time.perf_counter()
+        t, c0 = time.perf_counter(), time.process_time()
         lm = detect_landmarks(video, options.landmarker)
         times["landmarks"].append(time.perf_counter() - t)
+        cpu["landmarks"].append(time.process_time() - c0)
         for name, pipe in (("track_pipelined", True), ("track_sequential", False)):
-            t = time.perf_counter()
+            t, c0 = time.perf_counter(), time.process_time()
             tracks[name] = track_videos(c, cal, [str(video)], dataclasses.replace(options, pipeline=pipe))
             times[name].append(time.perf_counter() - t)
+            cpu[name].append(time.process_time() - c0)
         report("rounds", k + 1, repeat)
     med = {k: float(np.median(v)) for k, v in times.items()}
+    cpu_med = {k: float(np.median(v)) for k, v in cpu.items()}
+    # what an unshared machine with two free cores would give: detection and the rest overlap fully
+    fit_cpu = max(cpu_med["track_sequential"] - cpu_med["landmarks"], 0.0)
     a, b = tracks["track_pipelined"], tracks["track_sequential"]
     same = bool(np.array_equal(a["P"], b["P"]) and np.array_equal(a["status"], b["status"]))
     return {"video": str(video), "frames": int(len(a["P"])), "landmark_frames": int(len(lm.detected)),
@@ -498,6 +507,9 @@ def bench_pipeline(video, clone=None, repeat: int = 5, fov_deg: float | None = N
                 np.array(times["track_sequential"]) / np.array(times["track_pipelined"]))), 3),
             "ratio_target": 1.15,
             "tracking_fps_pipelined": round(len(a["P"]) / med["track_pipelined"], 2),
+            "cpu_seconds_median": {k: round(v, 3) for k, v in cpu_med.items()},
+            "fit_cpu_seconds_estimate": round(fit_cpu, 3),
+            "ratio_two_free_cores_estimate": round(max(fit_cpu, cpu_med["landmarks"]) / max(cpu_med["landmarks"], 1e-9), 3),
             "identical_tracks": same, "clone": c.name,
             "load_average_1min_before": load0,
             "load_average_1min_after": os.getloadavg()[0] if hasattr(os, "getloadavg") else None,
