@@ -338,9 +338,8 @@ def bench_wild(opt: WildOptions, on_progress=None) -> dict:
     good = np.asarray(real["status"]) == 0
     if good.sum() < 3:
         raise FapcloneError(f"{opt.clip}: too few frames tracked ok to play its speech")
-    from render.camera import so3_log
+    # the clip's median head pose (near-frontal on GRID); the conditions turn the head from there
     R_med = so3_exp(np.median(np.asarray(real["rotation"])[good], axis=0))
-    # the face turned to look into camera 0 (the clip's own pose is near-frontal already)
     speech = {"P": np.asarray(real["P"]), "R_face": R_med,
               "t_head": np.median(np.asarray(real["translation"])[good], axis=0)}
     prep_s = time.perf_counter() - t0
