@@ -271,3 +271,42 @@ def test_detector_aperture_error_reads_the_detectors_gap_at_the_mouths_depth(def
     z = F[[default_clone.fp_index("2.2"), default_clone.fp_index("2.3")], 2].mean()
     assert err[0] < 0.05
     assert err[1] == pytest.approx(10.0 * z / cam.K[0, 0], rel=0.05)
+
+
+def test_cli_bench_wild_two_views_track_past_the_reach_of_one(grid):
+    r = _run("bench", "wild", "--clip", str(grid / "pwij3p.mpg"), "--conditions", "two_views_yaw",
+             "--deg-per-frame", "6", "--json")
+    assert r.returncode == 0, r.stderr
+    res = json.loads(r.stdout)["conditions"]["two_views_yaw"]
+    assert res["views"] == 2
+    bins = {b["bin"]: b for b in res["bins"]}
+    far = [bins["60…75°"], bins["75…90°"]]              # turned towards the profile camera
+    assert sum(b["status_counts"]["ok"] for b in far) >= 1   # one view: none past 60° (bench wild's yaw)
+    away = bins["-90…-60°"]                              # turned away from it: no view sees the face
+    assert away["status_counts"]["ok"] == 0
+
+
+def test_view_angles_and_the_views_kept_for_the_landmark_term():
+    from render.camera import Camera, look_at
+    from tracker.tracking.fit import State
+    from tracker.tracking.real import landmark_views, view_angles
+    K = np.array([[500.0, 0, 180], [0, 500, 144], [0, 0, 1]])
+    head = np.array([0.0, 0.0, 600.0])
+    cams = [Camera(K, np.zeros(0), np.eye(3), np.zeros(3), (360, 288))]
+    for deg in (75.0, -75.0):
+        a = np.radians(deg)
+        R, t = look_at(head + 600 * np.array([np.sin(a), 0, -np.cos(a)]), head, up=(0.0, 1.0, 0.0))
+        cams.append(Camera(K, np.zeros(0), R, t, (360, 288)))
+    facing = State(np.zeros(6), np.diag([1.0, -1.0, -1.0]), head)     # model +z towards camera 0
+    assert view_angles(cams, facing) == pytest.approx([0, 75, 75], abs=1e-6)
+    lms = [np.zeros((478, 3))] * 3
+    kept = landmark_views(lms, cams, facing)
+    assert kept[0] is lms[0] and kept[1] is None and kept[2] is None
+    # turned 70° towards camera 2: camera 2 is 5° off, camera 0 70°, camera 1 145°
+    c, s_ = np.cos(np.radians(70)), np.sin(np.radians(70))
+    turned = State(np.zeros(6), np.diag([1.0, -1.0, -1.0]) @ np.array([[c, 0, -s_], [0, 1, 0], [s_, 0, c]]), head)
+    ang = view_angles(cams, turned)
+    assert ang == pytest.approx([70, 145, 5], abs=1e-6)
+    assert [k is not None for k in landmark_views(lms, cams, turned)] == [False, False, True]
+    # no view within the limit: the best-facing one with landmarks is kept
+    assert [k is not None for k in landmark_views([lms[0], lms[1], None], cams, turned)] == [True, False, False]

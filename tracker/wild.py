@@ -23,7 +23,8 @@ the mouth on the middle third of the frames; its bin holds the occluded frames),
 hand-shaped patch), `low_light` (×0.3 light, Gaussian noise σ 6 grey levels), `blur` (a 9-px motion
 blur), `size_WxH` (176×144 … 1920×1080; the reference is `size_360x288`), and `two_views_yaw`
 (front + a profile camera at `PROFILE_DEG` round the head, a yaw sweep −90…90°, binned by signed
-yaw: + turns towards the profile camera; beyond −60° no view sees the face: the seed's rig).
+yaw: + turns towards the profile camera; beyond −60° no view sees the face: the seed's rig) and
+`three_views_yaw` (a profile on each side, the same sweep).
 """
 from __future__ import annotations
 
@@ -52,6 +53,7 @@ CONDITIONS = {
     **{f"size_{w}x{h}": None for w, h in SIZES},
     # signed: the head turns towards the profile camera (+) or away from it (−)
     "two_views_yaw": (-90.01, -60, -30, 0, 30, 45, 60, 75, 90.01),
+    "three_views_yaw": (-90.01, -75, -60, -45, -30, 0, 30, 45, 60, 75, 90.01),
 }
 QUICK = ("yaw", "occluder", "size_360x288")
 
@@ -163,17 +165,19 @@ def rig(name: str, size, head_t: np.ndarray, profile_deg: float):
     from tracker.rig.calibration import Calibration, pinhole_camera
     c0 = pinhole_camera(size, FOV_DEG, name="front")
     cams = [c0]
-    if name.startswith("two_views"):
-        a = np.radians(profile_deg)
+    sides = {"two_views": (1.0,), "three_views": (1.0, -1.0)}.get(name.rsplit("_", 1)[0], ())
+    for side in sides:
+        a = side * np.radians(profile_deg)
         d = float(np.linalg.norm(head_t))
         eye = head_t + d * np.array([np.sin(a), 0.0, -np.cos(a)])
         R1, t1 = look_at(eye, head_t, up=(0.0, 1.0, 0.0))
-        cams.append(Camera(c0.K.copy(), np.zeros(0), R1, t1, c0.size, name="profile"))
+        cams.append(Camera(c0.K.copy(), np.zeros(0), R1, t1, c0.size,
+                           name="profile" if side > 0 else "profile_right"))
     return Calibration(cams, list(range(len(cams))), {"note": "bench wild rig", "assumed": False})
 
 
 #: The sweeps' amplitudes, degrees.
-SWEEPS = {"yaw": 75.0, "pitch": 30.0, "two_views_yaw": 90.0}
+SWEEPS = {"yaw": 75.0, "pitch": 30.0, "two_views_yaw": 90.0, "three_views_yaw": 90.0}
 
 
 def condition_frames(name: str, opt: WildOptions) -> int:
@@ -189,7 +193,7 @@ def _angles(name: str, n: int):
     if name == "yaw":
         y = sweep(n, 75.0)
         return y, z, np.abs(y)
-    if name == "two_views_yaw":
+    if name in ("two_views_yaw", "three_views_yaw"):
         y = sweep(n, 90.0)
         return y, z, y
     if name == "pitch":

@@ -21,7 +21,8 @@ Two trackers, by clone:
                      so a 1080p clip is tracked like a 360×288 one (as fast, and with the same
                      balance of image and landmark terms; docs/real_video.md);
     3. photometric   the analysis-by-synthesis fit (`Fitter.fit`) from there, the landmarks of every
-                     view kept in its cost as a soft term (`landmark_terms`, weight
+                     view that sees the face within `MAX_LANDMARK_VIEW_DEG` (`landmark_views`; the
+                     best one when none does) kept in its cost as a soft term (`landmark_terms`, weight
                      `TrackOptions.landmark_weight`); the skull and the eyes do not count in the
                      residual (`FitOptions.exclude_parts`), so hair, background and blinks do not
                      pull the fit, and the edge mask drops the silhouette;
@@ -104,6 +105,37 @@ def best_view(landmarks) -> int | None:
     if max(scores) < 0:
         return None
     return int(np.argmax(scores))
+
+
+#: Views that see the face more obliquely than this (the angle between the head's forward axis and
+#: the ray to the camera, at the landmark-fit state) are left out of the landmark term when another
+#: view sees it better: MediaPipe's landmarks of a half-profile pull the lips open (bench wild).
+MAX_LANDMARK_VIEW_DEG = 50.0
+
+
+def view_angles(cameras, state: State) -> np.ndarray:
+    """(V,) degrees between the head's forward axis (+z of the model, `state.R`) and the direction from
+    the head (`state.t`) to each camera centre: 0 facing the camera, 90 in profile."""
+    fwd = state.R[:, 2]
+    out = []
+    for cam in cameras:
+        d = cam.center - state.t
+        c = float(fwd @ d / max(np.linalg.norm(d), 1e-9))
+        out.append(float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0)))))
+    return np.array(out)
+
+
+def landmark_views(landmarks, cameras, state: State, max_deg: float = MAX_LANDMARK_VIEW_DEG) -> list:
+    """The views' landmarks with those of views seeing the face beyond `max_deg` (`view_angles`)
+    replaced by None, unless no view is within it: then the best-facing view with landmarks is kept."""
+    ang = view_angles(cameras, state)
+    keep = [lm if (lm is not None and a <= max_deg) else None for lm, a in zip(landmarks, ang)]
+    if all(k is None for k in keep):
+        have = [v for v, lm in enumerate(landmarks) if lm is not None]
+        if have:
+            v = min(have, key=lambda i: ang[i])
+            keep[v] = landmarks[v]
+    return keep
 
 
 def region_nme(clone: Clone, camera, state: State, landmarks: np.ndarray) -> dict[str, float]:
@@ -245,7 +277,7 @@ class LandmarkTracker:
                 start = self.prev.copy() if self.prev is not None else None
         if start is None:
             start = pnp_pose(self.model, self.cameras[vb], lms[vb])
-        res = self.fitter.fit(pyr, start, pred, extra=self._extra(lms))
+        res = self.fitter.fit(pyr, start, pred, extra=self._extra(landmark_views(lms, self.cameras, start)))
         status = init_code if restart else ok
         nme = region_nme(self.clone, self.cameras[vb], res.state, lms[vb])["all"]
         self.nme.append(nme)
