@@ -7,6 +7,10 @@
 - `bench_fap`: codec (encode, decode) and interpretation throughput.
 - `bench_track`: synthesise a recording, track it, compare with the ground truth.
 - `bench_calibrate`: board detection and stereo calibration on real image pairs.
+- `bench_real`: real clips, each its own clone, agreement with the detector (and with an independent
+  one, `reference="dlib"`), closures, face PSNR.
+- `bench_pipeline`: `track` against the landmark pass alone, with and without detection running ahead.
+- `bench wild` (semi-synthetic stress with ground truth) is `tracker.wild.bench_wild`.
 
 The scene of `bench_iteration`: the default clone, front + profile (75°) views framing the face, OpenCV
 lens distortion; observed images are the clone's own texture rendered at a nearby posture and blurred.
@@ -306,7 +310,7 @@ REAL_TARGETS = {"lip_aperture_r": 0.9, "landmark_nme_lips": 0.03, "face_psnr_db"
 
 
 def bench_real(videos, clone=None, transcripts=None, split: bool = False, fov_deg: float | None = None,
-               options=None, on_progress=None) -> dict:
+               options=None, on_progress=None, reference: str | None = None) -> dict:
     """Build (or take) a clone, track each real clip with it and measure agreement (real_eval).
 
     Args:
@@ -314,6 +318,9 @@ def bench_real(videos, clone=None, transcripts=None, split: bool = False, fov_de
             built from the clip (`split`: from its first half, measured on its second half).
         transcripts: `read_transcripts` CSV (default: transcripts.csv beside the first video, if any).
         options: TrackOptions.
+        reference: an independent detector (`tracker.landmarks.reference.REFERENCES`, "dlib"): each
+            clip's measured frames are also compared with it (`real_eval.reference_agreement`:
+            tracker vs reference and MediaPipe vs reference).
     Returns: per clip metrics, the overall figures and the targets met.
     """
 
@@ -358,6 +365,17 @@ def bench_real(videos, clone=None, transcripts=None, split: bool = False, fov_de
         name = Path(video).name
         text = texts.get(name) or texts.get(Path(video).stem)
         m = agreement(c, cam, track.frames(lo, track.n_frames), track.landmarks[lo:], text, psnr)
+        if reference is not None:
+            from tracker.landmarks.reference import reference_landmarks
+            from tracker.landmarks.topology import lip_aperture
+            from tracker.tracking.real_eval import reference_agreement, tracked_aperture
+            ref = reference_landmarks(reference, (f for n, f in rgb_frames(video) if n >= lo),
+                                      on_frame=lambda d, t: report(f"{reference} {Path(video).stem}", d,
+                                                                   track.n_frames - lo))
+            n_ref = len(ref.detected)
+            m["reference"] = {"name": reference, **reference_agreement(
+                tracked_aperture(c, track.P[lo:lo + n_ref]), lip_aperture(track.landmarks[lo:lo + n_ref]),
+                ref.aperture())}
         if split:   # bilabials have no timings: closures are counted over the whole clip
             whole = agreement(c, cam, track, track.landmarks, text)
             m.update({k: whole[k] for k in ("closure_events", "closures_found", "closures_expected",
@@ -384,6 +402,22 @@ def bench_real(videos, clone=None, transcripts=None, split: bool = False, fov_de
                "closures_expected": int(sum(c.get("closures_expected", 0) for c in clips)),
                "frames_ok": int(sum(c["frames_ok"] for c in clips)),
                "frames": int(sum(c["frames"] for c in clips))}
+    if reference is not None:
+        def ref_agg(who, key, fn):
+            vals = [c["reference"][who][key] for c in clips if c["reference"][who][key] is not None]
+            return round(float(fn(vals)), 4) if vals else None
+        gaps = [c["reference"]["closed_gap_mm_median"] for c in clips
+                if c["reference"]["closed_gap_mm_median"] is not None]
+        overall["reference"] = {
+            "name": reference,
+            **{f"{who}_{key}_{fn.__name__}": ref_agg(who, key, fn) for who in ("tracker", "mediapipe")
+               for key in ("lip_aperture_r", "closure_recall", "closure_precision") for fn in (np.min, np.mean)},
+            "closed_gap_mm_median_max": round(float(np.max(gaps)), 3) if gaps else None,
+            "tracker_beats_mediapipe_r": all(
+                c["reference"]["tracker"]["lip_aperture_r"] is not None
+                and c["reference"]["mediapipe"]["lip_aperture_r"] is not None
+                and c["reference"]["tracker"]["lip_aperture_r"] >= c["reference"]["mediapipe"]["lip_aperture_r"]
+                for c in clips)}
     t = REAL_TARGETS
     met = {"lip_aperture_r": overall["lip_aperture_r_min"] is not None and overall["lip_aperture_r_min"] >= t["lip_aperture_r"],
            "landmark_nme_lips": overall["landmark_nme_lips_max"] is not None and overall["landmark_nme_lips_max"] <= t["landmark_nme_lips"],
@@ -397,3 +431,83 @@ def bench_real(videos, clone=None, transcripts=None, split: bool = False, fov_de
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else None
     return {"clips": clips, "overall": overall, "targets": t, "targets_met": met, "split": split,
             "fov_deg": fov, "load_average_1min": load}
+
+
+# ------------------------------------------------------------------ pipeline
+def bench_pipeline(video, clone=None, repeat: int = 5, fov_deg: float | None = None, options=None,
+                   on_progress=None) -> dict:
+    """Wall time of tracking a real clip against the landmark pass alone (issue 18: track ≤ 1.15 ×).
+
+    Per round, in turn: `detect_landmarks(video)` (what `fapclone landmarks` runs), `track_videos`
+    with detection running ahead of the fit in a thread (`TrackOptions.pipeline`, the default) and
+    without it (detect, then fit, frame by frame). Each opens its own landmarker (as each command
+    does). The clone (default: built from the clip, `clone_from_video`) is made once, not timed.
+    Medians over `repeat` rounds; the ratios (track / landmarks) are less sensitive to a shared
+    machine's load than the seconds, which is why the three runs alternate.
+
+    Returns: seconds (median, all runs) of each, the ratios (of the medians, and paired per round:
+    `ratio_pipelined_per_round_median`, `speedup_per_round_median` = sequential / pipelined),
+    CPU seconds (this process, all threads: less load-sensitive) and from them
+    `ratio_two_free_cores_estimate` = max(fit, detection) / detection, the ratio a machine with two
+    free cores would give if the overlap were perfect (fit = sequential track CPU − landmarks CPU),
+    frames, tracking fps, whether the
+    pipelined and sequential tracks are identical (they must be), the load average before and after.
+    """
+    import dataclasses
+
+    from tracker.clones.from_video import FromVideoOptions, clone_from_video
+    from tracker.clones.speakers import get_clone
+    from tracker.landmarks.detect import detect_landmarks
+    from tracker.rig.calibration import DEFAULT_FOV_DEG, single_view_calibration
+    from tracker.tracking.track import TrackOptions, track_videos
+
+    if repeat < 1:
+        raise FapcloneError(f"--repeat must be >= 1, got {repeat}")
+    fov = DEFAULT_FOV_DEG if fov_deg is None else fov_deg
+    options = options or TrackOptions()
+    report = on_progress or (lambda stage, done, total: None)
+    load0 = os.getloadavg()[0] if hasattr(os, "getloadavg") else None
+    if clone is None:
+        c, _ = clone_from_video([video], options=FromVideoOptions(fov_deg=fov), landmarker=options.landmarker)
+    else:
+        c = get_clone(clone)
+    cal = single_view_calibration(video, fov)
+    times = {"landmarks": [], "track_pipelined": [], "track_sequential": []}
+    cpu = {k: [] for k in times}
+    tracks = {}
+    for k in range(repeat):
+        t, c0 = time.perf_counter(), time.process_time()
+        lm = detect_landmarks(video, options.landmarker)
+        times["landmarks"].append(time.perf_counter() - t)
+        cpu["landmarks"].append(time.process_time() - c0)
+        for name, pipe in (("track_pipelined", True), ("track_sequential", False)):
+            t, c0 = time.perf_counter(), time.process_time()
+            tracks[name] = track_videos(c, cal, [str(video)], dataclasses.replace(options, pipeline=pipe))
+            times[name].append(time.perf_counter() - t)
+            cpu[name].append(time.process_time() - c0)
+        report("rounds", k + 1, repeat)
+    med = {k: float(np.median(v)) for k, v in times.items()}
+    cpu_med = {k: float(np.median(v)) for k, v in cpu.items()}
+    # what an unshared machine with two free cores would give: detection and the rest overlap fully
+    fit_cpu = max(cpu_med["track_sequential"] - cpu_med["landmarks"], 0.0)
+    a, b = tracks["track_pipelined"], tracks["track_sequential"]
+    same = bool(np.array_equal(a["P"], b["P"]) and np.array_equal(a["status"], b["status"]))
+    return {"video": str(video), "frames": int(len(a["P"])), "landmark_frames": int(len(lm.detected)),
+            "repeat": repeat, **{f"{k}_seconds_median": round(v, 3) for k, v in med.items()},
+            "seconds": {k: [round(x, 3) for x in v] for k, v in times.items()},
+            "ratio_pipelined": round(med["track_pipelined"] / med["landmarks"], 3),
+            "ratio_sequential": round(med["track_sequential"] / med["landmarks"], 3),
+            # paired within each round (the three runs of a round see about the same load)
+            "ratio_pipelined_per_round_median": round(float(np.median(
+                np.array(times["track_pipelined"]) / np.array(times["landmarks"]))), 3),
+            "speedup_per_round_median": round(float(np.median(
+                np.array(times["track_sequential"]) / np.array(times["track_pipelined"]))), 3),
+            "ratio_target": 1.15,
+            "tracking_fps_pipelined": round(len(a["P"]) / med["track_pipelined"], 2),
+            "cpu_seconds_median": {k: round(v, 3) for k, v in cpu_med.items()},
+            "fit_cpu_seconds_estimate": round(fit_cpu, 3),
+            "ratio_two_free_cores_estimate": round(max(fit_cpu, cpu_med["landmarks"]) / max(cpu_med["landmarks"], 1e-9), 3),
+            "identical_tracks": same, "clone": c.name,
+            "load_average_1min_before": load0,
+            "load_average_1min_after": os.getloadavg()[0] if hasattr(os, "getloadavg") else None,
+            "cpu_count": os.cpu_count()}

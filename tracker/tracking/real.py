@@ -12,7 +12,8 @@ Two trackers, by clone:
 `LandmarkTracker.step`, per frame (the same interface as `Tracker.step`):
 
     1. landmarks     MediaPipe on every view (`tracker.landmarks.detect.Landmarker`);
-    2. landmark fit  pose and P from the landmarks of view 0 (`landmark_fit.fit_landmarks`), from
+    2. landmark fit  pose and P from the landmarks of the view that sees the face best (`best_view`:
+                     view 0 with one view; `landmark_fit.fit_landmarks`), from
                      the constant-velocity prediction, or from PnP when the track (re)starts;
                      at a (re)start each view's working resolution is chosen from its face size
                      (`working_levels`): high-definition frames are fitted at the power-of-two
@@ -20,7 +21,8 @@ Two trackers, by clone:
                      so a 1080p clip is tracked like a 360×288 one (as fast, and with the same
                      balance of image and landmark terms; docs/real_video.md);
     3. photometric   the analysis-by-synthesis fit (`Fitter.fit`) from there, the landmarks of every
-                     view kept in its cost as a soft term (`landmark_terms`, weight
+                     view that sees the face within `MAX_LANDMARK_VIEW_DEG` (`landmark_views`; the
+                     best one when none does) kept in its cost as a soft term (`landmark_terms`, weight
                      `TrackOptions.landmark_weight`); the skull and the eyes do not count in the
                      residual (`FitOptions.exclude_parts`), so hair, background and blinks do not
                      pull the fit, and the edge mask drops the silhouette;
@@ -31,8 +33,8 @@ Two trackers, by clone:
                      low contrast), the pixels win: the frame is `landmark_overruled` and refitted
                      at contact (per-frame `lip_contact`, `landmark_overruled` in the track);
     4. status        `ok`; `init` when the track (re)started; `flagged` when the fitted feature
-                     points disagree with the detector (lips/eyes/nose/chin error over the
-                     inter-ocular distance above `TrackOptions.flag_nme`, or above
+                     points disagree with the detector in the best view (lips/eyes/nose/chin error
+                     over the inter-ocular distance above `TrackOptions.flag_nme`, or above
                      `flag_nme_ratio` × the clip's median: e.g. an occluded mouth) or the photometric
                      residual is above `flag_residual` × the clip's median so far; `lost` when no
                      view has a face, or the fit diverged (`track.diverged`): the state is held and
@@ -97,6 +99,59 @@ def working_levels(landmarks, fit_iod_px: float, previous=None, max_level: int =
                 k += 1
         ks.append(k)
     return tuple(ks)
+
+
+def frontality(landmarks) -> float:
+    """How squarely a view sees the face, from its (478, ≥2) detector landmarks: the smaller over the
+    larger image distance from the nose tip (1) to the outer eye corners (33, 263), 1 facing the
+    camera, towards 0 in profile; 0 without landmarks (None or non-finite)."""
+    if landmarks is None:
+        return 0.0
+    p = np.asarray(landmarks, np.float64)[:, :2]
+    a, b = np.linalg.norm(p[1] - p[33]), np.linalg.norm(p[1] - p[263])
+    if not (np.isfinite(a) and np.isfinite(b)) or max(a, b) <= 0:
+        return 0.0
+    return float(min(a, b) / max(a, b))
+
+
+def best_view(landmarks) -> int | None:
+    """The view that sees the face best (highest `frontality`; the lowest index on ties), None when no
+    view has landmarks. Real-video tracking (re)initialises and checks the fit in that view."""
+    scores = [frontality(lm) if lm is not None else -1.0 for lm in landmarks]
+    if max(scores) < 0:
+        return None
+    return int(np.argmax(scores))
+
+
+#: Views that see the face more obliquely than this (the angle between the head's forward axis and
+#: the ray to the camera, at the landmark-fit state) are left out of the landmark term when another
+#: view sees it better: MediaPipe's landmarks of a half-profile pull the lips open (bench wild).
+MAX_LANDMARK_VIEW_DEG = 50.0
+
+
+def view_angles(cameras, state: State) -> np.ndarray:
+    """(V,) degrees between the head's forward axis (+z of the model, `state.R`) and the direction from
+    the head (`state.t`) to each camera centre: 0 facing the camera, 90 in profile."""
+    fwd = state.R[:, 2]
+    out = []
+    for cam in cameras:
+        d = cam.center - state.t
+        c = float(fwd @ d / max(np.linalg.norm(d), 1e-9))
+        out.append(float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0)))))
+    return np.array(out)
+
+
+def landmark_views(landmarks, cameras, state: State, max_deg: float = MAX_LANDMARK_VIEW_DEG) -> list:
+    """The views' landmarks with those of views seeing the face beyond `max_deg` (`view_angles`)
+    replaced by None, unless no view is within it: then the best-facing view with landmarks is kept."""
+    ang = view_angles(cameras, state)
+    keep = [lm if (lm is not None and a <= max_deg) else None for lm, a in zip(landmarks, ang)]
+    if all(k is None for k in keep):
+        have = [v for v, lm in enumerate(landmarks) if lm is not None]
+        if have:
+            v = min(have, key=lambda i: ang[i])
+            keep[v] = landmarks[v]
+    return keep
 
 
 def region_nme(clone: Clone, camera, state: State, landmarks: np.ndarray) -> dict[str, float]:
@@ -226,9 +281,10 @@ class LandmarkTracker:
 
         return extra if views and w > 0 else None
 
-    def _overruled(self, state: State, raw0) -> tuple[bool, bool]:
+    def _overruled(self, state: State, raw0, view: int = 0) -> tuple[bool, bool]:
         """The pixels over the detector, reported: the fit and the detector disagree on whether the
-        lips are closed. The fitted inner-lip aperture (FP 2.2–2.3 projected through view 0, over
+        lips are closed. The fitted inner-lip aperture (FP 2.2–2.3 projected through `view`, whose
+        detector landmarks are `raw0`, over
         the detector's inter-ocular distance) is closed (≤ CONTACT_APERTURE) where the detector's
         (`topology.lip_aperture`) is open (> OVERRULE_APERTURE), or the reverse: the photometric
         fit followed the image where the landmarks said otherwise (a moustache read as an open
@@ -237,7 +293,7 @@ class LandmarkTracker:
         if raw0 is None or self.fp_lips is None:
             return False, False
         X = self.clone.feature_points(state.P)[list(self.fp_lips)] @ state.R.T + state.t
-        uv = self.cameras[0].project(X)
+        uv = self.cameras[view].project(X)
         fitted = float(np.linalg.norm(uv[0] - uv[1])) / float(interocular_px(raw0))
         det = float(lip_aperture(raw0))
         closed = fitted <= CONTACT_APERTURE
@@ -256,8 +312,9 @@ class LandmarkTracker:
         # the raw landmarks stay the check (`region_nme`, status)
         fitted = [None if lm is None else contact_landmarks(lm) for lm in raw]
         lms = [None if f is None else f[0] for f in fitted]
-        self.lip_contact.append(fitted[0] is not None and fitted[0][1])
-        if all(lm is None for lm in lms):            # no face: hold the last state, restart after
+        vb = best_view(lms)                                 # the view that sees the face best
+        self.lip_contact.append(vb is not None and bool(fitted[vb][1]))
+        if vb is None:            # no face: hold the last state, restart after
             self.nme.append(np.nan)
             self.landmark_overruled.append(False)
             self.restart = True
@@ -270,30 +327,29 @@ class LandmarkTracker:
         pyr = self.fitter.pyramid(self._working_images(images))
         pred = None if restart else predict(self.prev, self.prev2, self.opt.velocity_damping)
         start = pred
-        if lms[0] is not None:
-            try:
-                init = pred if pred is not None else pnp_pose(self.model, self.cameras[0], lms[0])
-                start = fit_landmarks(self.clone, self.model, self.cameras[0], lms[0], init, prediction=pred,
-                                      sigma=self.opt.landmark_sigma, iterations=8).state
-            except LandmarkFitError:
-                pass
-        if start is None:                                   # view 0 lost the face, another view has it
-            v, lm = next((v, lm) for v, lm in enumerate(lms) if lm is not None)
-            start = self.prev.copy() if self.prev is not None else pnp_pose(self.model, self.cameras[v], lm)
-        res = self.fitter.fit(pyr, start, pred, extra=self._extra(lms, closed=self.lip_contact[-1]))
-        over, fit_closed = self._overruled(res.state, raw[0])
+        try:
+            init = pred if pred is not None else pnp_pose(self.model, self.cameras[vb], lms[vb])
+            start = fit_landmarks(self.clone, self.model, self.cameras[vb], lms[vb], init, prediction=pred,
+                                  sigma=self.opt.landmark_sigma, iterations=8).state
+        except LandmarkFitError:
+            if start is None:
+                start = self.prev.copy() if self.prev is not None else None
+        if start is None:
+            start = pnp_pose(self.model, self.cameras[vb], lms[vb])
+        res = self.fitter.fit(pyr, start, pred, extra=self._extra(landmark_views(lms, self.cameras, start),
+                                                                   closed=self.lip_contact[-1]))
+        over, fit_closed = self._overruled(res.state, raw[vb], vb)
         if over and fit_closed and self.contact is not None:
             # the pixels call the lips closed where the detector reads them open: hold the closure
             # the image shows (contact term on, the detector's inner lips merged), from this fit
-            closed_lm, _ = contact_landmarks(raw[0], aperture=np.inf)
+            closed = list(lms)
+            closed[vb], _ = contact_landmarks(raw[vb], aperture=np.inf)
             res = self.fitter.fit(pyr, res.state, pred,
-                                  extra=self._extra([closed_lm] + list(lms[1:]), closed=True))
+                                  extra=self._extra(landmark_views(closed, self.cameras, start), closed=True))
             self.lip_contact[-1] = True
         self.landmark_overruled.append(over)
         status = Status.INIT if restart else Status.OK
-        nme = np.nan
-        if raw[0] is not None:
-            nme = region_nme(self.clone, self.cameras[0], res.state, raw[0])["all"]
+        nme = region_nme(self.clone, self.cameras[vb], res.state, raw[vb])["all"]
         self.nme.append(nme)
         if (res.samples < self.opt.fit.min_samples or not np.isfinite(res.residual)
                 or self._diverged(self.clone, res.state, pred, self.opt)):

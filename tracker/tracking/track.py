@@ -37,7 +37,7 @@ import numpy as np
 from render.camera import Camera, so3_log_continuous
 from render.clone import Clone
 
-from tracker.landmarks.detect import LandmarkError, Landmarker
+from tracker.landmarks.detect import DetectAhead, LandmarkError, Landmarker
 from tracker.limits import parameter_error
 from tracker.rig.calibration import Calibration, read_calibration
 from tracker.rig.video import open_views
@@ -94,6 +94,8 @@ class TrackOptions:
             error is above this × the median of the previous 75 frames' (`real.FLAG_NME_WINDOW`;
             GRID's clean clips peak at 2.45 ×; a mouth hidden by a skin-coloured patch gives 3–4 ×).
         flag_residual: photometric residual above this × the clip's median: flagged.
+        pipeline: with landmarks, detection runs ahead of the fit in a thread
+            (`tracker.landmarks.detect.DetectAhead`); False: detect, then fit, frame by frame.
         mismatch_nme: median feature-point error (over the inter-ocular distance) above which the
             clone is reported not to match the face in the video (a clone built from the speaker
             scores about 0.005 on GRID; `default`, whose photometric fit leaves a real face,
@@ -122,6 +124,7 @@ class TrackOptions:
     flag_nme_ratio: float = 3.0
     flag_residual: float = 3.0
     mismatch_nme: float = 0.015
+    pipeline: bool = True
 
 
 # ------------------------------------------------------------ initialisation
@@ -369,12 +372,20 @@ def track_videos(clone: Clone, cameras, video_paths, options: TrackOptions | Non
                 raise
             raise parameter_error("landmarks", f"is auto, which needs the face landmarker ({e}): set it to off to "
                                                f"track without landmarks", LandmarkError) from None
-    with open_views(paths, cal) as mv, (landmarker or contextlib.nullcontext()):
+    with contextlib.ExitStack() as stack:
+        mv = stack.enter_context(open_views(paths, cal))
+        if landmarker is not None:
+            stack.enter_context(landmarker)
         cams = list(mv.cameras)
+        source = mv
+        if landmarker is not None and options.pipeline:   # detection runs ahead of the fit in a thread
+            own = landmark_vertices(clone) is not None   # (docs/real_video.md): every view, or view 0's check
+            source = landmarker = stack.enter_context(
+                DetectAhead(mv, landmarker, range(len(cams)) if own else (0,), fps=mv.fps))
         tracker = make_tracker(clone, cams, options, landmarker, mv.fps)
         total = mv.frame_count if mv.frame_count and mv.frame_count > 0 else None
         faceless = 0
-        for images in mv:
+        for images in source:
             r = tracker.step(images)
             found = tracker.uses_landmarks and r.landmarks is not None
             if r.status != Status.LOST and face_lost(r.fit, found, r.landmark_nme if found else None):
