@@ -1,25 +1,39 @@
-"""The streams whose .fba bytes are pinned in tests/data/fba_pinned.json (bit-identity of the codec).
+"""The pinned .fba test data: decoder vectors (tests/data/fba/) and the encoder's bit budget
+(tests/data/fba_budget.json).
 
-Written before the codec was compiled (numba) so that test_fap_codec.py::test_bitstreams_are_pinned
-proves the rewrite writes exactly the bytes the first (pure Python) coder wrote. Each case is
-(name, stream factory, fap_quant, intra_period, gender); every stream is deterministic.
+What is pinned is the DECODER (ISO/IEC 14496-2 specifies the decoding process, not an encoder):
+`decode(bytes) → values` on fixed streams stored as files. They are
 
-Regenerate (only when the bitstream is meant to change, and say so in the commit):
-    .venv/bin/python -m tests.fba_pinned > tests/data/fba_pinned.json
+- streams the first (pure Python) coder wrote (`VECTORS`: samples, FAP 1/2, fap_quant 0..31,
+  skip_frames, mask changes, 29.97 fps, alphabets over 1024 symbols split, ...), and
+- damaged variants of them made byte by byte (`DAMAGED`: a damaged first start code, a lost
+  segment, a cut in the middle of a plane, bytes before the first start code, no sequence end).
+
+Each `NAME.fba` has `NAME.npz` beside it: what the decoder returned when the vector was written
+(frames, masks, values, viseme, expression, fps, intra, estimated, unconfirmed, lost_frames) and
+its warnings in index.json. The hand-made streams of test_fap_codec.py (written field by field
+from the syntax) are checked against values derived by hand, not against a stored decode.
+
+The encoder is free to choose any range the syntax allows: it is tested by round trip and by a
+bit budget, the bits the first coder spent on each of `cases()` (178 streams).
+
+Regenerate (only when a pinned stream or the budget is meant to change; say so in the commit):
+    .venv/bin/python -m tests.fba_pinned
 """
 from __future__ import annotations
 
-import hashlib
 import json
 from pathlib import Path
 
 import numpy as np
 
-from tracker.fap.fapfile import format_fap, read_fap
+from tracker.fap.fapfile import read_fap
 from tracker.fap.stream import FapStream
 
 SHARED = (Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "fap_samples").resolve()
-PINNED = Path(__file__).resolve().parent / "data" / "fba_pinned.json"
+DATA = Path(__file__).resolve().parent / "data"
+VECTOR_DIR = DATA / "fba"
+BUDGET = DATA / "fba_budget.json"
 
 
 def with_high_level(s: FapStream) -> FapStream:
@@ -80,6 +94,13 @@ def big_values() -> FapStream:
     return FapStream(s.fps, s.frames, s.masks, v, s.viseme, s.expression, s.name)
 
 
+def far_frames() -> FapStream:
+    """Three frames numbered 3, 20 000 and 100 000 (long skip_frames runs)."""
+    s = read_fap(SHARED / "xface" / "joy.fap")
+    return FapStream(s.fps, [3, 20_000, 100_000], s.masks[:3], s.values[:3], s.viseme[:3],
+                     s.expression[:3])
+
+
 def bench() -> FapStream:
     from tracker.benchmarks import bench_stream
     from tracker.clones.speakers import get_clone
@@ -91,6 +112,7 @@ SAMPLES = ["xface/anger.fap", "xface/beg.fap", "xface/fear.fap", "xface/joy.fap"
 
 
 def cases():
+    """(name, stream factory, fap_quant, intra_period, gender) of the 178 budget streams."""
     out = []
     for name in SAMPLES:
         for hl in (False, True):
@@ -110,22 +132,87 @@ def cases():
     return out
 
 
-def sha(b: bytes) -> str:
-    return hashlib.sha256(b).hexdigest()
+#: Decoder vectors written by the first coder: file name → (stream factory, fap_quant,
+#: intra_period, gender).
+VECTORS = {
+    "anger_q0_i25": (sample("xface/anger.fap"), 0, 25, 0),
+    "anger_q2_i25": (sample("xface/anger.fap"), 2, 25, 0),
+    "beg_fap12_q3_i10": (lambda: with_high_level(read_fap(SHARED / "xface/beg.fap")), 3, 10, 0),
+    "fear_q31_i0": (sample("xface/fear.fap"), 31, 0, 0),
+    "joy_fap12_q0_i0": (lambda: with_high_level(read_fap(SHARED / "xface/joy.fap")), 0, 0, 0),
+    "greta_fap12_q1_i8": (lambda: with_high_level(read_fap(SHARED / SAMPLES[4])), 1, 8, 0),
+    "gaps_q2_i25": (gaps, 2, 25, 0),
+    "mask_changes_q2_i12": (mask_changes, 2, 12, 0),
+    "mask_changes_2997_q20_i30": (lambda: mask_changes(30000 / 1001), 20, 30, 1),
+    "big_values_q0_i25": (big_values, 0, 25, 0),
+    "big_values_q1_i0": (big_values, 1, 0, 0),
+    "far_frames_q1_i25": (far_frames, 1, 25, 0),
+}
 
 
-def digests() -> dict:
-    """{case: sha256 of the .fba} and {'input ' + stream: sha256 of its .fap text}."""
+def _plane_starts(data: bytes) -> list[int]:
+    from tracker.fap.bitstream import PLANE_START, split_segments
+    return [off for code, off, _ in split_segments(data) if code == PLANE_START]
+
+
+def _damaged(vectors: dict) -> dict:
+    """Damaged variants, made byte by byte from the vectors: name → (bytes, how)."""
+    a0, a2 = vectors["anger_q0_i25"], vectors["anger_q2_i25"]
+    s0, s2 = _plane_starts(a0), _plane_starts(a2)
+    first = bytearray(a2)
+    first[7] = 0xFF                                      # the first plane start code's last byte
+    header = bytearray(a0)
+    header[s0[0] + 6] ^= 0xFF                            # inside the first plane's header
+    cut = a2[:s2[1] + 40] + b"\xff\xff\xff" + a2[s2[2] - 3:]
+    return {
+        "anger_q2_first_code_damaged": (bytes(first), "byte 7 (the first plane start code) = 0xFF"),
+        "anger_q0_first_header_hit": (bytes(header), "the first plane's 3rd payload byte inverted"),
+        "anger_q0_middle_segment_lost": (a0[:s0[2]] + a0[s0[3]:], "the 3rd segment removed"),
+        "anger_q2_cut_in_plane": (cut, "the 2nd segment cut after 40 bytes, 0xFFFFFF, then the "
+                                       "3rd segment's last bytes"),
+        "anger_q2_no_end_code": (a2[:s2[3]], "cut at the 4th plane start code"),
+        "anger_q2_junk_before": (b"\x42\x17\x99" + a2, "3 bytes before the object start code"),
+        "anger_q2_no_object_code": (a2[4:], "without the object start code"),
+    }
+
+
+def expected(d) -> dict:
+    """The arrays of a DecodeResult that a vector pins."""
+    s = d.stream
+    return {"frames": s.frames, "masks": s.masks, "values": s.values * s.masks,
+            "viseme": s.viseme * s.masks[:, :1], "expression": s.expression * s.masks[:, 1:2],
+            "fps": np.float64(s.fps), "intra": d.intra, "estimated": d.estimated,
+            "unconfirmed": d.unconfirmed, "lost_frames": np.int64(d.lost_frames)}
+
+
+def write_vectors() -> None:
+    from tracker.fap.codec import decode, encode
+    VECTOR_DIR.mkdir(parents=True, exist_ok=True)
+    data = {name: encode(make(), q, ip, g).data for name, (make, q, ip, g) in VECTORS.items()}
+    how = {name: f"encoder of 2026-12 (q {q}, intra period {ip}, gender {g})"
+           for name, (_, q, ip, g) in VECTORS.items()}
+    for name, (b, h) in _damaged(data).items():
+        data[name], how[name] = b, h
+    index = {}
+    for name, b in data.items():
+        (VECTOR_DIR / f"{name}.fba").write_bytes(b)
+        d = decode(b)
+        np.savez_compressed(VECTOR_DIR / f"{name}.npz", **expected(d))
+        index[name] = {"how": how[name], "warnings": d.warnings}
+    (VECTOR_DIR / "index.json").write_text(json.dumps(index, indent=1, sort_keys=True) + "\n")
+
+
+def write_budget() -> None:
     from tracker.fap.codec import encode
-    out, inputs, streams = {}, {}, {}
+    streams, out = {}, {}
     for name, make, q, ip, gender in cases():
-        key = "input " + name.split(" q")[0]
+        key = name.split(" q")[0]
         if key not in streams:
             streams[key] = make()
-            inputs[key] = sha(format_fap(streams[key]).encode())
-        out[name] = sha(encode(streams[key], q, ip, gender).data)
-    return {**inputs, **out}
+        out[name] = encode(streams[key], q, ip, gender).bits
+    BUDGET.write_text(json.dumps(out, indent=1, sort_keys=True) + "\n")
 
 
 if __name__ == "__main__":
-    print(json.dumps(digests(), indent=1, sort_keys=True))
+    write_vectors()
+    write_budget()
