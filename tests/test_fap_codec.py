@@ -12,7 +12,8 @@ from tracker.fap.errors import FapError, FapStreamError
 from tracker.fap.fapfile import read_fap
 from tracker.fap.stream import FapStream
 
-from fba_pinned import with_high_level   # the pinned streams' variant with FAP 1/2 (tests/)
+import fba_pinned                       # the pinned decoder vectors and the bit budget (tests/)
+from fba_pinned import with_high_level   # the streams' variant with FAP 1/2
 
 
 def samples(shared_data):
@@ -377,19 +378,194 @@ def test_fuzz_random_bytes(raw):
             pass
 
 
-def test_bitstreams_are_pinned():
-    """The .fba bytes of ~170 streams (samples, FAP 1/2, quants 0..31, intra periods 0/10/25, gaps,
-    mask changes, 29.97 fps, split alphabets, the bench stream) equal those the first coder wrote
-    (tests/fba_pinned.py; inputs are pinned too, so a changed input is told from a changed coder)."""
+# ------------------------------------------------------------ the pinned decoder
+def test_decoder_vectors_are_pinned():
+    """decode(bytes) of every stored stream (tests/data/fba: streams of the first coder and
+    damaged variants of them, tests/fba_pinned.py) returns exactly the stored frames, masks,
+    values, flags and warnings."""
     import json
-    import fba_pinned
-    want = json.loads(fba_pinned.PINNED.read_text())
-    got = fba_pinned.digests()
-    assert got.keys() == want.keys()
-    changed_inputs = [k for k in got if k.startswith("input ") and got[k] != want[k]]
-    assert not changed_inputs, changed_inputs
-    changed = [k for k in got if got[k] != want[k]]
-    assert not changed, changed
+    index = json.loads((fba_pinned.VECTOR_DIR / "index.json").read_text())
+    assert len(index) == 19
+    for name, info in index.items():
+        d = decode((fba_pinned.VECTOR_DIR / f"{name}.fba").read_bytes())
+        want = np.load(fba_pinned.VECTOR_DIR / f"{name}.npz")
+        got = fba_pinned.expected(d)
+        assert sorted(got) == sorted(want.files), name
+        for k in want.files:
+            assert np.array_equal(got[k], want[k]), (name, k)
+        assert d.warnings == info["warnings"], name
+
+
+def _i_header(w, q, groups, fps=25, seconds=0, skip=0, ranges=((), (), (), ()), marker=1):
+    """The fields of an I plane header (ISO/IEC 14496-2 fba_object_plane_header and
+    fap_object_plane's I part), written one by one: groups {group: FAP numbers sent}."""
+    from tracker.fap.tables import GROUPS
+    w.write(0b101, 3)                                  # is_intra, fba_paramset_mask 01
+    if fps:
+        w.write(1, 1)
+        w.write(fps, 8)
+        w.write(0, 4)                                  # seconds (sixteenths)
+        w.write(0, 1)                                  # frequency_offset
+    else:
+        w.write(0, 1)                                  # is_frame_rate 0
+    w.write(1, 1)                                      # is_time_code
+    w.write(seconds // 3600, 5)
+    w.write(seconds // 60 % 60, 6)
+    w.write(marker, 1)
+    w.write(seconds % 60, 6)
+    _skip(w, skip)
+    w.write(q, 5)
+    for g in range(1, 11):
+        w.write(1, 1)                                  # marker
+        sent = groups.get(g, ())
+        if not sent:
+            w.write(0b00, 2)
+        else:
+            w.write(0b01, 2)
+            for f in GROUPS[g]:
+                w.write(int(f in sent), 1)
+    w.write(0, 1)                                      # suggested_gender
+    w.write(0, 1)                                      # coding_type: predictive
+    for codes in ranges:                               # is_i_new_max .. is_p_new_min
+        w.write(int(bool(codes)), 1)
+        for c in codes:
+            w.write(c, 5)
+
+
+def _skip(w, n):
+    if not n:
+        w.write(0, 1)
+        return
+    w.write(1, 1)
+    while n >= 15:
+        w.write(15, 4)
+        n -= 15
+    w.write(n, 4)
+
+
+def _p_header(w, skip=0):
+    w.write(0b001, 3)                                  # is_intra 0, fba_paramset_mask 01
+    _skip(w, skip)
+
+
+def test_hand_made_stream_one_fap():
+    """A stream written field by field from the syntax: FAP 3 only, fap_quant 2, a new I max
+    range (code 2: 2·60/2 = 60 levels), P planes skipping frames. Values derived by hand:
+    qstep = QP 4 × 2 = 8; I level 10 → 80; P levels −3, +7 → 56, 112."""
+    from tracker.fap.bitstream import OBJECT_START, SEQUENCE_END
+    w = BitWriter()
+    w.start_code(OBJECT_START)
+    w.start_code(PLANE_START)
+    _i_header(w, 2, {2: (3,)}, ranges=((2,), (), (), ()))
+    # I alphabet: max 60 levels (new), min 18·60/2 = 540 (default ±1080/60 = 18): 601 symbols,
+    # symbol = level + 540; a static uniform model.
+    w.write_bits(arith.encode_block([601], [10 + 540]))
+    p_model = arith.new_model(2 * 180 + 1)             # P: ±6·60/2 = 180 levels (default ±360)
+    _p_header(w, skip=2)
+    w.write_bits(arith.encode_block([p_model], [-3 + 180]))
+    _p_header(w)
+    w.write_bits(arith.encode_block([p_model], [7 + 180]))
+    w.start_code(SEQUENCE_END)
+    d = decode(w.to_bytes())
+    assert d.warnings == [] and d.stream.fps == 25
+    assert d.stream.frames.tolist() == [0, 3, 4]
+    assert np.flatnonzero(d.stream.masks.any(0)).tolist() == [2] and d.stream.masks[:, 2].all()
+    assert d.stream.values[:, 2].tolist() == [80, 56, 112]
+    assert d.intra.tolist() == [True, False, False] and d.lost_frames == 0
+    # The same stream from the encoder: its own ranges, the same values.
+    s = FapStream(25, [0, 3, 4], d.stream.masks, d.stream.values, d.stream.viseme, d.stream.expression)
+    again = decode(encode(s, 2, 0).data)
+    assert again.warnings == [] and again.stream.same_as(d.stream)
+
+
+def test_hand_made_stream_visemes_two_segments():
+    """FAP 1 only at fap_quant 0 (raw fields), a P plane of differences, then a second segment
+    whose I plane omits the frame rate and skips 48 frames in four nibbles (15 15 15 3)."""
+    from tracker.fap.bitstream import OBJECT_START, SEQUENCE_END
+    w = BitWriter()
+    w.start_code(OBJECT_START)
+    w.start_code(PLANE_START)
+    _i_header(w, 0, {1: (1,)})
+    # viseme_select1, viseme_select2, viseme_blend, viseme_def: I symbols = values (0..14, 0..14,
+    # 0..63, 0..1); P symbols = difference + (14, 14, 64, 1) of alphabets 29, 29, 129, 3.
+    w.write_bits(arith.encode_block([15, 15, 64, 2], [3, 7, 40, 1]))
+    _p_header(w)
+    w.write_bits(arith.encode_block([arith.new_model(n) for n in (29, 29, 129, 3)],
+                                    [2 + 14, -7 + 14, 10 + 64, -1 + 1]))
+    w.start_code(PLANE_START)
+    _i_header(w, 0, {1: (1,)}, fps=0, seconds=2, skip=48)
+    w.write_bits(arith.encode_block([15, 15, 64, 2], [14, 0, 63, 0]))
+    w.start_code(SEQUENCE_END)
+    d = decode(w.to_bytes())
+    assert d.warnings == [] and d.stream.fps == 25
+    assert d.stream.frames.tolist() == [0, 1, 50]
+    assert d.stream.masks[:, 0].all() and d.stream.masks[:, 1:].sum() == 0
+    assert d.stream.viseme.tolist() == [[3, 7, 40, 1], [5, 0, 50, 0], [14, 0, 63, 0]]
+    assert d.intra.tolist() == [True, False, True]
+
+
+def test_hand_made_stream_missing_time_code_marker_is_damage():
+    """A first I plane whose time code lacks its marker bit is damage: its segment is lost and
+    said so; the next segment (1 s later, skip_frames 24) decodes, numbered from its time code."""
+    from tracker.fap.bitstream import OBJECT_START, SEQUENCE_END
+    w = BitWriter()
+    w.start_code(OBJECT_START)
+    w.start_code(PLANE_START)
+    _i_header(w, 0, {1: (1,)}, marker=0)
+    w.write_bits(arith.encode_block([15, 15, 64, 2], [4, 0, 0, 0]))
+    w.start_code(PLANE_START)
+    _i_header(w, 0, {1: (1,)}, seconds=1, skip=24)
+    w.write_bits(arith.encode_block([15, 15, 64, 2], [1, 2, 3, 1]))
+    w.start_code(SEQUENCE_END)
+    d = decode(w.to_bytes())
+    assert d.stream.viseme.tolist() == [[1, 2, 3, 1]]
+    assert any("missing marker bit in the time code" in m for m in d.warnings), d.warnings
+
+
+# -------------------------------------------------------------- encoder: budget
+#: How many more bits than the first coder the encoder may spend on a budget stream (measured:
+#: see `test_encoder_round_trip_and_bit_budget`; the range choice now compares exact code
+#: lengths with a tie tolerance instead of copying numpy's and scipy's last bits).
+BUDGET_TOLERANCE = 0.002
+
+
+def _budget(names=None):
+    import json
+    budget = json.loads(fba_pinned.BUDGET.read_text())
+    streams = {}
+    worst = 0.0
+    for name, make, q, ip, gender in fba_pinned.cases():
+        if names is not None and name not in names:
+            continue
+        key = name.split(" q")[0]
+        if key not in streams:
+            streams[key] = make()
+        res = encode(streams[key], q, ip, gender)
+        d = decode(res.data)
+        assert d.warnings == [] and d.stream.same_as(res.recon), name
+        if q == 0:
+            assert res.recon.same_as(streams[key]), name
+        worst = max(worst, res.bits / budget[name] - 1)
+        assert res.bits <= budget[name] * (1 + BUDGET_TOLERANCE), (name, res.bits, budget[name])
+    return worst
+
+
+FAST_BUDGET = ["xface/anger.fap q1 i25", "xface/beg.fap+fap12 q3 i10", "xface/joy.fap q20 i0",
+               "greta/AU_Interpolation_1270.fap+fap12 q31 i25", "gaps q2 i25",
+               "mask_changes q2 i12", "mask_changes 29.97 q20 i30", "big_values q0 i25",
+               "big_values q1 i0"]
+
+
+def test_encoder_round_trip_and_bit_budget_subset():
+    """A subset of the budget streams: decoded = the encoder's reconstruction (= the input at
+    fap_quant 0), and no more bits than the first coder spent (+ BUDGET_TOLERANCE)."""
+    _budget(set(FAST_BUDGET))
+
+
+def test_encoder_round_trip_and_bit_budget():
+    """All 163 budget streams (samples with and without FAP 1/2, fap_quant 0..31, intra periods
+    0/10/25, gaps, mask changes, 29.97 fps, split alphabets, the bench stream)."""
+    _budget()
 
 
 @settings(max_examples=12, deadline=None)
