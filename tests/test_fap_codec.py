@@ -522,9 +522,23 @@ def test_hand_made_stream_missing_time_code_marker_is_damage():
     assert any("missing marker bit in the time code" in m for m in d.warnings), d.warnings
 
 
+def test_range_choice_does_not_hang_on_summation_order():
+    """The range choice is the same whatever the order of the FAP columns (which changes the
+    order of the floating-point sums of the costs): ties are ties (codec.TIE_BITS)."""
+    rng = np.random.default_rng(3)
+    cols = np.arange(2, 40)
+    plan = codec._plan(np.isin(np.arange(68), cols), 4)
+    for trial in range(30):
+        L = rng.integers(-3, 4, (rng.integers(2, 40), len(cols))) * rng.integers(0, 3, len(cols))
+        base = np.stack(codec._choose_ranges(L, plan.ml, plan.defaults, 2))
+        perm = rng.permutation(len(cols))
+        other = np.stack(codec._choose_ranges(L[:, perm], plan.ml[perm], plan.defaults[:, perm], 2))
+        assert np.array_equal(base[:, perm], other), trial
+
+
 # -------------------------------------------------------------- encoder: budget
-#: How many more bits than the first coder the encoder may spend on a budget stream (measured:
-#: see `test_encoder_round_trip_and_bit_budget`; the range choice now compares exact code
+#: How many more bits than the first coder the encoder may spend on a budget stream (measured
+#: 2026-12-18: 0 on all 163, the bytes are unchanged; the range choice compares lgamma code
 #: lengths with a tie tolerance instead of copying numpy's and scipy's last bits).
 BUDGET_TOLERANCE = 0.002
 

@@ -1,4 +1,13 @@
-"""The low-delay (predictive) FAP bitstream codec (.fba), as described in MPEG4_FAP.md.
+"""The low-delay (predictive) FAP bitstream codec (.fba) of ISO/IEC 14496-2 (MPEG-4 Visual).
+
+References: ISO/IEC 14496-2:2004, the FBA (face and body animation) object: bitstream syntax
+(cl. 6.2.10: fba_object, fba_object_plane, fba_object_plane_header, fap_object_plane data,
+decode_new_minmax, skip_frames, time code), semantics (cl. 6.3.10: fap_quant, the range fields
+in units of 60, the group masks), the decoding process (cl. 7.12: dequantisation, prediction
+from the previous reconstruction, the adaptive arithmetic decoder; the encoder is not
+specified), and the FAP tables (QP, default ranges, FAPU, visemes, expressions: Annex C). The
+standard's text is not public: the clause numbers are those of the 2004 edition's structure and
+were not checked against its pages; the facts come from ../shared/reference/MPEG4_FAP.md.
 
 Stream: fba_object_start_code, then per segment a byte-aligned fba_object_plane_start_code and one
 I plane followed by P planes, then the sequence end code. I planes come first, on every mask
@@ -34,8 +43,12 @@ Project choices (not confirmed by a public source), documented in docs/fap.md:
 Implementation: per segment, the decisions (where it ends, its ranges) are taken in Python on
 arrays; the closed-loop quantiser (`_levels`) and the range costs (`_choose`) are compiled here,
 the writing of a segment, the reading of an I header and of planes, and the arithmetic coder in
-planes.py (numba). tests/test_fap_codec.py pins the bytes of ~170 streams written by the first (pure
-Python) coder.
+planes.py (numba).
+
+What is pinned is the decoder (cl. 7.12 is normative, an encoder is any that writes valid
+syntax): tests/test_fap_codec.py decodes stored streams (tests/data/fba: the first coder's and
+damaged ones) and hand-made ones written field by field, and tests the encoder by round trip
+and by a bit budget (no more bits than the first coder on 163 streams).
 """
 from __future__ import annotations
 
@@ -44,7 +57,6 @@ from dataclasses import dataclass, field
 
 import numba
 import numpy as np
-from scipy.special import gammaln
 
 from .bitstream import OBJECT_START, PLANE_START, SEQUENCE_END, ZERO_RUN, pack, segments, unprotect
 from .errors import FapStreamError
@@ -104,14 +116,16 @@ class DecodeResult:
 
 # --------------------------------------------------------------------- shared
 def quantise(d, qstep):
-    """Levels of integer array d with step qstep (array or int ≥ 1)."""
+    """Levels of integer array d with step qstep (array or int ≥ 1): the inverse of the
+    dequantisation of ISO/IEC 14496-2 cl. 7.12 (level·qstep), rounding half away from zero."""
     a = np.abs(d)
     lev = (2 * a + qstep) // (2 * qstep)
     return np.where(2 * a <= qstep, 0, np.sign(d) * lev)
 
 
 def max_levels(cols: np.ndarray, q: int) -> np.ndarray:
-    """(K, 32) largest level for each range code 0..31 of FAP columns `cols`."""
+    """(K, 32) largest level for each range code 0..31 of FAP columns `cols`: code·60 / fap_quant
+    rounded up (the is_*_new_* range fields, ISO/IEC 14496-2 cl. 6.3.10; at fap_quant 0 code·60·QP)."""
     r = np.arange(32, dtype=np.int64) * RANGE_UNIT
     if q == 0:
         return r[None, :] * _QP[cols][:, None]
@@ -151,7 +165,8 @@ def _splits(n: np.ndarray) -> np.ndarray:
 
 
 def frame_rate_fields(fps: float) -> tuple[int, int, int]:
-    """(frame_rate, seconds, frequency_offset) closest to fps: fps = (fr + s/16)·(1000/1001)^off."""
+    """(frame_rate, seconds, frequency_offset) closest to fps: fps = (fr + s/16)·(1000/1001)^off
+    (the frame-rate fields of the I plane header, ISO/IEC 14496-2 cl. 6.2.10 / 6.3.10)."""
     best = None
     for off in (0, 1):
         base = fps * (1001 / 1000 if off else 1)
@@ -294,6 +309,9 @@ def _range_markers(cols):
 # -------------------------------------------------------------------- encoder
 def encode(stream: FapStream, quant: int = 0, intra_period: int = 25, gender: int = 0) -> EncodeResult:
     """Code a FapStream; the result holds the bytes and the decoder's exact reconstruction.
+
+    The syntax is ISO/IEC 14496-2's (cl. 6.2.10); the choices the standard leaves to an encoder
+    (where I planes go, which ranges are sent) are this project's (module docstring).
 
     Values the bitstream cannot carry are clamped (`value_limits`, the high-level field ranges)
     and counted per field in `EncodeResult.clamped`. FapStreamError for a bad quant, an empty
@@ -516,31 +534,27 @@ def _choose_ranges(L, ml, defaults, markers):
     Each of the four is_*_new_* flags either keeps the defaults (1 bit, if they cover the levels)
     or sends the tightest covering code of every FAP (1 + 5·K bits + markers, smaller alphabets).
     The encoder picks, for the I pair and for the P pair, the combination with the fewest bits:
-    header bits plus the exact code length of the fresh adaptive models (`adaptive_bits`).
+    header bits plus the code length of the fresh adaptive models (`adaptive_bits`). Any choice
+    is a valid stream (the decoder reads the ranges it is sent); costs within `TIE_BITS` of each
+    other are a tie, kept by the first combination tried.
     """
     L = np.ascontiguousarray(L)
     out = _choose(L, ml, np.asarray(defaults, np.int64).reshape(4, -1), 5 * L.shape[1] + markers,
-                  _gammaln_table(len(L) + MAX_SYMBOLS + 2))
+                  TIE_BITS)
     return tuple(out)
 
 
-_GAMMALN = np.zeros(0)
-
-
-def _gammaln_table(n: int) -> np.ndarray:
-    """gammaln(0..n−1): scipy's values (the choice between nearly equal costs depends on their
-    last bits, and the bitstreams are pinned)."""
-    global _GAMMALN
-    if len(_GAMMALN) < n:
-        _GAMMALN = gammaln(np.arange(max(n, 2 * len(_GAMMALN), 4096), dtype=np.float64))
-    return _GAMMALN
+#: Range-choice costs (bits, float sums of log-gamma terms) closer than this are a tie: the
+#: choice never hangs on the last bits of a floating-point sum.
+TIE_BITS = 1e-6
 
 
 @numba.njit(cache=True, nogil=True)
-def _choose(L, ml, defaults, side_bits, G):
+def _choose(L, ml, defaults, side_bits, tie):
     """(4, K) range codes with the fewest bits for the I pair (row 0 of L) and the P pair (rows 1:),
     each pair trying (new, new), (new, default), (default, new), (default, default) in this order
-    (ties keep the first); a default is allowed only where it covers the levels."""
+    (a later one must be cheaper by more than `tie` bits); a default is allowed only where it
+    covers the levels."""
     T, K = L.shape
     tight = _tight(L, ml)
     out = np.empty((4, K), np.int64)
@@ -576,50 +590,19 @@ def _choose(L, ml, defaults, side_bits, G):
                 n[c] = ml[c, codes[0, c]] + lo[c] + 1
             total = float(side_bits * nnew)
             if lev.shape[1]:
-                _column_bits(lev, lo, n, G, bits_col)
-                total += _pairwise_sum(bits_col, 0, K)
-            if total < best:
+                _column_bits(lev, lo, n, bits_col)
+                total += bits_col.sum()
+            if total < best - tie:
                 best = total
                 out[2 * pair:2 * pair + 2] = codes
     return out
 
 
 @numba.njit(cache=True, nogil=True)
-def _pairwise_sum(a, lo, n):
-    """np.sum(a[lo:lo+n]) exactly, for n ≤ 128 (≥ the 66 low-level FAPs): numpy's pairwise
-    summation, which below 128 terms is 8 interleaved partial sums (recursion above that is not
-    written: numba's cache cannot load callers of recursive functions)."""
-    if n < 8:
-        r = 0.0
-        for i in range(n):
-            r += a[lo + i]
-        return r
-    r0, r1, r2, r3 = a[lo], a[lo + 1], a[lo + 2], a[lo + 3]
-    r4, r5, r6, r7 = a[lo + 4], a[lo + 5], a[lo + 6], a[lo + 7]
-    i = 8
-    while i < n - n % 8:
-        r0 += a[lo + i]
-        r1 += a[lo + i + 1]
-        r2 += a[lo + i + 2]
-        r3 += a[lo + i + 3]
-        r4 += a[lo + i + 4]
-        r5 += a[lo + i + 5]
-        r6 += a[lo + i + 6]
-        r7 += a[lo + i + 7]
-        i += 8
-    r = ((r0 + r1) + (r2 + r3)) + ((r4 + r5) + (r6 + r7))
-    while i < n:
-        r += a[lo + i]
-        i += 1
-    return r
-
-
-@numba.njit(cache=True, nogil=True)
-def _column_bits(S, lo, n, G, out):
+def _column_bits(S, lo, n, out):
     """out[k] = code length (bits) of column k of S + lo[k] with a fresh adaptive model of n[k]
-    symbols (see `adaptive_bits`); S (K, N): each column's symbols in increasing order (the
-    counts are summed in symbol order, as numpy's bincount over sorted keys sums them); G:
-    gammaln table."""
+    symbols (see `adaptive_bits`); S (K, N): each column's symbols in increasing order (equal
+    symbols adjacent, so their counts are runs)."""
     K, N = S.shape
     for c in range(K):
         k = 0
@@ -631,9 +614,9 @@ def _column_bits(S, lo, n, G, out):
         for t in range(N):
             run += 1
             if t == N - 1 or (S[c, t + 1] + lo[c]) >> k != (S[c, t] + lo[c]) >> k:
-                acc += G[run + 1]
+                acc += math.lgamma(run + 1)
                 run = 0
-        nats = G[N + m] - G[m] - acc
+        nats = math.lgamma(N + m) - math.lgamma(m) - acc
         out[c] = nats / math.log(2) + N * k
 
 
@@ -651,14 +634,14 @@ def adaptive_bits(symbols, n) -> np.ndarray:
     n = np.ascontiguousarray(np.broadcast_to(np.asarray(n, np.int64), (K,)))
     out = np.zeros(K)
     if N:
-        _column_bits(np.sort(S.T), np.zeros(K, np.int64), n, _gammaln_table(N + int(n.max()) + 2),
-                     out)
+        _column_bits(np.sort(S.T), np.zeros(K, np.int64), n, out)
     return out
 
 
 # -------------------------------------------------------------------- decoder
 def decode(data: bytes) -> DecodeResult:
-    """Decode a .fba stream. Damage is reported in `warnings`; decoding resumes at the next I plane.
+    """Decode a .fba stream (ISO/IEC 14496-2 cl. 7.12, syntax cl. 6.2.10). Damage is reported in
+    `warnings`; decoding resumes at the next I plane (the next fba_object_plane_start_code).
 
     Frame numbers are never counted across a loss: after damage they come from the I planes' time
     codes (numbering.py); `lost_frames` counts the numbers missing, `estimated` flags numbers the
