@@ -2,7 +2,8 @@
 
 Rate–distortion (`rate_distortion`): from per-frame parameters P of a clone (ground truth or a
 track), the original stream is the integer FAP stream of every speech FAP the clone realises
-(`tracker.fap.convert.realised_faps`: 29 for `default`; the paper's clone realised 36). For each
+(`tracker.fap.convert.realised_faps`: 33 for `default` and `other`, 36 with the head rotation
+FAPs 48–50, as many as the paper's clone). For each
 fap_quant of the standard's whole range 1–31, the low-delay codec codes and `decode` decodes:
 - "reference"  (a): all realised FAPs coded, the decoded values used as they are;
 - "regularised" (b): the same bitstream interpreted by eq. 2 with the clone (every FAP regenerated);

@@ -100,8 +100,9 @@ def view_calibration(args):
     return single_view_calibration(v, DEFAULT_FOV_DEG if args.fov_deg is None else args.fov_deg)
 
 
-#: FitOptions' defaults as the help states them (importing the fitter here would load torch for
-#: every command; tests/test_cli_robustness.py checks that these match FitOptions).
+#: FitOptions' defaults as the help states them (importing the fitter here would load numba and the
+#: render stack for every command's --help; tests/test_cli_robustness.py checks that these match
+#: FitOptions).
 HELP_DEFAULTS = {"levels": "3", "iterations": "0,2,2", "stride": "1,2,2"}
 
 

@@ -1,6 +1,6 @@
 """A clone of a real speaker built from video (`fapclone clone from-video`).
 
-The recipe (DESIGN.md, "Real video"), each step a function below:
+The recipe (docs/real_video.md), each step a function below:
 
     1. landmarks      MediaPipe Face Landmarker on every frame (tracker.landmarks.detect);
     2. frames         the usable ones: a face found, upright, not at the edge of the image;

@@ -21,6 +21,7 @@ the GUI OpenCV build it declares.
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import io
 import json
 import os
@@ -41,6 +42,9 @@ MODEL_ENV = "FAPCLONE_LANDMARKER"
 MODEL_NAME = "face_landmarker.task"
 MODEL_URL = ("https://storage.googleapis.com/mediapipe-models/face_landmarker/face_landmarker/float16/1/"
              "face_landmarker.task")
+#: SHA-256 of the model file MODEL_URL serves (3,758,596 bytes; the bundle in
+#: ../shared/data/models that the tests use is the same file): a download that differs is refused.
+MODEL_SHA256 = "64184e229b263107bc2b804c6625db1341ff2bb731874b0bcc2fe6544e0bc9ff"
 TRACK_FORMAT = "fapclone-landmarks"
 TRACK_VERSION = 1
 
@@ -55,9 +59,11 @@ def default_model_path() -> Path:
 
 
 def resolve_model(path=None, download: bool = True) -> Path:
-    """The landmarker model file: `path`, else $FAPCLONE_LANDMARKER, else the cache (downloaded once).
+    """The landmarker model file: `path`, else $FAPCLONE_LANDMARKER, else the cache (downloaded once
+    from MODEL_URL, kept only if its SHA-256 is MODEL_SHA256).
 
-    Raises LandmarkError with one line saying where to put the file when none can be had.
+    Raises LandmarkError with one line saying where to put the file when none can be had, or that
+    the downloaded file is not the expected one.
     """
     if path is not None:
         p = Path(path)
@@ -79,10 +85,16 @@ def resolve_model(path=None, download: bool = True) -> Path:
                 data = r.read()
             if len(data) < 1_000_000 or not zipfile.is_zipfile(io.BytesIO(data)):
                 raise OSError("not a model bundle")
-            _cache_file(p, data)
-            return p
         except OSError:
             pass
+        else:
+            digest = hashlib.sha256(data).hexdigest()
+            if digest != MODEL_SHA256:
+                raise LandmarkError(f"the model downloaded from {MODEL_URL} has SHA-256 {digest[:12]}…, "
+                                    f"not {MODEL_SHA256[:12]}… (changed or damaged); not cached. Put a "
+                                    f"trusted face_landmarker.task at {p}, or pass --landmarker PATH")
+            _cache_file(p, data)
+            return p
     raise LandmarkError(f"no face landmarker model: download {MODEL_URL} to {p}, or pass --landmarker "
                         f"PATH, or set ${MODEL_ENV}")
 

@@ -1,6 +1,6 @@
 """One frame of analysis-by-synthesis fitting: P (p) and the head pose from V calibrated views.
 
-The algorithm (DESIGN.md, "Rendering and fitting"), per frame, coarse to fine over an image pyramid:
+The algorithm (docs/tracking.md, "Algorithm"), per frame, coarse to fine over an image pyramid:
 
     for each level (coarsest first):
         visibility pass of every view at the estimate (render.raster, on the level's sample grid;

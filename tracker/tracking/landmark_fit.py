@@ -1,7 +1,7 @@
 """Fitting a clone to detected face landmarks: the head pose by PnP, then pose and P together by
 Gauss-Newton on the reprojection error of the landmarks.
 
-This is the independent eye of real-video tracking (DESIGN.md, "Real video"): it initialises and
+This is the independent eye of real-video tracking (docs/real_video.md): it initialises and
 re-initialises the photometric fit, pulls it as a soft prior, and checks it. The recipe:
 
     correspondences (`landmark_model`): clone points X_i(P) = A_i + B_i·P matched to detector points
