@@ -216,22 +216,14 @@ def look_at(eye, target, up=(0.0, 1.0, 0.0)) -> tuple[np.ndarray, np.ndarray]:
 
 
 # ------------------------------------------------- projection Jacobian, pyramid
-# The functions below accept numpy arrays or torch tensors (torch: the tests' autograd references)
-# and return the same array type; the math is written once for both, and the fitting loop's
-# compiled kernels (render.shading) compile the same `distortion_terms`/`distortion_jacobian`.
-def _stack(xs, axis):
-    """np.stack / torch.stack, following the array type of xs[0]."""
-    if isinstance(xs[0], (np.ndarray, np.generic, float)):
-        return np.stack(xs, axis)
-    import torch
-    return torch.stack(xs, axis)
-
-
+# The lens model is written once: `distortion_terms`/`distortion_jacobian` are plain arithmetic,
+# run on numpy arrays here, compiled on scalars by the fitting loop's kernels (render.shading), and
+# on torch tensors by the tests' autograd references (tests/torch_refs.py).
 def distortion_terms(x, y, c):
     """OpenCV distortion of normalised points: xd, yd and the radial factor and its derivative.
 
-    The one formula of the lens model, plain arithmetic so that it runs on numpy arrays, torch
-    tensors and, compiled (`numba.njit(distortion_terms)`), on the scalars of the fitting loop's
+    The one formula of the lens model, plain arithmetic so that it runs on numpy arrays, the
+    tests' torch tensors and, compiled (`numba.njit(distortion_terms)`), on the scalars of the fitting loop's
     kernels. Terms with zero coefficients are skipped: the common 5-coefficient model costs half.
 
     Args:
@@ -292,7 +284,7 @@ def project_jacobian(cam: Camera, Xc):
     """Pixels of camera-frame points and the projection Jacobian, with distortion.
 
     Args:
-        Xc: (..., 3) camera-frame points (z > 0), numpy array or torch tensor.
+        Xc: (..., 3) camera-frame points (z > 0).
     Returns:
         uv: (..., 2) pixels (as `project_camera_points`, no NaN masking: the caller masks z <= 0);
         J: (..., 2, 3) d uv / d Xc.
@@ -307,8 +299,8 @@ def project_jacobian(cam: Camera, Xc):
     # d uv / d xn = Kp · Jd, Kp = [[fx, s], [0, fy]]; d xn / d Xc = [[iz, 0, −x iz], [0, iz, −y iz]]
     a00, a01 = (fx * j_xx + s * j_yx) * iz, (fx * j_xy + s * j_yy) * iz
     a10, a11 = fy * j_yx * iz, fy * j_yy * iz
-    J = _stack([a00, a01, -(a00 * x + a01 * y), a10, a11, -(a10 * x + a11 * y)], -1)
-    return _stack([u, v], -1), J.reshape(*J.shape[:-1], 2, 3)
+    J = np.stack([a00, a01, -(a00 * x + a01 * y), a10, a11, -(a10 * x + a11 * y)], -1)
+    return np.stack([u, v], -1), J.reshape(*J.shape[:-1], 2, 3)
 
 
 def project_vjp(cam: Camera, Xc):
@@ -318,7 +310,7 @@ def project_vjp(cam: Camera, Xc):
     `project_jacobian` (the same derivative, fewer operations).
 
     Args:
-        Xc: (N, 3) camera-frame points (z > 0), numpy array or torch tensor.
+        Xc: (N, 3) camera-frame points (z > 0).
     Returns:
         uv: (N, 2) pixels (as `project_jacobian`);
         vjp: a function g (..., N, 2) (d/du, d/dv of a function of the pixel; leading dimensions
@@ -335,9 +327,9 @@ def project_vjp(cam: Camera, Xc):
         hx, hy = gx * fx, gx * s + gy * fy                             # g · Kp
         bx = (hx * j_xx + hy * j_yx) * iz
         by = (hx * j_xy + hy * j_yy) * iz
-        return _stack([bx, by, -(bx * x + by * y)], -1)
+        return np.stack([bx, by, -(bx * x + by * y)], -1)
 
-    return _stack([fx * xd + s * yd + cx, fy * yd + cy], -1), vjp
+    return np.stack([fx * xd + s * yd + cx, fy * yd + cy], -1), vjp
 
 
 def scaled_camera(cam: Camera, scale: float) -> Camera:

@@ -32,8 +32,9 @@ central differences.
 Arrays are numpy, float64 for geometry and the per-sample rows, float32 images; the compiled loops
 (numba, `cache=True`: compiled once per install, in `render/__pycache__`) release the GIL.
 Note: numba's cache does not see edits of `render.camera.distortion_terms`, which these kernels
-compile in; after changing it, delete `render/__pycache__/shading.*.nb*`.
-torch is only needed for the differentiable `bilinear` reference (tests, autograd).
+compile in; after changing it, delete `render/__pycache__/shading.*.nb*` (a stale cache fails
+tests/test_warmup.py, which compares the compiled kernels with their Python functions).
+No torch here: the differentiable references of the tests are tests/torch_refs.py.
 """
 from __future__ import annotations
 
@@ -152,62 +153,25 @@ def bilinear(img, xy, grad: bool = False):
     """Bilinear samples of an image at pixel positions (pixel centres at integers).
 
     Args:
-        img: (H, W, C) numpy array or torch tensor.
+        img: (H, W, C) numpy array.
         xy: (N, 2) positions (x, y), any float dtype (the result has img's dtype unless xy is wider).
         grad: also return the exact derivative of the interpolant.
     Returns:
         val (N, C); inside (N,) bool (all four neighbours in the image); with grad, d (N, C, 2)
-        = (d/dx, d/dy). Samples outside have val = 0 (and d = 0). Same array type as img.
+        = (d/dx, d/dy). Samples outside have val = 0 (and d = 0).
 
-    A compiled loop; torch tensors that track a gradient or live on another device go through the
-    differentiable torch version (the reference the compiled loop is tested against).
+    A compiled loop (tests/torch_refs.py holds the differentiable torch reference it is tested
+    against).
     """
-    is_numpy = isinstance(img, np.ndarray)
-    if not is_numpy and (img.requires_grad or xy.requires_grad or img.device.type != "cpu"
-                         or xy.device.type != "cpu"):
-        return _bilinear_torch(img, xy, grad)
-    a = img if is_numpy else img.detach().numpy()
-    q = xy if isinstance(xy, np.ndarray) else xy.detach().numpy()
-    dt = np.float64 if q.dtype == np.float64 else a.dtype
-    a = np.ascontiguousarray(a, dt)
+    q = np.asarray(xy)
+    dt = np.float64 if q.dtype == np.float64 else img.dtype
+    a = np.ascontiguousarray(img, dt)
     q = np.ascontiguousarray(q, dt)
     val = np.empty((q.shape[0], a.shape[2]), a.dtype)
     inside = np.empty(q.shape[0], np.bool_)
     d = np.empty((q.shape[0], a.shape[2], 2) if grad else (0, a.shape[2], 2), a.dtype)
     _bilinear_kernel(a, q, val, inside, d, grad)
-    out = (val, inside) + ((d,) if grad else ())
-    if is_numpy:
-        return out
-    import torch
-    return tuple(torch.from_numpy(o) for o in out)
-
-
-def _bilinear_torch(img, xy, grad: bool = False):
-    """`bilinear` in torch ops (differentiable, any device): the reference of the compiled one."""
-    import torch
-
-    H, W, C = img.shape
-    x, y = xy[:, 0], xy[:, 1]
-    inside = (x >= 0) & (y >= 0) & (x <= W - 1) & (y <= H - 1)
-    x = torch.where(inside, x, torch.zeros_like(x))
-    y = torch.where(inside, y, torch.zeros_like(y))
-    x0 = torch.clamp(x.floor(), max=W - 2).long()
-    y0 = torch.clamp(y.floor(), max=H - 2).long()
-    fx = (x - x0).to(img.dtype if xy.dtype != torch.float64 else torch.float64)[:, None]
-    fy = (y - y0).to(fx.dtype)[:, None]
-    flat = img.reshape(-1, C).to(fx.dtype)
-    i00 = y0 * W + x0
-    a, b = flat[i00], flat[i00 + 1]
-    c, d = flat[i00 + W], flat[i00 + W + 1]
-    top = a + fx * (b - a)
-    bot = c + fx * (d - c)
-    m = inside[:, None].to(fx.dtype)
-    val = (top + fy * (bot - top)) * m
-    if not grad:
-        return val, inside
-    gx = (b - a) + fy * ((d - c) - (b - a))
-    gy = bot - top
-    return val, inside, torch.stack([gx, gy], -1) * m[..., None]
+    return (val, inside) + ((d,) if grad else ())
 
 
 # ------------------------------------------------------------------ samples
@@ -379,20 +343,17 @@ def blend_weights_jacobian(clone: Clone, P):
     """The clone's texture weights w(P) = softmax(−‖P − P_k‖/σ) and their derivative.
 
     Args:
-        P: (p,) numpy array or torch tensor (the same formula serves both; torch: differentiable).
+        P: (p,) parameters.
     Returns:
-        w: (K,) weights; dw: (K, p) d w / d P (same array type as P).
+        w: (K,) weights; dw: (K, p) d w / d P.
     """
-    if isinstance(P, np.ndarray):
-        keys = clone.key_postures
-    else:
-        import torch
-        keys = torch.as_tensor(clone.key_postures, dtype=P.dtype, device=P.device)
+    P = np.asarray(P, np.float64)
+    keys = clone.key_postures
     diff = P[None, :] - keys                                          # (K, p)
     d = ((diff * diff).sum(-1) + 1e-12) ** 0.5
     z = -d / clone.blend_sigma
     z = z - z.max()
-    e = np.exp(z) if isinstance(z, np.ndarray) else z.exp()
+    e = np.exp(z)
     w = e / e.sum()
     dz = -diff / (clone.blend_sigma * d[:, None])                     # d z_k / d P
     dw = w[:, None] * (dz - (w[:, None] * dz).sum(0)[None, :])

@@ -8,6 +8,8 @@ from render.camera import (Camera, CameraError, grid_to_image, look_at, project_
                            sample_grid, scaled_camera, so3_exp)
 from render.errors import FapcloneError
 
+from torch_refs import project_torch   # the tests' torch reference of the projection (tests/)
+
 DISTS = {
     "k1k2p1p2k3": np.array([-0.21, 0.08, 0.0012, -0.0009, -0.015]),
     "rational": np.array([-0.3, 0.1, 0.001, 0.002, 0.01, 0.05, -0.02, 0.01]),
@@ -59,17 +61,20 @@ def test_projection_jacobian_vs_opencv_and_fd(name):
 
 def test_projection_jacobian_torch_autograd():
     cam = camera(DISTS["rational"], skew=0.3)
-    Xc = torch.tensor(cam.to_camera(checkerboard_and_cube()), requires_grad=True)
-    uv, J = project_jacobian(cam, Xc)
+    Xn = cam.to_camera(checkerboard_and_cube())
+    uv_np, J = project_jacobian(cam, Xn)
+    Xc = torch.tensor(Xn, requires_grad=True)
+    uv = project_torch(cam, Xc)
     for c in range(2):
         (g,) = torch.autograd.grad(uv[:, c].sum(), Xc, retain_graph=True)
-        assert torch.allclose(g, J[:, c].detach(), rtol=1e-10, atol=1e-12)
+        assert np.allclose(g.numpy(), J[:, c], rtol=1e-10, atol=1e-12)
     assert np.allclose(uv.detach().numpy(), cam.project(checkerboard_and_cube()))
+    assert np.allclose(uv_np, uv.detach().numpy(), rtol=0, atol=1e-9)
 
 
 @pytest.mark.parametrize("name", [""] + list(DISTS))
 def test_projection_vjp_is_g_times_the_jacobian(name):
-    """project_vjp = gᵀ·project_jacobian (numpy and torch, leading dimensions of g broadcast)."""
+    """project_vjp = gᵀ·project_jacobian (leading dimensions of g broadcast)."""
     cam = camera(DISTS.get(name, ()), skew=0.7)
     Xc = cam.to_camera(checkerboard_and_cube())
     uv_ref, J = project_jacobian(cam, Xc)
@@ -77,9 +82,7 @@ def test_projection_vjp_is_g_times_the_jacobian(name):
     ref = np.einsum("cnu,nuj->cnj", g, J)
     uv, vjp = project_vjp(cam, Xc)
     assert np.array_equal(uv, uv_ref) and np.allclose(vjp(g), ref, rtol=1e-12, atol=1e-12 * np.abs(ref).max())
-    uv_t, vjp_t = project_vjp(cam, torch.from_numpy(Xc))
-    assert torch.equal(uv_t, torch.from_numpy(uv))
-    assert np.allclose(vjp_t(torch.from_numpy(g[0])).numpy(), ref[0], rtol=1e-12, atol=1e-12 * np.abs(ref).max())
+    assert np.allclose(vjp(g[0]), ref[0], rtol=1e-12, atol=1e-12 * np.abs(ref).max())
 
 
 def test_scaled_camera_and_sample_grid():

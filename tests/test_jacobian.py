@@ -11,10 +11,12 @@ import torch
 from render.camera import project_vjp, sample_grid, so3_exp
 from render.clone import vertex_normals
 from render.raster import edge_mask, rasterize, visible_samples
-from render.shading import (View, _bilinear_torch, blend_weights_jacobian, evaluate, jacobian_error, key_textures,
+from render.shading import (View, blend_weights_jacobian, evaluate, jacobian_error, key_textures,
                             surface_samples)
 from tracker.cli import main
 from tracker.benchmarks import bench_rig
+
+from torch_refs import bilinear_torch, blend_weights_torch, project_torch   # tests' torch references
 
 #: A fixed quadratic shading field and bias (a_0 … a_8, b), as a view's solve might give.
 SHADING = np.array([0.9, 0.05, -0.03, 0.08, 0.02, -0.01, 0.015, 0.01, -0.02, 0.05])
@@ -68,9 +70,9 @@ def torch_residuals(clone, view, P, R, t, coef):
     X0, M, tex, basis = (torch.from_numpy(a) for a in (S.X0, S.M, S.tex, S.basis))
     Xw = (X0 + M @ P) @ R.T + t
     Xc = Xw @ torch.from_numpy(cam.R).T + torch.from_numpy(cam.t)
-    uv, _ = project_vjp(cam, Xc)
-    obs, inside = _bilinear_torch(torch.from_numpy(view.image)[..., None], uv)
-    w, _ = blend_weights_jacobian(clone, P)
+    uv = project_torch(cam, Xc)
+    obs, inside = bilinear_torch(torch.from_numpy(view.image)[..., None], uv)
+    w = blend_weights_torch(clone, P)
     c = torch.from_numpy(coef)
     return (obs[:, 0] - (basis @ c[:-1]) * (tex @ w) - c[-1]) * inside
 

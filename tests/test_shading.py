@@ -10,33 +10,37 @@ from render.shading import (View, bilinear, blend_weights_jacobian, evaluate, ke
                             robust_weights, shading_basis, solve_shading, surface_samples)
 from tracker.benchmarks import bench_rig, observed_images
 
+from torch_refs import bilinear_torch, blend_weights_torch   # the tests' torch references (tests/)
+
 
 def test_bilinear_matches_opencv_and_its_derivative():
     rng = np.random.default_rng(0)
     img = rng.random((30, 40, 2)).astype(np.float64)
     xy = rng.uniform([0, 0], [39, 29], (500, 2))
-    val, inside, d = bilinear(torch.from_numpy(img), torch.from_numpy(xy), grad=True)
+    val, inside, d = bilinear(img, xy, grad=True)
     ref = np.stack([cv2.remap(img[..., c].astype(np.float32), xy[:, None, 0].astype(np.float32),
                               xy[:, None, 1].astype(np.float32), cv2.INTER_LINEAR)[:, 0] for c in range(2)], 1)
-    assert inside.all() and np.abs(val.numpy() - ref).max() < 1e-2   # OpenCV uses 5-bit weights
+    assert inside.all() and np.abs(val - ref).max() < 1e-2           # OpenCV uses 5-bit weights
     t = torch.from_numpy(xy).requires_grad_(True)
-    v, _ = bilinear(torch.from_numpy(img), t)
+    v, _ = bilinear_torch(torch.from_numpy(img), t)
     for c in range(2):
         (g,) = torch.autograd.grad(v[:, c].sum(), t, retain_graph=True)
-        assert torch.allclose(g, d[:, c], atol=1e-12)
-    out = torch.tensor([[-0.1, 3.0], [39.5, 3.0], [5.0, 29.01]], dtype=torch.float64)
-    v, ins = bilinear(torch.from_numpy(img), out)
+        assert np.allclose(g.numpy(), d[:, c], atol=1e-12)
+    out = np.array([[-0.1, 3.0], [39.5, 3.0], [5.0, 29.01]])
+    v, ins = bilinear(img, out)
     assert not ins.any() and (v == 0).all()
 
 
 def test_blend_weights_jacobian(default_clone):
-    P = torch.tensor([0.3, -0.5, 1.1, 0.0, 0.4, -0.2], dtype=torch.float64, requires_grad=True)
-    w, dw = blend_weights_jacobian(default_clone, P)
-    assert torch.allclose(w, default_clone.blend_weights(P))
-    assert np.allclose(w.detach().numpy(), default_clone.blend_weights(P.detach().numpy()))
+    p = np.array([0.3, -0.5, 1.1, 0.0, 0.4, -0.2])
+    w, dw = blend_weights_jacobian(default_clone, p)
+    assert np.allclose(w, default_clone.blend_weights(p))
+    P = torch.tensor(p, requires_grad=True)
+    wt = blend_weights_torch(default_clone, P)
+    assert np.allclose(wt.detach().numpy(), w)
     for k in range(len(w)):
-        (g,) = torch.autograd.grad(w[k], P, retain_graph=True)
-        assert torch.allclose(g, dw[k], atol=1e-12)
+        (g,) = torch.autograd.grad(wt[k], P, retain_graph=True)
+        assert np.allclose(g.numpy(), dw[k], atol=1e-12)
 
 
 def test_gain_bias_closed_form():
@@ -165,14 +169,13 @@ def test_key_texture_mipmap_and_texel_footprint(default_clone):
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 def test_compiled_bilinear_equals_torch_reference(dtype):
-    from render.shading import _bilinear_torch
     rng = np.random.default_rng(2)
     img = torch.tensor(rng.random((17, 23, 3)), dtype=dtype)
     xy = torch.tensor(np.concatenate([rng.uniform(-2, 25, (500, 2)), [[0, 0], [22, 16], [22.0, 3.5], [-1e-9, 4]]]),
                       dtype=dtype)
     for grad in (False, True):
-        a, b = bilinear(img, xy, grad), _bilinear_torch(img, xy, grad)
-        assert len(a) == len(b) == (3 if grad else 2) and torch.equal(a[1], b[1])
+        a, b = bilinear(img.numpy(), xy.numpy(), grad), bilinear_torch(img, xy, grad)
+        assert len(a) == len(b) == (3 if grad else 2) and np.array_equal(a[1], b[1].numpy())
         tol = 1e-6 if dtype == torch.float32 else 1e-12
         for u, v in ((a[0], b[0]),) + (((a[2], b[2]),) if grad else ()):
-            assert u.dtype == v.dtype and torch.allclose(u, v, atol=tol)
+            assert u.dtype == v.numpy().dtype and np.allclose(u, v.numpy(), atol=tol)

@@ -185,9 +185,6 @@ def test_bad_inputs_exit_2_without_output(rec, tmp_path, clone, capsys):
     assert "clone" in msg
     # bad options
     _bad_track(["--calib", calib, *_videos(rec), "--init-pose", "1,2,3"], work, capsys)
-    _bad_track(["--calib", calib, *_videos(rec), "--device", "tpu"], work, capsys)
+    _bad_track(["--calib", calib, *_videos(rec), "--device", "cpu"], work, capsys)   # no such option
     _bad_track(["--calib", calib, *_videos(rec), "--iterations", "1,x,2"], work, capsys)
-    import torch
-    if not torch.cuda.is_available():
-        _bad_track(["--calib", calib, *_videos(rec), "--device", "cuda"], work, capsys)
     shutil.rmtree(work)

@@ -1,7 +1,7 @@
 """`fapclone track`, `fapclone overlay` and `fapclone bench track`.
 
     fapclone track --clone C --calib calib.json --video v0.mp4 [--video v1.mp4 …] -o track.npz
-                   [--csv FILE] [--init-pose RX,RY,RZ,TX,TY,TZ] [--device cpu] [--levels 3]
+                   [--csv FILE] [--init-pose RX,RY,RZ,TX,TY,TZ] [--levels 3]
     fapclone overlay --clone C --calib calib.json --video v0.mp4 [--video v1.mp4] --track track.npz
                    -o overlay.mp4
     fapclone bench track [--json] [--seconds 10] [--speaker default] [--width 320 --height 240]
@@ -107,7 +107,6 @@ HELP_DEFAULTS = {"levels": "3", "iterations": "0,2,2", "stride": "1,2,2"}
 
 
 def _solver_args(p) -> None:
-    p.add_argument("--device", default="cpu", help="cpu (the only device: the fitting loop is compiled numba code)")
     p.add_argument("--levels", type=integer(1, MAX_LEVELS), default=None,
                    help=f"pyramid levels, 1..{MAX_LEVELS} (default {HELP_DEFAULTS['levels']})")
     p.add_argument("--iterations", type=int_list(0, MAX_ITERATIONS, MAX_LEVELS), default=None, metavar="N,N",
@@ -123,16 +122,13 @@ def solver_options(args, init_pose=None):
     from tracker.tracking.fit import FitOptions
     from tracker.tracking.track import TrackOptions
 
-    dev = str(args.device)
-    if dev != "cpu":
-        raise FapcloneError(f"--device {dev}: the fitting loop runs on the CPU only (compiled numba loops)")
     base = FitOptions()
     levels = base.levels if args.levels is None else args.levels
     its, st = args.iterations, args.stride
     if levels != base.levels:
         its = its or tuple(([1] * max(0, levels - 2) + [2, 2])[-levels:])
         st = st or tuple([1] * (levels - 1) + [2])
-    fit = FitOptions(levels=levels, iterations=its or base.iterations, stride=st or base.stride, device=dev)
+    fit = FitOptions(levels=levels, iterations=its or base.iterations, stride=st or base.stride)
     return TrackOptions(fit=fit, init_pose=init_pose)
 
 
