@@ -13,3 +13,6 @@ PY=${PYTHON:-python3}
 # really needs at run time (certifi, matplotlib, numpy) comes with the package above. Keep this its
 # own --no-deps step, after everything else: a later resolve of mediapipe would pull the GUI OpenCV.
 .venv/bin/python -m pip install -q --no-deps "mediapipe==1.2.2"
+# Warm-up: compile and cache the numba kernels and generate the procedural clones now (the demo recipe
+# on a 1-second recording in a temporary folder), so that a new user's first command runs at full speed.
+.venv/bin/python -m tracker.warmup

@@ -33,7 +33,7 @@ Arrays are numpy, float64 for geometry and the per-sample rows, float32 images; 
 (numba, `cache=True`: compiled once per install, in `render/__pycache__`) release the GIL.
 Note: numba's cache does not see edits of `render.camera.distortion_terms`, which these kernels
 compile in; after changing it, delete `render/__pycache__/shading.*.nb*` (a stale cache fails
-tests/test_warmup.py, which compares the compiled kernels with their Python functions).
+tests/test_compiled.py, which compares the compiled kernels with their Python functions).
 No torch here: the differentiable references of the tests are tests/torch_refs.py.
 """
 from __future__ import annotations
@@ -68,11 +68,18 @@ class ShadingError(FapcloneError):
 
 
 # ------------------------------------------------------------------- images
-def to_grey(img):
-    """(…, H, W, 3) uint8 or float RGB → (…, H, W, 1) float32 luma in [0, 1] (numpy in, numpy out)."""
+def to_grey(img, bgr: bool = False):
+    """(…, H, W, 3) uint8 or float colour → (…, H, W, 1) float32 BT.601 luma in [0, 1].
+
+    The one grey conversion of the project: video frames (`bgr=True`, as OpenCV reads them) and
+    key textures (RGB) go through it, so model and observation are quantised alike (no rounding
+    to 8 bits: uint8 input is scaled by 1/255 after the weighted sum).
+    """
     img = np.asarray(img)
     scale = 1 / 255.0 if img.dtype == np.uint8 else 1.0
-    g = (img[..., 0] * LUMA[0] + img[..., 1] * LUMA[1] + img[..., 2] * LUMA[2]) * scale
+    r, b = (2, 0) if bgr else (0, 2)
+    g = (img[..., r] * (LUMA[0] * scale) + img[..., 1] * (LUMA[1] * scale)
+         + img[..., b] * (LUMA[2] * scale))
     return g.astype(np.float32)[..., None]
 
 

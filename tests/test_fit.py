@@ -56,7 +56,11 @@ def test_grey_conventions():
     bgr = np.zeros((4, 5, 3), np.uint8)
     bgr[..., 2] = 255                                     # pure red in BGR
     g = grey(bgr)
-    assert g.shape == (4, 5) and np.allclose(g, 0.299, atol=2 / 255)
+    assert g.shape == (4, 5) and np.allclose(g, 0.299, atol=1e-6)
+    # frames and textures share one conversion: a BGR frame greys as its RGB texture does
+    from render.shading import to_grey
+    rgb = np.random.default_rng(1).integers(0, 256, (6, 7, 3), dtype=np.uint8)
+    assert np.array_equal(grey(rgb[..., ::-1]), to_grey(rgb)[..., 0])
     with pytest.raises(FitError):
         grey(np.zeros((2, 2, 2)))
 

@@ -43,7 +43,7 @@ from render.camera import Camera, sample_grid, scaled_camera, so3_exp, so3_log
 from render.clone import PARTS, Clone, face_geometry, vertex_normals
 from render.errors import FapcloneError
 from render.raster import edge_mask, grazing_mask, rasterize, visible_samples
-from render.shading import (HUBER, Evaluation, Samples, View, evaluate, key_textures, shading_basis,  # noqa: F401
+from render.shading import (HUBER, Evaluation, Samples, View, evaluate, key_textures, shading_basis, to_grey,  # noqa: F401
                             surface_samples, texel_footprint)
 
 
@@ -227,11 +227,12 @@ class FitResult:
 
 # ------------------------------------------------------------------- frames
 def grey(image: np.ndarray) -> np.ndarray:
-    """(H, W, 3) BGR uint8 (as video readers give) or (H, W) grey → (H, W) float32 in [0, 1]."""
+    """(H, W, 3) BGR uint8 (as video readers give) or (H, W) grey → (H, W) float32 in [0, 1]
+    (`render.shading.to_grey`, the conversion the key textures go through too)."""
     a = np.asarray(image)
     if a.ndim == 3 and a.shape[2] == 3:
-        a = cv2.cvtColor(a, cv2.COLOR_BGR2GRAY)
-    elif a.ndim == 3 and a.shape[2] == 1:
+        return to_grey(a, bgr=True)[..., 0]
+    if a.ndim == 3 and a.shape[2] == 1:
         a = a[..., 0]
     if a.ndim != 2:
         raise FitError(f"image must be (H, W, 3) BGR or (H, W) grey, got {a.shape}")
