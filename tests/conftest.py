@@ -19,6 +19,24 @@ LANDMARKER = SHARED_DATA / "models" / "face_landmarker.task"
 os.environ.setdefault("FAPCLONE_LANDMARKER", str(LANDMARKER))
 
 
+# ------------------------------------------------------------------ the fast subset
+#: Test modules that are slow as a whole: end to end through `python -m tracker` subprocesses,
+#: notebooks, real video (MediaPipe + tracking of GRID clips), corpora on dask, the demo.
+SLOW_MODULES = {"test_notebooks", "test_real_video", "test_demo", "test_convert", "test_cli_robustness"}
+#: Single slow tests of other modules, "module::test" (parametrised variants included).
+SLOW_TESTS = set()
+
+
+def pytest_collection_modifyitems(config, items):
+    """Mark `slow` centrally (SLOW_MODULES, SLOW_TESTS), so that `pytest -m "not slow"` is the
+    developer's fast subset; CI (`.ci/run`) runs everything."""
+    slow = pytest.mark.slow
+    for item in items:
+        module = item.module.__name__.rpartition(".")[2] if item.module else ""
+        if module in SLOW_MODULES or f"{module}::{getattr(item, 'originalname', item.name)}" in SLOW_TESTS:
+            item.add_marker(slow)
+
+
 @pytest.fixture(scope="session")
 def shared_data() -> Path:
     """../shared/data: tests that need it fail loudly when it is missing."""
