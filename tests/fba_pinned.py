@@ -15,7 +15,7 @@ its warnings in index.json. The hand-made streams of test_fap_codec.py (written 
 from the syntax) are checked against values derived by hand, not against a stored decode.
 
 The encoder is free to choose any range the syntax allows: it is tested by round trip and by a
-bit budget, the bits the first coder spent on each of `cases()` (178 streams).
+bit budget, the bits the first coder spent on each of `cases()` (163 streams).
 
 Regenerate (only when a pinned stream or the budget is meant to change; say so in the commit):
     .venv/bin/python -m tests.fba_pinned
@@ -112,7 +112,7 @@ SAMPLES = ["xface/anger.fap", "xface/beg.fap", "xface/fear.fap", "xface/joy.fap"
 
 
 def cases():
-    """(name, stream factory, fap_quant, intra_period, gender) of the 178 budget streams."""
+    """(name, stream factory, fap_quant, intra_period, gender) of the 163 budget streams."""
     out = []
     for name in SAMPLES:
         for hl in (False, True):
