@@ -23,8 +23,25 @@ os.environ.setdefault("FAPCLONE_LANDMARKER", str(LANDMARKER))
 #: Test modules that are slow as a whole: end to end through `python -m tracker` subprocesses,
 #: notebooks, real video (MediaPipe + tracking of GRID clips), corpora on dask, the demo.
 SLOW_MODULES = {"test_notebooks", "test_real_video", "test_demo", "test_convert", "test_cli_robustness"}
-#: Single slow tests of other modules, "module::test" (parametrised variants included).
-SLOW_TESTS = set()
+#: Single slow tests of other modules, "module::test" (parametrised variants included): the CLI
+#: end to end (subprocesses or whole commands in-process), videos written, long experiments, the
+#: encoder's full bit budget. Chosen from `--durations=0` of the whole suite (2026-12-18).
+SLOW_TESTS = {
+    "test_build::test_cli_build_json", "test_build::test_bad_captures",
+    "test_calibration_rig::test_cli_subprocess_error_is_one_line",
+    "test_clone::test_cli_bad_clone_file_exit_2_no_traceback", "test_clone::test_export_mesh_formats",
+    "test_experiments::test_cli_bad_input_exit_2", "test_experiments::test_cli_rate_distortion_and_cross_clone",
+    "test_experiments::test_cli_rate_distortion_model_curves",
+    "test_fap_codec::test_encoder_round_trip_and_bit_budget",
+    "test_fap_interpret::test_cli_end_to_end",
+    "test_fap_model::test_cli_model_bad_input_exit_2", "test_fap_model::test_cli_model_encode_interpret",
+    "test_fap_model::test_rate_target_met_with_per_segment_quant",
+    "test_gl::test_play_jaw_opening_mp4", "test_gl::test_default_clone_lit_front_profile_png",
+    "test_jacobian::test_bench_iteration_cli",
+    "test_synth::test_synth_cli_two_seconds_outputs_load", "test_synth::test_play_cli_and_bad_input",
+    "test_synth::test_play_fap_files",
+    "test_track::test_overlay_cli", "test_track::test_bad_inputs_exit_2_without_output",
+}
 
 
 def pytest_collection_modifyitems(config, items):

@@ -157,3 +157,15 @@ def test_the_checker_finds_what_is_wrong():
                                     "tests/test_docs.py::test_cited_paths_exist"]
     finally:
         doc.unlink()
+
+
+def test_slow_marks_name_tests_that_exist():
+    """conftest.py's SLOW_MODULES / SLOW_TESTS name real modules and tests (a renamed test must
+    not silently fall into the fast subset)."""
+    import conftest
+    for module in conftest.SLOW_MODULES:
+        assert (ROOT / "tests" / f"{module}.py").is_file(), module
+    for entry in conftest.SLOW_TESTS:
+        module, _, name = entry.partition("::")
+        text = (ROOT / "tests" / f"{module}.py").read_text()
+        assert re.search(rf"^def {name}\(", text, re.M), entry
