@@ -32,6 +32,7 @@ SLOW_TESTS = {
     "test_clone::test_cli_bad_clone_file_exit_2_no_traceback", "test_clone::test_export_mesh_formats",
     "test_experiments::test_cli_bad_input_exit_2", "test_experiments::test_cli_rate_distortion_and_cross_clone",
     "test_experiments::test_cli_rate_distortion_model_curves",
+    "test_experiments::test_rate_distortion_model_curves",
     "test_fap_codec::test_encoder_round_trip_and_bit_budget",
     "test_fap_interpret::test_cli_end_to_end",
     "test_fap_model::test_cli_model_bad_input_exit_2", "test_fap_model::test_cli_model_encode_interpret",
@@ -41,6 +42,7 @@ SLOW_TESTS = {
     "test_synth::test_synth_cli_two_seconds_outputs_load", "test_synth::test_play_cli_and_bad_input",
     "test_synth::test_play_fap_files",
     "test_track::test_overlay_cli", "test_track::test_bad_inputs_exit_2_without_output",
+    "test_track::test_blackout_is_lost_then_recovered",
 }
 
 
