@@ -520,6 +520,8 @@ def test_hand_made_stream_missing_time_code_marker_is_damage():
     d = decode(w.to_bytes())
     assert d.stream.viseme.tolist() == [[1, 2, 3, 1]]
     assert any("missing marker bit in the time code" in m for m in d.warnings), d.warnings
+    # numbered from its time code (1 s at 25 fps), flagged as an estimate after the loss
+    assert d.stream.frames.tolist() == [25] and d.estimated.all() and d.lost_frames == 25
 
 
 def test_range_choice_does_not_hang_on_summation_order():
