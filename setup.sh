@@ -22,3 +22,6 @@ else
   echo "setup.sh: npm not found: install nodejs, npm and chromium (apt-get install -y nodejs npm chromium)," \
        "then run setup.sh again; fapclone view and tests/test_gltf.py, tests/test_viewer.py need them" >&2
 fi
+# Warm-up: compile and cache the numba kernels and generate the procedural clones now (the demo recipe
+# on a 1-second recording in a temporary folder), so that a new user's first command runs at full speed.
+.venv/bin/python -m tracker.warmup

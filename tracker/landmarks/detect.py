@@ -21,6 +21,7 @@ the GUI OpenCV build it declares.
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import io
 import json
 import os
@@ -36,11 +37,15 @@ from render.errors import FapcloneError
 from render.files import atomic_write, numeric_array, positive_number, read_npz
 
 from tracker.landmarks.topology import LEFT_EYE_UPPER, N_LANDMARKS, OUTER_LIP_LOWER, RIGHT_EYE_UPPER
+from tracker.limits import parameter_error
 
 MODEL_ENV = "FAPCLONE_LANDMARKER"
 MODEL_NAME = "face_landmarker.task"
 MODEL_URL = ("https://storage.googleapis.com/mediapipe-models/face_landmarker/face_landmarker/float16/1/"
              "face_landmarker.task")
+#: SHA-256 of the model file MODEL_URL serves (3,758,596 bytes; the bundle in
+#: ../shared/data/models that the tests use is the same file): a download that differs is refused.
+MODEL_SHA256 = "64184e229b263107bc2b804c6625db1341ff2bb731874b0bcc2fe6544e0bc9ff"
 TRACK_FORMAT = "fapclone-landmarks"
 TRACK_VERSION = 1
 
@@ -55,9 +60,11 @@ def default_model_path() -> Path:
 
 
 def resolve_model(path=None, download: bool = True) -> Path:
-    """The landmarker model file: `path`, else $FAPCLONE_LANDMARKER, else the cache (downloaded once).
+    """The landmarker model file: `path`, else $FAPCLONE_LANDMARKER, else the cache (downloaded once
+    from MODEL_URL, kept only if its SHA-256 is MODEL_SHA256).
 
-    Raises LandmarkError with one line saying where to put the file when none can be had.
+    Raises LandmarkError with one line saying where to put the file when none can be had, or that
+    the downloaded file is not the expected one.
     """
     if path is not None:
         p = Path(path)
@@ -79,11 +86,17 @@ def resolve_model(path=None, download: bool = True) -> Path:
                 data = r.read()
             if len(data) < 1_000_000 or not zipfile.is_zipfile(io.BytesIO(data)):
                 raise OSError("not a model bundle")
-            _cache_file(p, data)
-            return p
         except OSError:
             pass
-    from tracker.limits import parameter_error
+        else:
+            digest = hashlib.sha256(data).hexdigest()
+            if digest != MODEL_SHA256:
+                raise parameter_error("landmarker", f"is needed: the model downloaded from {MODEL_URL} has SHA-256 "
+                                                    f"{digest[:12]}…, not {MODEL_SHA256[:12]}… (changed or damaged), "
+                                                    f"so it was not cached; put a trusted face_landmarker.task at "
+                                                    f"{p}, or give its path", LandmarkError)
+            _cache_file(p, data)
+            return p
     raise parameter_error("landmarker", f"is needed: no face landmarker model found (download {MODEL_URL} to "
                                         f"{p}, or give its path, or set ${MODEL_ENV})", LandmarkError)
 
