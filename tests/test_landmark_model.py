@@ -37,5 +37,5 @@ def test_a_changed_model_is_refused_and_not_cached(monkeypatch, tmp_path, landma
     with pytest.raises(LandmarkError, match="SHA-256") as e:
         resolve_model()
     msg = str(e.value)
-    assert "\n" not in msg and MODEL_SHA256[:12] in msg and "--landmarker" in msg
+    assert "\n" not in msg and MODEL_SHA256[:12] in msg and "landmarker" in msg
     assert not (tmp_path / "cache" / "face_landmarker.task").exists()

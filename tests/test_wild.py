@@ -230,11 +230,11 @@ def test_detect_ahead_raises_the_threads_error_at_its_frame_and_stops_early():
 
 def test_pipelined_tracking_equals_sequential_tracking(grid):
     from tracker.clones.from_video import clone_from_video
-    from tracker.rig.calibration import single_view_calibration
+    from tracker.rig.video import video_calibration
     from tracker.tracking.track import TrackOptions, track_videos
     video = str(grid / "pwij3p.mpg")
     clone, _ = clone_from_video([video], options=None)
-    cal = single_view_calibration(video)
+    cal = video_calibration(video)
     a = track_videos(clone, cal, [video], TrackOptions(pipeline=True))
     b = track_videos(clone, cal, [video], TrackOptions(pipeline=False))
     assert np.array_equal(a["P"], b["P"]) and np.array_equal(a["status"], b["status"])

@@ -458,7 +458,8 @@ def bench_pipeline(video, clone=None, repeat: int = 5, fov_deg: float | None = N
     from tracker.clones.from_video import FromVideoOptions, clone_from_video
     from tracker.clones.speakers import get_clone
     from tracker.landmarks.detect import detect_landmarks
-    from tracker.rig.calibration import DEFAULT_FOV_DEG, single_view_calibration
+    from tracker.rig.calibration import DEFAULT_FOV_DEG
+    from tracker.rig.video import video_calibration
     from tracker.tracking.track import TrackOptions, track_videos
 
     if repeat < 1:
@@ -471,7 +472,7 @@ def bench_pipeline(video, clone=None, repeat: int = 5, fov_deg: float | None = N
         c, _ = clone_from_video([video], options=FromVideoOptions(fov_deg=fov), landmarker=options.landmarker)
     else:
         c = get_clone(clone)
-    cal = single_view_calibration(video, fov)
+    cal = video_calibration(video, fov)
     times = {"landmarks": [], "track_pipelined": [], "track_sequential": []}
     cpu = {k: [] for k in times}
     tracks = {}

@@ -320,7 +320,7 @@ def bench_wild(opt: WildOptions, on_progress=None) -> dict:
     "views", "size", "tracking_fps"}}, "ok_wrong" (all conditions), the settings, the load}."""
     from render.camera import so3_exp
     from tracker.clones.from_video import FromVideoOptions, clone_from_video
-    from tracker.rig.calibration import single_view_calibration
+    from tracker.rig.video import video_calibration
     from tracker.tracking.track import TrackOptions, track_videos
 
     unknown = [c for c in opt.conditions if c not in CONDITIONS]
@@ -337,7 +337,7 @@ def bench_wild(opt: WildOptions, on_progress=None) -> dict:
     t0 = time.perf_counter()
     clone, _ = clone_from_video([opt.clip], options=FromVideoOptions(fov_deg=FOV_DEG), landmarker=topt.landmarker,
                                 on_progress=lambda s, d, t: report("clone", d, t))
-    cal = single_view_calibration(opt.clip, FOV_DEG)
+    cal = video_calibration(opt.clip, FOV_DEG)
     real = track_videos(clone, cal, [opt.clip], topt, on_frame=lambda d, t: report("speech", d, t))
     good = np.asarray(real["status"]) == 0
     if good.sum() < 3:

@@ -170,7 +170,7 @@ def agreement(clone: Clone, camera, track: Track, landmarks: np.ndarray, transcr
     P = track.P
     lm = np.asarray(landmarks, np.float64)
     have = np.all(np.isfinite(lm[:, :, :2]), axis=(1, 2))
-    have &= np.asarray(track["status"]) != STATUS_NAMES.index("lost")      # tracked frames only (issue 19 R6)
+    have &= track.status != Status.LOST      # tracked frames only (issue 19 R6)
     ap_t = tracked_aperture(clone, P)
     ap_d = lip_aperture(lm)
     r = float(np.corrcoef(ap_t[have], ap_d[have])[0, 1]) if have.sum() > 2 else float("nan")
