@@ -820,7 +820,7 @@ def test_mostly_lost_track_is_one_counted_warning(work, tmp_path, capfd):
     noise frames lost, one warning line with the counts."""
     import cv2
     from tracker.rig.video import open_views
-    from tracker.tracking.track import STATUS_LOST, load_track
+    from tracker.tracking.track import Status, load_track
     rec = tmp_path / "rec"
     assert main(["synth", "--seconds", "0.4", "--width", "160", "--height", "120", "--out", str(rec)]) == 0
     rng = np.random.default_rng(1)
@@ -837,8 +837,8 @@ def test_mostly_lost_track_is_one_counted_warning(work, tmp_path, capfd):
     assert rc == 0, err
     warn = [ln for ln in visible_lines(err) if "frames lost" in ln]
     assert len(warn) == 1 and warn[0].startswith("fapclone: warning: ") and " of 10 frames lost" in warn[0], err
-    st = load_track(tmp_path / "t.npz")["status"]
-    assert (st[:3] != STATUS_LOST).all() and (st[3:] == STATUS_LOST).sum() >= 6, st
+    st = load_track(tmp_path / "t.npz").status
+    assert (st[:3] != Status.LOST).all() and (st[3:] == Status.LOST).sum() >= 6, st
 
 
 def test_json_never_holds_nan_or_infinity(capsys):
@@ -1017,7 +1017,7 @@ def _run_numeric_case(capfd, tmp, base, flag, bounds, value, check):
 
 def _check_track(o, out):
     from tracker.tracking.track import load_track
-    assert len(load_track(o / "t.npz")["P"]) == 5
+    assert load_track(o / "t.npz").n_frames == 5
 
 
 def _check_fba(o, out):

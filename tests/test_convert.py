@@ -68,7 +68,7 @@ def _check_outputs(folder: Path, name: str, frames: int, from_video: bool = Fals
     want = {"track.npz", f"{name}.fap", f"{name}.fba", RESULT_FILE} | ({"clone.npz"} if from_video else set())
     assert {p.name for p in folder.iterdir()} == want
     tr = load_track(folder / "track.npz")
-    assert len(tr["P"]) == frames
+    assert tr.n_frames == frames
     fap = read_fap(folder / f"{name}.fap")
     dec = decode((folder / f"{name}.fba").read_bytes())
     assert fap.n_frames == dec.stream.n_frames == frames and not dec.warnings
@@ -108,7 +108,7 @@ def test_batch_failures_reruns_and_force(client, recordings, broken, default_clo
     first = {}
     for job in jobs[:2]:
         got = _check_outputs(Path(job.output), job.name, 10)
-        first[job.name] = got["track"]["P"]
+        first[job.name] = got["track"].P
         r = by[job.file]
         assert r.status == "ok" and r.clone == "default" and r.frames == 10 and r.fps == 25.0
         assert np.isfinite(r.residual) and 0 < r.residual < 0.1 and r.bits_per_s > 1000 and r.seconds > 0
@@ -137,7 +137,7 @@ def test_batch_failures_reruns_and_force(client, recordings, broken, default_clo
     # --force redoes one; the new folder replaces the old whole, same track (deterministic)
     rep3 = convert_batch(client, jobs[:1], out, ConvertOptions(force=True), clone)
     assert rep3.counts["ok"] == 1
-    np.testing.assert_array_equal(_check_outputs(Path(jobs[0].output), "rec0", 10)["track"]["P"], first["rec0"])
+    np.testing.assert_array_equal(_check_outputs(Path(jobs[0].output), "rec0", 10)["track"].P, first["rec0"])
     assert not (out / STAGING).exists()
 
 
@@ -211,7 +211,7 @@ def test_cli_grid_from_video(client, grid, tmp_path, capsys):
         got = _check_outputs(out / name, name, 75, from_video=True)
         assert load(out / name / "clone.npz").name == name and got["result"]["clone"] == name
         tr = got["track"]
-        assert "landmark_nme" in tr and np.nanmedian(tr["landmark_nme"]) < 0.03   # landmark-guided, own clone
+        assert tr.landmark_nme is not None and np.nanmedian(tr.landmark_nme) < 0.03   # landmark-guided, own clone
         assert got["result"]["lost_frames"] == 0
     assert [r["status"] for r in _manifest_csv(out)] == ["ok", "ok"]
 

@@ -20,6 +20,7 @@ from tracker.landmarks.detect import (LandmarkError, Landmarker, detect_landmark
                                       resolve_model, save_landmarks, upright)
 from tracker.rig.calibration import pinhole_camera
 from tracker.rig.video import video_calibration
+from tracker.tracking.sequence import Track
 from tracker.tracking.status import Status
 from tracker.tracking.landmark_fit import (fit_landmarks, landmark_model, pnp_pose, project_state,
                                            residual_jacobian)
@@ -224,18 +225,18 @@ def test_clone_from_video_refuses_unusable_clips(pw_video, pw_landmarks, landmar
 # ------------------------------------------------------------------- tracking
 def test_tracking_real_video_agrees_with_the_detector(pw_clone, pw_track, pw_video):
     from tracker.tracking.real_eval import agreement, read_transcripts
-    tr = pw_track
-    assert len(tr["P"]) == 75 and (tr["status"] == Status.OK).sum() >= 70, tr["status"]
-    assert not any("does not match" in w for w in tr["warnings"]), tr["warnings"]
+    tr = pw_track.track
+    assert tr.n_frames == 75 and tr.count(Status.OK) >= 70, tr.status
+    assert not any("does not match" in w for w in pw_track.warnings), pw_track.warnings
     texts = read_transcripts(pw_video.parent / "transcripts.csv")
-    m = agreement(pw_clone, video_calibration(pw_video).cameras[0], tr, tr["landmarks"], texts["pwij3p"])
+    m = agreement(pw_clone, video_calibration(pw_video).cameras[0], tr, tr.landmarks, texts["pwij3p"])
     assert m["lip_aperture_r"] > 0.9, m
     assert m["landmark_nme"]["lips"] < 0.03, m
     assert m["closures_expected"] == 2 and m["all_closures_found"], m
 
 
 def test_a_face_lost_for_some_frames_is_held_then_found_again(pw_clone, pw_video, tmp_path):
-    from tracker.tracking.track import STATUS_LOST, TrackOptions, track_videos
+    from tracker.tracking.track import TrackOptions, track_videos
     cap = cv2.VideoCapture(str(pw_video))
     out = tmp_path / "gap.mp4"
     w = cv2.VideoWriter(str(out), cv2.VideoWriter_fourcc(*"mp4v"), 25, (360, 288))
@@ -247,16 +248,17 @@ def test_a_face_lost_for_some_frames_is_held_then_found_again(pw_clone, pw_video
         w.write(np.zeros_like(f) if 20 <= n < 24 else f)
         n += 1
     w.release()
-    tr = track_videos(pw_clone, video_calibration(out), [str(out)], TrackOptions())
-    assert (tr["status"][20:24] == STATUS_LOST).all() and np.isnan(tr["landmark_nme"][20:24]).all()
-    for k in ("P", "rotation", "translation"):                  # held from frame 19
-        assert np.allclose(tr[k][20:24], tr[k][19]), k
-    assert (tr["status"][25:] == Status.OK).all() and np.nanmax(tr["landmark_nme"][25:]) < 0.02
-    assert any("no face found in 4 of 40" in w for w in tr["warnings"])
+    run = track_videos(pw_clone, video_calibration(out), [str(out)], TrackOptions())
+    tr = run.track
+    assert (tr.status[20:24] == Status.LOST).all() and np.isnan(tr.landmark_nme[20:24]).all()
+    for a in (tr.P, tr.rotation, tr.translation):              # held from frame 19
+        assert np.allclose(a[20:24], a[19])
+    assert (tr.status[25:] == Status.OK).all() and np.nanmax(tr.landmark_nme[25:]) < 0.02
+    assert any("no face found in 4 of 40" in w for w in run.warnings)
 
 
 def test_leading_lost_frames_take_the_first_tracked_state(pw_clone, pw_video, tmp_path):
-    from tracker.tracking.track import STATUS_LOST, TrackOptions, track_videos
+    from tracker.tracking.track import TrackOptions, track_videos
     cap = cv2.VideoCapture(str(pw_video))
     out = tmp_path / "lead.mp4"
     w = cv2.VideoWriter(str(out), cv2.VideoWriter_fourcc(*"mp4v"), 25, (360, 288))
@@ -264,11 +266,11 @@ def test_leading_lost_frames_take_the_first_tracked_state(pw_clone, pw_video, tm
         ok, f = cap.read()
         w.write(np.zeros_like(f) if n < 3 else f)
     w.release()
-    tr = track_videos(pw_clone, video_calibration(out), [str(out)], TrackOptions())
-    assert (tr["status"][:3] == STATUS_LOST).all() and tr["status"][3] != STATUS_LOST
-    for k in ("P", "rotation", "translation"):                  # no made-up pose before the face
-        assert np.allclose(tr[k][:3], tr[k][3]), k
-    assert 500 < tr["translation"][0, 2] < 2000                  # the face in front of the camera
+    tr = track_videos(pw_clone, video_calibration(out), [str(out)], TrackOptions()).track
+    assert (tr.status[:3] == Status.LOST).all() and tr.status[3] != Status.LOST
+    for a in (tr.P, tr.rotation, tr.translation):              # no made-up pose before the face
+        assert np.allclose(a[:3], a[3])
+    assert 500 < tr.translation[0, 2] < 2000                  # the face in front of the camera
 
 
 def test_the_model_download_is_cached_at_once(monkeypatch, tmp_path, landmarker_model):
@@ -311,10 +313,10 @@ def test_clone_from_an_image_sequence(pw_video, tmp_path, landmarker_model):
 
 def test_a_clone_of_someone_else_is_reported(pw_video, default_clone):
     from tracker.tracking.track import TrackOptions, track_videos
-    tr = track_videos(default_clone, video_calibration(pw_video), [str(pw_video)], TrackOptions())
-    assert np.nanmedian(tr["landmark_nme"]) > 0.015
-    assert any("does not match" in w for w in tr["warnings"])
-    assert (tr["status"] == Status.OK).sum() == 0                        # no frame of the wrong clone is `ok`
+    run = track_videos(default_clone, video_calibration(pw_video), [str(pw_video)], TrackOptions())
+    assert np.nanmedian(run.track.landmark_nme) > 0.015
+    assert any("does not match" in w for w in run.warnings)
+    assert run.track.count(Status.OK) == 0                        # no frame of the wrong clone is `ok`
 
 
 def test_face_psnr_of_the_own_clone(pw_clone, pw_track, pw_video):
@@ -322,7 +324,7 @@ def test_face_psnr_of_the_own_clone(pw_clone, pw_track, pw_video):
     from tracker.tracking.real_eval import face_psnr
     with open_views([str(pw_video)]) as mv:
         frames = [cv2.cvtColor(v[0], cv2.COLOR_BGR2RGB) for v in mv][:20]
-    psnr = face_psnr(pw_clone, video_calibration(pw_video).cameras[0], pw_track, frames)
+    psnr = face_psnr(pw_clone, video_calibration(pw_video).cameras[0], pw_track.track, frames)
     assert len(psnr) == 20 and np.nanmean(psnr) > 28, psnr
 
 
@@ -354,8 +356,8 @@ def test_cli_landmarks_track_without_calibration_and_fap(pw_video, tmp_path, pw_
     assert out["frames"] == 75 and out["landmark_nme_median"] < 0.01
     from tracker.tracking.track import load_track
     saved = load_track(tp)                                    # the per-frame lip flags are in the file
-    assert saved["lip_contact"].shape == (75,) and saved["lip_contact"].sum() >= 20
-    assert saved["landmark_overruled"].shape == (75,)
+    assert saved.extras["lip_contact"].shape == (75,) and saved.extras["lip_contact"].sum() >= 20
+    assert saved.extras["landmark_overruled"].shape == (75,)
     fap = tmp_path / "speech.fap"
     assert main(["fap", "from-params", str(tp), "--clone", str(cp), "-o", str(fap)]) == 0
     from tracker.fap.fapfile import read_fap
@@ -444,28 +446,29 @@ def test_high_definition_video_is_tracked_like_the_original(pw_clone, pw_track, 
         hd.append(cv2.cvtColor(big, cv2.COLOR_BGR2RGB))
     frames = str(tmp_path / "*.png")
     cam_hd = video_calibration(frames).cameras[0]
-    tr = track_videos(pw_clone, video_calibration(frames), [frames], TrackOptions())
-    assert tr["fit_sizes"] == [[360, 288]]
-    assert (tr["status"][1:] == Status.OK).all() and np.nanmedian(tr["landmark_nme"]) < 0.012, tr["landmark_nme"]
-    gap = lambda t: pw_clone.feature_points(t["P"])[:, pw_clone.fp_index("2.2"), 1] \
-        - pw_clone.feature_points(t["P"])[:, pw_clone.fp_index("2.3"), 1]
-    assert np.corrcoef(gap(tr), gap(pw_track)[:16])[0, 1] > 0.95
-    every2 = lambda t: {k: t[k][:16:2] for k in ("P", "rotation", "translation")}
-    psnr_native = np.nanmean(face_psnr(pw_clone, video_calibration(pw_video).cameras[0], every2(pw_track),
+    run = track_videos(pw_clone, video_calibration(frames), [frames], TrackOptions())
+    tr, ref = run.track, pw_track.track
+    assert run.stats.fit_sizes == ((360, 288),)
+    assert (tr.status[1:] == Status.OK).all() and np.nanmedian(tr.landmark_nme) < 0.012, tr.landmark_nme
+    gap = lambda t: pw_clone.feature_points(t.P)[:, pw_clone.fp_index("2.2"), 1] \
+        - pw_clone.feature_points(t.P)[:, pw_clone.fp_index("2.3"), 1]
+    assert np.corrcoef(gap(tr), gap(ref)[:16])[0, 1] > 0.95
+    every2 = lambda t: Track(P=t.P[:16:2], rotation=t.rotation[:16:2], translation=t.translation[:16:2])
+    psnr_native = np.nanmean(face_psnr(pw_clone, video_calibration(pw_video).cameras[0], every2(ref),
                                        native[::2]))
-    psnr_same = np.nanmean(face_psnr(pw_clone, cam_hd, every2(pw_track), hd[::2]))   # the same states, in HD
+    psnr_same = np.nanmean(face_psnr(pw_clone, cam_hd, every2(ref), hd[::2]))   # the same states, in HD
     psnr_hd = np.nanmean(face_psnr(pw_clone, cam_hd, every2(tr), hd[::2]))
     assert abs(psnr_same - psnr_native) < 0.8 and psnr_hd > psnr_native - 1.0, (psnr_native, psnr_same, psnr_hd)
     full = track_videos(pw_clone, video_calibration(frames), [str(tmp_path / "f0[0-2].png")],
                         TrackOptions(fit_iod_px=0))
-    assert full["fit_sizes"] == [[1440, 1152]]
+    assert full.stats.fit_sizes == ((1440, 1152),)
 
 
 def test_a_hidden_mouth_is_flagged(pw_clone, pw_video, tmp_path):
     """A skin-coloured patch over the mouth for 10 frames: the detector still answers and the fit
     looks plausible (a closed mouth), but the two disagree far more than on the rest of the clip,
     so those frames are `flagged`, not `ok` (TrackOptions.flag_nme_ratio)."""
-    from tracker.tracking.track import STATUS_FLAGGED, STATUS_OK, TrackOptions, track_videos
+    from tracker.tracking.track import TrackOptions, track_videos
     cap = cv2.VideoCapture(str(pw_video))
     out = tmp_path / "hand.mp4"
     w = cv2.VideoWriter(str(out), cv2.VideoWriter_fourcc(*"mp4v"), 25, (360, 288))
@@ -473,12 +476,13 @@ def test_a_hidden_mouth_is_flagged(pw_clone, pw_video, tmp_path):
         ok, f = cap.read()
         w.write(cv2.rectangle(f.copy(), (140, 170), (230, 230), (90, 120, 160), -1) if 30 <= n < 40 else f)
     w.release()
-    tr = track_videos(pw_clone, video_calibration(out), [str(out)], TrackOptions())
-    assert (tr["status"][30:40] == STATUS_FLAGGED).sum() >= 6, tr["status"]
-    assert (tr["status"][1:30] == STATUS_OK).all() and (tr["status"][41:] == STATUS_OK).all(), tr["status"]
-    assert any("flagged" in w for w in tr["warnings"]), tr["warnings"]
+    run = track_videos(pw_clone, video_calibration(out), [str(out)], TrackOptions())
+    st = run.track.status
+    assert (st[30:40] == Status.FLAGGED).sum() >= 6, st
+    assert (st[1:30] == Status.OK).all() and (st[41:] == Status.OK).all(), st
+    assert any("flagged" in w for w in run.warnings), run.warnings
     loose = track_videos(pw_clone, video_calibration(out), [str(out)], TrackOptions(flag_nme_ratio=1e9))
-    assert (loose["status"][30:40] == STATUS_OK).all()            # what the ratio check adds
+    assert (loose.track.status[30:40] == Status.OK).all()            # what the ratio check adds
 
 
 def test_the_disagreement_ratio_adapts_to_a_lasting_change():
@@ -641,20 +645,20 @@ def test_the_track_reports_lip_contact_and_overruled_frames(pw_track, pw_clone, 
     landmark_overruled; both saved and loaded with the track. On the clean clip the fit keeps the
     closed frames closed (|FP2.2 − FP2.3| median ≤ 1 mm, was 1.17 mm before the contact term)."""
     from tracker.tracking.track import TrackError, load_track, save_track
-    tr = pw_track
+    tr = pw_track.track
     closed = topo.lip_aperture(pw_landmarks.points) <= 0.02
-    over = tr["landmark_overruled"]
-    assert over.dtype == bool and tr["lip_contact"].dtype == bool
-    assert np.array_equal(tr["lip_contact"] & ~over, closed & ~over)    # overruled frames may be held closed
-    assert tr["landmark_overruled"].sum() <= 3                       # the clean clip: the detector is right
-    F = np.array([pw_clone.feature_points(p) for p in tr["P"]])
+    over, contact = tr.extras["landmark_overruled"], tr.extras["lip_contact"]
+    assert over.dtype == bool and contact.dtype == bool
+    assert np.array_equal(contact & ~over, closed & ~over)          # overruled frames may be held closed
+    assert over.sum() <= 3                                           # the clean clip: the detector is right
+    F = np.array([pw_clone.feature_points(p) for p in tr.P])
     gap = np.linalg.norm(F[:, pw_clone.fp_index("2.2")] - F[:, pw_clone.fp_index("2.3")], axis=1)
     assert np.median(gap[closed]) <= 1.0 and np.median(gap[~closed]) > 3.0
     back = load_track(save_track(tmp_path / "t.npz", tr))
-    assert np.array_equal(back["lip_contact"], tr["lip_contact"])
-    assert np.array_equal(back["landmark_overruled"], tr["landmark_overruled"])
+    assert np.array_equal(back.extras["lip_contact"], contact)
+    assert np.array_equal(back.extras["landmark_overruled"], over)
     with pytest.raises(TrackError, match="lip_contact"):
-        save_track(tmp_path / "bad.npz", tr.track.with_extras(lip_contact=tr["lip_contact"][:-1]))
+        save_track(tmp_path / "bad.npz", tr.with_extras(lip_contact=contact[:-1]))
     assert not (tmp_path / "bad.npz").exists()
 
 

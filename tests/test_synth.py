@@ -173,8 +173,8 @@ def test_play_fap_files(tmp_path, default_clone, shared_data):
     rotation = np.array([so3_log(so3_exp(rot) @ so3_exp([0, a, 0])) for a in np.linspace(0, 0.2, 8)])
     write_fap(stream_from_params(default_clone, P, rotation, fps=25.0), tmp_path / "jaw.fap")
     seq = playback.load_sequence(str(tmp_path / "jaw.fap"), default_clone)
-    assert np.abs(seq["P"][:, 0] - P[:, 0]).max() < 0.1
-    np.testing.assert_allclose(so3_exp(seq["rotation"]), so3_exp(rotation), atol=1e-3)
+    assert np.abs(seq.P[:, 0] - P[:, 0]).max() < 0.1
+    np.testing.assert_allclose(so3_exp(seq.rotation), so3_exp(rotation), atol=1e-3)
     out = tmp_path / "jaw_fap.mp4"
     assert main(["play", "--params", str(tmp_path / "jaw.fap"), "-o", str(out)]) == 0
     frames = read_video(out)

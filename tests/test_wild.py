@@ -10,6 +10,8 @@ import sys
 import numpy as np
 import pytest
 
+from tracker.tracking.sequence import Track
+
 
 def _run(*args, env_extra=None):
     env = dict(os.environ, **(env_extra or {}))
@@ -128,7 +130,7 @@ def test_score_bins_errors_and_catches_ok_frames_with_a_wrong_gap(default_clone)
     est[5, 0] += 3.0                                                        # one frame far off
     status = np.array([1, 0, 0, 0, 0, 0, 3, 2])
     truth = {"P": P, "quantity": np.array([0, 5, 10, 20, 40, 50, 60, 70.0]), "occluded": np.zeros(n, bool)}
-    bins = score(default_clone, truth, {"P": est, "status": status}, (0, 30, 75.01))
+    bins = score(default_clone, truth, Track(P=est, status=status), (0, 30, 75.01))
     lo, hi = bins
     assert lo["frames"] == 4 and hi["frames"] == 4
     assert lo["status_counts"] == {"ok": 3, "init": 1, "lost": 0, "flagged": 0}
@@ -235,10 +237,10 @@ def test_pipelined_tracking_equals_sequential_tracking(grid):
     video = str(grid / "pwij3p.mpg")
     clone, _ = clone_from_video([video], options=None)
     cal = video_calibration(video)
-    a = track_videos(clone, cal, [video], TrackOptions(pipeline=True))
-    b = track_videos(clone, cal, [video], TrackOptions(pipeline=False))
-    assert np.array_equal(a["P"], b["P"]) and np.array_equal(a["status"], b["status"])
-    assert np.array_equal(a["landmarks"], b["landmarks"], equal_nan=True)
+    a = track_videos(clone, cal, [video], TrackOptions(pipeline=True)).track
+    b = track_videos(clone, cal, [video], TrackOptions(pipeline=False)).track
+    assert np.array_equal(a.P, b.P) and np.array_equal(a.status, b.status)
+    assert np.array_equal(a.landmarks, b.landmarks, equal_nan=True)
 
 
 def test_cli_bench_pipeline(grid):
@@ -247,7 +249,9 @@ def test_cli_bench_pipeline(grid):
     res = json.loads(r.stdout)
     assert res["identical_tracks"] and res["frames"] == res["landmark_frames"] == 75
     assert res["landmarks_seconds_median"] > 0 and res["ratio_pipelined"] > 0
-    assert res["ratio_pipelined"] == round(res["track_pipelined_seconds_median"] / res["landmarks_seconds_median"], 3)
+    # the ratio of the unrounded medians; the printed medians are rounded to 1 ms
+    assert res["ratio_pipelined"] == pytest.approx(res["track_pipelined_seconds_median"]
+                                                   / res["landmarks_seconds_median"], abs=2e-3)
     assert res["ratio_two_free_cores_estimate"] >= 1.0                  # max(fit, detection) / detection
     assert res["cpu_seconds_median"]["track_sequential"] > res["cpu_seconds_median"]["landmarks"] > 0
 

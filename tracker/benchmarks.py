@@ -483,7 +483,7 @@ def bench_pipeline(video, clone=None, repeat: int = 5, fov_deg: float | None = N
         cpu["landmarks"].append(time.process_time() - c0)
         for name, pipe in (("track_pipelined", True), ("track_sequential", False)):
             t, c0 = time.perf_counter(), time.process_time()
-            tracks[name] = track_videos(c, cal, [str(video)], dataclasses.replace(options, pipeline=pipe))
+            tracks[name] = track_videos(c, cal, [str(video)], dataclasses.replace(options, pipeline=pipe)).track
             times[name].append(time.perf_counter() - t)
             cpu[name].append(time.process_time() - c0)
         report("rounds", k + 1, repeat)
@@ -492,8 +492,8 @@ def bench_pipeline(video, clone=None, repeat: int = 5, fov_deg: float | None = N
     # what an unshared machine with two free cores would give: detection and the rest overlap fully
     fit_cpu = max(cpu_med["track_sequential"] - cpu_med["landmarks"], 0.0)
     a, b = tracks["track_pipelined"], tracks["track_sequential"]
-    same = bool(np.array_equal(a["P"], b["P"]) and np.array_equal(a["status"], b["status"]))
-    return {"video": str(video), "frames": int(len(a["P"])), "landmark_frames": int(len(lm.detected)),
+    same = bool(np.array_equal(a.P, b.P) and np.array_equal(a.status, b.status))
+    return {"video": str(video), "frames": a.n_frames, "landmark_frames": int(len(lm.detected)),
             "repeat": repeat, **{f"{k}_seconds_median": round(v, 3) for k, v in med.items()},
             "seconds": {k: [round(x, 3) for x in v] for k, v in times.items()},
             "ratio_pipelined": round(med["track_pipelined"] / med["landmarks"], 3),
@@ -504,7 +504,7 @@ def bench_pipeline(video, clone=None, repeat: int = 5, fov_deg: float | None = N
             "speedup_per_round_median": round(float(np.median(
                 np.array(times["track_sequential"]) / np.array(times["track_pipelined"]))), 3),
             "ratio_target": 1.15,
-            "tracking_fps_pipelined": round(len(a["P"]) / med["track_pipelined"], 2),
+            "tracking_fps_pipelined": round(a.n_frames / med["track_pipelined"], 2),
             "cpu_seconds_median": {k: round(v, 3) for k, v in cpu_med.items()},
             "fit_cpu_seconds_estimate": round(fit_cpu, 3),
             "ratio_two_free_cores_estimate": round(max(fit_cpu, cpu_med["landmarks"]) / max(cpu_med["landmarks"], 1e-9), 3),

@@ -415,25 +415,25 @@ def error_line(e: BaseException) -> str:
 
 def _convert_into(job: Job, opt: ConvertOptions, clone, stage: Path, on_progress) -> ConvertResult:
     """Steps 1–4 into `stage`; returns the result (ok) without timings."""
-    from tracker.tracking.track import STATUS_FLAGGED, STATUS_LOST, TrackOptions, save_track, track_videos
+    from tracker.tracking.track import Status, TrackOptions, save_track, track_videos
 
     report = on_progress or (lambda stage_name, done, total: None)
     calibration = _calibration(job, opt)
     if clone is None:
         clone = _clone_from_video(job, opt, stage, report)
-    track = track_videos(clone, calibration, list(job.videos), TrackOptions(landmarker=opt.landmarker),
-                         on_frame=lambda d, t: report("track", d, t))
+    run = track_videos(clone, calibration, list(job.videos), TrackOptions(landmarker=opt.landmarker),
+                       on_frame=lambda d, t: report("track", d, t))
+    track = run.track
     save_track(stage / TRACK_FILE, track)
-    fps = float(track["fps"])
-    files = write_fap_files(clone, track["P"], track["rotation"], fps, stage, job.name, opt.quant)
-    status = np.asarray(track["status"])
-    residual = np.asarray(track["residual"], np.float64)
+    fps = track.fps
+    files = write_fap_files(clone, track.P, track.rotation, fps, stage, job.name, opt.quant)
+    status, residual = track.status, track.residual
     return ConvertResult(
         file=job.file, status="ok", output=job.output, frames=int(len(status)), fps=fps,
         residual=float(np.median(residual[np.isfinite(residual)])) if np.isfinite(residual).any() else math.nan,
-        bits_per_s=1000.0 * files.encoded.kbps(fps), tracking_fps=float(track["tracking_fps"]),
-        lost_frames=int((status == STATUS_LOST).sum()), flagged_frames=int((status == STATUS_FLAGGED).sum()),
-        clone=clone.name, warnings=list(track.get("warnings", [])))
+        bits_per_s=1000.0 * files.encoded.kbps(fps), tracking_fps=run.stats.tracking_fps,
+        lost_frames=track.count(Status.LOST), flagged_frames=track.count(Status.FLAGGED),
+        clone=clone.name, warnings=list(run.warnings))
 
 
 def _calibration(job: Job, opt: ConvertOptions):

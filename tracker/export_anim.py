@@ -49,8 +49,7 @@ def load_animation(clone, source, kind: str | None = None, fps: float | None = N
     if kind == "track":
         from tracker.playback import load_sequence
         seq = load_sequence(p, clone)
-        rate = fps or seq["fps"] or 25.0
-        return Animation(seq["P"], rate, seq["rotation"], seq["translation"], name=p.stem), kind
+        return Animation(seq.P, fps or seq.fps, seq.rotation, seq.translation, name=p.stem), kind
     from tracker.fap.convert import head_rotation
     from tracker.fap.interpret import Interpreter
     from tracker.fap.io import read_stream

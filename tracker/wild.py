@@ -38,6 +38,8 @@ import numpy as np
 
 from render.errors import FapcloneError
 
+from tracker.tracking.status import STATUS_NAMES, Status
+
 #: An `ok` frame whose aperture error exceeds this is wrong (mm).
 WRONG_GAP_MM = 2.0
 #: The profile camera of the two-view rig, degrees round the head from the front camera.
@@ -269,21 +271,20 @@ def detector_aperture_error(clone, camera, truth: dict, landmarks) -> np.ndarray
     return out
 
 
-def score(clone, truth: dict, track: dict, edges, camera=None) -> list[dict]:
-    """Per bin: frames, status counts, P error and aperture error (median, p90 over `ok` frames;
+def score(clone, truth: dict, track, edges, camera=None) -> list[dict]:
+    """`track` (a `Track`) against `truth` (`play_condition`'s) per bin: frames, status counts, P error and aperture error (median, p90 over `ok` frames;
     mean over all frames), `ok_wrong` (`WRONG_GAP_MM`); with `camera` (view 0) and the track's
     landmarks also the detector's own aperture error (`detector_aperture_error`, median over the
     bin's frames with a face)."""
     from tracker.tracking.real_eval import tracked_aperture
-    from tracker.tracking.track import STATUS_NAMES
 
     det = None
-    if camera is not None and track.get("landmarks") is not None:
-        det = detector_aperture_error(clone, camera, truth, track["landmarks"])
+    if camera is not None and track.landmarks is not None:
+        det = detector_aperture_error(clone, camera, truth, track.landmarks)
 
-    status = np.asarray(track["status"])
-    ap_err = np.abs(tracked_aperture(clone, track["P"]) - tracked_aperture(clone, truth["P"]))
-    p_err = np.sqrt(np.mean((np.asarray(track["P"]) - truth["P"]) ** 2, axis=1))
+    status = track.status
+    ap_err = np.abs(tracked_aperture(clone, track.P) - tracked_aperture(clone, truth["P"]))
+    p_err = np.sqrt(np.mean((track.P - truth["P"]) ** 2, axis=1))
     n = len(status)
     bins = []
     if edges is None:
@@ -301,7 +302,7 @@ def score(clone, truth: dict, track: dict, edges, camera=None) -> list[dict]:
 
     out = []
     for label, m in bins:
-        ok = m & (status == 0)
+        ok = m & (status == Status.OK)
         out.append({"bin": label, "frames": int(m.sum()),
                     "status_counts": {s: int((status[m] == i).sum()) for i, s in enumerate(STATUS_NAMES)},
                     "ok_fraction": round(float(ok.sum() / max(m.sum(), 1)), 3),
@@ -339,13 +340,13 @@ def bench_wild(opt: WildOptions, on_progress=None) -> dict:
                                 on_progress=lambda s, d, t: report("clone", d, t))
     cal = video_calibration(opt.clip, FOV_DEG)
     real = track_videos(clone, cal, [opt.clip], topt, on_frame=lambda d, t: report("speech", d, t))
-    good = np.asarray(real["status"]) == 0
+    good = real.track.status == Status.OK
     if good.sum() < 3:
         raise FapcloneError(f"{opt.clip}: too few frames tracked ok to play its speech")
     # the clip's median head pose (near-frontal on GRID); the conditions turn the head from there
-    R_med = so3_exp(np.median(np.asarray(real["rotation"])[good], axis=0))
-    speech = {"P": np.asarray(real["P"]), "R_face": R_med,
-              "t_head": np.median(np.asarray(real["translation"])[good], axis=0)}
+    R_med = so3_exp(np.median(real.track.rotation[good], axis=0))
+    speech = {"P": real.track.P, "R_face": R_med,
+              "t_head": np.median(real.track.translation[good], axis=0)}
     prep_s = time.perf_counter() - t0
     background = _background(opt)
     results = {}
@@ -357,8 +358,8 @@ def bench_wild(opt: WildOptions, on_progress=None) -> dict:
             tr = track_videos(clone, truth["calibration"], truth["videos"], topt,
                               on_frame=lambda d, t: report(f"track {name}", d, t))
             results[name] = {"views": len(truth["calibration"].cameras), "size": list(condition_size(name)),
-                             "bins": score(clone, truth, tr, CONDITIONS[name], truth["calibration"].cameras[0]),
-                             "tracking_fps": round(tr["tracking_fps"], 2), "warnings": tr.get("warnings", [])}
+                             "bins": score(clone, truth, tr.track, CONDITIONS[name], truth["calibration"].cameras[0]),
+                             "tracking_fps": round(tr.stats.tracking_fps, 2), "warnings": list(tr.warnings)}
             report("conditions", i + 1, len(opt.conditions))
     ok_wrong = sum(b["ok_wrong"] for r in results.values() for b in r["bins"])
     occl = [b for n in ("occluder", "hand") if n in results for b in results[n]["bins"] if b["bin"] == "occluded"]

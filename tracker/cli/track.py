@@ -193,7 +193,7 @@ def cmd_overlay(args) -> int:
     if args.landmarks is not None:
         from tracker.landmarks.detect import load_landmarks
         lt = load_landmarks(input_file(args.landmarks, "landmarks"))
-        _check_landmarks_match(lt, args.landmarks, len(tr["P"]), tuple(cal.cameras[0].size))
+        _check_landmarks_match(lt, args.landmarks, tr.n_frames, tuple(cal.cameras[0].size))
         lms = lt.points
     with progress_callback("overlay") as bar:
         n = overlay_video(clone, cal, args.video, tr, args.output, args.alpha, not args.no_wireframe,

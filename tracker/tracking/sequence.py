@@ -62,33 +62,8 @@ class TrackError(FapcloneError):
     """Invalid tracking input or track file."""
 
 
-class _Keys:
-    """Transitional: `obj["name"]` / `"name" in obj` / `obj.get(name)` read the attribute or extra of
-    that name, so code of other branches written against the old dicts keeps working until merged
-    (to be removed with the STATUS_OK aliases)."""
-
-    def _lookup(self, key: str):
-        raise KeyError(key)
-
-    def __getitem__(self, key: str):
-        return self._lookup(key)
-
-    def __contains__(self, key: str) -> bool:
-        try:
-            self._lookup(key)
-        except KeyError:
-            return False
-        return True
-
-    def get(self, key: str, default=None):
-        try:
-            return self._lookup(key)
-        except KeyError:
-            return default
-
-
 @dataclass(frozen=True, eq=False)
-class Track(_Keys):
+class Track:
     """A P + pose sequence of F frames (see the module docstring); validated on construction.
 
     Attributes:
@@ -212,17 +187,6 @@ class Track(_Keys):
     def count(self, status: Status) -> int:
         """Frames with this status."""
         return int((self.status == status).sum())
-
-    def _lookup(self, key: str):
-        if key in ("P", "rotation", "translation", "status", "residual", "iterations", "fps", "clone"):
-            return getattr(self, key)
-        if key in ("views", "param_names"):
-            return list(getattr(self, key))
-        if key == "status_names":
-            return list(STATUS_NAMES)
-        if key in self.extras:
-            return self.extras[key]
-        raise KeyError(key)
 
     # ------------------------------------------------------------ derived tracks
     def frames(self, lo: int, hi: int) -> "Track":
@@ -373,21 +337,12 @@ class TrackStats:
 
 
 @dataclass(frozen=True, eq=False)
-class TrackRun(_Keys):
+class TrackRun:
     """`track_videos`' result: the track, what the run measured, and one-line warnings."""
 
     track: Track
     stats: TrackStats
     warnings: tuple[str, ...] = ()
-
-    def _lookup(self, key: str):
-        if key == "warnings":
-            return list(self.warnings)
-        if key == "fit_sizes":
-            return [list(s) for s in self.stats.fit_sizes]
-        if key in TrackStats.__dataclass_fields__:
-            return getattr(self.stats, key)
-        return self.track._lookup(key)
 
 
 @dataclass(frozen=True)

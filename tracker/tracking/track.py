@@ -53,10 +53,6 @@ __all__ = ["Tracker", "TrackOptions", "track_videos", "make_tracker", "save_trac
            "check_clone_matches", "uses_landmarks", "Track", "TrackRun", "TrackStats", "TrackError", "FrameResult",
            "SequenceTracker", "Status", "STATUS_NAMES", "TRACK_FORMAT", "TRACK_VERSION"]
 
-#: Aliases of `Status` kept while other branches still import them (to be removed after the merge).
-STATUS_OK, STATUS_INIT, STATUS_LOST, STATUS_FLAGGED = Status.OK, Status.INIT, Status.LOST, Status.FLAGGED
-
-
 @dataclass(frozen=True)
 class TrackOptions:
     """Sequence-level settings.

@@ -22,17 +22,19 @@ import numpy as np
 from render.camera import Camera
 from render.errors import FapcloneError
 
+from tracker.tracking.sequence import Track
+
 _VIDEO_SUFFIXES = (".mp4", ".avi", ".mkv", ".mov", ".mpg", ".mpeg", ".webm")
 
 
 @dataclass
 class ResultFolder:
     """The pieces of a result folder (see the module doc): kind ("demo", "demo-real", "convert"),
-    folder, track (load_track's dict), clone, video (path or None), camera (camera 0)."""
+    folder, track (a `Track`), clone, video (path or None), camera (camera 0)."""
 
     kind: str
     folder: Path
-    track: dict
+    track: Track
     clone: object
     video: Path | None
     camera: Camera
@@ -120,9 +122,9 @@ def load_result(folder, video=None, fov_deg: float | None = None, item: str | No
     else:
         kind = "track"
     clone_file = next((folder / n for n in ("speaker.npz", "clone.npz") if (folder / n).is_file()), None)
-    clone = load_clone(clone_file) if clone_file else get_clone(track["clone"] or "default")
-    if track["P"].shape[1] != clone.n_params:
-        raise FapcloneError(f"the track has {track['P'].shape[1]} parameters, clone {clone.name!r} {clone.n_params}")
+    clone = load_clone(clone_file) if clone_file else get_clone(track.clone or "default")
+    if track.n_params != clone.n_params:
+        raise FapcloneError(f"the track has {track.n_params} parameters, clone {clone.name!r} {clone.n_params}")
     vpath = Path(video) if video is not None else _find_video(source, folder)
     if video is not None and not vpath.is_file():
         raise FapcloneError(f"video not found: {video}")

@@ -16,6 +16,8 @@ import numpy as np
 from render.errors import FapcloneError
 from render.gltf import Animation, CameraInfo, clone_gltf, glb_bytes
 
+from tracker.tracking.status import STATUS_NAMES
+
 
 @dataclass(frozen=True)
 class ViewSummary:
@@ -42,8 +44,8 @@ def build_view(folder, video=None, fov_deg: float | None = None, item: str | Non
 
     r = load_result(folder, video, fov_deg, item)
     tr, cam = r.track, r.camera
-    F = len(tr["P"])
-    anim = Animation(tr["P"], float(tr["fps"]), tr["rotation"], tr["translation"], name="track")
+    F = tr.n_frames
+    anim = Animation(tr.P, tr.fps, tr.rotation, tr.translation, name="track")
     glb = glb_bytes(*clone_gltf(r.clone, anim, CameraInfo(cam.K, cam.size)))
     webm = None
     if r.video is not None:
@@ -54,15 +56,15 @@ def build_view(folder, video=None, fov_deg: float | None = None, item: str | Non
         if webm.frames != F:
             import warnings
             warnings.warn(f"{r.video}: {webm.frames} frames, the track {F}")
-    residual = [float(v) if math.isfinite(v) else None for v in tr["residual"]]
-    data = {"fps": float(tr["fps"]), "size": list(cam.size), "K": cam.K.tolist(), "P": tr["P"].tolist(),
-            "status": tr["status"].astype(int).tolist(), "status_names": list(tr["status_names"]),
+    residual = [float(v) if math.isfinite(v) else None for v in tr.residual]
+    data = {"fps": tr.fps, "size": list(cam.size), "K": cam.K.tolist(), "P": tr.P.tolist(),
+            "status": tr.status.astype(int).tolist(), "status_names": list(STATUS_NAMES),
             "residual": residual, "param_names": list(r.clone.param_names), "clone": r.clone.name,
             "video": r.video.name if r.video is not None else None,
             "has_audio": bool(webm is not None and webm.has_audio), "kind": r.kind}
     html = viewer_page(data, glb, webm.data if webm else None, r.folder.name)
     fov = float(np.degrees(2 * np.arctan2(cam.size[0] / 2, cam.K[0, 0])))
-    return html, ViewSummary(str(r.folder), r.kind, F, float(tr["fps"]), r.clone.name,
+    return html, ViewSummary(str(r.folder), r.kind, F, tr.fps, r.clone.name,
                              str(r.video) if r.video else None, data["has_audio"], len(html.encode()),
                              tuple(cam.size), round(fov, 3))
 
