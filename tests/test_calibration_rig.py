@@ -1,4 +1,4 @@
-"""Rig calibration (tracker/calibrate.py, `fapclone calibrate`): real OpenCV stereo pairs, a synthetic
+"""Rig calibration (tracker/rig/board_calibration.py, `fapclone calibrate`): real OpenCV stereo pairs, a synthetic
 ChArUco rig, a synthetic mirror-split recording, bad inputs."""
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from render.camera import Camera, look_at, so3_exp
-from tracker.rig.calibrate import (Detector, ViewSpec, calibrate_rig, parse_board, parse_roi, read_image_list,
+from tracker.rig.board_calibration import (Detector, ViewSpec, calibrate_rig, parse_board, parse_roi, read_image_list,
                                render_board, write_board_image)
 from tracker.rig.calibration import CalibrationError, read_calibration
 from tracker.cli import main

@@ -1102,7 +1102,7 @@ def test_clone_export_reports_on_stdout(tmp_path, capfd):
 
 
 def test_calibration_rejections_are_one_counted_line():
-    from tracker.rig.calibrate import _counted
+    from tracker.rig.board_calibration import _counted
     items = [f"left{k:02d}.jpg, right{k:02d}.jpg (3.{k} px stereo RMS)" for k in range(13)]
     line = _counted("outlier pair left-right", items)
     assert "\n" not in line and line.startswith("rejecting 13 outlier pair left-right(s): left00.jpg")

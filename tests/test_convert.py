@@ -1,4 +1,4 @@
-"""Corpus conversion on dask.distributed (tracker.convert, `fapclone convert`): a real 2-worker
+"""Corpus conversion on dask.distributed (tracker.batch, `fapclone convert`): a real 2-worker
 LocalCluster of single-threaded processes, short synthetic two-view recordings (`fapclone synth`,
 160×120) and the shared GRID clips (clones built from video with the real MediaPipe model); a
 failing input recorded without stopping the batch; reruns that skip, `--force`; a worker killed
@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 
 from tracker.cli import main
-from tracker.convert import (MANIFEST_COLUMNS, RESULT_FILE, STAGING, ConvertError, ConvertOptions, convert_batch,
+from tracker.batch import (MANIFEST_COLUMNS, RESULT_FILE, STAGING, ConvertError, ConvertOptions, convert_batch,
                              find_jobs, open_client, read_manifest)
 from tracker.fap.codec import decode
 from tracker.fap.fapfile import read_fap

@@ -12,7 +12,7 @@ import pytest
 
 from tracker import experiments as ex
 from tracker.cli import main
-from tracker.fap.convert import fap_matrix, realised_faps
+from tracker.fap.params import fap_matrix, realised_faps
 from tracker.fap.tables import PAPER_8_FAPS
 
 
@@ -175,7 +175,7 @@ def test_rate_distortion_model_curves(rd_model, tmp_path):
 def test_rd_subset_beats_the_papers_8(default_clone):
     """On its (training) trajectory the chosen 8 reach 30 dB at a lower classic-coder rate."""
     from tracker.fap.codec import decode, encode
-    from tracker.fap.convert import stream_from_params
+    from tracker.fap.params import stream_from_params
     from tracker.fap.interpret import Interpreter
     from tracker.fap.psnr import fap_psnr
     P = ex.synthetic_params(default_clone, 12.0, 1).P

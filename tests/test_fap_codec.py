@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings, strategies as st
 
-from tracker.fap import arith, planes
+from tracker.fap import _arith as arith, _planes as planes
 from tracker.fap.bitstream import PLANE_START, BitWriter, split_segments
 from tracker.fap import codec
 from tracker.fap.codec import adaptive_bits, decode, encode, fields_fps, frame_rate_fields, quantise

@@ -2,7 +2,7 @@
 import numpy as np
 
 from tracker.cli import main
-from tracker.fap.convert import (fap_matrix, faps_from_params, head_faps, head_rotation,
+from tracker.fap.params import (fap_matrix, faps_from_params, head_faps, head_rotation,
                                  realised_faps, stream_from_params)
 from tracker.fap.fapfile import read_fap
 from tracker.fap.interpret import Interpreter
@@ -34,7 +34,7 @@ def test_fap_matrix_is_feature_point_displacement(default_clone):
 def test_head_rotation_round_trip_and_signs():
     w = np.random.default_rng(1).normal(0, 0.2, (20, 3))
     from render.camera import so3_exp
-    from tracker.fap.convert import FRONTAL
+    from tracker.fap.params import FRONTAL
     R = FRONTAL @ so3_exp(w)
     f = head_faps(R)
     assert np.allclose(so3_exp(head_rotation(f)), R, atol=1e-12)
@@ -140,7 +140,7 @@ def test_from_params_clamps_p_outside_the_ranges(default_clone, tmp_path, capsys
     """Issue 12 part 2: P = 1e30 used to become INT64_MIN FAPs in a .fap fapclone refused to read.
     Now P is clamped to the clone's parameter ranges (as interpret clamps), with a warning."""
     import pytest
-    from tracker.fap.convert import clamp_params
+    from tracker.fap.params import clamp_params
     from tracker.fap.errors import FapError
     c = default_clone
     P = random_P(c, 6, seed=2)

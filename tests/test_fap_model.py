@@ -14,7 +14,7 @@ from tracker import experiments as ex
 from tracker.cli import main
 from tracker.fap import smoothing as sm
 from tracker.fap.codec import decode, encode, encode_segments
-from tracker.fap.convert import realised_faps, stream_from_params
+from tracker.fap.params import realised_faps, stream_from_params
 from tracker.fap.fapfile import read_fap, write_fap
 from tracker.fap.interpret import Interpreter
 from tracker.fap.model_coding import (ModelCodingError, ModelOptions, check_faps, encode_model,

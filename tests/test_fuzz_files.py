@@ -12,7 +12,7 @@ from hypothesis import HealthCheck, given, settings, strategies as st
 from render import clone as clone_file
 from render.errors import FapcloneError
 from tracker.clones import build
-from tracker.tracking import evaluate
+from tracker.tracking import accuracy
 from tracker import experiments
 from tracker.tracking import track
 
@@ -143,7 +143,7 @@ def test_fuzz_track_file(track_arrays, default_clone, tmp_path_factory, data):
     write_npz(path, mutate_field(track_arrays, data))
     t = survives(track.load_track, path)
     if t is not None:   # a track that loads can be evaluated against itself or refused cleanly
-        survives(lambda p: evaluate.evaluate(default_clone, t, p), path)
+        survives(lambda p: accuracy.evaluate(default_clone, t, p), path)
     survives(lambda p: experiments.load_params(p, default_clone), path)
 
 
@@ -156,7 +156,7 @@ def test_fuzz_groundtruth(track_arrays, default_clone, tmp_path_factory, data):
     path = tmp_path_factory.mktemp("g") / "groundtruth.npz"
     write_npz(path, mutate_field(truth, data))
     tr = {k: track_arrays[k] for k in ("P", "rotation", "translation", "status")}
-    survives(lambda p: evaluate.evaluate(default_clone, tr, p), path)
+    survives(lambda p: accuracy.evaluate(default_clone, tr, p), path)
 
 
 def test_zip_of_a_pickled_object_is_refused(tmp_path):

@@ -172,7 +172,7 @@ def test_export_anim_bad_input_is_one_line_and_no_file(tmp_path, exported):
 def test_a_fap_stream_is_interpreted_so_any_clone_plays_it(tmp_path, default_clone, other_clone, scene):
     """A .fap and its .fba from `default`'s P, played by `other`: the weights are eq. 2's P."""
     from tracker.fap.codec import encode
-    from tracker.fap.convert import stream_from_params
+    from tracker.fap.params import stream_from_params
     from tracker.fap.fapfile import write_fap
     from tracker.fap.interpret import Interpreter
     from tracker.fap.io import read_stream

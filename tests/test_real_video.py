@@ -199,7 +199,7 @@ def test_clone_from_video(pw_build, pw_landmarks, tmp_path):
     assert gap[kf["a"]["frame"]] > max(gap[kf["afa"]["frame"]], gap[kf["upu"]["frame"]]) and gap[kf["a"]["frame"]] > 0.1
     f = clone.fapu()
     assert 55 < f["ES"] * 1024 < 75 and 40 < f["MW"] * 1024 < 65 and 12 < f["MNS"] * 1024 < 35
-    from tracker.fap.convert import realised_faps
+    from tracker.fap.params import realised_faps
     assert {3, 4, 5, 6, 7, 16, 17, 51, 52, 53, 54} <= set(realised_faps(clone))
     # an ordinary clone file: saved, loaded, exported
     p = save(clone, tmp_path / "pw.npz")
@@ -224,7 +224,7 @@ def test_clone_from_video_refuses_unusable_clips(pw_video, pw_landmarks, landmar
 
 # ------------------------------------------------------------------- tracking
 def test_tracking_real_video_agrees_with_the_detector(pw_clone, pw_track, pw_video):
-    from tracker.tracking.real_eval import agreement, read_transcripts
+    from tracker.tracking.agreement import agreement, read_transcripts
     tr = pw_track.track
     assert tr.n_frames == 75 and tr.count(Status.OK) >= 70, tr.status
     assert not any("does not match" in w for w in pw_track.warnings), pw_track.warnings
@@ -321,7 +321,7 @@ def test_a_clone_of_someone_else_is_reported(pw_video, default_clone):
 
 def test_face_psnr_of_the_own_clone(pw_clone, pw_track, pw_video):
     from tracker.rig.video import open_views
-    from tracker.tracking.real_eval import face_psnr
+    from tracker.tracking.agreement import face_psnr
     with open_views([str(pw_video)]) as mv:
         frames = [cv2.cvtColor(v[0], cv2.COLOR_BGR2RGB) for v in mv][:20]
     psnr = face_psnr(pw_clone, video_calibration(pw_video).cameras[0], pw_track.track, frames)
@@ -329,7 +329,7 @@ def test_face_psnr_of_the_own_clone(pw_clone, pw_track, pw_video):
 
 
 def test_bilabials_and_closures():
-    from tracker.tracking.real_eval import bilabials, closure_events
+    from tracker.tracking.agreement import bilabials, closure_events
     assert [bilabials(s) for s in ("bin blue at f two now", "place white in j three please",
                                    "lay blue at x four now", "set blue in a one again")] == [2, 2, 1, 1]
     a = np.array([0.5, 0.5, 8, 9, 0.4, 0.3, 9, 10, 8, 1.0, 9, 0.5, 0.5])
@@ -434,7 +434,7 @@ def test_high_definition_video_is_tracked_like_the_original(pw_clone, pw_track, 
     """The clip upscaled 4× (1440×1152, lossless frames): the photometric fit runs at the clone's
     scale (a quarter, 360×288), the track agrees with the original's and the face PSNR is the same
     figure (its border erosion is relative to the face, not a fixed number of pixels)."""
-    from tracker.tracking.real_eval import face_psnr
+    from tracker.tracking.agreement import face_psnr
     from tracker.tracking.track import TrackOptions, track_videos
     cap = cv2.VideoCapture(str(pw_video))
     native, hd = [], []

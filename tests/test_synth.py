@@ -163,7 +163,7 @@ def test_play_cli_and_bad_input(tmp_path, default_clone, capsys):
 
 
 def test_play_fap_files(tmp_path, default_clone, shared_data):
-    from tracker.fap.convert import stream_from_params
+    from tracker.fap.params import stream_from_params
     from tracker.fap.fapfile import write_fap
 
     # a jaw opening and a head turn, coded as FAPs by the clone, played back through interpretation

@@ -8,7 +8,7 @@ import pytest
 
 from tracker.rig.calibration import Calibration, read_calibration, save_calibration
 from tracker.cli import main
-from tracker.tracking.evaluate import evaluate, load_groundtruth, per_frame_errors
+from tracker.tracking.accuracy import evaluate, load_groundtruth, per_frame_errors
 from tracker.clones.speakers import get_clone
 from tracker.rig.synth import SynthOptions, synthesize
 from tracker.tracking.status import STATUS_NAMES, Status

@@ -202,7 +202,7 @@ def test_view_of_a_demo_folder_uses_its_recording_and_calibration(tmp_path, defa
 
 
 def test_view_of_a_convert_batch_folder_shows_its_job_at_the_batch_fov(convert_folder, tmp_path):
-    from tracker.convert import ConvertOptions, ConvertResult, write_manifest
+    from tracker.batch import ConvertOptions, ConvertResult, write_manifest
     d, _ = convert_folder
     batch = tmp_path / "batch"
     job = batch / d.name

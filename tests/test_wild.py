@@ -20,7 +20,7 @@ def _run(*args, env_extra=None):
 
 # ------------------------------------------------------------- the reference (part 4)
 def test_closed_frames_use_each_signals_own_90th_percentile():
-    from tracker.tracking.real_eval import closed_frames
+    from tracker.tracking.agreement import closed_frames
     g = np.array([0.0, 1, 2, 10, 10, 10, 10, 10, 10, 10, np.nan])
     # p90 of the finite values = 10 → closed below 2.5; NaN is never closed
     assert closed_frames(g).tolist() == [True, True, True] + [False] * 8
@@ -29,7 +29,7 @@ def test_closed_frames_use_each_signals_own_90th_percentile():
 
 
 def test_reference_agreement_counts_recall_precision_and_the_closed_gap():
-    from tracker.tracking.real_eval import reference_agreement
+    from tracker.tracking.agreement import reference_agreement
     ref = np.array([0.0, 0.0, 0.0, 0.0, 1, 1, 1, 1, 1, 1])        # 4 closed frames
     mp = np.array([0.0, 0.0, 0.0, 1, 1, 1, 1, 1, 1, 1])           # closes 3 of them
     tr = np.array([0.2, 0.3, 3.0, 0.5, 9, 9, 9, 0.1, 9, 9])        # mm: closes 0, 1, 3 and 7 (wrong)
@@ -121,7 +121,7 @@ def test_occluders_cover_the_mouth_and_only_the_mouth():
 
 
 def test_score_bins_errors_and_catches_ok_frames_with_a_wrong_gap(default_clone):
-    from tracker.tracking.real_eval import tracked_aperture
+    from tracker.tracking.agreement import tracked_aperture
     from tracker.wild import score
     n = 8
     P = np.zeros((n, default_clone.n_params))

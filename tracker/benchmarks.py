@@ -159,7 +159,7 @@ def bench_iteration(speaker="default", width: int = 320, height: int = 240, repe
 def bench_stream(clone, n: int, n_faps: int = 36, fps: float = 25.0, seed: int = 0):
     """A smooth n-frame FapStream of `n_faps` FAPs: the clone's linear FAPs (strongest first) and head
     rotation from a sinusoidal P trajectory, padded if needed with eyelid/eyebrow FAPs (sinusoids)."""
-    from tracker.fap.convert import HEAD_FAPS, fap_matrix, stream_from_params
+    from tracker.fap.params import HEAD_FAPS, fap_matrix, stream_from_params
     from tracker.fap.stream import FapStream
     A = fap_matrix(clone)
     strength = np.abs(A).max(1)
@@ -240,12 +240,12 @@ def bench_track(speaker="default", synth=None, options=None, monocular: bool = F
     Args:
         on_progress: optional `on_progress(stage, n, total)` callback ("synth", "track").
     Returns: tracking fps (wall and CPU; whole loop and steady, i.e. after the first frame), the
-    first frame's time, the `tracker.tracking.evaluate` figures, the settings, the load average.
+    first frame's time, the `tracker.tracking.accuracy` figures, the settings, the load average.
     """
     from tracker.clones.speakers import get_clone
     from tracker.rig.calibration import Calibration, read_calibration
     from tracker.rig.synth import SynthOptions, synthesize
-    from tracker.tracking.evaluate import evaluate, load_groundtruth
+    from tracker.tracking.accuracy import evaluate, load_groundtruth
     from tracker.tracking.track import TrackOptions, track_videos
 
     sopt = synth or SynthOptions(seconds=10.0, noise=2 / 255)
@@ -287,7 +287,7 @@ def bench_track(speaker="default", synth=None, options=None, monocular: bool = F
 # --------------------------------------------------------------- calibration
 def bench_calibrate(data, repeat: int = 3) -> dict:
     """Best-of-`repeat` time of detecting a 9×6 chessboard and calibrating leftNN/rightNN.jpg pairs."""
-    from tracker.rig.calibrate import calibrate_rig
+    from tracker.rig.board_calibration import calibrate_rig
     data = Path(data)
     left, right = sorted(data.glob("left*.jpg")), sorted(data.glob("right*.jpg"))
     if not left or not right:
@@ -311,7 +311,7 @@ REAL_TARGETS = {"lip_aperture_r": 0.9, "landmark_nme_lips": 0.03, "face_psnr_db"
 
 def bench_real(videos, clone=None, transcripts=None, split: bool = False, fov_deg: float | None = None,
                options=None, on_progress=None, reference: str | None = None) -> dict:
-    """Build (or take) a clone, track each real clip with it and measure agreement (real_eval).
+    """Build (or take) a clone, track each real clip with it and measure agreement (tracking.agreement).
 
     Args:
         videos: clip paths; clone: a clone (name or file) for every clip, default each clip's own
@@ -319,7 +319,7 @@ def bench_real(videos, clone=None, transcripts=None, split: bool = False, fov_de
         transcripts: `read_transcripts` CSV (default: transcripts.csv beside the first video, if any).
         options: TrackOptions.
         reference: an independent detector (`tracker.landmarks.reference.REFERENCES`, "dlib"): each
-            clip's measured frames are also compared with it (`real_eval.reference_agreement`:
+            clip's measured frames are also compared with it (`agreement.reference_agreement`:
             tracker vs reference and MediaPipe vs reference).
     Returns: per clip metrics, the overall figures and the targets met.
     """
@@ -328,7 +328,7 @@ def bench_real(videos, clone=None, transcripts=None, split: bool = False, fov_de
     from tracker.clones.speakers import get_clone
     from tracker.rig.calibration import DEFAULT_FOV_DEG
     from tracker.rig.video import open_views, rgb_frames, video_calibration
-    from tracker.tracking.real_eval import agreement, face_psnr, read_transcripts
+    from tracker.tracking.agreement import agreement, face_psnr, read_transcripts
     from tracker.tracking.track import TrackOptions, track_videos
 
     fov = DEFAULT_FOV_DEG if fov_deg is None else fov_deg
@@ -368,7 +368,7 @@ def bench_real(videos, clone=None, transcripts=None, split: bool = False, fov_de
         if reference is not None:
             from tracker.landmarks.reference import reference_landmarks
             from tracker.landmarks.topology import lip_aperture
-            from tracker.tracking.real_eval import reference_agreement, tracked_aperture
+            from tracker.tracking.agreement import reference_agreement, tracked_aperture
             ref = reference_landmarks(reference, (f for n, f in rgb_frames(video) if n >= lo),
                                       on_frame=lambda d, t: report(f"{reference} {Path(video).stem}", d,
                                                                    track.n_frames - lo))

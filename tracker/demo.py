@@ -75,8 +75,8 @@ def track_step(clone, rec: Path, out: Path, on_frame=None) -> TrackRun:
 
 
 def accuracy_step(clone, track: Track, rec: Path) -> dict:
-    """Tracking accuracy against the recording's ground truth (tracker.tracking.evaluate)."""
-    from tracker.tracking.evaluate import evaluate
+    """Tracking accuracy against the recording's ground truth (tracker.tracking.accuracy)."""
+    from tracker.tracking.accuracy import evaluate
     return evaluate(clone, track, rec / "groundtruth.npz")
 
 
@@ -210,9 +210,9 @@ class Coded:
 def code_step(clone, track: Track, fps: float, out: Path, quant: int, interpreters) -> Coded:
     """speech.fap (the realised speech FAPs + head rotation 48–50), speech.fba (fap_quant `quant`,
     an I plane a second), decoded and interpreted (eq. 2) by each clone of `interpreters` (`Coded`)."""
-    from tracker.convert import write_fap_files
+    from tracker.batch import write_fap_files
     from tracker.fap.codec import decode
-    from tracker.fap.convert import head_rotation
+    from tracker.fap.params import head_rotation
     from tracker.fap.fapfile import write_fap
     from tracker.fap.interpret import Interpreter
 
@@ -249,7 +249,7 @@ def _run_demo(out: Path, final: Path, seconds: float, seed: int, quant: int, on_
     """run_demo's steps, writing into the staging folder `out` (`final`: the folder's name to report)."""
     from tracker.clones.speakers import get_clone
     from tracker.experiments import CURVES, closures_of, load_params, run_cross_clone, run_rate_distortion
-    from tracker.fap.convert import realised_faps
+    from tracker.fap.params import realised_faps
     from tracker.fap.psnr import fap_psnr
 
     step = _Steps(on_step)
@@ -335,11 +335,11 @@ def _run_real_demo(video, out: Path, final: Path, quant, fov_deg, landmarker, tr
 
     from tracker.clones.from_video import FromVideoOptions, clone_from_video
     from tracker.clones.speakers import get_clone
-    from tracker.fap.convert import realised_faps
+    from tracker.fap.params import realised_faps
     from tracker.fap.psnr import fap_psnr
     from tracker.rig.calibration import DEFAULT_FOV_DEG
     from tracker.rig.video import video_calibration
-    from tracker.tracking.real_eval import agreement, face_psnr, read_transcripts
+    from tracker.tracking.agreement import agreement, face_psnr, read_transcripts
     from tracker.tracking.track import TrackOptions, track_videos
 
     video = Path(video)

@@ -2,7 +2,7 @@
 
 Rate–distortion (`rate_distortion`): from per-frame parameters P of a clone (ground truth or a
 track), the original stream is the integer FAP stream of every speech FAP the clone realises
-(`tracker.fap.convert.realised_faps`: 33 for `default` and `other`, 36 with the head rotation
+(`tracker.fap.params.realised_faps`: 33 for `default` and `other`, 36 with the head rotation
 FAPs 48–50, as many as the paper's clone). For each
 fap_quant of the standard's whole range 1–31, the low-delay codec codes and `decode` decodes:
 - "reference"  (a): all realised FAPs coded, the decoded values used as they are;
@@ -38,7 +38,7 @@ from render.overlay import side_by_side
 from render.errors import FapcloneError
 
 from tracker.fap.codec import adaptive_bits, decode, encode, encode_segments
-from tracker.fap.convert import fap_matrix, realised_faps, stream_from_params
+from tracker.fap.params import fap_matrix, realised_faps, stream_from_params
 from tracker.fap.interpret import Interpreter
 from tracker.fap.model_coding import MAX_SKIP, ModelOptions, encode_model, encode_model_rates
 from tracker.fap.psnr import fap_psnr, psnr_arrays

@@ -50,7 +50,7 @@ def load_animation(clone, source, kind: str | None = None, fps: float | None = N
         from tracker.playback import load_sequence
         seq = load_sequence(p, clone)
         return Animation(seq.P, fps or seq.fps, seq.rotation, seq.translation, name=p.stem), kind
-    from tracker.fap.convert import head_rotation
+    from tracker.fap.params import head_rotation
     from tracker.fap.interpret import Interpreter
     from tracker.fap.io import read_stream
 

@@ -117,7 +117,7 @@ FOV_DEG = Bound(5, 170, unit="degrees")
 IOD_MM = Bound(40, 90, unit="mm")
 #: fap_quant of the FAP bitstream (ISO/IEC 14496-2: 5 bits).
 FAP_QUANT = Bound(0, 31, integer=True)
-#: Worker processes of a local convert cluster (a syntax bound; `tracker.convert.max_local_workers`
+#: Worker processes of a local convert cluster (a syntax bound; `tracker.batch.max_local_workers`
 #: is the machine's bound).
 WORKERS = Bound(1, 1024, integer=True)
 #: Memory a convert worker needs (a tracking worker with MediaPipe and OpenGL peaks near 500 MiB).

@@ -15,7 +15,7 @@ import numpy as np
 from render.errors import FapcloneError
 from render.overlay import draw_model, draw_points, draw_wireframe, side_by_side
 
-from tracker.fap.convert import head_rotation
+from tracker.fap.params import head_rotation
 from tracker.fap.fapfile import read_fap
 from tracker.fap.interpret import Interpreter
 from tracker.rig.video import VideoWriter, open_views, source_audio

@@ -276,7 +276,7 @@ def score(clone, truth: dict, track, edges, camera=None) -> list[dict]:
     mean over all frames), `ok_wrong` (`WRONG_GAP_MM`); with `camera` (view 0) and the track's
     landmarks also the detector's own aperture error (`detector_aperture_error`, median over the
     bin's frames with a face)."""
-    from tracker.tracking.real_eval import tracked_aperture
+    from tracker.tracking.agreement import tracked_aperture
 
     det = None
     if camera is not None and track.landmarks is not None:

@@ -14,7 +14,7 @@ import sys
 from pathlib import Path
 
 
-from tracker.rig.calibrate import ViewSpec, calibrate_rig, parse_board, parse_roi, read_image_list, source_files, \
+from tracker.rig.board_calibration import ViewSpec, calibrate_rig, parse_board, parse_roi, read_image_list, source_files, \
     write_board_image
 from tracker.rig.calibration import CalibrationError, read_calibration, save_calibration
 from tracker.cli.util import COUNT, input_path, integer, output_path, print_json, real

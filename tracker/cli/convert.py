@@ -1,5 +1,5 @@
 """`fapclone convert`: a corpus of videos to track.npz, .fap and .fba on dask.distributed
-(tracker.convert).
+(tracker.batch).
 
     fapclone convert VIDEO|RECORDING… --clone C.npz|NAME|from-video --out DIR [--root DIR]
                      [--workers N | --scheduler tcp://HOST:8786] [--fap-quant Q] [--force] [--json]
@@ -58,7 +58,7 @@ def register(commands, bench) -> None:
 
 
 def _options(args):
-    from tracker.convert import ConvertOptions
+    from tracker.batch import ConvertOptions
     from tracker.rig.calibration import DEFAULT_FOV_DEG
 
     return ConvertOptions(quant=args.fap_quant, fov_deg=DEFAULT_FOV_DEG if args.fov_deg is None else args.fov_deg,
@@ -69,7 +69,7 @@ def cmd_convert(args) -> int:
     import dataclasses
 
     from tracker.clones.speakers import get_clone
-    from tracker.convert import FROM_VIDEO, convert_batch, find_jobs, needs_landmarker
+    from tracker.batch import FROM_VIDEO, convert_batch, find_jobs, needs_landmarker
 
     opt = _options(args)
     out = Path(args.out)
@@ -128,7 +128,7 @@ def cmd_convert(args) -> int:
 
 def _client(args, jobs, opt):
     """open_client, or no cluster at all (None) when every job was converted before (a rerun)."""
-    from tracker.convert import open_client, read_result
+    from tracker.batch import open_client, read_result
 
     if not opt.force and all(read_result(j.output) is not None for j in jobs):
         return contextlib.nullcontext(None)

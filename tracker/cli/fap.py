@@ -265,7 +265,7 @@ def _load_params(path: str):
 
 
 def cmd_from_params(args) -> int:
-    from tracker.fap.convert import stream_from_params
+    from tracker.fap.params import stream_from_params
     from tracker.fap.fapfile import write_fap
     d = _load_params(args.input)
     c = _clone(args.clone)

@@ -1,5 +1,5 @@
 """`fapclone bench real --video V… [--clone C] [--split] [--reference dlib] --json`: tracking quality on real clips
-(tracker.benchmarks.bench_real; the metrics are described in tracker.tracking.real_eval)."""
+(tracker.benchmarks.bench_real; the metrics are described in tracker.tracking.agreement)."""
 from __future__ import annotations
 
 

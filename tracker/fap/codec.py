@@ -19,7 +19,7 @@ seconds(6); skip_frames(1) [+ 4-bit nibbles, 15 = add 15 and continue]; I only: 
 10 × (marker(1) fap_mask_type(2) [mask bits]), suggested_gender(1), coding_type(1)=0,
 is_i_new_max/is_i_new_min/is_p_new_max/is_p_new_min (1 each, + a 5-bit range in units of 60 per
 masked FAP 3..68, a marker bit before every 4th masked FAP of a group). Then the arithmetic-coded
-blocks (arith.py), each flushed: viseme fields (FAP 1), expression fields (FAP 2), low-level FAPs.
+blocks (_arith.py), each flushed: viseme fields (FAP 1), expression fields (FAP 2), low-level FAPs.
 
 Quantisation: qstep = QP·fap_quant (fap_quant 0: exact values); level 0 if |x| ≤ qstep/2, else
 sign(x)·⌊(|x| + qstep/2)/qstep⌋; I planes code Q(x), P planes Q(x_t − x̂_{t−1}) (closed loop).
@@ -38,12 +38,12 @@ Project choices (not confirmed by a public source), documented in docs/fap.md:
   range (31·60 levels, `value_limits`); the skip_frames fields of a stream are bounded
   (`MAX_SKIP_BITS`);
 - a segment behind a damaged start code is decoded all the same when its bits decode cleanly;
-  frame numbers after a loss come from the I planes' time codes (numbering.py).
+  frame numbers after a loss come from the I planes' time codes (__numbering.py).
 
 Implementation: per segment, the decisions (where it ends, its ranges) are taken in Python on
 arrays; the closed-loop quantiser (`_levels`) and the range costs (`_choose`) are compiled here,
 the writing of a segment, the reading of an I header and of planes, and the arithmetic coder in
-planes.py (numba).
+_planes.py (numba).
 
 What is pinned is the decoder (cl. 7.12 is normative, an encoder is any that writes valid
 syntax): tests/test_fap_codec.py decodes stored streams (tests/data/fba: the first coder's and
@@ -60,8 +60,8 @@ import numpy as np
 
 from .bitstream import OBJECT_START, PLANE_START, SEQUENCE_END, ZERO_RUN, pack, segments, unprotect
 from .errors import FapStreamError
-from .numbering import Piece, place, second
-from .planes import (ERRORS, FULL, INTRA, OK, Models, put_start_code, read_i_header, read_planes,
+from ._numbering import Piece, place, second
+from ._planes import (ERRORS, FULL, INTRA, OK, Models, put_start_code, read_i_header, read_planes,
                      write_segment)
 from .stream import FapStream
 from .tables import (EXPRESSION_FIELDS, EXPRESSION_MAX, FAPS, GROUPS, N_FAPS, VISEME_FIELDS,
@@ -105,7 +105,7 @@ class DecodeResult:
     stream: FapStream
     warnings: list[str] = field(default_factory=list)
     intra: np.ndarray | None = None
-    #: (N,) bool: frame number estimated after damage (the time codes left it open, numbering.py).
+    #: (N,) bool: frame number estimated after damage (the time codes left it open, _numbering.py).
     estimated: np.ndarray | None = None
     #: Frame numbers missing where damage was detected (a lower bound where `estimated`).
     lost_frames: int = 0
@@ -644,7 +644,7 @@ def decode(data: bytes) -> DecodeResult:
     `warnings`; decoding resumes at the next I plane (the next fba_object_plane_start_code).
 
     Frame numbers are never counted across a loss: after damage they come from the I planes' time
-    codes (numbering.py); `lost_frames` counts the numbers missing, `estimated` flags numbers the
+    codes (__numbering.py); `lost_frames` counts the numbers missing, `estimated` flags numbers the
     time codes leave open. A segment behind a damaged start code is decoded all the same when its
     bits decode cleanly. FapStreamError when the data holds no start code or no decodable frame.
     """

@@ -21,7 +21,7 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-from .convert import REALISED_TOL, fap_matrix, param_bounds
+from .params import REALISED_TOL, fap_matrix, param_bounds
 from .errors import FapError
 from .stream import FapStream
 from .tables import N_FAPS

@@ -1,7 +1,7 @@
 """An independent face-landmark detector for evaluation: dlib's 68-point shape predictor (iBUG 300-W
 markup) behind dlib's HOG face detector. It shares nothing with MediaPipe (other training data, other
 model, other face detector), so agreement with it is a held-out check of both the tracker and
-MediaPipe (`tracker.tracking.real_eval.reference_agreement`, `fapclone bench real --reference dlib`).
+MediaPipe (`tracker.tracking.agreement.reference_agreement`, `fapclone bench real --reference dlib`).
 
 Optional extra `[eval]`: `dlib-bin` (a prebuilt dlib) and `face-recognition-models` (its wheel ships
 `shape_predictor_68_face_landmarks.dat`); nothing is downloaded at run time.

@@ -1,4 +1,4 @@
 """Recording rigs: calibration, multi-view video I/O, synthetic recordings."""
 
 #: The public modules of the package.
-__all__ = ["calibrate", "calibration", "synth", "video"]
+__all__ = ["board_calibration", "calibration", "synth", "video"]

@@ -97,7 +97,7 @@ def load_result(folder, video=None, fov_deg: float | None = None, item: str | No
     if not folder.is_dir():
         raise FapcloneError(f"result folder not found: {folder}")
     if (folder / "manifest.json").is_file() and not (folder / "track.npz").is_file():
-        from tracker.convert import read_manifest
+        from tracker.batch import read_manifest
         rows = [r for r in read_manifest(folder) if r.output and (Path(r.output) / "track.npz").is_file()]
         if item is not None:
             rows = [r for r in rows if Path(r.output).name == item or Path(r.file).stem == item]

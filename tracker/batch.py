@@ -221,7 +221,7 @@ def write_fap_files(clone, P, rotation, fps: float, out_dir, name: str, quant: i
         P: (F, p) parameters; rotation: (F, 3) axis-angle head rotations (model → world); fps > 0.
     """
     from tracker.fap.codec import encode
-    from tracker.fap.convert import realised_faps, stream_from_params
+    from tracker.fap.params import realised_faps, stream_from_params
     from tracker.fap.fapfile import write_fap
 
     out_dir = Path(out_dir)

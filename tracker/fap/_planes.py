@@ -2,7 +2,7 @@
 
 - (the bit writer with start-code emulation prevention, `put_bit`, `put_bits`, `put_start_code`,
   lives in bitstream.py; its kernels are compiled into these loops);
-- the arithmetic coder of one plane (`encode_plane`, `decode_plane`): the coder of arith.py
+- the arithmetic coder of one plane (`encode_plane`, `decode_plane`): the coder of _arith.py
   (the readable reference), item j coded with adaptive model j of a `Models` set (arrays; each
   model's cumulative counts in a Fenwick tree: prefix sums and the decoder's symbol search in
   O(log n)) or with a static model; coder and writer state in local variables (array arguments
@@ -18,7 +18,7 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-from .arith import HALF, MAX_TOTAL, OVERREAD, PREREAD, Q1, Q3, TOP
+from ._arith import HALF, MAX_TOTAL, OVERREAD, PREREAD, Q1, Q3, TOP
 from .bitstream import PLANE_START, ZERO_RUN, put_array, put_bit, put_bits, put_start_code  # noqa: F401 - used by codec
 
 # ----------------------------------------------------------------- reader
