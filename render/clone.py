@@ -19,6 +19,7 @@ from typing import Mapping, NamedTuple
 
 import numba
 import numpy as np
+from PIL import Image
 
 from .errors import FapcloneError
 from .files import Outputs, atomic_write, read_npz
@@ -209,8 +210,7 @@ class Clone:
 
         texture: a texture name/index, or None for the blend at P.
         """
-        import trimesh
-        from PIL import Image
+        import trimesh  # trimesh: slow to import, only to export meshes
 
         P = np.zeros(self.n_params) if P is None else check_params(self, P)
         if texture is None:
@@ -241,7 +241,7 @@ def export_mesh(clone: Clone, path: str | os.PathLike, P: np.ndarray | None = No
         raise FapcloneError(f"unsupported mesh format {suffix!r} (use {', '.join(MESH_SUFFIXES)})")
     mesh = clone.to_trimesh(P)
     if suffix == ".obj":
-        from trimesh.exchange.obj import export_obj
+        from trimesh.exchange.obj import export_obj  # trimesh: slow to import, only to export meshes
         mtl = f"{path.stem}.mtl"
         text, files = export_obj(mesh, include_texture=True, return_texture=True, mtl_name=mtl)
         main, files = _rename_companions(text.encode(), files, path.stem, keep=(mtl,), refer_in=(mtl,))

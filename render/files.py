@@ -46,6 +46,7 @@ from __future__ import annotations
 
 import contextvars
 import errno
+import json
 import os
 import shutil
 import signal
@@ -632,7 +633,6 @@ def positive_number(a, what: str, error=FapcloneError, maximum: float | None = N
 
 def write_json(obj, path) -> Path:
     """Write obj as indented JSON to `path` atomically."""
-    import json
     path = Path(path)
     atomic_write(path, lambda f: f.write((json.dumps(obj, indent=2) + "\n").encode()))
     return path

@@ -34,7 +34,7 @@ import cv2  # noqa: E402
 import numpy as np  # noqa: E402
 import pyrender  # noqa: E402
 
-from .camera import Camera, so3_exp  # noqa: E402
+from .camera import Camera, distort, so3_exp  # noqa: E402
 from .clone import Clone, check_params  # noqa: E402
 from .errors import FapcloneError  # noqa: E402
 
@@ -179,8 +179,6 @@ def undistort_normalised(camera: Camera, uv: np.ndarray, iterations: int = 30) -
     Inverts the OpenCV model (`render.camera.distort`) by Gauss-Newton with a numerical
     Jacobian, starting from the pinhole back-projection.
     """
-    from .camera import distort
-
     K = camera.K
     yd = (uv[:, 1] - K[1, 2]) / K[1, 1]
     xd = (uv[:, 0] - K[0, 2] - K[0, 1] * yd) / K[0, 0]

@@ -39,6 +39,7 @@ import numpy as np
 from .camera import so3_exp
 from .clone import Clone, check_params, vertex_normals
 from .errors import FapcloneError
+from .files import Outputs
 
 #: Model/world millimetres → glTF metres.
 MM_TO_M = 1e-3
@@ -345,8 +346,6 @@ def read_glb(data: bytes) -> tuple[dict, bytes]:
 
 def write_glb(path, clone: Clone, animation: Animation | None = None, camera: CameraInfo | None = None) -> int:
     """Write `clone_gltf`'s glb to `path` atomically (`render.files.Outputs`); returns its size in bytes."""
-    from .files import Outputs
-
     data = glb_bytes(*clone_gltf(clone, animation, camera))
     with Outputs() as out:
         out.write(path, lambda f: f.write(data))

@@ -375,7 +375,7 @@ def visible_samples(raster: Raster, mask: np.ndarray | None = None,
 
 # ------------------------------------------------------------ OpenGL id pass
 def _renderer(size):
-    import pyrender
+    import pyrender  # OpenGL: loaded only to render
     return pyrender.OffscreenRenderer(viewport_width=size[0], viewport_height=size[1])
 
 
@@ -392,7 +392,7 @@ def rasterize_gl(camera: Camera, Xw, faces, renderer=None) -> Raster:
     Returns:
         Raster (barycentrics and depth recomputed exactly for the validated ids).
     """
-    import pyrender
+    import pyrender  # OpenGL: loaded only to render
 
     faces, Xc, uv = _projected_mesh(camera, Xw, faces)
     W, H = camera.size

@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import ctypes
 import csv
 import dataclasses
 import io
@@ -44,6 +45,7 @@ import math
 import os
 import re
 import shutil
+import signal
 import socket
 import tempfile
 import time
@@ -53,12 +55,20 @@ from pathlib import Path
 
 import numpy as np
 
+from render.clone import save
 from render.errors import FapcloneError
 from render.files import Outputs, _umask, atomic_write, uninterrupted, write_json
 
+from tracker.clones.from_video import FromVideoOptions, clone_from_video
+from tracker.clones.speakers import cache_dir
+from tracker.fap.codec import encode
+from tracker.fap.fapfile import write_fap
+from tracker.fap.params import realised_faps, stream_from_params
 from tracker.limits import FAP_QUANT, FOV_DEG, SCHEDULER_TIMEOUT_S, TEXTURE_SIZE, WORKER_MEMORY_MIB, WORKERS, \
     WORKERS_PER_CORE, ParameterError
-from tracker.rig.calibration import DEFAULT_FOV_DEG
+from tracker.rig.calibration import DEFAULT_FOV_DEG, read_calibration
+from tracker.rig.video import video_calibration
+from tracker.tracking.track import Status, TrackOptions, save_track, track_videos
 
 FROM_VIDEO = "from-video"
 RESULT_FILE = "result.json"
@@ -220,10 +230,6 @@ def write_fap_files(clone, P, rotation, fps: float, out_dir, name: str, quant: i
     Args:
         P: (F, p) parameters; rotation: (F, 3) axis-angle head rotations (model → world); fps > 0.
     """
-    from tracker.fap.codec import encode
-    from tracker.fap.params import realised_faps, stream_from_params
-    from tracker.fap.fapfile import write_fap
-
     out_dir = Path(out_dir)
     faps = realised_faps(clone, head=True)
     stream = stream_from_params(clone, P, rotation, fps, faps, name)
@@ -415,8 +421,6 @@ def error_line(e: BaseException) -> str:
 
 def _convert_into(job: Job, opt: ConvertOptions, clone, stage: Path, on_progress) -> ConvertResult:
     """Steps 1–4 into `stage`; returns the result (ok) without timings."""
-    from tracker.tracking.track import Status, TrackOptions, save_track, track_videos
-
     report = on_progress or (lambda stage_name, done, total: None)
     calibration = _calibration(job, opt)
     if clone is None:
@@ -437,8 +441,6 @@ def _convert_into(job: Job, opt: ConvertOptions, clone, stage: Path, on_progress
 
 
 def _calibration(job: Job, opt: ConvertOptions):
-    from tracker.rig.calibration import read_calibration
-    from tracker.rig.video import video_calibration
     if job.calibration is None:
         return video_calibration(job.videos[0], opt.fov_deg)
     cal = read_calibration(job.calibration)
@@ -450,9 +452,6 @@ def _calibration(job: Job, opt: ConvertOptions):
 
 def _clone_from_video(job: Job, opt: ConvertOptions, stage: Path, report):
     """The speaker's own clone from the job's first video, saved in `stage`."""
-    from render.clone import save
-
-    from tracker.clones.from_video import FromVideoOptions, clone_from_video
 
     clone, _ = clone_from_video([job.videos[0]], name=job.name,
                                 options=FromVideoOptions(fov_deg=opt.fov_deg, texture_size=opt.texture_size),
@@ -498,7 +497,6 @@ def default_workers() -> int:
 def worker_environment(landmarker=None) -> dict[str, str]:
     """Environment of local worker processes: the clone cache, the landmarker, headless OpenGL and
     one thread per numerical library (a worker is one task at a time)."""
-    from tracker.clones.speakers import cache_dir
     env = {"FAPCLONE_CACHE": str(cache_dir()), "PYOPENGL_PLATFORM": os.environ.get("PYOPENGL_PLATFORM", "egl"),
            "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "NUMBA_NUM_THREADS": "1"}
     lm = landmarker or os.environ.get("FAPCLONE_LANDMARKER")
@@ -512,7 +510,7 @@ def max_local_workers() -> tuple[int, str]:
     may run on, and one per WORKER_MEMORY_MIB of available memory (at least 1)."""
     cores = default_workers()
     try:
-        import psutil
+        import psutil  # optional: it comes with dask.distributed, not declared
         avail = psutil.virtual_memory().available
     except (ImportError, OSError):  # pragma: no cover - psutil comes with distributed
         avail = None
@@ -538,9 +536,7 @@ def _die_with_driver(driver_pid: int) -> None:
     """In a local worker process: die when the driver dies (Linux PR_SET_PDEATHSIG: a driver killed
     by SIGKILL or the out-of-memory killer leaves no worker behind), and ignore SIGINT (Ctrl-C goes
     to the whole process group: the driver stops its workers itself, without their tracebacks)."""
-    import signal
     try:
-        import ctypes
         libc = ctypes.CDLL(None, use_errno=True)
         libc.prctl(1, signal.SIGKILL, 0, 0, 0)          # PR_SET_PDEATHSIG
     except (OSError, AttributeError):  # pragma: no cover - not Linux
@@ -595,7 +591,7 @@ def open_client(workers: int | None = None, scheduler: str | None = None, timeou
         ParameterError: workers outside WORKERS or above the machine's bound, workers with a
         scheduler, a malformed address; ConvertError: an unreachable scheduler.
     """
-    from dask.distributed import Client, LocalCluster
+    from dask.distributed import Client, LocalCluster  # dask.distributed: slow to import, only for a batch
 
     if scheduler is not None:
         if workers is not None:
@@ -650,7 +646,7 @@ def convert_batch(client, jobs: list[Job], out, options: ConvertOptions | None =
     Returns:
         BatchReport (the manifest rows are its `results`).
     """
-    from dask.distributed import as_completed
+    from dask.distributed import as_completed  # dask.distributed: slow to import, only for a batch
 
     opt = options or ConvertOptions()
     out = Path(out)

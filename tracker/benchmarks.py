@@ -17,14 +17,38 @@ lens distortion; observed images are the clone's own texture rendered at a nearb
 """
 from __future__ import annotations
 
+import dataclasses
 import os
 import tempfile
 import time
 from pathlib import Path
 
+import cv2
 import numpy as np
 
+from render.camera import Camera, look_at
 from render.errors import FapcloneError
+from render.raster import rasterize
+from render.shading import View, bilinear, jacobian_error
+
+from tracker.clones.from_video import FromVideoOptions, clone_from_video
+from tracker.clones.speakers import get_clone
+from tracker.fap.codec import decode, encode
+from tracker.fap.interpret import Interpreter
+from tracker.fap.params import HEAD_FAPS, fap_matrix, stream_from_params
+from tracker.fap.stream import FapStream
+from tracker.landmarks.detect import detect_landmarks
+from tracker.landmarks.reference import reference_landmarks
+from tracker.landmarks.topology import lip_aperture
+from tracker.limits import BENCH_FRAMES, BENCH_IMAGE_EDGE, BENCH_REPEAT
+from tracker.rig.board_calibration import calibrate_rig
+from tracker.rig.calibration import DEFAULT_FOV_DEG, Calibration, read_calibration
+from tracker.rig.synth import SynthOptions, synthesize
+from tracker.rig.video import open_views, rgb_frames, video_calibration
+from tracker.tracking.accuracy import evaluate, load_groundtruth
+from tracker.tracking.agreement import agreement, face_psnr, read_transcripts, reference_agreement, tracked_aperture
+from tracker.tracking.fit import FitOptions, Fitter, State
+from tracker.tracking.track import TrackOptions, track_videos
 
 
 def bench_rig(clone, width: int, height: int, profile_deg: float = 75.0):
@@ -32,8 +56,6 @@ def bench_rig(clone, width: int, height: int, profile_deg: float = 75.0):
 
     Returns: cameras [front, profile], R_h (3, 3), t_h (3,).
     """
-    from render.camera import Camera, look_at
-
     lo, hi = clone.R0.min(0), clone.R0.max(0)
     centre = (lo + hi) / 2
     distance = 500.0
@@ -53,10 +75,6 @@ def bench_rig(clone, width: int, height: int, profile_deg: float = 75.0):
 
 def observed_images(clone, cameras, P, Rh, th, channels: int = 3):
     """Images of the clone's blended texture at P from each camera (numpy reference, blurred)."""
-    import cv2
-
-    from render.raster import rasterize
-    from render.shading import bilinear
 
     Xw = clone.vertices(P) @ Rh.T + th
     tex = clone.blended_texture(P).astype(np.float32) / 255.0
@@ -77,10 +95,6 @@ def iteration_setup(speaker="default", width: int = 320, height: int = 240, opti
     """The scene of `bench_iteration`: a Fitter at the tracker's settings (or `options`), the frame's
     pyramid and the state it is evaluated at (P = 0.5 on the first two parameters; the images show
     P + 0.2). Returns (fitter, pyramid, state)."""
-    import cv2
-
-    from tracker.clones.speakers import get_clone
-    from tracker.tracking.fit import FitOptions, Fitter, State
 
     clone = get_clone(speaker)
     cams, Rh, th = bench_rig(clone, width, height)
@@ -117,9 +131,6 @@ def bench_iteration(speaker="default", width: int = 320, height: int = 240, repe
     The scene: `bench_rig` (front + profile views with lens distortion), images of the clone's own
     blended texture at a nearby posture, blurred (`observed_images`), 8-bit as from a video.
     """
-    from render.shading import View, jacobian_error
-
-    from tracker.limits import BENCH_IMAGE_EDGE, BENCH_REPEAT
     BENCH_IMAGE_EDGE.check("width", width)
     BENCH_IMAGE_EDGE.check("height", height)
     BENCH_REPEAT.check("repeat", repeat)
@@ -159,8 +170,6 @@ def bench_iteration(speaker="default", width: int = 320, height: int = 240, repe
 def bench_stream(clone, n: int, n_faps: int = 36, fps: float = 25.0, seed: int = 0):
     """A smooth n-frame FapStream of `n_faps` FAPs: the clone's linear FAPs (strongest first) and head
     rotation from a sinusoidal P trajectory, padded if needed with eyelid/eyebrow FAPs (sinusoids)."""
-    from tracker.fap.params import HEAD_FAPS, fap_matrix, stream_from_params
-    from tracker.fap.stream import FapStream
     A = fap_matrix(clone)
     strength = np.abs(A).max(1)
     order = [int(k) + 1 for k in np.argsort(-strength) if strength[k] > 0]
@@ -190,10 +199,6 @@ def bench_fap(frames: int = 2000, quant: int = 20, speaker="default", repeat: in
     figure is the best of `repeat` runs, as wall time (`*_frames_per_s`) and as this process's
     CPU time (`*_cpu_frames_per_s`: less sensitive to a shared machine's load, `load_avg`).
     """
-    from tracker.clones.speakers import get_clone
-    from tracker.fap.codec import decode, encode
-    from tracker.fap.interpret import Interpreter
-    from tracker.limits import BENCH_FRAMES
     BENCH_FRAMES.check("frames", frames)
     c = get_clone(speaker)
     s = bench_stream(c, frames)
@@ -242,12 +247,6 @@ def bench_track(speaker="default", synth=None, options=None, monocular: bool = F
     Returns: tracking fps (wall and CPU; whole loop and steady, i.e. after the first frame), the
     first frame's time, the `tracker.tracking.accuracy` figures, the settings, the load average.
     """
-    from tracker.clones.speakers import get_clone
-    from tracker.rig.calibration import Calibration, read_calibration
-    from tracker.rig.synth import SynthOptions, synthesize
-    from tracker.tracking.accuracy import evaluate, load_groundtruth
-    from tracker.tracking.track import TrackOptions, track_videos
-
     sopt = synth or SynthOptions(seconds=10.0, noise=2 / 255)
     options = options or TrackOptions()
     clone = get_clone(speaker)
@@ -287,7 +286,6 @@ def bench_track(speaker="default", synth=None, options=None, monocular: bool = F
 # --------------------------------------------------------------- calibration
 def bench_calibrate(data, repeat: int = 3) -> dict:
     """Best-of-`repeat` time of detecting a 9×6 chessboard and calibrating leftNN/rightNN.jpg pairs."""
-    from tracker.rig.board_calibration import calibrate_rig
     data = Path(data)
     left, right = sorted(data.glob("left*.jpg")), sorted(data.glob("right*.jpg"))
     if not left or not right:
@@ -324,12 +322,6 @@ def bench_real(videos, clone=None, transcripts=None, split: bool = False, fov_de
     Returns: per clip metrics, the overall figures and the targets met.
     """
 
-    from tracker.clones.from_video import FromVideoOptions, clone_from_video
-    from tracker.clones.speakers import get_clone
-    from tracker.rig.calibration import DEFAULT_FOV_DEG
-    from tracker.rig.video import open_views, rgb_frames, video_calibration
-    from tracker.tracking.agreement import agreement, face_psnr, read_transcripts
-    from tracker.tracking.track import TrackOptions, track_videos
 
     fov = DEFAULT_FOV_DEG if fov_deg is None else fov_deg
     options = options or TrackOptions()
@@ -366,9 +358,6 @@ def bench_real(videos, clone=None, transcripts=None, split: bool = False, fov_de
         text = texts.get(name) or texts.get(Path(video).stem)
         m = agreement(c, cam, track.frames(lo, track.n_frames), track.landmarks[lo:], text, psnr)
         if reference is not None:
-            from tracker.landmarks.reference import reference_landmarks
-            from tracker.landmarks.topology import lip_aperture
-            from tracker.tracking.agreement import reference_agreement, tracked_aperture
             ref = reference_landmarks(reference, (f for n, f in rgb_frames(video) if n >= lo),
                                       on_frame=lambda d, t: report(f"{reference} {Path(video).stem}", d,
                                                                    track.n_frames - lo))
@@ -453,14 +442,6 @@ def bench_pipeline(video, clone=None, repeat: int = 5, fov_deg: float | None = N
     frames, tracking fps, whether the
     pipelined and sequential tracks are identical (they must be), the load average before and after.
     """
-    import dataclasses
-
-    from tracker.clones.from_video import FromVideoOptions, clone_from_video
-    from tracker.clones.speakers import get_clone
-    from tracker.landmarks.detect import detect_landmarks
-    from tracker.rig.calibration import DEFAULT_FOV_DEG
-    from tracker.rig.video import video_calibration
-    from tracker.tracking.track import TrackOptions, track_videos
 
     if repeat < 1:
         raise FapcloneError(f"--repeat must be >= 1, got {repeat}")

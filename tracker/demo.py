@@ -22,13 +22,32 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import cv2
 import numpy as np
 
+from render.camera import scaled_camera
+from render.clone import save
 from render.errors import FapcloneError
 from render.files import Outputs, write_json
+from render.overlay import overlay_frame, side_by_side
 
+from tracker.batch import write_fap_files
+from tracker.clones.from_video import FromVideoOptions, clone_from_video
+from tracker.clones.speakers import get_clone
+from tracker.experiments import CURVES, closures_of, load_params, run_cross_clone, run_rate_distortion
+from tracker.fap.codec import decode
+from tracker.fap.fapfile import write_fap
+from tracker.fap.interpret import Interpreter
+from tracker.fap.params import head_rotation, realised_faps
+from tracker.fap.psnr import fap_psnr
+from tracker.rig.calibration import DEFAULT_FOV_DEG, load_calibration
+from tracker.rig.synth import SynthOptions, rig, synthesize
+from tracker.rig.video import VideoWriter, rgb_frames, source_audio, video_calibration
+from tracker.tracking.accuracy import evaluate
+from tracker.tracking.agreement import agreement, face_psnr, read_transcripts
 from tracker.tracking.sequence import Track, TrackRun
 from tracker.tracking.status import Status
+from tracker.tracking.track import TrackOptions, save_track, track_videos
 
 
 class _Steps:
@@ -60,14 +79,12 @@ MODEL_AWARE_CURVES = ("best8_rate",)
 SIDE_BY_SIDE_MAX_HEIGHT = 720
 
 def synth_step(clone, out: Path, seconds: float, seed: int, on_frame=None) -> dict:
-    from tracker.rig.synth import SynthOptions, synthesize
     return synthesize(clone, out, SynthOptions(seconds=seconds, seed=seed), speaker="default",
                       on_frame=on_frame)
 
 
 def track_step(clone, rec: Path, out: Path, on_frame=None) -> TrackRun:
     """Track the recording's two views; write track.npz/.csv; returns the TrackRun."""
-    from tracker.tracking.track import save_track, track_videos
     track = track_videos(clone, rec / "calib.json", [str(rec / "view0.mp4"), str(rec / "view1.mp4")],
                          on_frame=on_frame)
     save_track(out / "track.npz", track, csv=out / "track.csv")
@@ -76,7 +93,6 @@ def track_step(clone, rec: Path, out: Path, on_frame=None) -> TrackRun:
 
 def accuracy_step(clone, track: Track, rec: Path) -> dict:
     """Tracking accuracy against the recording's ground truth (tracker.tracking.accuracy)."""
-    from tracker.tracking.accuracy import evaluate
     return evaluate(clone, track, rec / "groundtruth.npz")
 
 
@@ -96,7 +112,6 @@ def _written(out: Path) -> list[str]:
 def placed_like(src, dst, camera, translation: np.ndarray) -> np.ndarray:
     """(F, 3) translations placing clone `dst` as `src` was placed by `translation` (F, 3): dst's
     own rig framing (its face centre in front of camera 0) plus src's offset from its framing."""
-    from tracker.rig.synth import rig
     _, _, t_src = rig(src, camera.width, camera.height)
     _, _, t_dst = rig(dst, camera.width, camera.height)
     return t_dst + (np.asarray(translation) - t_src)
@@ -104,15 +119,12 @@ def placed_like(src, dst, camera, translation: np.ndarray) -> np.ndarray:
 
 def _frames(path: Path):
     """The RGB frames of a video, in order (tracker.rig.video.rgb_frames)."""
-    from tracker.rig.video import rgb_frames
     return (f for _, f in rgb_frames(path))
 
 
 def videos_step(default, other, rec: Path, out: Path, track: Track, P_def, P_oth, rot_dec, fps: float,
                 on_progress=None) -> None:
     """side_by_side.mp4 (view 0 | default reconstructed | other) and overlay.mp4 (model on both views)."""
-    from tracker.rig.calibration import load_calibration
-    from tracker.rig.video import source_audio
     cams = load_calibration(rec / "calib.json")
     views = zip(_frames(rec / "view0.mp4"), _frames(rec / "view1.mp4"))
     write_videos(default, other, cams, views, out, track, P_def, P_oth, rot_dec, fps, on_progress=on_progress,
@@ -133,12 +145,8 @@ def write_videos(clone, other, cams, views, out: Path, track: Track, P_self, P_o
         audio: the source's sound (`tracker.rig.video.Audio`, from the first frame on) carried by
             both videos, or None (a synthetic recording has none).
     """
-    import cv2
+    from render.gl import Renderer  # OpenGL (pyrender): loaded only to render
 
-    from render.gl import Renderer
-    from render.overlay import overlay_frame, side_by_side
-
-    from tracker.rig.video import VideoWriter
 
     cam = cams[0]
     trans_o = placed_like(clone, other, cam, track.translation)
@@ -146,7 +154,6 @@ def write_videos(clone, other, cams, views, out: Path, track: Track, P_self, P_o
     # 5764-pixel-wide video that common players refuse (and rendering them would dominate the demo)
     scale = min(1.0, SIDE_BY_SIDE_MAX_HEIGHT / cam.height)
     if scale < 1.0:
-        from render.camera import scaled_camera
         cam = scaled_camera(cam, scale)
     F = len(P_self)
     # one GL context at a time (pyrender's EGL platform terminates the display on delete): the
@@ -210,12 +217,6 @@ class Coded:
 def code_step(clone, track: Track, fps: float, out: Path, quant: int, interpreters) -> Coded:
     """speech.fap (the realised speech FAPs + head rotation 48–50), speech.fba (fap_quant `quant`,
     an I plane a second), decoded and interpreted (eq. 2) by each clone of `interpreters` (`Coded`)."""
-    from tracker.batch import write_fap_files
-    from tracker.fap.codec import decode
-    from tracker.fap.params import head_rotation
-    from tracker.fap.fapfile import write_fap
-    from tracker.fap.interpret import Interpreter
-
     files = write_fap_files(clone, track.P, track.rotation, fps, out, "speech", quant)
     stream, enc, faps = files.stream, files.encoded, files.faps
     dec = decode(files.fba.read_bytes()).stream
@@ -247,11 +248,6 @@ def run_demo(out: Path, seconds: float, seed: int = 0, quant: int = 1, on_step=N
 
 def _run_demo(out: Path, final: Path, seconds: float, seed: int, quant: int, on_step, on_progress) -> dict:
     """run_demo's steps, writing into the staging folder `out` (`final`: the folder's name to report)."""
-    from tracker.clones.speakers import get_clone
-    from tracker.experiments import CURVES, closures_of, load_params, run_cross_clone, run_rate_distortion
-    from tracker.fap.params import realised_faps
-    from tracker.fap.psnr import fap_psnr
-
     step = _Steps(on_step)
     report = on_progress or (lambda stage, done, total: None)
     stage = lambda name: (lambda done, total: report(name, done, total))  # noqa: E731
@@ -330,17 +326,8 @@ def run_real_demo(video, out: Path, quant: int = 1, fov_deg: float | None = None
 def _run_real_demo(video, out: Path, final: Path, quant, fov_deg, landmarker, transcripts, other_name,
                    on_step, on_progress) -> dict:
     """run_real_demo's steps, writing into the staging folder `out` (`final`: the name to report)."""
-    from render.clone import save
-    from render.gl import Lighting
+    from render.gl import Lighting  # OpenGL (pyrender): loaded only to render
 
-    from tracker.clones.from_video import FromVideoOptions, clone_from_video
-    from tracker.clones.speakers import get_clone
-    from tracker.fap.params import realised_faps
-    from tracker.fap.psnr import fap_psnr
-    from tracker.rig.calibration import DEFAULT_FOV_DEG
-    from tracker.rig.video import video_calibration
-    from tracker.tracking.agreement import agreement, face_psnr, read_transcripts
-    from tracker.tracking.track import TrackOptions, track_videos
 
     video = Path(video)
     fov = DEFAULT_FOV_DEG if fov_deg is None else fov_deg
@@ -367,7 +354,6 @@ def _run_real_demo(video, out: Path, final: Path, quant, fov_deg, landmarker, tr
                 "interpreted_db": round(fap_psnr(coded.stream, coded.interpreted, speech)[0], 3)}
     unlit = Lighting(ambient=1.0, diffuse=0.0)
     with step("videos"):
-        from tracker.rig.video import source_audio
         sound = source_audio(video, fps=fps, warn=True)
         write_videos(clone, other, cal.cameras, ((f,) for f in _frames(video)), out, track,
                      coded.P[clone.name], coded.P[other.name], coded.rot_dec, fps, lighting=unlit,

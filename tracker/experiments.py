@@ -33,14 +33,14 @@ from pathlib import Path
 
 import numpy as np
 
+from render.errors import FapcloneError
 from render.files import atomic_write, write_json
 from render.overlay import side_by_side
-from render.errors import FapcloneError
 
 from tracker.fap.codec import adaptive_bits, decode, encode, encode_segments
-from tracker.fap.params import fap_matrix, realised_faps, stream_from_params
 from tracker.fap.interpret import Interpreter
 from tracker.fap.model_coding import MAX_SKIP, ModelOptions, encode_model, encode_model_rates
+from tracker.fap.params import fap_matrix, realised_faps, stream_from_params
 from tracker.fap.psnr import fap_psnr, psnr_arrays
 from tracker.fap.smoothing import Decoder, interpret_decoded
 from tracker.fap.tables import FAPS, LIP_FAPS, PAPER_8_FAPS
@@ -505,9 +505,9 @@ _SMALL = ("subset8", "subset6", "subset8_plain", "subset8_smoother", "model8", "
 def plot_rate_distortion(result: dict, path) -> Path:
     """PNG like the paper's Fig. 7: FAP PSNR (dB) vs bit rate (kbit/s), one line per curve; with
     the issue-14 curves, two panels (all realised FAPs coded | 8 or 6 coded)."""
-    import matplotlib
+    import matplotlib  # matplotlib: slow to import, only to plot
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # matplotlib: slow to import, only to plot
 
     labels = curve_labels(result)
     names = list(result["curves"])
@@ -615,9 +615,9 @@ def render_row(clone, P_frames: np.ndarray, width: int = 240, height: int = 180)
 
 def plot_cross_clone(result: dict, clones, frames: list[int], path, fps: float = 25.0) -> Path:
     """PNG like the paper's Fig. 6: each clone (rows) at the same frames (columns), front | profile."""
-    import matplotlib
+    import matplotlib  # matplotlib: slow to import, only to plot
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # matplotlib: slow to import, only to plot
 
     rows = [render_row(c, result["clones"][c.name]["P"][frames]) for c in clones]
     closures = set(result["closure_frames"])

@@ -17,6 +17,11 @@ import numpy as np
 from render.errors import FapcloneError
 from render.gltf import Animation, CameraInfo, write_glb
 
+from tracker.fap.interpret import Interpreter
+from tracker.fap.io import read_stream
+from tracker.fap.params import head_rotation
+from tracker.playback import load_sequence
+
 
 @dataclass(frozen=True)
 class ExportSummary:
@@ -47,12 +52,8 @@ def load_animation(clone, source, kind: str | None = None, fps: float | None = N
         raise FapcloneError(f"animation source not found: {source}")
     kind = kind or {".fap": "fap", ".fba": "fba"}.get(p.suffix.lower(), "track")
     if kind == "track":
-        from tracker.playback import load_sequence
         seq = load_sequence(p, clone)
         return Animation(seq.P, fps or seq.fps, seq.rotation, seq.translation, name=p.stem), kind
-    from tracker.fap.params import head_rotation
-    from tracker.fap.interpret import Interpreter
-    from tracker.fap.io import read_stream
 
     stream, notes = read_stream(p)
     for note in notes:

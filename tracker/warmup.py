@@ -18,6 +18,8 @@ import tempfile
 import time
 from pathlib import Path
 
+from tracker.demo import run_demo
+
 #: Seconds of the warm-up recording (long enough to reach every stage of the demo).
 WARMUP_SECONDS = 1.0
 
@@ -25,8 +27,6 @@ WARMUP_SECONDS = 1.0
 def warm_up(on_step=None) -> float:
     """Run the demo recipe once on a short recording in a temporary folder; returns the seconds
     it took. on_step(name) is called as each stage starts."""
-    from tracker.demo import run_demo
-
     t0 = time.perf_counter()
     tmp = Path(tempfile.mkdtemp(prefix="fapclone-warmup-"))
     try:

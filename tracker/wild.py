@@ -34,11 +34,19 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import cv2
 import numpy as np
 
+from render.camera import Camera, look_at, so3_exp, so3_log
 from render.errors import FapcloneError
 
+from tracker.clones.from_video import FromVideoOptions, clone_from_video
+from tracker.landmarks.topology import INNER_LIP_LOWER, INNER_LIP_UPPER
+from tracker.rig.calibration import Calibration, pinhole_camera
+from tracker.rig.video import VideoWriter, video_calibration
+from tracker.tracking.agreement import tracked_aperture
 from tracker.tracking.status import STATUS_NAMES, Status
+from tracker.tracking.track import TrackOptions, track_videos
 
 #: An `ok` frame whose aperture error exceeds this is wrong (mm).
 WRONG_GAP_MM = 2.0
@@ -104,8 +112,6 @@ def degrade(rgb: np.ndarray, condition: str, mouth, rng, occluded: bool) -> np.n
     """The condition's image degradation of an (H, W, 3) uint8 RGB frame.
 
     mouth: ((x, y) centre, width) of the mouth in pixels (FPs 2.2/2.3 and the corners 8.3/8.4)."""
-    import cv2
-
     img = rgb
     (cx, cy), mw = mouth
     if condition in ("occluder", "hand") and occluded:
@@ -140,7 +146,6 @@ def degrade(rgb: np.ndarray, condition: str, mouth, rng, occluded: bool) -> np.n
 
 
 def _background(opt: WildOptions) -> np.ndarray:
-    import cv2
     path = opt.background
     if path is None:
         cands = sorted((Path(opt.clip).resolve().parent.parent / "calib").glob("**/left*.jpg"))
@@ -163,8 +168,6 @@ def condition_size(name: str) -> tuple[int, int]:
 def rig(name: str, size, head_t: np.ndarray, profile_deg: float):
     """The condition's cameras: camera 0 (the world) a pinhole of `size`; with two views also a
     profile camera at `profile_deg` round the head position `head_t`, looking at it."""
-    from render.camera import Camera, look_at
-    from tracker.rig.calibration import Calibration, pinhole_camera
     c0 = pinhole_camera(size, FOV_DEG, name="front")
     cams = [c0]
     sides = {"two_views": (1.0,), "three_views": (1.0, -1.0)}.get(name.rsplit("_", 1)[0], ())
@@ -207,11 +210,7 @@ def _angles(name: str, n: int):
 def play_condition(clone, name: str, speech: dict, opt: WildOptions, folder: Path, background) -> dict:
     """Render one condition's video(s) into `folder`: returns the ground truth (P, rotation,
     translation (F, 3)), the bin quantity, the occluded frames and the calibration."""
-    import cv2
-
-    from render.camera import so3_exp, so3_log
-    from render.gl import Renderer
-    from tracker.rig.video import VideoWriter
+    from render.gl import Renderer  # OpenGL (pyrender): loaded only to render
 
     n = condition_frames(name, opt)
     size = condition_size(name)
@@ -256,9 +255,6 @@ def detector_aperture_error(clone, camera, truth: dict, landmarks) -> np.ndarray
     2.2–2.3 projected), in the image plane, in mm at the mouth's true depth (pixels × z / f); NaN
     without a face. The detector's accuracy on the same frames, for comparison with the tracker's
     (which is 3D: the lips' depth difference is invisible to a 2D gap)."""
-    from render.camera import so3_exp
-    from tracker.landmarks.topology import INNER_LIP_LOWER, INNER_LIP_UPPER
-
     lm = np.asarray(landmarks, np.float64)
     i22, i23 = clone.fp_index("2.2"), clone.fp_index("2.3")
     out = np.full(len(lm), np.nan)
@@ -276,8 +272,6 @@ def score(clone, truth: dict, track, edges, camera=None) -> list[dict]:
     mean over all frames), `ok_wrong` (`WRONG_GAP_MM`); with `camera` (view 0) and the track's
     landmarks also the detector's own aperture error (`detector_aperture_error`, median over the
     bin's frames with a face)."""
-    from tracker.tracking.agreement import tracked_aperture
-
     det = None
     if camera is not None and track.landmarks is not None:
         det = detector_aperture_error(clone, camera, truth, track.landmarks)
@@ -319,11 +313,6 @@ def score(clone, truth: dict, track, edges, camera=None) -> list[dict]:
 def bench_wild(opt: WildOptions, on_progress=None) -> dict:
     """The recipe of the module docstring. Returns {"clip", "clone", "conditions": {name: {"bins": […],
     "views", "size", "tracking_fps"}}, "ok_wrong" (all conditions), the settings, the load}."""
-    from render.camera import so3_exp
-    from tracker.clones.from_video import FromVideoOptions, clone_from_video
-    from tracker.rig.video import video_calibration
-    from tracker.tracking.track import TrackOptions, track_videos
-
     unknown = [c for c in opt.conditions if c not in CONDITIONS]
     if unknown:
         raise FapcloneError(f"unknown condition(s) {', '.join(unknown)} (known: {', '.join(CONDITIONS)})")

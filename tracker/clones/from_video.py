@@ -50,11 +50,15 @@ from render.errors import FapcloneError
 
 from tracker.clones.build import PARAM_MEANINGS, PARAM_NAMES, guided_pca, similarity
 from tracker.clones.face_mesh import ATLAS, build_face_mesh
+from tracker.clones.video_texture import fill_texture, mirror_texels, sample_view, texel_map
+from tracker.landmarks.detect import Landmarker, detect_landmarks, resolve_model
 from tracker.landmarks.topology import (CHIN, FACE_OVAL, INNER_LIP_LOWER, INNER_LIP_UPPER, LEFT_IRIS,
                                         LIPS, LOWER_LIP, N_LANDMARKS, RIGHT_IRIS, STATIC, UPPER_LIP,
                                         canonical_face, interocular_px, lip_aperture)
-from tracker.clones.video_texture import fill_texture, mirror_texels, sample_view, texel_map
+from tracker.limits import IOD_MM, parameter_error
+from tracker.rig.calibration import pinhole_camera
 from tracker.rig.video import rgb_frames
+from tracker.tracking.landmark_fit import contact_landmarks, fit_landmarks, landmark_model, pnp_pose
 
 KEYS = ("a", "afa", "upu")
 MOBILE_MM = 0.05
@@ -139,8 +143,6 @@ def clone_from_video(videos, name: str | None = None, options: FromVideoOptions 
         (clone, report): the report gives the variance explained per parameter, the noise floor,
         the key frames, the texture sources and the timings.
     """
-    from tracker.landmarks.detect import Landmarker, detect_landmarks, resolve_model
-
     opt = options or FromVideoOptions()
     videos = [str(v) for v in ([videos] if isinstance(videos, (str, Path)) else videos)]
     if not videos:
@@ -236,7 +238,6 @@ def atlas_size(tracks, refs) -> int:
 
 
 def _camera(track, fov_deg):
-    from tracker.rig.calibration import pinhole_camera
     return pinhole_camera(track.size, fov_deg)
 
 
@@ -261,7 +262,6 @@ def _check_frame_range(tracks, refs, opt: FromVideoOptions, videos) -> None:
     """A frame range past every video's end is a parameter error (not an empty capture); too few
     usable frames is said before the capture is built."""
     if opt.frames is not None and all(opt.frames[0] >= tr.n_frames for tr in tracks):
-        from tracker.limits import parameter_error
         n = max(tr.n_frames for tr in tracks)
         raise parameter_error("frames", f"{opt.frames[0]}:{opt.frames[1]} starts after the last frame "
                                         f"({n} frames in {', '.join(videos)})", FromVideoError)
@@ -367,7 +367,7 @@ def lip_contact(model, params=CONTACT_PARAMS, contact_mm: float = CONTACT_MM, pr
         (model, report): report has the gaps before and after (mm), δ and `reached` (False: the
         constraints could not be met; the best shift is kept when it improves on the frame).
     """
-    from scipy.optimize import minimize
+    from scipy.optimize import minimize  # scipy's subpackages: slow to import, only here
 
     n = model.R0.shape[0]
     M3 = model.M.reshape(n, 3, -1)
@@ -407,7 +407,6 @@ def lip_contact(model, params=CONTACT_PARAMS, contact_mm: float = CONTACT_MM, pr
 
 
 def _iod_scale(points: np.ndarray, iod_mm: float) -> float:
-    from tracker.limits import IOD_MM
     IOD_MM.check("iod_mm", iod_mm, FromVideoError)
     d = np.linalg.norm(points[:, LEFT_IRIS] - points[:, RIGHT_IRIS], axis=-1)
     return iod_mm / float(np.median(d))
@@ -464,8 +463,6 @@ def fit_frames(clone: Clone, tracks, refs, cameras, on_frame=None) -> list:
     """Step 6: the landmark fit of every usable frame (warm-started along each video); where the
     detector calls the lips closed, its inner-lip points are brought to contact first
     (`landmark_fit.contact_landmarks`), so the closed-lip texture is sampled on closed geometry."""
-    from tracker.tracking.landmark_fit import contact_landmarks, fit_landmarks, landmark_model, pnp_pose
-
     model = landmark_model(clone)
     out = []
     prev = None

@@ -7,6 +7,7 @@ the guided PCA builder, plus three painted key textures. Clones are deterministi
 """
 from __future__ import annotations
 
+import hashlib
 import os
 from dataclasses import asdict
 from pathlib import Path
@@ -16,10 +17,11 @@ import numpy as np
 from render import clone as clone_file
 from render.clone import Clone
 from render.errors import FapcloneError
+
 from tracker.clones.articulation import Articulator, Style, capture_session
 from tracker.clones.build import PARAM_MEANINGS, PARAM_NAMES, Model, guided_pca
 from tracker.clones.head import SKIN, HeadMesh, Morphology, build_head
-from tracker.clones.paint import KEYS, paint_textures
+from tracker.clones.paint import KEYS, _noise, paint_textures
 
 SPEAKER_VERSION = 1
 #: Norm (mm per unit of every parameter) above which a row of M is articulation, not noise.
@@ -46,7 +48,6 @@ def cache_dir() -> Path:
 
 def _code_key() -> str:
     """Hash of the modules that generate a speaker: a cached clone is rebuilt when they change."""
-    import hashlib
     here = Path(__file__).resolve().parent
     h = hashlib.sha1()
     for name in ("head.py", "articulation.py", "paint.py", "build.py", "speakers.py"):
@@ -118,7 +119,7 @@ def clone_from_model(name: str, model: Model, head: HeadMesh, textures: np.ndarr
 
 def mirror_partners(X: np.ndarray) -> np.ndarray:
     """(V,) index of each vertex's mirror image (x → −x) in a symmetric mesh (itself if none)."""
-    from scipy.spatial import cKDTree
+    from scipy.spatial import cKDTree  # scipy's subpackages: slow to import, only here
     d, j = cKDTree(X).query(X * np.array([-1.0, 1.0, 1.0]))
     return np.where(d < 1e-6, j, np.arange(len(X)))
 
@@ -171,8 +172,7 @@ def generic_clone(name: str, model: Model, faces: np.ndarray | None) -> Clone:
     The mesh is the capture's `faces` (or a Delaunay triangulation of the frontal projection), the
     texture map a frontal planar projection with a neutral painted skin, no feature points.
     """
-    from scipy.spatial import Delaunay
-    from tracker.clones.paint import _noise
+    from scipy.spatial import Delaunay  # scipy's subpackages: slow to import, only here
 
     X = model.R0
     if faces is None:

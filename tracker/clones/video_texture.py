@@ -117,7 +117,7 @@ def sample_view(clone: Clone, tmap: TexelMap, camera: Camera, P, R, t, frame_rgb
 def mirror_texels(clone: Clone, tmap: TexelMap) -> tuple[np.ndarray, np.ndarray]:
     """For every covered texel, the texel of its left/right mirror surface point (x → −x on the
     neutral mesh, nearest surface point's UV): (ys, xs) index arrays, −1 where none."""
-    from scipy.spatial import cKDTree
+    from scipy.spatial import cKDTree  # scipy's subpackages: slow to import, only here
 
     H, W = tmap.tri.shape
     ys, xs = np.nonzero(tmap.covered)

@@ -49,6 +49,8 @@ from .interpret import Interpreter
 from .stream import FapStream
 from .tables import FAPS, N_FAPS
 
+from tracker.limits import MAX_SKIP as MAX_SKIP_LIMIT
+
 _QP = np.array([f.qp for f in FAPS], np.int64)
 #: Above this many coded FAPs the 2^K corner search becomes coordinate descent.
 MAX_CORNER_FAPS = 10
@@ -91,8 +93,7 @@ class ModelOptions:
             raise ModelCodingError(f"fap_quant must be 1..31 for the model-aware encoder, got {self.quant}")
         if self.intra_period < 0:
             raise ModelCodingError("intra period must be >= 0")
-        from tracker.limits import MAX_SKIP
-        MAX_SKIP.check("max_skip", self.max_skip, ModelCodingError)
+        MAX_SKIP_LIMIT.check("max_skip", self.max_skip, ModelCodingError)
         if not self.skip_weight >= 0:
             raise ModelCodingError(f"skip weight must be >= 0, got {self.skip_weight}")
         if self.fill not in FILLS:

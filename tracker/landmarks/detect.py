@@ -25,12 +25,16 @@ import hashlib
 import io
 import json
 import os
+import queue
+import sys
 import tempfile
+import threading
 import urllib.request
 import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 from render.errors import FapcloneError
@@ -38,6 +42,7 @@ from render.files import atomic_write, numeric_array, positive_number, read_npz
 
 from tracker.landmarks.topology import LEFT_EYE_UPPER, N_LANDMARKS, OUTER_LIP_LOWER, RIGHT_EYE_UPPER
 from tracker.limits import parameter_error
+from tracker.rig.video import open_views
 
 MODEL_ENV = "FAPCLONE_LANDMARKER"
 MODEL_NAME = "face_landmarker.task"
@@ -119,7 +124,6 @@ def _cache_file(path: Path, data: bytes) -> None:
 @contextlib.contextmanager
 def _quiet_fd2():
     """Send file descriptor 2 to /dev/null (MediaPipe's C++ logs bypass sys.stderr)."""
-    import sys
     try:
         sys.stderr.flush()
         saved = os.dup(2)
@@ -138,9 +142,9 @@ def _quiet_fd2():
 
 def _import_mediapipe():
     try:
-        import mediapipe as mp
-        from mediapipe.tasks.python import vision
-        from mediapipe.tasks.python.core.base_options import BaseOptions
+        import mediapipe as mp  # mediapipe: slow to import, only to detect landmarks
+        from mediapipe.tasks.python import vision  # mediapipe: slow to import, only to detect landmarks
+        from mediapipe.tasks.python.core.base_options import BaseOptions  # mediapipe: slow to import, only to detect landmarks
     except ImportError as e:
         raise LandmarkError(f"mediapipe is not installed ({e}): pip install --no-deps mediapipe==1.2.2 "
                             "certifi (see the README)") from None
@@ -272,8 +276,6 @@ def detect_landmarks(video, model=None, on_frame=None, landmarker: Landmarker | 
         LandmarkError / VideoError on an unusable model or video; LandmarkError when no frame has
         a face.
     """
-    from tracker.rig.video import open_views
-
     own = landmarker is None
     lm = Landmarker(model) if own else landmarker
     rows_p, rows_b, rows_m, det, nf = [], [], [], [], []
@@ -283,7 +285,6 @@ def detect_landmarks(video, model=None, on_frame=None, landmarker: Landmarker | 
             fps = float(mv.fps)
             size = tuple(mv.sizes[0])
             total = mv.frame_count if mv.frame_count and mv.frame_count > 0 else None
-            import cv2
             for n, (bgr,) in enumerate(mv):
                 faces = lm.detect(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), int(round(1000.0 * n / fps)))
                 faces = [f for f in faces if upright(f[0])]
@@ -394,9 +395,6 @@ class DetectAhead:
     _END = object()
 
     def __init__(self, frames, landmarker, views, fps: float = 25.0, depth: int = 4):
-        import queue
-        import threading
-
         self._frames = frames
         self._lm = landmarker
         self._views = tuple(views)
@@ -408,7 +406,6 @@ class DetectAhead:
         self._thread.start()
 
     def _put(self, item) -> bool:
-        import queue
         while not self._stop.is_set():
             try:
                 self._queue.put(item, timeout=0.1)
@@ -418,7 +415,6 @@ class DetectAhead:
         return False
 
     def _run(self) -> None:
-        import cv2
         try:
             for n, images in enumerate(self._frames):
                 if self._stop.is_set():
@@ -449,7 +445,6 @@ class DetectAhead:
         return self._pending.pop(0)
 
     def close(self) -> None:
-        import queue
         self._stop.set()
         while self._thread.is_alive():
             try:

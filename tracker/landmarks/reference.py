@@ -11,7 +11,9 @@ midpoints 62 (upper) and 66 (lower).
 """
 from __future__ import annotations
 
+import importlib.util
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
@@ -30,9 +32,6 @@ MISSING = ("--reference dlib needs the [eval] extra: pip install dlib-bin face-r
 def predictor_path() -> str:
     """Path of dlib's 68-point model shipped by face-recognition-models, or FapcloneError. The package
     is located, not imported: its `__init__` needs `pkg_resources`, gone from setuptools ≥ 81."""
-    import importlib.util
-    from pathlib import Path
-
     spec = importlib.util.find_spec("face_recognition_models")
     if spec is None or not spec.submodule_search_locations:
         raise FapcloneError(MISSING)
@@ -69,7 +68,7 @@ class Dlib68:
     def __init__(self):
         path = predictor_path()
         try:
-            import dlib
+            import dlib  # optional (dlib): only for the dlib reference
         except ImportError:
             raise FapcloneError(MISSING) from None
         self._dlib = dlib

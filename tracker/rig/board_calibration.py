@@ -31,6 +31,7 @@ from typing import Callable
 
 import cv2
 import numpy as np
+from PIL import Image
 
 from render.camera import Camera
 from render.files import atomic_write
@@ -614,12 +615,11 @@ def write_board_image(board: Board | str, path, dpi: float = 300.0, margin_mm: f
     img = board.image(dpi / 25.4, margin_mm)
     suffix = path.suffix.lower()
     if suffix == ".png":
-        from PIL import Image
         atomic_write(path, lambda f: Image.fromarray(img).save(f, format="PNG", dpi=(dpi, dpi)))
     elif suffix == ".pdf":
-        import matplotlib
+        import matplotlib  # matplotlib: slow to import, only to plot
         matplotlib.use("Agg")
-        from matplotlib.figure import Figure
+        from matplotlib.figure import Figure  # matplotlib: slow to import, only to plot
         w_mm, h_mm = (s + 2 * margin_mm for s in board.size_mm)
         fig = Figure(figsize=(w_mm / 25.4, h_mm / 25.4))
         ax = fig.add_axes((0, 0, 1, 1))

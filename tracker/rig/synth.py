@@ -35,8 +35,12 @@ import numpy as np
 
 from render.camera import Camera, look_at, so3_exp, so3_log_continuous
 from render.clone import Clone, face_box  # noqa: F401 - face_box: re-exported for older callers
-from render.files import Outputs, atomic_write
 from render.errors import FapcloneError
+from render.files import Outputs, atomic_write
+from render.overlay import pose_points, side_by_side
+
+from tracker.rig.calibration import save_calibration
+from tracker.rig.video import VideoWriter
 
 #: Letters that make a viseme label a bilabial (held closure).
 BILABIAL_LETTERS = ("p", "b", "m")
@@ -221,7 +225,7 @@ def rig(clone: Clone, width: int = 320, height: int = 240, distance: float = 600
         cameras: [front, profile]; rotation: (3,) base axis-angle model → world (facing camera 0);
         translation: (3,) base translation putting the face-box centre at (0, 0, distance).
     """
-    from render.gl import FACING_ROTATION
+    from render.gl import FACING_ROTATION  # OpenGL (pyrender): loaded only to render
 
     centre, size = face_box(clone)
     f = min(width * distance / (size[0] + 2 * margin_mm), height * distance / (size[1] + 2 * margin_mm),
@@ -297,8 +301,6 @@ def write_groundtruth(path: Path, clone: Clone, rec: Recording, opt: SynthOption
     `phone_frames` (N, 2) first/last frame, `points` (F, Vm, 3) float32 world positions of the
     mobile vertices `point_index` (Vm,) (omitted above MAX_POINT_VALUES values: they are
     pose(clone.vertices(P)) anyway), and `meta` (JSON: speaker, clone name, options)."""
-    from render.overlay import pose_points
-
     idx = np.flatnonzero(clone.mobile)
     arrays = dict(P=rec.P, rotation=rec.rotation, translation=rec.translation, fps=np.float64(opt.fps),
                   gain=rec.gain, blackout=rec.blackout,
@@ -328,9 +330,7 @@ def synthesize(clone: Clone, out_dir, opt: SynthOptions, speaker: str = "", on_f
     Returns:
         a summary dict (frames, fps, seconds_spent, frames_per_second, files).
     """
-    from render.gl import Renderer
-    from tracker.rig.calibration import save_calibration
-    from tracker.rig.video import VideoWriter
+    from render.gl import Renderer  # OpenGL (pyrender): loaded only to render
 
     out = Path(out_dir)
     if out.exists() and not out.is_dir():
@@ -365,8 +365,7 @@ def synthesize(clone: Clone, out_dir, opt: SynthOptions, speaker: str = "", on_f
 def preview(clone: Clone, P=None, width: int = 320, height: int = 240, labels: bool = True) -> np.ndarray:
     """(height, 2·width + 2, 3) uint8 RGB: lit renders of the clone at P (neutral if None) in the
     synthetic rig's front and profile views, side by side."""
-    from render.gl import Renderer
-    from render.overlay import side_by_side
+    from render.gl import Renderer  # OpenGL (pyrender): loaded only to render
 
     P = np.zeros(clone.n_params) if P is None else P
     cams, rot, trans = rig(clone, width, height)

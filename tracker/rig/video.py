@@ -22,8 +22,10 @@ import errno
 import glob
 import os
 import re
+import tempfile
 import warnings
 from dataclasses import dataclass
+from fractions import Fraction
 from pathlib import Path
 
 import cv2
@@ -434,7 +436,7 @@ class Audio:
 
 
 def _av():
-    import av
+    import av  # PyAV: slow to import, only to read/write media
     return av
 
 
@@ -571,8 +573,6 @@ def mux_audio(video, audio: Audio, output, frames: int, fps: float) -> None:
 
     Raises VideoError (unreadable audio source) or the OSError / av.FFmpegError of the writing.
     """
-    from fractions import Fraction
-
     av = _av()
     samples, rate = decode_audio(audio.path, audio.start, frames / fps)
     layout = "mono" if samples.shape[0] == 1 else "stereo"
@@ -723,8 +723,6 @@ class VideoWriter:
 
     def _add_audio(self) -> None:
         """Mux `self.audio` into the temporary file (through a second temporary file beside it)."""
-        import tempfile
-
         av = _av()
         fd, name = tempfile.mkstemp(prefix=f".{self.path.name[:64]}.", suffix=".partial.audio" + self._tmp.suffix,
                                     dir=self._tmp.parent)

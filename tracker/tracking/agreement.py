@@ -21,13 +21,19 @@ import csv
 import re
 from pathlib import Path
 
+import cv2
 import numpy as np
 
+from render.camera import so3_exp
 from render.clone import PARTS, Clone
 from render.errors import FapcloneError
+from render.raster import rasterize
 
 from tracker.landmarks.topology import lip_aperture
+from tracker.tracking.fit import State
+from tracker.tracking.real import region_nme
 from tracker.tracking.sequence import POSE_ARRAYS, Track
+from tracker.tracking.status import Status
 
 #: A closure: the tracked inner-lip aperture under this fraction of the clip's 95th percentile
 #: (or 1.5 mm, whichever is larger) for at least one frame.
@@ -116,11 +122,7 @@ def face_psnr(clone: Clone, camera, track: Track, frames, renderer=None) -> np.n
 
     frames: iterable of (H, W, 3) uint8 RGB frames of `camera`, in track order.
     """
-    import cv2
-
-    from render.camera import so3_exp
-    from render.gl import Lighting, Renderer
-    from render.raster import rasterize
+    from render.gl import Lighting, Renderer  # OpenGL (pyrender): loaded only to render
 
     track = Track.of(track, require=POSE_ARRAYS)
     face = np.isin(clone.part, [PARTS.index("skin")])
@@ -161,11 +163,6 @@ def agreement(clone: Clone, camera, track: Track, landmarks: np.ndarray, transcr
         track: a Track (`track_videos`' `.track`); landmarks: (F, 478, 3) detector landmarks of view 0.
         transcript: the sentence (for the closures), psnr: `face_psnr`'s output.
     """
-    from tracker.tracking.real import region_nme
-    from tracker.tracking.fit import State
-    from render.camera import so3_exp
-    from tracker.tracking.status import Status
-
     track = Track.of(track, require=POSE_ARRAYS)
     P = track.P
     lm = np.asarray(landmarks, np.float64)

@@ -11,6 +11,8 @@ import io
 from dataclasses import dataclass
 from fractions import Fraction
 
+import numpy as np
+
 from render.errors import FapcloneError
 
 
@@ -30,7 +32,7 @@ def transcode_webm(path, max_frames: int | None = None, crf: int = 32) -> WebmVi
 
     max_frames: stop after this many video frames (the track's length).
     """
-    import av
+    import av  # PyAV: slow to import, only to read/write media
 
     try:
         src = av.open(str(path))
@@ -95,8 +97,7 @@ def transcode_webm(path, max_frames: int | None = None, crf: int = 32) -> WebmVi
 def _mux_audio(out, stream, frame, time, t0, end, samples) -> int:
     """Mux one resampled audio frame at its time relative to the first video frame (the part
     before t = 0 and after the last video frame dropped); returns the samples written so far."""
-    import av
-    import numpy as np
+    import av  # PyAV: slow to import, only to read/write media
 
     rate = 48000
     start = samples if time is None else int(round((time - t0) * rate))

@@ -15,6 +15,8 @@ from pathlib import Path
 
 from render.errors import FapcloneError
 
+from tracker.viewer.three import node_modules
+
 _SCRIPTS = Path(__file__).resolve().parent / "node"
 
 
@@ -34,7 +36,6 @@ def _node(script: str, *args: str, timeout: float = 300) -> str:
     node = shutil.which("node")
     if node is None:
         raise NodeToolError("node is not installed (apt-get install nodejs npm)")
-    from tracker.viewer.three import node_modules
     mods = node_modules()
     for pkg in ("gltf-validator", "puppeteer-core"):
         if not (mods / pkg / "package.json").is_file():

@@ -8,11 +8,12 @@
 from __future__ import annotations
 
 import base64
+import html as _html
 import json
 
 import numpy as np
 
-from tracker.viewer.three import head_html
+from tracker.viewer.three import head_html, module_source
 
 
 def _json(obj) -> str:
@@ -65,9 +66,6 @@ header small { color: #999; margin-left: 10px; }
 def viewer_page(data: dict, glb: bytes, webm: bytes | None, title: str) -> str:
     """The `fapclone view` page: `data` = {fps, size, K, P, status, status_names, residual,
     param_names, video: name or None, …} (JSON), the glb, the WebM video (or None)."""
-    import html as _html
-
-    from tracker.viewer.three import module_source
     W, H = data["size"]
     t = _html.escape(title)
     video_b64 = base64.b64encode(webm).decode() if webm is not None else ""

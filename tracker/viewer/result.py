@@ -20,9 +20,15 @@ from pathlib import Path
 import numpy as np
 
 from render.camera import Camera
+from render.clone import load as load_clone
 from render.errors import FapcloneError
 
+from tracker.batch import read_manifest
+from tracker.clones.speakers import get_clone
+from tracker.rig.calibration import DEFAULT_FOV_DEG, load_calibration, pinhole_camera
+from tracker.rig.video import open_views
 from tracker.tracking.sequence import Track
+from tracker.tracking.track import load_track
 
 _VIDEO_SUFFIXES = (".mp4", ".avi", ".mkv", ".mov", ".mpg", ".mpeg", ".webm")
 
@@ -63,7 +69,6 @@ def _find_video(name, folder: Path) -> Path | None:
 
 
 def _recording_camera(rec: Path) -> Camera | None:
-    from tracker.rig.calibration import load_calibration
     for name in ("calib.json", "calib.yml", "calib.yaml", "calib.xml"):
         if (rec / name).is_file():
             return load_calibration(rec / name)[0]
@@ -87,17 +92,10 @@ def _tracked_fov(folder: Path, clone, default: float) -> float:
 
 def load_result(folder, video=None, fov_deg: float | None = None, item: str | None = None) -> ResultFolder:
     """Read a result folder (module doc); FapcloneError naming what is missing."""
-    from render.clone import load as load_clone
-    from tracker.clones.speakers import get_clone
-    from tracker.rig.calibration import DEFAULT_FOV_DEG, pinhole_camera
-    from tracker.rig.video import open_views
-    from tracker.tracking.track import load_track
-
     folder = Path(folder)
     if not folder.is_dir():
         raise FapcloneError(f"result folder not found: {folder}")
     if (folder / "manifest.json").is_file() and not (folder / "track.npz").is_file():
-        from tracker.batch import read_manifest
         rows = [r for r in read_manifest(folder) if r.output and (Path(r.output) / "track.npz").is_file()]
         if item is not None:
             rows = [r for r in rows if Path(r.output).name == item or Path(r.file).stem == item]

@@ -8,15 +8,21 @@ the glb, the video and the curves' data all inside the one file. `serve` serves 
 from __future__ import annotations
 
 import math
+import warnings
 from dataclasses import dataclass
+from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from pathlib import Path
 
 import numpy as np
 
 from render.errors import FapcloneError
+from render.files import Outputs
 from render.gltf import Animation, CameraInfo, clone_gltf, glb_bytes
 
 from tracker.tracking.status import STATUS_NAMES
+from tracker.viewer.media import transcode_webm
+from tracker.viewer.page import viewer_page
+from tracker.viewer.result import load_result
 
 
 @dataclass(frozen=True)
@@ -38,10 +44,6 @@ class ViewSummary:
 
 def build_view(folder, video=None, fov_deg: float | None = None, item: str | None = None) -> tuple[str, ViewSummary]:
     """(HTML text, summary) of the page for result folder `folder` (see tracker.viewer.result)."""
-    from tracker.viewer.media import transcode_webm
-    from tracker.viewer.page import viewer_page
-    from tracker.viewer.result import load_result
-
     r = load_result(folder, video, fov_deg, item)
     tr, cam = r.track, r.camera
     F = tr.n_frames
@@ -54,7 +56,6 @@ def build_view(folder, video=None, fov_deg: float | None = None, item: str | Non
             raise FapcloneError(f"{r.video}: frames of {webm.size[0]}x{webm.size[1]}, camera 0 is "
                                 f"{cam.size[0]}x{cam.size[1]}")
         if webm.frames != F:
-            import warnings
             warnings.warn(f"{r.video}: {webm.frames} frames, the track {F}")
     residual = [float(v) if math.isfinite(v) else None for v in tr.residual]
     data = {"fps": tr.fps, "size": list(cam.size), "K": cam.K.tolist(), "P": tr.P.tolist(),
@@ -71,7 +72,6 @@ def build_view(folder, video=None, fov_deg: float | None = None, item: str | Non
 
 def write_page(html: str, path) -> Path:
     """Write the page atomically (`render.files.Outputs`)."""
-    from render.files import Outputs
     data = html.encode()
     with Outputs() as out:
         out.write(Path(path), lambda f: f.write(data))
@@ -83,8 +83,6 @@ def serve(html: str, port: int = 8000, on_ready=None) -> None:
 
     on_ready(url) is called once the socket listens (port 0: any free port).
     """
-    from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
-
     body = html.encode()
 
     class Handler(BaseHTTPRequestHandler):
