@@ -141,10 +141,10 @@ def _quiet_fd2():
 
 
 def _import_mediapipe():
-    try:
-        import mediapipe as mp  # mediapipe: slow to import, only to detect landmarks
-        from mediapipe.tasks.python import vision  # mediapipe: slow to import, only to detect landmarks
-        from mediapipe.tasks.python.core.base_options import BaseOptions  # mediapipe: slow to import, only to detect landmarks
+    try:  # mediapipe is slow to import (≈ 2 s): only when landmarks are detected
+        import mediapipe as mp
+        from mediapipe.tasks.python import vision
+        from mediapipe.tasks.python.core.base_options import BaseOptions
     except ImportError as e:
         raise LandmarkError(f"mediapipe is not installed ({e}): pip install --no-deps mediapipe==1.2.2 "
                             "certifi (see the README)") from None
