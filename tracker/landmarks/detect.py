@@ -141,7 +141,7 @@ def _quiet_fd2():
 
 
 def _import_mediapipe():
-    try:  # mediapipe is slow to import (≈ 2 s): only when landmarks are detected
+    try:  # mediapipe is slow to import (1.7 s measured here): only when landmarks are detected
         import mediapipe as mp
         from mediapipe.tasks.python import vision
         from mediapipe.tasks.python.core.base_options import BaseOptions
