@@ -21,8 +21,10 @@ os.environ.setdefault("FAPCLONE_LANDMARKER", str(LANDMARKER))
 
 # ------------------------------------------------------------------ the fast subset
 #: Test modules that are slow as a whole: end to end through `python -m tracker` subprocesses,
-#: notebooks, real video (MediaPipe + tracking of GRID clips), corpora on dask, the demo.
-SLOW_MODULES = {"test_notebooks", "test_real_video", "test_demo", "test_convert", "test_cli_robustness"}
+#: notebooks, real video (MediaPipe + tracking of GRID clips), corpora on dask, the demo, videos
+#: with sound, headless Chromium (glTF, viewer), bench wild.
+SLOW_MODULES = {"test_notebooks", "test_real_video", "test_demo", "test_convert", "test_cli_robustness",
+                "test_audio", "test_wild", "test_viewer", "test_gltf"}
 #: Single slow tests of other modules, "module::test" (parametrised variants included): the CLI
 #: end to end (subprocesses or whole commands in-process), videos written, long experiments, the
 #: encoder's full bit budget. Chosen from `--durations=0` of the whole suite (2026-12-18).
