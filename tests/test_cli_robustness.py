@@ -928,10 +928,8 @@ def test_library_errors_name_parameters_and_the_cli_names_flags(capfd):
     with pytest.raises(ParameterError, match="^repeat must be an integer in 1..1000000, got 0"):
         bench_iteration("default", 64, 48, repeat=0)
     # the CLI: the flag of the command being run
-    rc, out, err = cli(capfd, "track", "--device", "cuda", "--calib", "x.json", "--video", "x.mp4", "-o", "t.npz")
-    assert rc == 2 and visible_lines(err) == ["fapclone: error: --device must be one of cpu, got 'cuda': the fitting "
-                                              "loop runs on the CPU only (compiled numba loops; at ~10k samples a "
-                                              "frame a GPU would wait on kernel launches)"], err
+    rc, out, err = cli(capfd, "bench", "iteration", "--iterations", "0")
+    assert rc == 2 and visible_lines(err)[0].startswith("fapclone: error: argument --iterations"), err
     assert FOV_DEG.contains(5) and not FOV_DEG.contains(4.99) and not FOV_DEG.contains(float("nan"))
 
 

@@ -247,7 +247,8 @@ def test_cli_bench_pipeline(grid):
     res = json.loads(r.stdout)
     assert res["identical_tracks"] and res["frames"] == res["landmark_frames"] == 75
     assert res["landmarks_seconds_median"] > 0 and res["ratio_pipelined"] > 0
-    assert res["ratio_pipelined"] == round(res["track_pipelined_seconds_median"] / res["landmarks_seconds_median"], 3)
+    assert res["ratio_pipelined"] == pytest.approx(res["track_pipelined_seconds_median"] / res["landmarks_seconds_median"],
+                                                   abs=2e-3)                # of the rounded seconds
     assert res["ratio_two_free_cores_estimate"] >= 1.0                  # max(fit, detection) / detection
     assert res["cpu_seconds_median"]["track_sequential"] > res["cpu_seconds_median"]["landmarks"] > 0
 

@@ -462,8 +462,8 @@ def bench_pipeline(video, clone=None, repeat: int = 5, fov_deg: float | None = N
     from tracker.rig.video import video_calibration
     from tracker.tracking.track import TrackOptions, track_videos
 
-    if repeat < 1:
-        raise FapcloneError(f"--repeat must be >= 1, got {repeat}")
+    from tracker.limits import BENCH_REPEAT
+    BENCH_REPEAT.check("repeat", repeat)
     fov = DEFAULT_FOV_DEG if fov_deg is None else fov_deg
     options = options or TrackOptions()
     report = on_progress or (lambda stage, done, total: None)

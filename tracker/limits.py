@@ -113,6 +113,10 @@ def check_choice(parameter: str, value, choices, kind: type = FapcloneError, why
 #: where the face is 13.6 m away); 5° keeps a margin (5.5 m). Above 170° a pinhole model is
 #: meaningless.
 FOV_DEG = Bound(5, 170, unit="degrees")
+#: `bench wild`: frames per condition (the sweeps need a few frames per bin), and the head's turn
+#: per frame in the yaw and pitch sweeps.
+WILD_FRAMES = Bound(6, 100_000, integer=True)
+DEG_PER_FRAME = Bound(0.1, 20, unit="degrees")
 #: A speaker's pupil distance (adults: 50–75 mm).
 IOD_MM = Bound(40, 90, unit="mm")
 #: fap_quant of the FAP bitstream (ISO/IEC 14496-2: 5 bits).

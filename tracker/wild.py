@@ -37,6 +37,7 @@ from pathlib import Path
 import numpy as np
 
 from render.errors import FapcloneError
+from tracker.limits import DEG_PER_FRAME, WILD_FRAMES
 
 #: An `ok` frame whose aperture error exceeds this is wrong (mm).
 WRONG_GAP_MM = 2.0
@@ -328,10 +329,8 @@ def bench_wild(opt: WildOptions, on_progress=None) -> dict:
         raise FapcloneError(f"unknown condition(s) {', '.join(unknown)} (known: {', '.join(CONDITIONS)})")
     if not Path(opt.clip).is_file():
         raise FapcloneError(f"video not found: {opt.clip}")
-    if opt.frames < 6:
-        raise FapcloneError(f"--frames must be >= 6, got {opt.frames}")
-    if not (np.isfinite(opt.deg_per_frame) and 0.1 <= opt.deg_per_frame <= 20):
-        raise FapcloneError(f"--deg-per-frame must be in [0.1, 20], got {opt.deg_per_frame}")
+    WILD_FRAMES.check("frames", opt.frames)
+    DEG_PER_FRAME.check("deg_per_frame", opt.deg_per_frame)
     topt = opt.track or TrackOptions()
     report = on_progress or (lambda stage, done, total: None)
     t0 = time.perf_counter()

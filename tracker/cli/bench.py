@@ -15,7 +15,9 @@ own tracked speech over a real background under each condition, tracked, scored 
 """
 from __future__ import annotations
 
-from tracker.cli.util import IMAGE_EDGE, SEED, StageBars, input_path, integer, output_folder, real, print_json, print_report
+from tracker import limits
+from tracker.cli.util import (IMAGE_EDGE, SEED, StageBars, input_path, integer, integer_type, output_folder, print_json,
+                              print_report, real, real_type)
 
 
 def register(commands, bench) -> None:
@@ -36,8 +38,8 @@ def register(commands, bench) -> None:
     w.add_argument("--conditions", default=",".join(QUICK),
                    help=f"comma-separated conditions, or 'all' (default {','.join(QUICK)}; known: "
                         f"{', '.join(CONDITIONS)})")
-    w.add_argument("--frames", type=integer(6, 100_000), default=75, help="frames per condition (default 75)")
-    w.add_argument("--deg-per-frame", type=real(0.1, 20), default=3.0,
+    w.add_argument("--frames", type=integer_type(limits.WILD_FRAMES), default=75, help="frames per condition (default 75)")
+    w.add_argument("--deg-per-frame", type=real_type(limits.DEG_PER_FRAME), default=3.0,
                    help="head turn speed of the yaw/pitch sweeps, degrees a frame (default 3)")
     w.add_argument("--background", default=None, type=input_path,
                    help="background image (default: a photograph of ../shared/data/calib beside the clip)")

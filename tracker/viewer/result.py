@@ -103,7 +103,7 @@ def load_result(folder, video=None, fov_deg: float | None = None, item: str | No
             raise FapcloneError(f"{folder}: no converted file{' named ' + item if item else ''} with a track.npz")
         folder = Path(rows[0].output)
     if not (folder / "track.npz").is_file():
-        raise FapcloneError(f"{folder}: no track.npz (not a demo, demo --real or convert result folder)")
+        raise FapcloneError(f"{folder}: no track.npz (not the result folder of a demo, a real-video demo or a convert)")
     track = load_track(folder / "track.npz")
     camera = None
     source = None
@@ -127,7 +127,7 @@ def load_result(folder, video=None, fov_deg: float | None = None, item: str | No
     if video is not None and not vpath.is_file():
         raise FapcloneError(f"video not found: {video}")
     if vpath is None:
-        warnings.warn(f"{folder}: source video {source or '?'} not found (give --video): the page has no video")
+        warnings.warn(f"{folder}: source video {source or '?'} not found (give the video): the page has no video")
     if camera is None and source and Path(str(source)).is_dir():
         camera = _recording_camera(Path(str(source)))
     if camera is None:
