@@ -73,6 +73,28 @@ CONTACT_SIGMA_MM = 0.1
 #: (aperture ≤ `landmark_fit.CONTACT_APERTURE` of the inter-ocular distance) and the other open
 #: beyond OVERRULE_APERTURE (the band between is the detectors' own uncertainty at a closure).
 OVERRULE_APERTURE = 0.035
+#: Frames whose detector aperture lies between `landmark_fit.CONTACT_APERTURE` and CONTACT_BAND_APERTURE
+#: (slightly open to MediaPipe, often closed to the eye and to dlib: the transitions into and out of
+#: a bilabial) are fitted twice, open (the detector's landmarks) and at contact (its inner lips
+#: merged, the contact term on), and the image decides (`LandmarkTracker.step`): the contact fit is
+#: kept when its photometric residual is within CONTACT_RESIDUAL_TOLERANCE of the open fit's (the
+#: constrained model explains the pixels as well: prefer it) and within CONTACT_RESIDUAL_RATIO × the
+#: median residual of the clip's closed frames (`_closed_residual`: the pixels are explained as well as at
+#: a closure, not a hand over the mouth). A frame fitted closed where the detector reads the lips open
+#: (> CONTACT_APERTURE) beyond that ratio is `flagged`: a closure neither the detector nor the pixels support.
+CONTACT_BAND_APERTURE = 0.06
+CONTACT_RESIDUAL_TOLERANCE = 0.02
+CONTACT_RESIDUAL_RATIO = 2.0
+#: A frame is `flagged` when the image cannot fix the lip gap to better than APERTURE_STD_MM
+#: (`LandmarkTracker.aperture_std`: 0.05–0.20 mm on the six GRID clips, 0.11–0.13 on bench wild's
+#: clean 360×288 video; motion blur 0.31+, 176×144 0.4–0.9): the frame is beyond reach.
+APERTURE_STD_MM = 0.25
+#: A frame is `flagged` when the fit opens the mouth more than the detector does by over
+#: OPEN_FLAG_MARGIN of the inter-ocular distance (fitted FP 2.2–2.3 aperture − `topology.lip_aperture`):
+#: the image cannot show an opening the detector does not see, so the fit went beyond reach (a hand
+#: over the mouth, low light, blur, a small face: bench wild). The reverse (the fit closed, the
+#: detector open) is the pixels over the detector (`landmark_overruled`), not flagged.
+OPEN_FLAG_MARGIN = 0.045
 #: Clone parts left out of the photometric residual on real video.
 REAL_EXCLUDED_PARTS = ("skull", "eye")
 
@@ -210,6 +232,10 @@ class LandmarkTracker:
         self.lip_contact: list[bool] = []       # per frame: lips fitted to contact (detector or pixels closed)
         self.landmark_overruled: list[bool] = []  # per frame: fit and detector disagree on closed lips
         self.multi_face_frames = 0              # frames where view 0 showed several faces (largest kept)
+        self._fp_basis = clone.fp_basis()
+        self._closed_residuals: dict[tuple[int, ...], list[float]] = {}   # accepted, fitted closed, per level
+        self.aperture_stds: list[float] = []    # per fitted frame: `aperture_std`, mm
+        self.over_opened: list[bool] = []       # per fitted frame: the fit more open than the detector (flagged)
 
     def _detect(self, images):
         out = []
@@ -289,16 +315,51 @@ class LandmarkTracker:
         (`topology.lip_aperture`) is open (> OVERRULE_APERTURE), or the reverse: the photometric
         fit followed the image where the landmarks said otherwise (a moustache read as an open
         mouth, lips in low contrast). The landmarks still started the fit and guard it (status).
-        Returns (overruled, the fit calls the lips closed)."""
+        Returns (overruled, the fit calls the lips closed, the fit more open than the detector by over
+        OPEN_FLAG_MARGIN)."""
         if raw0 is None or self.fp_lips is None:
-            return False, False
+            return False, False, False
         X = self.clone.feature_points(state.P)[list(self.fp_lips)] @ state.R.T + state.t
         uv = self.cameras[view].project(X)
         fitted = float(np.linalg.norm(uv[0] - uv[1])) / float(interocular_px(raw0))
         det = float(lip_aperture(raw0))
         closed = fitted <= CONTACT_APERTURE
         over = (closed and det > OVERRULE_APERTURE) or (det <= CONTACT_APERTURE and fitted > OVERRULE_APERTURE)
-        return over, closed
+        return over, closed, fitted - det > OPEN_FLAG_MARGIN
+
+    def _closed_residual(self) -> float | None:
+        """The median photometric residual of the accepted frames fitted with closed lips at the current
+        working resolution (all accepted frames while fewer than FLAG_NME_AFTER were closed; None
+        before FLAG_NME_AFTER frames): what a well-explained closure costs on this clip."""
+        closed = self._closed_residuals.get(self.work_levels, [])
+        use = closed if len(closed) >= FLAG_NME_AFTER else self.residuals
+        return float(np.median(use)) if len(use) >= FLAG_NME_AFTER else None
+
+    def aperture_std(self, pyr, state: State) -> float:
+        """How well the image alone fixes the inner-lip aperture at `state`, mm: the standard deviation
+        of the 3D gap |FP 2.2 − FP 2.3| under the photometric cost's Gauss-Newton curvature at the finest
+        level (JᵀWJ over the robust scale², every pixel an independent sample of that noise) plus the
+        clone's prior on P (no landmarks, no temporal term): σ² = jᵀ(H_image + H_prior)⁻¹j, j = ∂gap/∂x.
+        Low contrast, noise, blur and a small face all raise it; inf when it cannot be evaluated."""
+        if self.fp_lips is None:
+            return float("inf")
+        f = self.fitter
+        level = f.level(0, f.stride_of(0))
+        masks = getattr(pyr, "masks", None)
+        samples = f.samples(level, state, None if masks is None else masks[0])
+        if sum(len(S) for S in samples) < self.opt.fit.min_samples:
+            return float("inf")
+        ev = f.evaluate(level, pyr[0], samples, state)
+        H = ev.H + f.prior_terms(state, None)[0]
+        i2, i3 = self.fp_lips
+        d = self._fp_basis[0][i2] - self._fp_basis[0][i3] + (self._fp_basis[1][i2] - self._fp_basis[1][i3]) @ state.P
+        j = np.zeros(H.shape[0])
+        j[:self.clone.n_params] = (d / max(float(np.linalg.norm(d)), 1e-9)) @ (self._fp_basis[1][i2] - self._fp_basis[1][i3])
+        try:
+            v = float(j @ np.linalg.solve(H, j))
+        except np.linalg.LinAlgError:
+            return float("inf")
+        return float(np.sqrt(v)) if np.isfinite(v) and v >= 0 else float("inf")
 
     def _flags(self) -> dict[str, bool]:
         """This frame's FRAME_FLAGS."""
@@ -338,8 +399,22 @@ class LandmarkTracker:
             start = pnp_pose(self.model, self.cameras[vb], lms[vb])
         res = self.fitter.fit(pyr, start, pred, extra=self._extra(landmark_views(lms, self.cameras, start),
                                                                    closed=self.lip_contact[-1]))
-        over, fit_closed = self._overruled(res.state, raw[vb], vb)
-        if over and fit_closed and self.contact is not None:
+        det_ap = float(lip_aperture(raw[vb]))
+        if (self.contact is not None and not self.lip_contact[-1] and det_ap <= CONTACT_BAND_APERTURE
+                and res.samples >= self.opt.fit.min_samples and np.isfinite(res.residual)):
+            # slightly open to the detector: fit at contact too, and let the image decide
+            closed = list(lms)
+            closed[vb], _ = contact_landmarks(raw[vb], aperture=np.inf)
+            alt = self.fitter.fit(pyr, res.state, pred,
+                                  extra=self._extra(landmark_views(closed, self.cameras, start), closed=True))
+            ref = self._closed_residual()
+            well = ref is None or alt.residual <= CONTACT_RESIDUAL_RATIO * ref
+            if (alt.samples >= self.opt.fit.min_samples and well
+                    and alt.residual <= (1.0 + CONTACT_RESIDUAL_TOLERANCE) * res.residual):
+                res = alt
+                self.lip_contact[-1] = True
+        over, fit_closed, over_open = self._overruled(res.state, raw[vb], vb)
+        if over and fit_closed and self.contact is not None and not self.lip_contact[-1]:
             # the pixels call the lips closed where the detector reads them open: hold the closure
             # the image shows (contact term on, the detector's inner lips merged), from this fit
             closed = list(lms)
@@ -356,11 +431,20 @@ class LandmarkTracker:
             self.restart = True                             # held; the next frame starts from PnP
             held = self.prev if self.prev is not None else start
             return FrameResult(held.copy(), res, Status.LOST, raw[0], nme, flags=self._flags())
-        if self._disagrees(nme) or (self.residuals and res.residual > self.opt.flag_residual
+        self.over_opened.append(bool(over_open))
+        self.aperture_stds.append(self.aperture_std(pyr, res.state))
+        # a closure the detector does not see, on pixels the clone explains badly (a hand over the
+        # mouth, not a moustache): the image does not support it either
+        ref = self._closed_residual()
+        unsupported = (fit_closed and det_ap > CONTACT_APERTURE and ref is not None
+                       and res.residual > CONTACT_RESIDUAL_RATIO * ref)
+        if over_open or unsupported or self.aperture_stds[-1] > APERTURE_STD_MM or self._disagrees(nme) or (self.residuals and res.residual > self.opt.flag_residual
                                     * float(np.median(self.residuals))):
             status = Status.FLAGGED
         else:
             self.residuals.append(res.residual)
+            if fit_closed:
+                self._closed_residuals.setdefault(self.work_levels, []).append(res.residual)
         self.prev2 = None if restart else self.prev
         self.prev = res.state
         self.restart = False
