@@ -478,7 +478,8 @@ def test_a_hidden_mouth_is_flagged(pw_clone, pw_video, tmp_path):
     assert (tr["status"][1:30] == STATUS_OK).all() and (tr["status"][41:] == STATUS_OK).all(), tr["status"]
     assert any("flagged" in w for w in tr["warnings"]), tr["warnings"]
     loose = track_videos(pw_clone, video_calibration(out), [str(out)], TrackOptions(flag_nme_ratio=1e9))
-    assert (loose["status"][30:40] == STATUS_OK).all()            # what the ratio check adds
+    # what the ratio check adds (the checks of frames beyond reach flag some of them without it)
+    assert (loose["status"][30:40] == STATUS_OK).sum() > (tr["status"][30:40] == STATUS_OK).sum(), loose["status"]
 
 
 def test_the_disagreement_ratio_adapts_to_a_lasting_change():
@@ -699,3 +700,64 @@ def test_identity_of_two_clips(pw_landmarks, landmarker_model, grid):
     two = landmark_capture(tracks, [(0, n) for n in range(37)] + [(2, n) for n in range(75)], can, cams)
     with pytest.raises(FromVideoError, match="a and c show different people"):
         check_identity(two, ["a", "b", "c"])
+
+
+# ------------------------------------------ issue 18 follow-up: closures at the edge, frames beyond reach
+def _track_with(detector_factory, clone, video, landmarker_model):
+    """Step a LandmarkTracker over every frame of `video` with a detector wrapping the real MediaPipe;
+    returns the tracker and the per-frame |FP2.2 − FP2.3| gaps (mm) and statuses."""
+    from tracker.tracking.real import LandmarkTracker
+    from tracker.tracking.track import TrackOptions
+    cal = video_calibration(video)
+    cap = cv2.VideoCapture(str(video))
+    gaps, status = [], []
+    with Landmarker(landmarker_model) as lm:
+        tk = LandmarkTracker(clone, cal.cameras, TrackOptions(), detector_factory(lm), fps=25.0)
+        while True:
+            ok, f = cap.read()
+            if not ok:
+                break
+            r = tk.step([f])
+            F = clone.feature_points(r.state.P)
+            gaps.append(float(np.linalg.norm(F[clone.fp_index("2.2")] - F[clone.fp_index("2.3")])))
+            status.append(r.status)
+    return tk, np.array(gaps), np.array(status)
+
+
+def test_slightly_open_detector_readings_of_closed_lips_are_fitted_closed(pw_clone, pw_video, landmarker_model):
+    """pwij3p's closed rest frames 56–74 read slightly open (inner-lip points 0.022 of the eye-corner
+    distance further apart: aperture ≈ 0.03, between CONTACT_APERTURE and the overrule's 0.035, where
+    MediaPipe reads many closures dlib calls closed): fitted open and at contact, the image keeps the
+    contact fit on about half of them (lip_contact; the others settle at 0.9–1.3 mm), halving the median gap."""
+    from tracker.tracking.real import CONTACT_BAND_APERTURE
+    rest = list(range(56, 75))
+    tk, gaps, status = _track_with(lambda lm: _MoustacheDetector(lm, rest, open_iod=0.022), pw_clone, pw_video,
+                                   landmarker_model)
+    contact = np.array(tk.lip_contact)
+    assert np.median(gaps[rest]) <= 0.6, gaps[rest]                  # 0.92 mm fitted open only
+    assert contact[rest].mean() >= 0.4, contact[rest]               # the image kept the contact fit
+    assert (status[rest] == Status.OK).mean() >= 0.8, status[rest]
+    assert CONTACT_BAND_APERTURE >= 0.035
+
+
+def test_a_face_too_small_to_resolve_the_lips_is_flagged(pw_clone, pw_video, tmp_path):
+    """The same clip at 176×144 (≈ 32 px between the eye corners, 2 mm a pixel at the mouth): the
+    image cannot fix the lip gap to APERTURE_STD_MM (`LandmarkTracker.aperture_std`), so the frames
+    are flagged, where the clip at its own 360×288 is tracked ok (bench wild: 176×144 was `ok` with
+    the gap 5 mm wrong)."""
+    from tracker.tracking.track import STATUS_FLAGGED, STATUS_OK, TrackOptions, track_videos
+    cap = cv2.VideoCapture(str(pw_video))
+    small = tmp_path / "small.mp4"
+    w = cv2.VideoWriter(str(small), cv2.VideoWriter_fourcc(*"mp4v"), 25, (176, 144))
+    for n in range(30):
+        ok, f = cap.read()
+        w.write(cv2.resize(f, (176, 144), interpolation=cv2.INTER_AREA))
+    w.release()
+    tr = track_videos(pw_clone, video_calibration(small), [str(small)], TrackOptions())
+    assert (tr["status"][1:] == STATUS_FLAGGED).mean() >= 0.8, tr["status"]
+
+
+def test_clean_frames_have_the_lip_gap_fixed_by_the_image(pw_track):
+    """On the clean clip no frame is beyond reach: every frame after the first is `ok`."""
+    from tracker.tracking.track import STATUS_OK
+    assert (pw_track["status"][1:] == STATUS_OK).all(), pw_track["status"]
