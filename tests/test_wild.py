@@ -315,13 +315,15 @@ def test_view_angles_and_the_views_kept_for_the_landmark_term():
 def test_cli_bench_wild_frames_beyond_reach_are_not_ok(grid):
     """A skin-coloured hand over the mouth, motion blur and a 176×144 video: the fit cannot know the
     lip gap there (issue 18: `ok` with the gap 3–6 mm wrong before), so those frames are flagged or
-    lost, not `ok` with a wrong gap; the clean 360×288 video stays `ok`."""
+    lost, not `ok` with a wrong gap (the hand: all but the first few occluded frames, before the clip
+    has enough closed frames to know what a closure costs); the clean 360×288 video stays `ok`."""
     r = _run("bench", "wild", "--clip", str(grid / "pwij3p.mpg"), "--conditions", "hand,blur,size_176x144,size_360x288",
-             "--frames", "30", "--json")
+             "--frames", "40", "--json")
     assert r.returncode == 0, r.stderr
     res = json.loads(r.stdout)["conditions"]
     hand = {b["bin"]: b for b in res["hand"]["bins"]}
-    assert hand["occluded"]["status_counts"]["ok"] <= 1 and hand["occluded"]["ok_wrong"] <= 1, hand
+    occluded = hand["occluded"]                          # 13 frames; all 13 `ok` before, 11 with a wrong gap
+    assert occluded["status_counts"]["ok"] <= 3 and occluded["ok_wrong"] <= 3, hand
     for name in ("blur", "size_176x144"):
         assert sum(b["ok_wrong"] for b in res[name]["bins"]) == 0, res[name]
     clean = res["size_360x288"]["bins"][0]
