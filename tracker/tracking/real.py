@@ -32,7 +32,12 @@ Two trackers, by clone:
                      calls them closed and the detector open (beyond OVERRULE_APERTURE: a moustache,
                      low contrast), the pixels win: the frame is `landmark_overruled` and refitted
                      at contact (per-frame `lip_contact`, `landmark_overruled` in the track);
-    4. status        `ok`; `init` when the track (re)started; `flagged` when the fitted feature
+                     where the detector reads them slightly open (≤ CONTACT_BAND_APERTURE), the
+                     frame is fitted at contact too and the image decides (CONTACT_RESIDUAL_*);
+    4. status        `ok`; `init` when the track (re)started; `flagged` when the frame is beyond
+                     reach (the image fixes the lip gap to no better than APERTURE_STD_MM:
+                     `aperture_std`; the fit opens the mouth beyond the detector by OPEN_FLAG_MARGIN;
+                     a closure on badly explained pixels), when the fitted feature
                      points disagree with the detector in the best view (lips/eyes/nose/chin error
                      over the inter-ocular distance above `TrackOptions.flag_nme`, or above
                      `flag_nme_ratio` × the clip's median: e.g. an occluded mouth) or the photometric
@@ -92,8 +97,9 @@ APERTURE_STD_MM = 0.25
 #: A frame is `flagged` when the fit opens the mouth more than the detector does by over
 #: OPEN_FLAG_MARGIN of the inter-ocular distance (fitted FP 2.2–2.3 aperture − `topology.lip_aperture`):
 #: the image cannot show an opening the detector does not see, so the fit went beyond reach (a hand
-#: over the mouth, low light, blur, a small face: bench wild). The reverse (the fit closed, the
-#: detector open) is the pixels over the detector (`landmark_overruled`), not flagged.
+#: over the mouth in bench wild: +0.06–0.10; at most 0.036 on the six GRID clips). The reverse (the
+#: fit closed, the detector open) is the pixels over the detector (`landmark_overruled`), flagged only
+#: when the pixels are badly explained too (CONTACT_RESIDUAL_RATIO).
 OPEN_FLAG_MARGIN = 0.045
 #: Clone parts left out of the photometric residual on real video.
 REAL_EXCLUDED_PARTS = ("skull", "eye")
