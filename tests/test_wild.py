@@ -249,9 +249,8 @@ def test_cli_bench_pipeline(grid):
     res = json.loads(r.stdout)
     assert res["identical_tracks"] and res["frames"] == res["landmark_frames"] == 75
     assert res["landmarks_seconds_median"] > 0 and res["ratio_pipelined"] > 0
-    # the ratio of the unrounded medians; the printed medians are rounded to 1 ms
-    assert res["ratio_pipelined"] == pytest.approx(res["track_pipelined_seconds_median"]
-                                                   / res["landmarks_seconds_median"], abs=2e-3)
+    assert res["ratio_pipelined"] == pytest.approx(res["track_pipelined_seconds_median"] / res["landmarks_seconds_median"],
+                                                   abs=2e-3)                # of the rounded seconds
     assert res["ratio_two_free_cores_estimate"] >= 1.0                  # max(fit, detection) / detection
     assert res["cpu_seconds_median"]["track_sequential"] > res["cpu_seconds_median"]["landmarks"] > 0
 
@@ -314,3 +313,21 @@ def test_view_angles_and_the_views_kept_for_the_landmark_term():
     assert [k is not None for k in landmark_views(lms, cams, turned)] == [False, False, True]
     # no view within the limit: the best-facing one with landmarks is kept
     assert [k is not None for k in landmark_views([lms[0], lms[1], None], cams, turned)] == [True, False, False]
+
+
+def test_cli_bench_wild_frames_beyond_reach_are_not_ok(grid):
+    """A skin-coloured hand over the mouth, motion blur and a 176×144 video: the fit cannot know the
+    lip gap there (issue 18: `ok` with the gap 3–6 mm wrong before), so those frames are flagged or
+    lost, not `ok` with a wrong gap (the hand: all but the first few occluded frames, before the clip
+    has enough closed frames to know what a closure costs); the clean 360×288 video stays `ok`."""
+    r = _run("bench", "wild", "--clip", str(grid / "pwij3p.mpg"), "--conditions", "hand,blur,size_176x144,size_360x288",
+             "--frames", "40", "--json")
+    assert r.returncode == 0, r.stderr
+    res = json.loads(r.stdout)["conditions"]
+    hand = {b["bin"]: b for b in res["hand"]["bins"]}
+    occluded = hand["occluded"]                          # 13 frames; all 13 `ok` before, 11 with a wrong gap
+    assert occluded["status_counts"]["ok"] <= 3 and occluded["ok_wrong"] <= 3, hand
+    for name in ("blur", "size_176x144"):
+        assert sum(b["ok_wrong"] for b in res[name]["bins"]) == 0, res[name]
+    clean = res["size_360x288"]["bins"][0]
+    assert clean["status_counts"]["ok"] >= clean["frames"] - 2 and clean["ok_wrong"] == 0, clean

@@ -442,9 +442,7 @@ def bench_pipeline(video, clone=None, repeat: int = 5, fov_deg: float | None = N
     frames, tracking fps, whether the
     pipelined and sequential tracks are identical (they must be), the load average before and after.
     """
-
-    if repeat < 1:
-        raise FapcloneError(f"--repeat must be >= 1, got {repeat}")
+    BENCH_REPEAT.check("repeat", repeat)
     fov = DEFAULT_FOV_DEG if fov_deg is None else fov_deg
     options = options or TrackOptions()
     report = on_progress or (lambda stage, done, total: None)
