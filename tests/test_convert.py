@@ -216,6 +216,25 @@ def test_cli_grid_from_video(client, grid, tmp_path, capsys):
     assert [r["status"] for r in _manifest_csv(out)] == ["ok", "ok"]
 
 
+def test_cli_clip_without_a_closure_keeps_the_clone_warning(client, grid, tmp_path, capsys):
+    """A clip whose lips never close (pwij3p frames 20–41) converts with its own clone, and the
+    clone build's warning (the closed posture extrapolated) reaches the job's result and the manifest."""
+    clip = tmp_path / "open.mp4"
+    cap = cv2.VideoCapture(str(grid / "pwij3p.mpg"))
+    frames = [f for ok, f in iter(cap.read, (False, None)) if ok]
+    writer = cv2.VideoWriter(str(clip), cv2.VideoWriter_fourcc(*"mp4v"), 25.0, frames[0].shape[1::-1])
+    for f in frames[20:42]:
+        writer.write(f)
+    writer.release()
+    out = tmp_path / "out"
+    assert main(["convert", str(clip), "--clone", "from-video", "--texture-size", "256", "--out", str(out),
+                 "--scheduler", client.scheduler.address, "--json"]) == 0
+    s = json.loads(capsys.readouterr().out)
+    assert (s["ok"], s["failed"]) == (1, 0)
+    result = json.loads((out / "open" / RESULT_FILE).read_text())
+    assert any("never close" in w for w in result["warnings"]), result["warnings"]
+
+
 @pytest.mark.parametrize("extra, message", [
     (["--workers", "0"], "argument --workers: must be an integer in 1..1024"),
     (["--fap-quant", "40"], "argument --fap-quant: must be an integer in 0..31"),

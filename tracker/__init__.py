@@ -2,4 +2,5 @@
 analysis-by-synthesis tracker, the MPEG-4 FAP toolkit, experiments and the CLI."""
 
 #: The public modules of the package.
-__all__ = ["batch", "benchmarks", "cli", "clones", "demo", "experiments", "fap", "landmarks", "playback", "rig", "tracking"]
+__all__ = ["batch", "benchmarks", "cli", "clones", "data_paths", "demo", "experiments", "export_anim", "fap", "landmarks",
+           "limits", "playback", "rig", "tracking", "viewer", "warmup", "wild"]

@@ -423,8 +423,9 @@ def _convert_into(job: Job, opt: ConvertOptions, clone, stage: Path, on_progress
     """Steps 1–4 into `stage`; returns the result (ok) without timings."""
     report = on_progress or (lambda stage_name, done, total: None)
     calibration = _calibration(job, opt)
+    built = []
     if clone is None:
-        clone = _clone_from_video(job, opt, stage, report)
+        clone, built = _clone_from_video(job, opt, stage, report)
     run = track_videos(clone, calibration, list(job.videos), TrackOptions(landmarker=opt.landmarker),
                        on_frame=lambda d, t: report("track", d, t))
     track = run.track
@@ -437,7 +438,7 @@ def _convert_into(job: Job, opt: ConvertOptions, clone, stage: Path, on_progress
         residual=float(np.median(residual[np.isfinite(residual)])) if np.isfinite(residual).any() else math.nan,
         bits_per_s=1000.0 * files.encoded.kbps(fps), tracking_fps=run.stats.tracking_fps,
         lost_frames=track.count(Status.LOST), flagged_frames=track.count(Status.FLAGGED),
-        clone=clone.name, warnings=list(run.warnings))
+        clone=clone.name, warnings=[*built, *run.warnings])
 
 
 def _calibration(job: Job, opt: ConvertOptions):
@@ -450,14 +451,14 @@ def _calibration(job: Job, opt: ConvertOptions):
     return cal
 
 
-def _clone_from_video(job: Job, opt: ConvertOptions, stage: Path, report):
-    """The speaker's own clone from the job's first video, saved in `stage`."""
-
-    clone, _ = clone_from_video([job.videos[0]], name=job.name,
-                                options=FromVideoOptions(fov_deg=opt.fov_deg, texture_size=opt.texture_size),
-                                landmarker=opt.landmarker, on_progress=report)
+def _clone_from_video(job: Job, opt: ConvertOptions, stage: Path, report) -> tuple:
+    """The speaker's own clone from the job's first video, saved in `stage`, and the build's
+    warnings (a clip without a closure: the closed posture extrapolated)."""
+    clone, rep = clone_from_video([job.videos[0]], name=job.name,
+                                  options=FromVideoOptions(fov_deg=opt.fov_deg, texture_size=opt.texture_size),
+                                  landmarker=opt.landmarker, on_progress=report)
     save(clone, stage / CLONE_FILE)
-    return clone
+    return clone, list(rep.get("warnings", []))
 
 
 def _publish(stage: Path, final: Path, force: bool) -> bool:

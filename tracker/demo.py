@@ -369,7 +369,7 @@ def _run_real_demo(video, out: Path, final: Path, quant, fov_deg, landmarker, tr
         "video": str(video), "out": str(final), "frames": track.n_frames, "fps": fps,
         "clone": {k: build[k] for k in ("variance_explained", "total", "noise_floor_mm", "key_frames",
                                         "seconds", "fapu_mm")},
-        "tracking_fps": round(run.stats.tracking_fps, 3), "warnings": list(run.warnings),
+        "tracking_fps": round(run.stats.tracking_fps, 3), "warnings": [*build.get("warnings", []), *run.warnings],
         "videos_sound": None if sound is None else str(video),
         "fap": {"faps": coded.faps, "n_faps": len(coded.faps), "quant": quant,
                 "kbps": round(coded.enc.kbps(fps), 4), "bits": coded.enc.bits, "psnr": psnr},
