@@ -1167,3 +1167,20 @@ def test_useless_real_tracks_are_refused(bb_clone, tmp_path, capfd, extra):
     refused(capfd, tmp_path, "track", "--clone", bb_clone, "--video", G / "bbaf2n.mpg", "-o", tmp_path / "t.npz",
             *extra, contains="no frame could be tracked: all 75 frames")
 
+
+
+def test_a_signal_is_deferred_inside_imports_and_llvmlite():
+    """A stop signal is delivered again later when it lands in an import or in llvmlite (numba's
+    bindings: an exception in its ctypes callbacks is swallowed, one in a constructor leaves an
+    object whose destructor prints a traceback at exit), and raised anywhere else."""
+    import sys as _sys
+
+    from tracker.cli import _deferred
+    here = _sys._getframe()
+    assert not _deferred(here)
+    scope = {"_sys": _sys}
+    exec(compile("def probe():\n    return _sys._getframe()\n", f"/venv/site-packages{os.sep}llvmlite{os.sep}binding"
+                 f"{os.sep}ffi.py", "exec"), scope)
+    assert _deferred(scope["probe"]())
+    exec(compile("def probe():\n    return _sys._getframe()\n", "<frozen importlib._bootstrap>", "exec"), scope)
+    assert _deferred(scope["probe"]())

@@ -275,8 +275,11 @@ class _Signals:
 
     Never in the middle of an import: an exception there leaves half-initialised modules behind
     (networkx then fails with "Algorithm already exists", torch may abort) and some libraries
-    swallow it in `except:` around their imports. A signal that arrives during an import is
-    delivered again every RETRY_S seconds until the import is over. The clean-up itself is
+    swallow it in `except:` around their imports. Never inside llvmlite (numba loading or compiling
+    a kernel): raised in one of its ctypes callbacks the exception is swallowed ("Exception ignored
+    on calling ctypes callback function", the signal lost), raised in a constructor it leaves an
+    object whose destructor prints a traceback at exit. A signal that arrives there is delivered
+    again every RETRY_S seconds until the import or the llvmlite call is over. The clean-up itself is
     protected by `render.files.uninterrupted`, so a second signal cannot cut it.
     """
 
@@ -289,7 +292,7 @@ class _Signals:
     def _handler(self, signum, frame):
         if self.finished:
             return
-        if _importing(frame):
+        if _deferred(frame):
             t = threading.Timer(self.RETRY_S, os.kill, (os.getpid(), signum))
             t.daemon = True
             t.start()
@@ -311,10 +314,15 @@ class _Signals:
         return False
 
 
-def _importing(frame) -> bool:
-    """True when `frame` (or a caller) is executing an import."""
+#: Where a signal must not raise (see `_Signals`): an import, llvmlite's bindings.
+_DEFERRED_PLACES = ("<frozen importlib", f"{os.sep}llvmlite{os.sep}")
+
+
+def _deferred(frame) -> bool:
+    """True when `frame` (or a caller) is executing an import or llvmlite code."""
     while frame is not None:
-        if frame.f_code.co_filename.startswith("<frozen importlib"):
+        name = frame.f_code.co_filename
+        if name.startswith(_DEFERRED_PLACES[0]) or _DEFERRED_PLACES[1] in name:
             return True
         frame = frame.f_back
     return False
