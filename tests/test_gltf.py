@@ -6,9 +6,6 @@ from __future__ import annotations
 
 import base64
 import json
-import os
-import subprocess
-import sys
 from pathlib import Path
 
 import cv2
@@ -18,8 +15,9 @@ import pytest
 from render.camera import so3_exp
 from render.errors import FapcloneError
 from render.gl import FACING_ROTATION, Lighting, Renderer
-from render.gltf import (CV_TO_GL, Animation, CameraInfo, GltfError, clone_gltf, glb_bytes, pose_to_gltf,
+from render.gltf import (CV_TO_GL, Animation, GltfError, clone_gltf, glb_bytes, pose_to_gltf,
                          read_glb, rotation_to_quaternion)
+from cli_run import run_cli          # python -m tracker in a subprocess (tests/)
 
 ROOT = Path(__file__).resolve().parents[1]
 FPS = 25.0
@@ -27,15 +25,6 @@ F = 8
 #: frames compared between three.js and render.gl (their times t = n / FPS; 5.5: between two keys,
 #: where glTF's LINEAR interpolation means P and t halfway, the rotation slerped halfway)
 FRAMES = (0, 3, 5.5)
-
-
-def run_cli(*args, check=True):
-    env = {**os.environ, "PYTHONPATH": str(ROOT)}
-    r = subprocess.run([sys.executable, "-m", "tracker", *map(str, args)], capture_output=True, text=True,
-                       cwd=ROOT, env=env, timeout=600)
-    if check:
-        assert r.returncode == 0, r.stderr
-    return r
 
 
 def accessor(gltf: dict, blob: bytes, i: int) -> np.ndarray:

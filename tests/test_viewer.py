@@ -20,19 +20,11 @@ import pytest
 
 from render.camera import so3_exp
 from render.gl import FACING_ROTATION, Renderer
+from cli_run import run_cli          # python -m tracker in a subprocess (tests/)
 
 ROOT = Path(__file__).resolve().parents[1]
 F = 12            # frames of the GRID clip shown
 SEEK = (2, 9)
-
-
-def run_cli(*args, check=True):
-    env = {**os.environ, "PYTHONPATH": str(ROOT)}
-    r = subprocess.run([sys.executable, "-m", "tracker", *map(str, args)], capture_output=True, text=True,
-                       cwd=ROOT, env=env, timeout=600)
-    if check:
-        assert r.returncode == 0, r.stderr
-    return r
 
 
 def fake_track(clone, n: int, fps: float, translation=(0.0, 10.0, 1100.0), seed=0) -> dict:

@@ -100,13 +100,15 @@ def _is_device(path: str) -> bool:
 # ------------------------------------------------------------ number arguments
 def integer(lo: int | None = None, hi: int | None = None):
     """argparse type: an integer in [lo, hi] (None: unbounded on that side)."""
+    bound = limits.Bound(lo, hi, integer=True)
+
     def parse(text: str) -> int:
         try:
             v = int(text, 10)
         except (TypeError, ValueError):
             v = None
-        if v is None or (lo is not None and v < lo) or (hi is not None and v > hi):
-            raise argparse.ArgumentTypeError(f"must be an integer {_range(lo, hi)}, got {_shown(text)}")
+        if v is None or not bound.contains(v):
+            raise argparse.ArgumentTypeError(f"must be {bound.describe()}, got {_shown(text)}")
         return v
     parse.__name__ = "integer"
     parse.bounds = (lo, hi, False, False, True)      # read by the bounds tests
@@ -115,16 +117,15 @@ def integer(lo: int | None = None, hi: int | None = None):
 
 def real(lo: float | None = None, hi: float | None = None, lo_open: bool = False, hi_open: bool = False):
     """argparse type: a finite number in [lo, hi] ("(" / ")" with lo_open / hi_open)."""
+    bound = limits.Bound(lo, hi, lo_open=lo_open, hi_open=hi_open)
+
     def parse(text: str) -> float:
         try:
             v = float(text)
         except (TypeError, ValueError):
             v = math.nan
-        ok = math.isfinite(v) and (lo is None or (v > lo if lo_open else v >= lo)) and \
-            (hi is None or (v < hi if hi_open else v <= hi))
-        if not ok:
-            raise argparse.ArgumentTypeError(f"must be a number {_interval(lo, hi, lo_open, hi_open)}, "
-                                             f"got {_shown(text)}")
+        if not bound.contains(v):
+            raise argparse.ArgumentTypeError(f"must be {bound.describe()}, got {_shown(text)}")
         return v
     parse.__name__ = "number"
     parse.bounds = (lo, hi, lo_open, hi_open, False)
@@ -181,22 +182,6 @@ def flag_for(parser: argparse.ArgumentParser, args, parameter: str) -> str | Non
 
 def _shown(text: str) -> str:
     return repr(text if len(text) <= 40 else text[:37] + "...")
-
-
-def _range(lo, hi) -> str:
-    if lo is not None and hi is not None:
-        return f"in {lo}..{hi}"
-    return f">= {lo}" if lo is not None else (f"<= {hi}" if hi is not None else "")
-
-
-def _interval(lo, hi, lo_open, hi_open) -> str:
-    if lo is None and hi is None:
-        return "(finite)"
-    if hi is None:
-        return f"{'>' if lo_open else '>='} {lo:g}"
-    if lo is None:
-        return f"{'<' if hi_open else '<='} {hi:g}"
-    return f"in {'(' if lo_open else '['}{lo:g}, {hi:g}{')' if hi_open else ']'}"
 
 
 #: The named validators (bounds documented in docs/reliability.md).
