@@ -350,6 +350,19 @@ def scaled_camera(cam: Camera, scale: float) -> Camera:
     return Camera(K=K, dist=cam.dist, R=cam.R, t=cam.t, size=size, flip=cam.flip, name=cam.name)
 
 
+def cropped_camera(cam: Camera, box: tuple[int, int, int, int]) -> Camera:
+    """The camera of the window `box` = (x, y, w, h) (integer pixels, inside `cam`'s image) of its
+    image: the principal point moved by (−x, −y), the size (w, h); pixel (i, j) of the window is
+    pixel (x + i, y + j) of the image. The ROI is dropped (the window is already cut out)."""
+    x, y, w, h = (int(v) for v in box)
+    if w <= 0 or h <= 0 or x < 0 or y < 0 or x + w > cam.width or y + h > cam.height:
+        raise CameraError(f"camera {cam.name!r}: window {box} is not inside its {cam.width}x{cam.height} image")
+    K = cam.K.copy()
+    K[0, 2] -= x
+    K[1, 2] -= y
+    return Camera(K=K, dist=cam.dist, R=cam.R, t=cam.t, size=(w, h), flip=cam.flip, name=cam.name)
+
+
 def sample_grid(cam: Camera, stride: int = 1) -> Camera:
     """The camera whose pixel grid is the sample grid of the fitting loop.
 

@@ -45,6 +45,8 @@ SLOW_TESTS = {
     "test_synth::test_play_fap_files",
     "test_track::test_overlay_cli", "test_track::test_bad_inputs_exit_2_without_output",
     "test_track::test_blackout_is_lost_then_recovered",
+    "test_hd_mouth::test_mouth_box_is_the_lips_grown_and_clipped",
+    "test_hd_mouth::test_hd_lips_are_refined_at_full_resolution",
 }
 
 

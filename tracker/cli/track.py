@@ -9,6 +9,7 @@
 """
 from __future__ import annotations
 
+import argparse
 import sys
 from pathlib import Path
 
@@ -43,6 +44,9 @@ def register(commands, bench) -> None:
                    help="clones built from video: fit each view at the largest power-of-two reduction "
                         "that keeps the inter-ocular distance at least PX pixels (default 60: 360x288 "
                         "GRID at full size, 1080p at a quarter; 0: full resolution)")
+    p.add_argument("--mouth-full-res", action=argparse.BooleanOptionalAction, default=None,
+                   help="clones built from video: where a view is fitted at a quarter of its size or "
+                        "less, refine the lips on the frames' full-resolution pixels (default on)")
     from tracker.cli.landmarks import add_landmarker_arg
     add_landmarker_arg(p)
     p.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -157,6 +161,8 @@ def cmd_track(args) -> int:
     opt = dataclasses.replace(opt, landmarks=args.landmarks, landmarker=args.landmarker)
     if args.fit_iod_px is not None:
         opt = dataclasses.replace(opt, fit_iod_px=args.fit_iod_px)
+    if args.mouth_full_res is not None:
+        opt = dataclasses.replace(opt, mouth_full_res=args.mouth_full_res)
     for v in args.video:
         if not any(ch in v for ch in "*?[") and not Path(v).exists():
             raise FapcloneError(f"video not found: {short_path(v)}")

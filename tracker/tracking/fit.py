@@ -34,12 +34,14 @@ torch is not imported.
 """
 from __future__ import annotations
 
+import copy
+import dataclasses
 from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
 
-from render.camera import Camera, sample_grid, scaled_camera, so3_exp, so3_log
+from render.camera import Camera, cropped_camera, sample_grid, scaled_camera, so3_exp, so3_log
 from render.clone import PARTS, Clone, face_box, face_geometry, vertex_normals
 from render.errors import FapcloneError
 from render.raster import edge_mask, grazing_mask, rasterize, visible_samples
@@ -318,6 +320,26 @@ class Fitter:
             tpp = texel_footprint(self.clone, cams[0], self.reference.world_vertices(self.clone))
             self._levels[key] = Level(s, cams, grids, stride, key_textures(self.clone, 1, 1.0 / max(tpp, 1e-6)))
         return self._levels[key]
+
+    def cropped(self, boxes, stride: int | None = None) -> "Fitter":
+        """This fitter at full resolution on windows of its views' images, one level: `boxes` per
+        view (x, y, w, h) in full-resolution pixels (`render.camera.cropped_camera`), None leaving
+        the view out; sampled every `stride` pixels (default this fitter's finest stride). The key
+        textures are this fitter's level 0's (not filtered again), so a window per frame costs no
+        set-up. Fit it with `pyramid` of the windows' pixels, views in order."""
+        keep = [v for v, b in enumerate(boxes) if b is not None]
+        if not keep:
+            raise FitError("cropped: no view has a window")
+        base = self.level(0, self.stride_of(0))
+        stride = base.stride if stride is None else int(stride)
+        out = copy.copy(self)
+        out.opt = dataclasses.replace(self.opt, levels=1, iterations=self.opt.iterations[-1:], stride=(stride,))
+        out.cameras = [cropped_camera(self.cameras[v], boxes[v]) for v in keep]
+        out.n_levels = 1
+        out._sizes = {}
+        out._levels = {(0, stride): Level(1.0, out.cameras, [sample_grid(c, stride) for c in out.cameras],
+                                          stride, base.textures)}
+        return out
 
     def pyramid(self, images, levels: int | None = None, masks=None) -> Pyramid:
         """Per level (0 = full), per view, the (H, W) float32 grey image (`Pyramid`).

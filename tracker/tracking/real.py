@@ -34,6 +34,8 @@ Two trackers, by clone:
                      at contact (per-frame `lip_contact`, `landmark_overruled` in the track);
                      where the detector reads them slightly open (≤ CONTACT_BAND_APERTURE), the
                      frame is fitted at contact too and the image decides (CONTACT_RESIDUAL_*);
+    3c. the lips at  with a view fitted at a quarter of its size or less (1080p), the pixels around
+        full size    the lips at full resolution refine that fit (`refine_mouth`, MOUTH_*);
     4. status        `ok`; `init` when the track (re)started; `flagged` when the frame is beyond
                      reach (the image fixes the lip gap to no better than APERTURE_STD_MM:
                      `aperture_std`; the fit opens the mouth beyond the detector by OPEN_FLAG_MARGIN;
@@ -56,7 +58,7 @@ from render.camera import scaled_camera
 from render.clone import Clone
 
 from tracker.landmarks.detect import upright
-from tracker.landmarks.topology import NME_REGIONS, fp_weights_matrix, interocular_px, lip_aperture
+from tracker.landmarks.topology import LIPS, NME_REGIONS, fp_weights_matrix, interocular_px, lip_aperture
 from tracker.tracking.fit import Fitter, State, diverged, predict
 from tracker.tracking.landmark_fit import (CONTACT_APERTURE, LandmarkFitError, contact_landmarks, contact_terms,
                                            fit_landmarks, landmark_model, landmark_terms, lip_contact_model,
@@ -101,6 +103,18 @@ APERTURE_STD_MM = 0.25
 #: fit closed, the detector open) is the pixels over the detector (`landmark_overruled`), flagged only
 #: when the pixels are badly explained too (CONTACT_RESIDUAL_RATIO).
 OPEN_FLAG_MARGIN = 0.045
+#: With a view fitted at a quarter of its resolution or less (`working_levels` ≥ MOUTH_MIN_LEVEL:
+#: 1080p close-ups), the lips are refined at the frames' full resolution
+#: (`LandmarkTracker.refine_mouth`, `TrackOptions.mouth_full_res`): the pixels inside the box of the
+#: detector's lip landmarks grown by MOUTH_BOX_MARGIN × the inter-ocular distance, sampled at the
+#: stride that keeps about MOUTH_GRID cells, fitted for MOUTH_ITERATIONS Levenberg-Marquardt
+#: iterations from the reduced fit (the landmark and contact terms, the prior and the temporal term
+#: as in that fit; they also hold the pose). At half resolution (720p) it measured no gain
+#: (docs/real_video.md).
+MOUTH_MIN_LEVEL = 2
+MOUTH_BOX_MARGIN = 0.25
+MOUTH_ITERATIONS = 3
+MOUTH_GRID = 12000
 #: Clone parts left out of the photometric residual on real video.
 REAL_EXCLUDED_PARTS = ("skull", "eye")
 
@@ -202,6 +216,21 @@ def region_nme(clone: Clone, camera, state: State, landmarks: np.ndarray) -> dic
     return out
 
 
+def mouth_box(size: tuple[int, int], landmarks, margin: float = MOUTH_BOX_MARGIN):
+    """(x, y, w, h) window of a frame of `size` (width, height): the box of the lip landmarks
+    ((478, 2|3) detector pixels) grown by `margin` × their inter-ocular distance, clipped to the
+    frame; None without landmarks or when nothing of it is inside."""
+    if landmarks is None:
+        return None
+    uv = np.asarray(landmarks, np.float64)[list(LIPS), :2]
+    if not np.all(np.isfinite(uv)):
+        return None
+    pad = margin * float(interocular_px(landmarks))
+    x0, y0 = np.maximum(np.floor(uv.min(0) - pad), 0).astype(int)
+    x1, y1 = np.minimum(np.ceil(uv.max(0) + pad) + 1, size).astype(int)
+    return (int(x0), int(y0), int(x1 - x0), int(y1 - y0)) if x1 > x0 and y1 > y0 else None
+
+
 class LandmarkTracker:
     """Sequence state machine of real-video tracking (see the module docstring).
 
@@ -242,6 +271,7 @@ class LandmarkTracker:
         self._closed_residuals: dict[tuple[int, ...], list[float]] = {}   # accepted, fitted closed, per level
         self.aperture_stds: list[float] = []    # per fitted frame: `aperture_std`, mm
         self.over_opened: list[bool] = []       # per fitted frame: the fit more open than the detector (flagged)
+        self._mouth_fitter: Fitter | None = None
 
     def _detect(self, images):
         out = []
@@ -283,6 +313,34 @@ class LandmarkTracker:
             cams = [c if k == 0 else scaled_camera(c, 0.5 ** k) for c, k in zip(self.cameras, ks)]
             self._fitters[ks] = Fitter(self.clone, cams, self.fit_options)
         return self._fitters[ks]
+
+    @property
+    def mouth_fitter(self) -> Fitter:
+        """The full-resolution, one-level photometric fitter of `refine_mouth`."""
+        if self._mouth_fitter is None:
+            self._mouth_fitter = Fitter(self.clone, self.cameras, dataclasses.replace(
+                self.fit_options, levels=1, iterations=(MOUTH_ITERATIONS,), stride=(1,)))
+        return self._mouth_fitter
+
+    def refine_mouth(self, images, raw, res, prediction, extra):
+        """The lips at full resolution when the face was fitted reduced: `res` (the reduced fit's
+        FitResult) with its state replaced by the fit of the frames' full-size pixels inside
+        `mouth_box` of each view's detector landmarks `raw` (`Fitter.cropped`: the windows alone are
+        filtered and rasterised; MOUTH_ITERATIONS iterations from `res.state`, the same `extra`
+        terms and `prediction`); `res` unchanged when no view has a window, the mouth has too few
+        samples or that fit fails. The residual stays the reduced fit's, the one the clip's checks
+        compare."""
+        boxes = [mouth_box(cam.size, lm) for cam, lm in zip(self.cameras, raw)]
+        if all(b is None for b in boxes):
+            return res
+        area = max(b[2] * b[3] for b in boxes if b is not None)
+        f = self.mouth_fitter.cropped(boxes, stride=max(1, int(np.ceil(np.sqrt(area / MOUTH_GRID)))))
+        crops = [img[y:y + h, x:x + w] for img, b in zip(images, boxes) if b is not None for x, y, w, h in [b]]
+        out = f.fit(f.pyramid(crops, levels=1), res.state, prediction, extra=extra)
+        if out.samples < self.opt.fit.min_samples or not np.isfinite(out.residual) or \
+                self._diverged(self.clone, out.state, res.state, self.opt):
+            return res
+        return dataclasses.replace(res, state=out.state)
 
     def _working_images(self, images):
         """The frames resized (area) to the fitter's cameras."""
@@ -428,6 +486,13 @@ class LandmarkTracker:
             res = self.fitter.fit(pyr, res.state, pred,
                                   extra=self._extra(landmark_views(closed, self.cameras, start), closed=True))
             self.lip_contact[-1] = True
+        if (self.opt.mouth_full_res and max(self.work_levels) >= MOUTH_MIN_LEVEL
+                and res.samples >= self.opt.fit.min_samples):
+            held = list(lms)
+            if self.lip_contact[-1]:
+                held[vb], _ = contact_landmarks(raw[vb], aperture=np.inf)
+            res = self.refine_mouth(images, raw, res, pred,
+                                    self._extra(landmark_views(held, self.cameras, start), closed=self.lip_contact[-1]))
         self.landmark_overruled.append(over)
         status = Status.INIT if restart else Status.OK
         nme = region_nme(self.clone, self.cameras[vb], res.state, raw[vb])["all"]
