@@ -46,7 +46,8 @@ from tracker.rig.calibration import DEFAULT_FOV_DEG, Calibration, read_calibrati
 from tracker.rig.synth import SynthOptions, synthesize
 from tracker.rig.video import open_views, rgb_frames, video_calibration
 from tracker.tracking.accuracy import evaluate, load_groundtruth
-from tracker.tracking.agreement import agreement, face_psnr, read_transcripts, reference_agreement, tracked_aperture
+from tracker.tracking.agreement import (agreement, face_psnr, read_transcripts, reference_agreement, tracked_aperture,
+                                      tracked_image_aperture)
 from tracker.tracking.fit import FitOptions, Fitter, State
 from tracker.tracking.track import TrackOptions, track_videos
 
@@ -364,7 +365,7 @@ def bench_real(videos, clone=None, transcripts=None, split: bool = False, fov_de
             n_ref = len(ref.detected)
             m["reference"] = {"name": reference, **reference_agreement(
                 tracked_aperture(c, track.P[lo:lo + n_ref]), lip_aperture(track.landmarks[lo:lo + n_ref]),
-                ref.aperture())}
+                ref.aperture(), tracked_image_aperture(c, cam, track.frames(lo, lo + n_ref)))}
         if split:   # bilabials have no timings: closures are counted over the whole clip
             whole = agreement(c, cam, track, track.landmarks, text)
             m.update({k: whole[k] for k in ("closure_events", "closures_found", "closures_expected",

@@ -29,8 +29,9 @@ from render.clone import PARTS, Clone
 from render.errors import FapcloneError
 from render.raster import rasterize
 
-from tracker.landmarks.topology import lip_aperture
+from tracker.landmarks.topology import INNER_LIP_LOWER, INNER_LIP_UPPER, N_LANDMARKS, lip_aperture
 from tracker.tracking.fit import State
+from tracker.tracking.landmark_fit import landmark_vertices
 from tracker.tracking.real import region_nme
 from tracker.tracking.sequence import POSE_ARRAYS, Track
 from tracker.tracking.status import Status
@@ -83,6 +84,32 @@ def tracked_aperture(clone: Clone, P: np.ndarray) -> np.ndarray:
     """(F,) distance of the inner-lip midpoints (FPs 2.2, 2.3), mm."""
     F = clone.feature_points(np.asarray(P, np.float64))
     return np.linalg.norm(F[:, clone.fp_index("2.2")] - F[:, clone.fp_index("2.3")], axis=1)
+
+
+def tracked_image_aperture(clone: Clone, camera, track: Track) -> np.ndarray:
+    """(F,) the tracked inner-lip aperture measured the way the detectors measure theirs: the fitted
+    mesh's inner-lip midpoints over its outer eye corners, projected through `camera` (image plane,
+    `topology.lip_aperture` on the projected points). A clone built from video projects its landmark
+    vertices 13, 14, 33, 263 (MediaPipe's own points); any other clone its FPs 2.2, 2.3, 3.7, 3.12 (NaN
+    without them). dlib's `reference.aperture68` is the same gap (62–66 over 36–45)."""
+    track = Track.of(track, require=POSE_ARRAYS)
+    up, lo = INNER_LIP_UPPER[5], INNER_LIP_LOWER[5]
+    verts = landmark_vertices(clone)
+    if verts is not None:
+        idx = verts[[up, lo, 33, 263]]
+        pts = lambda P: clone.vertices(P)[idx]
+    elif {"2.2", "2.3", "3.7", "3.12"} <= set(clone.fp_labels):
+        rows = [clone.fp_index(lab) for lab in ("2.2", "2.3", "3.7", "3.12")]
+        pts = lambda P: clone.feature_points(P)[rows]
+    else:
+        return np.full(track.n_frames, np.nan)
+    out = np.empty(track.n_frames)
+    lm = np.zeros((N_LANDMARKS, 2))
+    for n in range(track.n_frames):
+        X = pts(track.P[n]) @ so3_exp(track.rotation[n]).T + track.translation[n]
+        lm[[up, lo, 33, 263]] = camera.project(X)[:, :2]
+        out[n] = float(lip_aperture(lm))
+    return out
 
 
 def closure_events(aperture_mm: np.ndarray) -> list[tuple[int, int]]:
@@ -198,6 +225,9 @@ def agreement(clone: Clone, camera, track: Track, landmarks: np.ndarray, transcr
 #: Closed lips for `reference_agreement`: a gap below this fraction of the signal's own 90th percentile
 #: (issue 18's definition, applied to each signal: tracker, MediaPipe, the reference).
 CLOSED_FRACTION_P90 = 0.25
+#: A reference-closed frame is closed by the tracker when its tracked 3D gap |FP 2.2 − FP 2.3| is at most
+#: this (mm): a bilabial that closes to the millimetre (issue 18).
+CLOSED_BY_TRACKER_MM = 1.0
 
 
 def closed_frames(gap: np.ndarray) -> np.ndarray:
@@ -224,34 +254,48 @@ def _recall_precision(closed: np.ndarray, truth: np.ndarray) -> tuple[float | No
     return rec, prec
 
 
-def reference_agreement(tracked_mm: np.ndarray, mediapipe_gap: np.ndarray, reference_gap: np.ndarray) -> dict:
+def reference_agreement(tracked_mm: np.ndarray, mediapipe_gap: np.ndarray, reference_gap: np.ndarray,
+                        tracked_image: np.ndarray | None = None) -> dict:
     """Tracker and MediaPipe against an independent detector (`tracker.landmarks.reference`).
 
     Args:
-        tracked_mm: (F,) tracked inner-lip aperture (`tracked_aperture`, mm);
+        tracked_mm: (F,) tracked inner-lip aperture (`tracked_aperture`, 3D, mm);
         mediapipe_gap, reference_gap: (F,) the detectors' apertures over their inter-ocular distance
-            (NaN where a detector has no face; those frames are left out of every figure).
-    Returns: for "tracker" and "mediapipe" vs the reference: `lip_aperture_r`, `closure_recall`
-    (reference-closed frames the signal also calls closed) and `closure_precision`; closed =
-    `closed_frames` of each signal; `closed_gap_mm_median`: the tracked gap's median on the frames
-    both detectors call closed (None when there is none); the frame counts. MediaPipe vs the
-    reference is the ceiling the tracker should reach.
+            (NaN where a detector has no face; those frames are left out of every figure);
+        tracked_image: optional (F,) the tracked aperture measured like the detectors'
+            (`tracked_image_aperture`: image plane, over the projected eye-corner distance).
+    Returns: for "tracker" (the 3D gap), "tracker_image" (with `tracked_image`) and "mediapipe" vs the
+    reference: `lip_aperture_r`, `closure_recall` (reference-closed frames the signal also calls closed)
+    and `closure_precision`; closed = `closed_frames` of each signal; `closed_gap_mm_median`: the
+    tracked gap's median on the frames both detectors call closed (None when there is none);
+    `closed_by_tracker`: the share of reference-closed frames whose tracked 3D gap is at most
+    `CLOSED_BY_TRACKER_MM` (the lips touch to the millimetre; None without such frames) and
+    `closed_by_tracker_missed`: the indices (into the given arrays) of those it leaves open; the
+    frame counts. MediaPipe vs the reference is the ceiling the tracker should reach.
     """
     t = np.asarray(tracked_mm, np.float64)
     m = np.asarray(mediapipe_gap, np.float64)
     d = np.asarray(reference_gap, np.float64)
-    if not (len(t) == len(m) == len(d)):
-        raise FapcloneError(f"reference_agreement: lengths differ ({len(t)}, {len(m)}, {len(d)})")
+    ti = np.full(len(t), np.nan) if tracked_image is None else np.asarray(tracked_image, np.float64)
+    if not (len(t) == len(m) == len(d) == len(ti)):
+        raise FapcloneError(f"reference_agreement: lengths differ ({len(t)}, {len(m)}, {len(d)}, {len(ti)})")
     use = np.isfinite(t) & np.isfinite(m) & np.isfinite(d)
-    t, m, d = t[use], m[use], d[use]
+    index = np.flatnonzero(use)
+    t, m, d, ti = t[use], m[use], d[use], ti[use]
     ref_closed, mp_closed, tr_closed = closed_frames(d), closed_frames(m), closed_frames(t)
     out = {"frames_compared": int(use.sum()), "frames_without_reference": int((~np.isfinite(reference_gap)).sum()),
            "reference_closed_frames": int(ref_closed.sum())}
-    for name, sig, closed in (("tracker", t, tr_closed), ("mediapipe", m, mp_closed)):
+    signals = [("tracker", t, tr_closed), ("mediapipe", m, mp_closed)]
+    if tracked_image is not None:
+        signals.insert(1, ("tracker_image", ti, closed_frames(ti)))
+    for name, sig, closed in signals:
         rec, prec = _recall_precision(closed, ref_closed)
         out[name] = {"lip_aperture_r": _pearson(sig, d), "closure_recall": rec, "closure_precision": prec,
                      "closed_frames": int(closed.sum())}
     both = ref_closed & mp_closed
     out["both_closed_frames"] = int(both.sum())
     out["closed_gap_mm_median"] = round(float(np.median(t[both])), 3) if both.any() else None
+    touch = t[ref_closed] <= CLOSED_BY_TRACKER_MM
+    out["closed_by_tracker"] = round(float(touch.mean()), 4) if ref_closed.any() else None
+    out["closed_by_tracker_missed"] = [int(i) for i in index[ref_closed][~touch]]
     return out
