@@ -674,7 +674,8 @@ def test_contact_landmarks_and_the_contact_term(pw_clone, pw_landmarks):
     assert not applied and np.array_equal(o, opened)
     # the contact term: zero at the contact neutral, its gradient the cost's (finite differences)
     con = lip_contact_model(pw_clone)
-    assert con.A.min() >= -1e-3 and con.A.max() <= 0.5
+    g0 = con.gaps(np.zeros(pw_clone.n_params))                              # the vertical gaps at contact
+    assert g0.min() >= -1e-3 and g0.max() <= 0.5
     st = State(np.zeros(pw_clone.n_params), np.eye(3), np.zeros(3))
     H, g, cost = contact_terms(con, st, 0.1)
     assert cost == 0 and np.allclose(g, 0)
@@ -765,3 +766,70 @@ def test_clean_frames_have_the_lip_gap_fixed_by_the_image(pw_track):
     """On the clean clip no frame is beyond reach: every frame after the first is `ok`."""
     st = pw_track.track.status
     assert (st[1:] == Status.OK).all(), st
+
+
+# ------------------------------------------ issue 18 items 1b, 2: contact in 3D, the aperture measured like the detectors'
+def test_the_contact_term_holds_the_inner_lip_pairs_in_gap_and_depth(pw_clone):
+    """The contact term holds each inner-lip pair's offset in y (the gap) and z (the depth) at the
+    contact neutral's: with the gap alone the lips could touch as seen from the front and stay
+    apart in 3D (pwij3p 42: 1.13 mm). The clone build's gaps are the same formula's y."""
+    from tracker.clones.from_video import inner_lip_gaps
+    from tracker.tracking.landmark_fit import (CONTACT_AXES, contact_terms, inner_lip_offsets, landmark_vertices,
+                                               lip_contact_model)
+    con = lip_contact_model(pw_clone)
+    verts = landmark_vertices(pw_clone)
+    assert CONTACT_AXES == (1, 2) and con.A.shape == (9, 2) and con.B.shape == (9, 2, pw_clone.n_params)
+    P = np.array([0.8, 0.1, -0.3, 0.2, 0.4, -0.5])
+    off = inner_lip_offsets(pw_clone.vertices(P)[verts])
+    assert np.allclose(con.offsets(P), off[:, [1, 2]]) and np.allclose(con.gaps(P), off[:, 1])
+    assert np.allclose(inner_lip_gaps(pw_clone.vertices(P)[verts])[0], off[:, 1])
+    d = off - inner_lip_offsets(pw_clone.R0[verts])
+    _, _, cost = contact_terms(con, State(P, np.eye(3), np.zeros(3)), 0.1)
+    assert cost == pytest.approx(0.5 * ((d[:, 1:] / 0.1) ** 2).sum())
+    assert cost > 1.01 * 0.5 * ((d[:, 1] / 0.1) ** 2).sum()                # the depth counts
+
+
+def test_frames_fitted_at_contact_close_to_the_millimetre(pw_track, pw_clone):
+    """Every frame of the clean clip fitted at contact (`lip_contact`: the detector, or the image at the
+    edge, calls the lips closed) has its 3D gap |FP 2.2 − FP 2.3| ≤ 1 mm (before the contact held the
+    depth, frame 42, the first of a /p/, stayed 1.13 mm open)."""
+    from tracker.tracking.agreement import tracked_aperture
+    tr = pw_track.track
+    gap, con = tracked_aperture(pw_clone, tr.P), tr.extras["lip_contact"]
+    assert con.sum() >= 25
+    assert gap[con].max() <= 1.0, [(int(n), round(float(gap[n]), 2)) for n in np.flatnonzero(con & (gap > 1.0))]
+
+
+def test_the_tracked_aperture_measured_like_the_detectors(pw_track, pw_clone, pw_video):
+    """`tracked_image_aperture`: the fitted mesh's landmarks 13, 14, 33, 263 projected, as MediaPipe's
+    `lip_aperture` (and dlib's `aperture68`) measures its own: same units as the detector's, closed
+    where it is closed, open where it is open."""
+    from tracker.tracking.agreement import tracked_image_aperture
+    tr = pw_track.track
+    cam = video_calibration(pw_video).cameras[0]
+    a, det = tracked_image_aperture(pw_clone, cam, tr), topo.lip_aperture(tr.landmarks)
+    assert a.shape == (75,) and np.isfinite(a).all()
+    assert np.corrcoef(a, det)[0, 1] >= 0.97
+    opened = det > 0.08
+    assert 0.8 <= np.median(a[opened] / det[opened]) <= 1.25
+    assert np.median(a[det <= 0.02]) <= 0.02
+
+
+def test_reference_agreement_reports_the_share_closed_by_the_tracker_and_the_image_aperture():
+    from tracker.tracking.agreement import CLOSED_BY_TRACKER_MM, reference_agreement
+    ref = np.array([0.0, 0.0, 0.0, np.nan, 0.0, 1, 1, 1, 1, 1, 1])           # 4 closed frames, one without a face
+    mp = np.array([0.0, 0.0, 0.0, 0.0, 1, 1, 1, 1, 1, 1, 1])
+    tr = np.array([0.2, 0.9, 1.4, 0.1, 0.5, 9, 9, 9, 9, 9, 8])                 # mm: frame 2 stays open
+    img = np.array([0.0, 0.01, 0.02, 0.0, 0.01, 0.1, 0.1, 0.12, 0.1, 0.1, 0.09])
+    assert CLOSED_BY_TRACKER_MM == 1.0
+    out = reference_agreement(tr, mp, ref, img)
+    assert out["closed_by_tracker"] == 0.75 and out["closed_by_tracker_missed"] == [2]   # indices of the input
+    assert out["tracker_image"]["lip_aperture_r"] == pytest.approx(
+        np.corrcoef(np.delete(img, 3), np.delete(ref, 3))[0, 1], abs=1e-4)
+    assert out["tracker_image"]["closure_recall"] == 1.0
+    assert "tracker_image" not in reference_agreement(tr, mp, ref)
+    none = reference_agreement(tr, mp, np.ones(11))
+    assert none["closed_by_tracker"] is None and none["closed_by_tracker_missed"] == []
+    json.dumps(out, allow_nan=False)
+    with pytest.raises(FapcloneError, match="lengths differ"):
+        reference_agreement(tr, mp, ref, img[:-1])

@@ -400,8 +400,10 @@ def bench_real(videos, clone=None, transcripts=None, split: bool = False, fov_de
                 if c["reference"]["closed_gap_mm_median"] is not None]
         overall["reference"] = {
             "name": reference,
-            **{f"{who}_{key}_{fn.__name__}": ref_agg(who, key, fn) for who in ("tracker", "mediapipe")
+            **{f"{who}_{key}_{fn.__name__}": ref_agg(who, key, fn) for who in ("tracker", "tracker_image", "mediapipe")
                for key in ("lip_aperture_r", "closure_recall", "closure_precision") for fn in (np.min, np.mean)},
+            "closed_by_tracker_min": min((c["reference"]["closed_by_tracker"] for c in clips
+                                          if c["reference"]["closed_by_tracker"] is not None), default=None),
             "closed_gap_mm_median_max": round(float(np.max(gaps)), 3) if gaps else None,
             "tracker_beats_mediapipe_r": all(
                 c["reference"]["tracker"]["lip_aperture_r"] is not None

@@ -58,7 +58,8 @@ from tracker.landmarks.topology import (CHIN, FACE_OVAL, INNER_LIP_LOWER, INNER_
 from tracker.limits import IOD_MM, parameter_error
 from tracker.rig.calibration import pinhole_camera
 from tracker.rig.video import rgb_frames
-from tracker.tracking.landmark_fit import contact_landmarks, fit_landmarks, landmark_model, pnp_pose
+from tracker.tracking.landmark_fit import (contact_landmarks, fit_landmarks, inner_lip_offsets, landmark_model,
+                                           pnp_pose)
 
 KEYS = ("a", "afa", "upu")
 MOBILE_MM = 0.05
@@ -347,9 +348,8 @@ def inner_lip_gaps(R: np.ndarray) -> tuple[np.ndarray, float]:
     """The inner-lip gaps of a (478, 3) head-frame shape (mm, y up): per pair of the inner-lip loop
     (upper point i over lower point i, corners left out) the upper's height above the lower's (< 0:
     the lips cross), and the midline gap |FP 2.2 − FP 2.3| (landmarks 13–14, 3-D)."""
-    up, lo = list(INNER_LIP_UPPER[1:-1]), list(INNER_LIP_LOWER[1:-1])
     mid = float(np.linalg.norm(R[INNER_LIP_UPPER[5]] - R[INNER_LIP_LOWER[5]]))
-    return R[up, 1] - R[lo, 1], mid
+    return inner_lip_offsets(R)[:, 1], mid
 
 
 def lip_contact(model, params=CONTACT_PARAMS, contact_mm: float = CONTACT_MM, press_mm: float = PRESS_OPEN_MM):
@@ -372,9 +372,8 @@ def lip_contact(model, params=CONTACT_PARAMS, contact_mm: float = CONTACT_MM, pr
     n = model.R0.shape[0]
     M3 = model.M.reshape(n, 3, -1)
     idx = list(params)
-    up, lo = list(INNER_LIP_UPPER[1:-1]), list(INNER_LIP_LOWER[1:-1])
     g0, mid0 = inner_lip_gaps(model.R0)
-    G = (M3[up, 1] - M3[lo, 1])[:, idx]                       # (pairs, k) d gap / d δ, mm per std
+    G = inner_lip_offsets(M3)[:, 1][:, idx]                   # (pairs, k) d gap / d δ, mm per std
     m_up, m_lo = INNER_LIP_UPPER[5], INNER_LIP_LOWER[5]
 
     def shape(d):

@@ -125,41 +125,63 @@ def contact_landmarks(landmarks: np.ndarray, aperture: float = CONTACT_APERTURE)
     return out, True
 
 
+#: The inner-lip pairs: upper point i over lower point i of the inner-lip loop, the corners (shared by
+#: both lips) left out; pair 4 is the midline (landmarks 13–14, FPs 2.2–2.3).
+LIP_PAIRS = (INNER_LIP_UPPER[1:-1], INNER_LIP_LOWER[1:-1])
+#: The components of each pair's offset the contact term holds (0 x, 1 y, 2 z of the head frame):
+#: the vertical gap and the depth, so that the lips touch in 3D, not only as seen from the front.
+CONTACT_AXES = (1, 2)
+
+
+def inner_lip_offsets(R: np.ndarray) -> np.ndarray:
+    """(pairs, 3, ...) upper minus lower point of each inner-lip pair (`LIP_PAIRS`) of a (478, 3, ...)
+    head-frame array: a shape (mm, y up: [:, 1] is the gap, < 0 where the lips cross) or its
+    articulation (478, 3, p). The one formula for the inner-lip pair gaps (the clone build's
+    `from_video.lip_contact` and the tracker's contact term)."""
+    R = np.asarray(R, np.float64)
+    return R[list(LIP_PAIRS[0])] - R[list(LIP_PAIRS[1])]
+
+
 @dataclass(frozen=True)
 class LipContact:
-    """The clone's inner-lip gaps as a linear function of P, for the contact term.
+    """The clone's inner-lip pair offsets as a linear function of P, for the contact term.
 
-    A: (pairs,) neutral gaps (mm, model frame y, upper point i above lower point i of the inner-lip
-    loop, corners excluded: `clones.from_video.inner_lip_gaps`, ≥ 0 and ≤ 0.3 mm at the contact
-    neutral); B: (pairs, p) their change per unit of P.
+    A: (pairs, axes) neutral offsets (mm, head frame, `inner_lip_offsets` in `CONTACT_AXES`: the gap y,
+    ≥ 0 and ≤ 0.3 mm at the contact neutral, and the depth z); B: (pairs, axes, p) their change per
+    unit of P.
     """
 
     A: np.ndarray
     B: np.ndarray
 
-    def gaps(self, P: np.ndarray) -> np.ndarray:
+    def offsets(self, P: np.ndarray) -> np.ndarray:
+        """(pairs, axes) the pairs' offsets at P, mm."""
         return self.A + self.B @ np.asarray(P, np.float64)
+
+    def gaps(self, P: np.ndarray) -> np.ndarray:
+        """(pairs,) the pairs' vertical gaps at P (upper above lower), mm."""
+        return self.offsets(P)[:, CONTACT_AXES.index(1)]
 
 
 def lip_contact_model(clone: Clone) -> LipContact | None:
-    """The inner-lip gap model of a clone built from video (None for other clones)."""
+    """The inner-lip offset model of a clone built from video (None for other clones)."""
     verts = landmark_vertices(clone)
     if verts is None:
         return None
-    up, lo = verts[list(INNER_LIP_UPPER[1:-1])], verts[list(INNER_LIP_LOWER[1:-1])]
-    M3 = clone.M3
-    return LipContact(clone.R0[up, 1] - clone.R0[lo, 1], M3[up, 1] - M3[lo, 1])
+    ax = list(CONTACT_AXES)
+    return LipContact(inner_lip_offsets(clone.R0[verts])[:, ax], inner_lip_offsets(clone.M3[verts])[:, ax])
 
 
 def contact_terms(contact: LipContact, state: State, sigma_mm: float, weight: float = 1.0):
-    """The inner-lip contact term of a Gauss-Newton cost: residuals (gaps(P) − gaps(0)) / sigma_mm
-    (the lips held as they touch at the contact neutral), quadratic, scaled by `weight`.
+    """The inner-lip contact term of a Gauss-Newton cost: residuals (offsets(P) − offsets(0)) / sigma_mm
+    of every pair and axis (the lips held as they touch at the contact neutral, in 3D), quadratic,
+    scaled by `weight`.
 
     Returns H (p + 6, p + 6), g (p + 6,) and the cost ½·weight·Σ r²."""
-    p = contact.B.shape[1]
-    r = (contact.gaps(state.P) - contact.A) / sigma_mm
+    p = contact.B.shape[-1]
+    r = ((contact.offsets(state.P) - contact.A) / sigma_mm).reshape(-1)
     J = np.zeros((len(r), p + 6))
-    J[:, :p] = contact.B / sigma_mm
+    J[:, :p] = contact.B.reshape(-1, p) / sigma_mm
     H, g = normal_equations(r, J, np.full(len(r), weight))
     return H, g, 0.5 * weight * float(r @ r)
 

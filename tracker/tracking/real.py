@@ -71,8 +71,10 @@ from tracker.tracking.status import Status
 FLAG_NME_AFTER = 5
 FLAG_NME_WINDOW = 75
 
-#: The inner-lip contact term holds the gaps at the contact neutral's within this (mm) on frames
-#: whose lips are closed.
+#: The inner-lip contact term holds the pairs' offsets (gap and depth: `landmark_fit.CONTACT_AXES`) at
+#: the contact neutral's within this (mm) on frames whose lips are closed (0.1 left lbbc2a 38 and pwij3p
+#: 42, closed to the eye and to both detectors, 1.1–1.6 mm open: the pixels of the dark closure line
+#: and the temporal prediction, still open at a closure's first frame, pulled them apart).
 CONTACT_SIGMA_MM = 0.1
 #: A frame is `landmark_overruled` when one of the fit and the detector calls the lips closed
 #: (aperture ≤ `landmark_fit.CONTACT_APERTURE` of the inter-ocular distance) and the other open
