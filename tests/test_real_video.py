@@ -833,3 +833,22 @@ def test_reference_agreement_reports_the_share_closed_by_the_tracker_and_the_ima
     json.dumps(out, allow_nan=False)
     with pytest.raises(FapcloneError, match="lengths differ"):
         reference_agreement(tr, mp, ref, img[:-1])
+
+
+def test_a_closure_whose_first_frame_the_prediction_holds_open_is_closed(grid, landmarker_model):
+    """lbbc2a 38, the first frame of a closure (closed to the eye, to MediaPipe and to dlib; the
+    constant-velocity prediction still 4 mm open): the contact term of a detector-closed frame (σ
+    CONTACT_SIGMA_CLOSED_MM) closes it to the millimetre, as every other frame the detector calls closed
+    (at σ 0.1 mm it stayed 1.5 mm open)."""
+    from tracker.clones.from_video import FromVideoOptions, clone_from_video
+    from tracker.tracking.agreement import tracked_aperture
+    from tracker.tracking.track import TrackOptions, track_videos
+    video = grid / "lbbc2a.mpg"
+    lm = detect_landmarks(video, landmarker_model)
+    clone, _ = clone_from_video([video], options=FromVideoOptions(texture_size=256), landmarker=landmarker_model,
+                                landmarks=[lm])
+    tr = track_videos(clone, video_calibration(video), [str(video)], TrackOptions()).track
+    gap = tracked_aperture(clone, tr.P)
+    closed = topo.lip_aperture(tr.landmarks) <= 0.02
+    assert closed[38] and gap[38] <= 1.0, gap[36:41]
+    assert gap[closed].max() <= 1.0, [(int(n), round(float(gap[n]), 2)) for n in np.flatnonzero(closed & (gap > 1.0))]

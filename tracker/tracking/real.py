@@ -72,10 +72,14 @@ FLAG_NME_AFTER = 5
 FLAG_NME_WINDOW = 75
 
 #: The inner-lip contact term holds the pairs' offsets (gap and depth: `landmark_fit.CONTACT_AXES`) at
-#: the contact neutral's within this (mm) on frames whose lips are closed (0.1 left lbbc2a 38 and pwij3p
-#: 42, closed to the eye and to both detectors, 1.1–1.6 mm open: the pixels of the dark closure line
-#: and the temporal prediction, still open at a closure's first frame, pulled them apart).
+#: the contact neutral's within CONTACT_SIGMA_CLOSED_MM (mm) on frames the detector calls closed, and
+#: within CONTACT_SIGMA_MM on the contact fits where the image decides (the edge of a closure, the
+#: pixels over the detector). At 0.1 on detector-closed frames lbbc2a 38 (closed to the eye and to both
+#: detectors, the first frame of a closure: the temporal prediction still open) stayed 1.5 mm open;
+#: at 0.05 on the edge's contact fit it costs over CONTACT_RESIDUAL_TOLERANCE more than the open fit on
+#: lbax4n 36–37, closed to the eye, which then stayed open (docs/real_video.md).
 CONTACT_SIGMA_MM = 0.1
+CONTACT_SIGMA_CLOSED_MM = 0.05
 #: A frame is `landmark_overruled` when one of the fit and the detector calls the lips closed
 #: (aperture ≤ `landmark_fit.CONTACT_APERTURE` of the inter-ocular distance) and the other open
 #: beyond OVERRULE_APERTURE (the band between is the detectors' own uncertainty at a closure).
@@ -291,10 +295,10 @@ class LandmarkTracker:
         return [img if k == 0 else cv2.resize(img, cam.size, interpolation=cv2.INTER_AREA)
                 for img, k, cam in zip(images, self.work_levels, self.fitter.cameras)]
 
-    def _extra(self, lms, closed: bool = False):
+    def _extra(self, lms, closed: bool = False, sigma_mm: float = CONTACT_SIGMA_MM):
         """The landmark term of every view with landmarks, for `Fitter.fit(extra=…)`; with `closed`
         (the lips are closed) also the inner-lip contact term (`landmark_fit.contact_terms`, σ
-        CONTACT_SIGMA_MM)."""
+        `sigma_mm`)."""
         views = [(cam, self.model.detector(lm), self.opt.landmark_sigma * float(interocular_px(lm)))
                  for cam, lm in zip(self.cameras, lms) if lm is not None]
         w = self.opt.landmark_weight
@@ -309,7 +313,7 @@ class LandmarkTracker:
                 g = gv if g is None else g + gv
                 cost += cv
             if contact is not None:
-                Hv, gv, cv = contact_terms(contact, state, CONTACT_SIGMA_MM, weight=w)
+                Hv, gv, cv = contact_terms(contact, state, sigma_mm, weight=w)
                 H, g, cost = H + Hv, g + gv, cost + cv
             return H, g, cost
 
@@ -406,7 +410,8 @@ class LandmarkTracker:
         if start is None:
             start = pnp_pose(self.model, self.cameras[vb], lms[vb])
         res = self.fitter.fit(pyr, start, pred, extra=self._extra(landmark_views(lms, self.cameras, start),
-                                                                   closed=self.lip_contact[-1]))
+                                                                   closed=self.lip_contact[-1],
+                                                                   sigma_mm=CONTACT_SIGMA_CLOSED_MM))
         det_ap = float(lip_aperture(raw[vb]))
         if (self.contact is not None and not self.lip_contact[-1] and det_ap <= CONTACT_BAND_APERTURE
                 and res.samples >= self.opt.fit.min_samples and np.isfinite(res.residual)):
