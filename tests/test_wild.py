@@ -83,6 +83,10 @@ def test_cli_bench_real_with_the_dlib_reference(grid):
     assert ref["both_closed_frames"] > 10 and 0 <= ref["closed_gap_mm_median"] < 2.0
     o = res["overall"]["reference"]
     assert o["tracker_lip_aperture_r_min"] == ref["tracker"]["lip_aperture_r"]
+    # the tracked aperture measured like the detectors' (image plane) and the frames closed to the millimetre
+    assert ref["tracker_image"]["lip_aperture_r"] >= 0.95 and o["tracker_image_lip_aperture_r_min"] is not None
+    assert ref["closed_by_tracker"] >= 0.95 and o["closed_by_tracker_min"] == ref["closed_by_tracker"]
+    assert len(ref["closed_by_tracker_missed"]) <= 1
 
 
 def test_cli_bench_real_refuses_an_unknown_reference(grid):
