@@ -852,3 +852,19 @@ def test_a_closure_whose_first_frame_the_prediction_holds_open_is_closed(grid, l
     closed = topo.lip_aperture(tr.landmarks) <= 0.02
     assert closed[38] and gap[38] <= 1.0, gap[36:41]
     assert gap[closed].max() <= 1.0, [(int(n), round(float(gap[n]), 2)) for n in np.flatnonzero(closed & (gap > 1.0))]
+
+
+def test_the_image_plane_aperture_of_a_clone_with_feature_points_only(default_clone):
+    """A clone not built from video measures through its FPs 2.2, 2.3 (inner-lip midpoints) and 3.7,
+    3.12 (outer eye corners): seen from the front and far, the projected gap over the projected
+    eye-corner distance is their 3D ratio in the image plane (x, y)."""
+    from tracker.tracking.agreement import tracked_image_aperture
+    c = default_clone
+    cam = pinhole_camera((360, 288), 10.0)
+    P = np.zeros((2, c.n_params))
+    P[1, 0] = 2.0 * c.param_std[0]                                        # jaw open
+    tr = Track(P, rotation=np.tile([0.0, np.pi, 0.0], (2, 1)), translation=np.tile([0.0, 0.0, 3000.0], (2, 1)))
+    a = tracked_image_aperture(c, cam, tr)
+    F = np.array([c.feature_points(p) for p in P])[:, [c.fp_index(k) for k in ("2.2", "2.3", "3.7", "3.12")], :2]
+    want = np.linalg.norm(F[:, 0] - F[:, 1], axis=1) / np.linalg.norm(F[:, 2] - F[:, 3], axis=1)
+    assert np.allclose(a, want, rtol=0.02, atol=1e-4) and a[1] > a[0] + 0.05
