@@ -366,6 +366,7 @@ def bench_real(videos, clone=None, transcripts=None, split: bool = False, fov_de
             m["reference"] = {"name": reference, **reference_agreement(
                 tracked_aperture(c, track.P[lo:lo + n_ref]), lip_aperture(track.landmarks[lo:lo + n_ref]),
                 ref.aperture(), tracked_image_aperture(c, cam, track.frames(lo, lo + n_ref)))}
+            m["reference"]["closed_by_tracker_missed"] = [lo + i for i in m["reference"]["closed_by_tracker_missed"]]
         if split:   # bilabials have no timings: closures are counted over the whole clip
             whole = agreement(c, cam, track, track.landmarks, text)
             m.update({k: whole[k] for k in ("closure_events", "closures_found", "closures_expected",
