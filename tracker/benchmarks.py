@@ -46,7 +46,8 @@ from tracker.rig.calibration import DEFAULT_FOV_DEG, Calibration, read_calibrati
 from tracker.rig.synth import SynthOptions, synthesize
 from tracker.rig.video import open_views, rgb_frames, video_calibration
 from tracker.tracking.accuracy import evaluate, load_groundtruth
-from tracker.tracking.agreement import agreement, face_psnr, read_transcripts, reference_agreement, tracked_aperture
+from tracker.tracking.agreement import (agreement, face_psnr, read_transcripts, reference_agreement, tracked_aperture,
+                                      tracked_image_aperture)
 from tracker.tracking.fit import FitOptions, Fitter, State
 from tracker.tracking.track import TrackOptions, track_videos
 
@@ -364,7 +365,8 @@ def bench_real(videos, clone=None, transcripts=None, split: bool = False, fov_de
             n_ref = len(ref.detected)
             m["reference"] = {"name": reference, **reference_agreement(
                 tracked_aperture(c, track.P[lo:lo + n_ref]), lip_aperture(track.landmarks[lo:lo + n_ref]),
-                ref.aperture())}
+                ref.aperture(), tracked_image_aperture(c, cam, track.frames(lo, lo + n_ref)))}
+            m["reference"]["closed_by_tracker_missed"] = [lo + i for i in m["reference"]["closed_by_tracker_missed"]]
         if split:   # bilabials have no timings: closures are counted over the whole clip
             whole = agreement(c, cam, track, track.landmarks, text)
             m.update({k: whole[k] for k in ("closure_events", "closures_found", "closures_expected",
@@ -399,8 +401,10 @@ def bench_real(videos, clone=None, transcripts=None, split: bool = False, fov_de
                 if c["reference"]["closed_gap_mm_median"] is not None]
         overall["reference"] = {
             "name": reference,
-            **{f"{who}_{key}_{fn.__name__}": ref_agg(who, key, fn) for who in ("tracker", "mediapipe")
+            **{f"{who}_{key}_{fn.__name__}": ref_agg(who, key, fn) for who in ("tracker", "tracker_image", "mediapipe")
                for key in ("lip_aperture_r", "closure_recall", "closure_precision") for fn in (np.min, np.mean)},
+            "closed_by_tracker_min": min((c["reference"]["closed_by_tracker"] for c in clips
+                                          if c["reference"]["closed_by_tracker"] is not None), default=None),
             "closed_gap_mm_median_max": round(float(np.max(gaps)), 3) if gaps else None,
             "tracker_beats_mediapipe_r": all(
                 c["reference"]["tracker"]["lip_aperture_r"] is not None
