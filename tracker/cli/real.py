@@ -11,7 +11,8 @@ from tracker.cli.util import FIT_IOD_PX, FOV_DEG, WEIGHT, StageBars, input_path,
 def register(commands, bench) -> None:
     q = bench.add_parser("real", help="real clips: clone from video, landmark-guided tracking, agreement "
                                       "with the detector, closures, face PSNR (JSON)")
-    q.add_argument("--video", action="append", required=True, type=input_path, help="a real clip (repeat per clip)")
+    q.add_argument("--video", action="extend", nargs="+", required=True, type=input_path,
+                   help="real clips (several after one --video, or --video repeated)")
     q.add_argument("--clone", default=None, type=input_path, help="track every clip with this clone (default: each clip's own, "
                                                  "built from it)")
     q.add_argument("--split", action="store_true", help="build each clip's clone from its first half and "
