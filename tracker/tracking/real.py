@@ -58,6 +58,7 @@ from render.clone import Clone
 from tracker.landmarks.detect import upright
 from tracker.landmarks.topology import NME_REGIONS, fp_weights_matrix, interocular_px, lip_aperture
 from tracker.tracking.fit import Fitter, State, diverged, predict
+from tracker.tracking.image_quality import mouth_snr
 from tracker.tracking.landmark_fit import (CONTACT_APERTURE, LandmarkFitError, contact_landmarks, contact_terms,
                                            fit_landmarks, landmark_model, landmark_terms, lip_contact_model,
                                            pnp_pose)
@@ -101,6 +102,18 @@ APERTURE_STD_MM = 0.25
 #: fit closed, the detector open) is the pixels over the detector (`landmark_overruled`), flagged only
 #: when the pixels are badly explained too (CONTACT_RESIDUAL_RATIO).
 OPEN_FLAG_MARGIN = 0.045
+#: A frame is `flagged` when its mouth's contrast is below MIN_MOUTH_SNR × the face's pixel noise
+#: (`image_quality.mouth_snr` on the working image of the best view: 52–165 on the six GRID clips,
+#: bench wild's clean, blurred and 176×144 video and a GRID clip downscaled to 176×144; low light
+#: (×0.3 light, noise σ 6) 7.7–18.2): the image cannot confirm the gap the detector reads there.
+MIN_MOUTH_SNR = 30.0
+#: A frame fitted closed is `flagged` when its photometric residual is above CLOSED_RESIDUAL_RATIO ×
+#: the median of the clip's accepted closed frames (once CLOSED_REFERENCE_AFTER of them), whatever
+#: the detector reads: a closure the clone explains that badly is not the lips (a hand over the mouth:
+#: 3.7×; clean closures on the six GRID clips at most 2.3×). Unlike `_closed_residual` it never falls
+#: back on all frames (open frames cost more, so that median let the hand's first closures through).
+CLOSED_RESIDUAL_RATIO = 3.0
+CLOSED_REFERENCE_AFTER = 3
 #: Clone parts left out of the photometric residual on real video.
 REAL_EXCLUDED_PARTS = ("skull", "eye")
 
@@ -242,6 +255,7 @@ class LandmarkTracker:
         self._closed_residuals: dict[tuple[int, ...], list[float]] = {}   # accepted, fitted closed, per level
         self.aperture_stds: list[float] = []    # per fitted frame: `aperture_std`, mm
         self.over_opened: list[bool] = []       # per fitted frame: the fit more open than the detector (flagged)
+        self.mouth_snrs: list[float] = []       # per fitted frame: `image_quality.mouth_snr`'s snr, best view
 
     def _detect(self, images):
         out = []
@@ -340,6 +354,23 @@ class LandmarkTracker:
         closed = self._closed_residuals.get(self.work_levels, [])
         use = closed if len(closed) >= FLAG_NME_AFTER else self.residuals
         return float(np.median(use)) if len(use) >= FLAG_NME_AFTER else None
+
+    def _closure_cost(self) -> float | None:
+        """The median photometric residual of the clip's accepted frames fitted closed at the current
+        working resolution, None before CLOSED_REFERENCE_AFTER of them (no fallback on open frames)."""
+        closed = self._closed_residuals.get(self.work_levels, [])
+        return float(np.median(closed)) if len(closed) >= CLOSED_REFERENCE_AFTER else None
+
+    def _mouth_snr(self, images, landmarks, view: int) -> float:
+        """`image_quality.mouth_snr` of `view`'s frame at its working resolution (what the fit sees:
+        the frame area-resized by 2^−k, the landmarks scaled alike); NaN without landmarks."""
+        if landmarks is None:
+            return float("nan")
+        k = self.work_levels[view]
+        img = images[view]
+        if k:
+            img = cv2.resize(img, self.fitter.cameras[view].size, interpolation=cv2.INTER_AREA)
+        return mouth_snr(img, np.asarray(landmarks, np.float64)[:, :2] * 0.5 ** k).snr
 
     def aperture_std(self, pyr, state: State) -> float:
         """How well the image alone fixes the inner-lip aperture at `state`, mm: the standard deviation
@@ -444,7 +475,13 @@ class LandmarkTracker:
         ref = self._closed_residual()
         unsupported = (fit_closed and det_ap > CONTACT_APERTURE and ref is not None
                        and res.residual > CONTACT_RESIDUAL_RATIO * ref)
-        if over_open or unsupported or self.aperture_stds[-1] > APERTURE_STD_MM or self._disagrees(nme) or (self.residuals and res.residual > self.opt.flag_residual
+        # a closure far costlier than the clip's closures (whatever the detector reads), or a mouth too
+        # faint against the image's noise to confirm the detector's gap (low light)
+        cost = self._closure_cost()
+        unsupported |= fit_closed and cost is not None and res.residual > CLOSED_RESIDUAL_RATIO * cost
+        self.mouth_snrs.append(self._mouth_snr(images, raw[vb], vb))
+        faint = bool(self.mouth_snrs[-1] < MIN_MOUTH_SNR)
+        if over_open or unsupported or faint or self.aperture_stds[-1] > APERTURE_STD_MM or self._disagrees(nme) or (self.residuals and res.residual > self.opt.flag_residual
                                     * float(np.median(self.residuals))):
             status = Status.FLAGGED
         else:
