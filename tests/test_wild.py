@@ -316,18 +316,69 @@ def test_view_angles_and_the_views_kept_for_the_landmark_term():
 
 
 def test_cli_bench_wild_frames_beyond_reach_are_not_ok(grid):
-    """A skin-coloured hand over the mouth, motion blur and a 176×144 video: the fit cannot know the
-    lip gap there (issue 18: `ok` with the gap 3–6 mm wrong before), so those frames are flagged or
-    lost, not `ok` with a wrong gap (the hand: all but the first few occluded frames, before the clip
-    has enough closed frames to know what a closure costs); the clean 360×288 video stays `ok`."""
-    r = _run("bench", "wild", "--clip", str(grid / "pwij3p.mpg"), "--conditions", "hand,blur,size_176x144,size_360x288",
-             "--frames", "40", "--json")
+    """A skin-coloured hand over the mouth, low light, motion blur and a 176×144 video: the fit cannot
+    know the lip gap there (issue 18: `ok` with the gap 3–6 mm wrong before), so those frames are
+    flagged or lost, not `ok` with a wrong gap: every occluded frame of the hand (3 of 13 were `ok`,
+    all wrong, before `CLOSED_RESIDUAL_RATIO`), no low-light frame with a wrong gap (25 of 40 before
+    `MIN_MOUTH_SNR`); the clean 360×288 video stays `ok`."""
+    r = _run("bench", "wild", "--clip", str(grid / "pwij3p.mpg"), "--conditions",
+             "hand,low_light,blur,size_176x144,size_360x288", "--frames", "40", "--json")
     assert r.returncode == 0, r.stderr
     res = json.loads(r.stdout)["conditions"]
     hand = {b["bin"]: b for b in res["hand"]["bins"]}
-    occluded = hand["occluded"]                          # 13 frames; all 13 `ok` before, 11 with a wrong gap
-    assert occluded["status_counts"]["ok"] <= 3 and occluded["ok_wrong"] <= 3, hand
-    for name in ("blur", "size_176x144"):
+    occluded = hand["occluded"]                          # 13 frames
+    assert occluded["status_counts"]["ok"] == 0 and occluded["ok_wrong"] == 0, hand
+    assert hand["not occluded"]["status_counts"]["ok"] >= hand["not occluded"]["frames"] - 2, hand
+    for name in ("low_light", "blur", "size_176x144"):
         assert sum(b["ok_wrong"] for b in res[name]["bins"]) == 0, res[name]
     clean = res["size_360x288"]["bins"][0]
     assert clean["status_counts"]["ok"] >= clean["frames"] - 2 and clean["ok_wrong"] == 0, clean
+
+
+# ------------------------------------------------------------- the image's own noise (never ok with a wrong gap)
+def test_noise_sigma_recovers_white_noise_and_ignores_ramps_and_edges():
+    from tracker.tracking.image_quality import noise_sigma
+    rng = np.random.default_rng(1)
+    y, x = np.mgrid[:120, :160].astype(np.float32)
+    smooth = 0.8 * x + 0.3 * y + 40.0 * (x > 80)                          # a ramp and one hard edge
+    assert noise_sigma(smooth) < 0.05
+    for sigma in (1.0, 3.0, 6.0):
+        g = smooth + rng.normal(0, sigma, smooth.shape).astype(np.float32)
+        assert noise_sigma(g) == pytest.approx(sigma, rel=0.1)
+    mask = np.zeros(smooth.shape, bool)
+    mask[:, :60] = True                                                    # noise only where the mask is
+    g = smooth.copy()
+    g[:, :60] += rng.normal(0, 4.0, (120, 60)).astype(np.float32)
+    assert noise_sigma(g, mask) == pytest.approx(4.0, rel=0.1)
+    assert np.isnan(noise_sigma(g, np.zeros(g.shape, bool)))
+
+
+def test_mouth_snr_flags_low_light_but_not_a_clean_or_small_face(grid, landmarker_model):
+    """A real GRID frame's mouth stands out of its noise well above MIN_MOUTH_SNR, at its size and
+    downscaled to 176×144 (INTER_AREA: a small face is not a faint one); bench wild's low light (×0.3,
+    noise σ 6) is below it."""
+    import dataclasses
+
+    import cv2
+
+    from tracker.landmarks.detect import Landmarker
+    from tracker.tracking.image_quality import mouth_snr
+    from tracker.tracking.real import MIN_MOUTH_SNR
+    from tracker.wild import degrade
+    cap = cv2.VideoCapture(str(grid / "pwij3p.mpg"))
+    for _ in range(10):
+        ok, frame = cap.read()
+    assert ok
+    small = cv2.resize(frame, (176, 144), interpolation=cv2.INTER_AREA)
+    dark = cv2.cvtColor(degrade(cv2.cvtColor(frame, cv2.COLOR_BGR2RGB), "low_light", ((0, 0), 0), np.random.default_rng(0),
+                                False), cv2.COLOR_RGB2BGR)
+    with Landmarker(landmarker_model) as lm:
+        faces = lm.detect(cv2.cvtColor(frame, cv2.COLOR_BGR2RGB))
+        assert faces
+        p = faces[0][0]
+        clean, low = mouth_snr(frame, p), mouth_snr(dark, p)
+        tiny = mouth_snr(small, (p[:, :2] + 0.5) * (176 / frame.shape[1]) - 0.5)
+    assert clean.snr > 2 * MIN_MOUTH_SNR and tiny.snr > 1.5 * MIN_MOUTH_SNR, (clean, tiny)
+    assert low.snr < MIN_MOUTH_SNR / 2, low
+    assert low.noise > 4 * clean.noise and low.contrast < 0.4 * clean.contrast
+    json.dumps(dataclasses.asdict(clean), allow_nan=False)
