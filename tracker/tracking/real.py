@@ -37,7 +37,9 @@ Two trackers, by clone:
     4. status        `ok`; `init` when the track (re)started; `flagged` when the frame is beyond
                      reach (the image fixes the lip gap to no better than APERTURE_STD_MM:
                      `aperture_std`; the fit opens the mouth beyond the detector by OPEN_FLAG_MARGIN;
-                     a closure on badly explained pixels), when the fitted feature
+                     a closure on badly explained pixels: CONTACT_RESIDUAL_RATIO, CLOSED_RESIDUAL_RATIO;
+                     the mouth too faint against the image's own noise: MIN_MOUTH_SNR,
+                     `image_quality.mouth_snr`), when the fitted feature
                      points disagree with the detector in the best view (lips/eyes/nose/chin error
                      over the inter-ocular distance above `TrackOptions.flag_nme`, or above
                      `flag_nme_ratio` × the clip's median: e.g. an occluded mouth) or the photometric
