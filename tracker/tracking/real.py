@@ -105,9 +105,9 @@ APERTURE_STD_MM = 0.25
 #: when the pixels are badly explained too (CONTACT_RESIDUAL_RATIO).
 OPEN_FLAG_MARGIN = 0.045
 #: A frame is `flagged` when its mouth's contrast is below MIN_MOUTH_SNR × the face's pixel noise
-#: (`image_quality.mouth_snr` on the working image of the best view: 52–165 on the six GRID clips,
-#: bench wild's clean, blurred and 176×144 video and a GRID clip downscaled to 176×144; low light
-#: (×0.3 light, noise σ 6) 7.7–18.2): the image cannot confirm the gap the detector reads there.
+#: (`image_quality.mouth_snr` on the working image of the best view: 58–170 on the six GRID clips,
+#: ≥ 55 on bench wild's clean, blurred and 176×144 video, 48–76 on a GRID clip downscaled to 176×144;
+#: low light (×0.3 light, noise σ 6) 7.5–18.2): the image cannot confirm the gap the detector reads there.
 MIN_MOUTH_SNR = 30.0
 #: A frame fitted closed is `flagged` when its photometric residual is above CLOSED_RESIDUAL_RATIO ×
 #: the median of the clip's accepted closed frames (once CLOSED_REFERENCE_AFTER of them), whatever
