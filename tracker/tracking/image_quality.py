@@ -58,26 +58,27 @@ def mouth_snr(image: np.ndarray, landmarks: np.ndarray) -> MouthSNR:
         outer lips widened 10 % each side and 30 % up and down (lips, the skin round them, the mouth
         opening); NaN fields when the face is outside the image.
     """
-    g = to_grey(image, bgr=True)[..., 0] * 255.0
     p = np.asarray(landmarks, np.float64)[:, :2]
-    H, W = g.shape
+    H, W = image.shape[:2]
     oval = np.round(p[list(FACE_OVAL)]).astype(np.int32)
-    x0, y0 = np.clip(oval.min(0) - 2, 0, [W, H])
-    x1, y1 = np.clip(oval.max(0) + 3, 0, [W, H])
-    if x1 - x0 < 3 or y1 - y0 < 3:
-        return MouthSNR(float("nan"), float("nan"), float("nan"))
-    crop = g[y0:y1, x0:x1]
-    mask = np.zeros(crop.shape, np.uint8)
-    cv2.fillPoly(mask, [oval - [x0, y0]], 1)
-    noise = noise_sigma(crop, mask)
     lips = p[list(OUTER_LIP_UPPER + OUTER_LIP_LOWER)]
     (lx0, ly0), (lx1, ly1) = lips.min(0), lips.max(0)
     w, h = lx1 - lx0, ly1 - ly0
-    bx0, bx1 = int(np.clip(lx0 - 0.1 * w, 0, W)), int(np.clip(np.ceil(lx1 + 0.1 * w), 0, W))
-    by0, by1 = int(np.clip(ly0 - 0.3 * h, 0, H)), int(np.clip(np.ceil(ly1 + 0.3 * h), 0, H))
-    box = g[by0:by1, bx0:bx1]
-    if box.size < 4 or not np.isfinite(noise):
+    box = (np.floor([lx0 - 0.1 * w, ly0 - 0.3 * h]), np.ceil([lx1 + 0.1 * w, ly1 + 0.3 * h]))
+    # the face's box (with the mouth's), the only pixels converted and filtered
+    x0, y0 = np.clip(np.minimum(oval.min(0) - 2, box[0]), 0, [W, H]).astype(int)
+    x1, y1 = np.clip(np.maximum(oval.max(0) + 3, box[1]), 0, [W, H]).astype(int)
+    if x1 - x0 < 3 or y1 - y0 < 3:
+        return MouthSNR(float("nan"), float("nan"), float("nan"))
+    g = to_grey(image[y0:y1, x0:x1], bgr=True)[..., 0] * 255.0
+    mask = np.zeros(g.shape, np.uint8)
+    cv2.fillPoly(mask, [oval - [x0, y0]], 1)
+    noise = noise_sigma(g, mask)
+    bx0, by0 = np.clip(box[0], [x0, y0], [x1, y1]).astype(int) - [x0, y0]
+    bx1, by1 = np.clip(box[1], [x0, y0], [x1, y1]).astype(int) - [x0, y0]
+    mouth = g[by0:by1, bx0:bx1]
+    if mouth.size < 4 or not np.isfinite(noise):
         return MouthSNR(noise, float("nan"), float("nan"))
-    lo, hi = np.percentile(box, [10, 90])
+    lo, hi = np.percentile(mouth, [10, 90])
     contrast = float(hi - lo)
     return MouthSNR(noise, contrast, contrast / noise if noise > 0 else float("inf"))
