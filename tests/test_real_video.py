@@ -464,10 +464,13 @@ def test_high_definition_video_is_tracked_like_the_original(pw_clone, pw_track, 
     assert full.stats.fit_sizes == ((1440, 1152),)
 
 
-def test_a_hidden_mouth_is_flagged(pw_clone, pw_video, tmp_path):
+def test_a_hidden_mouth_is_flagged(pw_clone, pw_video, tmp_path, monkeypatch):
     """A skin-coloured patch over the mouth for 10 frames: the detector still answers and the fit
     looks plausible (a closed mouth), but the two disagree far more than on the rest of the clip,
-    so those frames are `flagged`, not `ok` (TrackOptions.flag_nme_ratio)."""
+    so those frames are `flagged`, not `ok` (TrackOptions.flag_nme_ratio); the image says so too:
+    the flat patch leaves the mouth no contrast (`real.MIN_MOUTH_SNR`) and the closure costs 4 × the
+    clip's closures (`real.CLOSED_RESIDUAL_RATIO`)."""
+    from tracker.tracking import real
     from tracker.tracking.track import TrackOptions, track_videos
     cap = cv2.VideoCapture(str(pw_video))
     out = tmp_path / "hand.mp4"
@@ -482,8 +485,13 @@ def test_a_hidden_mouth_is_flagged(pw_clone, pw_video, tmp_path):
     assert (st[1:30] == Status.OK).all() and (st[41:] == Status.OK).all(), st
     assert any("flagged" in w for w in run.warnings), run.warnings
     loose = track_videos(pw_clone, video_calibration(out), [str(out)], TrackOptions(flag_nme_ratio=1e9))
-    # what the ratio check adds (the checks of frames beyond reach flag some of them without it)
-    assert (loose.track.status[30:40] == Status.OK).sum() > (st[30:40] == Status.OK).sum(), loose.track.status
+    # without the ratio check the checks of frames beyond reach flag every one of them
+    assert (loose.track.status[30:40] != Status.OK).all(), loose.track.status
+    # what the ratio check adds over `aperture_std` (which flags 8 of the 10)
+    monkeypatch.setattr(real, "MIN_MOUTH_SNR", 0.0)
+    monkeypatch.setattr(real, "CLOSED_RESIDUAL_RATIO", np.inf)
+    looser = track_videos(pw_clone, video_calibration(out), [str(out)], TrackOptions(flag_nme_ratio=1e9))
+    assert (looser.track.status[30:40] == Status.OK).sum() > (st[30:40] == Status.OK).sum(), looser.track.status
 
 
 def test_the_disagreement_ratio_adapts_to_a_lasting_change():
