@@ -370,8 +370,8 @@ def test_mouth_snr_flags_low_light_but_not_a_clean_or_small_face(grid, landmarke
         ok, frame = cap.read()
     assert ok
     small = cv2.resize(frame, (176, 144), interpolation=cv2.INTER_AREA)
-    dark = cv2.cvtColor(degrade(cv2.cvtColor(frame, cv2.COLOR_BGR2RGB), "low_light", ((0, 0), 0), np.random.default_rng(0),
-                                False), cv2.COLOR_RGB2BGR)
+    rgb = cv2.cvtColor(frame, cv2.COLOR_BGR2RGB)
+    dark = cv2.cvtColor(degrade(rgb, "low_light", ((0, 0), 0), np.random.default_rng(0), False), cv2.COLOR_RGB2BGR)
     with Landmarker(landmarker_model) as lm:
         faces = lm.detect(cv2.cvtColor(frame, cv2.COLOR_BGR2RGB))
         assert faces
