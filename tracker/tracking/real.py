@@ -113,8 +113,8 @@ MIN_MOUTH_SNR = 30.0
 #: the median of the clip's accepted closed frames (once CLOSED_REFERENCE_AFTER of them), whatever
 #: the detector reads: a closure the clone explains that badly is not the lips (bench wild's hand over
 #: the mouth 3.7–3.8×, a flat patch over pwij3p's 4.0–4.4×; clean closures on the six GRID clips at
-#: most 2.3×). Unlike `_closed_residual` it never falls
-#: back on all frames (open frames cost more, so that median let the hand's first closures through).
+#: most 2.3×). Unlike `_closed_residual` it never falls back on all frames (open frames cost more, so
+#: that median let the hand's first closures through).
 CLOSED_RESIDUAL_RATIO = 3.0
 CLOSED_REFERENCE_AFTER = 3
 #: Clone parts left out of the photometric residual on real video.
