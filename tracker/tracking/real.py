@@ -39,7 +39,9 @@ Two trackers, by clone:
     4. status        `ok`; `init` when the track (re)started; `flagged` when the frame is beyond
                      reach (the image fixes the lip gap to no better than APERTURE_STD_MM:
                      `aperture_std`; the fit opens the mouth beyond the detector by OPEN_FLAG_MARGIN;
-                     a closure on badly explained pixels), when the fitted feature
+                     a closure on badly explained pixels: CONTACT_RESIDUAL_RATIO, CLOSED_RESIDUAL_RATIO;
+                     the mouth too faint against the image's own noise: MIN_MOUTH_SNR,
+                     `image_quality.mouth_snr`), when the fitted feature
                      points disagree with the detector in the best view (lips/eyes/nose/chin error
                      over the inter-ocular distance above `TrackOptions.flag_nme`, or above
                      `flag_nme_ratio` × the clip's median: e.g. an occluded mouth) or the photometric
@@ -60,6 +62,7 @@ from render.clone import Clone
 from tracker.landmarks.detect import upright
 from tracker.landmarks.topology import LIPS, NME_REGIONS, fp_weights_matrix, interocular_px, lip_aperture
 from tracker.tracking.fit import Fitter, State, diverged, predict
+from tracker.tracking.image_quality import mouth_snr
 from tracker.tracking.landmark_fit import (CONTACT_APERTURE, LandmarkFitError, contact_landmarks, contact_terms,
                                            fit_landmarks, landmark_model, landmark_terms, lip_contact_model,
                                            pnp_pose)
@@ -121,6 +124,19 @@ MOUTH_MIN_LEVEL = 2
 MOUTH_BOX_MARGIN = 0.25
 MOUTH_ITERATIONS = 3
 MOUTH_GRID = 12000
+#: A frame is `flagged` when its mouth's contrast is below MIN_MOUTH_SNR × the face's pixel noise
+#: (`image_quality.mouth_snr` on the working image of the best view: 58–170 on the six GRID clips,
+#: ≥ 55 on bench wild's clean, blurred and 176×144 video, 48–76 on a GRID clip downscaled to 176×144;
+#: low light (×0.3 light, noise σ 6) 7.5–18.2): the image cannot confirm the gap the detector reads there.
+MIN_MOUTH_SNR = 30.0
+#: A frame fitted closed is `flagged` when its photometric residual is above CLOSED_RESIDUAL_RATIO ×
+#: the median of the clip's accepted closed frames (once CLOSED_REFERENCE_AFTER of them), whatever
+#: the detector reads: a closure the clone explains that badly is not the lips (bench wild's hand over
+#: the mouth 3.7–3.8×, a flat patch over pwij3p's 4.0–4.4×; clean closures on the six GRID clips at
+#: most 2.3×). Unlike `_closed_residual` it never falls back on all frames (open frames cost more, so
+#: that median let the hand's first closures through).
+CLOSED_RESIDUAL_RATIO = 3.0
+CLOSED_REFERENCE_AFTER = 3
 #: Clone parts left out of the photometric residual on real video.
 REAL_EXCLUDED_PARTS = ("skull", "eye")
 
@@ -278,6 +294,7 @@ class LandmarkTracker:
         self.aperture_stds: list[float] = []    # per fitted frame: `aperture_std`, mm
         self.over_opened: list[bool] = []       # per fitted frame: the fit more open than the detector (flagged)
         self._mouth_fitter: Fitter | None = None
+        self.mouth_snrs: list[float] = []       # per fitted frame: `image_quality.mouth_snr`'s snr, best view
 
     def _detect(self, images):
         out = []
@@ -405,6 +422,23 @@ class LandmarkTracker:
         use = closed if len(closed) >= FLAG_NME_AFTER else self.residuals
         return float(np.median(use)) if len(use) >= FLAG_NME_AFTER else None
 
+    def _closure_cost(self) -> float | None:
+        """The median photometric residual of the clip's accepted frames fitted closed at the current
+        working resolution, None before CLOSED_REFERENCE_AFTER of them (no fallback on open frames)."""
+        closed = self._closed_residuals.get(self.work_levels, [])
+        return float(np.median(closed)) if len(closed) >= CLOSED_REFERENCE_AFTER else None
+
+    def _mouth_snr(self, images, landmarks, view: int) -> float:
+        """`image_quality.mouth_snr` of `view`'s frame at its working resolution (what the fit sees:
+        the frame area-resized by 2^−k, the landmarks scaled alike); NaN without landmarks."""
+        if landmarks is None:
+            return float("nan")
+        k = self.work_levels[view]
+        img = images[view]
+        if k:
+            img = cv2.resize(img, self.fitter.cameras[view].size, interpolation=cv2.INTER_AREA)
+        return mouth_snr(img, np.asarray(landmarks, np.float64)[:, :2] * 0.5 ** k).snr
+
     def aperture_std(self, pyr, state: State) -> float:
         """How well the image alone fixes the inner-lip aperture at `state`, mm: the standard deviation
         of the 3D gap |FP 2.2 − FP 2.3| under the photometric cost's Gauss-Newton curvature at the finest
@@ -467,22 +501,22 @@ class LandmarkTracker:
                 start = self.prev.copy() if self.prev is not None else None
         if start is None:
             start = pnp_pose(self.model, self.cameras[vb], lms[vb])
-        res = self.fitter.fit(pyr, start, pred, extra=self._extra(landmark_views(lms, self.cameras, start),
-                                                                   closed=self.lip_contact[-1],
-                                                                   sigma_mm=CONTACT_SIGMA_CLOSED_MM))
+        extra = self._extra(landmark_views(lms, self.cameras, start), closed=self.lip_contact[-1],
+                            sigma_mm=CONTACT_SIGMA_CLOSED_MM)        # the terms of the fit kept (refine_mouth)
+        res = self.fitter.fit(pyr, start, pred, extra=extra)
         det_ap = float(lip_aperture(raw[vb]))
         if (self.contact is not None and not self.lip_contact[-1] and det_ap <= CONTACT_BAND_APERTURE
                 and res.samples >= self.opt.fit.min_samples and np.isfinite(res.residual)):
             # slightly open to the detector: fit at contact too, and let the image decide
             closed = list(lms)
             closed[vb], _ = contact_landmarks(raw[vb], aperture=np.inf)
-            alt = self.fitter.fit(pyr, res.state, pred,
-                                  extra=self._extra(landmark_views(closed, self.cameras, start), closed=True))
+            alt_extra = self._extra(landmark_views(closed, self.cameras, start), closed=True)
+            alt = self.fitter.fit(pyr, res.state, pred, extra=alt_extra)
             ref = self._closed_residual()
             well = ref is None or alt.residual <= CONTACT_RESIDUAL_RATIO * ref
             if (alt.samples >= self.opt.fit.min_samples and well
                     and alt.residual <= (1.0 + CONTACT_RESIDUAL_TOLERANCE) * res.residual):
-                res = alt
+                res, extra = alt, alt_extra
                 self.lip_contact[-1] = True
         over, fit_closed, over_open = self._overruled(res.state, raw[vb], vb)
         if over and fit_closed and self.contact is not None and not self.lip_contact[-1]:
@@ -490,16 +524,12 @@ class LandmarkTracker:
             # the image shows (contact term on, the detector's inner lips merged), from this fit
             closed = list(lms)
             closed[vb], _ = contact_landmarks(raw[vb], aperture=np.inf)
-            res = self.fitter.fit(pyr, res.state, pred,
-                                  extra=self._extra(landmark_views(closed, self.cameras, start), closed=True))
+            extra = self._extra(landmark_views(closed, self.cameras, start), closed=True)
+            res = self.fitter.fit(pyr, res.state, pred, extra=extra)
             self.lip_contact[-1] = True
         if (self.opt.mouth_full_res and max(self.work_levels) >= MOUTH_MIN_LEVEL
                 and res.samples >= self.opt.fit.min_samples):
-            held = list(lms)
-            if self.lip_contact[-1]:
-                held[vb], _ = contact_landmarks(raw[vb], aperture=np.inf)
-            res = self.refine_mouth(images, raw, res, pred,
-                                    self._extra(landmark_views(held, self.cameras, start), closed=self.lip_contact[-1]))
+            res = self.refine_mouth(images, raw, res, pred, extra)
         self.landmark_overruled.append(over)
         status = Status.INIT if restart else Status.OK
         nme = region_nme(self.clone, self.cameras[vb], res.state, raw[vb])["all"]
@@ -516,7 +546,13 @@ class LandmarkTracker:
         ref = self._closed_residual()
         unsupported = (fit_closed and det_ap > CONTACT_APERTURE and ref is not None
                        and res.residual > CONTACT_RESIDUAL_RATIO * ref)
-        if over_open or unsupported or self.aperture_stds[-1] > APERTURE_STD_MM or self._disagrees(nme) or (self.residuals and res.residual > self.opt.flag_residual
+        # a closure far costlier than the clip's closures (whatever the detector reads), or a mouth too
+        # faint against the image's noise to confirm the detector's gap (low light)
+        cost = self._closure_cost()
+        unsupported |= fit_closed and cost is not None and res.residual > CLOSED_RESIDUAL_RATIO * cost
+        self.mouth_snrs.append(self._mouth_snr(images, raw[vb], vb))
+        faint = bool(self.mouth_snrs[-1] < MIN_MOUTH_SNR)
+        if over_open or unsupported or faint or self.aperture_stds[-1] > APERTURE_STD_MM or self._disagrees(nme) or (self.residuals and res.residual > self.opt.flag_residual
                                     * float(np.median(self.residuals))):
             status = Status.FLAGGED
         else:
