@@ -182,6 +182,23 @@ def landmark_views(landmarks, cameras, state: State, max_deg: float = MAX_LANDMA
     return keep
 
 
+def view_residuals(fitter: Fitter, pyramid, state: State) -> np.ndarray:
+    """(V,) RMS photometric residual of each view alone at `state` (grey levels in [0, 1]) at the
+    finest level of `pyramid` (`Fitter.evaluate`, no Jacobian; each view's shading is solved on its own
+    samples, as in the joint fit, so the values are the joint evaluation's split by view); inf for a
+    view without valid samples. With one view, that view's value is the fit's `FitResult.residual`."""
+    level = fitter.level(0, fitter.stride_of(0))
+    masks = getattr(pyramid, "masks", None)
+    samples = fitter.samples(level, state, None if masks is None else masks[0])
+    ev = fitter.evaluate(level, pyramid[0], samples, state, jacobian=False)
+    out, i = [], 0
+    for n in ev.sizes:
+        r, ok = ev.r[i:i + n], ev.valid[i:i + n]
+        i += n
+        out.append(float(np.sqrt(np.mean(r[ok] ** 2))) if ok.any() else float("inf"))
+    return np.array(out)
+
+
 def region_nme(clone: Clone, camera, state: State, landmarks: np.ndarray) -> dict[str, float]:
     """Mean distance between the clone's projected feature points and the detector's, over the
     inter-ocular distance, per region of `topology.NME_REGIONS` (regions the clone lacks are
@@ -232,6 +249,7 @@ class LandmarkTracker:
         self.prev2: State | None = None
         self.restart = True                     # the next frame starts from PnP on its landmarks
         self._residuals: dict[tuple[int, ...], list[float]] = {}   # accepted residuals, per working level
+        self._view_residuals: dict[tuple[int, ...], list[float]] = {}   # accepted best-view residuals, per level
         self.frame = 0
         self.retried = 0
         self.nme: list[float] = []              # per frame, NaN without landmarks
@@ -259,6 +277,21 @@ class LandmarkTracker:
         """The accepted frames' photometric residuals at the current working resolution (a
         residual depends on the resolution it was measured at)."""
         return self._residuals.setdefault(self.work_levels, [])
+
+    def _check_residual(self, pyr, res, view: int) -> float:
+        """The residual the status checks: that of the view that sees the face best (`view`,
+        `view_residuals`), whose pixels show the face as the accepted frames' best views did; with one
+        view the fit's own. A pooled residual of several views rises when a second view sees the face
+        obliquely (its silhouette, foreshortened texture), which flagged well-tracked frames."""
+        if len(self.cameras) == 1:
+            return float(res.residual)
+        return float(view_residuals(self.fitter, pyr, res.state)[view])
+
+    def _residual_high(self, value: float) -> bool:
+        """`value` (`_check_residual`) above `flag_residual` × the median of the accepted frames' at
+        the current working resolution."""
+        ref = self._view_residuals.get(self.work_levels, [])
+        return bool(ref) and value > self.opt.flag_residual * float(np.median(ref))
 
     def _disagrees(self, nme: float) -> bool:
         """The fit and the detector disagree: the error over `flag_nme`, or over `flag_nme_ratio`
@@ -444,11 +477,13 @@ class LandmarkTracker:
         ref = self._closed_residual()
         unsupported = (fit_closed and det_ap > CONTACT_APERTURE and ref is not None
                        and res.residual > CONTACT_RESIDUAL_RATIO * ref)
-        if over_open or unsupported or self.aperture_stds[-1] > APERTURE_STD_MM or self._disagrees(nme) or (self.residuals and res.residual > self.opt.flag_residual
-                                    * float(np.median(self.residuals))):
+        check_res = self._check_residual(pyr, res, vb)
+        if over_open or unsupported or self.aperture_stds[-1] > APERTURE_STD_MM or self._disagrees(nme) \
+                or self._residual_high(check_res):
             status = Status.FLAGGED
         else:
             self.residuals.append(res.residual)
+            self._view_residuals.setdefault(self.work_levels, []).append(check_res)
             if fit_closed:
                 self._closed_residuals.setdefault(self.work_levels, []).append(res.residual)
         self.prev2 = None if restart else self.prev
