@@ -157,6 +157,44 @@ def best_view(landmarks) -> int | None:
 MAX_LANDMARK_VIEW_DEG = 50.0
 
 
+#: Up to this view angle (`view_angles`, degrees) a view's landmarks keep the landmark term's σ
+#: (`TrackOptions.landmark_sigma`); beyond it σ grows as (cos LANDMARK_SIGMA_FLAT_DEG / cos angle)²
+#: (`landmark_sigma_scale`): MediaPipe's landmarks of a half-profile lag the turn (bench wild, one view,
+#: 54° turned read 47°) and disagree with the fit by ~1/cos² of the frontal error (the projected
+#: inter-ocular distance shrinks by cos, their pixel error grows), so the image decides the pose there.
+LANDMARK_SIGMA_FLAT_DEG = 20.0
+#: The scale is capped (a view at 85° and beyond).
+LANDMARK_SIGMA_MAX_SCALE = 10.0
+LANDMARK_SIGMA_POWER = 6.0
+
+
+def landmark_sigma_scale(angle_deg) -> np.ndarray:
+    """Factor (≥ 1) on the landmark term's σ of a view seeing the face at `angle_deg` (`view_angles`):
+    1 up to LANDMARK_SIGMA_FLAT_DEG, then (cos LANDMARK_SIGMA_FLAT_DEG / cos angle)², at most
+    LANDMARK_SIGMA_MAX_SCALE. Array in, array out."""
+    a = np.radians(np.clip(np.asarray(angle_deg, np.float64), 0.0, 90.0))
+    c0 = np.cos(np.radians(LANDMARK_SIGMA_FLAT_DEG))
+    with np.errstate(divide="ignore"):
+        s = np.where(a <= np.radians(LANDMARK_SIGMA_FLAT_DEG), 1.0, (c0 / np.maximum(np.cos(a), 1e-6)) ** LANDMARK_SIGMA_POWER)
+    return np.minimum(s, LANDMARK_SIGMA_MAX_SCALE)
+
+
+def foreshortening(clone: Clone, camera, state: State) -> float:
+    """How much `camera` sees the face's inter-ocular distance shortened at `state`: the projected
+    distance of the outer eye corners (FPs 3.12, 3.7: landmarks 33, 263) over the same 3D distance seen
+    square-on at their depth (|ΔX| · fx / z); ≈ cos(yaw), 1 facing the camera (1 when the clone lacks
+    those points). The landmark error's per-view normalisation: an error over the projected inter-ocular
+    distance grows as 1/cos with the turn for the same pixels."""
+    if not {"3.7", "3.12"} <= set(clone.fp_labels):
+        return 1.0
+    X = clone.feature_points(state.P)[[clone.fp_index("3.12"), clone.fp_index("3.7")]] @ state.R.T + state.t
+    uv = camera.project(X)
+    z = float(np.mean(camera.to_camera(X)[:, 2]))
+    square = float(np.linalg.norm(X[0] - X[1])) * float(camera.K[0, 0]) / max(z, 1e-9)
+    f = float(np.linalg.norm(uv[0] - uv[1])) / max(square, 1e-9)
+    return float(np.clip(f, 0.0, 1.0)) if np.isfinite(f) else 1.0
+
+
 def view_angles(cameras, state: State) -> np.ndarray:
     """(V,) degrees between the head's forward axis (+z of the model, `state.R`) and the direction from
     the head (`state.t`) to each camera centre: 0 facing the camera, 90 in profile."""
@@ -249,6 +287,8 @@ class LandmarkTracker:
         self.prev2: State | None = None
         self.restart = True                     # the next frame starts from PnP on its landmarks
         self._residuals: dict[tuple[int, ...], list[float]] = {}   # accepted residuals, per working level
+        self._sigma_scales = None               # per view `landmark_sigma_scale` of this frame's fit
+        self.check_nme: list[float] = []        # per frame: the status check's `nme` (`_disagrees`)
         self._view_residuals: dict[tuple[int, ...], list[float]] = {}   # accepted best-view residuals, per level
         self.frame = 0
         self.retried = 0
@@ -295,10 +335,14 @@ class LandmarkTracker:
 
     def _disagrees(self, nme: float) -> bool:
         """The fit and the detector disagree: the error over `flag_nme`, or over `flag_nme_ratio`
-        × the median of the previous `FLAG_NME_WINDOW` frames' (when `FLAG_NME_AFTER` have one)."""
+        × the median of the previous `FLAG_NME_WINDOW` frames' (when `FLAG_NME_AFTER` have one). `nme`
+        and the history are `check_nme`: over the inter-ocular distance seen square-on (`foreshortening`),
+        so that a turned head's shortened eye line does not inflate the same pixel error, and in units
+        of the best view's landmark σ (`landmark_sigma_scale`): landmarks the fit trusts k × less are
+        expected to disagree with it k × more (a half-profile's, which lag the turn)."""
         if nme > self.opt.flag_nme:
             return True
-        recent = np.asarray(self.nme[-FLAG_NME_WINDOW - 1:-1], np.float64)   # self.nme ends with this frame's
+        recent = np.asarray(self.check_nme[-FLAG_NME_WINDOW - 1:-1], np.float64)   # ends with this frame's
         recent = recent[np.isfinite(recent)]
         return len(recent) >= FLAG_NME_AFTER and nme > self.opt.flag_nme_ratio * float(np.median(recent))
 
@@ -326,8 +370,9 @@ class LandmarkTracker:
         """The landmark term of every view with landmarks, for `Fitter.fit(extra=…)`; with `closed`
         (the lips are closed) also the inner-lip contact term (`landmark_fit.contact_terms`, σ
         CONTACT_SIGMA_MM)."""
-        views = [(cam, self.model.detector(lm), self.opt.landmark_sigma * float(interocular_px(lm)))
-                 for cam, lm in zip(self.cameras, lms) if lm is not None]
+        scales = self._sigma_scales if self._sigma_scales is not None else np.ones(len(self.cameras))
+        views = [(cam, self.model.detector(lm), self.opt.landmark_sigma * float(interocular_px(lm)) * float(k))
+                 for cam, lm, k in zip(self.cameras, lms, scales) if lm is not None]
         w = self.opt.landmark_weight
         contact = self.contact if closed and w > 0 else None
 
@@ -416,6 +461,7 @@ class LandmarkTracker:
         self.lip_contact.append(vb is not None and bool(fitted[vb][1]))
         if vb is None:            # no face: hold the last state, restart after
             self.nme.append(np.nan)
+            self.check_nme.append(np.nan)
             self.landmark_overruled.append(False)
             self.restart = True
             held = self.prev.copy() if self.prev is not None else \
@@ -436,6 +482,7 @@ class LandmarkTracker:
                 start = self.prev.copy() if self.prev is not None else None
         if start is None:
             start = pnp_pose(self.model, self.cameras[vb], lms[vb])
+        self._sigma_scales = landmark_sigma_scale(view_angles(self.cameras, start))
         res = self.fitter.fit(pyr, start, pred, extra=self._extra(landmark_views(lms, self.cameras, start),
                                                                    closed=self.lip_contact[-1]))
         det_ap = float(lip_aperture(raw[vb]))
@@ -465,6 +512,8 @@ class LandmarkTracker:
         status = Status.INIT if restart else Status.OK
         nme = region_nme(self.clone, self.cameras[vb], res.state, raw[vb])["all"]
         self.nme.append(nme)
+        self.check_nme.append(nme * foreshortening(self.clone, self.cameras[vb], res.state)
+                              / float(self._sigma_scales[vb]))
         if (res.samples < self.opt.fit.min_samples or not np.isfinite(res.residual)
                 or self._diverged(self.clone, res.state, pred, self.opt)):
             self.restart = True                             # held; the next frame starts from PnP
@@ -478,7 +527,7 @@ class LandmarkTracker:
         unsupported = (fit_closed and det_ap > CONTACT_APERTURE and ref is not None
                        and res.residual > CONTACT_RESIDUAL_RATIO * ref)
         check_res = self._check_residual(pyr, res, vb)
-        if over_open or unsupported or self.aperture_stds[-1] > APERTURE_STD_MM or self._disagrees(nme) \
+        if over_open or unsupported or self.aperture_stds[-1] > APERTURE_STD_MM or self._disagrees(self.check_nme[-1]) \
                 or self._residual_high(check_res):
             status = Status.FLAGGED
         else:
