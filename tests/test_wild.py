@@ -153,6 +153,11 @@ def test_cli_bench_wild_small(grid):
     assert front["aperture_error_mm_median_ok"] < 1.5
     far = yaw["60…75°"]
     assert far["ok_wrong"] == 0                          # beyond reach: flagged or lost, not wrong
+    # 45–60°: the half-profile landmarks weighted down and the landmark check per view
+    # (`real.landmark_sigma_scale`, `real.foreshortening`): 10 of 14 `ok` (2 before), none wrong
+    turned = yaw["45…60°"]
+    assert turned["status_counts"]["ok"] >= 9 and turned["aperture_error_mm_median_ok"] <= 1.0, turned
+    assert sum(b["ok_wrong"] for b in yaw.values()) <= 1, yaw
     occ = {b["bin"]: b for b in res["conditions"]["occluder"]["bins"]}
     assert occ["occluded"]["frames"] == 10 and occ["occluded"]["status_counts"]["ok"] == 0
     assert res["occluded_frames_ok"] == 0
@@ -287,6 +292,12 @@ def test_cli_bench_wild_two_views_track_past_the_reach_of_one(grid):
     assert sum(b["status_counts"]["ok"] for b in far) >= 1   # one view: none past 60° (bench wild's yaw)
     away = bins["-90…-60°"]                              # turned away from it: no view sees the face
     assert away["status_counts"]["ok"] == 0
+    # from −60° to 90° every frame is `ok` (or `init`): the residual checked in the view that sees
+    # the face best (`real.view_residuals`; the pooled one flagged 9 of 32 frames between −60° and 30°)
+    for label in ("-60…-30°", "-30…0°", "0…30°", "30…45°", "45…60°", "60…75°", "75…90°"):
+        c = bins[label]["status_counts"]
+        assert c["ok"] + c["init"] == bins[label]["frames"] and c["init"] <= 1, (label, bins[label])
+        assert bins[label]["aperture_error_mm_median_ok"] <= 1.1, (label, bins[label])
 
 
 def test_view_angles_and_the_views_kept_for_the_landmark_term():
@@ -331,3 +342,50 @@ def test_cli_bench_wild_frames_beyond_reach_are_not_ok(grid):
         assert sum(b["ok_wrong"] for b in res[name]["bins"]) == 0, res[name]
     clean = res["size_360x288"]["bins"][0]
     assert clean["status_counts"]["ok"] >= clean["frames"] - 2 and clean["ok_wrong"] == 0, clean
+
+
+def test_landmark_sigma_grows_with_the_view_angle():
+    from tracker.tracking.real import (LANDMARK_SIGMA_FLAT_DEG, LANDMARK_SIGMA_MAX_SCALE, LANDMARK_SIGMA_POWER,
+                                       landmark_sigma_scale)
+    s = landmark_sigma_scale(np.array([0.0, 10.0, LANDMARK_SIGMA_FLAT_DEG, 45.0, 60.0, 89.0, 120.0]))
+    assert s[:3].tolist() == [1.0, 1.0, 1.0]                               # near-frontal views: unchanged
+    c0 = np.cos(np.radians(LANDMARK_SIGMA_FLAT_DEG))
+    assert s[3] == pytest.approx((c0 / np.cos(np.radians(45.0))) ** LANDMARK_SIGMA_POWER)
+    assert 1 < s[3] < s[4] and s[4] == s[5] == s[6] == LANDMARK_SIGMA_MAX_SCALE   # monotone, capped
+    assert float(landmark_sigma_scale(30.0)) > 1.0
+
+
+def test_foreshortening_is_the_cosine_of_the_turn(default_clone):
+    from render.camera import Camera
+    from tracker.tracking.fit import State
+    from tracker.tracking.real import foreshortening
+    K = np.array([[800.0, 0, 180], [0, 800, 144], [0, 0, 1]])
+    cam = Camera(K, np.zeros(0), np.eye(3), np.zeros(3), (360, 288))
+    facing = np.diag([1.0, -1.0, -1.0])                                    # model +z towards the camera
+    for deg in (0.0, 30.0, 60.0):
+        a = np.radians(deg)
+        yaw = np.array([[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]])
+        st = State(np.zeros(default_clone.n_params), facing @ yaw, np.array([0.0, 0.0, 2000.0]))
+        assert foreshortening(default_clone, cam, st) == pytest.approx(np.cos(a), abs=0.03), deg
+
+
+def test_view_residuals_split_the_joint_evaluation_by_view(default_clone):
+    from render.gl import FACING_ROTATION
+    from render.camera import so3_exp
+    from tracker.rig.calibration import pinhole_camera
+    from tracker.tracking.fit import Fitter, FitOptions, State
+    from tracker.tracking.real import view_residuals
+    cam = pinhole_camera((200, 160), 30.0)
+    st = State(np.zeros(default_clone.n_params), so3_exp(FACING_ROTATION), np.array([0.0, 0.0, 650.0]))
+    f = Fitter(default_clone, [cam, cam], FitOptions())
+    rng = np.random.default_rng(1)
+    img = rng.integers(0, 255, (160, 200, 3), dtype=np.uint8)
+    flat = np.full_like(img, 128)
+    pyr = f.pyramid([flat, img])
+    r = view_residuals(f, pyr, st)
+    assert r.shape == (2,) and np.all(np.isfinite(r)) and r[1] > 3 * r[0]   # the noisy view's is the larger
+    level = f.level(0, f.stride_of(0))
+    ev = f.evaluate(level, pyr[0], f.samples(level, st), st, jacobian=False)
+    edges = np.cumsum([0, *ev.sizes])
+    n = np.array([ev.valid[a:b].sum() for a, b in zip(edges[:-1], edges[1:])])
+    assert ev.rms == pytest.approx(np.sqrt((r ** 2 * n).sum() / n.sum()), rel=1e-3)   # they pool to the joint rms
