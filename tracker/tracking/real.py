@@ -287,6 +287,8 @@ class LandmarkTracker:
         self.prev2: State | None = None
         self.restart = True                     # the next frame starts from PnP on its landmarks
         self._residuals: dict[tuple[int, ...], list[float]] = {}   # accepted residuals, per working level
+        self._last_ok = False                   # the previous frame's status was `ok`
+        self.coasted: list[bool] = []           # per frame: tracked without landmarks (`_track_without_landmarks`)
         self._sigma_scales = None               # per view `landmark_sigma_scale` of this frame's fit
         self.check_nme: list[float] = []        # per frame: the status check's `nme` (`_disagrees`)
         self._view_residuals: dict[tuple[int, ...], list[float]] = {}   # accepted best-view residuals, per level
@@ -332,6 +334,30 @@ class LandmarkTracker:
         the current working resolution."""
         ref = self._view_residuals.get(self.work_levels, [])
         return bool(ref) and value > self.opt.flag_residual * float(np.median(ref))
+
+    def _track_without_landmarks(self, images):
+        """A frame where no view has a face, the track running and the previous frame `ok` (or
+        tracked so since the last `ok` one): the photometric fit alone (no landmark term) from the
+        constant-velocity prediction, kept when it passes the checks that need no detector: enough
+        samples, finite, not diverged, and the residual of the view that sees the face best
+        (`view_angles`; `_check_residual`) within `flag_residual` × the accepted frames' median. The
+        caller calls it `ok` only when the image also fixes the lip gap (`aperture_std` ≤
+        APERTURE_STD_MM), `flagged` otherwise (the track goes on: a head turning back). Analysis by
+        synthesis tracks where the detector fails (a head turned past MediaPipe's reach, ≈ 60°).
+        Returns (FitResult, aperture σ) or None (then the frame is `lost`, as without it)."""
+        if not self._view_residuals.get(self.work_levels):
+            return None
+        pyr = self.fitter.pyramid(self._working_images(images))
+        # from the constant-velocity prediction, then (a head stopping or turning back) from the last state
+        for pred in (predict(self.prev, self.prev2, self.opt.velocity_damping), self.prev):
+            res = self.fitter.fit(pyr, pred, pred)
+            if (res.samples < self.opt.fit.min_samples or not np.isfinite(res.residual)
+                    or self._diverged(self.clone, res.state, pred, self.opt)):
+                continue
+            v = int(np.argmin(view_angles(self.cameras, res.state)))
+            if not self._residual_high(self._check_residual(pyr, res, v)):
+                return res, self.aperture_std(pyr, res.state)
+        return None
 
     def _disagrees(self, nme: float) -> bool:
         """The fit and the detector disagree: the error over `flag_nme`, or over `flag_nme_ratio`
@@ -463,6 +489,16 @@ class LandmarkTracker:
             self.nme.append(np.nan)
             self.check_nme.append(np.nan)
             self.landmark_overruled.append(False)
+            kept = self._track_without_landmarks(images) if (self._last_ok and not self.restart) else None
+            self.coasted.append(kept is not None)
+            if kept is not None:  # tracked by the image alone: `ok` where the image fixes the lip gap
+                res, sd = kept
+                self.over_opened.append(False)
+                self.aperture_stds.append(sd)
+                self.prev2, self.prev = self.prev, res.state
+                status = Status.OK if sd <= APERTURE_STD_MM else Status.FLAGGED
+                return FrameResult(res.state, res, status, raw[0], flags=self._flags())
+            self._last_ok = False
             self.restart = True
             held = self.prev.copy() if self.prev is not None else \
                 State(np.zeros(self.clone.n_params), np.eye(3), np.zeros(3))
@@ -474,9 +510,14 @@ class LandmarkTracker:
         pred = None if restart else predict(self.prev, self.prev2, self.opt.velocity_damping)
         start = pred
         try:
+            if pred is not None and self.coasted and self.coasted[-1]:
+                # the detector is back after frames tracked by the image alone: its first landmarks
+                # (a half-profile) do not move the start away from the track (they pulled an open mouth shut)
+                raise LandmarkFitError("tracked without landmarks: start from the prediction")
             init = pred if pred is not None else pnp_pose(self.model, self.cameras[vb], lms[vb])
+            k = float(landmark_sigma_scale(view_angles([self.cameras[vb]], init)[0]))   # a half-profile: less weight
             start = fit_landmarks(self.clone, self.model, self.cameras[vb], lms[vb], init, prediction=pred,
-                                  sigma=self.opt.landmark_sigma, iterations=8).state
+                                  sigma=self.opt.landmark_sigma * k, iterations=8).state
         except LandmarkFitError:
             if start is None:
                 start = self.prev.copy() if self.prev is not None else None
@@ -518,6 +559,8 @@ class LandmarkTracker:
                 or self._diverged(self.clone, res.state, pred, self.opt)):
             self.restart = True                             # held; the next frame starts from PnP
             held = self.prev if self.prev is not None else start
+            self._last_ok = False
+            self.coasted.append(False)
             return FrameResult(held.copy(), res, Status.LOST, raw[0], nme, flags=self._flags())
         self.over_opened.append(bool(over_open))
         self.aperture_stds.append(self.aperture_std(pyr, res.state))
@@ -538,6 +581,8 @@ class LandmarkTracker:
         self.prev2 = None if restart else self.prev
         self.prev = res.state
         self.restart = False
+        self._last_ok = status == Status.OK
+        self.coasted.append(False)
         return FrameResult(res.state, res, status, raw[0], nme, flags=self._flags())
 
 
