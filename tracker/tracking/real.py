@@ -101,6 +101,17 @@ APERTURE_STD_MM = 0.25
 #: fit closed, the detector open) is the pixels over the detector (`landmark_overruled`), flagged only
 #: when the pixels are badly explained too (CONTACT_RESIDUAL_RATIO).
 OPEN_FLAG_MARGIN = 0.045
+#: A frame tracked by the image alone (`LandmarkTracker._track_without_landmarks`: no face found, or
+#: the half-profile's landmarks failed) is kept only while the residual of the view that sees the face
+#: best stays within COAST_RESIDUAL_RATIO × the accepted frames' median (bench wild: 0.5–1.1 × where the
+#: track held, 2.4–2.8 × where it ran away past a turn's reversal).
+COAST_RESIDUAL_RATIO = 1.5
+#: Beyond this view angle (degrees, at the prediction) the detector's call of closed lips does not
+#: hold the fit at contact (bench wild: at 65° MediaPipe read closed lips 5 mm open).
+CONTACT_VIEW_DEG = 60.0
+#: Image-only frames whose lip gap the image does not fix (`flagged`) carry the track on (a head turning
+#: back from beyond the detector's reach) for at most this many frames in a row.
+MAX_COASTED_FLAGGED = 6
 #: Clone parts left out of the photometric residual on real video.
 REAL_EXCLUDED_PARTS = ("skull", "eye")
 
@@ -287,7 +298,8 @@ class LandmarkTracker:
         self.prev2: State | None = None
         self.restart = True                     # the next frame starts from PnP on its landmarks
         self._residuals: dict[tuple[int, ...], list[float]] = {}   # accepted residuals, per working level
-        self._last_ok = False                   # the previous frame's status was `ok`
+        self._last_ok = False                   # the previous frame `ok` (or image-only, `_image_only_result`)
+        self._coast_flagged = 0                 # image-only frames `flagged` in a row
         self.coasted: list[bool] = []           # per frame: tracked without landmarks (`_track_without_landmarks`)
         self._sigma_scales = None               # per view `landmark_sigma_scale` of this frame's fit
         self.check_nme: list[float] = []        # per frame: the status check's `nme` (`_disagrees`)
@@ -329,18 +341,20 @@ class LandmarkTracker:
             return float(res.residual)
         return float(view_residuals(self.fitter, pyr, res.state)[view])
 
-    def _residual_high(self, value: float) -> bool:
-        """`value` (`_check_residual`) above `flag_residual` × the median of the accepted frames' at
-        the current working resolution."""
+    def _residual_high(self, value: float, ratio: float | None = None) -> bool:
+        """`value` (`_check_residual`) above `ratio` (default `flag_residual`) × the median of the
+        accepted frames' at the current working resolution."""
         ref = self._view_residuals.get(self.work_levels, [])
-        return bool(ref) and value > self.opt.flag_residual * float(np.median(ref))
+        ratio = self.opt.flag_residual if ratio is None else ratio
+        return bool(ref) and value > ratio * float(np.median(ref))
 
     def _track_without_landmarks(self, images):
         """A frame where no view has a face, the track running and the previous frame `ok` (or
         tracked so since the last `ok` one): the photometric fit alone (no landmark term) from the
         constant-velocity prediction, kept when it passes the checks that need no detector: enough
         samples, finite, not diverged, and the residual of the view that sees the face best
-        (`view_angles`; `_check_residual`) within `flag_residual` × the accepted frames' median. The
+        (`view_angles`; `_check_residual`) within COAST_RESIDUAL_RATIO × the accepted frames' median
+        (no detector checks these frames: the pixels must be explained as well as usual). The
         caller calls it `ok` only when the image also fixes the lip gap (`aperture_std` ≤
         APERTURE_STD_MM), `flagged` otherwise (the track goes on: a head turning back). Analysis by
         synthesis tracks where the detector fails (a head turned past MediaPipe's reach, ≈ 60°).
@@ -355,7 +369,7 @@ class LandmarkTracker:
                     or self._diverged(self.clone, res.state, pred, self.opt)):
                 continue
             v = int(np.argmin(view_angles(self.cameras, res.state)))
-            if not self._residual_high(self._check_residual(pyr, res, v)):
+            if not self._residual_high(self._check_residual(pyr, res, v), COAST_RESIDUAL_RATIO):
                 return res, self.aperture_std(pyr, res.state)
         return None
 
@@ -490,14 +504,9 @@ class LandmarkTracker:
             self.check_nme.append(np.nan)
             self.landmark_overruled.append(False)
             kept = self._track_without_landmarks(images) if (self._last_ok and not self.restart) else None
-            self.coasted.append(kept is not None)
             if kept is not None:  # tracked by the image alone: `ok` where the image fixes the lip gap
-                res, sd = kept
-                self.over_opened.append(False)
-                self.aperture_stds.append(sd)
-                self.prev2, self.prev = self.prev, res.state
-                status = Status.OK if sd <= APERTURE_STD_MM else Status.FLAGGED
-                return FrameResult(res.state, res, status, raw[0], flags=self._flags())
+                return self._image_only_result(kept, raw[0])
+            self.coasted.append(False)
             self._last_ok = False
             self.restart = True
             held = self.prev.copy() if self.prev is not None else \
@@ -508,6 +517,11 @@ class LandmarkTracker:
             self.work_levels = working_levels(lms, self.opt.fit_iod_px, self.work_levels)
         pyr = self.fitter.pyramid(self._working_images(images))
         pred = None if restart else predict(self.prev, self.prev2, self.opt.velocity_damping)
+        half_profile = pred is not None and float(view_angles([self.cameras[vb]], pred)[0]) > CONTACT_VIEW_DEG
+        if half_profile and self.lip_contact[-1]:
+            # a half-profile's closure call is not held, nor tried (the contact band below)
+            self.lip_contact[-1] = False
+            lms[vb] = raw[vb]
         start = pred
         try:
             if pred is not None and self.coasted and self.coasted[-1]:
@@ -527,7 +541,7 @@ class LandmarkTracker:
         res = self.fitter.fit(pyr, start, pred, extra=self._extra(landmark_views(lms, self.cameras, start),
                                                                    closed=self.lip_contact[-1]))
         det_ap = float(lip_aperture(raw[vb]))
-        if (self.contact is not None and not self.lip_contact[-1] and det_ap <= CONTACT_BAND_APERTURE
+        if (self.contact is not None and not self.lip_contact[-1] and det_ap <= CONTACT_BAND_APERTURE and not half_profile
                 and res.samples >= self.opt.fit.min_samples and np.isfinite(res.residual)):
             # slightly open to the detector: fit at contact too, and let the image decide
             closed = list(lms)
@@ -555,8 +569,13 @@ class LandmarkTracker:
         self.nme.append(nme)
         self.check_nme.append(nme * foreshortening(self.clone, self.cameras[vb], res.state)
                               / float(self._sigma_scales[vb]))
+        beyond = (not restart and self._last_ok
+                  and float(view_angles([self.cameras[vb]], pred)[0]) > MAX_LANDMARK_VIEW_DEG)
         if (res.samples < self.opt.fit.min_samples or not np.isfinite(res.residual)
                 or self._diverged(self.clone, res.state, pred, self.opt)):
+            kept = self._track_without_landmarks(images) if beyond else None
+            if kept is not None:   # the half-profile's landmarks failed the fit; the image alone holds it
+                return self._image_only_result(kept, raw[0], nme)
             self.restart = True                             # held; the next frame starts from PnP
             held = self.prev if self.prev is not None else start
             self._last_ok = False
@@ -578,12 +597,36 @@ class LandmarkTracker:
             self._view_residuals.setdefault(self.work_levels, []).append(check_res)
             if fit_closed:
                 self._closed_residuals.setdefault(self.work_levels, []).append(res.residual)
+        reentry = bool(self.coasted) and self.coasted[-1]        # the detector is back after image-only frames
+        if beyond and (status == Status.FLAGGED or reentry):
+            kept = self._track_without_landmarks(images)
+            # the image alone passes where the half-profile's landmarks failed, or explains it better
+            if (kept is not None and kept[1] <= APERTURE_STD_MM
+                    and (status == Status.FLAGGED or kept[0].residual < res.residual)):
+                self.over_opened.pop()
+                self.aperture_stds.pop()
+                return self._image_only_result(kept, raw[0], nme)
         self.prev2 = None if restart else self.prev
         self.prev = res.state
         self.restart = False
         self._last_ok = status == Status.OK
         self.coasted.append(False)
         return FrameResult(res.state, res, status, raw[0], nme, flags=self._flags())
+
+    def _image_only_result(self, kept, landmarks0, nme=np.nan) -> FrameResult:
+        """The FrameResult of a frame tracked by `_track_without_landmarks` (`kept`: its FitResult and
+        aperture σ): `ok` when the image fixes the lip gap, else `flagged`; the track goes on from it."""
+        res, sd = kept
+        self.coasted.append(True)
+        self.over_opened.append(False)
+        self.aperture_stds.append(sd)
+        self.prev2, self.prev = self.prev, res.state
+        self.restart = False
+        status = Status.OK if sd <= APERTURE_STD_MM else Status.FLAGGED
+        # a `flagged` one carries the track on for at most MAX_COASTED_FLAGGED frames in a row
+        self._coast_flagged = 0 if status == Status.OK else self._coast_flagged + 1
+        self._last_ok = self._coast_flagged <= MAX_COASTED_FLAGGED
+        return FrameResult(res.state, res, status, landmarks0, nme, flags=self._flags())
 
 
 class CheckedTracker:
