@@ -156,7 +156,9 @@ def test_cli_bench_wild_small(grid):
     # 45–60°: the half-profile landmarks weighted down and the landmark check per view
     # (`real.landmark_sigma_scale`, `real.foreshortening`): 10 of 14 `ok` (2 before), none wrong
     turned = yaw["45…60°"]
-    assert turned["status_counts"]["ok"] >= 9 and turned["aperture_error_mm_median_ok"] <= 1.0, turned
+    assert turned["status_counts"]["ok"] >= 12 and turned["aperture_error_mm_median_ok"] <= 1.0, turned
+    # past the detector's reach (≈ 60°) the image alone tracks on from the last `ok` frame (0 `ok` before)
+    assert far["status_counts"]["ok"] >= 8 and far["aperture_error_mm_median_ok"] <= 1.2, far
     assert sum(b["ok_wrong"] for b in yaw.values()) <= 1, yaw
     occ = {b["bin"]: b for b in res["conditions"]["occluder"]["bins"]}
     assert occ["occluded"]["frames"] == 10 and occ["occluded"]["status_counts"]["ok"] == 0
@@ -290,14 +292,17 @@ def test_cli_bench_wild_two_views_track_past_the_reach_of_one(grid):
     bins = {b["bin"]: b for b in res["bins"]}
     far = [bins["60…75°"], bins["75…90°"]]              # turned towards the profile camera
     assert sum(b["status_counts"]["ok"] for b in far) >= 1   # one view: none past 60° (bench wild's yaw)
-    away = bins["-90…-60°"]                              # turned away from it: no view sees the face
-    assert away["status_counts"]["ok"] == 0
-    # from −60° to 90° every frame is `ok` (or `init`): the residual checked in the view that sees
-    # the face best (`real.view_residuals`; the pooled one flagged 9 of 32 frames between −60° and 30°)
-    for label in ("-60…-30°", "-30…0°", "0…30°", "30…45°", "45…60°", "60…75°", "75…90°"):
+    away = bins["-90…-60°"]        # turned away from it: no detector face; the image alone, from the last `ok`
+    assert away["ok_wrong"] == 0, away
+    # from −30° to 90° every frame is `ok` (or `init`): the residual checked in the view that sees
+    # the face best (`real.view_residuals`; the pooled one flagged 6 of 24 frames between −30° and 30°)
+    for label in ("-30…0°", "0…30°", "30…45°", "45…60°", "60…75°", "75…90°"):
         c = bins[label]["status_counts"]
         assert c["ok"] + c["init"] == bins[label]["frames"] and c["init"] <= 1, (label, bins[label])
-        assert bins[label]["aperture_error_mm_median_ok"] <= 1.1, (label, bins[label])
+    assert bins["-60…-30°"]["status_counts"]["ok"] >= 8, bins["-60…-30°"]         # 5 of 12 before
+    for b in bins.values():
+        assert b["aperture_error_mm_median_ok"] is None or b["aperture_error_mm_median_ok"] <= 1.1, b
+    assert sum(b["ok_wrong"] for b in bins.values()) == 0, bins
 
 
 def test_view_angles_and_the_views_kept_for_the_landmark_term():
