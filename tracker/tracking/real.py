@@ -57,6 +57,7 @@ from render.clone import Clone
 
 from tracker.landmarks.detect import upright
 from tracker.landmarks.topology import NME_REGIONS, fp_weights_matrix, interocular_px, lip_aperture
+from tracker.tracking.evidence import MIN_FACE_EVIDENCE, face_evidence
 from tracker.tracking.fit import Fitter, State, diverged, predict
 from tracker.tracking.landmark_fit import (CONTACT_APERTURE, LandmarkFitError, contact_landmarks, contact_terms,
                                            fit_landmarks, landmark_model, landmark_terms, lip_contact_model,
@@ -352,7 +353,8 @@ class LandmarkTracker:
         """A frame where no view has a face, the track running and the previous frame `ok` (or
         tracked so since the last `ok` one): the photometric fit alone (no landmark term) from the
         constant-velocity prediction, kept when it passes the checks that need no detector: enough
-        samples, finite, not diverged, and the residual of the view that sees the face best
+        samples, finite, a face in the pixels (`evidence.face_evidence` ≥ MIN_FACE_EVIDENCE: a black
+        frame explains its flat pixels with a tiny residual), not diverged, and the residual of the view that sees the face best
         (`view_angles`; `_check_residual`) within COAST_RESIDUAL_RATIO × the accepted frames' median
         (no detector checks these frames: the pixels must be explained as well as usual). The
         caller calls it `ok` only when the image also fixes the lip gap (`aperture_std` ≤
@@ -366,6 +368,7 @@ class LandmarkTracker:
         for pred in (predict(self.prev, self.prev2, self.opt.velocity_damping), self.prev):
             res = self.fitter.fit(pyr, pred, pred)
             if (res.samples < self.opt.fit.min_samples or not np.isfinite(res.residual)
+                    or face_evidence(res.residual, res.contrast) < MIN_FACE_EVIDENCE
                     or self._diverged(self.clone, res.state, pred, self.opt)):
                 continue
             v = int(np.argmin(view_angles(self.cameras, res.state)))
