@@ -376,16 +376,17 @@ class LandmarkTracker:
                 return res, self.aperture_std(pyr, res.state)
         return None
 
-    def _disagrees(self, nme: float) -> bool:
+    def _disagrees(self, nme: float, history=None) -> bool:
         """The fit and the detector disagree: the error over `flag_nme`, or over `flag_nme_ratio`
-        × the median of the previous `FLAG_NME_WINDOW` frames' (when `FLAG_NME_AFTER` have one). `nme`
-        and the history are `check_nme`: over the inter-ocular distance seen square-on (`foreshortening`),
+        × the median of the previous `FLAG_NME_WINDOW` frames' of `history` (default `nme`; when
+        `FLAG_NME_AFTER` have one). `step` passes `check_nme`'s, this frame's last: over the inter-ocular distance seen square-on (`foreshortening`),
         so that a turned head's shortened eye line does not inflate the same pixel error, and in units
         of the best view's landmark σ (`landmark_sigma_scale`): landmarks the fit trusts k × less are
         expected to disagree with it k × more (a half-profile's, which lag the turn)."""
         if nme > self.opt.flag_nme:
             return True
-        recent = np.asarray(self.check_nme[-FLAG_NME_WINDOW - 1:-1], np.float64)   # ends with this frame's
+        history = self.nme if history is None else history
+        recent = np.asarray(history[-FLAG_NME_WINDOW - 1:-1], np.float64)   # ends with this frame's
         recent = recent[np.isfinite(recent)]
         return len(recent) >= FLAG_NME_AFTER and nme > self.opt.flag_nme_ratio * float(np.median(recent))
 
@@ -592,7 +593,7 @@ class LandmarkTracker:
         unsupported = (fit_closed and det_ap > CONTACT_APERTURE and ref is not None
                        and res.residual > CONTACT_RESIDUAL_RATIO * ref)
         check_res = self._check_residual(pyr, res, vb)
-        if over_open or unsupported or self.aperture_stds[-1] > APERTURE_STD_MM or self._disagrees(self.check_nme[-1]) \
+        if over_open or unsupported or self.aperture_stds[-1] > APERTURE_STD_MM or self._disagrees(self.check_nme[-1], self.check_nme) \
                 or self._residual_high(check_res):
             status = Status.FLAGGED
         else:
