@@ -14,7 +14,9 @@ Two trackers, by clone:
     1. landmarks     MediaPipe on every view (`tracker.landmarks.detect.Landmarker`);
     2. landmark fit  pose and P from the landmarks of the view that sees the face best (`best_view`:
                      view 0 with one view; `landmark_fit.fit_landmarks`), from
-                     the constant-velocity prediction, or from PnP when the track (re)starts;
+                     the constant-velocity prediction, or from PnP when the track (re)starts; a view
+                     seen beyond LANDMARK_SIGMA_FLAT_DEG has its landmarks' σ scaled up
+                     (`landmark_sigma_scale`: a half-profile's landmarks lag the turn);
                      at a (re)start each view's working resolution is chosen from its face size
                      (`working_levels`): high-definition frames are fitted at the power-of-two
                      reduction that keeps the inter-ocular distance about `TrackOptions.fit_iod_px`,
@@ -41,9 +43,15 @@ Two trackers, by clone:
                      points disagree with the detector in the best view (lips/eyes/nose/chin error
                      over the inter-ocular distance above `TrackOptions.flag_nme`, or above
                      `flag_nme_ratio` × the clip's median: e.g. an occluded mouth) or the photometric
-                     residual is above `flag_residual` × the clip's median so far; `lost` when no
+                     residual is above `flag_residual` × the clip's median so far (the landmark error
+                     over the unshortened inter-ocular distance in units of the view's σ: `foreshortening`;
+                     the residual of the best view: `view_residuals`); `lost` when no
                      view has a face, or the fit diverged (`track.diverged`): the state is held and
-                     the next frame restarts from PnP.
+                     the next frame restarts from PnP;
+    5. image only    where no view has a face (or a half-profile's landmarks failed the fit) after an
+                     `ok` frame, the photometric fit alone from the prediction, kept while its residual
+                     stays near the accepted frames' (`_track_without_landmarks`, COAST_RESIDUAL_RATIO):
+                     `ok` where `aperture_std` passes, else `flagged` (MAX_COASTED_FLAGGED in a row).
 """
 from __future__ import annotations
 
