@@ -629,6 +629,7 @@ class LandmarkTracker:
         """The FrameResult of a frame tracked by `_track_without_landmarks` (`kept`: its FitResult and
         aperture σ): `ok` when the image fixes the lip gap, else `flagged`; the track goes on from it."""
         res, sd = kept
+        self.lip_contact[-1] = False            # no contact term in the image-only fit
         self.coasted.append(True)
         self.over_opened.append(False)
         self.aperture_stds.append(sd)
