@@ -14,7 +14,9 @@ Two trackers, by clone:
     1. landmarks     MediaPipe on every view (`tracker.landmarks.detect.Landmarker`);
     2. landmark fit  pose and P from the landmarks of the view that sees the face best (`best_view`:
                      view 0 with one view; `landmark_fit.fit_landmarks`), from
-                     the constant-velocity prediction, or from PnP when the track (re)starts;
+                     the constant-velocity prediction, or from PnP when the track (re)starts; a view
+                     seen beyond LANDMARK_SIGMA_FLAT_DEG has its landmarks' σ scaled up
+                     (`landmark_sigma_scale`: a half-profile's landmarks lag the turn);
                      at a (re)start each view's working resolution is chosen from its face size
                      (`working_levels`): high-definition frames are fitted at the power-of-two
                      reduction that keeps the inter-ocular distance about `TrackOptions.fit_iod_px`,
@@ -45,9 +47,15 @@ Two trackers, by clone:
                      points disagree with the detector in the best view (lips/eyes/nose/chin error
                      over the inter-ocular distance above `TrackOptions.flag_nme`, or above
                      `flag_nme_ratio` × the clip's median: e.g. an occluded mouth) or the photometric
-                     residual is above `flag_residual` × the clip's median so far; `lost` when no
+                     residual is above `flag_residual` × the clip's median so far (the landmark error
+                     over the unshortened inter-ocular distance in units of the view's σ: `foreshortening`;
+                     the residual of the best view: `view_residuals`); `lost` when no
                      view has a face, or the fit diverged (`track.diverged`): the state is held and
-                     the next frame restarts from PnP.
+                     the next frame restarts from PnP;
+    5. image only    where no view has a face (or a half-profile's landmarks failed the fit) after an
+                     `ok` frame, the photometric fit alone from the prediction, kept while its residual
+                     stays near the accepted frames' (`_track_without_landmarks`, COAST_RESIDUAL_RATIO):
+                     `ok` where `aperture_std` passes, else `flagged` (MAX_COASTED_FLAGGED in a row).
 """
 from __future__ import annotations
 
@@ -61,6 +69,7 @@ from render.clone import Clone
 
 from tracker.landmarks.detect import upright
 from tracker.landmarks.topology import LIPS, NME_REGIONS, fp_weights_matrix, interocular_px, lip_aperture
+from tracker.tracking.evidence import MIN_FACE_EVIDENCE, face_evidence
 from tracker.tracking.fit import Fitter, State, diverged, predict
 from tracker.tracking.image_quality import mouth_snr
 from tracker.tracking.landmark_fit import (CONTACT_APERTURE, LandmarkFitError, contact_landmarks, contact_terms,
@@ -137,6 +146,17 @@ MIN_MOUTH_SNR = 30.0
 #: that median let the hand's first closures through).
 CLOSED_RESIDUAL_RATIO = 3.0
 CLOSED_REFERENCE_AFTER = 3
+#: A frame tracked by the image alone (`LandmarkTracker._track_without_landmarks`: no face found, or
+#: the half-profile's landmarks failed) is kept only while the residual of the view that sees the face
+#: best stays within COAST_RESIDUAL_RATIO × the accepted frames' median (bench wild: 0.5–1.1 × where the
+#: track held, 2.4–2.8 × where it ran away past a turn's reversal).
+COAST_RESIDUAL_RATIO = 1.5
+#: Beyond this view angle (degrees, at the prediction) the detector's call of closed lips does not
+#: hold the fit at contact (bench wild: at 65° MediaPipe read closed lips 5 mm open).
+CONTACT_VIEW_DEG = 60.0
+#: Image-only frames whose lip gap the image does not fix (`flagged`) carry the track on (a head turning
+#: back from beyond the detector's reach) for at most this many frames in a row.
+MAX_COASTED_FLAGGED = 6
 #: Clone parts left out of the photometric residual on real video.
 REAL_EXCLUDED_PARTS = ("skull", "eye")
 
@@ -193,6 +213,44 @@ def best_view(landmarks) -> int | None:
 MAX_LANDMARK_VIEW_DEG = 50.0
 
 
+#: Up to this view angle (`view_angles`, degrees) a view's landmarks keep the landmark term's σ
+#: (`TrackOptions.landmark_sigma`); beyond it σ grows as (cos LANDMARK_SIGMA_FLAT_DEG / cos angle)²
+#: (`landmark_sigma_scale`): MediaPipe's landmarks of a half-profile lag the turn (bench wild, one view,
+#: 54° turned read 47°) and disagree with the fit by ~1/cos² of the frontal error (the projected
+#: inter-ocular distance shrinks by cos, their pixel error grows), so the image decides the pose there.
+LANDMARK_SIGMA_FLAT_DEG = 20.0
+#: The scale is capped (a view at 85° and beyond).
+LANDMARK_SIGMA_MAX_SCALE = 10.0
+LANDMARK_SIGMA_POWER = 6.0
+
+
+def landmark_sigma_scale(angle_deg) -> np.ndarray:
+    """Factor (≥ 1) on the landmark term's σ of a view seeing the face at `angle_deg` (`view_angles`):
+    1 up to LANDMARK_SIGMA_FLAT_DEG, then (cos LANDMARK_SIGMA_FLAT_DEG / cos angle)², at most
+    LANDMARK_SIGMA_MAX_SCALE. Array in, array out."""
+    a = np.radians(np.clip(np.asarray(angle_deg, np.float64), 0.0, 90.0))
+    c0 = np.cos(np.radians(LANDMARK_SIGMA_FLAT_DEG))
+    with np.errstate(divide="ignore"):
+        s = np.where(a <= np.radians(LANDMARK_SIGMA_FLAT_DEG), 1.0, (c0 / np.maximum(np.cos(a), 1e-6)) ** LANDMARK_SIGMA_POWER)
+    return np.minimum(s, LANDMARK_SIGMA_MAX_SCALE)
+
+
+def foreshortening(clone: Clone, camera, state: State) -> float:
+    """How much `camera` sees the face's inter-ocular distance shortened at `state`: the projected
+    distance of the outer eye corners (FPs 3.12, 3.7: landmarks 33, 263) over the same 3D distance seen
+    square-on at their depth (|ΔX| · fx / z); ≈ cos(yaw), 1 facing the camera (1 when the clone lacks
+    those points). The landmark error's per-view normalisation: an error over the projected inter-ocular
+    distance grows as 1/cos with the turn for the same pixels."""
+    if not {"3.7", "3.12"} <= set(clone.fp_labels):
+        return 1.0
+    X = clone.feature_points(state.P)[[clone.fp_index("3.12"), clone.fp_index("3.7")]] @ state.R.T + state.t
+    uv = camera.project(X)
+    z = float(np.mean(camera.to_camera(X)[:, 2]))
+    square = float(np.linalg.norm(X[0] - X[1])) * float(camera.K[0, 0]) / max(z, 1e-9)
+    f = float(np.linalg.norm(uv[0] - uv[1])) / max(square, 1e-9)
+    return float(np.clip(f, 0.0, 1.0)) if np.isfinite(f) else 1.0
+
+
 def view_angles(cameras, state: State) -> np.ndarray:
     """(V,) degrees between the head's forward axis (+z of the model, `state.R`) and the direction from
     the head (`state.t`) to each camera centre: 0 facing the camera, 90 in profile."""
@@ -216,6 +274,23 @@ def landmark_views(landmarks, cameras, state: State, max_deg: float = MAX_LANDMA
             v = min(have, key=lambda i: ang[i])
             keep[v] = landmarks[v]
     return keep
+
+
+def view_residuals(fitter: Fitter, pyramid, state: State) -> np.ndarray:
+    """(V,) RMS photometric residual of each view alone at `state` (grey levels in [0, 1]) at the
+    finest level of `pyramid` (`Fitter.evaluate`, no Jacobian; each view's shading is solved on its own
+    samples, as in the joint fit, so the values are the joint evaluation's split by view); inf for a
+    view without valid samples. With one view, that view's value is the fit's `FitResult.residual`."""
+    level = fitter.level(0, fitter.stride_of(0))
+    masks = getattr(pyramid, "masks", None)
+    samples = fitter.samples(level, state, None if masks is None else masks[0])
+    ev = fitter.evaluate(level, pyramid[0], samples, state, jacobian=False)
+    out, i = [], 0
+    for n in ev.sizes:
+        r, ok = ev.r[i:i + n], ev.valid[i:i + n]
+        i += n
+        out.append(float(np.sqrt(np.mean(r[ok] ** 2))) if ok.any() else float("inf"))
+    return np.array(out)
 
 
 def region_nme(clone: Clone, camera, state: State, landmarks: np.ndarray) -> dict[str, float]:
@@ -283,6 +358,12 @@ class LandmarkTracker:
         self.prev2: State | None = None
         self.restart = True                     # the next frame starts from PnP on its landmarks
         self._residuals: dict[tuple[int, ...], list[float]] = {}   # accepted residuals, per working level
+        self._last_ok = False                   # the previous frame `ok` (or image-only, `_image_only_result`)
+        self._coast_flagged = 0                 # image-only frames `flagged` in a row
+        self.coasted: list[bool] = []           # per frame: tracked without landmarks (`_track_without_landmarks`)
+        self._sigma_scales = None               # per view `landmark_sigma_scale` of this frame's fit
+        self.check_nme: list[float] = []        # per frame: the status check's `nme` (`_disagrees`)
+        self._view_residuals: dict[tuple[int, ...], list[float]] = {}   # accepted best-view residuals, per level
         self.frame = 0
         self.retried = 0
         self.nme: list[float] = []              # per frame, NaN without landmarks
@@ -313,12 +394,60 @@ class LandmarkTracker:
         residual depends on the resolution it was measured at)."""
         return self._residuals.setdefault(self.work_levels, [])
 
-    def _disagrees(self, nme: float) -> bool:
+    def _check_residual(self, pyr, res, view: int) -> float:
+        """The residual the status checks: that of the view that sees the face best (`view`,
+        `view_residuals`), whose pixels show the face as the accepted frames' best views did; with one
+        view the fit's own. A pooled residual of several views rises when a second view sees the face
+        obliquely (its silhouette, foreshortened texture), which flagged well-tracked frames."""
+        if len(self.cameras) == 1:
+            return float(res.residual)
+        return float(view_residuals(self.fitter, pyr, res.state)[view])
+
+    def _residual_high(self, value: float, ratio: float | None = None) -> bool:
+        """`value` (`_check_residual`) above `ratio` (default `flag_residual`) × the median of the
+        accepted frames' at the current working resolution."""
+        ref = self._view_residuals.get(self.work_levels, [])
+        ratio = self.opt.flag_residual if ratio is None else ratio
+        return bool(ref) and value > ratio * float(np.median(ref))
+
+    def _track_without_landmarks(self, images):
+        """A frame where no view has a face, the track running and the previous frame `ok` (or
+        tracked so since the last `ok` one): the photometric fit alone (no landmark term) from the
+        constant-velocity prediction, kept when it passes the checks that need no detector: enough
+        samples, finite, a face in the pixels (`evidence.face_evidence` ≥ MIN_FACE_EVIDENCE: a black
+        frame explains its flat pixels with a tiny residual), not diverged, and the residual of the view that sees the face best
+        (`view_angles`; `_check_residual`) within COAST_RESIDUAL_RATIO × the accepted frames' median
+        (no detector checks these frames: the pixels must be explained as well as usual). The
+        caller calls it `ok` only when the image also fixes the lip gap (`aperture_std` ≤
+        APERTURE_STD_MM), `flagged` otherwise (the track goes on: a head turning back). Analysis by
+        synthesis tracks where the detector fails (a head turned past MediaPipe's reach, ≈ 60°).
+        Returns (FitResult, aperture σ) or None (then the frame is `lost`, as without it)."""
+        if not self._view_residuals.get(self.work_levels):
+            return None
+        pyr = self.fitter.pyramid(self._working_images(images))
+        # from the constant-velocity prediction, then (a head stopping or turning back) from the last state
+        for pred in (predict(self.prev, self.prev2, self.opt.velocity_damping), self.prev):
+            res = self.fitter.fit(pyr, pred, pred)
+            if (res.samples < self.opt.fit.min_samples or not np.isfinite(res.residual)
+                    or face_evidence(res.residual, res.contrast) < MIN_FACE_EVIDENCE
+                    or self._diverged(self.clone, res.state, pred, self.opt)):
+                continue
+            v = int(np.argmin(view_angles(self.cameras, res.state)))
+            if not self._residual_high(self._check_residual(pyr, res, v), COAST_RESIDUAL_RATIO):
+                return res, self.aperture_std(pyr, res.state)
+        return None
+
+    def _disagrees(self, nme: float, history=None) -> bool:
         """The fit and the detector disagree: the error over `flag_nme`, or over `flag_nme_ratio`
-        × the median of the previous `FLAG_NME_WINDOW` frames' (when `FLAG_NME_AFTER` have one)."""
+        × the median of the previous `FLAG_NME_WINDOW` frames' of `history` (default `nme`; when
+        `FLAG_NME_AFTER` have one). `step` passes `check_nme`'s, this frame's last: over the inter-ocular distance seen square-on (`foreshortening`),
+        so that a turned head's shortened eye line does not inflate the same pixel error, and in units
+        of the best view's landmark σ (`landmark_sigma_scale`): landmarks the fit trusts k × less are
+        expected to disagree with it k × more (a half-profile's, which lag the turn)."""
         if nme > self.opt.flag_nme:
             return True
-        recent = np.asarray(self.nme[-FLAG_NME_WINDOW - 1:-1], np.float64)   # self.nme ends with this frame's
+        history = self.nme if history is None else history
+        recent = np.asarray(history[-FLAG_NME_WINDOW - 1:-1], np.float64)   # ends with this frame's
         recent = recent[np.isfinite(recent)]
         return len(recent) >= FLAG_NME_AFTER and nme > self.opt.flag_nme_ratio * float(np.median(recent))
 
@@ -374,8 +503,9 @@ class LandmarkTracker:
         """The landmark term of every view with landmarks, for `Fitter.fit(extra=…)`; with `closed`
         (the lips are closed) also the inner-lip contact term (`landmark_fit.contact_terms`, σ
         `sigma_mm`)."""
-        views = [(cam, self.model.detector(lm), self.opt.landmark_sigma * float(interocular_px(lm)))
-                 for cam, lm in zip(self.cameras, lms) if lm is not None]
+        scales = self._sigma_scales if self._sigma_scales is not None else np.ones(len(self.cameras))
+        views = [(cam, self.model.detector(lm), self.opt.landmark_sigma * float(interocular_px(lm)) * float(k))
+                 for cam, lm, k in zip(self.cameras, lms, scales) if lm is not None]
         w = self.opt.landmark_weight
         contact = self.contact if closed and w > 0 else None
 
@@ -481,7 +611,13 @@ class LandmarkTracker:
         self.lip_contact.append(vb is not None and bool(fitted[vb][1]))
         if vb is None:            # no face: hold the last state, restart after
             self.nme.append(np.nan)
+            self.check_nme.append(np.nan)
             self.landmark_overruled.append(False)
+            kept = self._track_without_landmarks(images) if (self._last_ok and not self.restart) else None
+            if kept is not None:  # tracked by the image alone: `ok` where the image fixes the lip gap
+                return self._image_only_result(kept, raw[0])
+            self.coasted.append(False)
+            self._last_ok = False
             self.restart = True
             held = self.prev.copy() if self.prev is not None else \
                 State(np.zeros(self.clone.n_params), np.eye(3), np.zeros(3))
@@ -491,21 +627,32 @@ class LandmarkTracker:
             self.work_levels = working_levels(lms, self.opt.fit_iod_px, self.work_levels)
         pyr = self.fitter.pyramid(self._working_images(images))
         pred = None if restart else predict(self.prev, self.prev2, self.opt.velocity_damping)
+        half_profile = pred is not None and float(view_angles([self.cameras[vb]], pred)[0]) > CONTACT_VIEW_DEG
+        if half_profile and self.lip_contact[-1]:
+            # a half-profile's closure call is not held, nor tried (the contact band below)
+            self.lip_contact[-1] = False
+            lms[vb] = raw[vb]
         start = pred
         try:
+            if pred is not None and self.coasted and self.coasted[-1]:
+                # the detector is back after frames tracked by the image alone: its first landmarks
+                # (a half-profile) do not move the start away from the track (they pulled an open mouth shut)
+                raise LandmarkFitError("tracked without landmarks: start from the prediction")
             init = pred if pred is not None else pnp_pose(self.model, self.cameras[vb], lms[vb])
+            k = float(landmark_sigma_scale(view_angles([self.cameras[vb]], init)[0]))   # a half-profile: less weight
             start = fit_landmarks(self.clone, self.model, self.cameras[vb], lms[vb], init, prediction=pred,
-                                  sigma=self.opt.landmark_sigma, iterations=8).state
+                                  sigma=self.opt.landmark_sigma * k, iterations=8).state
         except LandmarkFitError:
             if start is None:
                 start = self.prev.copy() if self.prev is not None else None
         if start is None:
             start = pnp_pose(self.model, self.cameras[vb], lms[vb])
+        self._sigma_scales = landmark_sigma_scale(view_angles(self.cameras, start))
         extra = self._extra(landmark_views(lms, self.cameras, start), closed=self.lip_contact[-1],
                             sigma_mm=CONTACT_SIGMA_CLOSED_MM)        # the terms of the fit kept (refine_mouth)
         res = self.fitter.fit(pyr, start, pred, extra=extra)
         det_ap = float(lip_aperture(raw[vb]))
-        if (self.contact is not None and not self.lip_contact[-1] and det_ap <= CONTACT_BAND_APERTURE
+        if (self.contact is not None and not self.lip_contact[-1] and det_ap <= CONTACT_BAND_APERTURE and not half_profile
                 and res.samples >= self.opt.fit.min_samples and np.isfinite(res.residual)):
             # slightly open to the detector: fit at contact too, and let the image decide
             closed = list(lms)
@@ -534,10 +681,19 @@ class LandmarkTracker:
         status = Status.INIT if restart else Status.OK
         nme = region_nme(self.clone, self.cameras[vb], res.state, raw[vb])["all"]
         self.nme.append(nme)
+        self.check_nme.append(nme * foreshortening(self.clone, self.cameras[vb], res.state)
+                              / float(self._sigma_scales[vb]))
+        beyond = (not restart and self._last_ok
+                  and float(view_angles([self.cameras[vb]], pred)[0]) > MAX_LANDMARK_VIEW_DEG)
         if (res.samples < self.opt.fit.min_samples or not np.isfinite(res.residual)
                 or self._diverged(self.clone, res.state, pred, self.opt)):
+            kept = self._track_without_landmarks(images) if beyond else None
+            if kept is not None:   # the half-profile's landmarks failed the fit; the image alone holds it
+                return self._image_only_result(kept, raw[0], nme)
             self.restart = True                             # held; the next frame starts from PnP
             held = self.prev if self.prev is not None else start
+            self._last_ok = False
+            self.coasted.append(False)
             return FrameResult(held.copy(), res, Status.LOST, raw[0], nme, flags=self._flags())
         self.over_opened.append(bool(over_open))
         self.aperture_stds.append(self.aperture_std(pyr, res.state))
@@ -552,17 +708,46 @@ class LandmarkTracker:
         unsupported |= fit_closed and cost is not None and res.residual > CLOSED_RESIDUAL_RATIO * cost
         self.mouth_snrs.append(self._mouth_snr(images, raw[vb], vb))
         faint = bool(self.mouth_snrs[-1] < MIN_MOUTH_SNR)
-        if over_open or unsupported or faint or self.aperture_stds[-1] > APERTURE_STD_MM or self._disagrees(nme) or (self.residuals and res.residual > self.opt.flag_residual
-                                    * float(np.median(self.residuals))):
+        check_res = self._check_residual(pyr, res, vb)
+        if over_open or unsupported or faint or self.aperture_stds[-1] > APERTURE_STD_MM \
+                or self._disagrees(self.check_nme[-1], self.check_nme) or self._residual_high(check_res):
             status = Status.FLAGGED
         else:
             self.residuals.append(res.residual)
+            self._view_residuals.setdefault(self.work_levels, []).append(check_res)
             if fit_closed:
                 self._closed_residuals.setdefault(self.work_levels, []).append(res.residual)
+        reentry = bool(self.coasted) and self.coasted[-1]        # the detector is back after image-only frames
+        if beyond and (status == Status.FLAGGED or reentry):
+            kept = self._track_without_landmarks(images)
+            # the image alone passes where the half-profile's landmarks failed, or explains it better
+            if (kept is not None and kept[1] <= APERTURE_STD_MM
+                    and (status == Status.FLAGGED or kept[0].residual < res.residual)):
+                self.over_opened.pop()
+                self.aperture_stds.pop()
+                return self._image_only_result(kept, raw[0], nme)
         self.prev2 = None if restart else self.prev
         self.prev = res.state
         self.restart = False
+        self._last_ok = status == Status.OK
+        self.coasted.append(False)
         return FrameResult(res.state, res, status, raw[0], nme, flags=self._flags())
+
+    def _image_only_result(self, kept, landmarks0, nme=np.nan) -> FrameResult:
+        """The FrameResult of a frame tracked by `_track_without_landmarks` (`kept`: its FitResult and
+        aperture σ): `ok` when the image fixes the lip gap, else `flagged`; the track goes on from it."""
+        res, sd = kept
+        self.lip_contact[-1] = False            # no contact term in the image-only fit
+        self.coasted.append(True)
+        self.over_opened.append(False)
+        self.aperture_stds.append(sd)
+        self.prev2, self.prev = self.prev, res.state
+        self.restart = False
+        status = Status.OK if sd <= APERTURE_STD_MM else Status.FLAGGED
+        # a `flagged` one carries the track on for at most MAX_COASTED_FLAGGED frames in a row
+        self._coast_flagged = 0 if status == Status.OK else self._coast_flagged + 1
+        self._last_ok = self._coast_flagged <= MAX_COASTED_FLAGGED
+        return FrameResult(res.state, res, status, landmarks0, nme, flags=self._flags())
 
 
 class CheckedTracker:
