@@ -466,6 +466,33 @@ def _gram_kernel(A, w, b, G, rhs):  # pragma: no cover - compiled
 
 
 @numba.njit(cache=True, nogil=True)
+def _jacobian_row(hx, hy, jxx, jxy, jyx, jyy, iz, x, y, Rc, Rh, M, n, a0, a1, a2, J, row):  # pragma: no cover
+    """J[row] = d q / dx, x = [P, δω, δt], of a quantity q of the image point of model point n
+    (X_m = X0[n] + M[n]·P, A = R_h X_m = (a0, a1, a2)) whose derivative in the distorted pixel is
+    (hx, hy) = dq/d(u, v) · K (∇I · K for a sample's grey level; K's rows for the pixel itself);
+    (x, y) the normalised point, iz = 1/Z_c, (jxx, jxy, jyx, jyy) the distortion Jacobian. The
+    chain rule through the camera R_c and the head pose (left increment: dX/dδω = −[A]×)."""
+    p = M.shape[2]
+    bx = (hx * jxx + hy * jyx) * iz                                # d q / d X_c
+    by = (hx * jxy + hy * jyy) * iz
+    bz = -(bx * x + by * y)
+    g0 = Rc[0, 0] * bx + Rc[1, 0] * by + Rc[2, 0] * bz            # world frame: R_cᵀ ∇
+    g1 = Rc[0, 1] * bx + Rc[1, 1] * by + Rc[2, 1] * bz
+    g2 = Rc[0, 2] * bx + Rc[1, 2] * by + Rc[2, 2] * bz
+    m0 = Rh[0, 0] * g0 + Rh[1, 0] * g1 + Rh[2, 0] * g2             # model frame: R_hᵀ ∇
+    m1 = Rh[0, 1] * g0 + Rh[1, 1] * g1 + Rh[2, 1] * g2
+    m2 = Rh[0, 2] * g0 + Rh[1, 2] * g1 + Rh[2, 2] * g2
+    for j in range(p):
+        J[row, j] = m0 * M[n, 0, j] + m1 * M[n, 1, j] + m2 * M[n, 2, j]
+    J[row, p] = a1 * g2 - a2 * g1                                  # (R_h X_m) × ∇
+    J[row, p + 1] = a2 * g0 - a0 * g2
+    J[row, p + 2] = a0 * g1 - a1 * g0
+    J[row, p + 3] = g0
+    J[row, p + 4] = g1
+    J[row, p + 5] = g2
+
+
+@numba.njit(cache=True, nogil=True)
 def _rows_kernel(X0, M, tex, basis, P, Rh, th, w, Rc, tc, cam, img, jac, weights, solve,
                  obs, T, valid, J, D, ws):  # pragma: no cover - compiled
     """Per sample of one view: observed value, blended texture, validity, with `jac` the image side
@@ -514,24 +541,8 @@ def _rows_kernel(X0, M, tex, basis, P, Rh, th, w, Rc, tc, cam, img, jac, weights
         if not jac:
             continue
         jxx, jxy, jyx, jyy = _distort_jacobian(x, y, rad, drad, c)
-        hx, hy = gu * fx, gu * sk + gv * fy                            # ∇I · K
-        bx = (hx * jxx + hy * jyx) * iz                                # d obs / d X_c
-        by = (hx * jxy + hy * jyy) * iz
-        bz = -(bx * x + by * y)
-        g0 = Rc[0, 0] * bx + Rc[1, 0] * by + Rc[2, 0] * bz            # world frame: R_cᵀ ∇
-        g1 = Rc[0, 1] * bx + Rc[1, 1] * by + Rc[2, 1] * bz
-        g2 = Rc[0, 2] * bx + Rc[1, 2] * by + Rc[2, 2] * bz
-        m0 = Rh[0, 0] * g0 + Rh[1, 0] * g1 + Rh[2, 0] * g2             # model frame: R_hᵀ ∇
-        m1 = Rh[0, 1] * g0 + Rh[1, 1] * g1 + Rh[2, 1] * g2
-        m2 = Rh[0, 2] * g0 + Rh[1, 2] * g1 + Rh[2, 2] * g2
-        for j in range(p):
-            J[n, j] = m0 * M[n, 0, j] + m1 * M[n, 1, j] + m2 * M[n, 2, j]
-        J[n, p] = a1 * g2 - a2 * g1                                    # (R_h X_m) × ∇
-        J[n, p + 1] = a2 * g0 - a0 * g2
-        J[n, p + 2] = a0 * g1 - a1 * g0
-        J[n, p + 3] = g0
-        J[n, p + 4] = g1
-        J[n, p + 5] = g2
+        _jacobian_row(gu * fx, gu * sk + gv * fy, jxx, jxy, jyx, jyy, iz, x, y,   # ∇I · K
+                      Rc, Rh, M, n, a0, a1, a2, J, n)
 
 
 @numba.njit(cache=True, nogil=True)
@@ -554,6 +565,60 @@ def _residual_kernel(obs, T, valid, basis, tex, dw, coef, jac, J, r):  # pragma:
                 for k in range(K):
                     d += tex[n, k] * dw[k, j]
                 J[n, j] -= shade * d
+
+
+@numba.njit(cache=True, nogil=True)
+def _points_kernel(X0, M, P, Rh, th, Rc, tc, cam, target, r, J):  # pragma: no cover - compiled
+    """Per model point n (X_m = X0[n] + M[n]·P): r[2n], r[2n + 1] = its pixel (u, v) − target[n] and
+    J[2n], J[2n + 1] their rows d(u, v)/dx (`_jacobian_row` with K's rows). No near-plane test
+    (as `render.camera.project_jacobian`: the caller keeps the points in front)."""
+    p = P.shape[0]
+    fx, sk, cx, fy, cy = cam[0], cam[1], cam[2], cam[3], cam[4]
+    c = cam[5:]
+    for n in range(X0.shape[0]):
+        xm0 = X0[n, 0]
+        xm1 = X0[n, 1]
+        xm2 = X0[n, 2]
+        for j in range(p):
+            xm0 += M[n, 0, j] * P[j]
+            xm1 += M[n, 1, j] * P[j]
+            xm2 += M[n, 2, j] * P[j]
+        a0 = Rh[0, 0] * xm0 + Rh[0, 1] * xm1 + Rh[0, 2] * xm2           # A = R_h X_m
+        a1 = Rh[1, 0] * xm0 + Rh[1, 1] * xm1 + Rh[1, 2] * xm2
+        a2 = Rh[2, 0] * xm0 + Rh[2, 1] * xm1 + Rh[2, 2] * xm2
+        w0, w1, w2 = a0 + th[0], a1 + th[1], a2 + th[2]
+        X = Rc[0, 0] * w0 + Rc[0, 1] * w1 + Rc[0, 2] * w2 + tc[0]
+        Y = Rc[1, 0] * w0 + Rc[1, 1] * w1 + Rc[1, 2] * w2 + tc[1]
+        Z = Rc[2, 0] * w0 + Rc[2, 1] * w1 + Rc[2, 2] * w2 + tc[2]
+        iz = 1.0 / Z
+        x, y = X * iz, Y * iz
+        xd, yd, rad, drad = _distort(x, y, c)
+        r[2 * n] = fx * xd + sk * yd + cx - target[n, 0]
+        r[2 * n + 1] = fy * yd + cy - target[n, 1]
+        jxx, jxy, jyx, jyy = _distort_jacobian(x, y, rad, drad, c)
+        _jacobian_row(fx, sk, jxx, jxy, jyx, jyy, iz, x, y, Rc, Rh, M, n, a0, a1, a2, J, 2 * n)
+        _jacobian_row(0.0, fy, jxx, jxy, jyx, jyy, iz, x, y, Rc, Rh, M, n, a0, a1, a2, J, 2 * n + 1)
+
+
+def point_residuals(camera: Camera, X0: np.ndarray, M: np.ndarray, P, R, t, target: np.ndarray):
+    """Reprojection residuals of model points and their Jacobian, one compiled pass (the landmark
+    term of real-video tracking, `tracker.tracking.landmark_fit.residual_jacobian`).
+
+    Args:
+        camera: the view; X0 (L, 3), M (L, 3, p): the points X_m = X0 + M·P (mm, model frame);
+            P (p,), R (3, 3), t (3,): the state (model → world); target (L, 2) pixels.
+    Returns:
+        r (2L,): (u, v) − target per point, pixels; J (2L, p + 6): d r / d[P, δω, δt] (the left
+        rotation increment of `tracker.tracking.fit.State.step`), float64.
+    """
+    Rc, tc, cam = _camera_constants(camera)
+    X0 = np.ascontiguousarray(X0, np.float64)
+    M = np.ascontiguousarray(M, np.float64)
+    L, p = X0.shape[0], M.shape[2]
+    r, J = np.empty(2 * L), np.empty((2 * L, p + 6))
+    _points_kernel(X0, M, np.ascontiguousarray(P, np.float64), np.ascontiguousarray(R, np.float64),
+                   np.ascontiguousarray(t, np.float64), Rc, tc, cam, np.ascontiguousarray(target, np.float64), r, J)
+    return r, J
 
 
 @numba.njit(cache=True, nogil=True)

@@ -11,13 +11,15 @@ import numpy as np
 import pytest
 
 from render import raster, shading
-from render.camera import Camera, distortion_jacobian, distortion_terms, look_at, project_camera_points
+from render.camera import (Camera, distortion_jacobian, distortion_terms, hat, look_at, project_camera_points,
+                           project_jacobian)
 from render.clone import vertex_normals
 from render.raster import edge_mask, rasterize, visible_samples
-from render.shading import View, evaluate, key_textures, surface_samples
+from render.shading import View, evaluate, key_textures, point_residuals, surface_samples
 from render.camera import sample_grid, so3_exp
 from tracker.benchmarks import bench_rig
 from tracker.fap import codec
+from tracker.tracking.fit import State
 
 DISTS = [np.zeros(5), np.array([-0.21, 0.08, 0.0012, -0.0009, -0.015]),
          np.array([-0.3, 0.1, 0.001, 0.002, 0.01, 0.05, -0.02, 0.01]),
@@ -79,6 +81,42 @@ def test_residual_rows_kernel_equals_its_python_function(default_clone, monkeypa
     python = run()
     np.testing.assert_allclose(compiled.r, python.r, rtol=1e-10, atol=1e-12)
     np.testing.assert_allclose(compiled.J, python.J, rtol=1e-9, atol=1e-9 * np.abs(python.J).max())
+
+
+@pytest.mark.parametrize("dist", DISTS, ids=["pinhole", "k5", "rational", "thin_prism"])
+def test_point_residuals_kernel_equals_the_projection_chain_rule(dist, monkeypatch):
+    """The landmark term's compiled pass (`point_residuals`) against its Python function, the numpy
+    chain rule through `render.camera.project_jacobian` (the code it replaced) and central
+    differences of the residual along `State.step`."""
+    R, t = look_at([120.0, -60.0, -500.0], [0.0, 0.0, 0.0])
+    cam = Camera(np.array([[800.0, 0.4, 319.5], [0, 790.0, 241.2], [0, 0, 1]]), dist, R, t, (640, 480))
+    rng = np.random.default_rng(3)
+    L, p = 40, 6
+    X0, M = rng.uniform(-60, 60, (L, 3)), rng.normal(0, 3, (L, 3, p))
+    st = State(rng.normal(0, 0.5, p), so3_exp(np.array([0.05, -0.1, 0.02])), np.array([2.0, -3.0, 10.0]))
+    target = rng.uniform(0, 600, (L, 2))
+    r, J = point_residuals(cam, X0, M, st.P, st.R, st.t, target)
+    assert r.shape == (2 * L,) and J.shape == (2 * L, p + 6)
+    # the numpy chain rule (landmark_fit.residual_jacobian before the kernel)
+    Am = (X0 + M @ st.P) @ st.R.T
+    uv, Jp = project_jacobian(cam, cam.to_camera(Am + st.t))
+    JR = Jp @ cam.R
+    Jn = np.concatenate([JR @ (st.R @ M), -JR @ hat(Am), JR], 2).reshape(-1, p + 6)
+    np.testing.assert_allclose(r, (uv - target).reshape(-1), rtol=0, atol=1e-9)
+    np.testing.assert_allclose(J, Jn, rtol=1e-10, atol=1e-10 * np.abs(Jn).max())
+    # central differences along State.step
+    eps = 1e-6
+    for k in range(p + 6):
+        dx = np.zeros(p + 6)
+        dx[k] = eps
+        a, b = st.step(dx), st.step(-dx)
+        fd = (point_residuals(cam, X0, M, a.P, a.R, a.t, target)[0]
+              - point_residuals(cam, X0, M, b.P, b.R, b.t, target)[0]) / (2 * eps)
+        np.testing.assert_allclose(J[:, k], fd, rtol=1e-5, atol=1e-5 * np.abs(J).max())
+    monkeypatch.setattr(shading, "_points_kernel", shading._points_kernel.py_func)
+    r_py, J_py = point_residuals(cam, X0, M, st.P, st.R, st.t, target)
+    np.testing.assert_allclose(r, r_py, rtol=0, atol=1e-10)
+    np.testing.assert_allclose(J, J_py, rtol=1e-12, atol=1e-12 * np.abs(J).max())
 
 
 def test_fap_kernels_equal_their_python_functions():

@@ -22,8 +22,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from render.camera import Camera, hat, project_camera_points, project_jacobian
-from render.shading import huber_cost, normal_equations, robust_weights
+from render.camera import Camera, project_camera_points
+from render.shading import huber_cost, normal_equations, point_residuals, robust_weights
 from render.clone import Clone
 from render.errors import FapcloneError
 
@@ -207,18 +207,9 @@ def project_state(model: LandmarkModel, camera: Camera, state: State) -> np.ndar
 
 def residual_jacobian(model: LandmarkModel, camera: Camera, state: State, target: np.ndarray):
     """Reprojection residuals (2L,) (pixels) and their Jacobian (2L, p + 6) with respect to
-    x = [P, δω, δt] (left rotation increment, as `State.step`)."""
-    Xm = model.points(state.P)
-    Am = Xm @ state.R.T                                       # R_h X_m
-    Xc = camera.to_camera(Am + state.t)
-    uv, Jp = project_jacobian(camera, Xc)                     # (L, 2), (L, 2, 3)
-    JR = Jp @ camera.R                                        # d uv / d X_w
-    p = model.B.shape[2]
-    J = np.empty((len(Xm), 2, p + 6))
-    J[:, :, :p] = JR @ (state.R @ model.B)                    # d X_w / dP = R_h B
-    J[:, :, p:p + 3] = -JR @ hat(Am)                           # d(exp([δω]×) R_h X)/dδω = −[R_h X]×
-    J[:, :, p + 3:] = JR
-    return (uv - target).reshape(-1), J.reshape(-1, p + 6)
+    x = [P, δω, δt] (left rotation increment, as `State.step`): one compiled pass over the points
+    (`render.shading.point_residuals`)."""
+    return point_residuals(camera, model.A, model.B, state.P, state.R, state.t, target)
 
 
 def landmark_terms(model: LandmarkModel, camera: Camera, target: np.ndarray, state: State, sigma_px: float,
