@@ -6,6 +6,7 @@ import json
 import os
 import subprocess
 import sys
+import time
 
 import numpy as np
 import pytest
@@ -230,6 +231,34 @@ def test_detect_ahead_raises_the_threads_error_at_its_frame_and_stops_early():
     assert len(lm.calls) < 10                                                 # bounded: it stopped
 
 
+class _SlowLandmarker(_CountingLandmarker):
+    def __init__(self, seconds):
+        super().__init__()
+        self.seconds = seconds
+
+    def detect(self, rgb, t):
+        time.sleep(self.seconds)
+        return super().detect(rgb, t)
+
+
+def test_detect_ahead_measures_which_stage_waits():
+    """`AheadTimings`: a slow detector starves the caller; a slow caller blocks the thread."""
+    from tracker.landmarks.detect import DetectAhead
+    with DetectAhead(iter(_frames(8, 1)), _SlowLandmarker(0.02), views=(0,), depth=2) as ahead:
+        for _ in ahead:
+            pass
+        slow_detector = ahead.timings()
+    assert slow_detector.busy_seconds >= 8 * 0.02 * 0.9
+    assert slow_detector.starved_seconds >= 0.5 * slow_detector.busy_seconds
+    assert slow_detector.blocked_seconds < 0.05
+    with DetectAhead(iter(_frames(8, 1)), _CountingLandmarker(), views=(0,), depth=2) as ahead:
+        for _ in ahead:
+            time.sleep(0.02)
+        slow_fit = ahead.timings()
+    assert slow_fit.blocked_seconds >= 4 * 0.02 * 0.9                  # the queue full behind the caller
+    assert slow_fit.starved_seconds < 0.05 + 0.5 * slow_fit.blocked_seconds
+
+
 def test_pipelined_tracking_equals_sequential_tracking(grid):
     from tracker.clones.from_video import clone_from_video
     from tracker.rig.video import video_calibration
@@ -253,6 +282,15 @@ def test_cli_bench_pipeline(grid):
                                                    abs=2e-3)                # of the rounded seconds
     assert res["ratio_two_free_cores_estimate"] >= 1.0                  # max(fit, detection) / detection
     assert res["cpu_seconds_median"]["track_sequential"] > res["cpu_seconds_median"]["landmarks"] > 0
+    # the stages per thread: the fit (the loop thread) and detection (the others) add up to the run's CPU
+    stage = res["stage_cpu_seconds_median"]
+    assert stage["fit"] > 0 and stage["detection"] > 0.5 * stage["landmarks_alone"]
+    assert stage["fit"] + stage["detection"] == pytest.approx(res["cpu_seconds_median"]["track_pipelined"], abs=0.05)
+    assert res["ratio_stage_cpu"] == pytest.approx(max(stage["fit"], stage["detection"]) / stage["landmarks_alone"],
+                                                   abs=5e-3)
+    ov = res["overlap_seconds_median"]
+    assert 0 < ov["busy"] <= res["track_pipelined_seconds_median"]
+    assert ov["blocked"] >= 0 and ov["starved"] >= 0
 
 
 def test_detector_aperture_error_reads_the_detectors_gap_at_the_mouths_depth(default_clone):

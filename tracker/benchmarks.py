@@ -439,7 +439,11 @@ def bench_pipeline(video, clone=None, repeat: int = 5, fov_deg: float | None = N
     CPU seconds (this process, all threads: less load-sensitive) and from them
     `ratio_two_free_cores_estimate` = max(fit, detection) / detection, the ratio a machine with two
     free cores would give if the overlap were perfect (fit = sequential track CPU − landmarks CPU),
-    frames, tracking fps, whether the
+    the pipelined run's stages measured per thread (`stage_cpu_seconds_median`: fit = the loop
+    thread's CPU, detection = the other threads' (decoding, MediaPipe), landmarks_alone) and
+    `ratio_stage_cpu` = max(fit, detection) / landmarks_alone, the overlap (`overlap_seconds_median`,
+    wall: the detection thread busy, blocked on the fit, the fit starved of detections;
+    `tracker.landmarks.detect.AheadTimings`), frames, tracking fps, whether the
     pipelined and sequential tracks are identical (they must be), the load average before and after.
     """
     BENCH_REPEAT.check("repeat", repeat)
@@ -454,6 +458,8 @@ def bench_pipeline(video, clone=None, repeat: int = 5, fov_deg: float | None = N
     cal = video_calibration(video, fov)
     times = {"landmarks": [], "track_pipelined": [], "track_sequential": []}
     cpu = {k: [] for k in times}
+    stage = {"fit": [], "detection": []}                 # the pipelined run's threads, CPU s
+    overlap = {"busy": [], "blocked": [], "starved": []}
     tracks = {}
     for k in range(repeat):
         t, c0 = time.perf_counter(), time.process_time()
@@ -462,12 +468,25 @@ def bench_pipeline(video, clone=None, repeat: int = 5, fov_deg: float | None = N
         cpu["landmarks"].append(time.process_time() - c0)
         for name, pipe in (("track_pipelined", True), ("track_sequential", False)):
             t, c0 = time.perf_counter(), time.process_time()
-            tracks[name] = track_videos(c, cal, [str(video)], dataclasses.replace(options, pipeline=pipe)).track
+            run = track_videos(c, cal, [str(video)], dataclasses.replace(options, pipeline=pipe))
             times[name].append(time.perf_counter() - t)
             cpu[name].append(time.process_time() - c0)
+            tracks[name] = run.track
+            if pipe:
+                st = run.stats
+                stage["fit"].append(st.loop_thread_cpu_seconds)
+                stage["detection"].append(st.cpu_seconds - st.loop_thread_cpu_seconds)
+                if st.pipeline is not None:
+                    overlap["busy"].append(st.pipeline.busy_seconds)
+                    overlap["blocked"].append(st.pipeline.blocked_seconds)
+                    overlap["starved"].append(st.pipeline.starved_seconds)
         report("rounds", k + 1, repeat)
     med = {k: float(np.median(v)) for k, v in times.items()}
     cpu_med = {k: float(np.median(v)) for k, v in cpu.items()}
+    stage_med = {k: float(np.median(v)) for k, v in stage.items()}
+    # the fit stage (the loop thread) against the landmark pass alone, both CPU: with two free cores
+    # and a perfect overlap, track / landmarks = max(fit, detection) / landmarks
+    fit_det = max(stage_med["fit"], stage_med["detection"]) / max(cpu_med["landmarks"], 1e-9)
     # what an unshared machine with two free cores would give: detection and the rest overlap fully
     fit_cpu = max(cpu_med["track_sequential"] - cpu_med["landmarks"], 0.0)
     a, b = tracks["track_pipelined"], tracks["track_sequential"]
@@ -487,6 +506,10 @@ def bench_pipeline(video, clone=None, repeat: int = 5, fov_deg: float | None = N
             "cpu_seconds_median": {k: round(v, 3) for k, v in cpu_med.items()},
             "fit_cpu_seconds_estimate": round(fit_cpu, 3),
             "ratio_two_free_cores_estimate": round(max(fit_cpu, cpu_med["landmarks"]) / max(cpu_med["landmarks"], 1e-9), 3),
+            "stage_cpu_seconds_median": {"fit": round(stage_med["fit"], 3), "detection": round(stage_med["detection"], 3),
+                                         "landmarks_alone": round(cpu_med["landmarks"], 3)},
+            "ratio_stage_cpu": round(fit_det, 3),
+            "overlap_seconds_median": {k: round(float(np.median(v)), 3) if v else None for k, v in overlap.items()},
             "identical_tracks": same, "clone": c.name,
             "load_average_1min_before": load0,
             "load_average_1min_after": os.getloadavg()[0] if hasattr(os, "getloadavg") else None,

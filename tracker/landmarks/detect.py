@@ -29,6 +29,7 @@ import queue
 import sys
 import tempfile
 import threading
+import time
 import urllib.request
 import zipfile
 from dataclasses import dataclass
@@ -375,6 +376,17 @@ def load_landmarks(path) -> LandmarkTrack:
 
 
 # ------------------------------------------------------------------ pipeline
+@dataclass(frozen=True)
+class AheadTimings:
+    """Wall seconds of a `DetectAhead` pipeline: busy_seconds, the detection thread decoding and
+    detecting; blocked_seconds, that thread waiting for room in the queue (the fit is slower);
+    starved_seconds, the caller (the fit) waiting for the next frame (detection is slower)."""
+
+    busy_seconds: float = 0.0
+    blocked_seconds: float = 0.0
+    starved_seconds: float = 0.0
+
+
 class DetectAhead:
     """Detection running ahead of the fit: a thread reads the frames and runs the landmarker on them
     while the caller fits the previous ones (MediaPipe's native code and the numba fitting loops
@@ -386,6 +398,10 @@ class DetectAhead:
     the thread used the same timestamps, `round(1000 · frame / fps)`). An error in the thread (an
     unreadable frame) is raised in the caller at that frame. `close()` (or leaving the `with` block)
     stops the thread; the landmarker is the caller's and stays open.
+
+    The overlap is measured (wall seconds, `timings()` → `AheadTimings`): the thread's time decoding
+    and detecting (`busy_seconds`) and blocked on a full queue (`blocked_seconds`: the fit is the
+    slower stage), the caller's time waiting for a frame (`starved_seconds`: detection is).
 
     Args:
         frames: an iterable of per-view BGR uint8 frame tuples (`tracker.rig.video.open_views`).
@@ -402,34 +418,52 @@ class DetectAhead:
         self._queue = queue.Queue(maxsize=max(1, int(depth)))
         self._stop = threading.Event()
         self._pending: list = []
+        self._busy = self._blocked = self._starved = 0.0
         self._thread = threading.Thread(target=self._run, name="fapclone-detect", daemon=True)
         self._thread.start()
 
     def _put(self, item) -> bool:
-        while not self._stop.is_set():
-            try:
-                self._queue.put(item, timeout=0.1)
-                return True
-            except queue.Full:
-                continue
-        return False
+        t0 = time.perf_counter()
+        try:
+            while not self._stop.is_set():
+                try:
+                    self._queue.put(item, timeout=0.1)
+                    return True
+                except queue.Full:
+                    continue
+            return False
+        finally:
+            self._blocked += time.perf_counter() - t0
 
     def _run(self) -> None:
         try:
-            for n, images in enumerate(self._frames):
-                if self._stop.is_set():
-                    return
+            frames = iter(self._frames)
+            n = 0
+            while True:
+                t0 = time.perf_counter()
+                images = next(frames, None)
+                if images is None or self._stop.is_set():
+                    break
                 t = int(round(1000.0 * n / self._fps))
                 faces = [self._lm.detect(cv2.cvtColor(images[v], cv2.COLOR_BGR2RGB), t) for v in self._views]
+                self._busy += time.perf_counter() - t0
+                n += 1
                 if not self._put((images, faces)):
                     return
-            self._put(self._END)
+            if not self._stop.is_set():
+                self._put(self._END)
         except BaseException as e:            # raised in the caller, at this frame
             self._put(e)
 
+    def timings(self) -> "AheadTimings":
+        """The pipeline's overlap so far (wall seconds; see the class docstring)."""
+        return AheadTimings(self._busy, self._blocked, self._starved)
+
     def __iter__(self):
         while True:
+            t0 = time.perf_counter()
             item = self._queue.get()
+            self._starved += time.perf_counter() - t0
             if item is self._END:
                 return
             if isinstance(item, BaseException):

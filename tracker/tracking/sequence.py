@@ -321,6 +321,10 @@ class TrackStats:
         retried_frames: frames that asked for second opinions.
         fit_sizes: per view the (width, height) the photometric fit ran at, at the last (re)start.
         multi_face_frames: frames where view 0 showed several faces (the largest was tracked).
+        loop_thread_cpu_seconds: CPU time of the thread that ran the loop (with the detection
+            pipeline: the fit; `cpu_seconds` − this is the other threads': decoding and detection).
+        pipeline: with the detection pipeline, its overlap (`tracker.landmarks.detect.AheadTimings`:
+            the detection thread busy and blocked, the fit starved, wall seconds), else None.
     """
 
     seconds: float
@@ -334,6 +338,8 @@ class TrackStats:
     retried_frames: int = 0
     fit_sizes: tuple[tuple[int, int], ...] = ()
     multi_face_frames: int = 0
+    loop_thread_cpu_seconds: float = 0.0
+    pipeline: Any = None
 
 
 @dataclass(frozen=True, eq=False)

@@ -358,8 +358,9 @@ def track_videos(clone: Clone, cameras, video_paths, options: TrackOptions | Non
     check_clone_matches(clone, cal)
     paths = [str(p) for p in ([video_paths] if isinstance(video_paths, (str, Path)) else video_paths)]
     rows: list[FrameResult] = []
-    t0, c0 = time.perf_counter(), time.process_time()
+    t0, c0, m0 = time.perf_counter(), time.process_time(), time.thread_time()
     landmarker = None
+    ahead = None
     if uses_landmarks(options, cal):
         try:
             landmarker = Landmarker(options.landmarker)
@@ -376,7 +377,7 @@ def track_videos(clone: Clone, cameras, video_paths, options: TrackOptions | Non
         source = mv
         if landmarker is not None and options.pipeline:   # detection runs ahead of the fit in a thread
             own = landmark_vertices(clone) is not None   # (docs/real_video.md): every view, or view 0's check
-            source = landmarker = stack.enter_context(
+            source = landmarker = ahead = stack.enter_context(
                 DetectAhead(mv, landmarker, range(len(cams)) if own else (0,), fps=mv.fps))
         tracker = make_tracker(clone, cams, options, landmarker, mv.fps)
         total = mv.frame_count if mv.frame_count and mv.frame_count > 0 else None
@@ -392,7 +393,8 @@ def track_videos(clone: Clone, cameras, video_paths, options: TrackOptions | Non
             if on_frame is not None:
                 on_frame(len(rows), total)
         fps = mv.fps
-    t2, c2 = time.perf_counter(), time.process_time()
+        timings = ahead.timings() if ahead is not None else None
+    t2, c2, m2 = time.perf_counter(), time.process_time(), time.thread_time()
     spent, cpu = t2 - t0, c2 - c0
     if not rows:
         raise TrackError("the videos have no frames")
@@ -427,7 +429,8 @@ def track_videos(clone: Clone, cameras, video_paths, options: TrackOptions | Non
                        steady_fps=steady if F > 1 else 0.0, steady_fps_cpu=steady_cpu if F > 1 else 0.0,
                        retried_frames=int(tracker.retried),
                        fit_sizes=tuple(tuple(int(x) for x in c.size) for c in tracker.fit_cameras),
-                       multi_face_frames=int(tracker.multi_face_frames))
+                       multi_face_frames=int(tracker.multi_face_frames), loop_thread_cpu_seconds=m2 - m0,
+                       pipeline=timings)
     return TrackRun(track, stats, tuple(warnings))
 
 
