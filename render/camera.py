@@ -11,6 +11,7 @@ always describe the view's own image, after cropping and flipping.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from functools import cached_property
 
@@ -27,6 +28,9 @@ class CameraError(FapcloneError):
 def hat(w: np.ndarray) -> np.ndarray:
     """Skew matrix [w]× of w (..., 3) → (..., 3, 3)."""
     w = np.asarray(w, dtype=np.float64)
+    if w.shape == (3,):                       # one vector (the fitting loop's steps): no stacking
+        x, y, z = float(w[0]), float(w[1]), float(w[2])
+        return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
     z = np.zeros(w.shape[:-1])
     return np.stack([np.stack([z, -w[..., 2], w[..., 1]], -1),
                      np.stack([w[..., 2], z, -w[..., 0]], -1),
@@ -36,6 +40,8 @@ def hat(w: np.ndarray) -> np.ndarray:
 def so3_exp(w: np.ndarray) -> np.ndarray:
     """Rodrigues: axis-angle (..., 3) → rotation (..., 3, 3); Taylor series for small angles."""
     w = np.asarray(w, dtype=np.float64)
+    if w.shape == (3,) and np.isfinite(w).all():
+        return _so3_exp_one(float(w[0]), float(w[1]), float(w[2]))
     th2 = (w * w).sum(-1)[..., None, None]
     th = np.sqrt(th2)
     small = th2 < 1e-8
@@ -46,6 +52,21 @@ def so3_exp(w: np.ndarray) -> np.ndarray:
     return np.eye(3) + a * W + b * (W @ W)
 
 
+def _so3_exp_one(x: float, y: float, z: float) -> np.ndarray:
+    """`so3_exp` of one vector in scalar arithmetic (the same formula: I + a·W + b·W², W = [w]×,
+    W² = w wᵀ − θ² I; a few Python operations instead of some thirty numpy calls)."""
+    th2 = x * x + y * y + z * z
+    if th2 < 1e-8:
+        a, b = 1 - th2 / 6 + th2 ** 2 / 120, 0.5 - th2 / 24 + th2 ** 2 / 720
+    else:
+        th = math.sqrt(th2)
+        a, b = math.sin(th) / th, (1 - math.cos(th)) / (th * th)
+    xx, yy, zz, xy, xz, yz = x * x, y * y, z * z, x * y, x * z, y * z
+    return np.array([[1.0 - b * (yy + zz), -a * z + b * xy, a * y + b * xz],
+                     [a * z + b * xy, 1.0 - b * (xx + zz), -a * x + b * yz],
+                     [-a * y + b * xz, a * x + b * yz, 1.0 - b * (xx + yy)]])
+
+
 def so3_log(R: np.ndarray) -> np.ndarray:
     """Rotation (..., 3, 3) → axis-angle (..., 3), angle in [0, π].
 
@@ -53,6 +74,14 @@ def so3_log(R: np.ndarray) -> np.ndarray:
     the axis comes from the symmetric part (R + Rᵀ)/2 − cos θ·I = (1 − cos θ)·a·aᵀ, signed by v.
     """
     R = np.asarray(R, dtype=np.float64)
+    if R.shape == (3, 3):                     # one rotation away from π: scalar arithmetic
+        (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = R.tolist()
+        v0, v1, v2 = r21 - r12, r02 - r20, r10 - r01
+        sn = math.sqrt(v0 * v0 + v1 * v1 + v2 * v2) / 2
+        th = math.atan2(sn, (r00 + r11 + r22 - 1) / 2)
+        if th <= np.pi - 1e-3:                # (NaN goes on to the general path)
+            f = 0.5 + th ** 2 / 12 if th < 1e-6 else th / (2 * sn)
+            return np.array([f * v0, f * v1, f * v2])
     v = np.stack([R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0],
                   R[..., 1, 0] - R[..., 0, 1]], -1)
     cos = (np.trace(R, axis1=-2, axis2=-1) - 1) / 2

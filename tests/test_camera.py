@@ -152,6 +152,23 @@ def test_so3_log_inverts_exp_near_pi():
             assert np.linalg.norm(so3_log(R)) == pytest.approx(angle, abs=1e-7)
 
 
+def test_one_rotation_fast_paths_equal_the_batched_formulas():
+    """`hat`, `so3_exp` and `so3_log` of one vector / matrix (scalar arithmetic, the fitting loop's
+    case) equal the same functions on a batch of one (numpy), at every angle, NaN kept."""
+    from render.camera import hat, so3_exp, so3_log
+    rng = np.random.default_rng(4)
+    for angle in (0.0, 1e-9, 5e-5, 1.1e-4, 0.3, 2.0, np.pi - 2e-3, np.pi - 1e-3, np.pi - 1e-6, np.pi):
+        for _ in range(20):
+            axis = rng.normal(size=3)
+            w = angle * axis / np.linalg.norm(axis)
+            np.testing.assert_array_equal(hat(w), hat(w[None])[0])
+            R = so3_exp(w)
+            np.testing.assert_allclose(R, so3_exp(w[None])[0], rtol=0, atol=1e-15)
+            np.testing.assert_allclose(so3_log(R), so3_log(R[None])[0], rtol=0, atol=1e-13)
+    assert np.isnan(so3_exp(np.array([np.nan, 0.0, 0.0]))).all()
+    assert np.isnan(so3_log(np.full((3, 3), np.nan))).all()
+
+
 def test_so3_log_continuous_through_the_half_turn():
     from render.camera import so3_exp, so3_log, so3_log_continuous
     rng = np.random.default_rng(1)
