@@ -153,7 +153,13 @@ class Clone:
     def feature_points(self, P: np.ndarray) -> np.ndarray:
         """Feature-point positions at P: (p,) → (F, 3), (N, p) → (N, F, 3)."""
         P = check_params(self, P)
-        F0, MF = self.fp_basis()
+        fb = self.__dict__.get("_fp_basis_cache")         # the tracker asks every frame: computed once
+        if fb is None:
+            fb = self.fp_basis()
+            for a in fb:
+                a.setflags(write=False)
+            object.__setattr__(self, "_fp_basis_cache", fb)
+        F0, MF = fb
         return F0 + np.einsum("fcp,...p->...fc", MF, P)
 
     def fapu(self) -> dict[str, float]:

@@ -78,9 +78,21 @@ def to_grey(img, bgr: bool = False):
     img = np.asarray(img)
     scale = 1 / 255.0 if img.dtype == np.uint8 else 1.0
     r, b = (2, 0) if bgr else (0, 2)
-    g = (img[..., r] * (LUMA[0] * scale) + img[..., 1] * (LUMA[1] * scale)
-         + img[..., b] * (LUMA[2] * scale))
+    c = (LUMA[0] * scale, LUMA[1] * scale, LUMA[2] * scale)
+    if img.ndim == 3 and img.dtype == np.uint8 and img.shape[2] == 3:    # a video frame: one compiled pass
+        out = np.empty(img.shape[:2] + (1,), np.float32)
+        _grey_kernel(np.ascontiguousarray(img), r, b, c[0], c[1], c[2], out)
+        return out
+    g = img[..., r] * c[0] + img[..., 1] * c[1] + img[..., b] * c[2]
     return g.astype(np.float32)[..., None]
+
+
+@numba.njit(cache=True, nogil=True)
+def _grey_kernel(img, r, b, c0, c1, c2, out):  # pragma: no cover - compiled
+    """`to_grey` of an (H, W, 3) uint8 image: the same float64 sum, in the same order, rounded to float32."""
+    for y in range(img.shape[0]):
+        for x in range(img.shape[1]):
+            out[y, x, 0] = np.float32(float(img[y, x, r]) * c0 + float(img[y, x, 1]) * c1 + float(img[y, x, b]) * c2)
 
 
 def key_textures(clone: Clone, channels: int = 1, scale: float = 1.0) -> np.ndarray:

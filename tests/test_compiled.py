@@ -119,6 +119,21 @@ def test_point_residuals_kernel_equals_the_projection_chain_rule(dist, monkeypat
     np.testing.assert_allclose(J, J_py, rtol=1e-12, atol=1e-12 * np.abs(J).max())
 
 
+def test_grey_kernel_equals_the_numpy_conversion():
+    """`to_grey`'s compiled pass of a uint8 frame is bit-identical to the numpy formula (float64
+    weighted sum, then float32), BGR and RGB."""
+    img = np.random.default_rng(5).integers(0, 256, (37, 53, 3), dtype=np.uint8)
+    for bgr in (True, False):
+        r, b = (2, 0) if bgr else (0, 2)
+        s = 1 / 255.0
+        ref = (img[..., r] * (shading.LUMA[0] * s) + img[..., 1] * (shading.LUMA[1] * s)
+               + img[..., b] * (shading.LUMA[2] * s)).astype(np.float32)[..., None]
+        np.testing.assert_array_equal(shading.to_grey(img, bgr=bgr), ref)
+        np.testing.assert_array_equal(shading.to_grey(img[:, ::-1], bgr=bgr), ref[:, ::-1])   # not contiguous
+    f = img.astype(np.float64) / 255.0                                   # float input: the numpy path
+    assert np.allclose(shading.to_grey(f, bgr=True), shading.to_grey(img, bgr=True), atol=1e-6)
+
+
 def test_fap_kernels_equal_their_python_functions():
     rng = np.random.default_rng(2)
     X = rng.integers(-900, 900, (40, 6))

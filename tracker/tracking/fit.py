@@ -181,22 +181,42 @@ def gaussian_terms(state: State, param_std: np.ndarray, prior_std: float, predic
     param_std, rotation in degrees, translation in mm): ½·Σ(residual/std)². Shared by the
     photometric fit and the landmark fit."""
     p = len(state.P)
+    w, wt = _gaussian_weights(np.asarray(param_std, np.float64), float(prior_std), tuple(temporal_std))
     h = np.zeros(p + 6)
     g = np.zeros(p + 6)
-    sp = np.asarray(param_std, np.float64)
-    w = 1.0 / (prior_std * sp) ** 2
-    h[:p] += w
-    g[:p] += w * state.P
+    h[:p] = w
+    g[:p] = w * state.P
     cost = 0.5 * float(w @ (state.P * state.P))
     if prediction is not None:
-        ts_p, ts_r, ts_t = temporal_std
-        d = np.concatenate([state.P - prediction.P, so3_log(state.R @ prediction.R.T), state.t - prediction.t])
-        wt = np.concatenate([1.0 / (ts_p * sp) ** 2, np.full(3, 1.0 / np.radians(ts_r) ** 2),
-                             np.full(3, 1.0 / ts_t ** 2)])
+        d = np.empty(p + 6)
+        d[:p] = state.P - prediction.P
+        d[p:p + 3] = so3_log(state.R @ prediction.R.T)
+        d[p + 3:] = state.t - prediction.t
         h += wt
         g += wt * d
         cost += 0.5 * float(wt @ (d * d))
     return h, g, cost
+
+
+_GAUSSIAN_WEIGHTS: dict = {}
+
+
+def _gaussian_weights(sp: np.ndarray, prior_std: float, temporal_std: tuple) -> tuple[np.ndarray, np.ndarray]:
+    """The constant weights of `gaussian_terms` (prior (p,), temporal (p + 6,)), computed once per
+    (param_std, stds) (the fitting loop asks for them at every evaluation)."""
+    key = (sp.tobytes(), prior_std, temporal_std)
+    out = _GAUSSIAN_WEIGHTS.get(key)
+    if out is None:
+        ts_p, ts_r, ts_t = temporal_std
+        w = 1.0 / (prior_std * sp) ** 2
+        wt = np.concatenate([1.0 / (ts_p * sp) ** 2, np.full(3, 1.0 / np.radians(ts_r) ** 2),
+                             np.full(3, 1.0 / ts_t ** 2)])
+        w.setflags(write=False)
+        wt.setflags(write=False)
+        if len(_GAUSSIAN_WEIGHTS) > 64:
+            _GAUSSIAN_WEIGHTS.clear()
+        out = _GAUSSIAN_WEIGHTS[key] = (w, wt)
+    return out
 
 
 def predict(prev: State, prev2: State | None, damping: float = 1.0) -> State:
@@ -410,10 +430,11 @@ class Fitter:
         lo, hi = self.ranges[:, 0], self.ranges[:, 1]                    # barrier outside the ranges
         m = opt.barrier_margin * (hi - lo)
         over = np.maximum(state.P - (hi + m), 0) + np.minimum(state.P - (lo - m), 0)
-        wb = (over != 0) / (opt.barrier_std * sp) ** 2
-        h[:p] += wb
-        g[:p] += wb * over
-        cost += 0.5 * float(wb @ (over * over))
+        if over.any():                                                   # (adds zeros otherwise)
+            wb = (over != 0) / (opt.barrier_std * sp) ** 2
+            h[:p] += wb
+            g[:p] += wb * over
+            cost += 0.5 * float(wb @ (over * over))
         return np.diag(h), g, cost
 
     # -- the solver
