@@ -13,6 +13,7 @@ from __future__ import annotations
 import json
 import os
 import sys
+import weakref
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Mapping, NamedTuple
@@ -34,6 +35,10 @@ PARTS = ("skin", "upper_teeth", "lower_teeth", "mouth_cavity", "eye", "skull")
 
 class CloneFileError(FapcloneError):
     """A clone file that cannot be used (missing, corrupted, wrong version, invalid arrays)."""
+
+
+#: `Clone.feature_points`' basis per clone (a clone is immutable; weakly held, not in its fields).
+_FP_BASIS: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
 
 
 @dataclass(frozen=True, eq=False)
@@ -153,12 +158,12 @@ class Clone:
     def feature_points(self, P: np.ndarray) -> np.ndarray:
         """Feature-point positions at P: (p,) → (F, 3), (N, p) → (N, F, 3)."""
         P = check_params(self, P)
-        fb = self.__dict__.get("_fp_basis_cache")         # the tracker asks every frame: computed once
+        fb = _FP_BASIS.get(self)                          # the tracker asks every frame: computed once
         if fb is None:
             fb = self.fp_basis()
             for a in fb:
                 a.setflags(write=False)
-            object.__setattr__(self, "_fp_basis_cache", fb)
+            _FP_BASIS[self] = fb
         F0, MF = fb
         return F0 + np.einsum("fcp,...p->...fc", MF, P)
 
