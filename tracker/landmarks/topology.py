@@ -13,6 +13,7 @@ triangles on the inner-lip loop and each eye by 14 on its lid loop (`MOUTH_TRIAN
 """
 from __future__ import annotations
 
+import functools
 import struct
 import zipfile
 import zlib
@@ -105,11 +106,18 @@ NME_REGIONS: dict[str, tuple[str, ...]] = {
 
 
 def fp_weights_matrix(labels) -> np.ndarray:
-    """(F, 478) matrix W with FP = W @ landmarks for the given feature-point labels."""
+    """(F, 478) matrix W with FP = W @ landmarks for the given feature-point labels (read-only:
+    built once per label list, the tracker asks every frame)."""
+    return _fp_weights_matrix(tuple(labels))
+
+
+@functools.lru_cache(maxsize=64)
+def _fp_weights_matrix(labels: tuple) -> np.ndarray:
     W = np.zeros((len(labels), N_LANDMARKS))
     for i, lab in enumerate(labels):
         for k, w in FEATURE_POINTS[lab]:
             W[i, k] += w
+    W.setflags(write=False)
     return W
 
 
