@@ -6,6 +6,7 @@ import json
 import os
 import subprocess
 import sys
+import threading
 import time
 
 import numpy as np
@@ -257,6 +258,34 @@ def test_detect_ahead_measures_which_stage_waits():
         slow_fit = ahead.timings()
     assert slow_fit.blocked_seconds >= 4 * 0.02 * 0.9                  # the queue full behind the caller
     assert slow_fit.starved_seconds < 0.05 + 0.5 * slow_fit.blocked_seconds
+
+
+def test_detect_ahead_decodes_in_a_thread_of_its_own_and_raises_its_error_at_its_frame():
+    from tracker.landmarks.detect import DetectAhead
+    readers = []
+
+    def source(n, fail_at=None):
+        for k, f in enumerate(_frames(n, 1)):
+            readers.append(threading.current_thread().name)
+            if k == fail_at:
+                raise ValueError("unreadable frame")
+            yield f
+
+    lm = _CountingLandmarker()
+    with DetectAhead(source(6), lm, views=(0,), depth=2) as ahead:
+        got = [images[0][0, 0, 2] for images in ahead]
+    assert got == [10 * k for k in range(6)] and [c for c, _ in lm.calls] == got
+    assert set(readers) == {"fapclone-decode"}
+    seen = 0
+    with pytest.raises(ValueError, match="unreadable frame"):
+        with DetectAhead(source(10, fail_at=4), _CountingLandmarker(), views=(0,)) as ahead:
+            for _ in ahead:
+                seen += 1
+    assert seen == 4
+    readers.clear()
+    with DetectAhead(source(3), _CountingLandmarker(), views=(0,), decode_ahead=0) as ahead:
+        assert len(list(ahead)) == 3
+    assert set(readers) == {"fapclone-detect"}
 
 
 def test_pipelined_tracking_equals_sequential_tracking(grid):

@@ -376,6 +376,58 @@ def load_landmarks(path) -> LandmarkTrack:
 
 
 # ------------------------------------------------------------------ pipeline
+class _Prefetch:
+    """An iterable of `frames` read `depth` items ahead in a thread; the source's error is raised
+    where its frame would have come; `close()` stops the thread."""
+
+    _END = object()
+
+    def __init__(self, frames, depth: int = 2):
+        self._frames = frames
+        self._queue = queue.Queue(maxsize=max(1, int(depth)))
+        self._stop = threading.Event()
+        self._thread = None
+
+    def _run(self) -> None:
+        try:
+            for item in self._frames:
+                if not self._put(item):
+                    return
+            self._put(self._END)
+        except BaseException as e:            # raised in the reader, at this frame
+            self._put(e)
+
+    def _put(self, item) -> bool:
+        while not self._stop.is_set():
+            try:
+                self._queue.put(item, timeout=0.1)
+                return True
+            except queue.Full:
+                continue
+        return False
+
+    def __iter__(self):
+        self._thread = threading.Thread(target=self._run, name="fapclone-decode", daemon=True)
+        self._thread.start()
+        while True:
+            item = self._queue.get()
+            if item is self._END:
+                return
+            if isinstance(item, BaseException):
+                raise item
+            yield item
+
+    def close(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            while self._thread.is_alive():
+                try:
+                    self._queue.get(timeout=0.05)
+                except queue.Empty:
+                    pass
+            self._thread.join()
+
+
 @dataclass(frozen=True)
 class AheadTimings:
     """Wall seconds of a `DetectAhead` pipeline: busy_seconds, the detection thread decoding and
@@ -403,6 +455,10 @@ class DetectAhead:
     and detecting (`busy_seconds`) and blocked on a full queue (`blocked_seconds`: the fit is the
     slower stage), the caller's time waiting for a frame (`starved_seconds`: detection is).
 
+    The frames are decoded `decode_ahead` frames ahead of the detection, in a thread of their own
+    (`_Prefetch`; 0: in the detection thread): MediaPipe alone keeps more than one core busy, so
+    with the fit on one of two cores, decoding beside the detection shortens the detection stage.
+
     Args:
         frames: an iterable of per-view BGR uint8 frame tuples (`tracker.rig.video.open_views`).
         landmarker: an open `Landmarker`; views: the views detected per frame; fps: the frame rate.
@@ -410,8 +466,8 @@ class DetectAhead:
 
     _END = object()
 
-    def __init__(self, frames, landmarker, views, fps: float = 25.0, depth: int = 4):
-        self._frames = frames
+    def __init__(self, frames, landmarker, views, fps: float = 25.0, depth: int = 4, decode_ahead: int = 2):
+        self._frames = _Prefetch(frames, decode_ahead) if decode_ahead > 0 else frames
         self._lm = landmarker
         self._views = tuple(views)
         self._fps = float(fps) if fps and fps > 0 else 25.0
@@ -486,6 +542,8 @@ class DetectAhead:
             except queue.Empty:
                 pass
         self._thread.join()
+        if isinstance(self._frames, _Prefetch):
+            self._frames.close()
 
     def __enter__(self):
         return self
