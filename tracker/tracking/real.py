@@ -405,10 +405,13 @@ class LandmarkTracker:
 
     def _residual_high(self, value: float, ratio: float | None = None) -> bool:
         """`value` (`_check_residual`) above `ratio` (default `flag_residual`) × the median of the
-        accepted frames' at the current working resolution."""
+        accepted frames' at the current working resolution, once FLAG_NME_AFTER frames have one (a
+        closed mouth costs less than an open one: with the closed first frame alone as the reference,
+        a 1080p close-up's open frames read 3.4 × and were flagged, and being flagged they never
+        joined the reference)."""
         ref = self._view_residuals.get(self.work_levels, [])
         ratio = self.opt.flag_residual if ratio is None else ratio
-        return bool(ref) and value > ratio * float(np.median(ref))
+        return len(ref) >= FLAG_NME_AFTER and value > ratio * float(np.median(ref))
 
     def _track_without_landmarks(self, images):
         """A frame where no view has a face, the track running and the previous frame `ok` (or
@@ -422,8 +425,8 @@ class LandmarkTracker:
         APERTURE_STD_MM), `flagged` otherwise (the track goes on: a head turning back). Analysis by
         synthesis tracks where the detector fails (a head turned past MediaPipe's reach, ≈ 60°).
         Returns (FitResult, aperture σ) or None (then the frame is `lost`, as without it)."""
-        if not self._view_residuals.get(self.work_levels):
-            return None
+        if len(self._view_residuals.get(self.work_levels, [])) < FLAG_NME_AFTER:
+            return None                                     # no reference to hold it to yet
         pyr = self.fitter.pyramid(self._working_images(images))
         # from the constant-velocity prediction, then (a head stopping or turning back) from the last state
         for pred in (predict(self.prev, self.prev2, self.opt.velocity_damping), self.prev):
