@@ -46,7 +46,8 @@ def register(commands, bench) -> None:
                         "GRID at full size, 1080p at a quarter; 0: full resolution)")
     p.add_argument("--mouth-full-res", action=argparse.BooleanOptionalAction, default=None,
                    help="clones built from video: where a view is fitted at a quarter of its size or "
-                        "less, refine the lips on the frames' full-resolution pixels (default on)")
+                        "less, refine the lips on the frames' full-resolution pixels (default off: see "
+                        "docs/real_video.md)")
     from tracker.cli.landmarks import add_landmarker_arg
     add_landmarker_arg(p)
     p.add_argument("--quiet", action="store_true", help="no progress bar")

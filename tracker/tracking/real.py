@@ -70,7 +70,7 @@ from render.clone import Clone
 from tracker.landmarks.detect import upright
 from tracker.landmarks.topology import LIPS, NME_REGIONS, fp_weights_matrix, interocular_px, lip_aperture
 from tracker.tracking.evidence import MIN_FACE_EVIDENCE, face_evidence
-from tracker.tracking.fit import Fitter, State, diverged, predict
+from tracker.tracking.fit import Fitter, State, diverged, gaussian_terms, predict
 from tracker.tracking.image_quality import mouth_snr
 from tracker.tracking.landmark_fit import (CONTACT_APERTURE, LandmarkFitError, contact_landmarks, contact_terms,
                                            fit_landmarks, landmark_model, landmark_terms, lip_contact_model,
@@ -127,12 +127,15 @@ OPEN_FLAG_MARGIN = 0.045
 #: detector's lip landmarks grown by MOUTH_BOX_MARGIN × the inter-ocular distance, sampled at the
 #: stride that keeps about MOUTH_GRID cells, fitted for MOUTH_ITERATIONS Levenberg-Marquardt
 #: iterations from the reduced fit (the landmark and contact terms, the prior and the temporal term
-#: as in that fit; they also hold the pose). At half resolution (720p) it measured no gain
+#: as in that fit), the pose held (MOUTH_POSE_HOLD). At half resolution (720p) it measured no gain
 #: (docs/real_video.md).
 MOUTH_MIN_LEVEL = 2
 MOUTH_BOX_MARGIN = 0.25
 MOUTH_ITERATIONS = 3
 MOUTH_GRID = 12000
+#: The pose is held at the reduced fit's during the refinement (std, degrees and mm): the whole face
+#: fixed it; moved by the window's pixels alone it lowered the face PSNR of an upscaled clip by 2.4 dB.
+MOUTH_POSE_HOLD = (0.05, 0.1)
 #: A frame is `flagged` when its mouth's contrast is below MIN_MOUTH_SNR × the face's pixel noise
 #: (`image_quality.mouth_snr` on the working image of the best view: 58–170 on the six GRID clips,
 #: ≥ 55 on bench wild's clean, blurred and 176×144 video, 48–76 on a GRID clip downscaled to 176×144;
@@ -364,6 +367,7 @@ class LandmarkTracker:
         self._sigma_scales = None               # per view `landmark_sigma_scale` of this frame's fit
         self.check_nme: list[float] = []        # per frame: the status check's `nme` (`_disagrees`)
         self._view_residuals: dict[tuple[int, ...], list[float]] = {}   # accepted best-view residuals, per level
+        self._all_view_residuals: dict[tuple[int, ...], list[float]] = {}   # the same, flagged frames too
         self.frame = 0
         self.retried = 0
         self.nme: list[float] = []              # per frame, NaN without landmarks
@@ -405,13 +409,15 @@ class LandmarkTracker:
 
     def _residual_high(self, value: float, ratio: float | None = None) -> bool:
         """`value` (`_check_residual`) above `ratio` (default `flag_residual`) × the median of the
-        accepted frames' at the current working resolution, once FLAG_NME_AFTER frames have one (a
-        closed mouth costs less than an open one: with the closed first frame alone as the reference,
-        a 1080p close-up's open frames read 3.4 × and were flagged, and being flagged they never
-        joined the reference)."""
+        accepted frames' at the current working resolution; while fewer than FLAG_NME_AFTER frames
+        are accepted, of every frame's so far, flagged ones included (a closed mouth costs less than an
+        open one: with a closed first frame alone as the reference, a 1080p close-up's open frames read
+        3.4 ×, and being flagged they never joined the reference)."""
         ref = self._view_residuals.get(self.work_levels, [])
+        if len(ref) < FLAG_NME_AFTER:
+            ref = self._all_view_residuals.get(self.work_levels, [])
         ratio = self.opt.flag_residual if ratio is None else ratio
-        return len(ref) >= FLAG_NME_AFTER and value > ratio * float(np.median(ref))
+        return bool(ref) and value > ratio * float(np.median(ref))
 
     def _track_without_landmarks(self, images):
         """A frame where no view has a face, the track running and the previous frame `ok` (or
@@ -482,7 +488,7 @@ class LandmarkTracker:
         FitResult) with its state replaced by the fit of the frames' full-size pixels inside
         `mouth_box` of each view's detector landmarks `raw` (`Fitter.cropped`: the windows alone are
         filtered and rasterised; MOUTH_ITERATIONS iterations from `res.state`, the same `extra`
-        terms and `prediction`); `res` unchanged when no view has a window, the mouth has too few
+        terms and `prediction`, the pose held at `res.state`'s: MOUTH_POSE_HOLD); `res` unchanged when no view has a window, the mouth has too few
         samples or that fit fails. The residual stays the reduced fit's, the one the clip's checks
         compare."""
         boxes = [mouth_box(cam.size, lm) for cam, lm in zip(self.cameras, raw)]
@@ -491,7 +497,18 @@ class LandmarkTracker:
         area = max(b[2] * b[3] for b in boxes if b is not None)
         f = self.mouth_fitter.cropped(boxes, stride=max(1, int(np.ceil(np.sqrt(area / MOUTH_GRID)))))
         crops = [img[y:y + h, x:x + w] for img, b in zip(images, boxes) if b is not None for x, y, w, h in [b]]
-        out = f.fit(f.pyramid(crops, levels=1), res.state, prediction, extra=extra)
+        hold = (np.inf, MOUTH_POSE_HOLD[0], MOUTH_POSE_HOLD[1])
+
+        def terms(state):
+            # the pose held at the reduced fit's (the whole face fixed it; the window alone would not)
+            h, g, cost = gaussian_terms(state, self.clone.param_std, np.inf, res.state, hold)
+            H = np.diag(h)
+            if extra is not None:
+                He, ge, ce = extra(state)
+                H, g, cost = H + He, g + ge, cost + ce
+            return H, g, cost
+
+        out = f.fit(f.pyramid(crops, levels=1), res.state, prediction, extra=terms)
         if out.samples < self.opt.fit.min_samples or not np.isfinite(out.residual) or \
                 self._diverged(self.clone, out.state, res.state, self.opt):
             return res
@@ -548,16 +565,17 @@ class LandmarkTracker:
         return over, closed, fitted - det > OPEN_FLAG_MARGIN
 
     def _closed_residual(self) -> float | None:
-        """The median photometric residual of the accepted frames fitted with closed lips at the current
-        working resolution (all accepted frames while fewer than FLAG_NME_AFTER were closed; None
-        before FLAG_NME_AFTER frames): what a well-explained closure costs on this clip."""
+        """The median photometric residual (`_check_residual`: the best view's) of the accepted
+        frames fitted with closed lips at the current working resolution (all accepted frames while
+        fewer than FLAG_NME_AFTER were closed; None before FLAG_NME_AFTER frames): what a
+        well-explained closure costs on this clip."""
         closed = self._closed_residuals.get(self.work_levels, [])
-        use = closed if len(closed) >= FLAG_NME_AFTER else self.residuals
+        use = closed if len(closed) >= FLAG_NME_AFTER else self._view_residuals.get(self.work_levels, [])
         return float(np.median(use)) if len(use) >= FLAG_NME_AFTER else None
 
     def _closure_cost(self) -> float | None:
-        """The median photometric residual of the clip's accepted frames fitted closed at the current
-        working resolution, None before CLOSED_REFERENCE_AFTER of them (no fallback on open frames)."""
+        """The median photometric residual (`_check_residual`) of the clip's accepted frames fitted
+        closed at the current working resolution, None before CLOSED_REFERENCE_AFTER of them (no fallback on open frames)."""
         closed = self._closed_residuals.get(self.work_levels, [])
         return float(np.median(closed)) if len(closed) >= CLOSED_REFERENCE_AFTER else None
 
@@ -663,7 +681,7 @@ class LandmarkTracker:
             alt_extra = self._extra(landmark_views(closed, self.cameras, start), closed=True)
             alt = self.fitter.fit(pyr, res.state, pred, extra=alt_extra)
             ref = self._closed_residual()
-            well = ref is None or alt.residual <= CONTACT_RESIDUAL_RATIO * ref
+            well = ref is None or self._check_residual(pyr, alt, vb) <= CONTACT_RESIDUAL_RATIO * ref
             if (alt.samples >= self.opt.fit.min_samples and well
                     and alt.residual <= (1.0 + CONTACT_RESIDUAL_TOLERANCE) * res.residual):
                 res, extra = alt, alt_extra
@@ -702,24 +720,27 @@ class LandmarkTracker:
         self.aperture_stds.append(self.aperture_std(pyr, res.state))
         # a closure the detector does not see, on pixels the clone explains badly (a hand over the
         # mouth, not a moustache): the image does not support it either
+        # (residuals of the view that sees the face best, as every residual check: `_check_residual`)
+        check_res = self._check_residual(pyr, res, vb)
+        high = self._residual_high(check_res)
+        self._all_view_residuals.setdefault(self.work_levels, []).append(check_res)
         ref = self._closed_residual()
         unsupported = (fit_closed and det_ap > CONTACT_APERTURE and ref is not None
-                       and res.residual > CONTACT_RESIDUAL_RATIO * ref)
+                       and check_res > CONTACT_RESIDUAL_RATIO * ref)
         # a closure far costlier than the clip's closures (whatever the detector reads), or a mouth too
         # faint against the image's noise to confirm the detector's gap (low light)
         cost = self._closure_cost()
-        unsupported |= fit_closed and cost is not None and res.residual > CLOSED_RESIDUAL_RATIO * cost
+        unsupported |= fit_closed and cost is not None and check_res > CLOSED_RESIDUAL_RATIO * cost
         self.mouth_snrs.append(self._mouth_snr(images, raw[vb], vb))
         faint = bool(self.mouth_snrs[-1] < MIN_MOUTH_SNR)
-        check_res = self._check_residual(pyr, res, vb)
         if over_open or unsupported or faint or self.aperture_stds[-1] > APERTURE_STD_MM \
-                or self._disagrees(self.check_nme[-1], self.check_nme) or self._residual_high(check_res):
+                or self._disagrees(self.check_nme[-1], self.check_nme) or high:
             status = Status.FLAGGED
         else:
             self.residuals.append(res.residual)
             self._view_residuals.setdefault(self.work_levels, []).append(check_res)
             if fit_closed:
-                self._closed_residuals.setdefault(self.work_levels, []).append(res.residual)
+                self._closed_residuals.setdefault(self.work_levels, []).append(check_res)
         reentry = bool(self.coasted) and self.coasted[-1]        # the detector is back after image-only frames
         if beyond and (status == Status.FLAGGED or reentry):
             kept = self._track_without_landmarks(images)

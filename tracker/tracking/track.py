@@ -86,7 +86,8 @@ class TrackOptions:
             resolution). 60 keeps GRID's 360×288 clips (65–77 px) at full resolution and fits a
             1080p one at 480×270.
         mouth_full_res: with a view fitted at a quarter of its size or less (`fit_iod_px`), refine
-            the lips at the frames' full resolution (`real.LandmarkTracker.refine_mouth`: the photometric fit of the pixels
+            the lips at the frames' full resolution (off by default: it pays only where the clone's
+            texture resolves the full-size pixels; docs/real_video.md) (`real.LandmarkTracker.refine_mouth`: the photometric fit of the pixels
             around the detector's lips, from the reduced fit).
         flag_nme: feature-point error over the inter-ocular distance above which a frame is flagged.
         flag_nme_ratio: clones built from video: a frame is also flagged when its feature-point
@@ -119,7 +120,7 @@ class TrackOptions:
     landmark_weight: float = 1.0
     landmark_sigma: float = 0.01
     fit_iod_px: float = 60.0
-    mouth_full_res: bool = True
+    mouth_full_res: bool = False
     flag_nme: float = 0.05
     flag_nme_ratio: float = 3.0
     flag_residual: float = 3.0
