@@ -45,6 +45,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from render.camera import project_camera_points
 from render.clone import PARTS, Clone
 from render.errors import FapcloneError
 
@@ -59,7 +60,7 @@ from tracker.limits import IOD_MM, parameter_error
 from tracker.rig.calibration import pinhole_camera
 from tracker.rig.video import rgb_frames
 from tracker.tracking.landmark_fit import (contact_landmarks, fit_landmarks, inner_lip_offsets, landmark_model,
-                                           pnp_pose)
+                                           landmark_vertices, pnp_pose)
 
 KEYS = ("a", "afa", "upu")
 MOBILE_MM = 0.05
@@ -102,7 +103,9 @@ class FromVideoOptions:
     fov_deg: horizontal field of view of uncalibrated videos; iod_mm: pupil distance to scale to
     (None: the canonical face's 63.6 mm); texture_size: atlas side in texels (None: the power of two
     nearest `TEXELS_PER_PIXEL` × the face's width in the video, 256–2048); min_frames: fewest
-    usable frames; frames: optional (start, stop) frame range of every video (e.g. the first half).
+    usable frames; frames: optional (start, stop) frame range of every video (e.g. the first half);
+    lip_weights: weight the lip landmarks by their photometric consistency (`lip_consistency`) and
+    rebuild where the pixels overrule them.
     """
 
     fov_deg: float = 30.0
@@ -110,6 +113,7 @@ class FromVideoOptions:
     texture_size: int | None = None
     min_frames: int = 20
     frames: tuple[int, int] | None = None
+    lip_weights: bool = True
 
 
 @dataclass
@@ -164,6 +168,32 @@ def clone_from_video(videos, name: str | None = None, options: FromVideoOptions 
     cameras = [_camera(tr, opt.fov_deg) for tr in landmarks]
     refs = usable_frames(landmarks, opt)
     _check_frame_range(landmarks, refs, opt, videos)
+    sure = sure_frames(landmarks, refs) if opt.lip_weights else refs
+    if len(sure) < opt.min_frames:
+        sure = refs
+    clone, rep = _build(name, videos, landmarks, sure, cameras, canonical, opt, report_cb, times)
+    if opt.lip_weights:
+        t4 = time.perf_counter()
+        cons = lip_consistency(clone, videos, landmarks, refs, cameras,
+                               on_frame=lambda d, t: report_cb("consistency", d, t))
+        times["consistency"] = time.perf_counter() - t4
+        weights = cons.report()
+        weights["first_pass_frames"] = len(sure)
+        rebuild = bool(cons.suspect.any()) or len(sure) < len(refs)
+        if rebuild:                          # all frames, on the lip targets the pixels support
+            again: dict[str, float] = {}
+            clone, rep = _build(name, videos, cons.corrected(landmarks), refs, cameras, canonical, opt,
+                                report_cb, again)
+            times["rebuild"] = sum(again.values())
+        weights["rebuilt"] = rebuild
+        rep["lip_weights"] = weights
+    times["total"] = time.perf_counter() - t0
+    rep["seconds"] = {k: round(v, 2) for k, v in times.items()}
+    return clone, rep
+
+
+def _build(name, videos, landmarks, refs, cameras, canonical, opt, report_cb, times) -> tuple[Clone, dict]:
+    """Steps 3–8 of the recipe on these landmarks: (clone, report); `times` gets the steps' seconds."""
     t1 = time.perf_counter()
     cap = landmark_capture(landmarks, refs, canonical.vertices, cameras)
     warnings: list[str] = []
@@ -212,7 +242,6 @@ def clone_from_video(videos, name: str | None = None, options: FromVideoOptions 
     info["visemes"] = {"sil": [0.0] * clone.n_params, **{k: [float(v) for v in P_fit[keys[k]]] for k in KEYS}}
     info["texture_sources"] = sources
     clone = dataclasses.replace(clone, textures=textures, key_postures=key_post, blend_sigma=sigma, info=info)
-    times["total"] = time.perf_counter() - t0
     rep = {"name": name, "videos": videos, "frames": len(refs), **model.report(),
            "multi_face_frames": int(sum(tr.multi_face_frames for tr in landmarks)),
            "noise_floor_mm": {"static_std": round(cap.static_std_mm, 4), "jitter": round(cap.jitter_mm, 4)},
@@ -223,12 +252,115 @@ def clone_from_video(videos, name: str | None = None, options: FromVideoOptions 
            "key_frames": info["key_frames"], "texture_sources": sources,
            "landmark_fit_nme_median": round(float(np.median([s.nme for s in states])), 5),
            "vertices": clone.n_vertices, "triangles": int(len(clone.faces)),
-           "fapu_mm": {k: round(v * 1024, 3) for k, v in clone.fapu().items() if k != "AU"},
-           "seconds": {k: round(v, 2) for k, v in times.items()}}
+           "fapu_mm": {k: round(v * 1024, 3) for k, v in clone.fapu().items() if k != "AU"}}
     return clone, rep
 
 
 # ---------------------------------------------------------------- steps
+@dataclass
+class LipConsistency:
+    """Step 9: the lip landmarks weighed against the pixels (`lip_consistency`).
+
+    refs: the N (video, frame) pairs of the build; weight: (N,) the detector's lip landmarks' weight
+    (1: the pixels agree, 0: the photometric fit overruled them, `LandmarkTracker.landmark_overruled`
+    on a frame tracked `ok`); fitted: (N, 478, 2) the tracked clone's landmark points (pixels) of every
+    frame, NaN where it was not tracked; suspect: (N,) weight < 1; status: (N,) the tracked status names.
+    """
+
+    refs: list
+    weight: np.ndarray
+    fitted: np.ndarray
+    status: list
+
+    @property
+    def suspect(self) -> np.ndarray:
+        return self.weight < 1.0
+
+    def corrected(self, tracks) -> list:
+        """The tracks with every weighted frame's lip landmarks (`topology.LIPS`, x and y; z kept)
+        moved to w · detector + (1 − w) · photometric fit."""
+        out = [dataclasses.replace(tr, points=tr.points.copy()) for tr in tracks]
+        lips = np.array(LIPS)
+        for (v, n), w, F in zip(self.refs, self.weight, self.fitted):
+            if w < 1.0:
+                p = out[v].points[n]
+                p[lips, :2] = (w * p[lips, :2] + (1.0 - w) * F[lips]).astype(p.dtype)
+        return out
+
+    def report(self) -> dict:
+        s = np.flatnonzero(self.suspect)
+        return {"suspect": int(len(s)), "frames": len(self.refs),
+                "suspect_frames": [_ref_dict(self.refs[i]) for i in s],
+                "weights": [round(float(w), 3) for w in self.weight]}
+
+
+def sure_frames(tracks, refs) -> list:
+    """The frames whose lip landmarks the first pass of `lip_consistency` trusts outright: the
+    detector's inner-lip aperture (`topology.lip_aperture`) at most CLOSED or above
+    `real.CONTACT_BAND_APERTURE` (0.06 of the eye-corner distance). Between lies what a moustache,
+    a beard or low contrast makes of closed lips (0.04–0.05), and the transitions into and out of a
+    closure: those frames are left to the pixels."""
+    from tracker.tracking.real import CONTACT_BAND_APERTURE
+    out = []
+    for v, n in refs:
+        a = float(lip_aperture(tracks[v].points[n]))
+        if a <= CLOSED or a > CONTACT_BAND_APERTURE:
+            out.append((v, n))
+    return out
+
+
+class _ReplayDetector:
+    """A landmarker (`.detect(rgb, t_ms)`) that returns a LandmarkTrack's frames in order, from `start`."""
+
+    def __init__(self, track, start: int):
+        self.track, self.n = track, start
+
+    def detect(self, rgb, t_ms):
+        n, self.n = self.n, self.n + 1
+        if n >= self.track.n_frames or not self.track.detected[n]:
+            return []
+        return [(self.track.points[n].astype(np.float32),)]
+
+
+def lip_consistency(clone: Clone, videos, tracks, refs, cameras, on_frame=None) -> LipConsistency:
+    """Step 9: the photometric consistency of the lip landmarks. The first clone (its textures made
+    from these landmarks) tracks every video with the real-video tracker (`real.LandmarkTracker`,
+    the detector replaced by the landmarks already found): where its photometric fit follows the
+    image against the detector (`landmark_overruled`: one calls the lips closed, the other open —
+    a moustache, a beard, lipstick, low contrast) on a frame tracked `ok`, the frame's lip landmarks
+    get weight 0 and the fit's lips stand in for them (`LipConsistency.corrected`)."""
+    from tracker.tracking.real import LandmarkTracker     # tracker.tracking imports the clones' helpers
+    from tracker.tracking.status import Status
+    from tracker.tracking.track import TrackOptions
+
+    verts = landmark_vertices(clone)
+    index = {r: i for i, r in enumerate(refs)}
+    weight = np.ones(len(refs))
+    fitted = np.full((len(refs), N_LANDMARKS, 2), np.nan)
+    status = ["untracked"] * len(refs)
+    done = 0
+    for v in sorted({v for v, _ in refs}):
+        ns = [n for vv, n in refs if vv == v]
+        lo, hi = min(ns), max(ns)
+        tk = LandmarkTracker(clone, [cameras[v]], TrackOptions(), _ReplayDetector(tracks[v], lo),
+                             fps=tracks[v].fps)
+        for n, rgb in rgb_frames(videos[v], range(lo, hi + 1)):
+            r = tk.step([cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)])
+            i = index.get((v, n))
+            if i is None:
+                continue
+            status[i] = r.status.name.lower()
+            st = r.state
+            X = (clone.R0[verts] + clone.M3[verts] @ st.P) @ st.R.T + st.t
+            fitted[i] = project_camera_points(cameras[v], cameras[v].to_camera(X))
+            if tk.landmark_overruled[-1] and r.status in (Status.OK, Status.INIT):
+                weight[i] = 0.0
+            done += 1
+            if on_frame is not None:
+                on_frame(done, len(refs))
+    return LipConsistency(list(refs), weight, fitted, status)
+
+
 def atlas_size(tracks, refs) -> int:
     """The texture atlas side for these frames: the power of two nearest TEXELS_PER_PIXEL × the
     median face width (landmark extent, pixels) over the face's share of the atlas width, 256–2048."""
