@@ -868,3 +868,60 @@ def test_the_image_plane_aperture_of_a_clone_with_feature_points_only(default_cl
     F = np.array([c.feature_points(p) for p in P])[:, [c.fp_index(k) for k in ("2.2", "2.3", "3.7", "3.12")], :2]
     want = np.linalg.norm(F[:, 0] - F[:, 1], axis=1) / np.linalg.norm(F[:, 2] - F[:, 3], axis=1)
     assert np.allclose(a, want, rtol=0.02, atol=1e-4) and a[1] > a[0] + 0.05
+
+
+# ------------------------------------ issue 18: clone building weights the lip landmarks by the pixels
+def _lips_rms(a, b):
+    """RMS distance (mm) of the lip landmarks of two clones built from video at their closed
+    postures (P = 0), rigidly aligned on the rigid landmarks."""
+    from tracker.clones.build import kabsch
+    from tracker.tracking.landmark_fit import landmark_vertices
+    A, B = a.R0[landmark_vertices(a)], b.R0[landmark_vertices(b)]
+    R, t = kabsch(A[list(topo.STATIC)], B[list(topo.STATIC)])
+    A = A @ R.T + t
+    lips = list(topo.LIPS)
+    return float(np.sqrt(((A[lips] - B[lips]) ** 2).sum(-1).mean()))
+
+
+def test_clone_building_weights_the_lip_landmarks_by_their_photometric_consistency(
+        pw_build, pw_video, pw_landmarks, landmarker_model):
+    """pwij3p's closed rest frames 56–74 read 0.045 open (`_MoustacheDetector`, as under a
+    moustache). Believed outright, those landmarks give a clone whose closed lips lie 2.4 mm RMS from
+    the clean clone's, and tracking it with the misled detector leaves the rest frames ~4.8 mm open.
+    Weighted by the pixels, exactly those frames are suspect (weight 0, their inner lips the
+    photometric fit's), the closed lips come within 0.5 mm of the clean clone's and the rest frames
+    are tracked closed again. The clean clip has no suspect frame and gives the same clone."""
+    from tracker.clones.from_video import FromVideoOptions, clone_from_video
+    wrong = range(56, 75)
+    with Landmarker(landmarker_model) as lm:
+        det = _MoustacheDetector(lm, wrong)
+        det.model = lm.model                                  # as recorded in the LandmarkTrack
+        misread = detect_landmarks(pw_video, landmarker=det)
+    assert topo.lip_aperture(misread.points[list(wrong)]).min() > 0.04
+    built = {w: clone_from_video([pw_video], options=FromVideoOptions(texture_size=256, lip_weights=w),
+                                 landmarker=landmarker_model, landmarks=[misread]) for w in (False, True)}
+    (plain, plain_rep), (weighted, rep) = built[False], built[True]
+    clean, clean_rep = pw_build
+    lw = rep["lip_weights"]
+    assert "lip_weights" not in plain_rep
+    suspect = {f["frame"] for f in lw["suspect_frames"]}
+    assert suspect <= set(wrong) and len(suspect) >= 17 and lw["suspect"] == len(suspect) and lw["rebuilt"]
+    assert len(lw["weights"]) == lw["frames"] == rep["frames"] == 75
+    assert all((w == 0.0) == (n in suspect) for n, w in enumerate(lw["weights"]))
+    assert json.loads(json.dumps(lw)) == lw
+    # the closed posture: near the clean clone's with the weights, far without
+    assert _lips_rms(plain, clean) > 1.5 and _lips_rms(weighted, clean) < 0.5
+    g, mid = _inner_gaps(weighted)
+    assert mid <= 0.3 + 1e-6 and g.min() >= -1e-3
+    # tracked with the misled detector, the rest frames close again
+    gap = {}
+    for key, c in (("plain", plain), ("weighted", weighted)):
+        tk, gaps, _ = _track_with(lambda lm: _MoustacheDetector(lm, wrong), c, pw_video, landmarker_model)
+        gap[key] = float(np.median(gaps[list(wrong)]))
+    assert gap["plain"] > 2.0 and gap["weighted"] <= 1.0, gap
+    # a clean clip: nothing suspect, the clone is the unweighted one
+    assert clean_rep["lip_weights"]["suspect"] == 0 and "consistency" in clean_rep["seconds"]
+    unweighted, unweighted_rep = clone_from_video([pw_video], options=FromVideoOptions(texture_size=256, lip_weights=False),
+                                                  landmarker=landmarker_model, landmarks=[pw_landmarks])
+    assert unweighted_rep["key_frames"] == clean_rep["key_frames"]
+    assert np.allclose(unweighted.R0, clean.R0, atol=1e-6) and np.allclose(unweighted.M, clean.M, atol=1e-6)

@@ -31,6 +31,13 @@ The recipe (docs/real_video.md), each step a function below:
                       (tracker.clones.video_texture), unseen texels from the neutral frame, then
                       the other key frames, then the mirror side, then inpainted; the skull and
                       ears are painted with the hair and skin colours measured around the face.
+    9. lip weights    (`FromVideoOptions.lip_weights`) steps 3–8 run first on the frames whose lip
+                      landmarks are unambiguous (`sure_frames`); that clone tracks every frame
+                      (`lip_consistency`, the real-video tracker on the landmarks already found), and
+                      where its photometric fit overrules the detector's lips (`landmark_overruled`,
+                      as under a moustache) the frame's inner-lip landmarks get weight 0 and the
+                      fit's stand in; steps 3–8 then run again on every frame. The report's
+                      `lip_weights` gives the per-frame weights and the suspect frames.
 
 Scale: MediaPipe's canonical face (pupil distance 63.6 mm, an adult mean): a single uncalibrated
 view has no absolute scale. `iod_mm` rescales the clone so its pupils are that far apart.
@@ -263,8 +270,9 @@ class LipConsistency:
 
     refs: the N (video, frame) pairs of the build; weight: (N,) the detector's lip landmarks' weight
     (1: the pixels agree, 0: the photometric fit overruled them, `LandmarkTracker.landmark_overruled`
-    on a frame tracked `ok`); fitted: (N, 478, 2) the tracked clone's landmark points (pixels) of every
-    frame, NaN where it was not tracked; suspect: (N,) weight < 1; status: (N,) the tracked status names.
+    on a frame tracked `ok` or `init`); fitted: (N, 478, 2) the tracked clone's landmark points (pixels)
+    of every frame, NaN where it was not tracked; suspect: (N,) weight < 1; status: N tracked status
+    names ("ok", "init", "flagged", "lost", "untracked").
     """
 
     refs: list
@@ -277,10 +285,13 @@ class LipConsistency:
         return self.weight < 1.0
 
     def corrected(self, tracks) -> list:
-        """The tracks with every weighted frame's lip landmarks (`topology.LIPS`, x and y; z kept)
-        moved to w · detector + (1 − w) · photometric fit."""
+        """The tracks with every weighted frame's inner-lip landmarks (`topology.INNER_LIP_UPPER` and
+        `INNER_LIP_LOWER`, x and y; z kept) moved to w · detector + (1 − w) · photometric fit. The
+        outer lips stay the detector's: a moustache or low contrast misleads it at the lip line,
+        and on pwij3p's misread rest frames moving the outer lips too left the rebuilt closed lips
+        0.32 mm RMS from the clean clone's, against 0.24 mm (docs/real_video.md)."""
         out = [dataclasses.replace(tr, points=tr.points.copy()) for tr in tracks]
-        lips = np.array(LIPS)
+        lips = np.array(INNER_LIP_UPPER + INNER_LIP_LOWER)
         for (v, n), w, F in zip(self.refs, self.weight, self.fitted):
             if w < 1.0:
                 p = out[v].points[n]
@@ -328,7 +339,7 @@ def lip_consistency(clone: Clone, videos, tracks, refs, cameras, on_frame=None) 
     the detector replaced by the landmarks already found): where its photometric fit follows the
     image against the detector (`landmark_overruled`: one calls the lips closed, the other open —
     a moustache, a beard, lipstick, low contrast) on a frame tracked `ok`, the frame's lip landmarks
-    get weight 0 and the fit's lips stand in for them (`LipConsistency.corrected`)."""
+    get weight 0 and the fit's inner lips stand in for them (`LipConsistency.corrected`)."""
     from tracker.tracking.real import LandmarkTracker     # tracker.tracking imports the clones' helpers
     from tracker.tracking.status import Status
     from tracker.tracking.track import TrackOptions
@@ -349,7 +360,7 @@ def lip_consistency(clone: Clone, videos, tracks, refs, cameras, on_frame=None) 
             i = index.get((v, n))
             if i is None:
                 continue
-            status[i] = r.status.name.lower()
+            status[i] = r.status.label
             st = r.state
             X = (clone.R0[verts] + clone.M3[verts] @ st.P) @ st.R.T + st.t
             fitted[i] = project_camera_points(cameras[v], cameras[v].to_camera(X))
