@@ -153,7 +153,8 @@ def clone_from_video(videos, name: str | None = None, options: FromVideoOptions 
         on_progress: optional callable(stage, done, total).
     Returns:
         (clone, report): the report gives the variance explained per parameter, the noise floor,
-        the key frames, the texture sources and the timings.
+        the key frames, the texture sources, the lip landmarks' weights (`lip_weights`: per frame,
+        the suspect frames; with `FromVideoOptions.lip_weights`) and the timings.
     """
     opt = options or FromVideoOptions()
     videos = [str(v) for v in ([videos] if isinstance(videos, (str, Path)) else videos)]
