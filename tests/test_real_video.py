@@ -925,3 +925,18 @@ def test_clone_building_weights_the_lip_landmarks_by_their_photometric_consisten
                                                   landmarker=landmarker_model, landmarks=[pw_landmarks])
     assert unweighted_rep["key_frames"] == clean_rep["key_frames"]
     assert np.allclose(unweighted.R0, clean.R0, atol=1e-6) and np.allclose(unweighted.M, clean.M, atol=1e-6)
+
+
+def test_cli_clone_from_video_reports_the_lip_weights(pw_video, tmp_path):
+    """`clone from-video --json` reports the lip landmarks' weights: per frame, the suspect frames,
+    the first pass's frames; on the clean clip nothing is suspect."""
+    out = tmp_path / "pw.npz"
+    r = _run("clone", "from-video", str(pw_video), "-o", str(out), "--texture-size", "256", "--json")
+    assert r.returncode == 0, r.stderr
+    rep = json.loads(r.stdout)
+    lw = rep["lip_weights"]
+    assert lw["frames"] == rep["frames"] == len(lw["weights"]) == 75
+    assert lw["suspect"] == 0 and lw["suspect_frames"] == [] and set(lw["weights"]) == {1.0}
+    assert 20 <= lw["first_pass_frames"] < 75 and lw["rebuilt"]         # pwij3p has 2 frames in the band
+    assert rep["seconds"]["consistency"] > 0 and rep["seconds"]["rebuild"] > 0
+    assert load(out).n_params == 6
