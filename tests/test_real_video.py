@@ -940,3 +940,33 @@ def test_cli_clone_from_video_reports_the_lip_weights(pw_video, tmp_path):
     assert 20 <= lw["first_pass_frames"] < 75 and lw["rebuilt"]         # pwij3p has 2 frames in the band
     assert rep["seconds"]["consistency"] > 0 and rep["seconds"]["rebuild"] > 0
     assert load(out).n_params == 6
+
+
+def test_a_clip_whose_every_closure_is_misread_is_weighted_in_rounds(pw_build, pw_video, landmarker_model):
+    """Every frame of pwij3p the detector calls closed (29, aperture ≤ 0.02) read 0.045 open, as for
+    a speaker with a moustache: believed, the clip never closes and the extrapolated closed lips
+    lie 7.2 mm RMS from the clean clone's. The first pass (no closed frame) finds 3 suspect frames;
+    each rebuilt clone finds more, until the suspect frames stop changing (at most
+    LIP_WEIGHT_ROUNDS weighings): the closed lips come within 1 mm of the clean clone's."""
+    from tracker.clones.from_video import LIP_WEIGHT_ROUNDS, FromVideoOptions, clone_from_video
+    clean, _ = pw_build
+    with Landmarker(landmarker_model) as lm:
+        closed = [n for n, a in enumerate(topo.lip_aperture(detect_landmarks(pw_video, landmarker=lm).points))
+                  if a <= 0.02]
+        det = _MoustacheDetector(lm, closed)
+        det.model = lm.model
+        misread = detect_landmarks(pw_video, landmarker=det)
+    assert len(closed) >= 20 and topo.lip_aperture(misread.points).min() > 0.04
+    plain, plain_rep = clone_from_video([pw_video], options=FromVideoOptions(texture_size=256, lip_weights=False),
+                                        landmarker=landmarker_model, landmarks=[misread])
+    weighted, rep = clone_from_video([pw_video], options=FromVideoOptions(texture_size=256),
+                                     landmarker=landmarker_model, landmarks=[misread])
+    lw = rep["lip_weights"]
+    assert "never close" in plain_rep["warnings"][0] and _lips_rms(plain, clean) > 3.0
+    assert 2 <= lw["rounds"] <= LIP_WEIGHT_ROUNDS and len(lw["suspect_per_round"]) == lw["rounds"]
+    assert lw["suspect_per_round"][0] < lw["suspect"]                 # each rebuilt clone sees more
+    suspect = {f["frame"] for f in lw["suspect_frames"]}
+    assert len(suspect & set(closed)) >= 0.7 * len(closed) and len(suspect - set(closed)) <= 2
+    assert _lips_rms(weighted, clean) < 1.0
+    g, mid = _inner_gaps(weighted)
+    assert mid <= 0.3 + 1e-6 and g.min() >= -1e-3

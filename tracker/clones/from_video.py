@@ -93,6 +93,11 @@ PRESS_OPEN_MM = 0.1
 #: (head frame, scaled to the canonical face, so size does not count) exceeds IDENTITY_MM. On the six
 #: GRID speakers: 0.23–0.56 mm between halves of one clip, 1.07–2.58 mm between speakers.
 IDENTITY_MM = 0.8
+#: At most this many weighings of the lip landmarks (`_weighted_rebuild`): pwij3p's rest frames
+#: misread converge in 2 (the second confirms the first's 19 suspect frames); every closed frame of
+#: the clip misread needs 4 (suspect 3, 26, 24, 24; the closed lips 8.4, 0.83, 0.77, 0.68 mm RMS from
+#: the clean clone's after each rebuild, 7.2 mm believed).
+LIP_WEIGHT_ROUNDS = 4
 #: Landmarks nearer than this (pixels) to the image border make a frame unusable.
 BORDER_PX = 2.0
 #: Texels of the key textures per video pixel across the face (sharp after mipmapping at the video's scale).
@@ -181,22 +186,44 @@ def clone_from_video(videos, name: str | None = None, options: FromVideoOptions 
         sure = refs
     clone, rep = _build(name, videos, landmarks, sure, cameras, canonical, opt, report_cb, times)
     if opt.lip_weights:
-        t4 = time.perf_counter()
-        cons = lip_consistency(clone, videos, landmarks, refs, cameras,
-                               on_frame=lambda d, t: report_cb("consistency", d, t))
-        times["consistency"] = time.perf_counter() - t4
-        weights = cons.report()
-        weights["first_pass_frames"] = len(sure)
-        rebuild = bool(cons.suspect.any()) or len(sure) < len(refs)
-        if rebuild:                          # all frames, on the lip targets the pixels support
-            again: dict[str, float] = {}
-            clone, rep = _build(name, videos, cons.corrected(landmarks), refs, cameras, canonical, opt,
-                                report_cb, again)
-            times["rebuild"] = sum(again.values())
-        weights["rebuilt"] = rebuild
-        rep["lip_weights"] = weights
+        clone, rep = _weighted_rebuild(clone, rep, name, videos, landmarks, refs, sure, cameras, canonical,
+                                       opt, report_cb, times)
     times["total"] = time.perf_counter() - t0
     rep["seconds"] = {k: round(v, 2) for k, v in times.items()}
+    return clone, rep
+
+
+def _weighted_rebuild(clone, rep, name, videos, landmarks, refs, sure, cameras, canonical, opt, report_cb,
+                      times) -> tuple[Clone, dict]:
+    """Step 9's rounds: the clone (built from the `sure` frames) weighs every frame's lip landmarks
+    (`lip_consistency`, always against the detector's own landmarks) and the clone is rebuilt from
+    every frame on the weighted ones; again with the rebuilt clone until the suspect frames no longer
+    change, at most LIP_WEIGHT_ROUNDS weighings. The report gets `lip_weights` (the weights the final
+    clone was built from, the suspect count of each round)."""
+    t = time.perf_counter()
+    rebuild = 0.0
+    used, prev, counts = None, None, []
+    for _ in range(LIP_WEIGHT_ROUNDS):
+        cons = lip_consistency(clone, videos, landmarks, refs, cameras,
+                               on_frame=lambda d, n: report_cb("consistency", d, n))
+        suspect = set(np.flatnonzero(cons.suspect).tolist())
+        counts.append(len(suspect))
+        if used is None and not suspect and len(sure) == len(refs):
+            break                                  # the first pass had every frame and is believed
+        if used is not None and suspect == prev:
+            break                                  # converged: this clone was built from these weights
+        t5 = time.perf_counter()
+        clone, rep = _build(name, videos, cons.corrected(landmarks), refs, cameras, canonical, opt, report_cb, {})
+        rebuild += time.perf_counter() - t5
+        used, prev = cons, suspect
+        if not suspect:
+            break                                  # every frame believed: the unweighted clone
+    weights = (used or cons).report()
+    weights.update(first_pass_frames=len(sure), rebuilt=used is not None, rounds=len(counts),
+                   suspect_per_round=counts)
+    rep["lip_weights"] = weights
+    times["consistency"] = time.perf_counter() - t - rebuild
+    times["rebuild"] = rebuild
     return clone, rep
 
 
