@@ -36,8 +36,10 @@ The recipe (docs/real_video.md), each step a function below:
                       (`lip_consistency`, the real-video tracker on the landmarks already found), and
                       where its photometric fit overrules the detector's lips (`landmark_overruled`,
                       as under a moustache) the frame's inner-lip landmarks get weight 0 and the
-                      fit's stand in; steps 3–8 then run again on every frame. The report's
-                      `lip_weights` gives the per-frame weights and the suspect frames.
+                      fit's stand in; steps 3–8 then run again on every frame, and again with
+                      the rebuilt clone's weights until the suspect frames stop changing (at most
+                      LIP_WEIGHT_ROUNDS weighings). The report's `lip_weights` gives the
+                      per-frame weights and the suspect frames.
 
 Scale: MediaPipe's canonical face (pupil distance 63.6 mm, an adult mean): a single uncalibrated
 view has no absolute scale. `iod_mm` rescales the clone so its pupils are that far apart.
