@@ -368,7 +368,7 @@ def lip_consistency(clone: Clone, videos, tracks, refs, cameras, on_frame=None) 
     from these landmarks) tracks every video with the real-video tracker (`real.LandmarkTracker`,
     the detector replaced by the landmarks already found): where its photometric fit follows the
     image against the detector (`landmark_overruled`: one calls the lips closed, the other open —
-    a moustache, a beard, lipstick, low contrast) on a frame tracked `ok`, the frame's lip landmarks
+    a moustache, a beard, lipstick, low contrast) on a frame tracked `ok` or `init`, the frame's lip landmarks
     get weight 0 and the fit's inner lips stand in for them (`LipConsistency.corrected`)."""
     from tracker.tracking.real import LandmarkTracker     # tracker.tracking imports the clones' helpers
     from tracker.tracking.status import Status
