@@ -31,6 +31,15 @@ The recipe (docs/real_video.md), each step a function below:
                       (tracker.clones.video_texture), unseen texels from the neutral frame, then
                       the other key frames, then the mirror side, then inpainted; the skull and
                       ears are painted with the hair and skin colours measured around the face.
+    9. lip weights    (`FromVideoOptions.lip_weights`) steps 3–8 run first on the frames whose lip
+                      landmarks are unambiguous (`sure_frames`); that clone tracks every frame
+                      (`lip_consistency`, the real-video tracker on the landmarks already found), and
+                      where its photometric fit overrules the detector's lips (`landmark_overruled`,
+                      as under a moustache) the frame's inner-lip landmarks get weight 0 and the
+                      fit's stand in; steps 3–8 then run again on every frame, and again with
+                      the rebuilt clone's weights until the suspect frames stop changing (at most
+                      LIP_WEIGHT_ROUNDS weighings). The report's `lip_weights` gives the
+                      per-frame weights and the suspect frames.
 
 Scale: MediaPipe's canonical face (pupil distance 63.6 mm, an adult mean): a single uncalibrated
 view has no absolute scale. `iod_mm` rescales the clone so its pupils are that far apart.
@@ -45,6 +54,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from render.camera import project_camera_points
 from render.clone import PARTS, Clone
 from render.errors import FapcloneError
 
@@ -59,7 +69,7 @@ from tracker.limits import IOD_MM, parameter_error
 from tracker.rig.calibration import pinhole_camera
 from tracker.rig.video import rgb_frames
 from tracker.tracking.landmark_fit import (contact_landmarks, fit_landmarks, inner_lip_offsets, landmark_model,
-                                           pnp_pose)
+                                           landmark_vertices, pnp_pose)
 
 KEYS = ("a", "afa", "upu")
 MOBILE_MM = 0.05
@@ -85,6 +95,11 @@ PRESS_OPEN_MM = 0.1
 #: (head frame, scaled to the canonical face, so size does not count) exceeds IDENTITY_MM. On the six
 #: GRID speakers: 0.23–0.56 mm between halves of one clip, 1.07–2.58 mm between speakers.
 IDENTITY_MM = 0.8
+#: At most this many weighings of the lip landmarks (`_weighted_rebuild`): pwij3p's rest frames
+#: misread converge in 2 (the second confirms the first's 19 suspect frames); every closed frame of
+#: the clip misread needs 4 (suspect 3, 26, 24, 24; the closed lips 8.4, 0.83, 0.77, 0.68 mm RMS from
+#: the clean clone's after each rebuild, 7.2 mm believed).
+LIP_WEIGHT_ROUNDS = 4
 #: Landmarks nearer than this (pixels) to the image border make a frame unusable.
 BORDER_PX = 2.0
 #: Texels of the key textures per video pixel across the face (sharp after mipmapping at the video's scale).
@@ -102,7 +117,9 @@ class FromVideoOptions:
     fov_deg: horizontal field of view of uncalibrated videos; iod_mm: pupil distance to scale to
     (None: the canonical face's 63.6 mm); texture_size: atlas side in texels (None: the power of two
     nearest `TEXELS_PER_PIXEL` × the face's width in the video, 256–2048); min_frames: fewest
-    usable frames; frames: optional (start, stop) frame range of every video (e.g. the first half).
+    usable frames; frames: optional (start, stop) frame range of every video (e.g. the first half);
+    lip_weights: weight the lip landmarks by their photometric consistency (`lip_consistency`) and
+    rebuild where the pixels overrule them.
     """
 
     fov_deg: float = 30.0
@@ -110,6 +127,7 @@ class FromVideoOptions:
     texture_size: int | None = None
     min_frames: int = 20
     frames: tuple[int, int] | None = None
+    lip_weights: bool = True
 
 
 @dataclass
@@ -142,7 +160,8 @@ def clone_from_video(videos, name: str | None = None, options: FromVideoOptions 
         on_progress: optional callable(stage, done, total).
     Returns:
         (clone, report): the report gives the variance explained per parameter, the noise floor,
-        the key frames, the texture sources and the timings.
+        the key frames, the texture sources, the lip landmarks' weights (`lip_weights`: per frame,
+        the suspect frames; with `FromVideoOptions.lip_weights`) and the timings.
     """
     opt = options or FromVideoOptions()
     videos = [str(v) for v in ([videos] if isinstance(videos, (str, Path)) else videos)]
@@ -164,6 +183,54 @@ def clone_from_video(videos, name: str | None = None, options: FromVideoOptions 
     cameras = [_camera(tr, opt.fov_deg) for tr in landmarks]
     refs = usable_frames(landmarks, opt)
     _check_frame_range(landmarks, refs, opt, videos)
+    sure = sure_frames(landmarks, refs) if opt.lip_weights else refs
+    if len(sure) < opt.min_frames:
+        sure = refs
+    clone, rep = _build(name, videos, landmarks, sure, cameras, canonical, opt, report_cb, times)
+    if opt.lip_weights:
+        clone, rep = _weighted_rebuild(clone, rep, name, videos, landmarks, refs, sure, cameras, canonical,
+                                       opt, report_cb, times)
+    times["total"] = time.perf_counter() - t0
+    rep["seconds"] = {k: round(v, 2) for k, v in times.items()}
+    return clone, rep
+
+
+def _weighted_rebuild(clone, rep, name, videos, landmarks, refs, sure, cameras, canonical, opt, report_cb,
+                      times) -> tuple[Clone, dict]:
+    """Step 9's rounds: the clone (built from the `sure` frames) weighs every frame's lip landmarks
+    (`lip_consistency`, always against the detector's own landmarks) and the clone is rebuilt from
+    every frame on the weighted ones; again with the rebuilt clone until the suspect frames no longer
+    change, at most LIP_WEIGHT_ROUNDS weighings. The report gets `lip_weights` (the weights the final
+    clone was built from, the suspect count of each round)."""
+    t = time.perf_counter()
+    rebuild = 0.0
+    used, prev, counts = None, None, []
+    for _ in range(LIP_WEIGHT_ROUNDS):
+        cons = lip_consistency(clone, videos, landmarks, refs, cameras,
+                               on_frame=lambda d, n: report_cb("consistency", d, n))
+        suspect = set(np.flatnonzero(cons.suspect).tolist())
+        counts.append(len(suspect))
+        if used is None and not suspect and len(sure) == len(refs):
+            break                                  # the first pass had every frame and is believed
+        if used is not None and suspect == prev:
+            break                                  # converged: this clone was built from these weights
+        t5 = time.perf_counter()
+        clone, rep = _build(name, videos, cons.corrected(landmarks), refs, cameras, canonical, opt, report_cb, {})
+        rebuild += time.perf_counter() - t5
+        used, prev = cons, suspect
+        if not suspect:
+            break                                  # every frame believed: the unweighted clone
+    weights = (used or cons).report()
+    weights.update(first_pass_frames=len(sure), rebuilt=used is not None, rounds=len(counts),
+                   suspect_per_round=counts)
+    rep["lip_weights"] = weights
+    times["consistency"] = time.perf_counter() - t - rebuild
+    times["rebuild"] = rebuild
+    return clone, rep
+
+
+def _build(name, videos, landmarks, refs, cameras, canonical, opt, report_cb, times) -> tuple[Clone, dict]:
+    """Steps 3–8 of the recipe on these landmarks: (clone, report); `times` gets the steps' seconds."""
     t1 = time.perf_counter()
     cap = landmark_capture(landmarks, refs, canonical.vertices, cameras)
     warnings: list[str] = []
@@ -212,7 +279,6 @@ def clone_from_video(videos, name: str | None = None, options: FromVideoOptions 
     info["visemes"] = {"sil": [0.0] * clone.n_params, **{k: [float(v) for v in P_fit[keys[k]]] for k in KEYS}}
     info["texture_sources"] = sources
     clone = dataclasses.replace(clone, textures=textures, key_postures=key_post, blend_sigma=sigma, info=info)
-    times["total"] = time.perf_counter() - t0
     rep = {"name": name, "videos": videos, "frames": len(refs), **model.report(),
            "multi_face_frames": int(sum(tr.multi_face_frames for tr in landmarks)),
            "noise_floor_mm": {"static_std": round(cap.static_std_mm, 4), "jitter": round(cap.jitter_mm, 4)},
@@ -223,12 +289,119 @@ def clone_from_video(videos, name: str | None = None, options: FromVideoOptions 
            "key_frames": info["key_frames"], "texture_sources": sources,
            "landmark_fit_nme_median": round(float(np.median([s.nme for s in states])), 5),
            "vertices": clone.n_vertices, "triangles": int(len(clone.faces)),
-           "fapu_mm": {k: round(v * 1024, 3) for k, v in clone.fapu().items() if k != "AU"},
-           "seconds": {k: round(v, 2) for k, v in times.items()}}
+           "fapu_mm": {k: round(v * 1024, 3) for k, v in clone.fapu().items() if k != "AU"}}
     return clone, rep
 
 
 # ---------------------------------------------------------------- steps
+@dataclass
+class LipConsistency:
+    """Step 9: the lip landmarks weighed against the pixels (`lip_consistency`).
+
+    refs: the N (video, frame) pairs of the build; weight: (N,) the detector's lip landmarks' weight
+    (1: the pixels agree, 0: the photometric fit overruled them, `LandmarkTracker.landmark_overruled`
+    on a frame tracked `ok` or `init`); fitted: (N, 478, 2) the tracked clone's landmark points (pixels)
+    of every frame, NaN where it was not tracked; suspect: (N,) weight < 1; status: N tracked status
+    names ("ok", "init", "flagged", "lost", "untracked").
+    """
+
+    refs: list
+    weight: np.ndarray
+    fitted: np.ndarray
+    status: list
+
+    @property
+    def suspect(self) -> np.ndarray:
+        return self.weight < 1.0
+
+    def corrected(self, tracks) -> list:
+        """The tracks with every weighted frame's inner-lip landmarks (`topology.INNER_LIP_UPPER` and
+        `INNER_LIP_LOWER`, x and y; z kept) moved to w · detector + (1 − w) · photometric fit. The
+        outer lips stay the detector's: a moustache or low contrast misleads it at the lip line,
+        and on pwij3p's misread rest frames moving the outer lips too left the rebuilt closed lips
+        0.32 mm RMS from the clean clone's, against 0.24 mm (docs/real_video.md)."""
+        out = [dataclasses.replace(tr, points=tr.points.copy()) for tr in tracks]
+        lips = np.array(INNER_LIP_UPPER + INNER_LIP_LOWER)
+        for (v, n), w, F in zip(self.refs, self.weight, self.fitted):
+            if w < 1.0:
+                p = out[v].points[n]
+                p[lips, :2] = (w * p[lips, :2] + (1.0 - w) * F[lips]).astype(p.dtype)
+        return out
+
+    def report(self) -> dict:
+        s = np.flatnonzero(self.suspect)
+        return {"suspect": int(len(s)), "frames": len(self.refs),
+                "suspect_frames": [_ref_dict(self.refs[i]) for i in s],
+                "weights": [round(float(w), 3) for w in self.weight]}
+
+
+def sure_frames(tracks, refs) -> list:
+    """The frames whose lip landmarks the first pass of `lip_consistency` trusts outright: the
+    detector's inner-lip aperture (`topology.lip_aperture`) at most CLOSED or above
+    `real.CONTACT_BAND_APERTURE` (0.06 of the eye-corner distance). Between lies what a moustache,
+    a beard or low contrast makes of closed lips (0.04–0.05), and the transitions into and out of a
+    closure: those frames are left to the pixels."""
+    from tracker.tracking.real import CONTACT_BAND_APERTURE
+    out = []
+    for v, n in refs:
+        a = float(lip_aperture(tracks[v].points[n]))
+        if a <= CLOSED or a > CONTACT_BAND_APERTURE:
+            out.append((v, n))
+    return out
+
+
+class _ReplayDetector:
+    """A landmarker (`.detect(rgb, t_ms)`) that returns a LandmarkTrack's frames in order, from `start`."""
+
+    def __init__(self, track, start: int):
+        self.track, self.n = track, start
+
+    def detect(self, rgb, t_ms):
+        n, self.n = self.n, self.n + 1
+        if n >= self.track.n_frames or not self.track.detected[n]:
+            return []
+        return [(self.track.points[n].astype(np.float32),)]
+
+
+def lip_consistency(clone: Clone, videos, tracks, refs, cameras, on_frame=None) -> LipConsistency:
+    """Step 9: the photometric consistency of the lip landmarks. The first clone (its textures made
+    from these landmarks) tracks every video with the real-video tracker (`real.LandmarkTracker`,
+    the detector replaced by the landmarks already found): where its photometric fit follows the
+    image against the detector (`landmark_overruled`: one calls the lips closed, the other open —
+    a moustache, a beard, lipstick, low contrast) on a frame tracked `ok` or `init`, the frame's lip landmarks
+    get weight 0 and the fit's inner lips stand in for them (`LipConsistency.corrected`)."""
+    from tracker.tracking.real import LandmarkTracker     # tracker.tracking imports the clones' helpers
+    from tracker.tracking.status import Status
+    from tracker.tracking.track import TrackOptions
+
+    verts = landmark_vertices(clone)
+    index = {r: i for i, r in enumerate(refs)}
+    weight = np.ones(len(refs))
+    fitted = np.full((len(refs), N_LANDMARKS, 2), np.nan)
+    status = ["untracked"] * len(refs)
+    done = 0
+    for v in sorted({v for v, _ in refs}):
+        ns = [n for vv, n in refs if vv == v]
+        lo, hi = min(ns), max(ns)
+        tk = LandmarkTracker(clone, [cameras[v]], TrackOptions(), _ReplayDetector(tracks[v], lo),
+                             fps=tracks[v].fps)
+        for n, rgb in rgb_frames(videos[v], range(lo, hi + 1)):
+            r = tk.step([cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)])
+            i = index.get((v, n))
+            if i is None:
+                continue
+            status[i] = r.status.label
+            st = r.state
+            X = (clone.R0[verts] + clone.M3[verts] @ st.P) @ st.R.T + st.t
+            fitted[i] = project_camera_points(cameras[v], cameras[v].to_camera(X))
+            if tk.landmark_overruled[-1] and r.status in (Status.OK, Status.INIT):
+                weight[i] = 0.0
+            done += 1
+            if on_frame is not None:
+                on_frame(done, len(refs))
+    return LipConsistency(list(refs), weight, fitted, status)
+
+
 def atlas_size(tracks, refs) -> int:
     """The texture atlas side for these frames: the power of two nearest TEXELS_PER_PIXEL × the
     median face width (landmark extent, pixels) over the face's share of the atlas width, 256–2048."""
