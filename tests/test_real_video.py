@@ -948,6 +948,10 @@ def test_cli_clone_from_video_reports_the_lip_weights(pw_video, tmp_path):
     assert 20 <= lw["first_pass_frames"] < 75 and lw["rebuilt"]         # pwij3p has 2 frames in the band
     assert rep["seconds"]["consistency"] > 0 and rep["seconds"]["rebuild"] > 0
     assert load(out).n_params == 6
+    r = _run("clone", "from-video", str(pw_video), "-o", str(tmp_path / "believed.npz"), "--texture-size", "256",
+             "--frames", "0:30", "--no-lip-weights", "--json")          # the detector believed: no weighing
+    assert r.returncode == 0, r.stderr
+    assert "lip_weights" not in json.loads(r.stdout) and "consistency" not in json.loads(r.stdout)["seconds"]
 
 
 def test_a_clip_whose_every_closure_is_misread_is_weighted_in_rounds(pw_build, pw_video, landmarker_model):

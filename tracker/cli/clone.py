@@ -50,6 +50,9 @@ def register(commands, bench) -> None:
     q.add_argument("--frames", default=None, metavar="START:STOP", help="use only frames START..STOP-1 of each video (STOP exclusive, as a Python slice)")
     q.add_argument("--texture-size", type=integer(128, 4096), default=None,
                    help="texture atlas side (default: about 3 texels per video pixel across the face, 256-2048)")
+    q.add_argument("--no-lip-weights", dest="lip_weights", action="store_false",
+                   help="believe the detector's inner lips on every frame (default: frames whose pixels "
+                        "overrule them are rebuilt from the photometric fit's lips; docs/real_video.md)")
     from tracker.cli.landmarks import add_landmarker_arg
     add_landmarker_arg(q)
     q.add_argument("--json", action="store_true", help="print the build report as JSON")
@@ -187,7 +190,7 @@ def cmd_from_video(a) -> int:
         if not Path(v).exists() and not any(ch in v for ch in "*?["):
             raise FapcloneError(f"video not found: {v}")
     opt = FromVideoOptions(fov_deg=DEFAULT_FOV_DEG if a.fov_deg is None else a.fov_deg, iod_mm=a.iod_mm,
-                           texture_size=a.texture_size, frames=parse_frames(a.frames))
+                           texture_size=a.texture_size, frames=parse_frames(a.frames), lip_weights=a.lip_weights)
     with StageBars() as bars:
         clone, rep = clone_from_video(a.videos, a.name, opt, landmarker=a.landmarker, on_progress=bars)
     save(clone, a.output)
