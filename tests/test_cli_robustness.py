@@ -1169,10 +1169,11 @@ def test_useless_real_tracks_are_refused(bb_clone, tmp_path, capfd, extra):
 
 
 
-def test_a_signal_is_deferred_inside_imports_and_llvmlite():
-    """A stop signal is delivered again later when it lands in an import or in llvmlite (numba's
+def test_a_signal_is_deferred_inside_imports_llvmlite_and_pyopengl():
+    """A stop signal is delivered again later when it lands in an import, in llvmlite (numba's
     bindings: an exception in its ctypes callbacks is swallowed, one in a constructor leaves an
-    object whose destructor prints a traceback at exit), and raised anywhere else."""
+    object whose destructor prints a traceback at exit), in PyOpenGL (in a ctypes argument converter
+    it becomes a ctypes.ArgumentError) or in a destructor, and raised anywhere else."""
     import sys as _sys
 
     from tracker.cli import _deferred
@@ -1184,3 +1185,17 @@ def test_a_signal_is_deferred_inside_imports_and_llvmlite():
     assert _deferred(scope["probe"]())
     exec(compile("def probe():\n    return _sys._getframe()\n", "<frozen importlib._bootstrap>", "exec"), scope)
     assert _deferred(scope["probe"]())
+    # PyOpenGL: raised in a ctypes argument converter the stop became ctypes.ArgumentError (a traceback)
+    exec(compile("def probe():\n    return _sys._getframe()\n", f"/venv/site-packages{os.sep}OpenGL{os.sep}"
+                 f"wrapper.py", "exec"), scope)
+    assert _deferred(scope["probe"]())
+    exec(compile("def probe():\n    return _sys._getframe()\n", f"/venv/site-packages{os.sep}pyrender{os.sep}"
+                 f"renderer.py", "exec"), scope)
+    assert not _deferred(scope["probe"]())
+    seen = []
+
+    class Held:
+        def __del__(self):                 # a destructor: an exception there is "ignored", the signal lost
+            seen.append(_deferred(_sys._getframe()))
+    Held()
+    assert seen == [True]

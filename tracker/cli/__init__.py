@@ -278,8 +278,11 @@ class _Signals:
     swallow it in `except:` around their imports. Never inside llvmlite (numba loading or compiling
     a kernel): raised in one of its ctypes callbacks the exception is swallowed ("Exception ignored
     on calling ctypes callback function", the signal lost), raised in a constructor it leaves an
-    object whose destructor prints a traceback at exit. A signal that arrives there is delivered
-    again every RETRY_S seconds until the import or the llvmlite call is over. The clean-up itself is
+    object whose destructor prints a traceback at exit. Never inside PyOpenGL: raised in the Python
+    converter of a ctypes argument it comes out as `ctypes.ArgumentError("argument 3: Interrupted:
+    SIGINT")`, a traceback instead of a stop. A signal that arrives there is delivered again every
+    RETRY_S seconds until the import, the llvmlite or the OpenGL call is over; so is one that lands
+    in a destructor (`__del__`: pyrender's `OffscreenRenderer` releasing its context). The clean-up itself is
     protected by `render.files.uninterrupted`, so a second signal cannot cut it.
     """
 
@@ -314,15 +317,18 @@ class _Signals:
         return False
 
 
-#: Where a signal must not raise (see `_Signals`): an import, llvmlite's bindings.
-_DEFERRED_PLACES = ("<frozen importlib", f"{os.sep}llvmlite{os.sep}")
+#: Where a signal must not raise (see `_Signals`): an import, the ctypes bindings of llvmlite and
+#: PyOpenGL.
+_DEFERRED_PLACES = ("<frozen importlib", f"{os.sep}llvmlite{os.sep}", f"{os.sep}OpenGL{os.sep}")
 
 
 def _deferred(frame) -> bool:
-    """True when `frame` (or a caller) is executing an import or llvmlite code."""
+    """True when `frame` (or a caller) is executing an import, llvmlite or PyOpenGL code, or a
+    destructor (`__del__`: an exception there is printed as "Exception ignored" and the signal lost)."""
     while frame is not None:
         name = frame.f_code.co_filename
-        if name.startswith(_DEFERRED_PLACES[0]) or _DEFERRED_PLACES[1] in name:
+        if (name.startswith(_DEFERRED_PLACES[0]) or any(p in name for p in _DEFERRED_PLACES[1:])
+                or frame.f_code.co_name == "__del__"):
             return True
         frame = frame.f_back
     return False
