@@ -478,6 +478,27 @@ def _gram_kernel(A, w, b, G, rhs):  # pragma: no cover - compiled
 
 
 @numba.njit(cache=True, nogil=True)
+def _model_point(X0, M, P, Rh, th, Rc, tc, n):  # pragma: no cover - compiled
+    """Point n of X_m = X0 + M·P: A = R_h X_m (the rotated model point, for the Jacobian) and its
+    camera coordinates (X, Y, Z) = R_c (A + t_h) + t_c."""
+    xm0 = X0[n, 0]
+    xm1 = X0[n, 1]
+    xm2 = X0[n, 2]
+    for j in range(P.shape[0]):
+        xm0 += M[n, 0, j] * P[j]
+        xm1 += M[n, 1, j] * P[j]
+        xm2 += M[n, 2, j] * P[j]
+    a0 = Rh[0, 0] * xm0 + Rh[0, 1] * xm1 + Rh[0, 2] * xm2
+    a1 = Rh[1, 0] * xm0 + Rh[1, 1] * xm1 + Rh[1, 2] * xm2
+    a2 = Rh[2, 0] * xm0 + Rh[2, 1] * xm1 + Rh[2, 2] * xm2
+    w0, w1, w2 = a0 + th[0], a1 + th[1], a2 + th[2]
+    X = Rc[0, 0] * w0 + Rc[0, 1] * w1 + Rc[0, 2] * w2 + tc[0]
+    Y = Rc[1, 0] * w0 + Rc[1, 1] * w1 + Rc[1, 2] * w2 + tc[1]
+    Z = Rc[2, 0] * w0 + Rc[2, 1] * w1 + Rc[2, 2] * w2 + tc[2]
+    return a0, a1, a2, X, Y, Z
+
+
+@numba.njit(cache=True, nogil=True)
 def _jacobian_row(hx, hy, jxx, jxy, jyx, jyy, iz, x, y, Rc, Rh, M, n, a0, a1, a2, J, row):  # pragma: no cover
     """J[row] = d q / dx, x = [P, δω, δt], of a quantity q of the image point of model point n
     (X_m = X0[n] + M[n]·P, A = R_h X_m = (a0, a1, a2)) whose derivative in the distorted pixel is
@@ -510,24 +531,11 @@ def _rows_kernel(X0, M, tex, basis, P, Rh, th, w, Rc, tc, cam, img, jac, weights
     """Per sample of one view: observed value, blended texture, validity, with `jac` the image side
     of the Jacobian row d obs/dx; with `solve` the design row D and weight ws of the shading solve
     (`weights`, or 1 on valid samples when empty; 0 where invalid)."""
-    N, p, K = X0.shape[0], P.shape[0], w.shape[0]
+    N, K = X0.shape[0], w.shape[0]
     fx, sk, cx, fy, cy = cam[0], cam[1], cam[2], cam[3], cam[4]
     c = cam[5:]
     for n in range(N):
-        xm0 = X0[n, 0]
-        xm1 = X0[n, 1]
-        xm2 = X0[n, 2]
-        for j in range(p):
-            xm0 += M[n, 0, j] * P[j]
-            xm1 += M[n, 1, j] * P[j]
-            xm2 += M[n, 2, j] * P[j]
-        a0 = Rh[0, 0] * xm0 + Rh[0, 1] * xm1 + Rh[0, 2] * xm2           # A = R_h X_m
-        a1 = Rh[1, 0] * xm0 + Rh[1, 1] * xm1 + Rh[1, 2] * xm2
-        a2 = Rh[2, 0] * xm0 + Rh[2, 1] * xm1 + Rh[2, 2] * xm2
-        w0, w1, w2 = a0 + th[0], a1 + th[1], a2 + th[2]
-        X = Rc[0, 0] * w0 + Rc[0, 1] * w1 + Rc[0, 2] * w2 + tc[0]
-        Y = Rc[1, 0] * w0 + Rc[1, 1] * w1 + Rc[1, 2] * w2 + tc[1]
-        Z = Rc[2, 0] * w0 + Rc[2, 1] * w1 + Rc[2, 2] * w2 + tc[2]
+        a0, a1, a2, X, Y, Z = _model_point(X0, M, P, Rh, th, Rc, tc, n)
         t = 0.0
         for k in range(K):
             t += tex[n, k] * w[k]
@@ -584,24 +592,10 @@ def _points_kernel(X0, M, P, Rh, th, Rc, tc, cam, target, r, J):  # pragma: no c
     """Per model point n (X_m = X0[n] + M[n]·P): r[2n], r[2n + 1] = its pixel (u, v) − target[n] and
     J[2n], J[2n + 1] their rows d(u, v)/dx (`_jacobian_row` with K's rows). No near-plane test
     (as `render.camera.project_jacobian`: the caller keeps the points in front)."""
-    p = P.shape[0]
     fx, sk, cx, fy, cy = cam[0], cam[1], cam[2], cam[3], cam[4]
     c = cam[5:]
     for n in range(X0.shape[0]):
-        xm0 = X0[n, 0]
-        xm1 = X0[n, 1]
-        xm2 = X0[n, 2]
-        for j in range(p):
-            xm0 += M[n, 0, j] * P[j]
-            xm1 += M[n, 1, j] * P[j]
-            xm2 += M[n, 2, j] * P[j]
-        a0 = Rh[0, 0] * xm0 + Rh[0, 1] * xm1 + Rh[0, 2] * xm2           # A = R_h X_m
-        a1 = Rh[1, 0] * xm0 + Rh[1, 1] * xm1 + Rh[1, 2] * xm2
-        a2 = Rh[2, 0] * xm0 + Rh[2, 1] * xm1 + Rh[2, 2] * xm2
-        w0, w1, w2 = a0 + th[0], a1 + th[1], a2 + th[2]
-        X = Rc[0, 0] * w0 + Rc[0, 1] * w1 + Rc[0, 2] * w2 + tc[0]
-        Y = Rc[1, 0] * w0 + Rc[1, 1] * w1 + Rc[1, 2] * w2 + tc[1]
-        Z = Rc[2, 0] * w0 + Rc[2, 1] * w1 + Rc[2, 2] * w2 + tc[2]
+        a0, a1, a2, X, Y, Z = _model_point(X0, M, P, Rh, th, Rc, tc, n)
         iz = 1.0 / Z
         x, y = X * iz, Y * iz
         xd, yd, rad, drad = _distort(x, y, c)

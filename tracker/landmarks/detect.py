@@ -376,6 +376,31 @@ def load_landmarks(path) -> LandmarkTrack:
 
 
 # ------------------------------------------------------------------ pipeline
+def _put_unless_stopped(q: queue.Queue, item, stop: threading.Event) -> bool:
+    """Put `item` on the bounded queue `q`, waiting for room until `stop` is set (then False)."""
+    while not stop.is_set():
+        try:
+            q.put(item, timeout=0.1)
+            return True
+        except queue.Full:
+            continue
+    return False
+
+
+def _stop_thread(thread: threading.Thread | None, q: queue.Queue, stop: threading.Event) -> None:
+    """Set `stop`, drain `q` until the producer `thread` has ended (it may be blocked on a full
+    queue), join it."""
+    stop.set()
+    if thread is None:
+        return
+    while thread.is_alive():
+        try:
+            q.get(timeout=0.05)
+        except queue.Empty:
+            pass
+    thread.join()
+
+
 class _Prefetch:
     """An iterable of `frames` read `depth` items ahead in a thread; the source's error is raised
     where its frame would have come; `close()` stops the thread."""
@@ -398,13 +423,7 @@ class _Prefetch:
             self._put(e)
 
     def _put(self, item) -> bool:
-        while not self._stop.is_set():
-            try:
-                self._queue.put(item, timeout=0.1)
-                return True
-            except queue.Full:
-                continue
-        return False
+        return _put_unless_stopped(self._queue, item, self._stop)
 
     def __iter__(self):
         self._thread = threading.Thread(target=self._run, name="fapclone-decode", daemon=True)
@@ -418,14 +437,7 @@ class _Prefetch:
             yield item
 
     def close(self) -> None:
-        self._stop.set()
-        if self._thread is not None:
-            while self._thread.is_alive():
-                try:
-                    self._queue.get(timeout=0.05)
-                except queue.Empty:
-                    pass
-            self._thread.join()
+        _stop_thread(self._thread, self._queue, self._stop)
 
 
 @dataclass(frozen=True)
@@ -481,13 +493,7 @@ class DetectAhead:
     def _put(self, item) -> bool:
         t0 = time.perf_counter()
         try:
-            while not self._stop.is_set():
-                try:
-                    self._queue.put(item, timeout=0.1)
-                    return True
-                except queue.Full:
-                    continue
-            return False
+            return _put_unless_stopped(self._queue, item, self._stop)
         finally:
             self._blocked += time.perf_counter() - t0
 
@@ -535,13 +541,7 @@ class DetectAhead:
         return self._pending.pop(0)
 
     def close(self) -> None:
-        self._stop.set()
-        while self._thread.is_alive():
-            try:
-                self._queue.get(timeout=0.05)
-            except queue.Empty:
-                pass
-        self._thread.join()
+        _stop_thread(self._thread, self._queue, self._stop)
         if isinstance(self._frames, _Prefetch):
             self._frames.close()
 
