@@ -6,6 +6,7 @@ import pytest
 from render.camera import so3_exp, so3_log
 from tracker.tracking.fit import FitError, FitOptions, Fitter, State, grey, predict, rough_state, shading_basis
 from tracker.clones.speakers import get_clone
+from gl_scene import lit_scene                 # the tests' lit GL scene (tests/)
 
 
 @pytest.fixture(scope="module")
@@ -16,16 +17,7 @@ def clone():
 @pytest.fixture(scope="module")
 def scene(clone):
     """Two views (160×120), a head pose, a posture and lit GL renders of it."""
-    from render.gl import Renderer
-    from tracker.rig.synth import rig
-
-    cams, rot, trans = rig(clone, 160, 120)
-    P = np.array([1.2, 0.4, -0.3, -0.5, 0.8, 0.6])
-    rot = so3_log(so3_exp(rot) @ so3_exp([0.03, -0.05, 0.02]))
-    trans = trans + [3.0, -2.0, 4.0]
-    with Renderer(clone, texture_size=512) as r:
-        images = [r.render(c, P, rot, trans)[..., ::-1].copy() for c in cams]   # BGR like videos
-    return cams, State.from_pose(P, rot, trans), images
+    return lit_scene(clone, 160, 120, shift=(3.0, -2.0, 4.0))
 
 
 def test_state_step_and_prediction():

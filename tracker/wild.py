@@ -311,6 +311,23 @@ def score(clone, truth: dict, track, edges, camera=None) -> list[dict]:
     return out
 
 
+def clip_speech(clip: str, track_options=None, on_progress=None) -> tuple:
+    """The clip's clone (built from it, `FOV_DEG`) and its speech as `play_condition` plays it: {"P"
+    (F, p), "R_face" (3, 3), "t_head" (3,)}, the tracked P and the median head pose of its `ok`
+    frames (near-frontal on GRID; the conditions turn the head from there)."""
+    topt = track_options or TrackOptions()
+    report = on_progress or (lambda stage, done, total: None)
+    clone, _ = clone_from_video([clip], options=FromVideoOptions(fov_deg=FOV_DEG), landmarker=topt.landmarker,
+                                on_progress=lambda s, d, t: report("clone", d, t))
+    real = track_videos(clone, video_calibration(clip, FOV_DEG), [clip], topt,
+                        on_frame=lambda d, t: report("speech", d, t))
+    good = real.track.status == Status.OK
+    if good.sum() < 3:
+        raise FapcloneError(f"{clip}: too few frames tracked ok to play its speech")
+    return clone, {"P": real.track.P, "R_face": so3_exp(np.median(real.track.rotation[good], axis=0)),
+                   "t_head": np.median(real.track.translation[good], axis=0)}
+
+
 def bench_wild(opt: WildOptions, on_progress=None) -> dict:
     """The recipe of the module docstring. Returns {"clip", "clone", "conditions": {name: {"bins": […],
     "views", "size", "tracking_fps"}}, "ok_wrong" (all conditions), the settings, the load}."""
@@ -324,17 +341,7 @@ def bench_wild(opt: WildOptions, on_progress=None) -> dict:
     topt = opt.track or TrackOptions()
     report = on_progress or (lambda stage, done, total: None)
     t0 = time.perf_counter()
-    clone, _ = clone_from_video([opt.clip], options=FromVideoOptions(fov_deg=FOV_DEG), landmarker=topt.landmarker,
-                                on_progress=lambda s, d, t: report("clone", d, t))
-    cal = video_calibration(opt.clip, FOV_DEG)
-    real = track_videos(clone, cal, [opt.clip], topt, on_frame=lambda d, t: report("speech", d, t))
-    good = real.track.status == Status.OK
-    if good.sum() < 3:
-        raise FapcloneError(f"{opt.clip}: too few frames tracked ok to play its speech")
-    # the clip's median head pose (near-frontal on GRID); the conditions turn the head from there
-    R_med = so3_exp(np.median(real.track.rotation[good], axis=0))
-    speech = {"P": real.track.P, "R_face": R_med,
-              "t_head": np.median(real.track.translation[good], axis=0)}
+    clone, speech = clip_speech(opt.clip, topt, report)
     prep_s = time.perf_counter() - t0
     background = _background(opt)
     results = {}
