@@ -12,6 +12,7 @@ from tracker.clones.speakers import get_clone
 from tracker.landmarks.topology import LIPS, interocular_px
 from tracker.tracking.fit import FitError, FitOptions, Fitter, State
 from tracker.tracking.real import MOUTH_BOX_MARGIN, mouth_box
+from gl_scene import lit_scene                 # the tests' lit GL scene (tests/)
 
 
 @pytest.fixture(scope="module")
@@ -22,16 +23,8 @@ def clone():
 @pytest.fixture(scope="module")
 def scene(clone):
     """One 320×240 view, a posture and a lit GL render of it."""
-    from render.camera import so3_exp, so3_log
-    from render.gl import Renderer
-    from tracker.rig.synth import rig
-
-    cams, rot, trans = rig(clone, 320, 240)
-    P = np.array([1.2, 0.4, -0.3, -0.5, 0.8, 0.6])
-    rot = so3_log(so3_exp(rot) @ so3_exp([0.03, -0.05, 0.02]))
-    with Renderer(clone, texture_size=512) as r:
-        image = r.render(cams[0], P, rot, trans)[..., ::-1].copy()
-    return cams[0], State.from_pose(P, rot, trans), image
+    cams, state, images = lit_scene(clone, 320, 240)
+    return cams[0], state, images[0]
 
 
 def _mouth_window(clone, cam, state, pad=12):
@@ -102,20 +95,11 @@ def test_hd_lips_are_refined_at_full_resolution(grid, landmarker_model, tmp_path
     known): the face is fitted at a quarter of the size, and the lips refined at full resolution
     fit closer to the truth than without (75 frames: P error 0.25 → 0.15 std, aperture error p90
     0.38 → 0.20 mm; docs/real_video.md)."""
-    from render.camera import so3_exp
-    from tracker.clones.from_video import FromVideoOptions, clone_from_video
-    from tracker.rig.video import video_calibration
-    from tracker.tracking.status import Status
     from tracker.tracking.track import TrackOptions, track_videos
-    from tracker.wild import FOV_DEG, WildOptions, _background, play_condition, score
+    from tracker.wild import WildOptions, _background, clip_speech, play_condition, score
 
     clip = str(grid / "pwij3p.mpg")
-    clone, _ = clone_from_video([clip], options=FromVideoOptions(fov_deg=FOV_DEG),
-                                landmarker=str(landmarker_model))
-    real = track_videos(clone, video_calibration(clip, FOV_DEG), [clip], TrackOptions()).track
-    good = real.status == Status.OK
-    speech = {"P": real.P, "R_face": so3_exp(np.median(real.rotation[good], 0)),
-              "t_head": np.median(real.translation[good], 0)}
+    clone, speech = clip_speech(clip, TrackOptions(landmarker=str(landmarker_model)))
     opt = WildOptions(clip=clip, frames=30)
     truth = play_condition(clone, "size_1920x1080", speech, opt, tmp_path, _background(opt))
     out = {}
@@ -125,5 +109,11 @@ def test_hd_lips_are_refined_at_full_resolution(grid, landmarker_model, tmp_path
         (b,) = score(clone, truth, tr.track, None, truth["calibration"].cameras[0])
         out[on] = b
         assert b["status_counts"]["ok"] >= 25          # (the residual check flags a few open frames at 1080p)
+        assert not any(w.startswith("mouth_full_res") for w in tr.warnings), tr.warnings
     assert out[True]["p_error_median_ok"] < 0.8 * out[False]["p_error_median_ok"], out
     assert out[True]["aperture_error_mm_p90_ok"] <= out[False]["aperture_error_mm_p90_ok"] + 0.02, out
+    # asked for where nothing is fitted reduced (GRID's 360×288 at full size): said, not silently ignored
+    from tracker.rig.video import video_calibration
+    from tracker.wild import FOV_DEG
+    grid_run = track_videos(clone, video_calibration(clip, FOV_DEG), [clip], TrackOptions(mouth_full_res=True))
+    assert any(w.startswith("mouth_full_res: no frame was fitted at a quarter") for w in grid_run.warnings)

@@ -379,6 +379,7 @@ class LandmarkTracker:
         self.aperture_stds: list[float] = []    # per fitted frame: `aperture_std`, mm
         self.over_opened: list[bool] = []       # per fitted frame: the fit more open than the detector (flagged)
         self._mouth_fitter: Fitter | None = None
+        self.mouth_refined = 0                  # frames whose lips `refine_mouth` refitted at full resolution
         self.mouth_snrs: list[float] = []       # per fitted frame: `image_quality.mouth_snr`'s snr, best view
 
     def _detect(self, images):
@@ -512,6 +513,7 @@ class LandmarkTracker:
         if out.samples < self.opt.fit.min_samples or not np.isfinite(out.residual) or \
                 self._diverged(self.clone, out.state, res.state, self.opt):
             return res
+        self.mouth_refined += 1
         return dataclasses.replace(res, state=out.state)
 
     def _working_images(self, images):

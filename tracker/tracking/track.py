@@ -420,6 +420,9 @@ def track_videos(clone: Clone, cameras, video_paths, options: TrackOptions | Non
         warnings = _landmark_warnings(clone, extras["landmark_nme"], status, options)
         if tracker.multi_face_frames:
             warnings.insert(0, f"several faces in {tracker.multi_face_frames} frame(s): the largest was tracked")
+    if options.mouth_full_res and not getattr(tracker, "mouth_refined", 0):
+        warnings.append("mouth_full_res: no frame was fitted at a quarter of its size or less (clones built from "
+                        "video, `fit_iod_px`), so the lips were not refined at full resolution")
     if outcome:
         warnings.insert(0, outcome)
     track = Track(P=np.array([s.P for s in states]), rotation=so3_log_continuous(np.array([s.R for s in states])),
