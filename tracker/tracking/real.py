@@ -367,7 +367,7 @@ class LandmarkTracker:
         self._sigma_scales = None               # per view `landmark_sigma_scale` of this frame's fit
         self.check_nme: list[float] = []        # per frame: the status check's `nme` (`_disagrees`)
         self._view_residuals: dict[tuple[int, ...], list[float]] = {}   # accepted best-view residuals, per level
-        self._all_view_residuals: dict[tuple[int, ...], list[float]] = {}   # the same, flagged frames too
+        self._all_view_residuals: dict[tuple[int, ...], list[float]] = {}   # the same, flagged too (a track's first frames)
         self.frame = 0
         self.retried = 0
         self.nme: list[float] = []              # per frame, NaN without landmarks
@@ -725,7 +725,8 @@ class LandmarkTracker:
         # (residuals of the view that sees the face best, as every residual check: `_check_residual`)
         check_res = self._check_residual(pyr, res, vb)
         high = self._residual_high(check_res)
-        self._all_view_residuals.setdefault(self.work_levels, []).append(check_res)
+        if len(self._view_residuals.get(self.work_levels, [])) < FLAG_NME_AFTER:   # all it is read for
+            self._all_view_residuals.setdefault(self.work_levels, []).append(check_res)
         ref = self._closed_residual()
         unsupported = (fit_closed and det_ap > CONTACT_APERTURE and ref is not None
                        and check_res > CONTACT_RESIDUAL_RATIO * ref)
