@@ -68,6 +68,31 @@ def _halve(freq, tree, tot, size, m):
 
 
 @numba.njit(cache=True, nogil=True)
+def _interval(freq, tree, t, j, s):
+    """(c_lo, c_hi) of symbol s in adaptive model j (total t): the counts above it, from the top
+    (the coder's order), by the Fenwick prefix sum of the symbols below it."""
+    pre = 0
+    i = s
+    while i > 0:
+        pre += tree[j, i]
+        i -= i & -i
+    return t - pre - freq[j, s], t - pre
+
+
+@numba.njit(cache=True, nogil=True)
+def _count(freq, tree, tot, size, j, s):
+    """Symbol s seen once more in model j (its Fenwick sums too), the model halved at MAX_TOTAL."""
+    freq[j, s] += 1
+    i = s + 1
+    while i <= size[j]:
+        tree[j, i] += 1
+        i += i & -i
+    tot[j] += 1
+    if tot[j] >= MAX_TOTAL:
+        _halve(freq, tree, tot, size, j)
+
+
+@numba.njit(cache=True, nogil=True)
 def encode_plane(buf, st, syms, n_sym, k_low, adaptive, blocks, freq, tree, tot, size):
     """Code one plane: item j's symbol syms[j] (< n_sym[j]) as its high part syms[j] >> k_low[j]
     (adaptive model j if `adaptive`, else a static uniform model: a fresh model's first symbol)
@@ -86,13 +111,7 @@ def encode_plane(buf, st, syms, n_sym, k_low, adaptive, blocks, freq, tree, tot,
                     s = syms[j] >> k
                     if adaptive:
                         t = tot[j]
-                        pre = 0
-                        i = s
-                        while i > 0:
-                            pre += tree[j, i]
-                            i -= i & -i
-                        c_hi = t - pre
-                        c_lo = c_hi - freq[j, s]
+                        c_lo, c_hi = _interval(freq, tree, t, j, s)
                     else:
                         t = (n_sym[j] + (1 << k) - 1) >> k
                         c_hi = t - s
@@ -132,14 +151,7 @@ def encode_plane(buf, st, syms, n_sym, k_low, adaptive, blocks, freq, tree, tot,
                     low += low
                     high += high + 1
                 if part == 0 and adaptive:               # count s in model j
-                    freq[j, s] += 1
-                    i = s + 1
-                    while i <= size[j]:
-                        tree[j, i] += 1
-                        i += i & -i
-                    tot[j] += 1
-                    if tot[j] >= MAX_TOTAL:
-                        _halve(freq, tree, tot, size, j)
+                    _count(freq, tree, tot, size, j, s)
             j += 1
         pend += 1                                        # flush
         b = 0 if low < Q1 else 1
@@ -195,13 +207,7 @@ def decode_plane(bits, pos, out, n_sym, k_low, adaptive, blocks, freq, tree, tot
                             s += step
                             u -= tree[j, s]
                         step //= 2
-                    pre = 0
-                    i = s
-                    while i > 0:
-                        pre += tree[j, i]
-                        i -= i & -i
-                    c_hi = t - pre
-                    c_lo = c_hi - freq[j, s]
+                    c_lo, c_hi = _interval(freq, tree, t, j, s)
                 else:
                     t = (n_sym[j] + (1 << k) - 1) >> k if part == 0 else 1 << k
                     s = t - 1 - ((code - low + 1) * t - 1) // rng
@@ -229,14 +235,7 @@ def decode_plane(bits, pos, out, n_sym, k_low, adaptive, blocks, freq, tree, tot
                     code += code + (bits[pos] if pos < nb else 0)
                     pos += 1
                 if part == 0 and adaptive:
-                    freq[j, s] += 1
-                    i = s + 1
-                    while i <= size[j]:
-                        tree[j, i] += 1
-                        i += i & -i
-                    tot[j] += 1
-                    if tot[j] >= MAX_TOTAL:
-                        _halve(freq, tree, tot, size, j)
+                    _count(freq, tree, tot, size, j, s)
                 val = s if part == 0 else (val << k) | s
             if val >= n_sym[j]:
                 return (ENDED if pos > nb else OUTSIDE), pos
